@@ -1,0 +1,1 @@
+"""The resEMS services: twin, controller, estimator, datastore, orchestrator."""

@@ -1,0 +1,1 @@
+"""resEMS datastore service."""

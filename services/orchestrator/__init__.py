@@ -1,0 +1,1 @@
+"""resEMS orchestrator service."""

@@ -1,0 +1,1 @@
+"""resEMS twin service."""

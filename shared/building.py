@@ -1,0 +1,268 @@
+"""The building description (DESIGN.md §2.1–2.3, §3): validated pydantic models.
+
+The description lives in ``shared/data/building.yaml``; every service loads it with
+:func:`load_building`. Nothing else hard-codes the number of zones: take it from
+``building.n_zones`` and the index helpers here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from enum import StrEnum
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Self
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+NonNeg = Annotated[float, Field(ge=0)]
+Pos = Annotated[float, Field(gt=0)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ZoneKind(StrEnum):
+    building = "building"
+    server = "server"
+
+
+class Site(_Strict):
+    latitude_deg: Annotated[float, Field(ge=-90, le=90)]
+    longitude_deg: Annotated[float, Field(ge=-180, le=180)]
+    altitude_m: float = 0.0
+    timezone: str = "Europe/Berlin"
+    holiday_subdivision: str = "HE"
+
+
+class Zone(_Strict):
+    name: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]*$")]
+    kind: ZoneKind
+    c_th_kwh_per_k: Pos
+    h_air_kw_per_k: NonNeg
+    h_ground_kw_per_k: NonNeg
+    q_heat_max_kw: NonNeg
+    q_cool_max_kw: NonNeg
+    floor_m2: NonNeg
+    windows_m2: NonNeg
+    facade_azimuth_deg: Annotated[float, Field(ge=0, lt=360)] = 180.0
+    air_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.2
+    persons_per_m2: NonNeg = 0.0
+    server_mean_kw: NonNeg = 0.0
+
+    @model_validator(mode="after")
+    def _server_rules(self) -> Self:
+        if self.kind is ZoneKind.server:
+            if self.q_heat_max_kw != 0:
+                raise ValueError(f"server zone {self.name!r} has heating (q_heat_max_kw must be 0)")
+            if self.h_ground_kw_per_k != 0:
+                raise ValueError(f"server zone {self.name!r} has ground contact (must be 0)")
+        elif self.server_mean_kw != 0:
+            raise ValueError(f"building zone {self.name!r} has a server load")
+        return self
+
+
+class Coupling(_Strict):
+    a: str
+    b: str
+    beta_kw_per_k: Pos
+
+
+class Plant(_Strict):
+    p_chp_max_kw: NonNeg
+    c_cur: Pos
+    q_rad_max_kw: NonNeg
+    eer_cooling: Pos
+    eta_boiler: Annotated[float, Field(gt=0, le=1)]
+    eta_chp_el: Annotated[float, Field(gt=0, le=1)]
+    p_bat_max_kw: NonNeg
+    e_bat_min_kwh: NonNeg
+    e_bat_max_kwh: NonNeg
+    e_bat_capacity_kwh: Pos
+    eta_bat_charge: Annotated[float, Field(gt=0, le=1)] = 1.0
+    eta_bat_discharge: Annotated[float, Field(gt=0, le=1)] = 1.0
+    p_grid_min_kw: float
+    p_grid_max_kw: float
+    pv_peak_kwp: NonNeg
+    pv_tilt_deg: Annotated[float, Field(ge=0, le=90)] = 25.0
+    pv_azimuth_deg: Annotated[float, Field(ge=0, lt=360)] = 180.0
+    mean_load_kw: Pos
+    server_loads_mean_kw: list[NonNeg]
+
+    @model_validator(mode="after")
+    def _ranges(self) -> Self:
+        if not self.e_bat_min_kwh <= self.e_bat_max_kwh <= self.e_bat_capacity_kwh:
+            raise ValueError("need e_bat_min_kwh <= e_bat_max_kwh <= e_bat_capacity_kwh")
+        if not self.p_grid_min_kw <= 0 <= self.p_grid_max_kw:
+            raise ValueError("need p_grid_min_kw <= 0 <= p_grid_max_kw")
+        return self
+
+
+class Prices(_Strict):
+    c_gas_eur_per_kwh: NonNeg
+    c_buy_eur_per_kwh: NonNeg
+    c_sell_eur_per_kwh: NonNeg
+    c_peak_eur_per_kw: NonNeg
+
+    @model_validator(mode="after")
+    def _convex(self) -> Self:
+        if self.c_sell_eur_per_kwh > self.c_buy_eur_per_kwh:
+            raise ValueError("c_sell must not exceed c_buy (the OCP would not be convex)")
+        return self
+
+
+class OcpConfig(_Strict):
+    ts_s: Annotated[int, Field(gt=0)] = 1800
+    horizon_steps: Annotated[int, Field(gt=0, le=336)] = 48
+    theta_set_degc: float = 22.0
+    server_band_degc: tuple[float, float] = (15.0, 21.0)
+    weight_comfort: NonNeg = 0.99
+    weight_server: NonNeg = 1.0
+    weight_monetary: NonNeg = 0.01
+
+    @property
+    def ts_h(self) -> float:
+        return self.ts_s / 3600.0
+
+    @model_validator(mode="after")
+    def _band(self) -> Self:
+        lo, hi = self.server_band_degc
+        if lo > hi:
+            raise ValueError("server_band_degc must be (low, high) with low <= high")
+        return self
+
+
+class TwinConfig(_Strict):
+    air_mass_time_constant_h: Pos = 2.0
+    h_air_share_on_air_node: Fraction = 0.4
+    plug_heat_fraction: Fraction = 0.4
+    person_sensible_kw: NonNeg = 0.1
+    ventilation_factor: NonNeg = 0.3
+    window_g_value: Fraction = 0.5
+    sun_share_on_air_node: Fraction = 0.7
+    ground_depth_m: NonNeg = 1.5
+    ground_diffusivity_m2_per_day: Pos = 0.05
+    sensor_noise_sigma_k: NonNeg = 0.01
+    max_internal_step_s: Annotated[float, Field(gt=0, le=1800)] = 60.0
+
+
+class InitialState(_Strict):
+    theta_degc: list[float]
+    e_bat_kwh: NonNeg
+
+
+class Building(_Strict):
+    name: str
+    version: str
+    site: Site
+    zones: list[Zone]
+    couplings: list[Coupling]
+    plant: Plant
+    prices: Prices
+    ocp: OcpConfig
+    twin: TwinConfig = TwinConfig()
+    initial_state: InitialState
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        names = [z.name for z in self.zones]
+        if len(set(names)) != len(names):
+            raise ValueError(f"zone names are not unique: {names}")
+        kinds = [z.kind for z in self.zones]
+        n_b = kinds.count(ZoneKind.building)
+        if kinds != [ZoneKind.building] * n_b + [ZoneKind.server] * (len(kinds) - n_b):
+            raise ValueError("list the building zones first, then the server zones")
+        seen: dict[frozenset[str], float] = {}
+        for c in self.couplings:
+            for end in (c.a, c.b):
+                if end not in names:
+                    raise ValueError(f"coupling names unknown zone {end!r}")
+            if c.a == c.b:
+                raise ValueError(f"zone {c.a!r} is coupled to itself")
+            key = frozenset((c.a, c.b))
+            if key in seen and seen[key] != c.beta_kw_per_k:
+                raise ValueError(
+                    f"asymmetric coupling {c.a}–{c.b}: {seen[key]} and {c.beta_kw_per_k} kW/K"
+                )
+            seen[key] = c.beta_kw_per_k
+        servers = [z for z in self.zones if z.kind is ZoneKind.server]
+        if len(self.plant.server_loads_mean_kw) != len(servers):
+            raise ValueError("plant.server_loads_mean_kw needs one mean per server zone")
+        if len(self.initial_state.theta_degc) != len(self.zones):
+            raise ValueError("initial_state.theta_degc needs one temperature per zone")
+        if not self.plant.e_bat_min_kwh <= self.initial_state.e_bat_kwh <= self.plant.e_bat_max_kwh:
+            raise ValueError("initial_state.e_bat_kwh lies outside the battery limits")
+        return self
+
+    # --- index helpers -------------------------------------------------------------
+    @property
+    def n_zones(self) -> int:
+        return len(self.zones)
+
+    @cached_property
+    def building_idx(self) -> np.ndarray:
+        """Indices of the building (heated) zones."""
+        return np.array([i for i, z in enumerate(self.zones) if z.kind is ZoneKind.building])
+
+    @cached_property
+    def server_idx(self) -> np.ndarray:
+        """Indices of the server zones."""
+        return np.array([i for i, z in enumerate(self.zones) if z.kind is ZoneKind.server])
+
+    @property
+    def zone_names(self) -> list[str]:
+        return [z.name for z in self.zones]
+
+    def vector(self, field: str) -> np.ndarray:
+        """A per-zone field as an array, e.g. ``vector("c_th_kwh_per_k")``."""
+        return np.array([float(getattr(z, field)) for z in self.zones])
+
+    @cached_property
+    def beta_matrix_kw_per_k(self) -> np.ndarray:
+        """Symmetric inter-zone conductance matrix β [kW/K], zero diagonal."""
+        idx = {n: i for i, n in enumerate(self.zone_names)}
+        beta = np.zeros((self.n_zones, self.n_zones))
+        for c in self.couplings:
+            beta[idx[c.a], idx[c.b]] = beta[idx[c.b], idx[c.a]] = c.beta_kw_per_k
+        return beta
+
+    @cached_property
+    def comfort_weights(self) -> np.ndarray:
+        """w_b,i = C_i / Σ_building C_j for the building zones (DESIGN §2.3)."""
+        c = self.vector("c_th_kwh_per_k")[self.building_idx]
+        return c / c.sum()
+
+    @cached_property
+    def server_weights(self) -> np.ndarray:
+        """w_s,i = C_i / Σ_server C_j for the server zones (DESIGN §2.3)."""
+        c = self.vector("c_th_kwh_per_k")[self.server_idx]
+        return c / c.sum()
+
+    @cached_property
+    def metric_weights(self) -> np.ndarray:
+        """w_i = C_i / Σ_all C_j, the weights of WARE/WMARE (DESIGN §6)."""
+        c = self.vector("c_th_kwh_per_k")
+        return c / c.sum()
+
+    def fingerprint(self) -> str:
+        """A short content hash: which description a run was made with."""
+        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+DEFAULT_BUILDING_FILE = "building.yaml"
+
+
+def load_building(path: str | Path | None = None) -> Building:
+    """Load and validate a building description (the shipped default when ``path`` is None)."""
+    if path is None:
+        text = resources.files("shared.data").joinpath(DEFAULT_BUILDING_FILE).read_text()
+    else:
+        text = Path(path).read_text()
+    return Building.model_validate(yaml.safe_load(text))

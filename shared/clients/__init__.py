@@ -1,0 +1,1 @@
+"""Typed httpx clients of the services; the only way one service calls another."""

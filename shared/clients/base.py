@@ -1,0 +1,97 @@
+"""The base of every typed service client: token, timeouts, problem details → typed errors.
+
+A client wraps an ``httpx.Client``. Production code builds one from a URL; tests pass a
+``fastapi.testclient.TestClient`` (an ``httpx.Client``) to talk to an app in-process.
+"""
+
+from __future__ import annotations
+
+from typing import Any, TypeVar
+
+import httpx
+from pydantic import BaseModel
+
+from shared.errors import EmsError, ErrorCode, Unavailable, error_from_code
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class ServiceClient:
+    """Common plumbing; subclasses add one typed method per endpoint."""
+
+    service = "service"
+
+    def __init__(
+        self,
+        base_url: str | None = None,
+        *,
+        token: str | None = None,
+        timeout_s: float = 30.0,
+        http: httpx.Client | None = None,
+    ) -> None:
+        if http is None:
+            if base_url is None:
+                raise ValueError("give a base_url or an httpx.Client")
+            http = httpx.Client(base_url=base_url, timeout=timeout_s)
+        self._http = http
+        self._token = token
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> ServiceClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self._token}"} if self._token else {}
+
+    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        """Send a request; a problem-details answer is raised as the matching typed error."""
+        headers = {**self._headers(), **kwargs.pop("headers", {})}
+        try:
+            resp = self._http.request(method, path, headers=headers, **kwargs)
+        except (httpx.TransportError, OSError) as exc:
+            raise Unavailable(f"{self.service} unreachable: {exc}") from exc
+        if resp.status_code >= 400:
+            raise _error_from_response(self.service, resp)
+        return resp
+
+    def get_model(self, path: str, model: type[M], **kwargs: Any) -> M:
+        return model.model_validate(self.request("GET", path, **kwargs).json())
+
+    def send_model(
+        self, method: str, path: str, body: BaseModel | None, model: type[M], **kwargs: Any
+    ) -> M:
+        if body is not None:
+            kwargs["content"] = body.model_dump_json()
+            kwargs.setdefault("headers", {})["Content-Type"] = "application/json"
+        return model.model_validate(self.request(method, path, **kwargs).json())
+
+    def health(self) -> dict[str, Any]:
+        return dict(self.request("GET", "/health").json())
+
+    def is_ready(self) -> bool:
+        try:
+            return bool(self._http.get("/ready").json().get("ready"))
+        except (httpx.HTTPError, OSError, ValueError):
+            return False
+
+
+def _error_from_response(service: str, resp: httpx.Response) -> EmsError:
+    try:
+        body = resp.json()
+    except ValueError:
+        body = {}
+    detail = str(body.get("detail") or body.get("title") or resp.text[:200])
+    code = body.get("code")
+    if code is None:
+        code = {404: "not_found", 409: "conflict", 401: "unauthorized", 413: "payload_too_large",
+                422: "invalid_input", 503: "unavailable"}.get(resp.status_code, "internal")
+    extra = {k: v for k, v in body.items() if k not in {"detail", "code", "title", "type"}}
+    err = error_from_code(code, f"{service}: {detail}", **extra)
+    if err.code is ErrorCode.INTERNAL and resp.status_code >= 500:
+        return Unavailable(f"{service} failed: {detail}", status_code=resp.status_code)
+    return err

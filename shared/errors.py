@@ -1,0 +1,96 @@
+"""Typed domain errors with a code; services map codes to HTTP status (STYLE.md, Contracts).
+
+Domain code raises these and never builds HTTP responses. ``shared.service`` turns them into
+RFC 9457 problem details; ``shared.clients.base`` turns problem details back into these.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Any
+
+
+class ErrorCode(StrEnum):
+    INVALID_INPUT = "invalid_input"          # 422: malformed, out of range, NaN
+    NOT_FOUND = "not_found"                  # 404
+    CONFLICT = "conflict"                    # 409: idempotence violations, wrong step
+    UNAUTHORIZED = "unauthorized"            # 401
+    PAYLOAD_TOO_LARGE = "payload_too_large"  # 413
+    EMPTY_SELECTION = "empty_selection"      # 422: a training selection with no rows
+    CORRUPT_ARTIFACT = "corrupt_artifact"    # 422: a model artifact failed its checks
+    UNAVAILABLE = "unavailable"              # 503: a dependency is unreachable
+    INTERNAL = "internal"                    # 500
+
+
+ERROR_CODE_TO_HTTP_STATUS: dict[ErrorCode, int] = {
+    ErrorCode.INVALID_INPUT: 422,
+    ErrorCode.NOT_FOUND: 404,
+    ErrorCode.CONFLICT: 409,
+    ErrorCode.UNAUTHORIZED: 401,
+    ErrorCode.PAYLOAD_TOO_LARGE: 413,
+    ErrorCode.EMPTY_SELECTION: 422,
+    ErrorCode.CORRUPT_ARTIFACT: 422,
+    ErrorCode.UNAVAILABLE: 503,
+    ErrorCode.INTERNAL: 500,
+}
+
+
+class EmsError(Exception):
+    """Base of every resEMS domain error. ``extra`` lands in the problem-details body."""
+
+    code: ErrorCode = ErrorCode.INTERNAL
+
+    def __init__(self, detail: str, *, code: ErrorCode | None = None, **extra: Any) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        if code is not None:
+            self.code = code
+        self.extra = extra
+
+    @property
+    def status(self) -> int:
+        return ERROR_CODE_TO_HTTP_STATUS[self.code]
+
+
+class InvalidInput(EmsError):
+    code = ErrorCode.INVALID_INPUT
+
+
+class NotFound(EmsError):
+    code = ErrorCode.NOT_FOUND
+
+
+class Conflict(EmsError):
+    code = ErrorCode.CONFLICT
+
+
+class Unavailable(EmsError):
+    code = ErrorCode.UNAVAILABLE
+
+
+class EmptySelection(EmsError):
+    code = ErrorCode.EMPTY_SELECTION
+
+
+class CorruptArtifact(EmsError):
+    code = ErrorCode.CORRUPT_ARTIFACT
+
+
+_BY_CODE: dict[ErrorCode, type[EmsError]] = {
+    ErrorCode.INVALID_INPUT: InvalidInput,
+    ErrorCode.NOT_FOUND: NotFound,
+    ErrorCode.CONFLICT: Conflict,
+    ErrorCode.UNAVAILABLE: Unavailable,
+    ErrorCode.EMPTY_SELECTION: EmptySelection,
+    ErrorCode.CORRUPT_ARTIFACT: CorruptArtifact,
+}
+
+
+def error_from_code(code: str, detail: str, **extra: Any) -> EmsError:
+    """Rebuild a typed error from a problem-details ``code`` (used by the HTTP clients)."""
+    try:
+        ec = ErrorCode(code)
+    except ValueError:
+        ec = ErrorCode.INTERNAL
+    cls = _BY_CODE.get(ec, EmsError)
+    return cls(detail, code=ec, **extra)

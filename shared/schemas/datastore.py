@@ -1,0 +1,114 @@
+"""Datastore API schemas (DESIGN §7): runs and per-step records."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Any
+
+from pydantic import Field
+
+from shared.schemas.base import ApiModel, AwareDatetime, StepIndex
+from shared.schemas.estimator import Selection
+
+
+class RunStatus(StrEnum):
+    created = "created"
+    running = "running"
+    finished = "finished"
+    failed = "failed"
+
+
+class RunCreate(ApiModel):
+    run_id: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$",
+                               description="chosen id; generated when absent")
+    scenario: str = Field(pattern=r"^[A-Za-z0-9_-]{1,16}$", description="S0..S5 or custom")
+    year: int = Field(ge=1990, le=2100)
+    dataset: str
+    building_fingerprint: str
+    code_version: str
+    config: dict[str, Any] = {}
+
+
+class Run(RunCreate):
+    run_id: str
+    status: RunStatus = RunStatus.created
+    last_step: int | None = Field(default=None, description="last completed step, None if none")
+    created_utc: AwareDatetime
+
+
+class RunUpdate(ApiModel):
+    status: RunStatus | None = None
+    config: dict[str, Any] | None = None
+
+
+class StepRecord(ApiModel):
+    """Everything one control cycle at step k saw, decided and predicted (DESIGN §5–7).
+
+    Per-zone lists follow the building description's zone order.
+    """
+
+    step: StepIndex
+    time_utc: AwareDatetime
+    warmup: bool = Field(description="warm-up step: excluded from metrics and training")
+    # measured at k
+    theta_degc: list[float] = Field(description="measured x(k) [°C]")
+    e_bat_kwh: float
+    theta_air_degc: float
+    p_dem_kw: float
+    p_server_kw: list[float]
+    p_pv_kw: float
+    tod_h: float = Field(ge=0, lt=24, description="local time of day [h]")
+    dow: int = Field(ge=0, le=6, description="local day of week, Monday = 0")
+    # decided at k (the plan's first move, written to the gateway)
+    q_heat_kw: list[float]
+    q_cool_kw: list[float]
+    p_bat_kw: float
+    p_chp_kw: float
+    p_grid_kw: float = Field(description="planned grid power for step k [kW]")
+    # delivered over k−1 → k, as the gateway reported at k
+    delivered: dict[str, Any] | None = None
+    # predictions
+    x_hat_next_degc: list[float] = Field(description="x̂(1|k) with ε̃(0|k) included [°C]")
+    eps_tilde_0: list[float] = Field(description="ε̃(0|k) [K]")
+    eps_tilde_horizon: list[list[float]] | None = Field(default=None, description="ε̃(n|k) [K]")
+    residual_prev: list[float] | None = Field(
+        default=None, description="ε(k−1) from x(k−1), x(k), delivered u(k−1), measured d(k−1) [K]"
+    )
+    model_name: str | None = None
+    model_version: int | None = None
+    # solver
+    solver: str | None = None
+    solver_status: str | None = None
+    solve_time_s: float | None = None
+    solver_iterations: int | None = None
+    objective: float | None = None
+    cost_terms: dict[str, float] = {}
+    degraded: list[str] = Field(default=[], description="degradation flags with reasons")
+
+
+class StepBatch(ApiModel):
+    steps: list[StepRecord] = Field(max_length=20_000)
+
+
+class StepBatchResult(ApiModel):
+    written: int
+    unchanged: int
+    last_step: int | None
+
+
+class TrainingQuery(ApiModel):
+    """Residuals plus features for several runs and time windows in one call (DESIGN §5)."""
+
+    selections: list[Selection] = Field(min_length=1, max_length=64)
+
+
+class TrainingData(ApiModel):
+    """One row per usable step j: the features at j and the target ε(j) as columns.
+
+    Columns: ``run_id``, ``step``, ``time_utc`` (ISO strings), every name of
+    ``BUILDING_FEATURES`` and ``SERVER_FEATURES``, and ``eps_<i>`` for zone i (1-based).
+    Warm-up steps and steps without a residual are left out.
+    """
+
+    n_rows: int
+    columns: dict[str, list[Any]]

@@ -1,0 +1,53 @@
+"""Settings shared by every service (DESIGN §8): pydantic-settings, ``EMS_`` prefix.
+
+Each service subclasses :class:`ServiceSettings` with its own fields. The same variable
+names are used by ``ems up`` and docker-compose:
+
+* ``EMS_API_TOKEN`` — bearer token for state-changing requests (unset: no auth)
+* ``EMS_TWIN_URL``, ``EMS_CONTROLLER_URL``, ``EMS_ESTIMATOR_URL``, ``EMS_DATASTORE_URL``
+* ``EMS_DATABASE_URL`` — the datastore's SQLAlchemy URL
+* ``EMS_DATA_DIR`` — where data sets, artifacts and caches live
+* ``EMS_BUILDING_FILE`` — a building description other than the shipped one
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_PORTS = {
+    "datastore": 8701,
+    "estimator": 8702,
+    "twin": 8703,
+    "controller": 8704,
+    "orchestrator": 8705,
+}
+
+
+def _url(service: str) -> str:
+    return f"http://127.0.0.1:{DEFAULT_PORTS[service]}"
+
+
+class ServiceSettings(BaseSettings):
+    """Fields every service has."""
+
+    model_config = SettingsConfigDict(env_prefix="EMS_", extra="ignore")
+
+    api_token: str | None = Field(default=None, description="bearer token for writes")
+    data_dir: Path = Field(default=Path("var"), description="data sets, artifacts, caches")
+    building_file: Path | None = Field(default=None, description="building description YAML")
+    max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0, description="largest request body")
+    http_timeout_s: float = Field(default=30.0, gt=0)
+
+
+class ClientUrls(BaseSettings):
+    """Where the other services are; used by whoever calls them."""
+
+    model_config = SettingsConfigDict(env_prefix="EMS_", extra="ignore")
+
+    twin_url: str = _url("twin")
+    controller_url: str = _url("controller")
+    estimator_url: str = _url("estimator")
+    datastore_url: str = _url("datastore")
