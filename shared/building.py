@@ -125,6 +125,7 @@ class OcpConfig(_Strict):
     weight_comfort: NonNeg = 0.99
     weight_server: NonNeg = 1.0
     weight_monetary: NonNeg = 0.01
+    theta_ground_mean_degc: float = 11.13
 
     @property
     def ts_h(self) -> float:

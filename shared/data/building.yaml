@@ -66,6 +66,9 @@ ocp:
   weight_comfort: 0.99
   weight_server: 1.0
   weight_monetary: 0.01
+  # θ̄_ground of the gray-box model's Q_other (§2.2): the annual mean air temperature of
+  # DWD TRY 2010 region 12 (11.13 °C), which is the Kusuda–Achenbach mean ground temperature.
+  theta_ground_mean_degc: 11.13
 
 twin:
   air_mass_time_constant_h: 2.0
