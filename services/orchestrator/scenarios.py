@@ -1,0 +1,187 @@
+"""The study protocol of DESIGN.md §6 as data: scenarios, their training plans, the run list.
+
+Pure: no HTTP, no database. The runner asks this module *whether* to retrain at a step and
+*on what*; the estimator does the training.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from enum import StrEnum
+from zoneinfo import ZoneInfo
+
+from shared.schemas.estimator import Selection
+
+STEP = timedelta(minutes=30)
+
+
+class Retrain(StrEnum):
+    never = "never"
+    once = "once"        # at the first evaluated step
+    monthly = "monthly"  # at the first evaluated step of every calendar month
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What a scenario's estimator is trained on, and when (DESIGN §6 table)."""
+
+    name: str
+    description: str
+    retrain: Retrain
+    own_data: bool = False            # this run's own (non-warm-up) data so far
+    prior_source: str | None = None   # "S0 Y-1" or "S0 Y": a whole S0 run
+    last_months: int | None = None    # rolling window relative to the training time
+
+    @property
+    def prior_offset(self) -> int | None:
+        """Which year's S0 run the scenario borrows, relative to its own (−1, 0) or None."""
+        return {"S0 Y-1": -1, "S0 Y": 0}.get(self.prior_source or "")
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("S0", "no compensation, ε̃ = 0", Retrain.never),
+        Scenario("S1", "own data so far, retrained monthly; January uncompensated",
+                 Retrain.monthly, own_data=True),
+        Scenario("S2", "own data so far + the whole S0 run of Y−1, monthly",
+                 Retrain.monthly, own_data=True, prior_source="S0 Y-1"),
+        Scenario("S3", "like S2, last 12 calendar months only, monthly",
+                 Retrain.monthly, own_data=True, prior_source="S0 Y-1", last_months=12),
+        Scenario("S4", "the whole S0 run of Y−1, trained once", Retrain.once,
+                 prior_source="S0 Y-1"),
+        Scenario("S5", "the S0 run of Y itself (perfect information), trained once",
+                 Retrain.once, prior_source="S0 Y"),
+    )
+}
+
+
+def scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
+
+
+@dataclass(frozen=True)
+class Period:
+    """A run's simulated period in local time: warm-up, then [start, end)."""
+
+    start_local: datetime
+    end_local: datetime
+    warmup_days: float = 7.0
+
+    def __post_init__(self) -> None:
+        if self.start_local.tzinfo is None or self.end_local.tzinfo is None:
+            raise ValueError("period bounds must be timezone-aware")
+        if self.end_local <= self.start_local:
+            raise ValueError("period end must come after its start")
+
+    @property
+    def warmup_steps(self) -> int:
+        return round(self.warmup_days * 48)
+
+    @property
+    def sim_start_utc(self) -> datetime:
+        """Where the twin simulation starts: the warm-up start (step 0)."""
+        return (self.start_local - timedelta(days=self.warmup_days)).astimezone(ZoneInfo("UTC"))
+
+    @property
+    def n_steps(self) -> int:
+        """Steps from the warm-up start to the period end (exclusive)."""
+        span = self.end_local.astimezone(ZoneInfo("UTC")) - self.sim_start_utc
+        return int(span / STEP)
+
+    def time_utc(self, step: int) -> datetime:
+        return self.sim_start_utc + step * STEP
+
+    def is_warmup(self, step: int) -> bool:
+        return step < self.warmup_steps
+
+
+def year_period(year: int, tz: str = "Europe/Berlin", warmup_days: float = 7.0) -> Period:
+    """A full study year: 1 January 00:00 local to the next 1 January, 7-day warm-up."""
+    z = ZoneInfo(tz)
+    return Period(datetime(year, 1, 1, tzinfo=z), datetime(year + 1, 1, 1, tzinfo=z), warmup_days)
+
+
+def quick_period(year: int, tz: str = "Europe/Berlin", *, start_day: int = 22, days: int = 14,
+                 warmup_days: float = 2.0) -> Period:
+    """A short period across the January/February boundary, so monthly retraining happens."""
+    z = ZoneInfo(tz)
+    start = datetime(year, 1, start_day, tzinfo=z)
+    return Period(start, start + timedelta(days=days), warmup_days)
+
+
+def retrain_due(sc: Scenario, period: Period, step: int, tz: str = "Europe/Berlin") -> bool:
+    """Whether the estimator is (re)trained just before the cycle at ``step``."""
+    if sc.retrain is Retrain.never or period.is_warmup(step):
+        return False
+    first = step == period.warmup_steps
+    if sc.retrain is Retrain.once:
+        return first
+    now = period.time_utc(step).astimezone(ZoneInfo(tz))
+    prev = period.time_utc(step - 1).astimezone(ZoneInfo(tz))
+    month_start = (now.year, now.month) != (prev.year, prev.month)
+    if sc.prior_source is None:
+        # Own data only: nothing to learn from at the first step (S1's January is uncompensated).
+        return month_start and not first
+    return first or month_start
+
+
+def training_selections(
+    sc: Scenario,
+    *,
+    run_id: str,
+    as_of_utc: datetime,
+    prior_run_id: str | None,
+) -> list[Selection]:
+    """The datastore selections the scenario trains on at ``as_of_utc`` (DESIGN §6)."""
+    sels: list[Selection] = []
+    if sc.prior_source is not None:
+        if prior_run_id is None:
+            raise ValueError(f"{sc.name} needs the {sc.prior_source} run, which is missing")
+        sels.append(Selection(run_id=prior_run_id, last_months=sc.last_months))
+    if sc.own_data:
+        sels.append(Selection(run_id=run_id, end_utc=as_of_utc, last_months=sc.last_months))
+    return sels
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of the study."""
+
+    scenario: str
+    year: int
+    period: Period = field(compare=False)
+    dataset: str = "synthetic-seed42"
+    needs: tuple[tuple[str, int], ...] = ()   # (scenario, year) runs that must finish first
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return (self.scenario, self.year)
+
+
+def study_runs(
+    *,
+    s0_years: tuple[int, ...] = (2021, 2022, 2023),
+    eval_years: tuple[int, ...] = (2022, 2023),
+    scenarios: tuple[str, ...] = ("S1", "S2", "S3", "S4", "S5"),
+    quick: bool = False,
+    dataset: str = "synthetic-seed42",
+) -> list[RunSpec]:
+    """The protocol: S0 for every year, then S1–S5 for each evaluation year with their needs."""
+    period = quick_period if quick else year_period
+    runs = [RunSpec("S0", y, period(y), dataset) for y in s0_years]
+    for y in eval_years:
+        for name in scenarios:
+            off = scenario(name).prior_offset
+            needs = () if off is None else (("S0", y + off),)
+            runs.append(RunSpec(name, y, period(y), dataset, needs))
+    have = {r.key for r in runs}
+    for r in runs:
+        missing = [n for n in r.needs if n not in have]
+        if missing:
+            raise ValueError(f"{r.scenario} {r.year} needs {missing}, which the study lacks")
+    return runs

@@ -1,0 +1,92 @@
+"""The study protocol of DESIGN §6: when each scenario retrains and on what."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+import pytest
+
+from services.orchestrator.scenarios import (
+    Period,
+    quick_period,
+    retrain_due,
+    scenario,
+    study_runs,
+    training_selections,
+    year_period,
+)
+
+
+def _due(name: str, period: Period) -> list[datetime]:
+    sc = scenario(name)
+    return [period.time_utc(k) for k in range(period.n_steps) if retrain_due(sc, period, k)]
+
+
+def test_year_period_counts() -> None:
+    p = year_period(2023)
+    # 2023 has 365 days; plus a 7-day warm-up; DST days cancel out over a year.
+    assert p.n_steps == (365 + 7) * 48
+    assert p.warmup_steps == 336
+    assert p.sim_start_utc == datetime(2022, 12, 24, 23, tzinfo=UTC)
+    assert p.time_utc(p.warmup_steps) == datetime(2022, 12, 31, 23, tzinfo=UTC)  # 1 Jan 00:00 CET
+    assert year_period(2024).n_steps == (366 + 7) * 48
+
+
+def test_monthly_retraining_happens_at_local_month_starts() -> None:
+    p = year_period(2023)
+    s1 = _due("S1", p)
+    # S1 has no data in January: 11 trainings, 1 Feb .. 1 Dec local midnight
+    assert len(s1) == 11
+    assert s1[0] == datetime(2023, 1, 31, 23, tzinfo=UTC)   # 1 Feb 00:00 CET
+    assert s1[5] == datetime(2023, 6, 30, 22, tzinfo=UTC)   # 1 Jul 00:00 CEST
+    s2 = _due("S2", p)
+    assert len(s2) == 12 and s2[0] == datetime(2022, 12, 31, 23, tzinfo=UTC)
+
+
+@pytest.mark.parametrize("name", ["S4", "S5"])
+def test_once_scenarios_train_once_at_the_first_evaluated_step(name: str) -> None:
+    p = year_period(2022)
+    assert _due(name, p) == [p.time_utc(p.warmup_steps)]
+
+
+def test_s0_never_trains_and_warmup_never_trains() -> None:
+    p = quick_period(2023)
+    assert _due("S0", p) == []
+    for name in ("S1", "S2", "S3", "S4", "S5"):
+        assert all(t >= p.time_utc(p.warmup_steps) for t in _due(name, p))
+
+
+def test_quick_period_spans_a_month_boundary() -> None:
+    p = quick_period(2023)
+    assert len(_due("S1", p)) == 1     # 1 February
+    assert len(_due("S2", p)) == 2     # start, 1 February
+
+
+def test_training_selections() -> None:
+    t = datetime(2023, 3, 31, 22, tzinfo=UTC)
+    assert training_selections(scenario("S1"), run_id="r", as_of_utc=t, prior_run_id=None)[0].run_id == "r"
+    s2 = training_selections(scenario("S2"), run_id="r", as_of_utc=t, prior_run_id="p")
+    assert [s.run_id for s in s2] == ["p", "r"] and s2[1].end_utc == t
+    s3 = training_selections(scenario("S3"), run_id="r", as_of_utc=t, prior_run_id="p")
+    assert all(s.last_months == 12 for s in s3)
+    s4 = training_selections(scenario("S4"), run_id="r", as_of_utc=t, prior_run_id="p")
+    assert [s.run_id for s in s4] == ["p"]
+    with pytest.raises(ValueError, match="needs the S0 Y-1 run"):
+        training_selections(scenario("S4"), run_id="r", as_of_utc=t, prior_run_id=None)
+
+
+def test_study_protocol() -> None:
+    runs = study_runs()
+    assert [r.key for r in runs[:3]] == [("S0", 2021), ("S0", 2022), ("S0", 2023)]
+    assert len(runs) == 13
+    needs = {r.key: r.needs for r in runs}
+    assert needs[("S2", 2022)] == (("S0", 2021),)
+    assert needs[("S5", 2023)] == (("S0", 2023),)
+    assert needs[("S1", 2023)] == ()
+    with pytest.raises(ValueError, match="lacks"):
+        study_runs(s0_years=(2023,), eval_years=(2023,))
+
+
+def test_unknown_scenario() -> None:
+    with pytest.raises(ValueError, match="unknown scenario 'S9'"):
+        scenario("S9")
