@@ -26,14 +26,28 @@ class RunCreate(ApiModel):
     dataset: str
     building_fingerprint: str
     code_version: str
-    config: dict[str, Any] = {}
+    config: dict[str, Any] = Field(default_factory=dict)
 
 
 class Run(RunCreate):
     run_id: str
     status: RunStatus = RunStatus.created
-    last_step: int | None = Field(default=None, description="last completed step, None if none")
+    last_step: int | None = Field(
+        default=None,
+        description="last completed step: every step from the run's first stored step up to it "
+        "is stored; None if none (the orchestrator resumes at last_step + 1)",
+    )
     created_utc: AwareDatetime
+    updated_utc: AwareDatetime | None = None
+
+
+class RunStatusInfo(ApiModel):
+    """What the orchestrator resumes from."""
+
+    run_id: str
+    status: RunStatus
+    last_step: int | None = Field(default=None, description="last completed step, None if none")
+    n_steps: int = Field(ge=0, description="number of stored steps")
 
 
 class RunUpdate(ApiModel):
@@ -82,24 +96,49 @@ class StepRecord(ApiModel):
     solve_time_s: float | None = None
     solver_iterations: int | None = None
     objective: float | None = None
-    cost_terms: dict[str, float] = {}
+    cost_terms: dict[str, float] = Field(default_factory=dict)
     degraded: list[str] = Field(default=[], description="degradation flags with reasons")
 
 
 class StepBatch(ApiModel):
+    """Steps of one run, written all or nothing (DESIGN §7 idempotence)."""
+
     steps: list[StepRecord] = Field(max_length=20_000)
 
 
 class StepBatchResult(ApiModel):
-    written: int
-    unchanged: int
-    last_step: int | None
+    written: int = Field(description="steps newly stored")
+    unchanged: int = Field(description="steps already stored with the same content (no-ops)")
+    last_step: int | None = Field(description="the run's last completed step after the write")
+
+
+class StepColumns(ApiModel):
+    """Steps of one run as columns (``GET /runs/{id}/columns?format=json``).
+
+    Always holds ``step``. Per-zone lists are flattened to ``<field>_<i>`` (i 1-based, zone
+    order of the building description), e.g. ``theta_degc_1`` … ``theta_degc_9``; a missing
+    list (e.g. ``residual_prev`` of the first step) gives ``null`` in every ``<field>_<i>``.
+    ``time_utc`` is ISO 8601 UTC; ``degraded`` a list of strings; ``cost_terms`` an object.
+    """
+
+    run_id: str
+    n_rows: int
+    columns: dict[str, list[Any]]
 
 
 class TrainingQuery(ApiModel):
     """Residuals plus features for several runs and time windows in one call (DESIGN §5)."""
 
     selections: list[Selection] = Field(min_length=1, max_length=64)
+    as_of_utc: AwareDatetime | None = Field(
+        default=None,
+        description="reference time of ``last_months`` windows (e.g. the retraining time); "
+        "a selection with last_months falls back to its end_utc",
+    )
+    timezone: str | None = Field(
+        default=None,
+        description="IANA zone in which calendar months are counted; default: the building's",
+    )
 
 
 class TrainingData(ApiModel):
@@ -108,7 +147,14 @@ class TrainingData(ApiModel):
     Columns: ``run_id``, ``step``, ``time_utc`` (ISO strings), every name of
     ``BUILDING_FEATURES`` and ``SERVER_FEATURES``, and ``eps_<i>`` for zone i (1-based).
     Warm-up steps and steps without a residual are left out.
+
+    Row j of a run uses the stored measurements of steps j, j−1 and j−2 (the θ_air lags) and
+    the target ε(j) = ``residual_prev`` of step j+1; a row whose j−1, j−2 or j+1 record is
+    missing is left out too. Rows are ordered by selection, then step; a step selected twice
+    appears once.
     """
 
     n_rows: int
     columns: dict[str, list[Any]]
+    selection_rows: list[int] = Field(default=[], description="rows contributed per selection")
+    fingerprint: str = Field(default="", description="sha256 of the rows' stored content hashes")

@@ -1,0 +1,237 @@
+"""The datastore service (DESIGN §7): runs, per-step records, columns, training data.
+
+``create_app(settings)`` builds the engines and runs ``alembic upgrade head`` in its
+lifespan; nothing happens at import time. Run it with ``ems serve datastore`` or
+``uvicorn --factory services.datastore.app:create_app``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from fastapi import APIRouter, FastAPI, Path, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
+
+from services.datastore import codec
+from services.datastore.db import Database
+from services.datastore.settings import DatastoreSettings
+from services.datastore.store import Store
+from shared.building import load_building
+from shared.errors import InvalidInput
+from shared.schemas.base import AwareDatetime
+from shared.schemas.datastore import (
+    Run,
+    RunCreate,
+    RunStatus,
+    RunStatusInfo,
+    RunUpdate,
+    StepBatch,
+    StepBatchResult,
+    StepColumns,
+    StepRecord,
+    TrainingData,
+    TrainingQuery,
+)
+from shared.service import create_service_app
+
+PARQUET_MEDIA_TYPE = "application/vnd.apache.parquet"
+RUN_ID = Annotated[str, Path(pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="run id")]
+StepQuery = Annotated[int | None, Query(ge=-100_000, le=10_000_000)]
+
+DESCRIPTION = """The system of record: runs and one record per control step.
+
+* Step writes are batches, all or nothing and idempotent: a step stored again with the same
+  content is a no-op (counted as `unchanged`), with different content a 409 naming the step.
+* Ranges are half-open: `start_step ≤ step < end_step`, `start_utc ≤ time_utc < end_utc`.
+* Columnar reads flatten per-zone lists to `<field>_<i>` (i 1-based, zone order of the
+  building description), e.g. `theta_degc_1..theta_degc_9`, `residual_prev_1..9`.
+"""
+
+
+def _store(request: Request) -> Store:
+    return request.app.state.store
+
+
+def _json(content: Any, status_code: int = 200) -> Response:
+    return Response(json.dumps(content, allow_nan=False, separators=(",", ":")),
+                    status_code=status_code, media_type="application/json")
+
+
+def _parse_fields(fields: str | None) -> list[str]:
+    if fields is None or not fields.strip():
+        return [f for f in codec.COLUMN_FIELDS if f != "step"]
+    names = [f.strip() for f in fields.split(",") if f.strip()]
+    unknown = [f for f in names if f not in codec.COLUMN_FIELDS]
+    if unknown:
+        raise InvalidInput(f"unknown or non-columnar fields: {', '.join(unknown)}; columnar "
+                           f"fields are {', '.join(codec.COLUMN_FIELDS)}", fields=unknown)
+    return names
+
+
+def _check_range(start_step: int | None, end_step: int | None,
+                 start_utc: datetime | None, end_utc: datetime | None) -> None:
+    if start_step is not None and end_step is not None and end_step < start_step:
+        raise InvalidInput("end_step must not be before start_step")
+    if start_utc is not None and end_utc is not None and end_utc < start_utc:
+        raise InvalidInput("end_utc must not be before start_utc")
+
+
+def _json_column(name: str, col: Any) -> list[Any]:
+    if name == "time_utc":
+        return [codec.iso_utc(t) for t in col.tolist()]
+    if isinstance(col, np.ndarray) and col.dtype.kind == "f":
+        nan = np.isnan(col)
+        return np.where(nan, None, col).tolist() if nan.any() else col.tolist()
+    return col.tolist() if isinstance(col, np.ndarray) else list(col)
+
+
+def _arrow_column(name: str, col: Any) -> pa.Array:
+    if name == "time_utc":
+        return pa.array(np.asarray(col, dtype=np.int64)).cast(pa.timestamp("us", tz="UTC"))
+    if name == "cost_terms":  # free-form keys: a JSON text per step
+        return pa.array([json.dumps(v, sort_keys=True) for v in col], type=pa.string())
+    if name == "degraded":
+        return pa.array(col, type=pa.list_(pa.string()))
+    if isinstance(col, np.ndarray) and col.dtype.kind == "f":
+        return pa.array(col, mask=np.isnan(col), type=pa.float64())
+    return pa.array(col)
+
+
+def _router() -> APIRouter:
+    r = APIRouter(tags=["datastore"])
+
+    @r.post("/runs", response_model=Run, status_code=201, summary="create a run",
+            description="Creates a run (201). The same `run_id` with the same content again "
+            "answers 200 with the stored run; with different content 409.",
+            responses={200: {"model": Run, "description": "the run existed already"}})
+    def create_run(body: RunCreate, request: Request, response: Response) -> Run:
+        run, created = _store(request).create_run(body)
+        response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
+        return run
+
+    @r.get("/runs", response_model=list[Run], summary="list runs",
+           description="All runs, oldest first, optionally filtered.")
+    def list_runs(request: Request,
+                  scenario: Annotated[str | None, Query(max_length=16)] = None,
+                  year: Annotated[int | None, Query(ge=1990, le=2100)] = None,
+                  status: RunStatus | None = None) -> list[Run]:
+        return _store(request).list_runs(scenario=scenario, year=year, status=status)
+
+    @r.get("/runs/{run_id}", response_model=Run, summary="one run")
+    def get_run(run_id: RUN_ID, request: Request) -> Run:
+        return _store(request).get_run(run_id)
+
+    @r.patch("/runs/{run_id}", response_model=Run, summary="update status or configuration",
+             description="Sets the fields given (status, config); the creation content that "
+             "`POST /runs` compares against stays as created.")
+    def update_run(run_id: RUN_ID, body: RunUpdate, request: Request) -> Run:
+        return _store(request).update_run(run_id, body)
+
+    @r.get("/runs/{run_id}/status", response_model=RunStatusInfo,
+           summary="status and last completed step",
+           description="What the orchestrator resumes from: continue at `last_step + 1`.")
+    def run_status(run_id: RUN_ID, request: Request) -> RunStatusInfo:
+        return _store(request).run_status(run_id)
+
+    @r.post("/runs/{run_id}/steps", response_model=StepBatchResult,
+            summary="write a batch of step records",
+            description="All or nothing. A step already stored with the same content is a "
+            "no-op (`unchanged`); with different content the whole batch is refused with 409 "
+            "naming the steps (`steps` in the problem details). Updates the run's "
+            "`last_step` (end of the contiguous steps from the first stored one).")
+    def write_steps(run_id: RUN_ID, body: StepBatch, request: Request) -> StepBatchResult:
+        return _store(request).write_steps(run_id, body.steps)
+
+    @r.get("/runs/{run_id}/steps", response_model=list[StepRecord],
+           summary="read step records by step or time range",
+           description="Half-open ranges; ordered by step; at most `limit` records (page on "
+           "with `start_step` = last step + 1).")
+    def read_steps(run_id: RUN_ID, request: Request,
+                   start_step: StepQuery = None, end_step: StepQuery = None,
+                   start_utc: Annotated[AwareDatetime | None, Query()] = None,
+                   end_utc: Annotated[AwareDatetime | None, Query()] = None,
+                   limit: Annotated[int | None, Query(ge=1, le=20_000)] = None) -> Response:
+        _check_range(start_step, end_step, start_utc, end_utc)
+        store = _store(request)
+        page = min(limit or store_settings(request).read_page_steps, 20_000)
+        return _json(store.read_step_dicts(run_id, start_step=start_step, end_step=end_step,
+                                           start_utc=start_utc, end_utc=end_utc, limit=page))
+
+    @r.get("/runs/{run_id}/steps/{step}", response_model=StepRecord, summary="one step record",
+           description="404 for an unknown run or a step not stored.")
+    def get_step(run_id: RUN_ID, step: Annotated[int, Path(ge=-100_000, le=10_000_000)],
+                 request: Request) -> StepRecord:
+        return _store(request).get_step(run_id, step)
+
+    @r.get("/runs/{run_id}/columns", response_model=StepColumns,
+           summary="read steps as columns (JSON or Parquet)",
+           description="`fields` is a comma-separated list of "
+           f"{', '.join(codec.COLUMN_FIELDS)} (default: all); `step` is always included. "
+           "Per-zone lists are flattened to `<field>_<i>` (1-based), a missing list gives "
+           "null. `format=parquet` answers an Apache Parquet file with the same columns "
+           "(`time_utc` as timestamp[us, UTC], `cost_terms` as JSON text).",
+           responses={200: {"content": {PARQUET_MEDIA_TYPE: {}}}})
+    def read_columns(run_id: RUN_ID, request: Request,
+                     fields: Annotated[str | None, Query(max_length=2000)] = None,
+                     start_step: StepQuery = None, end_step: StepQuery = None,
+                     start_utc: Annotated[AwareDatetime | None, Query()] = None,
+                     end_utc: Annotated[AwareDatetime | None, Query()] = None,
+                     format: Literal["json", "parquet"] = "json") -> Response:
+        _check_range(start_step, end_step, start_utc, end_utc)
+        cols = _store(request).read_columns(
+            run_id, _parse_fields(fields), start_step=start_step, end_step=end_step,
+            start_utc=start_utc, end_utc=end_utc)
+        if format == "parquet":
+            table = pa.table({k: _arrow_column(k, v) for k, v in cols.items()})
+            buf = io.BytesIO()
+            pq.write_table(table, buf)
+            return Response(buf.getvalue(), media_type=PARQUET_MEDIA_TYPE)
+        body = {k: _json_column(k, v) for k, v in cols.items()}
+        return _json({"run_id": run_id, "n_rows": len(body["step"]), "columns": body})
+
+    @r.post("/training-data", response_model=TrainingData,
+            summary="residuals and features for several runs and windows",
+            description="One row per usable step j: the features at j (built with "
+            "`shared.features.feature_columns`) and `eps_<i>` = ε_i(j), the residual_prev "
+            "of step j+1. Warm-up steps and steps without a target are left out.")
+    def training_data(body: TrainingQuery, request: Request) -> Response:
+        data = _store(request).training_data(body)
+        return _json(data.model_dump(mode="json"))
+
+    return r
+
+
+def store_settings(request: Request) -> DatastoreSettings:
+    return request.app.state.settings
+
+
+def create_app(settings: DatastoreSettings | None = None) -> FastAPI:
+    settings = settings or DatastoreSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        db = await run_in_threadpool(Database, settings)
+        timezone = load_building(settings.building_file).site.timezone
+        app.state.db = db
+        app.state.store = Store(db, default_timezone=timezone)
+        try:
+            yield
+        finally:
+            db.dispose()
+
+    async def ready(app: FastAPI) -> dict[str, bool]:
+        db = getattr(app.state, "db", None)
+        return {"database": db is not None and await run_in_threadpool(db.ping)}
+
+    app = create_service_app(service="datastore", settings=settings, description=DESCRIPTION,
+                             lifespan=lifespan, ready_check=ready)
+    app.include_router(_router())
+    return app

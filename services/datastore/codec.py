@@ -1,0 +1,154 @@
+"""Step records ↔ table rows, content hashes, and columnar decoding (pure: numpy, pydantic).
+
+Per-zone lists are stored as float64 little-endian blobs; :func:`decode_array_column` turns a
+column of blobs into an (n, width) array with one ``frombuffer`` when the widths agree.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+import numpy as np
+
+from shared.errors import InvalidInput
+from shared.schemas.datastore import StepRecord
+
+FLOAT_DTYPE = np.dtype("<f8")
+US_PER_S = 1_000_000
+EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+
+# How every StepRecord field is stored (a unit test checks that this covers all fields).
+SCALAR_FIELDS = (
+    "warmup", "e_bat_kwh", "theta_air_degc", "p_dem_kw", "p_pv_kw", "tod_h", "dow",
+    "p_bat_kw", "p_chp_kw", "p_grid_kw", "model_name", "model_version", "solver",
+    "solver_status", "solve_time_s", "solver_iterations", "objective",
+)
+ARRAY_FIELDS = ("theta_degc", "p_server_kw", "q_heat_kw", "q_cool_kw", "x_hat_next_degc",
+                "eps_tilde_0", "residual_prev")
+JSON_FIELDS = ("delivered", "cost_terms", "degraded")
+MATRIX_FIELDS = ("eps_tilde_horizon",)
+SPECIAL_FIELDS = ("step", "time_utc")
+
+# What GET /runs/{id}/columns can return; nested ones (delivered, eps_tilde_horizon) are
+# only in the step records.
+COLUMN_FIELDS = ("step", "time_utc", *SCALAR_FIELDS, *ARRAY_FIELDS, "cost_terms", "degraded")
+
+
+def to_us(t: datetime) -> int:
+    """Microseconds since the Unix epoch of an aware timestamp (exact, no float)."""
+    delta = t.astimezone(UTC) - EPOCH
+    return (delta.days * 86_400 + delta.seconds) * US_PER_S + delta.microseconds
+
+
+def from_us(us: int) -> datetime:
+    return EPOCH + timedelta(microseconds=int(us))
+
+
+def iso_utc(us: int) -> str:
+    """ISO 8601 with a ``Z`` suffix, as pydantic serialises an UTC datetime."""
+    return from_us(us).isoformat().replace("+00:00", "Z")
+
+
+def canonical_json(record: StepRecord) -> str:
+    return json.dumps(record.model_dump(mode="json"), sort_keys=True, separators=(",", ":"),
+                      allow_nan=False)
+
+
+def content_hash(record: StepRecord) -> str:
+    """sha256 of the record's canonical JSON: equal content ⇔ equal hash (DESIGN §7)."""
+    return hashlib.sha256(canonical_json(record).encode()).hexdigest()
+
+
+def pack_floats(values: Any) -> bytes | None:
+    if values is None:
+        return None
+    return np.asarray(values, dtype=FLOAT_DTYPE).tobytes()
+
+
+def unpack_floats(blob: bytes | None) -> list[float] | None:
+    if blob is None:
+        return None
+    return np.frombuffer(blob, dtype=FLOAT_DTYPE).tolist()
+
+
+def record_to_row(run_id: str, record: StepRecord, digest: str | None = None) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "run_id": run_id,
+        "step": record.step,
+        "time_utc_us": to_us(record.time_utc),
+        "content_hash": digest or content_hash(record),
+    }
+    for name in SCALAR_FIELDS:
+        row[name] = getattr(record, name)
+    for name in ARRAY_FIELDS:
+        row[name] = pack_floats(getattr(record, name))
+    horizon = record.eps_tilde_horizon
+    if horizon is None:
+        row["eps_tilde_horizon"] = None
+        row["eps_tilde_horizon_rows"] = None
+    else:
+        widths = {len(r) for r in horizon}
+        if len(widths) > 1:
+            raise InvalidInput(f"step {record.step}: eps_tilde_horizon rows differ in length")
+        row["eps_tilde_horizon"] = pack_floats(np.asarray(horizon, dtype=FLOAT_DTYPE).ravel())
+        row["eps_tilde_horizon_rows"] = len(horizon)
+    row["delivered"] = record.delivered
+    row["cost_terms"] = dict(record.cost_terms)
+    row["degraded"] = list(record.degraded)
+    return row
+
+
+def row_to_dict(row: Any) -> dict[str, Any]:
+    """A stored row (SQLAlchemy Row mapping) → the StepRecord's JSON-able dict."""
+    m = row._mapping if hasattr(row, "_mapping") else row
+    out: dict[str, Any] = {"step": m["step"], "time_utc": iso_utc(m["time_utc_us"])}
+    for name in SCALAR_FIELDS:
+        out[name] = m[name]
+    out["warmup"] = bool(m["warmup"])
+    for name in ARRAY_FIELDS:
+        out[name] = unpack_floats(m[name])
+    blob, n_rows = m["eps_tilde_horizon"], m["eps_tilde_horizon_rows"]
+    if blob is None:
+        out["eps_tilde_horizon"] = None
+    else:
+        flat = np.frombuffer(blob, dtype=FLOAT_DTYPE)
+        out["eps_tilde_horizon"] = flat.reshape(n_rows, -1).tolist() if n_rows else []
+    out["delivered"] = m["delivered"]
+    out["cost_terms"] = m["cost_terms"]
+    out["degraded"] = m["degraded"]
+    return out
+
+
+def row_to_record(row: Any) -> StepRecord:
+    return StepRecord.model_validate(row_to_dict(row))
+
+
+def decode_array_column(blobs: list[bytes | None]) -> tuple[np.ndarray, np.ndarray]:
+    """Blobs of one per-zone field → (values (n, width) float64, present (n,) bool).
+
+    Width is the longest list; shorter or missing lists are NaN-padded and, for missing
+    ones, ``present`` is False.
+    """
+    n = len(blobs)
+    present = np.fromiter((b is not None for b in blobs), dtype=bool, count=n)
+    lengths = {len(b) for b in blobs if b is not None}
+    if not lengths:
+        return np.empty((n, 0)), present
+    if len(lengths) == 1 and present.all():
+        width = lengths.pop() // FLOAT_DTYPE.itemsize
+        return np.frombuffer(b"".join(blobs), dtype=FLOAT_DTYPE).reshape(n, width), present
+    width = max(lengths) // FLOAT_DTYPE.itemsize
+    out = np.full((n, width), np.nan)
+    for i, b in enumerate(blobs):
+        if b is not None:
+            v = np.frombuffer(b, dtype=FLOAT_DTYPE)
+            out[i, : v.size] = v
+    return out, present
+
+
+def flat_name(field: str, i: int) -> str:
+    """Column name of zone i (0-based) of a per-zone field: ``theta_degc_1`` for i = 0."""
+    return f"{field}_{i + 1}"

@@ -1,0 +1,396 @@
+"""The datastore's domain operations on a :class:`~services.datastore.db.Database`.
+
+Raises ``shared.errors`` types; knows nothing of HTTP. The app is a thin layer over this.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import uuid
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection
+
+from services.datastore import codec
+from services.datastore.db import Database
+from services.datastore.tables import runs, steps
+from services.datastore.training import StepArrays, months_before, training_rows
+from shared.errors import Conflict, InvalidInput, NotFound
+from shared.schemas.datastore import (
+    Run,
+    RunCreate,
+    RunStatus,
+    RunStatusInfo,
+    RunUpdate,
+    StepBatchResult,
+    StepRecord,
+    TrainingData,
+    TrainingQuery,
+)
+from shared.schemas.estimator import BUILDING_FEATURES
+
+INSERT_CHUNK_ROWS = 500  # rows per executemany call: bounded memory, few round trips
+CONFLICT_STEPS_SHOWN = 10
+STEP_S = 1800  # DESIGN §7: a step is 1800 s
+TRAINING_PAD_STEPS = 3  # read around a window: lags j−1, j−2 before, target j+1 after
+WRITE_RETRIES = 3  # a concurrent first insert of the same step (PostgreSQL race) is retried
+
+
+def _now_us() -> int:
+    return codec.to_us(datetime.now(UTC))
+
+
+def _create_hash(body: RunCreate) -> str:
+    content = body.model_dump(mode="json", exclude={"run_id"})
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+def _run_from_row(row: Any) -> Run:
+    m = row._mapping
+    return Run(
+        run_id=m["run_id"], scenario=m["scenario"], year=m["year"], dataset=m["dataset"],
+        building_fingerprint=m["building_fingerprint"], code_version=m["code_version"],
+        config=m["config"], status=RunStatus(m["status"]), last_step=m["last_step"],
+        created_utc=codec.from_us(m["created_utc_us"]),
+        updated_utc=codec.from_us(m["updated_utc_us"]),
+    )
+
+
+def _step_range(q: sa.Select, start_step: int | None, end_step: int | None,
+                start_utc: datetime | None, end_utc: datetime | None) -> sa.Select:
+    """Half-open ranges: start ≤ x < end on the step index and/or the step's UTC time."""
+    if start_step is not None:
+        q = q.where(steps.c.step >= start_step)
+    if end_step is not None:
+        q = q.where(steps.c.step < end_step)
+    if start_utc is not None:
+        q = q.where(steps.c.time_utc_us >= codec.to_us(start_utc))
+    if end_utc is not None:
+        q = q.where(steps.c.time_utc_us < codec.to_us(end_utc))
+    return q
+
+
+def contiguous_end(stored_steps: Sequence[int], after: int | None) -> int | None:
+    """The last step of the run of consecutive integers continuing ``after`` (sorted input).
+
+    With ``after`` None the run starts at the first stored step.
+    """
+    last = after
+    for s in stored_steps:
+        if last is None or s == last + 1:
+            last = s
+        elif s > last + 1:
+            break
+    return last
+
+
+class Store:
+    def __init__(self, db: Database, *, default_timezone: str) -> None:
+        self.db = db
+        self.default_timezone = default_timezone
+
+    # ---- runs -------------------------------------------------------------------------
+
+    def create_run(self, body: RunCreate) -> tuple[Run, bool]:
+        """Create a run; (run, created). The same id with other content is a 409."""
+        run_id = body.run_id or f"{body.scenario}-{body.year}-{uuid.uuid4().hex[:12]}"
+        digest = _create_hash(body)
+        now = _now_us()
+        for _ in range(WRITE_RETRIES):
+            try:
+                with self.db.write() as conn:
+                    existing = conn.execute(
+                        sa.select(runs).where(runs.c.run_id == run_id)).first()
+                    if existing is None:
+                        conn.execute(runs.insert().values(
+                            run_id=run_id, scenario=body.scenario, year=body.year,
+                            dataset=body.dataset, building_fingerprint=body.building_fingerprint,
+                            code_version=body.code_version, config=body.config,
+                            status=RunStatus.created.value, last_step=None, create_hash=digest,
+                            created_utc_us=now, updated_utc_us=now))
+                        created = True
+                    elif existing._mapping["create_hash"] != digest:
+                        raise Conflict(f"run {run_id!r} exists with different content",
+                                       run_id=run_id)
+                    else:
+                        created = False
+                return self.get_run(run_id), created
+            except sa.exc.IntegrityError:  # created concurrently: compare on the next pass
+                continue
+        raise Conflict(f"run {run_id!r} is being created concurrently; retry", run_id=run_id)
+
+    def get_run(self, run_id: str) -> Run:
+        with self.db.read() as conn:
+            row = conn.execute(sa.select(runs).where(runs.c.run_id == run_id)).first()
+        if row is None:
+            raise NotFound(f"no run {run_id!r}", run_id=run_id)
+        return _run_from_row(row)
+
+    def list_runs(self, scenario: str | None = None, year: int | None = None,
+                  status: RunStatus | None = None) -> list[Run]:
+        q = sa.select(runs).order_by(runs.c.created_utc_us, runs.c.run_id)
+        if scenario is not None:
+            q = q.where(runs.c.scenario == scenario)
+        if year is not None:
+            q = q.where(runs.c.year == year)
+        if status is not None:
+            q = q.where(runs.c.status == status.value)
+        with self.db.read() as conn:
+            return [_run_from_row(r) for r in conn.execute(q)]
+
+    def update_run(self, run_id: str, body: RunUpdate) -> Run:
+        values: dict[str, Any] = {"updated_utc_us": _now_us()}
+        if body.status is not None:
+            values["status"] = body.status.value
+        if body.config is not None:
+            values["config"] = body.config
+        with self.db.write() as conn:
+            res = conn.execute(runs.update().where(runs.c.run_id == run_id).values(**values))
+            if res.rowcount == 0:
+                raise NotFound(f"no run {run_id!r}", run_id=run_id)
+        return self.get_run(run_id)
+
+    def run_status(self, run_id: str) -> RunStatusInfo:
+        with self.db.read() as conn:
+            row = conn.execute(sa.select(runs.c.status, runs.c.last_step)
+                               .where(runs.c.run_id == run_id)).first()
+            if row is None:
+                raise NotFound(f"no run {run_id!r}", run_id=run_id)
+            n = conn.execute(sa.select(sa.func.count()).select_from(steps)
+                             .where(steps.c.run_id == run_id)).scalar_one()
+        return RunStatusInfo(run_id=run_id, status=RunStatus(row.status),
+                             last_step=row.last_step, n_steps=n)
+
+    # ---- steps: writes ----------------------------------------------------------------
+
+    def write_steps(self, run_id: str, records: Sequence[StepRecord]) -> StepBatchResult:
+        """Store a batch all or nothing: known steps with equal content are no-ops, with other
+        content a 409 naming them (and nothing is written)."""
+        by_step: dict[int, tuple[StepRecord, str]] = {}
+        for rec in records:
+            digest = codec.content_hash(rec)
+            seen = by_step.get(rec.step)
+            if seen is not None and seen[1] != digest:
+                raise Conflict(f"step {rec.step} appears twice in the batch with different "
+                               "content", steps=[rec.step])
+            by_step[rec.step] = (rec, digest)
+        rows = [codec.record_to_row(run_id, rec, d) for rec, d in by_step.values()]
+        for attempt in range(WRITE_RETRIES):
+            try:
+                return self._write_rows(run_id, rows, {s: d for s, (_, d) in by_step.items()})
+            except sa.exc.IntegrityError:
+                # Only reachable if another writer inserted one of these steps between our
+                # check and insert; the retry sees it and answers unchanged or 409.
+                if attempt == WRITE_RETRIES - 1:
+                    raise
+        raise AssertionError("unreachable")
+
+    def _write_rows(self, run_id: str, rows: list[dict[str, Any]],
+                    digests: dict[int, str]) -> StepBatchResult:
+        with self.db.write() as conn:
+            run = conn.execute(sa.select(runs.c.last_step).where(runs.c.run_id == run_id)
+                               .with_for_update()).first()
+            if run is None:
+                raise NotFound(f"no run {run_id!r}", run_id=run_id)
+            last_step = run.last_step
+            if not rows:
+                return StepBatchResult(written=0, unchanged=0, last_step=last_step)
+            lo, hi = min(digests), max(digests)
+            stored = dict(conn.execute(
+                sa.select(steps.c.step, steps.c.content_hash)
+                .where(steps.c.run_id == run_id, steps.c.step >= lo, steps.c.step <= hi)).all())
+            conflicts = sorted(s for s, d in digests.items() if s in stored and stored[s] != d)
+            if conflicts:
+                shown = ", ".join(map(str, conflicts[:CONFLICT_STEPS_SHOWN]))
+                more = "" if len(conflicts) <= CONFLICT_STEPS_SHOWN else f" (+{len(conflicts) - CONFLICT_STEPS_SHOWN} more)"
+                raise Conflict(f"run {run_id!r}: step {shown}{more} already stored with "
+                               "different content; nothing was written",
+                               steps=conflicts[:CONFLICT_STEPS_SHOWN], run_id=run_id)
+            new_rows = [r for r in rows if r["step"] not in stored]
+            first = conn.execute(sa.select(sa.func.min(steps.c.step))
+                                 .where(steps.c.run_id == run_id)).scalar()
+            for i in range(0, len(new_rows), INSERT_CHUNK_ROWS):
+                conn.execute(steps.insert(), new_rows[i:i + INSERT_CHUNK_ROWS])
+            if new_rows:
+                if first is not None and lo < first:
+                    last_step = None  # steps before the first one: recount from the start
+                after = last_step
+                q = sa.select(steps.c.step).where(steps.c.run_id == run_id).order_by(steps.c.step)
+                if after is not None:
+                    q = q.where(steps.c.step > after)
+                last_step = contiguous_end(conn.execute(q).scalars().all(), after)
+                conn.execute(runs.update().where(runs.c.run_id == run_id)
+                             .values(last_step=last_step, updated_utc_us=_now_us()))
+        return StepBatchResult(written=len(new_rows), unchanged=len(rows) - len(new_rows),
+                               last_step=last_step)
+
+    # ---- steps: reads -----------------------------------------------------------------
+
+    def _require_run(self, conn: Connection, run_id: str) -> None:
+        if conn.execute(sa.select(runs.c.run_id).where(runs.c.run_id == run_id)).first() is None:
+            raise NotFound(f"no run {run_id!r}", run_id=run_id)
+
+    def read_step_dicts(self, run_id: str, *, start_step: int | None = None,
+                        end_step: int | None = None, start_utc: datetime | None = None,
+                        end_utc: datetime | None = None,
+                        limit: int | None = None) -> list[dict[str, Any]]:
+        """Step records as JSON-able dicts, ordered by step, half-open ranges."""
+        q = _step_range(sa.select(steps).where(steps.c.run_id == run_id),
+                        start_step, end_step, start_utc, end_utc).order_by(steps.c.step)
+        if limit is not None:
+            q = q.limit(limit)
+        with self.db.read() as conn:
+            self._require_run(conn, run_id)
+            return [codec.row_to_dict(r) for r in conn.execute(q)]
+
+    def get_step(self, run_id: str, step: int) -> StepRecord:
+        with self.db.read() as conn:
+            self._require_run(conn, run_id)
+            row = conn.execute(sa.select(steps).where(steps.c.run_id == run_id,
+                                                      steps.c.step == step)).first()
+        if row is None:
+            raise NotFound(f"run {run_id!r} has no step {step}", run_id=run_id, step=step)
+        return codec.row_to_record(row)
+
+    def read_raw_columns(self, run_id: str, fields: Sequence[str], *,
+                         start_step: int | None = None, end_step: int | None = None,
+                         start_utc: datetime | None = None,
+                         end_utc: datetime | None = None) -> dict[str, list[Any]]:
+        """Stored columns as Python lists (blobs undecoded), ordered by step."""
+        names = ["step", *[f for f in fields if f != "step"]]
+        cols = [steps.c.time_utc_us if f == "time_utc" else steps.c[f] for f in names]
+        q = _step_range(sa.select(*cols).where(steps.c.run_id == run_id),
+                        start_step, end_step, start_utc, end_utc).order_by(steps.c.step)
+        with self.db.read() as conn:
+            self._require_run(conn, run_id)
+            result = conn.execute(q).all()
+        if not result:
+            return {f: [] for f in names}
+        return {f: list(col) for f, col in zip(names, zip(*result, strict=True), strict=True)}
+
+    def read_columns(self, run_id: str, fields: Sequence[str], **ranges: Any
+                     ) -> dict[str, np.ndarray | list[Any]]:
+        """Columns with per-zone lists flattened to ``<field>_<i>`` (1-based).
+
+        Numeric columns are numpy arrays (NaN where a list is missing), others lists.
+        """
+        unknown = [f for f in fields if f not in codec.COLUMN_FIELDS]
+        if unknown:
+            raise InvalidInput(f"unknown or non-columnar fields: {', '.join(unknown)}; "
+                               f"columnar fields are {', '.join(codec.COLUMN_FIELDS)}",
+                               fields=unknown)
+        raw = self.read_raw_columns(run_id, list(dict.fromkeys(fields)), **ranges)
+        out: dict[str, np.ndarray | list[Any]] = {}
+        for name, values in raw.items():
+            if name in codec.ARRAY_FIELDS:
+                arr, present = codec.decode_array_column(values)
+                for i in range(arr.shape[1]):
+                    col = arr[:, i].copy()
+                    col[~present] = np.nan
+                    out[codec.flat_name(name, i)] = col
+            elif name == "time_utc":
+                out[name] = np.asarray(values, dtype=np.int64)
+            elif name == "warmup":
+                out[name] = np.asarray(values, dtype=bool)
+            elif name in ("cost_terms", "degraded", "model_name", "solver", "solver_status"):
+                out[name] = values
+            elif name in ("step", "dow", "solver_iterations", "model_version"):
+                out[name] = values if None in values else np.asarray(values, dtype=np.int64)
+            else:
+                out[name] = np.asarray([np.nan if v is None else v for v in values], float)
+        return out
+
+    # ---- training data ----------------------------------------------------------------
+
+    def _step_arrays(self, run_id: str, start_us: int | None, end_us: int | None) -> StepArrays:
+        # Lags need the two steps before the window, the target the step after it.
+        pad_us = TRAINING_PAD_STEPS * STEP_S * codec.US_PER_S
+        raw = self.read_raw_columns(
+            run_id,
+            ["time_utc", "warmup", "theta_air_degc", "p_dem_kw", "p_server_kw", "tod_h",
+             "dow", "residual_prev", "content_hash"],
+            start_utc=None if start_us is None else codec.from_us(start_us - pad_us),
+            end_utc=None if end_us is None else codec.from_us(end_us + pad_us),
+        )
+        p_server, _ = codec.decode_array_column(raw["p_server_kw"])
+        residual, has_res = codec.decode_array_column(raw["residual_prev"])
+        return StepArrays(
+            step=np.asarray(raw["step"], dtype=np.int64),
+            time_utc_us=np.asarray(raw["time_utc"], dtype=np.int64),
+            warmup=np.asarray(raw["warmup"], dtype=bool),
+            theta_air_degc=np.asarray(raw["theta_air_degc"], float),
+            p_dem_kw=np.asarray(raw["p_dem_kw"], float),
+            p_server_kw=p_server if p_server.size else np.empty((len(raw["step"]), 0)),
+            tod_h=np.asarray(raw["tod_h"], float),
+            dow=np.asarray(raw["dow"], float),
+            residual_prev=residual,
+            has_residual=has_res & ~np.isnan(residual).any(axis=1) if residual.size else has_res,
+            content_hash=np.asarray(raw["content_hash"], dtype=object),
+        )
+
+    def training_data(self, query: TrainingQuery) -> TrainingData:
+        """Features and targets ε(j) for several selections (see ``training`` module)."""
+        timezone = query.timezone or self.default_timezone
+        seen: set[tuple[str, int]] = set()
+        parts: list[dict[str, list[Any]]] = []
+        counts: list[int] = []
+        digest = hashlib.sha256()
+        for sel in query.selections:
+            start, end = sel.start_utc, sel.end_utc
+            if sel.last_months is not None:
+                as_of = query.as_of_utc or sel.end_utc
+                if as_of is None:
+                    raise InvalidInput("a selection with last_months needs as_of_utc in the "
+                                       "query or an end_utc", run_id=sel.run_id)
+                try:
+                    window_start = months_before(as_of, sel.last_months, timezone)
+                except (KeyError, ValueError) as exc:
+                    raise InvalidInput(f"unknown timezone {timezone!r}") from exc
+                start = window_start if start is None else max(start, window_start)
+                end = as_of if end is None else min(end, as_of)
+            start_us = None if start is None else codec.to_us(start)
+            end_us = None if end is None else codec.to_us(end)
+            rows = training_rows(self._step_arrays(sel.run_id, start_us, end_us),
+                                 start_us, end_us)
+            fresh = [i for i, s in enumerate(rows.step.tolist()) if (sel.run_id, s) not in seen]
+            seen.update((sel.run_id, int(s)) for s in rows.step[fresh])
+            counts.append(len(fresh))
+            if not fresh:
+                continue
+            idx = np.asarray(fresh, dtype=np.int64)
+            part: dict[str, list[Any]] = {
+                "run_id": [sel.run_id] * len(fresh),
+                "step": rows.step[idx].tolist(),
+                "time_utc": [codec.iso_utc(t) for t in rows.time_utc_us[idx].tolist()],
+            }
+            for name, col in rows.features.items():
+                part[name] = col[idx].tolist()
+            for i in range(rows.eps.shape[1]):
+                part[f"eps_{i + 1}"] = rows.eps[idx, i].tolist()
+            for i in fresh:
+                digest.update(rows.hashes[i].encode())
+            parts.append(part)
+        columns = _concat_parts(parts)
+        n_rows = len(columns.get("step", []))
+        return TrainingData(n_rows=n_rows, columns=columns, selection_rows=counts,
+                            fingerprint=digest.hexdigest() if n_rows else "")
+
+
+def _concat_parts(parts: list[dict[str, list[Any]]]) -> dict[str, list[Any]]:
+    if not parts:
+        base = ["run_id", "step", "time_utc", *BUILDING_FEATURES]
+        return {k: [] for k in dict.fromkeys(base)}
+    keys = list(dict.fromkeys(k for p in parts for k in p))
+    shapes = {tuple(p) for p in parts}
+    if len(shapes) > 1:
+        raise InvalidInput("the selected runs differ in their number of zones or server "
+                           f"loads; columns: {sorted(set(keys))}")
+    return {k: [v for p in parts for v in p[k]] for k in keys}
+
+
+__all__ = ["Store", "contiguous_end"]
