@@ -1,0 +1,175 @@
+"""The estimator service (DESIGN §5, §7): train residual regressors, keep them as versions,
+serve ε̃(n|k) over a horizon.
+
+``create_app(settings)`` wires the registry (SQL + artifact directory), the training source
+(the datastore client unless one is injected) and the building description in its lifespan;
+nothing is built at import time. Run it with ``ems serve estimator`` or
+``uvicorn --factory services.estimator.app:create_app``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, status
+
+from services.estimator.core import EstimatorService
+from services.estimator.registry import ArtifactStore, Registry, make_engine
+from services.estimator.settings import EstimatorSettings
+from services.estimator.sources import TrainingSource
+from shared.building import load_building
+from shared.schemas.estimator import (
+    ALIAS_PATTERN,
+    MODEL_NAME_PATTERN,
+    Alias,
+    AliasUpdate,
+    ModelSummary,
+    ModelVersion,
+    Prediction,
+    PredictRequest,
+    TrainRequest,
+)
+from shared.service import create_service_app
+
+log = logging.getLogger("resems.estimator")
+
+ModelName = Annotated[str, Path(pattern=MODEL_NAME_PATTERN, description="model name")]
+AliasName = Annotated[str, Path(pattern=ALIAS_PATTERN, description="alias, e.g. active")]
+VersionNo = Annotated[int, Path(ge=1, le=2**31 - 1, description="version number")]
+
+
+def _service(request: Request) -> EstimatorService:
+    return request.app.state.estimator
+
+
+Svc = Annotated[EstimatorService, Depends(_service)]
+
+router = APIRouter(tags=["estimator"])
+
+
+@router.post("/models/{name}/versions", response_model=ModelVersion,
+             status_code=status.HTTP_201_CREATED, summary="train a new version",
+             description="Reads the selections from the datastore (rolling windows relative to "
+             "`as_of`), fits the building-zone and server-zone regressors, scores a "
+             "chronological hold-out, stores the artifacts and returns the new immutable "
+             "version with its lineage. A selection without rows → 422 `empty_selection`, "
+             "and no version is created.")
+def train(name: ModelName, body: TrainRequest, svc: Svc) -> ModelVersion:
+    return svc.train(name, body)
+
+
+@router.get("/models", response_model=list[ModelSummary], summary="list models",
+            description="Every model name with its latest live version, count and aliases.")
+def list_models(svc: Svc) -> list[ModelSummary]:
+    return svc.list_models()
+
+
+@router.get("/models/{name}/versions", response_model=list[ModelVersion],
+            summary="list versions with lineage",
+            description="Versions of a model in ascending order; soft-deleted ones only with "
+            "`include_deleted=true`.")
+def list_versions(name: ModelName, svc: Svc,
+                  include_deleted: Annotated[bool, Query()] = False) -> list[ModelVersion]:
+    return svc.versions(name, include_deleted)
+
+
+@router.get("/models/{name}/versions/{version}", response_model=ModelVersion,
+            summary="one version's lineage")
+def get_version(name: ModelName, version: VersionNo, svc: Svc) -> ModelVersion:
+    return svc.version(name, version)
+
+
+@router.delete("/models/{name}/versions/{version}", response_model=ModelVersion,
+               summary="soft-delete a version",
+               description="Marks the version deleted (its lineage and artifacts stay); "
+               "refused with 409 while an alias points at it.")
+def delete_version(name: ModelName, version: VersionNo, svc: Svc) -> ModelVersion:
+    return svc.delete_version(name, version)
+
+
+@router.put("/models/{name}/aliases/{alias}", response_model=Alias,
+            summary="promote / roll back: move an alias",
+            description="Points the alias at a version after checking that the version's "
+            "artifacts load and match their sha256; a corrupt version → 422 "
+            "`corrupt_artifact` and the alias keeps its previous version. Versions are never "
+            "rewritten.")
+def set_alias(name: ModelName, alias: AliasName, body: AliasUpdate, svc: Svc) -> Alias:
+    return svc.set_alias(name, alias, body.version)
+
+
+@router.get("/models/{name}/aliases/{alias}", response_model=Alias, summary="read an alias")
+def get_alias(name: ModelName, alias: AliasName, svc: Svc) -> Alias:
+    return svc.get_alias(name, alias)
+
+
+@router.post("/predict", response_model=Prediction, summary="ε̃(n|k) over a horizon",
+             description="One row of `eps_k` per feature row (n = 0..N−1), one column per "
+             "zone in the description's order [K]. Missing feature columns, unequal lengths, "
+             "NaN/inf, out-of-range ToD/DoW, an unknown model/version/alias → 4xx. If an "
+             "alias's target fails its artifact check, the alias's previous target answers "
+             "and `degraded` says so.")
+def predict(body: PredictRequest, svc: Svc) -> Prediction:
+    return svc.predict(body)
+
+
+def _default_source(settings: EstimatorSettings) -> tuple[TrainingSource | None, object]:
+    """The datastore client, imported lazily (it lives in another area of the code)."""
+    try:
+        from shared.clients.datastore import DatastoreClient
+    except ImportError as exc:
+        log.warning("no datastore client available (%s); training answers 503", exc)
+        return None, None
+    client = DatastoreClient(settings.datastore_url, token=settings.api_token,
+                             timeout_s=settings.http_timeout_s)
+    return client, client
+
+
+def create_app(settings: EstimatorSettings | None = None, *,
+               training_source: TrainingSource | None = None) -> FastAPI:
+    """The estimator app; ``training_source`` replaces the datastore client (tests)."""
+    settings = settings or EstimatorSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        engine = make_engine(settings.registry_url)
+        owned = None
+        source = training_source
+        if source is None:
+            source, owned = _default_source(settings)
+        app.state.estimator = EstimatorService(
+            registry=Registry(engine), artifacts=ArtifactStore(settings.artifact_dir),
+            source=source, building=load_building(settings.building_file),
+            nthread=settings.estimator_nthread, cache_size=settings.estimator_cache_size,
+            max_predict_rows=settings.estimator_max_predict_rows,
+        )
+        try:
+            yield
+        finally:
+            close = getattr(owned, "close", None)
+            if close is not None:
+                close()
+            engine.dispose()
+
+    async def ready(app: FastAPI) -> dict[str, bool]:
+        svc: EstimatorService = app.state.estimator
+        checks = {}
+        try:
+            checks["registry"] = svc.registry.ping()
+        except Exception:  # readiness reports, it does not raise
+            log.exception("registry not reachable")
+            checks["registry"] = False
+        is_ready = getattr(svc.source, "is_ready", None)
+        checks["training_source"] = svc.source is not None and (is_ready() if is_ready else True)
+        return checks
+
+    app = create_service_app(
+        service="estimator", settings=settings, lifespan=lifespan, ready_check=ready,
+        description="Residual estimators (DESIGN §5): training from datastore selections, a "
+        "versioned model registry with aliases and lineage, and ε̃(n|k) over a horizon.",
+    )
+    app.include_router(router)
+    return app

@@ -1,0 +1,247 @@
+"""The estimator's use cases: train a version, serve ε̃ over a horizon, move aliases.
+
+Framework-free: the FastAPI routes in ``app.py`` call these methods; the registry, the
+artifact store and the training source are injected.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from datetime import UTC, datetime
+
+import numpy as np
+
+from services.estimator.registry import ArtifactStore, Registry
+from services.estimator.regressors import FittedRegressor, load_regressor
+from services.estimator.sources import TrainingSource
+from services.estimator.training import (
+    data_fingerprint,
+    dataset_from_training_data,
+    resolve_selections,
+    select_rows,
+    train_groups,
+)
+from shared.building import Building
+from shared.errors import CorruptArtifact, EmptySelection, InvalidInput, NotFound, Unavailable
+from shared.schemas.datastore import TrainingQuery
+from shared.schemas.estimator import (
+    Alias,
+    FeatureFrame,
+    GroupLineage,
+    ModelSummary,
+    ModelVersion,
+    Prediction,
+    PredictRequest,
+    TrainRequest,
+)
+from shared.service import CODE_VERSION
+
+log = logging.getLogger("resems.estimator")
+
+TOD_MAX_H = 24.0
+DOW_MAX = 6
+
+
+@dataclass(frozen=True)
+class LoadedGroup:
+    features: list[str]
+    zone_idx: np.ndarray
+    regressor: FittedRegressor
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    version: ModelVersion
+    groups: list[LoadedGroup]
+    features: list[str]
+
+    def predict(self, frame: FeatureFrame) -> np.ndarray:
+        """ε̃(n|k) for every row of ``frame`` → (rows × zones) [K]."""
+        cols = frame.columns
+        n = frame.n_rows
+        eps = np.zeros((n, len(self.version.zone_names)))
+        for g in self.groups:
+            X = np.empty((n, len(g.features)))
+            for j, f in enumerate(g.features):
+                X[:, j] = cols[f]
+            eps[:, g.zone_idx] = g.regressor.predict(X)
+        return eps
+
+
+def validate_features(frame: FeatureFrame, required: list[str], max_rows: int) -> None:
+    """Missing columns, too many rows and out-of-range ToD/DoW are the caller's errors."""
+    missing = [f for f in required if f not in frame.columns]
+    if missing:
+        raise InvalidInput(f"features lack columns {missing}", missing=missing)
+    if frame.n_rows > max_rows:
+        raise InvalidInput(f"at most {max_rows} rows per prediction, got {frame.n_rows}")
+    if "tod_h" in frame.columns:
+        tod = np.asarray(frame.columns["tod_h"], float)
+        if ((tod < 0) | (tod >= TOD_MAX_H)).any():
+            raise InvalidInput("tod_h must be in [0, 24) [h]")
+    if "dow" in frame.columns:
+        dow = np.asarray(frame.columns["dow"], float)
+        if ((dow < 0) | (dow > DOW_MAX) | (dow != np.round(dow))).any():
+            raise InvalidInput("dow must be an integer in 0..6 (Monday = 0)")
+
+
+class EstimatorService:
+    def __init__(self, *, registry: Registry, artifacts: ArtifactStore,
+                 source: TrainingSource | None, building: Building, nthread: int = 1,
+                 cache_size: int = 32, max_predict_rows: int = 10_000) -> None:
+        self.registry = registry
+        self.artifacts = artifacts
+        self.source = source
+        self.building = building
+        self.nthread = nthread
+        self.cache_size = cache_size
+        self.max_predict_rows = max_predict_rows
+        self._cache: OrderedDict[tuple[str, int], LoadedModel] = OrderedDict()
+        self._cache_lock = threading.Lock()
+
+    # ------------------------------------------------------------------------------ train
+
+    def train(self, name: str, req: TrainRequest) -> ModelVersion:
+        """Train both regressors from the selections → a new immutable version."""
+        if self.source is None:
+            raise Unavailable("no training source (datastore client) is configured")
+        b = self.building
+        resolved = resolve_selections(req.selections, req.as_of, b.site.timezone)
+        for sel in resolved:
+            if sel.start_utc and sel.end_utc and sel.start_utc >= sel.end_utc:
+                raise EmptySelection(f"selection of run {sel.run_id!r} resolves to an empty "
+                                     f"window [{sel.start_utc}, {sel.end_utc})",
+                                     selection=sel.model_dump(mode="json"))
+        log.info("training %s from %d selection(s)", name, len(resolved))
+        data = self.source.training_data(TrainingQuery(selections=resolved))
+        ds, dropped = dataset_from_training_data(data, b)
+        if dropped:
+            log.warning("training %s: dropped %d row(s) with non-finite values", name, dropped)
+        ds = select_rows(ds, resolved)
+        groups, n_fit, n_hold = train_groups(ds, req, b, nthread=self.nthread)
+        all_features = sorted({f for g in groups for f in g.features})
+        lineage = []
+        loaded = []
+        for g in groups:
+            blob, fmt = g.regressor.to_artifact()
+            ref = self.artifacts.put(blob, fmt)
+            lineage.append(GroupLineage(
+                group=g.group, spec=g.spec, features=g.features,
+                zones=[b.zone_names[i] for i in g.zone_idx], zone_idx=g.zone_idx,
+                train_mae_k=g.train_mae_k, holdout_mae_k=g.holdout_mae_k,
+                fit_time_s=g.fit_time_s, artifact=ref))
+            # serve what was stored, not the in-memory object
+            loaded.append(LoadedGroup(g.features, np.asarray(g.zone_idx),
+                                      load_regressor(g.spec.kind, blob, fmt, nthread=self.nthread)))
+        runs, counts = np.unique(ds.run_id.astype(str), return_counts=True)
+        draft = ModelVersion(
+            name=name, version=1, created_utc=datetime.now(UTC), code_version=CODE_VERSION,
+            building_fingerprint=b.fingerprint(), zone_names=b.zone_names,
+            selections=req.selections, resolved_selections=resolved, as_of=req.as_of,
+            holdout_fraction=req.holdout_fraction, refit_full=req.refit_full, seed=req.seed,
+            n_rows=ds.n_rows, n_train=n_fit, n_holdout=n_hold,
+            rows_per_run={str(r): int(c) for r, c in zip(runs, counts, strict=True)},
+            data_start_utc=datetime.fromtimestamp(ds.time_ns[0] / 1e9, UTC),
+            data_end_utc=datetime.fromtimestamp(ds.time_ns[-1] / 1e9, UTC),
+            data_fingerprint_sha256=data_fingerprint(ds, all_features),
+            groups=lineage, note=req.note,
+        )
+        mv = self.registry.create_version(draft)
+        self._remember(LoadedModel(mv, loaded, all_features))
+        log.info("model %s version %d: %d rows, fingerprint %s", name, mv.version, mv.n_rows,
+                 mv.data_fingerprint_sha256[:12])
+        return mv
+
+    # ----------------------------------------------------------------------------- models
+
+    def _remember(self, model: LoadedModel) -> None:
+        key = (model.version.name, model.version.version)
+        with self._cache_lock:
+            self._cache[key] = model
+            self._cache.move_to_end(key)
+            while len(self._cache) > self.cache_size:
+                self._cache.popitem(last=False)
+
+    def load(self, name: str, version: int) -> LoadedModel:
+        """The version's regressors, from the cache or from verified artifacts."""
+        key = (name, version)
+        with self._cache_lock:
+            hit = self._cache.get(key)
+            if hit is not None:
+                self._cache.move_to_end(key)
+                return hit
+        mv = self.registry.get_version(name, version, allow_deleted=False)
+        groups = []
+        for g in mv.groups:
+            blob = self.artifacts.get(g.artifact)  # sha256-checked
+            reg = load_regressor(g.spec.kind, blob, g.artifact.format, nthread=self.nthread)
+            if reg.n_features != len(g.features) or reg.n_targets != len(g.zone_idx):
+                raise CorruptArtifact(f"artifact {g.artifact.file} does not match its lineage")
+            groups.append(LoadedGroup(g.features, np.asarray(g.zone_idx), reg))
+        model = LoadedModel(mv, groups, sorted({f for g in mv.groups for f in g.features}))
+        self._remember(model)
+        return model
+
+    def list_models(self) -> list[ModelSummary]:
+        return self.registry.list_models()
+
+    def versions(self, name: str, include_deleted: bool = False) -> list[ModelVersion]:
+        return self.registry.list_versions(name, include_deleted=include_deleted)
+
+    def version(self, name: str, version: int) -> ModelVersion:
+        return self.registry.get_version(name, version)
+
+    def delete_version(self, name: str, version: int) -> ModelVersion:
+        mv = self.registry.delete_version(name, version)
+        with self._cache_lock:
+            self._cache.pop((name, version), None)
+        return mv
+
+    # ---------------------------------------------------------------------------- aliases
+
+    def set_alias(self, name: str, alias: str, version: int) -> Alias:
+        """Promote / roll back: the target must load (artifact intact) before the alias moves."""
+        self.registry.get_version(name, version, allow_deleted=False)
+        self.load(name, version)
+        return self.registry.set_alias(name, alias, version)
+
+    def get_alias(self, name: str, alias: str) -> Alias:
+        return self.registry.get_alias(name, alias)
+
+    # ---------------------------------------------------------------------------- predict
+
+    def _resolve(self, req: PredictRequest) -> tuple[LoadedModel, list[str]]:
+        if req.version is not None:
+            return self.load(req.model, req.version), []
+        assert req.alias is not None
+        target = self.registry.get_alias(req.model, req.alias).version
+        try:
+            return self.load(req.model, target), []
+        except (CorruptArtifact, NotFound) as exc:
+            # The alias's target broke after it was promoted: the version it pointed at
+            # before keeps serving, and the answer says so.
+            for previous in self.registry.alias_history(req.model, req.alias):
+                if previous == target:
+                    continue
+                try:
+                    model = self.load(req.model, previous)
+                except (CorruptArtifact, NotFound):
+                    continue
+                reason = (f"alias {req.alias!r} → version {target} cannot serve ({exc.detail}); "
+                          f"version {previous}, its previous target, answered")
+                log.error("model %s: %s", req.model, reason)
+                return model, [reason]
+            raise
+
+    def predict(self, req: PredictRequest) -> Prediction:
+        model, degraded = self._resolve(req)
+        validate_features(req.features, model.features, self.max_predict_rows)
+        eps = model.predict(req.features)
+        if not np.isfinite(eps).all():
+            raise InvalidInput("the features drive the model to non-finite residuals")
+        mv = model.version
+        return Prediction(model=mv.name, version=mv.version, eps_k=eps.tolist(),
+                          alias=req.alias, zone_names=mv.zone_names, degraded=degraded)

@@ -1,0 +1,304 @@
+"""The model registry (DESIGN §5; STYLE.md registry rules, after mlflow's model registry).
+
+Metadata in SQL (SQLAlchemy 2; an SQLite file in ``data_dir`` by default), artifacts on disk,
+content-addressed by their sha256. Rules:
+
+* versions are keyed by (name, version), numbered monotonically per name, and immutable —
+  the lineage row is written once and never updated;
+* aliases point at versions; promoting or rolling back moves an alias, and every move is
+  kept as an event;
+* deletes are soft (a version is marked deleted, its row and artifacts stay);
+* an artifact is only trusted when its bytes hash to the sha256 recorded in the lineage.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import threading
+from datetime import UTC, datetime
+from pathlib import Path
+
+from sqlalchemy import (
+    DateTime,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    create_engine,
+    event,
+    func,
+    select,
+)
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+from shared.errors import Conflict, CorruptArtifact, NotFound
+from shared.schemas.estimator import Alias, ArtifactRef, ModelSummary, ModelVersion
+
+_VERSION_RETRIES = 20  # concurrent trainers racing for the next number
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class ModelRow(Base):
+    __tablename__ = "estimator_models"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    created_utc: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class VersionRow(Base):
+    __tablename__ = "estimator_versions"
+    __table_args__ = (UniqueConstraint("name", "version", name="uq_estimator_version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(ForeignKey("estimator_models.name"), index=True)
+    version: Mapped[int] = mapped_column(Integer)
+    created_utc: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    lineage_json: Mapped[str] = mapped_column(Text)
+    deleted_utc: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class AliasRow(Base):
+    __tablename__ = "estimator_aliases"
+
+    name: Mapped[str] = mapped_column(ForeignKey("estimator_models.name"), primary_key=True)
+    alias: Mapped[str] = mapped_column(String(64), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer)
+    updated_utc: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class AliasEventRow(Base):
+    __tablename__ = "estimator_alias_events"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(64), index=True)
+    alias: Mapped[str] = mapped_column(String(64))
+    from_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    to_version: Mapped[int] = mapped_column(Integer)
+    at_utc: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+def _utc(t: datetime) -> datetime:
+    """SQLite returns naive datetimes; everything stored is UTC."""
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
+
+
+def make_engine(url: str) -> Engine:
+    if url.startswith("sqlite"):
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+
+        @event.listens_for(engine, "connect")
+        def _pragmas(dbapi_conn, _record):
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.close()
+
+        return engine
+    return create_engine(url, pool_pre_ping=True)
+
+
+class ArtifactStore:
+    """Artifacts on disk, content-addressed: ``<root>/<sha256>.<ext>``, written atomically."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, file: str) -> Path:
+        p = (self.root / file).resolve()
+        if p.parent != self.root.resolve():
+            raise CorruptArtifact(f"artifact file name {file!r} leaves the artifact directory")
+        return p
+
+    def put(self, data: bytes, fmt: str) -> ArtifactRef:
+        digest = hashlib.sha256(data).hexdigest()
+        ext = "json" if fmt == "xgboost-json" else "npz"
+        file = f"{digest}.{ext}"
+        target = self.path(file)
+        if not target.exists():
+            fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".tmp-")
+            try:
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.chmod(tmp, 0o444)  # artifacts are immutable
+                os.replace(tmp, target)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        return ArtifactRef(file=file, format=fmt, sha256=digest, size_bytes=len(data))
+
+    def get(self, ref: ArtifactRef) -> bytes:
+        """The artifact's bytes, only if they hash to the recorded sha256."""
+        try:
+            data = self.path(ref.file).read_bytes()
+        except OSError as exc:
+            raise CorruptArtifact(f"artifact {ref.file} is missing or unreadable: {exc}") from exc
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != ref.sha256:
+            raise CorruptArtifact(
+                f"artifact {ref.file} fails its sha256 check (recorded {ref.sha256[:12]}…, "
+                f"found {digest[:12]}…): it was corrupted or tampered with",
+                file=ref.file,
+            )
+        return data
+
+
+class Registry:
+    """Versions, aliases and lineage in SQL."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self._session = sessionmaker(engine, expire_on_commit=False)
+        self._lock = threading.Lock()
+        Base.metadata.create_all(engine)
+
+    def ping(self) -> bool:
+        with self._session() as s:
+            s.execute(select(1))
+        return True
+
+    # ---------------------------------------------------------------------------- versions
+
+    def create_version(self, draft: ModelVersion) -> ModelVersion:
+        """Store ``draft`` under the next version number of its name (its ``version`` is
+        replaced). Safe against concurrent trainers: the (name, version) unique constraint
+        decides, a loser retries with the next number."""
+        now = datetime.now(UTC)
+        with self._lock:
+            for _ in range(_VERSION_RETRIES):
+                with self._session() as s:
+                    try:
+                        if s.get(ModelRow, draft.name) is None:
+                            s.add(ModelRow(name=draft.name, created_utc=now))
+                            s.flush()
+                        latest = s.scalar(select(func.max(VersionRow.version))
+                                          .where(VersionRow.name == draft.name))
+                        mv = draft.model_copy(update={"version": (latest or 0) + 1,
+                                                      "created_utc": now})
+                        s.add(VersionRow(name=mv.name, version=mv.version, created_utc=now,
+                                         lineage_json=mv.model_dump_json()))
+                        s.commit()
+                        return mv
+                    except IntegrityError:
+                        s.rollback()
+            raise Conflict(f"could not allocate a version for model {draft.name!r}; retry")
+
+    def _row(self, s: Session, name: str, version: int) -> VersionRow:
+        row = s.scalar(select(VersionRow).where(VersionRow.name == name,
+                                                VersionRow.version == version))
+        if row is None:
+            raise NotFound(f"model {name!r} has no version {version}")
+        return row
+
+    @staticmethod
+    def _to_model(row: VersionRow) -> ModelVersion:
+        mv = ModelVersion.model_validate_json(row.lineage_json)
+        return mv.model_copy(update={"deleted": row.deleted_utc is not None})
+
+    def get_version(self, name: str, version: int, *, allow_deleted: bool = True) -> ModelVersion:
+        with self._session() as s:
+            row = self._row(s, name, version)
+            if row.deleted_utc is not None and not allow_deleted:
+                raise NotFound(f"version {version} of model {name!r} was deleted")
+            return self._to_model(row)
+
+    def list_versions(self, name: str, *, include_deleted: bool = False) -> list[ModelVersion]:
+        with self._session() as s:
+            if s.get(ModelRow, name) is None:
+                raise NotFound(f"no model named {name!r}")
+            q = select(VersionRow).where(VersionRow.name == name).order_by(VersionRow.version)
+            if not include_deleted:
+                q = q.where(VersionRow.deleted_utc.is_(None))
+            return [self._to_model(r) for r in s.scalars(q)]
+
+    def delete_version(self, name: str, version: int) -> ModelVersion:
+        """Soft delete; refused while an alias points at the version."""
+        with self._lock, self._session() as s:
+            row = self._row(s, name, version)
+            pointing = s.scalars(select(AliasRow.alias).where(AliasRow.name == name,
+                                                              AliasRow.version == version)).all()
+            if pointing:
+                raise Conflict(f"aliases {sorted(pointing)} point at version {version}; "
+                               "move them first", aliases=sorted(pointing))
+            if row.deleted_utc is None:
+                row.deleted_utc = datetime.now(UTC)
+                s.commit()
+            return self._to_model(row)
+
+    def list_models(self) -> list[ModelSummary]:
+        with self._session() as s:
+            names = s.scalars(select(ModelRow.name).order_by(ModelRow.name)).all()
+            out = []
+            for name in names:
+                live = select(VersionRow.version).where(VersionRow.name == name,
+                                                        VersionRow.deleted_utc.is_(None))
+                versions = s.scalars(live).all()
+                aliases = {a.alias: a.version for a in
+                           s.scalars(select(AliasRow).where(AliasRow.name == name))}
+                out.append(ModelSummary(name=name, latest_version=max(versions, default=None),
+                                        n_versions=len(versions), aliases=aliases))
+            return out
+
+    # ----------------------------------------------------------------------------- aliases
+
+    def set_alias(self, name: str, alias: str, version: int) -> Alias:
+        now = datetime.now(UTC)
+        with self._lock, self._session() as s:
+            row = self._row(s, name, version)
+            if row.deleted_utc is not None:
+                raise Conflict(f"version {version} of model {name!r} was deleted")
+            current = s.get(AliasRow, (name, alias))
+            previous = None if current is None else current.version
+            if current is None:
+                current = AliasRow(name=name, alias=alias, version=version, updated_utc=now)
+                s.add(current)
+            elif current.version != version:
+                current.version = version
+                current.updated_utc = now
+            else:  # idempotent: same target, nothing moves
+                return Alias(name=name, alias=alias, version=version,
+                             updated_utc=_utc(current.updated_utc),
+                             previous_version=self._previous(s, name, alias, version))
+            s.add(AliasEventRow(name=name, alias=alias, from_version=previous,
+                                to_version=version, at_utc=now))
+            s.commit()
+            return Alias(name=name, alias=alias, version=version, updated_utc=now,
+                         previous_version=previous)
+
+    @staticmethod
+    def _previous(s: Session, name: str, alias: str, version: int) -> int | None:
+        ev = s.scalar(select(AliasEventRow).where(
+            AliasEventRow.name == name, AliasEventRow.alias == alias,
+            AliasEventRow.to_version == version).order_by(AliasEventRow.id.desc()))
+        return None if ev is None else ev.from_version
+
+    def get_alias(self, name: str, alias: str) -> Alias:
+        with self._session() as s:
+            row = s.get(AliasRow, (name, alias))
+            if row is None:
+                raise NotFound(f"model {name!r} has no alias {alias!r}")
+            return Alias(name=name, alias=alias, version=row.version,
+                         updated_utc=_utc(row.updated_utc),
+                         previous_version=self._previous(s, name, alias, row.version))
+
+    def alias_history(self, name: str, alias: str) -> list[int]:
+        """Versions the alias has pointed at, newest first, each once (for fallbacks)."""
+        with self._session() as s:
+            evs = s.scalars(select(AliasEventRow.to_version).where(
+                AliasEventRow.name == name, AliasEventRow.alias == alias)
+                .order_by(AliasEventRow.id.desc())).all()
+        seen: list[int] = []
+        for v in evs:
+            if v not in seen:
+                seen.append(v)
+        return seen

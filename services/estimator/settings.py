@@ -1,0 +1,38 @@
+"""Estimator settings (DESIGN §8): ``EMS_`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+
+from shared.settings import DEFAULT_PORTS, ServiceSettings
+
+REGISTRY_DB_FILE = "estimator-registry.sqlite"
+ARTIFACT_DIR = Path("estimator") / "artifacts"
+
+
+class EstimatorSettings(ServiceSettings):
+    estimator_database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL of the registry metadata (EMS_ESTIMATOR_DATABASE_URL); "
+        f"default: an SQLite file {REGISTRY_DB_FILE} in data_dir",
+    )
+    datastore_url: str = Field(default=f"http://127.0.0.1:{DEFAULT_PORTS['datastore']}",
+                               description="where training data are read (EMS_DATASTORE_URL)")
+    estimator_nthread: int = Field(default=1, ge=1, le=64,
+                                   description="xgboost threads for training and prediction")
+    estimator_cache_size: int = Field(default=32, ge=1, le=10_000,
+                                      description="loaded model versions kept in memory")
+    estimator_max_predict_rows: int = Field(default=10_000, ge=1, le=1_000_000,
+                                            description="largest horizon of one prediction")
+
+    @property
+    def registry_url(self) -> str:
+        if self.estimator_database_url:
+            return self.estimator_database_url
+        return f"sqlite:///{(self.data_dir / REGISTRY_DB_FILE).resolve()}"
+
+    @property
+    def artifact_dir(self) -> Path:
+        return self.data_dir / ARTIFACT_DIR

@@ -1,0 +1,61 @@
+"""Typed client of the estimator service (DESIGN §5, §7)."""
+
+from __future__ import annotations
+
+from urllib.parse import quote
+
+from pydantic import TypeAdapter
+
+from shared.clients.base import ServiceClient
+from shared.schemas.estimator import (
+    Alias,
+    AliasUpdate,
+    ModelSummary,
+    ModelVersion,
+    Prediction,
+    PredictRequest,
+    TrainRequest,
+)
+
+_SUMMARIES = TypeAdapter(list[ModelSummary])
+_VERSIONS = TypeAdapter(list[ModelVersion])
+
+
+def _seg(s: str) -> str:
+    return quote(s, safe="")
+
+
+class EstimatorClient(ServiceClient):
+    service = "estimator"
+
+    def train(self, name: str, request: TrainRequest) -> ModelVersion:
+        """Train a new version of ``name`` from datastore selections."""
+        return self.send_model("POST", f"/models/{_seg(name)}/versions", request, ModelVersion)
+
+    def list_models(self) -> list[ModelSummary]:
+        return _SUMMARIES.validate_python(self.request("GET", "/models").json())
+
+    def versions(self, name: str, *, include_deleted: bool = False) -> list[ModelVersion]:
+        resp = self.request("GET", f"/models/{_seg(name)}/versions",
+                            params={"include_deleted": str(include_deleted).lower()})
+        return _VERSIONS.validate_python(resp.json())
+
+    def version(self, name: str, version: int) -> ModelVersion:
+        return self.get_model(f"/models/{_seg(name)}/versions/{int(version)}", ModelVersion)
+
+    def delete_version(self, name: str, version: int) -> ModelVersion:
+        """Soft delete (409 while an alias points at it)."""
+        return self.send_model("DELETE", f"/models/{_seg(name)}/versions/{int(version)}", None,
+                               ModelVersion)
+
+    def set_alias(self, name: str, alias: str, version: int) -> Alias:
+        """Promote / roll back: point ``alias`` at ``version``."""
+        return self.send_model("PUT", f"/models/{_seg(name)}/aliases/{_seg(alias)}",
+                               AliasUpdate(version=version), Alias)
+
+    def get_alias(self, name: str, alias: str) -> Alias:
+        return self.get_model(f"/models/{_seg(name)}/aliases/{_seg(alias)}", Alias)
+
+    def predict(self, request: PredictRequest) -> Prediction:
+        """ε̃(n|k), n = 0..N−1, for the request's version or alias."""
+        return self.send_model("POST", "/predict", request, Prediction)
