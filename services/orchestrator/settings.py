@@ -1,0 +1,35 @@
+"""Orchestrator settings (DESIGN §8): where the services are, and how ``ems up`` starts them.
+
+The same ``EMS_`` variable names as every service: ``EMS_API_TOKEN``, ``EMS_DATA_DIR``,
+``EMS_BUILDING_FILE``, the four ``EMS_*_URL`` and ``EMS_DATABASE_URL``.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from shared.settings import ClientUrls, ServiceSettings
+
+
+class OrchestratorSettings(ServiceSettings, ClientUrls):
+    """Settings of ``ems up`` / ``ems study`` / ``ems report``.
+
+    The ``*_url`` fields say where already running services are (docker-compose, another
+    host). ``ems up`` ignores them: it starts the services itself on ``host`` and the
+    default ports, and hands each one the URLs of the others.
+    """
+
+    database_url: str | None = Field(
+        default=None,
+        description="the datastore's SQLAlchemy URL for `ems up`; default: an SQLite file "
+        "in data_dir",
+    )
+    host: str = Field(default="127.0.0.1", description="interface `ems up` binds the services to")
+    ready_timeout_s: float = Field(
+        default=120.0, gt=0, description="how long `ems up` waits for every /ready"
+    )
+    stop_timeout_s: float = Field(
+        default=10.0, gt=0, description="grace period after SIGTERM before `ems down` kills"
+    )
+    service_log_level: str = Field(default="info", pattern="^(critical|error|warning|info|debug)$")
+    access_log: bool = Field(default=False, description="uvicorn access logs (one line a request)")
