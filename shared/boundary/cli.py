@@ -1,0 +1,112 @@
+"""``ems data``: build, import and inspect boundary data sets (DESIGN §4)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from shared.boundary import importer
+from shared.boundary.store import dataset_name, load_year
+from shared.building import load_building
+from shared.errors import EmsError
+from shared.settings import ServiceSettings
+
+app = typer.Typer(help="Build, import and inspect boundary data sets.", no_args_is_help=True)
+console = Console()
+
+DataDir = typer.Option(None, "--data-dir", help="default: EMS_DATA_DIR (ServiceSettings)")
+STEP_H = 0.5
+
+
+def _settings_dirs(data_dir: Path | None) -> tuple[Path, Path | None]:
+    settings = ServiceSettings()
+    return (data_dir or settings.data_dir), settings.building_file
+
+
+def _fail(exc: EmsError) -> None:
+    console.print(f"[red]error ({exc.code}):[/red] {exc.detail}")
+    raise typer.Exit(code=2)
+
+
+@app.command()
+def build(year: int = typer.Option(..., "--year", help="local calendar year"),
+          seed: int = typer.Option(42, "--seed", help="random seed of the data set"),
+          data_dir: Path | None = DataDir) -> None:
+    """Build (or load, if present) the synthetic data set of SEED for YEAR and summarise it."""
+    root, building_file = _settings_dirs(data_dir)
+    building = load_building(building_file)
+    name = dataset_name(seed)
+    t0 = time.perf_counter()
+    try:
+        with console.status(f"building {name} {year} …"):
+            df, meta = load_year(name, year, root, building=building)
+    except EmsError as exc:
+        _fail(exc)
+    console.print(f"{name}/{year}: {len(df)} rows in {time.perf_counter() - t0:.2f} s "
+                  f"→ {root / 'datasets' / name}")
+    _summary(df, meta, building.plant.pv_peak_kwp)
+
+
+@app.command("import")
+def import_(file: Path = typer.Argument(..., exists=True, dir_okay=False,  # noqa: B008
+                                        help="CSV with the columns below"),
+            name: str = typer.Option(..., "--name"), year: int = typer.Option(..., "--year"),
+            data_dir: Path | None = DataDir) -> None:
+    """Import measurements as year YEAR of data set NAME."""
+    root, building_file = _settings_dirs(data_dir)
+    building = load_building(building_file)
+    try:
+        meta = importer.import_csv(file, name, year, root, building)
+    except EmsError as exc:
+        _fail(exc)
+    console.print(f"imported {meta.rows} rows as {name}/{year}; absent: "
+                  f"{', '.join(meta.absent_columns) or 'none'}")
+
+
+import_.__doc__ = (import_.__doc__ or "") + "\n\n" + (importer.__doc__ or "").replace(
+    "\n", "\n\n")
+
+
+@app.command()
+def show(name: str = typer.Argument(...), year: int = typer.Argument(...),
+         data_dir: Path | None = DataDir) -> None:
+    """Summarise year YEAR of data set NAME (monthly means, load, PV yield)."""
+    root, building_file = _settings_dirs(data_dir)
+    building = load_building(building_file)
+    try:
+        df, meta = load_year(name, year, root, building=building, build_missing=False)
+    except EmsError as exc:
+        _fail(exc)
+    _summary(df, meta, building.plant.pv_peak_kwp)
+
+
+def _summary(df, meta, pv_peak_kwp: float) -> None:
+    from shared.boundary.weather import reference_monthly_means_degc
+
+    local_month = df.index.tz_convert("Europe/Berlin").month
+    monthly = df.groupby(local_month).agg(theta=("theta_air_degc", "mean"),
+                                          load=("p_dem_kw", "mean"), pv=("p_pv_kw", "sum"))
+    ref = reference_monthly_means_degc()
+    table = Table(title=f"{meta.name} {meta.year} ({meta.kind}, seed {meta.seed})")
+    for col in ("month", "θ_air [°C]", "TRY ref [°C]", "Δ [K]", "mean load [kW]",
+                "PV [kWh/kWp]"):
+        table.add_column(col, justify="right")
+    for m, row in monthly.iterrows():
+        table.add_row(str(m), f"{row.theta:.2f}", f"{ref[m]:.2f}", f"{row.theta - ref[m]:+.2f}",
+                      f"{-row.load:.1f}", f"{row.pv * STEP_H / pv_peak_kwp:.1f}")
+    console.print(table)
+    load = -df["p_dem_kw"].to_numpy()
+    servers = [c for c in df.columns if c.startswith("p_server_")]
+    console.print(
+        f"load: mean {load.mean():.1f} kW, min {load.min():.1f}, max {load.max():.1f}, "
+        f"p95 {np.percentile(load, 95):.1f}; servers: "
+        + ", ".join(f"{c} mean {-df[c].mean():.1f} kW" for c in servers))
+    console.print(f"PV yield: {df['p_pv_kw'].sum() * STEP_H / pv_peak_kwp:.0f} kWh/kWp; "
+                  f"θ_air mean {meta.theta_air_mean_degc:.2f} °C, amplitude "
+                  f"{meta.theta_air_amplitude_k:.2f} K; θ_ground mean "
+                  f"{meta.theta_ground_mean_degc} °C; build time {meta.build_seconds} s")

@@ -1,0 +1,86 @@
+"""Electrical load: BDEW 2025 G25 commercial profile and two server loads (DESIGN §4).
+
+Total load L(t) = L_rest(t) + Σ_j S_j(t) [kW], all ≥ 0, with mean exactly ``mean_total_kw``.
+L_rest follows demandlib's ``G25`` (local time, Hessian holidays count as Sundays) times a
+seeded AR(1) multiplicative noise; each server load S_j has a weekly pattern, a slow drift and
+AR(1) noise around its mean. Table signs (§2.2, consumption negative):
+``p_dem_kw = −L`` and ``p_server_j_kw = −S_j``.
+
+Note: demandlib's old ``ElecSlp`` fails with pandas ≥ 3.1; ``G25`` works.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+import pandas as pd
+from demandlib.bdew import G25
+
+LOAD_SOURCE = "BDEW 2025 standard load profile G25 (demandlib 0.2.2), holidays package (HE)"
+LOAD_NOISE_PHI = 0.9          # AR(1) coefficient per half-hour [-]
+LOAD_NOISE_SIGMA = 0.05       # stationary std of the multiplicative noise [-]
+NOISE_FLOOR = 0.3             # the noise factor never goes below this [-]
+SERVER_WEEKLY_AMPLITUDE = 0.08  # workday-daytime excess over nights/weekends [-]
+SERVER_DRIFT_AMPLITUDE = 0.05   # slow drift, relative [-]
+SERVER_DRIFT_PERIOD_DAYS = 120.0
+SERVER_NOISE_PHI = 0.95
+SERVER_NOISE_SIGMA = 0.03
+WORK_START_H = 7.0
+WORK_END_H = 18.0
+
+
+def ar1(n: int, phi: float, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """A stationary AR(1) series x(k) = φ·x(k−1) + e(k) with std(x) = ``sigma``."""
+    e = rng.standard_normal(n) * sigma * np.sqrt(1.0 - phi**2)
+    x = np.empty(n)
+    x[0] = rng.standard_normal() * sigma
+    for k in range(1, n):  # n = 17568 at most: a plain loop is fast enough
+        x[k] = phi * x[k - 1] + e[k]
+    return x
+
+
+def g25_shape(index: pd.DatetimeIndex, holidays: set[dt.date], tz: str) -> np.ndarray:
+    """Mean G25 power over each half-hour of the UTC ``index`` [kW per GWh/a]."""
+    local = index.tz_convert(tz)
+    start, end = local[0], local[-1] + pd.Timedelta(minutes=30)
+    idx15 = pd.date_range(start, end, freq="15min", inclusive="left")
+    profile = G25(idx15, holidays=sorted(holidays))
+    values = np.asarray(profile, float).reshape(-1, 2).mean(axis=1)
+    if values.size != index.size:
+        raise RuntimeError("G25 profile does not match the time grid")
+    return values
+
+
+def server_load_kw(index: pd.DatetimeIndex, mean_kw: float, is_workday: np.ndarray,
+                   tod_h: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One server load [kW, ≥ 0] with a weekly pattern, slow drift and noise; mean = mean_kw."""
+    n = index.size
+    daytime = is_workday & (tod_h >= WORK_START_H) & (tod_h < WORK_END_H)
+    weekly = 1.0 + SERVER_WEEKLY_AMPLITUDE * (daytime - daytime.mean())
+    days = (index - index[0]) / pd.Timedelta(days=1)
+    phase = rng.uniform(0, 2 * np.pi)
+    drift = SERVER_DRIFT_AMPLITUDE * np.sin(2 * np.pi * np.asarray(days, float)
+                                            / SERVER_DRIFT_PERIOD_DAYS + phase)
+    noise = ar1(n, SERVER_NOISE_PHI, SERVER_NOISE_SIGMA, rng)
+    s = np.clip(weekly + drift + noise, NOISE_FLOOR, None)
+    return mean_kw * s / s.mean()
+
+
+def total_load_kw(index: pd.DatetimeIndex, mean_total_kw: float, servers_kw: np.ndarray,
+                  holidays: set[dt.date], tz: str, rng: np.random.Generator) -> np.ndarray:
+    """Total load L = L_rest + Σ servers [kW, ≥ 0], mean(L) = ``mean_total_kw``.
+
+    ``servers_kw`` is (T, n_server). L_rest is G25-shaped with AR(1) multiplicative noise,
+    scaled so the total mean is exact.
+    """
+    servers_total = servers_kw.sum(axis=1)
+    rest_mean = mean_total_kw - servers_total.mean()
+    if rest_mean <= 0:
+        raise ValueError("server loads exceed the mean total load")
+    shape = g25_shape(index, holidays, tz)
+    noise = np.clip(1.0 + ar1(index.size, LOAD_NOISE_PHI, LOAD_NOISE_SIGMA, rng), NOISE_FLOOR,
+                    None)
+    rest = shape * noise
+    rest = rest * rest_mean / rest.mean()
+    return rest + servers_total
