@@ -147,6 +147,7 @@ class EstimatorService:
             data_start_utc=datetime.fromtimestamp(ds.time_ns[0] / 1e9, UTC),
             data_end_utc=datetime.fromtimestamp(ds.time_ns[-1] / 1e9, UTC),
             data_fingerprint_sha256=data_fingerprint(ds, all_features),
+            source_fingerprint=getattr(data, "fingerprint", None) or None,
             groups=lineage, note=req.note,
         )
         mv = self.registry.create_version(draft)

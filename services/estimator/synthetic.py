@@ -90,12 +90,13 @@ def synthetic_features(building: Building, start_utc: datetime, n_steps: int,
                        seed: int) -> tuple[pd.DatetimeIndex, dict[str, np.ndarray]]:
     """Half-hourly feature columns from ``start_utc`` (local ToD/DoW in the site's zone)."""
     rng = np.random.default_rng(seed)
-    t = pd.date_range(pd.Timestamp(start_utc).tz_convert("UTC"), periods=n_steps + 2,
-                      freq=f"{TS_S}s")
+    # two steps before start_utc provide the θ_air lags of the first row
+    t = pd.date_range(pd.Timestamp(start_utc).tz_convert("UTC") - pd.Timedelta(seconds=2 * TS_S),
+                      periods=n_steps + 2, freq=f"{TS_S}s")
     local = t.tz_convert(building.site.timezone)
     tod = (local.hour + local.minute / 60.0).to_numpy(float)
-    dow = local.dayofweek.to_numpy(float)
-    doy = local.dayofyear.to_numpy(float)
+    dow = local.day_of_week.to_numpy(float)
+    doy = local.day_of_year.to_numpy(float)
     ar = np.zeros(t.size)
     shocks = rng.normal(0.0, AMBIENT_AR_SIGMA_K, t.size)
     for k in range(1, t.size):
@@ -109,7 +110,6 @@ def synthetic_features(building: Building, start_utc: datetime, n_steps: int,
         -(m * (1 + 0.1 * np.sin(2 * np.pi * tod / HOURS_PER_DAY + j)
                + 0.05 * rng.standard_normal(t.size)))
         for j, m in enumerate(building.plant.server_loads_mean_kw)])
-    # the first two steps only provide the lags of the first row
     cols = feature_columns(theta[2:], p_dem[2:], servers[2:], tod[2:], dow[2:], theta[:2])
     return t[2:], cols
 

@@ -65,23 +65,23 @@ def resolve_selections(selections: list[Selection], as_of: datetime | None,
                        timezone: str) -> list[Selection]:
     """Absolute half-open windows [start, end) for each selection (DESIGN §6 S1–S5).
 
-    ``end`` is capped at ``as_of``; ``last_months = N`` moves ``start`` to N calendar months
-    before ``as_of`` in local time (e.g. as_of 1 March 00:00 local, N = 12 → 1 March of the
-    previous year 00:00 local), or keeps the selection's own later start.
+    A selection with ``last_months = N`` is intersected with [as_of − N calendar months,
+    as_of), months counted in local time (as_of 1 March 00:00 local, N = 12 → from 1 March of
+    the previous year 00:00 local; a day past the month's end is clipped to it). A selection
+    without ``last_months`` keeps its own window: ``as_of`` does not cut it, so S5 can train
+    on the whole S0 run of the year it is about to re-simulate.
     """
     tz = ZoneInfo(timezone)
     out = []
     for sel in selections:
         start, end = sel.start_utc, sel.end_utc
-        if as_of is not None:
-            end = as_of if end is None else min(end, as_of)
         if sel.last_months:
             if as_of is None:
                 raise InvalidInput("a selection with last_months needs as_of")
             local = pd.Timestamp(as_of).tz_convert(tz)
-            window_start = (local - pd.DateOffset(months=sel.last_months)).tz_convert("UTC")
-            ws = window_start.to_pydatetime()
+            ws = (local - pd.DateOffset(months=sel.last_months)).tz_convert("UTC").to_pydatetime()
             start = ws if start is None else max(start, ws)
+            end = as_of if end is None else min(end, as_of)
         out.append(Selection(run_id=sel.run_id, start_utc=start, end_utc=end))
     return out
 

@@ -129,10 +129,11 @@ RegressorSpec = Annotated[XGBoostSpec | MlpSpec | LinearSpec, Field(discriminato
 class TrainRequest(ApiModel):
     """Train a new version from one or more datastore selections (DESIGN §5, §6 S1–S5).
 
-    ``as_of`` is the training time: every selection's end is capped at it, and
-    ``last_months`` windows count back from it (calendar months in the building's local
-    time), so a selection with ``last_months`` needs ``as_of``. Windows are half-open,
-    ``start_utc <= time_utc < end_utc``; rows selected twice count once.
+    ``as_of`` is the training time: a selection with ``last_months = N`` is cut to the N
+    calendar months (the building's local time) before ``as_of``, so it needs ``as_of``;
+    other selections keep their own window (S1: own run with ``end_utc = as_of``; S5: the
+    whole S0 run of Y). Windows are half-open, ``start_utc <= time_utc < end_utc``; a row
+    selected twice counts once; every selection must select at least one row.
     """
 
     selections: list[Selection] = Field(min_length=1, max_length=64)
@@ -200,7 +201,10 @@ class ModelVersion(ApiModel):
     rows_per_run: dict[str, int]
     data_start_utc: AwareDatetime
     data_end_utc: AwareDatetime
-    data_fingerprint_sha256: str
+    data_fingerprint_sha256: str = Field(description="sha256 of the rows trained on "
+                                         "(keys, features, targets)")
+    source_fingerprint: str | None = Field(default=None,
+                                           description="the datastore's fingerprint of the rows")
     groups: list[GroupLineage]
     note: str | None = None
     deleted: bool = False
