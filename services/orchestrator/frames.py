@@ -53,10 +53,12 @@ BUILDING_ZONE_PREFIXES = ("q_heat_kw",)
 DELIVERED_PREFIX = "delivered_"
 DELIVERED_SCALARS = ("p_grid_kw", "p_chp_kw", "q_rad_kw", "p_bat_kw")
 
-# Record fields the report needs from the datastore (names of shared.schemas.datastore.StepRecord).
+# Columnar record fields the report reads (names of shared.schemas.datastore.StepRecord; the
+# datastore's GET /runs/{id}/columns flattens per-zone lists to ``<field>_<i>`` as here).
+# ``delivered`` is not columnar there: it comes from the step records when asked for.
 REPORT_FIELDS = (
     "step", "time_utc", "warmup", "theta_degc", "x_hat_next_degc", "eps_tilde_0",
-    "residual_prev", "p_grid_kw", "p_chp_kw", "q_heat_kw", "q_cool_kw", "delivered",
+    "residual_prev", "p_grid_kw", "p_chp_kw", "q_heat_kw", "q_cool_kw",
     "model_name", "model_version", "degraded",
 )
 
@@ -174,7 +176,7 @@ def used_model_versions(frame: pd.DataFrame) -> list[str]:
     names: Iterable[Any] = frame["model_name"] if "model_name" in frame.columns else [None] * len(frame)
     seen: dict[str, None] = {}
     for name, version in zip(names, frame["model_version"], strict=True):
-        if version is None or (isinstance(version, float) and np.isnan(version)):
+        if version is None or pd.isna(version):
             continue
         seen[f"{name or 'model'}:{int(version)}"] = None
     return list(seen)
