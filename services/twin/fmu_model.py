@@ -10,6 +10,7 @@ instance with fmpy and implements the :class:`~services.twin.engine.TwinEngine` 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import re
 import shutil
@@ -480,7 +481,7 @@ class FmuTwinEngine:
     def outputs(self) -> EngineOutputs:
         g = dict(zip(self._global_out, self._fmu.getReal(list(self._global_out.values())), strict=True))
         delivered = None
-        if self._stepped or g["p_grid_kw"] != 0.0 or self._time_s > 0:
+        if self._stepped:
             delivered = DeliveredValues(
                 q_heat_kw=self._zone("q_heat_delivered_kw")[self._b_idx],
                 q_cool_kw=self._zone("q_cool_delivered_kw"),
@@ -519,10 +520,9 @@ class FmuTwinEngine:
     def close(self) -> None:
         fmu, self._fmu = getattr(self, "_fmu", None), None
         if fmu is not None:
-            try:
+            # terminating an instance whose initialization failed may fail too
+            with contextlib.suppress(Exception):
                 fmu.terminate()
-            except Exception:  # noqa: BLE001 - terminating a failed instance may fail too
-                pass
             fmu.freeInstance()
 
 

@@ -53,6 +53,10 @@ class Simulation(ApiModel):
     start_utc: AwareDatetime
     step: StepIndex = Field(description="current step k: the measurement available now")
     time_utc: AwareDatetime = Field(description="simulated time of step k")
+    seed: int = Field(default=0, ge=0, description="sensor-noise seed")
+    sensor_noise_sigma_k: float = Field(default=0.0, ge=0, description="sensor noise σ [K]")
+    engine: str = Field(default="fmu", description="what simulates the building: fmu, mapped-fmu, fake")
+    inputs_set: bool = Field(default=False, description="inputs for step k have been written")
 
 
 class Delivered(ApiModel):
@@ -113,8 +117,13 @@ class Forecast(ApiModel):
 
 
 class Snapshot(ApiModel):
-    """A restorable simulation state (FMU state plus step and boundary position)."""
+    """A restorable simulation state (FMU state plus step and boundary position).
+
+    ``extra`` carries what the twin needs to resume exactly: the building fingerprint, the
+    boundary time of step k, the inputs already written for k, the last advanced step and a
+    SHA-256 of the state bytes.
+    """
 
     simulation: Simulation
     fmu_state_b64: str = Field(description="serialized FMU state, base64")
-    extra: dict[str, float | int | str | list[float]] = {}
+    extra: dict[str, float | int | str | list[float]] = Field(default_factory=dict)

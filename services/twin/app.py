@@ -1,0 +1,185 @@
+"""The twin service: the building gateway API (DESIGN §7) in front of a simulated building.
+
+``create_app(settings)`` wires the engine (the C twin FMU, a user FMU through a mapping file,
+or the fake twin) and the boundary source (the data-set store) into a
+:class:`~services.twin.simulations.SimulationManager`. Nothing is built at import time; the
+manager is built on first use and closed at shutdown.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import APIRouter, FastAPI, Path, Query, Request, Response
+
+from services.twin.boundary import BoundarySource, StoreBoundarySource
+from services.twin.engine import EngineFactory
+from services.twin.points import points as gateway_points
+from services.twin.settings import TwinSettings
+from services.twin.simulations import SimulationManager
+from shared.building import Building, load_building
+from shared.schemas.gateway import (
+    AdvanceRequest,
+    Forecast,
+    Inputs,
+    Measurement,
+    Points,
+    Simulation,
+    SimulationCreate,
+    Snapshot,
+)
+from shared.service import create_service_app
+
+SimId = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="simulation id")]
+
+DESCRIPTION = """Building gateway API served by the resEMS digital twin (DESIGN.md §3, §7).
+
+A real building gateway serves the same API. Signs: supply positive, consumption negative.
+Steps are 1800 s; step k counts from a simulation's start. Per step: read
+`measurements` (step k), `PUT inputs` for step k, `POST advance` with `expected_step = k`.
+Advancing without inputs for k is a 409; a retried advance does not advance twice.
+"""
+
+
+def _engine_factory(settings: TwinSettings, building: Building) -> tuple[EngineFactory, str]:
+    if settings.twin_engine == "fake":
+        from services.twin.fake import fake_engine_factory
+
+        return fake_engine_factory, "fake"
+    if settings.twin_fmu_path is not None:
+        from services.twin.mapped_fmu import MappedFmuFactory
+
+        return MappedFmuFactory.from_files(settings.twin_fmu_path, settings.twin_fmu_mapping_file,
+                                           building, settings.data_dir), "mapped-fmu"
+    from services.twin.fmu_model import FmuEngineFactory
+
+    return FmuEngineFactory(settings.fmu_cache_dir), "fmu"
+
+
+def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFactory | None = None,
+               engine_kind: str | None = None, boundary_source: BoundarySource | None = None,
+               building: Building | None = None) -> FastAPI:
+    """The twin app. Tests may inject an engine factory, a boundary source and a building."""
+    settings = settings or TwinSettings()
+    lock = threading.Lock()
+    holder: dict[str, SimulationManager] = {}
+
+    def manager() -> SimulationManager:
+        with lock:
+            if "m" not in holder:
+                b = building or load_building(settings.building_file)
+                if engine_factory is not None:
+                    factory, kind = engine_factory, engine_kind or "custom"
+                else:
+                    factory, kind = _engine_factory(settings, b)
+                source = boundary_source or StoreBoundarySource(settings.data_dir, b)
+                holder["m"] = SimulationManager(
+                    b, factory, source, engine_kind=kind,
+                    chunk_steps=settings.twin_boundary_chunk_steps,
+                    max_simulations=settings.twin_max_simulations,
+                    max_horizon=settings.twin_max_horizon_steps)
+            return holder["m"]
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        manager()  # fail at start-up, not on the first request, if the engine cannot be built
+        yield
+        with lock:
+            m = holder.pop("m", None)
+        if m is not None:
+            m.close()
+
+    async def ready_check(app: FastAPI) -> dict[str, bool]:
+        try:
+            manager()
+            return {"engine": True}
+        except Exception:
+            return {"engine": False}
+
+    app = create_service_app(service="twin", settings=settings, description=DESCRIPTION,
+                             lifespan=lifespan, ready_check=ready_check)
+    app.state.twin_manager = manager
+    r = APIRouter(tags=["gateway"])
+
+    @r.get("/points", response_model=Points, summary="every measurement and input",
+           description="Name, kind, unit, bounds and description of every point; the zone order "
+                       "of every per-zone list.")
+    def get_points() -> Points:
+        return gateway_points(manager().building)
+
+    @r.post("/simulations", response_model=Simulation, status_code=201,
+            summary="start a simulation",
+            description="A new twin instance for a data set from start_utc (step 0). Several "
+                        "simulations run side by side, each with its own FMU instance.")
+    def create_simulation(body: SimulationCreate) -> Simulation:
+        return manager().create(body)
+
+    @r.post("/simulations/from-snapshot", response_model=Simulation, status_code=201,
+            summary="resume a simulation from a snapshot",
+            description="Creates the snapshot's simulation (same id) in this twin and restores "
+                        "its state, step and boundary position; 409 if the id exists.")
+    def create_from_snapshot(body: Snapshot) -> Simulation:
+        return manager().create_from_snapshot(body)
+
+    @r.get("/simulations", response_model=list[Simulation], summary="all simulations")
+    def list_simulations() -> list[Simulation]:
+        return manager().list()
+
+    @r.get("/simulations/{sim_id}", response_model=Simulation, summary="one simulation")
+    def get_simulation(sim_id: SimId) -> Simulation:
+        return manager().get(sim_id)
+
+    @r.delete("/simulations/{sim_id}", status_code=204, summary="stop and forget a simulation")
+    def delete_simulation(sim_id: SimId) -> Response:
+        manager().delete(sim_id)
+        return Response(status_code=204)
+
+    @r.get("/simulations/{sim_id}/measurements", response_model=Measurement,
+           summary="the measurement at the current step k",
+           description="Zone temperatures and battery energy at k, boundary values at time k, "
+                       "and what the plant delivered over k−1 → k (None at step 0).")
+    def get_measurements(sim_id: SimId) -> Measurement:
+        return manager().measurements(sim_id)
+
+    @r.put("/simulations/{sim_id}/inputs", response_model=Simulation,
+           summary="write the set-points for step k",
+           description="Validated against the bounds of GET /points (422 naming the point; "
+                       "nothing changes). Inputs for another step: 409. The same inputs twice: "
+                       "no-op; different inputs for the same step: 409.")
+    def put_inputs(sim_id: SimId, body: Inputs) -> Simulation:
+        return manager().put_inputs(sim_id, body)
+
+    @r.post("/simulations/{sim_id}/advance", response_model=Simulation,
+            summary="advance by one step (1800 s)",
+            description="Steps the building with the inputs written for k. expected_step must "
+                        "be k; repeating a request whose advance already happened returns the "
+                        "simulation unchanged; any other step, or no inputs for k: 409.")
+    def advance(sim_id: SimId, body: AdvanceRequest) -> Simulation:
+        return manager().advance(sim_id, body.expected_step)
+
+    @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
+           summary="boundary signals for k..k+N−1",
+           description="Perfect forecasts from the data set, plus θ_air at k−2 and k−1.")
+    def forecast(sim_id: SimId, horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Forecast:
+        return manager().forecast(sim_id, horizon)
+
+    @r.get("/simulations/{sim_id}/state", response_model=Snapshot, summary="snapshot",
+           description="Serialized engine (FMU) state, step, boundary position and the inputs "
+                       "written for k.")
+    def get_state(sim_id: SimId) -> Snapshot:
+        return manager().snapshot(sim_id)
+
+    @r.put("/simulations/{sim_id}/state", response_model=Simulation, summary="restore",
+           description="Restores a snapshot of this simulation (same data set, start and seed).")
+    def put_state(sim_id: SimId, body: Snapshot) -> Simulation:
+        return manager().restore(sim_id, body)
+
+    app.include_router(r)
+    return app
+
+
+def _manager(request: Request) -> SimulationManager:  # pragma: no cover - debugging aid
+    return request.app.state.twin_manager()

@@ -1,0 +1,355 @@
+"""The twin service's core: simulations side by side, each an engine plus boundary data.
+
+Step bookkeeping, idempotent advance, input validation, forecasts and snapshots live here,
+independent of HTTP and of which engine simulates the building (DESIGN §3, §7).
+
+Decisions (documented in the API too):
+
+* Advancing step k needs inputs written for k; without them the advance is a 409 (a gateway
+  that silently held old set-points would hide a controller that stopped writing).
+* Writing inputs for k twice with the same content is a no-op; different content is a 409.
+* ``advance(expected_step=k)`` after k → k+1 already happened returns the simulation without
+  advancing again; any other mismatch is a 409.
+* The measurement at step k uses the boundary values at time k; ``delivered`` and ``p_grid_kw``
+  are over the step k−1 → k.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import threading
+import uuid
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+import numpy as np
+import pandas as pd
+
+from services.twin.boundary import BoundarySource, boundary_row, check_frame
+from services.twin.engine import EngineFactory, EngineOptions, TwinEngine
+from services.twin.points import validate_inputs
+from shared.building import Building
+from shared.errors import Conflict, InvalidInput, NotFound
+from shared.features import server_feature_name
+from shared.schemas.gateway import (
+    Delivered,
+    Forecast,
+    Inputs,
+    Measurement,
+    Simulation,
+    SimulationCreate,
+    Snapshot,
+)
+
+PAST_STEPS = 2  # θ_air at k−2, k−1 for the estimator's lagged features (DESIGN §5)
+
+
+@dataclass
+class _Sim:
+    info: Simulation
+    engine: TwinEngine
+    frame: pd.DataFrame
+    frame_start_step: int
+    pending: Inputs | None = None
+    last_advanced_from: int | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class SimulationManager:
+    """All simulations of one twin service."""
+
+    def __init__(self, building: Building, engine_factory: EngineFactory,
+                 boundary: BoundarySource, *, engine_kind: str, chunk_steps: int = 14 * 48,
+                 max_simulations: int = 64, max_horizon: int = 336) -> None:
+        self.building = building
+        self.engine_factory = engine_factory
+        self.boundary = boundary
+        self.engine_kind = engine_kind
+        self.chunk_steps = chunk_steps
+        self.max_simulations = max_simulations
+        self.max_horizon = max_horizon
+        self.ts = pd.Timedelta(seconds=building.ocp.ts_s)
+        self._sims: dict[str, _Sim] = {}
+        self._lock = threading.Lock()
+
+    # --- lifecycle ---------------------------------------------------------------------
+
+    def _time(self, info: Simulation, step: int) -> pd.Timestamp:
+        return pd.Timestamp(info.start_utc) + step * self.ts
+
+    def _load(self, info: Simulation, first_step: int, last_step: int) -> tuple[pd.DataFrame, int]:
+        """Boundary rows for steps first_step..last_step−1 (first_step clipped for the past)."""
+        try:
+            frame = self.boundary.load_span(info.dataset, self._time(info, first_step),
+                                            self._time(info, last_step))
+        except (NotFound, InvalidInput) as exc:
+            raise InvalidInput(f"boundary data unavailable: {exc.detail}", dataset=info.dataset) from exc
+        check_frame(frame, self.building, info.dataset)
+        return frame, first_step
+
+    def _rows(self, sim: _Sim, first: int, last: int) -> pd.DataFrame:
+        """Boundary rows for steps first..last−1, loading a new chunk when needed."""
+        have_first, have_last = sim.frame_start_step, sim.frame_start_step + len(sim.frame)
+        if first < have_first or last > have_last:
+            sim.frame, sim.frame_start_step = self._load(
+                sim.info, first, max(last, first + self.chunk_steps))
+        i0 = first - sim.frame_start_step
+        return sim.frame.iloc[i0:i0 + (last - first)]
+
+    def _new_sim(self, info: Simulation, options: EngineOptions) -> _Sim:
+        first = info.step
+        frame, first = self._load(info, first, first + self.chunk_steps)
+        engine = self.engine_factory(self.building, options)
+        return _Sim(info=info, engine=engine, frame=frame, frame_start_step=first)
+
+    def _options(self, seed: int, sigma_k: float) -> EngineOptions:
+        return EngineOptions(seed=seed, sensor_noise_sigma_k=sigma_k)
+
+    def _register(self, sim: _Sim) -> None:
+        with self._lock:
+            if sim.info.id in self._sims:
+                sim.engine.close()
+                raise Conflict(f"simulation {sim.info.id} exists already", simulation=sim.info.id)
+            if len(self._sims) >= self.max_simulations:
+                sim.engine.close()
+                raise Conflict(f"the twin runs {self.max_simulations} simulations already; "
+                               "delete one first")
+            self._sims[sim.info.id] = sim
+
+    def create(self, request: SimulationCreate) -> Simulation:
+        sigma = (self.building.twin.sensor_noise_sigma_k if request.sensor_noise_sigma_k is None
+                 else request.sensor_noise_sigma_k)
+        start = pd.Timestamp(request.start_utc)
+        if start != start.floor(self.ts):
+            raise InvalidInput(f"start_utc {request.start_utc.isoformat()} is not on a "
+                               f"{self.building.ocp.ts_s} s step boundary", field="start_utc")
+        info = Simulation(id=uuid.uuid4().hex[:12], dataset=request.dataset, year=request.year,
+                          start_utc=request.start_utc, step=0, time_utc=request.start_utc,
+                          seed=request.seed, sensor_noise_sigma_k=sigma, engine=self.engine_kind)
+        sim = self._new_sim(info, self._options(request.seed, sigma))
+        self._register(sim)
+        return sim.info.model_copy()
+
+    def _get(self, sim_id: str) -> _Sim:
+        with self._lock:
+            sim = self._sims.get(sim_id)
+        if sim is None:
+            raise NotFound(f"no simulation {sim_id!r}", simulation=sim_id)
+        return sim
+
+    def list(self) -> list[Simulation]:
+        with self._lock:
+            sims = list(self._sims.values())
+        return [self._info(s) for s in sims]
+
+    def _info(self, sim: _Sim) -> Simulation:
+        return sim.info.model_copy(update={"inputs_set": sim.pending is not None})
+
+    def get(self, sim_id: str) -> Simulation:
+        return self._info(self._get(sim_id))
+
+    def delete(self, sim_id: str) -> None:
+        with self._lock:
+            sim = self._sims.pop(sim_id, None)
+        if sim is None:
+            raise NotFound(f"no simulation {sim_id!r}", simulation=sim_id)
+        with sim.lock:
+            sim.engine.close()
+
+    def close(self) -> None:
+        with self._lock:
+            sims, self._sims = list(self._sims.values()), {}
+        for sim in sims:
+            with sim.lock:
+                sim.engine.close()
+
+    # --- stepping ------------------------------------------------------------------------
+
+    def measurements(self, sim_id: str) -> Measurement:
+        sim = self._get(sim_id)
+        with sim.lock:
+            k = sim.info.step
+            row = self._rows(sim, k, k + 1).iloc[0]
+            out = sim.engine.outputs()
+        servers = [float(row[server_feature_name(j)]) for j in range(len(self.building.server_idx))]
+        delivered = None
+        if out.delivered is not None:
+            d = out.delivered
+            delivered = Delivered(q_heat_kw=[float(v) for v in d.q_heat_kw],
+                                  q_cool_kw=[float(v) for v in d.q_cool_kw],
+                                  p_bat_kw=d.p_bat_kw, p_chp_kw=d.p_chp_kw, q_rad_kw=d.q_rad_kw,
+                                  p_grid_kw=d.p_grid_kw)
+        return Measurement(step=k, time_utc=sim.info.time_utc,
+                           theta_degc=[float(v) for v in out.theta_degc], e_bat_kwh=out.e_bat_kwh,
+                           theta_air_degc=float(row["theta_air_degc"]),
+                           p_dem_kw=float(row["p_dem_kw"]), p_server_kw=servers,
+                           p_pv_kw=float(row["p_pv_kw"]), delivered=delivered)
+
+    def put_inputs(self, sim_id: str, inputs: Inputs) -> Simulation:
+        sim = self._get(sim_id)
+        validate_inputs(self.building, inputs)  # before any state is looked at: 422 first
+        with sim.lock:
+            k = sim.info.step
+            if inputs.step != k:
+                raise Conflict(f"inputs are for step {inputs.step} but the simulation is at "
+                               f"step {k}", step=k)
+            if sim.pending is not None:
+                if sim.pending.model_dump() != inputs.model_dump():
+                    raise Conflict(f"different inputs for step {k} were written already",
+                                   step=k)
+                return self._info(sim)
+            sim.pending = inputs.model_copy()
+            return self._info(sim)
+
+    def advance(self, sim_id: str, expected_step: int) -> Simulation:
+        sim = self._get(sim_id)
+        with sim.lock:
+            k = sim.info.step
+            if expected_step == k - 1 and sim.last_advanced_from == k - 1:
+                return self._info(sim)  # a retried request: already advanced
+            if expected_step != k:
+                raise Conflict(f"the simulation is at step {k}, not {expected_step}", step=k)
+            if sim.pending is None:
+                raise Conflict(f"no inputs were written for step {k}; PUT them first", step=k)
+            rows = self._rows(sim, k, k + 2)  # k for the step, k+1 for the next measurement
+            if len(rows) < 2:
+                raise Conflict(f"the data set ends before step {k + 1}", step=k)
+            command = validate_inputs(self.building, sim.pending)
+            sim.engine.step(boundary_row(rows, 0, self.building), command, self.building.ocp.ts_s)
+            new_time = self._time(sim.info, k + 1).to_pydatetime()
+            sim.info = sim.info.model_copy(update={"step": k + 1, "time_utc": new_time})
+            sim.pending = None
+            sim.last_advanced_from = k
+            return self._info(sim)
+
+    def forecast(self, sim_id: str, horizon: int) -> Forecast:
+        if not 1 <= horizon <= self.max_horizon:
+            raise InvalidInput(f"horizon must lie in 1..{self.max_horizon}, got {horizon}",
+                               field="horizon")
+        sim = self._get(sim_id)
+        with sim.lock:
+            k = sim.info.step
+            rows = self._rows(sim, k, k + horizon)
+            if len(rows) < horizon:
+                raise InvalidInput(f"the data set ends before step {k + horizon - 1}",
+                                   field="horizon")
+            past = self._past_theta(sim, k)
+        n_server = len(self.building.server_idx)
+        servers = np.column_stack([rows[server_feature_name(j)].to_numpy(float)
+                                   for j in range(n_server)]) if n_server else np.zeros((horizon, 0))
+        return Forecast(
+            start_step=k,
+            time_utc=[t.to_pydatetime() for t in rows.index],
+            theta_air_degc=rows["theta_air_degc"].astype(float).tolist(),
+            p_dem_kw=rows["p_dem_kw"].astype(float).tolist(),
+            p_server_kw=servers.tolist(),
+            p_pv_kw=rows["p_pv_kw"].astype(float).tolist(),
+            tod_h=rows["tod_h"].astype(float).tolist(),
+            dow=[int(v) for v in rows["dow"]],
+            theta_air_past_degc=past,
+        )
+
+    def _past_theta(self, sim: _Sim, k: int) -> list[float]:
+        """θ_air at k−2, k−1; from the data set even before step 0 where it has them."""
+        first = k - PAST_STEPS
+        if first >= sim.frame_start_step:
+            return self._rows(sim, first, k)["theta_air_degc"].astype(float).tolist()
+        frame, _ = self._load(sim.info, first, k)
+        return frame["theta_air_degc"].astype(float).tolist()
+
+    # --- snapshots ----------------------------------------------------------------------
+
+    def snapshot(self, sim_id: str) -> Snapshot:
+        sim = self._get(sim_id)
+        with sim.lock:
+            blob = sim.engine.get_state()
+            info = self._info(sim)
+            pending = sim.pending.model_dump_json() if sim.pending is not None else ""
+            last = -1 if sim.last_advanced_from is None else sim.last_advanced_from
+        return Snapshot(simulation=info, fmu_state_b64=base64.b64encode(blob).decode(), extra={
+            "building_fingerprint": self.building.fingerprint(),
+            "engine": self.engine_kind,
+            "boundary_time_utc": info.time_utc.isoformat(),
+            "pending_inputs": pending,
+            "last_advanced_from": last,
+            "state_sha256": hashlib.sha256(blob).hexdigest(),
+            "snapshot_created_utc": datetime.now(UTC).isoformat(),
+        })
+
+    def _check_snapshot(self, snap: Snapshot) -> tuple[bytes, Inputs | None, int | None]:
+        extra = snap.extra
+        if extra.get("building_fingerprint") != self.building.fingerprint():
+            raise InvalidInput("the snapshot was taken with another building description",
+                               field="extra.building_fingerprint")
+        if extra.get("engine") != self.engine_kind:
+            raise InvalidInput(f"the snapshot comes from a {extra.get('engine')!r} twin, this "
+                               f"one runs {self.engine_kind!r}", field="extra.engine")
+        try:
+            blob = base64.b64decode(snap.fmu_state_b64, validate=True)
+        except ValueError as exc:
+            raise InvalidInput("fmu_state_b64 is not valid base64", field="fmu_state_b64") from exc
+        if hashlib.sha256(blob).hexdigest() != extra.get("state_sha256"):
+            raise InvalidInput("the snapshot's state does not match its SHA-256",
+                               field="fmu_state_b64")
+        info = snap.simulation
+        if info.step < 0:
+            raise InvalidInput("a snapshot's step must be ≥ 0", field="simulation.step")
+        expected_time = self._time(info, info.step)
+        if pd.Timestamp(info.time_utc) != expected_time:
+            raise InvalidInput("the snapshot's time_utc does not match start_utc + step·ts",
+                               field="simulation.time_utc")
+        pending_raw = extra.get("pending_inputs", "")
+        pending = None
+        if pending_raw:
+            try:
+                pending = Inputs.model_validate(json.loads(str(pending_raw)))
+            except ValueError as exc:
+                raise InvalidInput(f"the snapshot's pending inputs are invalid: {exc}",
+                                   field="extra.pending_inputs") from exc
+            validate_inputs(self.building, pending)
+            if pending.step != info.step:
+                raise InvalidInput("the snapshot's pending inputs are for another step",
+                                   field="extra.pending_inputs")
+        last_raw = extra.get("last_advanced_from", -1)
+        if not isinstance(last_raw, int):
+            raise InvalidInput("last_advanced_from must be an integer", field="extra.last_advanced_from")
+        last = None if last_raw < 0 else last_raw
+        return blob, pending, last
+
+    def restore(self, sim_id: str, snap: Snapshot) -> Simulation:
+        """Put a snapshot into an existing simulation (its id and dataset must match)."""
+        sim = self._get(sim_id)
+        blob, pending, last = self._check_snapshot(snap)
+        info = snap.simulation
+        if (info.dataset, info.start_utc, info.seed) != (sim.info.dataset, sim.info.start_utc,
+                                                         sim.info.seed):
+            raise InvalidInput("the snapshot is of a simulation with another data set, start "
+                               "or seed; create a new simulation from it instead",
+                               field="simulation")
+        with sim.lock:
+            frame, first = self._load(info, info.step, info.step + self.chunk_steps)
+            sim.engine.set_state(blob)
+            sim.frame, sim.frame_start_step = frame, first
+            sim.info = info.model_copy(update={"id": sim.info.id, "inputs_set": False})
+            sim.pending, sim.last_advanced_from = pending, last
+            return self._info(sim)
+
+    def create_from_snapshot(self, snap: Snapshot) -> Simulation:
+        """A new simulation (with the snapshot's id) resumed from a snapshot."""
+        blob, pending, last = self._check_snapshot(snap)
+        info = snap.simulation.model_copy(update={"inputs_set": False, "engine": self.engine_kind})
+        with self._lock:
+            if info.id in self._sims:
+                raise Conflict(f"simulation {info.id} exists; PUT its state instead",
+                               simulation=info.id)
+        sim = self._new_sim(info, self._options(info.seed, info.sensor_noise_sigma_k))
+        try:
+            sim.engine.set_state(blob)
+        except Exception:
+            sim.engine.close()
+            raise
+        sim.pending, sim.last_advanced_from = pending, last
+        self._register(sim)
+        return self._info(sim)
