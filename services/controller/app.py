@@ -1,0 +1,136 @@
+"""The controller service (DESIGN §7): ``POST /solve`` (pure) and ``POST /cycles``.
+
+``create_app(settings)`` is the one place where the OCP, the clients and the scheduler are
+wired; nothing is built at import time. Tests pass their own ports (fakes) instead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import APIRouter, FastAPI, Request
+from starlette.concurrency import run_in_threadpool
+
+from services.controller.ocp import SOLVER_OPTIONS, available_solvers
+from services.controller.settings import ControllerSettings
+from shared.building import load_building
+from shared.schemas.controller import CycleRequest, CycleResult, SolveRequest, SolveResult
+from shared.service import create_service_app
+
+DESCRIPTION = """Model predictive controller of resEMS.
+
+* `POST /solve` — the OCP of DESIGN §2.3 for given state, forecasts, ε̃, prices and month's
+  peak: plan, predicted states, every cost term and the solver's diagnostics. Pure.
+* `POST /cycles` — one control cycle of a run at step k: measure, ask the estimator for ε̃,
+  solve, write the first move to the gateway, record everything in the datastore. Degrades
+  (ε̃ = 0, fallback moves) instead of failing, and says so in the record.
+"""
+
+
+def create_app(settings: ControllerSettings | None = None, *, ports: Any | None = None) -> FastAPI:
+    """The controller app. ``ports`` (tests): an object with ``gateway``, ``estimator`` and
+    ``recorder`` attributes used instead of the HTTP clients."""
+    settings = settings or ControllerSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from services.controller.adapters import build_adapters
+        from services.controller.cycle import Controller
+        from services.controller.solving import OcpPool
+
+        building = load_building(settings.building_file)
+        pool = OcpPool(building)
+        adapters = None
+        if ports is None:
+            adapters = build_adapters(settings)
+            gateway, estimator, recorder = adapters.gateway, adapters.estimator, adapters.recorder
+            app.state.missing_clients = adapters.missing
+        else:
+            gateway, estimator, recorder = ports.gateway, ports.estimator, ports.recorder
+            app.state.missing_clients = {}
+        controller = Controller(
+            building, gateway, estimator, recorder, pool=pool, solver=settings.solver,
+            time_limit_s=settings.solver_time_limit_s, horizon_steps=settings.horizon_steps,
+        )
+        app.state.building = building
+        app.state.pool = pool
+        app.state.controller = controller
+        app.state.adapters = adapters
+        scheduler = None
+        if (settings.schedule_enabled and settings.gateway_url and settings.schedule_run_id
+                and settings.schedule_start_utc is not None):
+            from services.controller.scheduler import CycleScheduler
+
+            scheduler = CycleScheduler(
+                controller, run_id=settings.schedule_run_id,
+                simulation_id=settings.schedule_simulation_id,
+                start_utc=settings.schedule_start_utc, model_name=settings.schedule_model_name,
+                model_alias=settings.schedule_model_alias, retry_s=settings.schedule_retry_s,
+            )
+            scheduler.start()
+        app.state.scheduler = scheduler
+        try:
+            yield
+        finally:
+            if scheduler is not None:
+                scheduler.stop()
+            for client in adapters.clients if adapters else []:
+                client.close()
+
+    async def ready_check(app: FastAPI) -> dict[str, bool]:
+        checks = {"ocp": hasattr(app.state, "pool"),
+                  "default_solver": settings.solver.upper() in available_solvers()}
+        for name in app.state.missing_clients if hasattr(app.state, "missing_clients") else {}:
+            checks[name] = False
+        adapters = getattr(app.state, "adapters", None)
+        if adapters is not None:
+            for client in adapters.clients:
+                checks[client.service] = await run_in_threadpool(client.is_ready)
+        return checks
+
+    app = create_service_app(service="controller", settings=settings, description=DESCRIPTION,
+                             lifespan=lifespan, ready_check=ready_check)
+    app.include_router(_router(settings))
+    return app
+
+
+def _router(settings: ControllerSettings) -> APIRouter:
+    router = APIRouter(tags=["controller"])
+
+    @router.post(
+        "/solve", response_model=SolveResult, summary="solve the OCP (pure)",
+        description="Solves the DESIGN §2.3 OCP for the given state x(k), E(k), forecasts over "
+        "N steps, ε̃(n|k) (zeros if omitted), prices and the month's import peak. Returns the "
+        "plan, the predicted states θ(n|k), x̂(1|k), every cost term (€, and weighted as in "
+        "J), and the solver's status, iterations and times. A failed solve answers 200 with "
+        "`ok: false` and the solver's status; input that does not fit the building (lengths, "
+        "battery energy outside its limits, unknown solver) answers 422.",
+    )
+    def solve(req: SolveRequest, request: Request) -> SolveResult:
+        from services.controller.solving import solve_request
+
+        return solve_request(request.app.state.pool, req, default_solver=settings.solver,
+                             time_limit_s=settings.solver_time_limit_s)
+
+    @router.post(
+        "/cycles", response_model=CycleResult, summary="run one control cycle",
+        description="One control cycle of run `run_id` at step k against gateway simulation "
+        "`simulation_id`: reads the measurement (must be at step k, else 409) and forecast, "
+        "gets ε̃ from the estimator (model_name/alias/version; none: ε̃ = 0), solves, writes "
+        "the first move to the gateway and records the step in the datastore. A step that is "
+        "already recorded is answered from its record (`replayed: true`) without a new solve. "
+        "Estimator or solver trouble degrades the cycle (flags in `degraded`); an unreachable "
+        "gateway or datastore answers 503.",
+    )
+    def cycles(req: CycleRequest, request: Request) -> CycleResult:
+        return request.app.state.controller.run_cycle(req)
+
+    @router.get("/solvers", summary="OCP solvers", response_model=dict[str, Any],
+                description="The solvers this controller can use and the default.")
+    def solvers() -> dict[str, Any]:
+        return {"default": settings.solver.upper(), "available": available_solvers(),
+                "known": sorted(SOLVER_OPTIONS)}
+
+    return router

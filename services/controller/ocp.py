@@ -1,0 +1,389 @@
+"""The optimal control problem of DESIGN.md §2.3, built once per building as a DPP cvxpy problem.
+
+Pure core: numpy, cvxpy and the gray-box model from :mod:`shared.model`; no web imports.
+
+Scaling (it matters more than the solver): the decision variables are zone temperatures as
+deviations from the set-point [K], powers in units of ``POWER_SCALE_KW`` and battery energy in
+units of ``ENERGY_SCALE_KWH``; every bound sits on a variable itself, so the solvers see box
+constraints instead of general rows. The cost terms are reported in physical units (€, K²).
+
+Per cycle only parameter values change (state, forecasts, ε̃, prices, the month's peak); the
+problem's matrices do not, so cvxpy reuses its cached parameter → data map.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+
+from shared.building import Building, Prices
+from shared.model import DiscreteModel, discrete_model, q_other_kw
+
+POWER_SCALE_KW = 100.0
+"""One unit of a power variable [kW]."""
+ENERGY_SCALE_KWH = 50.0
+"""One unit of the battery-energy variable [kWh]."""
+
+# Tolerances chosen so that every listed solver agrees on the objective to 1e-4 relative on the
+# receding-horizon sequences of benchmarks/bench_ocp.py (measured there and in the tests).
+SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
+    "PIQP": {"compute_timings": True, "eps_abs": 1e-7, "eps_rel": 1e-8,
+             "eps_duality_gap_abs": 1e-7, "eps_duality_gap_rel": 1e-8, "max_iter": 250},
+    "CLARABEL": {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 200},
+    # OSQP reaches 1e-4 only through solution polishing; without it ~1e-3 (see the benchmark)
+    "OSQP": {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iter": 20_000, "polish": True},
+    "HIGHS": {},
+    "GUROBI": {"BarConvTol": 1e-10, "OutputFlag": 0},
+}
+"""Solver name → cvxpy solve() keyword options."""
+
+SOLVER_TIME_LIMIT_OPTION: dict[str, str] = {
+    "CLARABEL": "time_limit", "OSQP": "time_limit", "HIGHS": "time_limit", "GUROBI": "TimeLimit",
+}
+"""The option through which a solver takes a wall-time limit [s] (PIQP has none: max_iter)."""
+
+DEFAULT_SOLVER = "PIQP"
+"""Chosen by measurement (benchmarks/bench_ocp.py): the fastest that stayed robust."""
+
+OK_STATUSES = frozenset({cp.OPTIMAL, cp.OPTIMAL_INACCURATE})
+
+
+@functools.cache
+def available_solvers() -> list[str]:
+    """The OCP solvers cvxpy can call here (Gurobi only if a licence allows this problem size)."""
+    installed = set(cp.installed_solvers())
+    out = [s for s in ("PIQP", "CLARABEL", "OSQP", "HIGHS") if s in installed]
+    if "GUROBI" in installed and gurobi_licensed():
+        out.append("GUROBI")
+    return list(out)
+
+
+def gurobi_licensed() -> bool:
+    """True if Gurobi can solve a model larger than the size-limited bundled licence allows."""
+    try:
+        import gurobipy as gp
+
+        with gp.Env(params={"OutputFlag": 0}) as env, gp.Model(env=env) as m:
+            m.addMVar(2001, lb=0.0)
+            m.optimize()
+        return True
+    except Exception:  # any licence or import failure means "not usable"
+        return False
+
+
+@dataclass(frozen=True)
+class OcpInputs:
+    """One cycle's data for the OCP, physical units, horizon length N (DESIGN §2.3).
+
+    ``eps_tilde_k`` is ε̃(n|k) for n = 0..N−1 [K]; ``prices`` None means the building's.
+    """
+
+    theta_degc: np.ndarray           # (n_zones,) x(k) [°C]
+    e_bat_kwh: float                 # E(k) [kWh]
+    theta_air_degc: np.ndarray       # (N,) [°C]
+    p_dem_kw: np.ndarray             # (N,) ≤ 0 [kW]
+    p_pv_kw: np.ndarray              # (N,) ≥ 0 [kW]
+    eps_tilde_k: np.ndarray | None = None  # (N, n_zones) [K]
+    month_peak_kw: float = 0.0       # highest import so far this calendar month [kW]
+    prices: Prices | None = None
+
+
+@dataclass
+class OcpPlan:
+    """The optimal plan over n = 0..N−1, states over n = 0..N (physical units)."""
+
+    q_heat_kw: np.ndarray    # (N, n_building)
+    q_cool_kw: np.ndarray    # (N, n_zones)
+    p_bat_kw: np.ndarray     # (N,)
+    p_chp_kw: np.ndarray     # (N,)
+    q_rad_kw: np.ndarray     # (N,)
+    p_import_kw: np.ndarray  # (N,)
+    p_export_kw: np.ndarray  # (N,)
+    theta_degc: np.ndarray   # (N+1, n_zones), row 0 = x(k)
+    e_bat_kwh: np.ndarray    # (N+1,), entry 0 = E(k)
+
+    @property
+    def p_grid_kw(self) -> np.ndarray:
+        return self.p_import_kw - self.p_export_kw
+
+    @property
+    def q_chp_kw(self) -> np.ndarray:
+        return self.q_heat_kw.sum(axis=1) - self.q_rad_kw
+
+
+@dataclass
+class OcpResult:
+    status: str
+    ok: bool
+    solver: str
+    plan: OcpPlan | None
+    objective: float | None
+    cost_terms: dict[str, float] = field(default_factory=dict)
+    iterations: int | None = None
+    solve_time_s: float | None = None     # the solver's own time
+    overhead_time_s: float | None = None  # cvxpy: parameters → data, interface, unpacking
+    wall_time_s: float = 0.0
+    error: str | None = None
+
+
+class OcpProblem:
+    """The §2.3 OCP for one building, as a DPP cvxpy problem built once.
+
+    ``horizon_steps`` overrides the building's N (tests use short horizons).
+    """
+
+    def __init__(self, building: Building, horizon_steps: int | None = None) -> None:
+        t0 = time.perf_counter()
+        self.building = building
+        self.model: DiscreteModel = discrete_model(building)
+        self.N = int(horizon_steps or building.ocp.horizon_steps)
+        self.q_other_kw = q_other_kw(building, building.ocp.theta_ground_mean_degc)
+        self._build()
+        if not self.problem.is_dpp():
+            raise AssertionError("the OCP must be DPP so that only parameter values change")
+        self.build_time_s = time.perf_counter() - t0
+        self._compiled: set[str] = set()
+
+    # --- construction ----------------------------------------------------------------
+    def _build(self) -> None:
+        b, m, N = self.building, self.model, self.N
+        n = b.n_zones
+        bi, si = b.building_idx, b.server_idx
+        nb = len(bi)
+        if not np.array_equal(bi, np.arange(nb)):
+            raise ValueError("the building description must list the building zones first")
+        plant, ocp = b.plant, b.ocp
+        ps, es = POWER_SCALE_KW, ENERGY_SCALE_KWH
+        ts_h = ocp.ts_h
+        theta_set = ocp.theta_set_degc
+
+        # parameters (physical units where that keeps the problem DPP and affine)
+        self.p_theta0 = cp.Parameter(n, name="theta0_dev_k")          # x(k) − θ_set [K]
+        self.p_e0 = cp.Parameter(name="e_bat0_scaled")                  # E(k)/ENERGY_SCALE
+        self.p_theta_air = cp.Parameter(N, name="theta_air_degc")
+        self.p_dem = cp.Parameter(N, name="p_dem_scaled")               # P_dem/POWER_SCALE
+        self.p_pv = cp.Parameter(N, name="p_pv_scaled")
+        self.p_eps = cp.Parameter((N, n), name="eps_tilde_k")
+        self.p_peak = cp.Parameter(nonneg=True, name="month_peak_scaled")
+        self.p_c_gas = cp.Parameter(nonneg=True, name="c_gas_eur_per_kwh")
+        self.p_c_buy = cp.Parameter(nonneg=True, name="c_buy_eur_per_kwh")
+        self.p_c_sell = cp.Parameter(nonneg=True, name="c_sell_eur_per_kwh")
+        self.p_c_peak = cp.Parameter(nonneg=True, name="c_peak_eur_per_kw")
+
+        q_heat_max = b.vector("q_heat_max_kw")[bi] / ps
+        q_cool_max = b.vector("q_cool_max_kw") / ps
+        # variables (scaled), all bounds on the variables themselves
+        # x(n|k) − θ_set for n = 1..N, building and server zones as separate variables so that
+        # the comfort square acts on a variable directly (no auxiliary copy in the QP)
+        self.v_dev_b = cp.Variable((N, nb), name="theta_dev_building_k")
+        self.v_dev_s = cp.Variable((N, len(si)), name="theta_dev_server_k")
+        self.v_dev = cp.hstack([self.v_dev_b, self.v_dev_s])   # zone order: building, server
+        self.v_qh = cp.Variable((N, nb), name="q_heat", bounds=[np.zeros((N, nb)),
+                                                                 np.tile(q_heat_max, (N, 1))])
+        self.v_qc = cp.Variable((N, n), name="q_cool", bounds=[-np.tile(q_cool_max, (N, 1)),
+                                                                np.zeros((N, n))])
+        self.v_pbat = cp.Variable(N, name="p_bat", bounds=[-plant.p_bat_max_kw / ps,
+                                                           plant.p_bat_max_kw / ps])
+        self.v_pchp = cp.Variable(N, name="p_chp", bounds=[0.0, plant.p_chp_max_kw / ps])
+        self.v_qrad = cp.Variable(N, name="q_rad", bounds=[0.0, plant.q_rad_max_kw / ps])
+        self.v_imp = cp.Variable(N, name="p_import", bounds=[0.0, plant.p_grid_max_kw / ps])
+        self.v_exp = cp.Variable(N, name="p_export", bounds=[0.0, -plant.p_grid_min_kw / ps])
+        self.v_e = cp.Variable(N, name="e_bat", bounds=[plant.e_bat_min_kwh / es,
+                                                        plant.e_bat_max_kwh / es])
+        ns = len(si)
+        self.v_slo = cp.Variable((N, ns), name="server_below", nonneg=True)
+        self.v_shi = cp.Variable((N, ns), name="server_above", nonneg=True)
+        self.v_peak = cp.Variable(name="peak_excess", nonneg=True)
+
+        # zone dynamics in deviations: δ(n+1) = A δ(n) + B u(n) + S d(n) + ε̃(n) + (A − I)·θ_set
+        A, B, S = m.A, m.B, m.S
+        s_air = S[:, 0]
+        const = S[:, 1:] @ self.q_other_kw + (A - np.eye(n)) @ np.full(n, theta_set)
+        dev_prev = cp.vstack([cp.reshape(self.p_theta0, (1, n), order="C"), self.v_dev[:-1]])
+        u = cp.hstack([self.v_qh, self.v_qc])                               # (N, n_u) scaled
+        dynamics = (
+            self.v_dev
+            == dev_prev @ A.T
+            + u @ (ps * B).T
+            + cp.reshape(self.p_theta_air, (N, 1), order="C") @ s_air[None, :]
+            + np.tile(const, (N, 1))
+            + self.p_eps
+        )
+        # battery: E(n+1) = E(n) + P_bat·T_s
+        e_prev = cp.hstack([cp.reshape(self.p_e0, (1,), order="C"), self.v_e[:-1]])
+        battery = self.v_e == e_prev + self.v_pbat * (ps * ts_h / es)
+        # balance 0 = P_grid − P_bat + P_chp + Q_cool/ε_c + P_dem + P_pv (scaled by POWER_SCALE)
+        balance = (self.v_imp - self.v_exp - self.v_pbat + self.v_pchp
+                   + cp.sum(self.v_qc, axis=1) / plant.eer_cooling + self.p_dem + self.p_pv == 0)
+        # heat: Σ Q_heat,i = Q_rad + Q_chp with P_chp = c_cur·Q_chp
+        heat = cp.sum(self.v_qh, axis=1) == self.v_qrad + self.v_pchp / plant.c_cur
+        lo, hi = ocp.server_band_degc
+        dev_srv = self.v_dev_s
+        server = [self.v_slo >= (lo - theta_set) - dev_srv, self.v_shi >= dev_srv - (hi - theta_set)]
+        peak = [self.v_peak >= self.v_imp - self.p_peak]
+        self.constraints = [dynamics, battery, balance, heat, *server, *peak]
+
+        # costs
+        wb = b.comfort_weights
+        ws = b.server_weights
+        self.e_comf = cp.sum(cp.multiply(np.tile(wb, (N, 1)), cp.square(self.v_dev_b)))
+        self.e_server = cp.sum((self.v_slo + self.v_shi) @ ws)
+        e_per_unit = ps * ts_h   # kWh per step for one power unit
+        self.e_gas = self.p_c_gas * e_per_unit * cp.sum(
+            self.v_qrad / plant.eta_boiler + self.v_pchp / plant.eta_chp_el)
+        self.e_import = self.p_c_buy * e_per_unit * cp.sum(self.v_imp)
+        self.e_export = self.p_c_sell * e_per_unit * cp.sum(self.v_exp)
+        self.e_peak = self.p_c_peak * ps * self.v_peak
+        e_mon = self.e_gas + self.e_import - self.e_export + self.e_peak
+        objective = (ocp.weight_comfort * self.e_comf + ocp.weight_server * self.e_server
+                     + ocp.weight_monetary * e_mon)
+        self.problem = cp.Problem(cp.Minimize(objective), self.constraints)
+
+    # --- per cycle -------------------------------------------------------------------
+    def set_parameters(self, inputs: OcpInputs) -> None:
+        """Write one cycle's values into the parameters (validates shapes)."""
+        b, N, n = self.building, self.N, self.building.n_zones
+        theta0 = _shape(inputs.theta_degc, (n,), "theta_degc")
+        eps = (np.zeros((N, n)) if inputs.eps_tilde_k is None
+               else _shape(inputs.eps_tilde_k, (N, n), "eps_tilde_k"))
+        prices = inputs.prices or b.prices
+        self.p_theta0.value = theta0 - b.ocp.theta_set_degc
+        self.p_e0.value = float(inputs.e_bat_kwh) / ENERGY_SCALE_KWH
+        self.p_theta_air.value = _shape(inputs.theta_air_degc, (N,), "theta_air_degc")
+        self.p_dem.value = _shape(inputs.p_dem_kw, (N,), "p_dem_kw") / POWER_SCALE_KW
+        self.p_pv.value = _shape(inputs.p_pv_kw, (N,), "p_pv_kw") / POWER_SCALE_KW
+        self.p_eps.value = eps
+        self.p_peak.value = max(float(inputs.month_peak_kw), 0.0) / POWER_SCALE_KW
+        self.p_c_gas.value = prices.c_gas_eur_per_kwh
+        self.p_c_buy.value = prices.c_buy_eur_per_kwh
+        self.p_c_sell.value = prices.c_sell_eur_per_kwh
+        self.p_c_peak.value = prices.c_peak_eur_per_kw
+
+    def solve(
+        self,
+        inputs: OcpInputs,
+        solver: str = DEFAULT_SOLVER,
+        *,
+        time_limit_s: float | None = None,
+        warm_start: bool = True,
+    ) -> OcpResult:
+        """Solve for one cycle. Never raises on solver trouble: ``ok`` is False instead."""
+        solver = solver.upper()
+        self.set_parameters(inputs)
+        opts = dict(SOLVER_OPTIONS.get(solver, {}))
+        if time_limit_s is not None and solver in SOLVER_TIME_LIMIT_OPTION:
+            opts[SOLVER_TIME_LIMIT_OPTION[solver]] = float(time_limit_s)
+        t0 = time.perf_counter()
+        try:
+            self.problem.solve(solver=solver, warm_start=warm_start, **opts)
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            return OcpResult(status="solver_error", ok=False, solver=solver, plan=None,
+                             objective=None, wall_time_s=time.perf_counter() - t0,
+                             error=f"{type(exc).__name__}: {exc}")
+        wall = time.perf_counter() - t0
+        stats = self.problem.solver_stats
+        solve_time = stats.solve_time if stats is not None else None
+        iters = stats.num_iters if stats is not None else None
+        status = str(self.problem.status)
+        ok = status in OK_STATUSES and self.v_dev_b.value is not None
+        result = OcpResult(
+            status=status, ok=ok, solver=solver, plan=None, objective=None,
+            iterations=None if iters is None else int(iters),
+            solve_time_s=None if solve_time is None else float(solve_time),
+            overhead_time_s=None if solve_time is None else max(wall - float(solve_time), 0.0),
+            wall_time_s=wall,
+        )
+        if ok:
+            result.plan = self._plan(inputs)
+            result.cost_terms = cost_terms(self.building, result.plan, inputs, self.N)
+            result.objective = float(self.problem.value)
+        return result
+
+    def _plan(self, inputs: OcpInputs) -> OcpPlan:
+        ps, es = POWER_SCALE_KW, ENERGY_SCALE_KWH
+        b = self.building
+        theta = np.vstack([np.asarray(inputs.theta_degc, float)[None, :],
+                           self.v_dev.value + b.ocp.theta_set_degc])
+        e = np.concatenate([[float(inputs.e_bat_kwh)], self.v_e.value * es])
+        return OcpPlan(
+            q_heat_kw=self.v_qh.value * ps,
+            q_cool_kw=self.v_qc.value * ps,
+            p_bat_kw=self.v_pbat.value * ps,
+            p_chp_kw=self.v_pchp.value * ps,
+            q_rad_kw=self.v_qrad.value * ps,
+            p_import_kw=self.v_imp.value * ps,
+            p_export_kw=self.v_exp.value * ps,
+            theta_degc=theta,
+            e_bat_kwh=e,
+        )
+
+
+def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: int) -> dict[str, float]:
+    """Every term of J (DESIGN §2.3) from a plan, in € (monetary), K² (comfort), K (server).
+
+    Keys ending in ``_weighted`` are the contributions to J_opt; they sum to ``objective``.
+    """
+    ocp, plant = building.ocp, building.plant
+    prices = inputs.prices or building.prices
+    ts_h = ocp.ts_h
+    bi, si = building.building_idx, building.server_idx
+    theta = plan.theta_degc[1:]
+    comfort = float(np.sum(building.comfort_weights * (theta[:, bi] - ocp.theta_set_degc) ** 2))
+    lo, hi = ocp.server_band_degc
+    hinge = np.maximum(lo - theta[:, si], 0.0) + np.maximum(theta[:, si] - hi, 0.0)
+    server = float(np.sum(hinge @ building.server_weights))
+    gas_boiler = prices.c_gas_eur_per_kwh * ts_h * float(np.sum(plan.q_rad_kw)) / plant.eta_boiler
+    gas_chp = prices.c_gas_eur_per_kwh * ts_h * float(np.sum(plan.p_chp_kw)) / plant.eta_chp_el
+    imp = prices.c_buy_eur_per_kwh * ts_h * float(np.sum(plan.p_import_kw))
+    exp = prices.c_sell_eur_per_kwh * ts_h * float(np.sum(plan.p_export_kw))
+    peak_excess = max(float(np.max(plan.p_import_kw)) - max(inputs.month_peak_kw, 0.0), 0.0)
+    peak = prices.c_peak_eur_per_kw * peak_excess
+    monetary = gas_boiler + gas_chp + imp - exp + peak
+    terms = {
+        "comfort_k2": comfort,
+        "server_k": server,
+        "gas_boiler_eur": gas_boiler,
+        "gas_chp_eur": gas_chp,
+        "import_eur": imp,
+        "export_credit_eur": exp,
+        "peak_eur": peak,
+        "peak_excess_kw": peak_excess,
+        "monetary_eur": monetary,
+        "comfort_weighted": ocp.weight_comfort * comfort,
+        "server_weighted": ocp.weight_server * server,
+        "monetary_weighted": ocp.weight_monetary * monetary,
+        "gas_boiler_weighted": ocp.weight_monetary * gas_boiler,
+        "gas_chp_weighted": ocp.weight_monetary * gas_chp,
+        "import_weighted": ocp.weight_monetary * imp,
+        "export_credit_weighted": ocp.weight_monetary * exp,
+        "peak_weighted": ocp.weight_monetary * peak,
+    }
+    terms["objective"] = terms["comfort_weighted"] + terms["server_weighted"] + terms[
+        "monetary_weighted"]
+    return terms
+
+
+def plan_residuals_kw(building: Building, plan: OcpPlan, inputs: OcpInputs) -> dict[str, float]:
+    """Largest violation of the balance and couplings in a plan [kW] (and battery [kWh])."""
+    plant = building.plant
+    balance = (plan.p_grid_kw - plan.p_bat_kw + plan.p_chp_kw
+               + plan.q_cool_kw.sum(axis=1) / plant.eer_cooling
+               + np.asarray(inputs.p_dem_kw) + np.asarray(inputs.p_pv_kw))
+    heat = plan.q_heat_kw.sum(axis=1) - plan.q_rad_kw - plan.p_chp_kw / plant.c_cur
+    battery = plan.e_bat_kwh[1:] - plan.e_bat_kwh[:-1] - plan.p_bat_kw * building.ocp.ts_h
+    return {"balance_kw": float(np.max(np.abs(balance))), "heat_kw": float(np.max(np.abs(heat))),
+            "battery_kwh": float(np.max(np.abs(battery)))}
+
+
+def _shape(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} holds NaN or inf")
+    return arr
