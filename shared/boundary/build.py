@@ -16,6 +16,7 @@ from shared.boundary.calendar import calendar_features, holiday_dates, year_inde
 from shared.building import Building, ZoneKind
 
 GENERATOR_VERSION = "1.0.0"
+DARK_ELEVATION_DEG = -6.0  # end of civil twilight [°]
 
 # random streams: one per signal, so adding a signal never changes the others
 _STREAM_LOAD, _STREAM_OCCUPANCY, _STREAM_SERVER = 1, 2, 10
@@ -82,11 +83,16 @@ def ground_and_harmonic(index: pd.DatetimeIndex, theta_air_degc: np.ndarray,
     return ground, harmonic
 
 
-def solar_columns(index: pd.DatetimeIndex, df: pd.DataFrame,
-                  building: Building) -> dict[str, np.ndarray]:
-    """``p_pv_kw`` and the façade irradiance of every zone from the weather in ``df``."""
+def solar_geometry(index: pd.DatetimeIndex, building: Building) -> pd.DataFrame:
     site = building.site
-    geo = pv.solar_geometry(index, site.latitude_deg, site.longitude_deg, site.altitude_m)
+    return pv.solar_geometry(index, site.latitude_deg, site.longitude_deg, site.altitude_m)
+
+
+def solar_columns(index: pd.DatetimeIndex, df: pd.DataFrame, building: Building,
+                  geo: pd.DataFrame | None = None) -> dict[str, np.ndarray]:
+    """``p_pv_kw`` and the façade irradiance of every zone from the weather in ``df``."""
+    if geo is None:
+        geo = solar_geometry(index, building)
     ghi = df["ghi_w_m2"].to_numpy(float)
     dhi = df["dif_hor_w_m2"].to_numpy(float)
     dni = pv.dni_w_m2(ghi, dhi, geo["zenith"].to_numpy())
@@ -124,7 +130,12 @@ def build_year(year: int, seed: int, building: Building) -> pd.DataFrame:
     for j in range(server_kw.shape[1]):
         df[server_column(j)] = -server_kw[:, j]
 
-    solar = solar_columns(index, df, building)
+    geo = solar_geometry(index, building)
+    # Interpolating hourly means spreads a little irradiance into the night; beyond civil
+    # twilight the sky gives < 1 W/m², so what the data hold there is an artefact.
+    dark = (90.0 - geo["zenith"].to_numpy()) < DARK_ELEVATION_DEG
+    df.loc[dark, ["dir_hor_w_m2", "dif_hor_w_m2", "ghi_w_m2"]] = 0.0
+    solar = solar_columns(index, df, building, geo)
     df["p_pv_kw"] = solar.pop("p_pv_kw")
 
     local_mid = (index + pd.Timedelta(minutes=15)).tz_convert(tz)

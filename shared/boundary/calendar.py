@@ -38,7 +38,7 @@ def calendar_features(index: pd.DatetimeIndex, tz: str = "Europe/Berlin",
     """``tod_h`` [h, local, 0..24), ``dow`` (local, Monday = 0), ``is_holiday``, ``is_workday``."""
     local = index.tz_convert(tz)
     tod_h = (local.hour + local.minute / 60.0).to_numpy(dtype=float)
-    dow = local.dayofweek.to_numpy(dtype=np.int64)
+    dow = local.day_of_week.to_numpy(dtype=np.int64)
     dates = local.date
     years = range(int(local.year.min()), int(local.year.max()) + 1)
     hol = holiday_dates(years, subdivision)

@@ -195,7 +195,7 @@ def _complete(df: pd.DataFrame, year: int,
         site = building.site
         geo = pv.solar_geometry(index, site.latitude_deg, site.longitude_deg, site.altitude_m)
         erbs = pvlib.irradiance.erbs(df["ghi_w_m2"].to_numpy(), geo["zenith"].to_numpy(),
-                                     (index + pd.Timedelta(minutes=15)).dayofyear.to_numpy())
+                                     (index + pd.Timedelta(minutes=15)).day_of_year.to_numpy())
         dhi = np.clip(np.nan_to_num(np.asarray(erbs["dhi"], float)), 0, None)
         dhi = np.minimum(dhi, df["ghi_w_m2"].to_numpy())
         df["dif_hor_w_m2"] = dhi

@@ -64,4 +64,4 @@ def kusuda_ground_degc(day_of_year: np.ndarray, mean_degc: float, amplitude_k: f
 def day_of_year_fraction(index: pd.DatetimeIndex, tz: str) -> np.ndarray:
     """Local day of year as a float (1 January 00:00 = 0) [d]."""
     local = index.tz_convert(tz)
-    return (local.dayofyear - 1 + (local.hour + local.minute / 60.0) / 24.0).to_numpy(float)
+    return (local.day_of_year - 1 + (local.hour + local.minute / 60.0) / 24.0).to_numpy(float)

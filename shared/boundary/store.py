@@ -122,7 +122,7 @@ def _meta_for(df: pd.DataFrame, *, name: str, year: int, seed: int | None,
               kind: Literal["synthetic", "imported"], sources: dict[str, str],
               building: Building, sha: str, absent: list[str],
               build_seconds: float | None) -> DatasetMeta:
-    doy = (df.index.tz_convert(building.site.timezone).dayofyear - 1).to_numpy(float)
+    doy = (df.index.tz_convert(building.site.timezone).day_of_year - 1).to_numpy(float)
     mean, amp, _ = weather.annual_harmonic(df["theta_air_degc"].to_numpy(float), doy)
     ground = (float(df["theta_ground_degc"].mean())
               if "theta_ground_degc" in df and "theta_ground_degc" not in absent else None)
