@@ -120,6 +120,8 @@ def dataset_from_training_data(data: TrainingData, building: Building) -> tuple[
     layout = group_layout(building)
     needed = list(KEY_COLUMNS) + sorted({f for feats, _ in layout.values() for f in feats})
     needed += [eps_column(i) for i in range(building.n_zones)]
+    if data.n_rows == 0 or not any(len(v) for v in cols.values()):
+        return _empty_dataset(needed, building), 0  # an empty answer may omit columns
     missing = [c for c in needed if c not in cols]
     if missing:
         raise InvalidInput(f"training data lack columns {missing}")

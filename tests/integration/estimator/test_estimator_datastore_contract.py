@@ -1,0 +1,52 @@
+"""Contract: the estimator trains from the real datastore app through its typed client."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+pytest.importorskip("services.datastore.app")
+
+from services.datastore.app import create_app as create_datastore
+from services.datastore.settings import DatastoreSettings
+from services.datastore.synthetic import WARMUP_STEPS, synthetic_steps
+from services.estimator.app import create_app as create_estimator
+from services.estimator.settings import EstimatorSettings
+from shared.building import load_building
+from shared.clients.datastore import DatastoreClient
+from shared.clients.estimator import EstimatorClient
+from shared.errors import EmptySelection
+from shared.schemas.datastore import RunCreate
+from shared.schemas.estimator import LinearSpec, Selection, TrainRequest, XGBoostSpec
+
+B = load_building()
+N_STEPS = WARMUP_STEPS + 200
+
+
+def test_train_from_datastore_rows(tmp_path: Path) -> None:
+    ds_settings = DatastoreSettings(data_dir=tmp_path / "ds")
+    (tmp_path / "ds").mkdir()
+    with TestClient(create_datastore(ds_settings)) as ds_tc:
+        ds = DatastoreClient(http=ds_tc)
+        ds.create_run(RunCreate(run_id="s0-2023", scenario="S0", year=2023,
+                                dataset="synthetic", building_fingerprint=B.fingerprint(),
+                                code_version="test"))
+        ds.write_steps("s0-2023", synthetic_steps(N_STEPS, seed=3, n_zones=B.n_zones,
+                                                  n_server=len(B.server_idx), horizon=None))
+        est_settings = EstimatorSettings(data_dir=tmp_path / "est")
+        with TestClient(create_estimator(est_settings, training_source=ds)) as est_tc:
+            est = EstimatorClient(http=est_tc)
+            mv = est.train("run-s0", TrainRequest(
+                selections=[Selection(run_id="s0-2023")],
+                building=XGBoostSpec(n_estimators=5), server=LinearSpec()))
+            # warm-up rows and the last step (no ε(j) yet) are left out by the datastore
+            assert 0 < mv.n_rows <= N_STEPS - WARMUP_STEPS
+            assert mv.rows_per_run == {"s0-2023": mv.n_rows}
+            assert mv.source_fingerprint
+            with pytest.raises(EmptySelection):
+                est.train("run-s0", TrainRequest(selections=[Selection(
+                    run_id="s0-2023", end_utc=datetime(2020, 1, 1, tzinfo=UTC))]))
+            assert [v.version for v in est.versions("run-s0")] == [1]
