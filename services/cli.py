@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import typer
 
 app = typer.Typer(help="resEMS: residual-augmented MPC for buildings, as REST services.",
@@ -9,12 +11,24 @@ app = typer.Typer(help="resEMS: residual-augmented MPC for buildings, as REST se
 
 
 def _register() -> None:
-    # Imported lazily so `ems --help` stays fast and a broken area does not hide the others.
-    from shared.boundary.cli import app as data_app
+    # Imported lazily so `ems --help` stays fast; a broken area is reported on stderr and
+    # does not hide the others.
+    try:
+        from shared.boundary.cli import app as data_app
+    except ImportError as exc:
+        print(f"ems: `ems data` unavailable: {exc}", file=sys.stderr)
+    else:
+        app.add_typer(data_app, name="data", help="Build, import and inspect boundary data sets.")
 
-    app.add_typer(data_app, name="data", help="Build, import and inspect boundary data sets.")
+    from services.orchestrator.cli import register as register_orchestrator
+
+    register_orchestrator(app)
 
 
 def main() -> None:
     _register()
     app()
+
+
+if __name__ == "__main__":
+    main()

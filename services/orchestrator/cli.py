@@ -1,0 +1,204 @@
+"""``ems serve``, ``ems up``, ``ems status``, ``ems down`` and ``ems report`` (DESIGN §8).
+
+Registered on the top-level ``ems`` app by :func:`register`. Heavy imports (uvicorn,
+pandas, matplotlib) happen inside the commands so ``ems --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from services.orchestrator.processes import SERVICE_ORDER
+from shared.errors import EmsError
+from shared.settings import DEFAULT_PORTS
+
+console = Console()
+err_console = Console(stderr=True)
+
+EXIT_NOT_READY = 1
+EXIT_ERROR = 2
+EXIT_NOT_RUNNING = 3
+
+DataDir = Annotated[
+    Path | None,
+    typer.Option("--data-dir", help="data directory (default: EMS_DATA_DIR or ./var)"),
+]
+
+
+def _settings(data_dir: Path | None = None, **overrides: object):  # type: ignore[no-untyped-def]
+    from services.orchestrator.settings import OrchestratorSettings
+
+    base = OrchestratorSettings()
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    if data_dir is not None:
+        changes["data_dir"] = data_dir
+    return base.model_copy(update=changes) if changes else base
+
+
+def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
+    err_console.print(f"[red]error:[/red] {exc.detail}", highlight=False)
+    return typer.Exit(code)
+
+
+def serve(
+    service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}")],
+    host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
+    port: Annotated[int | None, typer.Option(help="port (default: the service's)")] = None,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+    access_log: Annotated[bool, typer.Option(help="log every request")] = False,
+) -> None:
+    """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``)."""
+    import uvicorn
+
+    from services.orchestrator.processes import ServiceSpec
+
+    if service not in SERVICE_ORDER:
+        err_console.print(f"[red]error:[/red] unknown service {service!r}; "
+                          f"known: {', '.join(SERVICE_ORDER)}")
+        raise typer.Exit(EXIT_ERROR)
+    spec = ServiceSpec.default(service, port)
+    uvicorn.run(spec.app, factory=True, host=host, port=spec.port, log_level=log_level,
+                access_log=access_log)
+
+
+def up(
+    data_dir: DataDir = None,
+    database_url: Annotated[
+        str | None, typer.Option(help="datastore SQLAlchemy URL (default: SQLite in data dir)")
+    ] = None,
+    host: Annotated[str | None, typer.Option(help="interface to bind (default 127.0.0.1)")] = None,
+    timeout: Annotated[float | None, typer.Option(help="seconds to wait for /ready")] = None,
+) -> None:
+    """Start every service as its own process on loopback and wait until each is ready."""
+    from services.orchestrator.processes import start_services
+
+    settings = _settings(data_dir, database_url=database_url, host=host,
+                         ready_timeout_s=timeout)
+    with console.status("starting " + ", ".join(SERVICE_ORDER) + " …"):
+        try:
+            handles = start_services(settings)
+        except EmsError as exc:
+            raise _fail(exc) from None
+    table = Table(title="resEMS services")
+    for col in ("service", "url", "pid", "log"):
+        table.add_column(col)
+    for name, proc in handles.services.items():
+        table.add_row(name, proc.url, str(proc.pid), str(proc.log_file))
+    console.print(table)
+    console.print(f"store: {handles.database_url}")
+    console.print(f"state (with the API token): {handles.state_file}")
+    console.print("`ems status` checks them, `ems down` stops them.")
+
+
+def status(data_dir: DataDir = None) -> None:
+    """Health and readiness of the services `ems up` started (exit 1 if one is not ready)."""
+    from services.orchestrator.processes import load_handles, service_status
+
+    settings = _settings(data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    if handles is None:
+        err_console.print(f"no services started from {settings.data_dir.resolve()} "
+                          "(`ems up` starts them)")
+        raise typer.Exit(EXIT_NOT_RUNNING)
+    rows = service_status(handles)
+    table = Table(title=f"resEMS services (started {handles.started_utc})")
+    for col in ("service", "url", "pid", "process", "health", "ready", "detail"):
+        table.add_column(col)
+
+    def mark(ok: bool) -> str:
+        return "[green]ok[/green]" if ok else "[red]no[/red]"
+
+    for s in rows:
+        detail = s.detail if s.ready else f"{s.detail} (log: {s.log_file})"
+        table.add_row(s.name, s.url, str(s.pid), mark(s.alive),
+                      f"{mark(s.healthy)} {s.version or ''}", mark(s.ready),
+                      "" if s.ready else detail)
+    console.print(table)
+    if not all(s.ready for s in rows):
+        raise typer.Exit(EXIT_NOT_READY)
+
+
+def down(
+    data_dir: DataDir = None,
+    timeout: Annotated[float | None, typer.Option(help="seconds before SIGKILL")] = None,
+) -> None:
+    """Stop the services `ems up` started: SIGTERM, then SIGKILL after the timeout."""
+    from services.orchestrator.processes import load_handles, stop_services
+
+    settings = _settings(data_dir, stop_timeout_s=timeout)
+    try:
+        handles = load_handles(settings.data_dir)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    if handles is None:
+        console.print(f"nothing to stop in {settings.data_dir.resolve()}")
+        return
+    outcome = stop_services(handles, timeout_s=settings.stop_timeout_s)
+    for name, what in outcome.items():
+        console.print(f"{name}: {what}")
+
+
+def report(
+    runs: Annotated[list[str], typer.Argument(help="run ids, e.g. S0-2023 S1-2023")],
+    out: Annotated[Path | None, typer.Option(help="output directory")] = None,
+    data_dir: DataDir = None,
+    datastore_url: Annotated[
+        str | None, typer.Option(help="datastore URL (default: `ems up`'s, else EMS_DATASTORE_URL)")
+    ] = None,
+    delivered: Annotated[
+        bool, typer.Option(help="energy KPIs from the delivered power (reads full records)")
+    ] = True,
+    source: Annotated[str, typer.Option(help="r(k): prediction | residual")] = "prediction",
+    title: Annotated[str, typer.Option(help="report title")] = "resEMS study report",
+) -> None:
+    """Recompute metrics, figures and KPIs of the given runs from the datastore alone."""
+    from services.orchestrator.datastore_io import read_study_inputs
+    from services.orchestrator.processes import load_handles
+    from services.orchestrator.report import write_study_report
+    from shared.building import load_building
+    from shared.clients.datastore import DatastoreClient
+
+    if source not in ("prediction", "residual"):
+        err_console.print("[red]error:[/red] --source is prediction or residual")
+        raise typer.Exit(EXIT_ERROR)
+    settings = _settings(data_dir)
+    token = settings.api_token
+    url = datastore_url
+    if url is None:
+        handles = load_handles(settings.data_dir)
+        if handles is not None and "datastore" in handles.services:
+            url, token = handles.url("datastore"), token or handles.api_token
+        else:
+            url = settings.datastore_url
+    building = load_building(settings.building_file)
+    out_dir = out or settings.data_dir / "reports" / "-".join(runs)[:120]
+    try:
+        with DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s) as client:
+            with console.status("reading runs …") as st:
+                table, frames = read_study_inputs(
+                    client, runs, building, delivered=delivered,
+                    progress=lambda run_id: st.update(f"reading {run_id} …"),
+                )
+            result = write_study_report(table, frames, out_dir, building, title=title,
+                                        source=source)  # type: ignore[arg-type]
+    except EmsError as exc:
+        raise _fail(exc) from None
+    console.print(f"report: {result.report_md}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the orchestrator's commands to the ``ems`` app."""
+    app.command(help="Run one service in the foreground: "
+                     + ", ".join(f"{n} (:{DEFAULT_PORTS[n]})" for n in SERVICE_ORDER))(serve)
+    app.command()(up)
+    app.command()(status)
+    app.command()(down)
+    app.command()(report)
