@@ -54,7 +54,7 @@ def build(year: int = typer.Option(..., "--year", help="local calendar year"),
 
 @app.command("import")
 def import_(file: Path = typer.Argument(..., exists=True, dir_okay=False,  # noqa: B008
-                                        help="CSV with the columns below"),
+                                        help="CSV with the columns above"),
             name: str = typer.Option(..., "--name"), year: int = typer.Option(..., "--year"),
             data_dir: Path | None = DataDir) -> None:
     """Import measurements as year YEAR of data set NAME."""
@@ -68,8 +68,9 @@ def import_(file: Path = typer.Argument(..., exists=True, dir_okay=False,  # noq
                   f"{', '.join(meta.absent_columns) or 'none'}")
 
 
-import_.__doc__ = (import_.__doc__ or "") + "\n\n" + (importer.__doc__ or "").replace(
-    "\n", "\n\n")
+# the CSV format, documented once in the importer, is the command's help (brackets escaped
+# so rich does not take the units for markup)
+import_.__doc__ = (import_.__doc__ or "") + "\n\n" + (importer.__doc__ or "").replace("[", r"\[")
 
 
 @app.command()
