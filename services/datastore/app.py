@@ -17,8 +17,11 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import pydantic_core
 from fastapi import APIRouter, FastAPI, Path, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
 from services.datastore import codec
 from services.datastore.db import Database
@@ -56,13 +59,20 @@ DESCRIPTION = """The system of record: runs and one record per control step.
 """
 
 
+def _step_batch_schema() -> dict[str, Any]:
+    schema = StepBatch.model_json_schema(ref_template="#/components/schemas/{model}")
+    schema.pop("$defs", None)  # StepRecord is in the components (GET …/steps answers it)
+    return schema
+
+
 def _store(request: Request) -> Store:
     return request.app.state.store
 
 
 def _json(content: Any, status_code: int = 200) -> Response:
-    return Response(json.dumps(content, allow_nan=False, separators=(",", ":")),
-                    status_code=status_code, media_type="application/json")
+    # pydantic-core's serializer: several times faster than json for long float lists
+    return Response(pydantic_core.to_json(content), status_code=status_code,
+                    media_type="application/json")
 
 
 def _parse_fields(fields: str | None) -> list[str]:
@@ -143,12 +153,23 @@ def _router() -> APIRouter:
 
     @r.post("/runs/{run_id}/steps", response_model=StepBatchResult,
             summary="write a batch of step records",
-            description="All or nothing. A step already stored with the same content is a "
-            "no-op (`unchanged`); with different content the whole batch is refused with 409 "
-            "naming the steps (`steps` in the problem details). Updates the run's "
-            "`last_step` (end of the contiguous steps from the first stored one).")
-    def write_steps(run_id: RUN_ID, body: StepBatch, request: Request) -> StepBatchResult:
-        return _store(request).write_steps(run_id, body.steps)
+            description="Body: `StepBatch`. All or nothing. A step already stored with the same "
+            "content is a no-op (`unchanged`); with different content the whole batch is "
+            "refused with 409 naming the steps (`steps` in the problem details). Updates the "
+            "run's `last_step` (end of the contiguous steps from the first stored one).",
+            openapi_extra={"requestBody": {"required": True, "content": {
+                "application/json": {"schema": _step_batch_schema()}}}})
+    async def write_steps(run_id: RUN_ID, request: Request) -> StepBatchResult:
+        # Parsed by pydantic-core straight from the bytes: a year of records with their
+        # horizons is tens of MB, and json.loads first would double the parse time.
+        raw = await request.body()
+        try:
+            batch = await run_in_threadpool(StepBatch.model_validate_json, raw)
+        except ValidationError as exc:
+            raise RequestValidationError(
+                [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
+            ) from exc
+        return await run_in_threadpool(_store(request).write_steps, run_id, batch.steps)
 
     @r.get("/runs/{run_id}/steps", response_model=list[StepRecord],
            summary="read step records by step or time range",

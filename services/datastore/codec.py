@@ -52,9 +52,20 @@ def iso_utc(us: int) -> str:
     return from_us(us).isoformat().replace("+00:00", "Z")
 
 
+FREE_FORM_FIELDS = frozenset({"delivered", "cost_terms"})  # dicts: key order is not content
+
+
 def canonical_json(record: StepRecord) -> str:
-    return json.dumps(record.model_dump(mode="json"), sort_keys=True, separators=(",", ":"),
-                      allow_nan=False)
+    """The record's JSON with dict keys sorted: equal content ⇔ equal text.
+
+    The typed fields go through pydantic's serializer (fixed field order, UTC ``Z`` times,
+    shortest round-trip floats — fast for the long horizon lists); only the free-form dicts
+    need sorting, done by ``json``.
+    """
+    typed = record.model_dump_json(exclude=set(FREE_FORM_FIELDS))
+    free = json.dumps({k: getattr(record, k) for k in sorted(FREE_FORM_FIELDS)},
+                      sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return f"{typed}|{free}"
 
 
 def content_hash(record: StepRecord) -> str:
