@@ -1,0 +1,217 @@
+"""One contract suite for every implementation of the building gateway API (DESIGN §7).
+
+Runs over HTTP (FastAPI TestClient + the typed TwinClient) against the twin service with the
+C twin FMU and with the fake twin. A real building gateway can be added as another param
+(e.g. a ``TwinClient(base_url)``) as long as it has a simulation to create.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pandas as pd
+import pytest
+from fastapi.testclient import TestClient
+
+from services.twin.app import create_app
+from services.twin.settings import TwinSettings
+from services.twin.synthetic import SyntheticBoundarySource, synthetic_frame
+from shared.building import Building, load_building
+from shared.clients.twin import TwinClient
+from shared.errors import Conflict, InvalidInput, NotFound
+from shared.schemas.gateway import Inputs, SimulationCreate
+
+START = pd.Timestamp("2023-02-01T00:00:00Z")
+
+
+@pytest.fixture(scope="module")
+def building() -> Building:
+    return load_building()
+
+
+@pytest.fixture(params=["fmu", "fake"], scope="module")
+def client(request, building, tmp_path_factory) -> Iterator[TwinClient]:
+    settings = TwinSettings(data_dir=tmp_path_factory.mktemp(f"twin-{request.param}"),
+                            twin_engine=request.param)
+    app = create_app(settings, boundary_source=SyntheticBoundarySource(building, seed=5))
+    with TestClient(app) as http:
+        yield TwinClient(http=http)
+
+
+def _create(client: TwinClient, **kw) -> str:
+    body = {"dataset": "synthetic", "year": 2023, "start_utc": START.isoformat(),
+            "sensor_noise_sigma_k": 0.0, **kw}
+    return client.create_simulation(SimulationCreate.model_validate(body)).id
+
+
+def _inputs(building: Building, step: int, **kw) -> Inputs:
+    nb = len(building.building_idx)
+    values = {"step": step, "q_heat_kw": [30.0] * nb,
+              "q_cool_kw": [0.0] * nb + [-20.0] * len(building.server_idx),
+              "p_bat_kw": 10.0, "p_chp_kw": 60.0, **kw}
+    return Inputs.model_validate(values)
+
+
+def test_points_cover_inputs_and_measurements(client, building):
+    pts = client.points()
+    assert pts.zones == building.zone_names
+    assert pts.ts_s == building.ocp.ts_s
+    by_name = {p.name: p for p in pts.points}
+    for z in building.zones:
+        assert by_name[f"theta_degc[{z.name}]"].unit == "degC"
+        assert by_name[f"q_cool_kw[{z.name}]"].lower == -z.q_cool_max_kw
+    assert by_name["p_bat_kw"].upper == building.plant.p_bat_max_kw
+    assert all(p.description for p in pts.points)
+
+
+def test_step_cycle_measurement_inputs_advance(client, building):
+    sim = _create(client)
+    m0 = client.measurements(sim)
+    assert m0.step == 0 and m0.delivered is None
+    np.testing.assert_allclose(m0.theta_degc, building.initial_state.theta_degc)
+    frame = synthetic_frame(building, START, START + pd.Timedelta(hours=2), seed=5)
+    assert m0.theta_air_degc == pytest.approx(frame["theta_air_degc"].iloc[0])
+    client.put_inputs(sim, _inputs(building, 0))
+    assert client.advance(sim, 0).step == 1
+    m1 = client.measurements(sim)
+    assert m1.step == 1
+    assert m1.theta_air_degc == pytest.approx(frame["theta_air_degc"].iloc[1])  # boundary at k
+    d = m1.delivered
+    assert d is not None and d.q_heat_kw == [30.0] * len(building.building_idx)
+    # DESIGN §2.2 balance with the delivered values and the boundary over step 0
+    p0 = frame.iloc[0]
+    balance = (d.p_grid_kw - d.p_bat_kw + d.p_chp_kw + sum(d.q_cool_kw) / building.plant.eer_cooling
+               + p0["p_dem_kw"] + p0["p_pv_kw"])
+    assert balance == pytest.approx(0.0, abs=1e-9)
+    q_chp = d.p_chp_kw / building.plant.c_cur
+    assert d.q_rad_kw == pytest.approx(max(sum(d.q_heat_kw) - q_chp, 0.0))
+    client.delete_simulation(sim)
+
+
+def test_advance_is_idempotent_and_checks_the_step(client, building):
+    sim = _create(client)
+    with pytest.raises(Conflict):
+        client.advance(sim, 0)  # no inputs for step 0
+    client.put_inputs(sim, _inputs(building, 0))
+    client.put_inputs(sim, _inputs(building, 0))  # same content: no-op
+    with pytest.raises(Conflict):
+        client.put_inputs(sim, _inputs(building, 0, p_bat_kw=-5.0))  # different content
+    with pytest.raises(Conflict):
+        client.advance(sim, 3)
+    assert client.advance(sim, 0).step == 1
+    theta = client.measurements(sim).theta_degc
+    assert client.advance(sim, 0).step == 1  # a retried request does not advance twice
+    assert client.measurements(sim).theta_degc == theta
+    with pytest.raises(Conflict):
+        client.put_inputs(sim, _inputs(building, 0))  # step 0 is over
+    client.delete_simulation(sim)
+
+
+@pytest.mark.parametrize("change, point", [
+    ({"q_heat_kw": [500.0] + [0.0] * 6}, "q_heat_kw[office_north]"),
+    ({"q_cool_kw": [5.0] + [0.0] * 8}, "q_cool_kw[office_north]"),
+    ({"p_bat_kw": 1e4}, "p_bat_kw"),
+    ({"p_chp_kw": -1.0}, "p_chp_kw"),
+    ({"q_heat_kw": [0.0] * 3}, "q_heat_kw"),
+])
+def test_bad_inputs_are_422_naming_the_point_and_change_nothing(client, building, change, point):
+    sim = _create(client)
+    with pytest.raises(InvalidInput) as err:
+        client.put_inputs(sim, _inputs(building, 0, **change))
+    assert point in str(err.value)
+    assert client.get_simulation(sim).inputs_set is False
+    client.delete_simulation(sim)
+
+
+def test_raw_http_rejects_nan_unknown_fields_and_bad_ids(client, building):
+    sim = _create(client)
+    http = client._http
+    body = _inputs(building, 0).model_dump()
+    for bad in ('{"step": 0, "q_heat_kw": [NaN], "q_cool_kw": [], "p_bat_kw": 0, "p_chp_kw": 0}',
+                str(body | {"extra": 1}).replace("'", '"'),
+                "not json"):
+        r = http.put(f"/simulations/{sim}/inputs", content=bad,
+                     headers={"Content-Type": "application/json"})
+        assert r.status_code == 422, bad
+        assert r.headers["content-type"].startswith("application/problem+json")
+    assert http.get("/simulations/..%2F/measurements").status_code in (404, 422)
+    assert http.get(f"/simulations/{sim}/forecast", params={"horizon": 0}).status_code == 422
+    assert client.get_simulation(sim).inputs_set is False
+    client.delete_simulation(sim)
+
+
+def test_forecast_is_perfect_with_past_ambient(client, building):
+    sim = _create(client)
+    fc = client.forecast(sim, 48)
+    frame = synthetic_frame(building, START - pd.Timedelta(hours=1), START + pd.Timedelta(days=1),
+                            seed=5)
+    np.testing.assert_allclose(fc.theta_air_degc, frame["theta_air_degc"].iloc[2:50])
+    np.testing.assert_allclose(fc.theta_air_past_degc, frame["theta_air_degc"].iloc[0:2])
+    np.testing.assert_allclose(fc.p_dem_kw, frame["p_dem_kw"].iloc[2:50])
+    np.testing.assert_allclose(np.asarray(fc.p_server_kw)[:, 1], frame["p_server_2_kw"].iloc[2:50])
+    assert fc.start_step == 0 and len(fc.time_utc) == 48
+    client.delete_simulation(sim)
+
+
+def test_snapshot_restore_and_resume(client, building):
+    sim = _create(client, sensor_noise_sigma_k=0.05, seed=9)
+    for k in range(3):
+        client.put_inputs(sim, _inputs(building, k))
+        client.advance(sim, k)
+    snap = client.snapshot(sim)
+    client.put_inputs(sim, _inputs(building, 3))
+    client.advance(sim, 3)
+    after = client.measurements(sim)
+    # restore into the same simulation: back at step 3, same trajectory
+    assert client.restore(sim, snap).step == 3
+    client.put_inputs(sim, _inputs(building, 3))
+    client.advance(sim, 3)
+    assert client.measurements(sim) == after
+    # a crashed twin: create the simulation anew from the snapshot
+    client.delete_simulation(sim)
+    with pytest.raises(NotFound):
+        client.get_simulation(sim)
+    resumed = client.create_from_snapshot(snap)
+    assert (resumed.id, resumed.step) == (sim, 3)
+    with pytest.raises(Conflict):
+        client.create_from_snapshot(snap)
+    client.put_inputs(sim, _inputs(building, 3))
+    client.advance(sim, 3)
+    assert client.measurements(sim) == after
+    # a tampered snapshot is refused
+    bad = snap.model_copy(update={"fmu_state_b64": snap.fmu_state_b64[:-8] + "AAAAAAA="})
+    with pytest.raises(InvalidInput):
+        client.restore(sim, bad)
+    client.delete_simulation(sim)
+
+
+def test_simulations_side_by_side_are_independent(client, building):
+    a, b = _create(client), _create(client)
+    assert {a, b} <= {s.id for s in client.list_simulations()}
+    client.put_inputs(a, _inputs(building, 0, q_heat_kw=[70.0] * 7))
+    client.advance(a, 0)
+    assert client.get_simulation(b).step == 0
+    client.put_inputs(b, _inputs(building, 0, q_heat_kw=[0.0] * 7))
+    client.advance(b, 0)
+    ta, tb = client.measurements(a).theta_degc, client.measurements(b).theta_degc
+    assert all(x > y for x, y in zip(ta[:7], tb[:7], strict=True))
+    client.delete_simulation(a)
+    client.delete_simulation(b)
+
+
+def test_battery_respects_its_energy_limits(client, building):
+    sim = _create(client)
+    p = building.plant
+    for k in range(8):
+        client.put_inputs(sim, _inputs(building, k, p_bat_kw=-p.p_bat_max_kw))
+        client.advance(sim, k)
+    m = client.measurements(sim)
+    assert m.e_bat_kwh == pytest.approx(p.e_bat_min_kwh, abs=1e-9)
+    assert m.delivered.p_bat_kw == pytest.approx(0.0, abs=1e-9)
+    client.delete_simulation(sim)
+
+
+def test_unknown_simulation_is_404(client):
+    with pytest.raises(NotFound):
+        client.measurements("nosuchsim")
