@@ -147,10 +147,8 @@ class ServiceHandles:
 
     def environment(self) -> dict[str, str]:
         """The ``EMS_*`` variables a client of this stack (``ems study``) needs."""
-        env = {url_env_name(n): p.url for n, p in self.services.items()}
-        env[ENV_API_TOKEN] = self.api_token
-        env[ENV_DATA_DIR] = str(self.data_dir)
-        return env
+        return client_environment(api_token=self.api_token, data_dir=self.data_dir,
+                                  urls={n: p.url for n, p in self.services.items()})
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -197,6 +195,15 @@ def default_database_url(data_dir: Path) -> str:
     return f"sqlite:///{(data_dir / SQLITE_FILE_NAME).resolve()}"
 
 
+def client_environment(
+    *, api_token: str, data_dir: Path | str, urls: Mapping[str, str]
+) -> dict[str, str]:
+    """The ``EMS_*`` variables of a client of the stack (the orchestrator in compose)."""
+    env = {ENV_API_TOKEN: api_token, ENV_DATA_DIR: str(data_dir)}
+    env.update({url_env_name(n): u for n, u in urls.items()})
+    return env
+
+
 def service_environment(
     name: str,
     *,
@@ -211,8 +218,7 @@ def service_environment(
     Every service gets the token, the data directory and the URLs of all services; only the
     datastore gets the database URL (nobody else needs its credentials).
     """
-    env = {ENV_API_TOKEN: api_token, ENV_DATA_DIR: str(data_dir)}
-    env.update({url_env_name(n): u for n, u in urls.items()})
+    env = client_environment(api_token=api_token, data_dir=data_dir, urls=urls)
     if name == "datastore":
         env[ENV_DATABASE_URL] = database_url
     if building_file is not None:

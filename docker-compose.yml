@@ -1,0 +1,125 @@
+# resEMS with docker compose (DESIGN §8): the topology of `ems up`, with PostgreSQL.
+#
+#   export EMS_API_TOKEN=$(python3 -c "import secrets; print(secrets.token_urlsafe(32))")
+#   docker compose up -d --build                      # postgres + the four services
+#   docker compose --profile study run orchestrator   # `ems study --quick` against them
+#
+# Settings reach the services through the same EMS_* variables `ems up` sets (shared/settings.py);
+# the ports are shared.settings.DEFAULT_PORTS, published on the host's loopback only.
+
+x-ems-env: &ems-env
+  EMS_API_TOKEN: ${EMS_API_TOKEN:?set EMS_API_TOKEN, e.g. python3 -c "import secrets; print(secrets.token_urlsafe(32))"}
+  EMS_DATA_DIR: /data
+  EMS_DATASTORE_URL: http://datastore:8701
+  EMS_ESTIMATOR_URL: http://estimator:8702
+  EMS_TWIN_URL: http://twin:8703
+  EMS_CONTROLLER_URL: http://controller:8704
+
+x-ems-service: &ems-service
+  image: resems:latest
+  build: .
+  restart: unless-stopped
+  volumes:
+    - ems-data:/data
+
+x-health: &health
+  interval: 5s
+  timeout: 3s
+  retries: 30
+  start_period: 10s
+
+services:
+  postgres:
+    image: postgres:16-alpine
+    restart: unless-stopped
+    environment:
+      POSTGRES_USER: ems
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-ems}
+      POSTGRES_DB: resems
+    volumes:
+      - pg-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U ems -d resems"]
+      <<: *health
+
+  datastore:
+    <<: *ems-service
+    command: ["serve", "datastore", "--host", "0.0.0.0", "--port", "8701"]
+    environment:
+      <<: *ems-env
+      EMS_DATABASE_URL: postgresql+psycopg://ems:${POSTGRES_PASSWORD:-ems}@postgres:5432/resems
+    ports:
+      - "127.0.0.1:8701:8701"
+    depends_on:
+      postgres:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8701/health', timeout=3)"]
+      <<: *health
+
+  estimator:
+    <<: *ems-service
+    command: ["serve", "estimator", "--host", "0.0.0.0", "--port", "8702"]
+    environment:
+      <<: *ems-env
+    ports:
+      - "127.0.0.1:8702:8702"
+    depends_on:
+      datastore:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8702/health', timeout=3)"]
+      <<: *health
+
+  twin:
+    <<: *ems-service
+    command: ["serve", "twin", "--host", "0.0.0.0", "--port", "8703"]
+    environment:
+      <<: *ems-env
+    ports:
+      - "127.0.0.1:8703:8703"
+    depends_on:
+      datastore:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8703/health', timeout=3)"]
+      <<: *health
+
+  controller:
+    <<: *ems-service
+    command: ["serve", "controller", "--host", "0.0.0.0", "--port", "8704"]
+    environment:
+      <<: *ems-env
+    ports:
+      - "127.0.0.1:8704:8704"
+    depends_on:
+      datastore:
+        condition: service_healthy
+      estimator:
+        condition: service_healthy
+      twin:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8704/health', timeout=3)"]
+      <<: *health
+
+  orchestrator:
+    <<: *ems-service
+    profiles: ["study"]
+    restart: "no"
+    command: ["study", "--quick"]
+    environment:
+      <<: *ems-env
+    depends_on:
+      datastore:
+        condition: service_healthy
+      estimator:
+        condition: service_healthy
+      twin:
+        condition: service_healthy
+      controller:
+        condition: service_healthy
+
+volumes:
+  ems-data:
+  pg-data:

@@ -1,0 +1,180 @@
+"""docker-compose.yml and the Dockerfile describe the topology `ems up` starts (DESIGN §8).
+
+Everything expected is derived from the code: the services and the environment from
+``services.orchestrator.processes``, the ports from ``shared.settings.DEFAULT_PORTS``, the
+variable names from the settings classes' fields (``EMS_`` prefix).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import json
+import re
+import shlex
+from fnmatch import fnmatch
+from pathlib import Path
+
+import pytest
+import yaml
+from pydantic_settings import BaseSettings
+
+from services.orchestrator import processes as proc
+from services.orchestrator.settings import OrchestratorSettings
+from shared.settings import DEFAULT_PORTS, ClientUrls, ServiceSettings
+
+ROOT = Path(__file__).resolve().parents[3]
+PREFIX = "EMS_"
+CONTAINER_DATA_DIR = "/data"
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def _settings_classes(service: str) -> list[type[BaseSettings]]:
+    """The pydantic-settings classes of ``services.<service>.settings`` (none if absent)."""
+    try:
+        module = importlib.import_module(f"services.{service}.settings")
+    except ModuleNotFoundError:
+        return []
+    return [c for _, c in inspect.getmembers(module, inspect.isclass)
+            if issubclass(c, BaseSettings) and c.__module__ == module.__name__]
+
+
+def _env_names(cls: type[BaseSettings]) -> set[str]:
+    assert cls.model_config.get("env_prefix") == PREFIX, cls
+    return {PREFIX + name.upper() for name in cls.model_fields}
+
+
+def _known_names() -> set[str]:
+    names = _env_names(ServiceSettings) | _env_names(ClientUrls) | _env_names(OrchestratorSettings)
+    for service in DEFAULT_PORTS:
+        for cls in _settings_classes(service):
+            names |= _env_names(cls)
+    return names
+
+
+def _topology_env(name: str) -> dict[str, str]:
+    urls = {n: f"http://{n}:{DEFAULT_PORTS[n]}" for n in proc.SERVICE_ORDER}
+    return proc.service_environment(name, api_token="t", data_dir=CONTAINER_DATA_DIR, urls=urls,
+                                    database_url="postgresql+psycopg://x")
+
+
+def test_the_same_services(compose: dict) -> None:
+    assert set(proc.SERVICE_ORDER) <= set(DEFAULT_PORTS)
+    assert set(compose["services"]) == {*proc.SERVICE_ORDER, "postgres", "orchestrator"}
+
+
+@pytest.mark.parametrize("name", proc.SERVICE_ORDER)
+def test_each_service_like_ems_up(compose: dict, name: str) -> None:
+    svc = compose["services"][name]
+    port = DEFAULT_PORTS[name]
+    assert svc["command"] == ["serve", name, "--host", "0.0.0.0", "--port", str(port)]
+    container_ports = {int(str(p).rsplit(":", 1)[-1]) for p in svc["ports"]}
+    assert container_ports == {port}
+    assert all(str(p).startswith("127.0.0.1:") for p in svc["ports"])  # loopback, like ems up
+    test = svc["healthcheck"]["test"]
+    assert test[:3] == ["CMD", "python", "-c"] and "urllib" in test[3]
+    assert f"http://127.0.0.1:{port}/health" in test[3]
+
+    env = svc["environment"]
+    expected = _topology_env(name)
+    assert set(env) == set(expected)
+    for other in proc.SERVICE_ORDER:
+        assert env[proc.url_env_name(other)] == expected[proc.url_env_name(other)]
+    assert env[proc.ENV_DATA_DIR] == CONTAINER_DATA_DIR
+    assert env[proc.ENV_API_TOKEN].startswith("${EMS_API_TOKEN:?")  # required, never defaulted
+    assert any(v.endswith(":" + CONTAINER_DATA_DIR) for v in svc["volumes"])
+    for dep, cond in svc["depends_on"].items():
+        assert cond == {"condition": "service_healthy"}
+        # dependencies start first in ems up too
+        assert dep == "postgres" or proc.SERVICE_ORDER.index(dep) < proc.SERVICE_ORDER.index(name)
+
+
+def test_every_variable_is_a_setting_and_every_needed_one_is_given(compose: dict) -> None:
+    known = _known_names()
+    topology = {proc.ENV_API_TOKEN, proc.ENV_DATA_DIR, proc.ENV_DATABASE_URL,
+                *(proc.url_env_name(n) for n in proc.SERVICE_ORDER)}
+    for name, svc in compose["services"].items():
+        if name == "postgres":
+            continue
+        unknown = {v for v in svc["environment"] if v.startswith(PREFIX)} - known
+        assert not unknown, f"{name}: {unknown} are no settings field"
+    for name in proc.SERVICE_ORDER:
+        declared = set().union(*(_env_names(c) for c in _settings_classes(name))) & topology
+        missing = declared - set(compose["services"][name]["environment"])
+        assert not missing, f"{name} declares {missing} but is not given them"
+
+
+def test_postgres_and_the_datastore_url(compose: dict) -> None:
+    pg = compose["services"]["postgres"]
+    assert "pg_isready" in " ".join(pg["healthcheck"]["test"])
+    url = compose["services"]["datastore"]["environment"][proc.ENV_DATABASE_URL]
+    assert re.match(r"postgresql\+psycopg://\w+:.+@postgres:5432/\w+$", url)
+    assert compose["services"]["datastore"]["depends_on"]["postgres"] == {
+        "condition": "service_healthy"}
+
+
+def test_orchestrator_profile_runs_the_quick_study(compose: dict) -> None:
+    orch = compose["services"]["orchestrator"]
+    assert orch["profiles"] and orch["command"] == ["study", "--quick"]
+    expected = proc.client_environment(api_token="t", data_dir=CONTAINER_DATA_DIR,
+                                       urls={n: "u" for n in proc.SERVICE_ORDER})
+    assert set(orch["environment"]) == set(expected)
+    assert set(orch["depends_on"]) == set(proc.SERVICE_ORDER)
+    assert all(c == {"condition": "service_healthy"} for c in orch["depends_on"].values())
+
+
+def _dockerfile() -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) with continuation lines joined and comments dropped."""
+    out: list[tuple[str, str]] = []
+    buf = ""
+    for raw in (ROOT / "Dockerfile").read_text().splitlines():
+        line = raw.strip()
+        if not buf and (not line or line.startswith("#")):
+            continue
+        if line.endswith("\\"):
+            buf += line[:-1] + " "
+            continue
+        buf += line
+        word, _, rest = buf.partition(" ")
+        out.append((word.upper(), rest.strip()))
+        buf = ""
+    return out
+
+
+def test_dockerfile_builds_the_one_image(compose: dict) -> None:
+    ins = _dockerfile()
+    froms = [a for i, a in ins if i == "FROM"]
+    assert froms and all(a.split()[0] == "python:3.11-slim" for a in froms)
+    runs = [a for i, a in ins if i == "RUN"]
+    assert any("apt-get install" in r and re.search(r"\bgcc\b", r) for r in runs)
+    assert any(re.search(r"pip install (--\S+ )*\.(\s|$)", r) for r in runs)
+    assert json.loads(dict(ins)["ENTRYPOINT"]) == ["ems"]
+    exposed = {int(p) for i, a in ins if i == "EXPOSE" for p in a.split()}
+    assert exposed == {DEFAULT_PORTS[n] for n in proc.SERVICE_ORDER}
+    envs = " ".join(a for i, a in ins if i == "ENV")
+    assert f"EMS_DATA_DIR={CONTAINER_DATA_DIR}" in envs
+    users = [a for i, a in ins if i == "USER"]
+    assert users and users[-1] not in ("root", "0")
+    # every service in compose runs this image
+    images = {compose["services"][n]["image"] for n in (*proc.SERVICE_ORDER, "orchestrator")}
+    assert len(images) == 1
+    assert all(compose["services"][n].get("build") == "." for n in proc.SERVICE_ORDER)
+
+
+def test_dockerfile_copies_exist_and_are_not_ignored() -> None:
+    ignored = [p.strip() for p in (ROOT / ".dockerignore").read_text().splitlines()
+               if p.strip() and not p.startswith("#")]
+    for instr, args in _dockerfile():
+        if instr != "COPY" or args.startswith("--from"):
+            continue
+        *sources, _dest = shlex.split(args)
+        for src in sources:
+            assert (ROOT / src).exists(), f"COPY {src}: no such file"
+            assert not any(fnmatch(src, pat) for pat in ignored), f"COPY {src} is ignored"
+    # pip install . reads the README named in pyproject.toml
+    copied = " ".join(a for i, a in _dockerfile() if i == "COPY")
+    assert "README.md" in copied and "setup.py" in copied and "pyproject.toml" in copied
