@@ -136,14 +136,19 @@ def training_selections(
     run_id: str,
     as_of_utc: datetime,
     prior_run_id: str | None,
+    own_has_data: bool = True,
 ) -> list[Selection]:
-    """The datastore selections the scenario trains on at ``as_of_utc`` (DESIGN §6)."""
+    """The datastore selections the scenario trains on at ``as_of_utc`` (DESIGN §6).
+
+    ``own_has_data`` is False at a run's first evaluated step: its own data are all warm-up
+    then, so S2/S3 start from the prior run alone.
+    """
     sels: list[Selection] = []
     if sc.prior_source is not None:
         if prior_run_id is None:
             raise ValueError(f"{sc.name} needs the {sc.prior_source} run, which is missing")
         sels.append(Selection(run_id=prior_run_id, last_months=sc.last_months))
-    if sc.own_data:
+    if sc.own_data and own_has_data:
         sels.append(Selection(run_id=run_id, end_utc=as_of_utc, last_months=sc.last_months))
     return sels
 

@@ -67,6 +67,9 @@ def test_training_selections() -> None:
     assert training_selections(scenario("S1"), run_id="r", as_of_utc=t, prior_run_id=None)[0].run_id == "r"
     s2 = training_selections(scenario("S2"), run_id="r", as_of_utc=t, prior_run_id="p")
     assert [s.run_id for s in s2] == ["p", "r"] and s2[1].end_utc == t
+    first = training_selections(scenario("S2"), run_id="r", as_of_utc=t, prior_run_id="p",
+                                own_has_data=False)
+    assert [s.run_id for s in first] == ["p"]
     s3 = training_selections(scenario("S3"), run_id="r", as_of_utc=t, prior_run_id="p")
     assert all(s.last_months == 12 for s in s3)
     s4 = training_selections(scenario("S4"), run_id="r", as_of_utc=t, prior_run_id="p")

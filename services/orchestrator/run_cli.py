@@ -1,0 +1,219 @@
+"""``ems run`` and ``ems study`` (DESIGN §6, §8): the SiL loop with progress, resume, report.
+
+Both use the services ``ems up`` started (its state file), else the ``EMS_*_URL`` services if
+they answer, else they start a stack themselves for the duration of the command.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from collections.abc import Iterator
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Annotated
+from zoneinfo import ZoneInfo
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from services.orchestrator.settings import OrchestratorSettings
+from shared.errors import EmsError
+
+console = Console()
+err_console = Console(stderr=True)
+
+DataDir = Annotated[
+    Path | None, typer.Option("--data-dir", help="data directory (default: EMS_DATA_DIR or ./var)")
+]
+
+
+@contextlib.contextmanager
+def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
+    """Settings that point at a running stack: ``ems up``'s, the configured one, or a new one."""
+    from services.orchestrator.processes import load_handles, start_services, stop_services
+    from shared.clients.base import ServiceClient
+
+    handles = load_handles(settings.data_dir)
+    if handles is not None and all(p.alive() for p in handles.services.values()):
+        yield _pointed(settings, handles)
+        return
+    urls = (settings.datastore_url, settings.estimator_url, settings.twin_url,
+            settings.controller_url)
+    if all(ServiceClient(u, timeout_s=2.0).is_ready() for u in urls):
+        yield settings
+        return
+    console.print("starting the services (ems up) for this command …")
+    handles = start_services(settings)
+    try:
+        yield _pointed(settings, handles)
+    finally:
+        stop_services(handles, timeout_s=settings.stop_timeout_s)
+
+
+def _pointed(settings: OrchestratorSettings, handles) -> OrchestratorSettings:  # type: ignore[no-untyped-def]
+    urls = handles.client_urls()
+    return settings.model_copy(update={
+        "api_token": handles.api_token, "twin_url": urls.twin_url,
+        "controller_url": urls.controller_url, "estimator_url": urls.estimator_url,
+        "datastore_url": urls.datastore_url,
+    })
+
+
+class RunProgress:
+    """One rich progress bar per run: steps, simulated date, steps per second."""
+
+    def __init__(self, progress: Progress) -> None:
+        self.progress = progress
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, p) -> None:  # type: ignore[no-untyped-def]
+        if p.run_id not in self.tasks:
+            self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps)
+        local = p.time_utc.astimezone(ZoneInfo("Europe/Berlin"))
+        self.progress.update(self.tasks[p.run_id], completed=p.step,
+                             sim=local.strftime("%Y-%m-%d %H:%M"), rate=f"{p.steps_per_s:5.1f}")
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[sim]}"), TextColumn("{task.fields[rate]} steps/s"),
+        TimeElapsedColumn(), console=console, refresh_per_second=4,
+    )
+
+
+def _settings(data_dir: Path | None) -> OrchestratorSettings:
+    s = OrchestratorSettings()
+    return s.model_copy(update={"data_dir": data_dir}) if data_dir is not None else s
+
+
+def run(
+    scenario: Annotated[str, typer.Option(help="S0 … S5")] = "S0",
+    year: Annotated[int, typer.Option(help="evaluation year")] = 2023,
+    days: Annotated[int | None, typer.Option(help="only the first N days of the year")] = None,
+    quick: Annotated[bool, typer.Option(help="the quick study's short period")] = False,
+    resume: Annotated[str | None, typer.Option(help="continue this run id")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    data_dir: DataDir = None,
+) -> None:
+    """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN)."""
+    from services.orchestrator.runner import RunDriver, StackClients
+    from services.orchestrator.scenarios import Period, RunSpec, quick_period, year_period
+    from shared.boundary.store import dataset_name
+    from shared.building import load_building
+
+    settings = _settings(data_dir)
+    building = load_building(settings.building_file)
+    with connected(settings) as live:
+        clients = StackClients.from_settings(live)
+        try:
+            if resume is not None:
+                spec, options = _spec_of_run(clients, resume)
+            else:
+                tz = ZoneInfo(building.site.timezone)
+                if quick:
+                    period, tag = quick_period(year, building.site.timezone), "quick"
+                elif days is not None:
+                    start = datetime(year, 1, 1, tzinfo=tz)
+                    period, tag = Period(start, start + timedelta(days=days)), f"{days}d"
+                else:
+                    period, tag = year_period(year, building.site.timezone), "full"
+                from services.orchestrator.runner import RunOptions
+
+                spec = RunSpec(scenario, year, period, dataset_name(seed))
+                options = RunOptions(seed=seed, tag=tag)
+            with _progress() as bar:
+                driver = RunDriver(clients, building, settings.data_dir, options=options,
+                                   progress=RunProgress(bar))
+                t0 = time.monotonic()
+                result = driver.run(spec)
+            console.print(f"run {result.run_id}: {result.status.value}, last step "
+                          f"{result.last_step}, {time.monotonic() - t0:.1f} s")
+        except KeyboardInterrupt:
+            err_console.print("interrupted: continue with `ems run --resume RUN`")
+            raise typer.Exit(130) from None
+        except EmsError as exc:
+            err_console.print(f"[red]error:[/red] {exc.detail}")
+            raise typer.Exit(2) from None
+        finally:
+            clients.close()
+
+
+def _spec_of_run(clients, run_id: str):  # type: ignore[no-untyped-def]
+    """The spec and options a run was created with, from its datastore record."""
+    from services.orchestrator.runner import RunOptions
+    from services.orchestrator.scenarios import Period, RunSpec
+
+    run = clients.datastore.get_run(run_id)
+    cfg = run.config
+    period = Period(datetime.fromisoformat(cfg["start_local"]),
+                    datetime.fromisoformat(cfg["end_local"]), float(cfg["warmup_days"]))
+    spec = RunSpec(run.scenario, run.year, period, run.dataset)
+    options = RunOptions(seed=int(cfg["seed"]), sensor_noise_sigma_k=cfg.get("sensor_noise_sigma_k"),
+                         tag=str(cfg["tag"]))
+    if options.run_id(spec) != run_id:
+        raise typer.BadParameter(f"run {run_id} was not made by `ems run`/`ems study`")
+    return spec, options
+
+
+def study(
+    quick: Annotated[bool, typer.Option(help="a few weeks across a month boundary")] = False,
+    workers: Annotated[int, typer.Option(min=1, max=16, help="runs in parallel")] = 2,
+    seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    out: Annotated[Path | None, typer.Option(help="report directory")] = None,
+    data_dir: DataDir = None,
+) -> None:
+    """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
+    from services.orchestrator.runner import RunDriver, RunOptions, StackClients
+    from services.orchestrator.scenarios import study_runs
+    from services.orchestrator.study import run_all, write_report
+    from shared.boundary.store import dataset_name
+    from shared.building import load_building
+
+    settings = _settings(data_dir)
+    building = load_building(settings.building_file)
+    options = RunOptions(seed=seed, tag="quick" if quick else "full")
+    specs = study_runs(quick=quick, dataset=dataset_name(seed))
+    out_dir = out or settings.data_dir / "reports" / ("study-quick" if quick else "study")
+    with connected(settings) as live:
+        made: list[StackClients] = []
+        try:
+            with _progress() as bar:
+                progress = RunProgress(bar)
+
+                def make_driver() -> RunDriver:
+                    clients = StackClients.from_settings(live)
+                    made.append(clients)
+                    return RunDriver(clients, building, settings.data_dir, options=options,
+                                     progress=progress)
+
+                outcome = run_all(specs, make_driver, workers=workers)
+            notes = [f"wall time of the runs: {outcome.wall_time_s:.0f} s with {workers} workers",
+                     *(f"{k}: {v:.0f} s" for k, v in outcome.run_wall_time_s.items())]
+            reader = StackClients.from_settings(live)
+            made.append(reader)
+            report = write_report(outcome, reader.datastore, building, out_dir,
+                                  title="resEMS study" + (" (quick)" if quick else ""),
+                                  notes=notes)
+        except KeyboardInterrupt:
+            err_console.print("interrupted: run `ems study` again to continue where it stopped")
+            raise typer.Exit(130) from None
+        except EmsError as exc:
+            err_console.print(f"[red]error:[/red] {exc.detail}")
+            raise typer.Exit(2) from None
+        finally:
+            for c in made:
+                c.close()
+    console.print((out_dir / "summary.md").read_text())
+    console.print(f"report: {report.report_md}  ({outcome.wall_time_s:.0f} s)")
+    (out_dir / "wall_time.json").write_text(json.dumps(
+        {"wall_time_s": outcome.wall_time_s, "workers": workers,
+         "runs": outcome.run_wall_time_s}, indent=2))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("run")(run)
+    app.command("study")(study)

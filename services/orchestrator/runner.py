@@ -1,0 +1,274 @@
+"""Driving one run of the study over REST (DESIGN §1, §6): the SiL loop.
+
+For each step k, from the run's warm-up start to its end:
+
+1. retrain when the scenario says so (``scenarios.retrain_due``), and move the run's
+   ``active`` alias to the new version;
+2. one control cycle at the controller (it reads the twin, asks the estimator, solves, writes
+   the first move and records the step in the datastore);
+3. advance the twin by one step (it takes the expected step, so a retry never advances twice);
+4. keep a snapshot of the twin after the advance (``<data_dir>/runs/<run_id>/state.json``).
+
+Resuming after any interruption restores the twin from its last snapshot s and continues at
+s. The datastore already has the records up to some L ∈ {s−1, s}: the controller answers an
+already recorded step from its record (``replayed``) and the runner writes those inputs to the
+restored twin again, so no step is lost or recorded twice. A service that goes away mid-run is
+waited for (up to ``retry_timeout_s``); a twin that lost the simulation gets it back from the
+snapshot.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, TypeVar
+
+from services.orchestrator.scenarios import (
+    Period,
+    RunSpec,
+    retrain_due,
+    scenario,
+    training_selections,
+)
+from services.orchestrator.settings import OrchestratorSettings
+from shared.building import Building
+from shared.clients.controller import ControllerClient
+from shared.clients.datastore import DatastoreClient
+from shared.clients.estimator import EstimatorClient
+from shared.clients.twin import TwinClient
+from shared.errors import NotFound, Unavailable
+from shared.schemas.controller import CycleRequest
+from shared.schemas.datastore import Run, RunCreate, RunStatus, RunUpdate
+from shared.schemas.estimator import TrainRequest
+from shared.schemas.gateway import Simulation, SimulationCreate, Snapshot
+from shared.service import CODE_VERSION
+
+log = logging.getLogger("resems.orchestrator")
+
+ACTIVE_ALIAS = "active"
+STATE_FILE = "state.json"
+T = TypeVar("T")
+
+
+@dataclass
+class StackClients:
+    """One typed client per service."""
+
+    twin: TwinClient
+    controller: ControllerClient
+    estimator: EstimatorClient
+    datastore: DatastoreClient
+
+    @classmethod
+    def from_settings(cls, settings: OrchestratorSettings) -> StackClients:
+        kw: dict[str, Any] = {"token": settings.api_token, "timeout_s": settings.http_timeout_s}
+        return cls(
+            twin=TwinClient(settings.twin_url, **kw),
+            controller=ControllerClient(settings.controller_url, **kw),
+            estimator=EstimatorClient(settings.estimator_url, **kw),
+            datastore=DatastoreClient(settings.datastore_url, **kw),
+        )
+
+    def close(self) -> None:
+        for c in (self.twin, self.controller, self.estimator, self.datastore):
+            c.close()
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What a run is made of besides its scenario and year (all of it lands in the run config)."""
+
+    seed: int = 42
+    sensor_noise_sigma_k: float | None = None   # None: the building description's
+    tag: str = "full"                           # distinguishes quick / short runs in the run id
+
+    def run_id(self, spec: RunSpec) -> str:
+        return f"{spec.scenario}-{spec.year}-{self.tag}-{spec.dataset}"
+
+
+@dataclass
+class RunState:
+    """What the runner keeps on disk between steps: the twin snapshot and trainings done."""
+
+    snapshot: dict[str, Any] | None = None
+    trained: dict[str, int] = field(default_factory=dict)   # step → model version
+
+    @classmethod
+    def load(cls, path: Path) -> RunState:
+        if not path.exists():
+            return cls()
+        body = json.loads(path.read_text())
+        return cls(snapshot=body.get("snapshot"), trained=body.get("trained", {}))
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"snapshot": self.snapshot, "trained": self.trained}))
+        os.replace(tmp, path)
+
+
+@dataclass
+class StepProgress:
+    run_id: str
+    step: int
+    n_steps: int
+    time_utc: datetime
+    steps_per_s: float
+
+
+ProgressFn = Callable[[StepProgress], None]
+
+
+class RunDriver:
+    """Runs (and resumes) one run of the study against the services."""
+
+    def __init__(
+        self,
+        clients: StackClients,
+        building: Building,
+        data_dir: Path,
+        *,
+        options: RunOptions | None = None,
+        retry_timeout_s: float = 120.0,
+        progress: ProgressFn | None = None,
+    ) -> None:
+        self.c = clients
+        self.building = building
+        self.data_dir = Path(data_dir)
+        self.options = options or RunOptions()
+        self.retry_timeout_s = retry_timeout_s
+        self.progress = progress
+
+    # --- public --------------------------------------------------------------------------
+    def run(self, spec: RunSpec, *, max_steps: int | None = None) -> Run:
+        """Run ``spec`` to its end (or ``max_steps`` more steps), resuming where it stopped."""
+        run_id = self.options.run_id(spec)
+        run = self._retry(lambda: self.c.datastore.create_run(self._run_create(spec, run_id)))
+        if run.status is RunStatus.finished:
+            return run
+        self._retry(lambda: self.c.datastore.update_run(run_id, RunUpdate(status=RunStatus.running)))
+        state_path = self.data_dir / "runs" / run_id / STATE_FILE
+        state = RunState.load(state_path)
+        prior = self._prior_run_id(spec)
+        sim = self._simulation(spec, state)
+        period = spec.period
+        k = sim.step
+        stop = period.n_steps if max_steps is None else min(period.n_steps, k + max_steps)
+        t0, k0 = time.monotonic(), k
+        failing_since: float | None = None
+        while k < stop:
+            try:
+                self._step(spec, run_id, period, sim.id, k, state, prior)
+                state.snapshot = self.c.twin.snapshot(sim.id).model_dump(mode="json")
+            except (Unavailable, NotFound) as exc:
+                now = time.monotonic()
+                failing_since = failing_since or now
+                if now - failing_since > self.retry_timeout_s:
+                    raise
+                log.warning("run %s step %d: %s; resuming from the last snapshot", run_id, k, exc)
+                time.sleep(min(2.0, 0.2 + (now - failing_since) / 10))
+                sim = self._recover(spec, state)
+                k = sim.step
+                continue
+            failing_since = None
+            k += 1
+            state.save(state_path)
+            if self.progress is not None:
+                rate = (k - k0) / max(time.monotonic() - t0, 1e-9)
+                self.progress(StepProgress(run_id, k, period.n_steps, period.time_utc(k), rate))
+        if k >= period.n_steps:
+            run = self._retry(
+                lambda: self.c.datastore.update_run(run_id, RunUpdate(status=RunStatus.finished)))
+            self._retry(lambda: self.c.twin.delete_simulation(sim.id))
+        else:
+            run = self._retry(lambda: self.c.datastore.get_run(run_id))
+        return run
+
+    # --- one step ------------------------------------------------------------------------
+    def _step(self, spec: RunSpec, run_id: str, period: Period, sim_id: str, k: int,
+              state: RunState, prior: str | None) -> None:
+        sc = scenario(spec.scenario)
+        if retrain_due(sc, period, k) and str(k) not in state.trained:
+            as_of = period.time_utc(k)
+            sels = training_selections(sc, run_id=run_id, as_of_utc=as_of, prior_run_id=prior,
+                                       own_has_data=k > period.warmup_steps)
+            req = TrainRequest(selections=sels, as_of=as_of, seed=self.options.seed,
+                               note=f"{spec.scenario} {spec.year} step {k}")
+            mv = self.c.estimator.train(run_id, req)
+            self.c.estimator.set_alias(run_id, ACTIVE_ALIAS, mv.version)
+            state.trained[str(k)] = mv.version
+        has_model = bool(state.trained)
+        result = self.c.controller.cycle(CycleRequest(
+            run_id=run_id, simulation_id=sim_id, step=k,
+            model_name=run_id if has_model else None,
+            model_alias=ACTIVE_ALIAS if has_model else None,
+            warmup=period.is_warmup(k),
+        ))
+        if result.replayed:
+            # The record exists from before an interruption; the restored twin needs its inputs.
+            self.c.twin.put_inputs(sim_id, result.inputs)
+        self.c.twin.advance(sim_id, expected_step=k)
+
+    # --- helpers -------------------------------------------------------------------------
+    def _run_create(self, spec: RunSpec, run_id: str) -> RunCreate:
+        p = spec.period
+        return RunCreate(
+            run_id=run_id, scenario=spec.scenario, year=spec.year, dataset=spec.dataset,
+            building_fingerprint=self.building.fingerprint(), code_version=CODE_VERSION,
+            config={
+                "start_local": p.start_local.isoformat(), "end_local": p.end_local.isoformat(),
+                "warmup_days": p.warmup_days, "sim_start_utc": p.sim_start_utc.isoformat(),
+                "n_steps": p.n_steps, "warmup_steps": p.warmup_steps,
+                "seed": self.options.seed, "tag": self.options.tag,
+                "sensor_noise_sigma_k": self.options.sensor_noise_sigma_k,
+                "scenario": scenario(spec.scenario).description,
+                "prior_run_id": self._prior_run_id(spec),
+            },
+        )
+
+    def _prior_run_id(self, spec: RunSpec) -> str | None:
+        off = scenario(spec.scenario).prior_offset
+        if off is None:
+            return None
+        prior = RunSpec("S0", spec.year + off, spec.period, spec.dataset)
+        return self.options.run_id(prior)
+
+    def _simulation(self, spec: RunSpec, state: RunState) -> Simulation:
+        if state.snapshot is not None:
+            return self._recover(spec, state)
+        return self._retry(lambda: self.c.twin.create_simulation(SimulationCreate(
+            dataset=spec.dataset, year=spec.year, start_utc=spec.period.sim_start_utc,
+            seed=self.options.seed, sensor_noise_sigma_k=self.options.sensor_noise_sigma_k)))
+
+    def _recover(self, spec: RunSpec, state: RunState) -> Simulation:
+        """The twin at the last snapshot: the same simulation if it still has it, else a new one."""
+        if state.snapshot is None:
+            return self._simulation(spec, state)
+        snap = Snapshot.model_validate(state.snapshot)
+
+        def restore() -> Simulation:
+            try:
+                return self.c.twin.restore(snap.simulation.id, snap)
+            except NotFound:
+                return self.c.twin.create_from_snapshot(snap)
+
+        return self._retry(restore)
+
+    def _retry(self, fn: Callable[[], T]) -> T:
+        """Call ``fn``, waiting out an unreachable service for up to ``retry_timeout_s``."""
+        deadline = time.monotonic() + self.retry_timeout_s
+        delay = 0.2
+        while True:
+            try:
+                return fn()
+            except Unavailable:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(delay)
+                delay = min(delay * 2, 2.0)

@@ -1,0 +1,87 @@
+"""The study (DESIGN §6): runs in dependency order, in parallel up to a worker count, then the
+report. Finished runs are reused; interrupted ones resume.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.orchestrator.datastore_io import read_study_inputs
+from services.orchestrator.report import StudyReport, write_study_report
+from services.orchestrator.runner import RunDriver, RunOptions
+from services.orchestrator.scenarios import RunSpec
+from shared.building import Building
+from shared.clients.datastore import DatastoreClient
+from shared.schemas.datastore import Run, RunStatus
+
+log = logging.getLogger("resems.orchestrator")
+
+
+@dataclass
+class StudyOutcome:
+    runs: dict[tuple[str, int], Run]
+    wall_time_s: float
+    run_wall_time_s: dict[str, float]
+    report: StudyReport | None = None
+
+
+def run_all(
+    specs: Sequence[RunSpec],
+    make_driver: Callable[[], RunDriver],
+    *,
+    workers: int = 2,
+) -> StudyOutcome:
+    """Run every spec once its ``needs`` have finished; at most ``workers`` at a time."""
+    t0 = time.monotonic()
+    done: dict[tuple[str, int], Run] = {}
+    wall: dict[str, float] = {}
+    pending = list(specs)
+    running: dict[Future[tuple[Run, float]], RunSpec] = {}
+
+    def job(spec: RunSpec) -> tuple[Run, float]:
+        start = time.monotonic()
+        run = make_driver().run(spec)
+        return run, time.monotonic() - start
+
+    with ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="run") as pool:
+        while pending or running:
+            ready = [s for s in pending if all(n in done for n in s.needs)]
+            for spec in ready[: max(0, workers - len(running))]:
+                pending.remove(spec)
+                running[pool.submit(job, spec)] = spec
+            if not running:
+                stuck = ", ".join(f"{s.scenario} {s.year}" for s in pending)
+                raise RuntimeError(f"runs wait for runs that cannot finish: {stuck}")
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                spec = running.pop(fut)
+                run, seconds = fut.result()   # a failed run stops the study with its error
+                if run.status is not RunStatus.finished:
+                    raise RuntimeError(f"run {run.run_id} stopped at step {run.last_step}")
+                done[spec.key] = run
+                wall[run.run_id] = seconds
+    return StudyOutcome(runs=done, wall_time_s=time.monotonic() - t0, run_wall_time_s=wall)
+
+
+def write_report(
+    outcome: StudyOutcome,
+    datastore: DatastoreClient,
+    building: Building,
+    out_dir: Path,
+    *,
+    title: str,
+    notes: Sequence[str] = (),
+) -> StudyReport:
+    """The study report from the datastore's records of the study's runs."""
+    run_ids = [r.run_id for r in outcome.runs.values()]
+    runs, frames = read_study_inputs(datastore, run_ids, building, delivered=True)
+    return write_study_report(runs, frames, out_dir, building, title=title, notes=notes)
+
+
+def quick_options(seed: int = 42) -> RunOptions:
+    return RunOptions(seed=seed, tag="quick")
