@@ -17,8 +17,15 @@ from services.orchestrator.processes import SERVICE_ORDER
 from shared.errors import EmsError
 from shared.settings import DEFAULT_PORTS
 
-console = Console()
-err_console = Console(stderr=True)
+
+def _out() -> Console:
+    # Built per command, so the terminal's width (COLUMNS) at call time counts.
+    return Console()
+
+
+def _err() -> Console:
+    return Console(stderr=True)
+
 
 EXIT_NOT_READY = 1
 EXIT_ERROR = 2
@@ -41,7 +48,7 @@ def _settings(data_dir: Path | None = None, **overrides: object):  # type: ignor
 
 
 def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
-    err_console.print(f"[red]error:[/red] {exc.detail}", highlight=False)
+    _err().print(f"[red]error:[/red] {exc.detail}", highlight=False)
     return typer.Exit(code)
 
 
@@ -58,7 +65,7 @@ def serve(
     from services.orchestrator.processes import ServiceSpec
 
     if service not in SERVICE_ORDER:
-        err_console.print(f"[red]error:[/red] unknown service {service!r}; "
+        _err().print(f"[red]error:[/red] unknown service {service!r}; "
                           f"known: {', '.join(SERVICE_ORDER)}")
         raise typer.Exit(EXIT_ERROR)
     spec = ServiceSpec.default(service, port)
@@ -79,7 +86,7 @@ def up(
 
     settings = _settings(data_dir, database_url=database_url, host=host,
                          ready_timeout_s=timeout)
-    with console.status("starting " + ", ".join(SERVICE_ORDER) + " …"):
+    with _out().status("starting " + ", ".join(SERVICE_ORDER) + " …"):
         try:
             handles = start_services(settings)
         except EmsError as exc:
@@ -89,10 +96,10 @@ def up(
         table.add_column(col)
     for name, proc in handles.services.items():
         table.add_row(name, proc.url, str(proc.pid), str(proc.log_file))
-    console.print(table)
-    console.print(f"store: {handles.database_url}")
-    console.print(f"state (with the API token): {handles.state_file}")
-    console.print("`ems status` checks them, `ems down` stops them.")
+    _out().print(table)
+    _out().print(f"store: {handles.database_url}")
+    _out().print(f"state (with the API token): {handles.state_file}")
+    _out().print("`ems status` checks them, `ems down` stops them.")
 
 
 def status(data_dir: DataDir = None) -> None:
@@ -105,7 +112,7 @@ def status(data_dir: DataDir = None) -> None:
     except EmsError as exc:
         raise _fail(exc) from None
     if handles is None:
-        err_console.print(f"no services started from {settings.data_dir.resolve()} "
+        _err().print(f"no services started from {settings.data_dir.resolve()} "
                           "(`ems up` starts them)")
         raise typer.Exit(EXIT_NOT_RUNNING)
     rows = service_status(handles)
@@ -121,7 +128,7 @@ def status(data_dir: DataDir = None) -> None:
         table.add_row(s.name, s.url, str(s.pid), mark(s.alive),
                       f"{mark(s.healthy)} {s.version or ''}", mark(s.ready),
                       "" if s.ready else detail)
-    console.print(table)
+    _out().print(table)
     if not all(s.ready for s in rows):
         raise typer.Exit(EXIT_NOT_READY)
 
@@ -139,11 +146,26 @@ def down(
     except EmsError as exc:
         raise _fail(exc) from None
     if handles is None:
-        console.print(f"nothing to stop in {settings.data_dir.resolve()}")
+        _out().print(f"nothing to stop in {settings.data_dir.resolve()}")
         return
     outcome = stop_services(handles, timeout_s=settings.stop_timeout_s)
     for name, what in outcome.items():
-        console.print(f"{name}: {what}")
+        _out().print(f"{name}: {what}")
+
+
+def env(data_dir: DataDir = None) -> None:
+    """Print `export EMS_...` lines for the stack `ems up` started: eval "$(ems env)"."""
+    import shlex
+
+    from services.orchestrator.processes import load_handles
+
+    settings = _settings(data_dir)
+    handles = load_handles(settings.data_dir)
+    if handles is None:
+        _err().print(f"no services started from {settings.data_dir.resolve()}")
+        raise typer.Exit(EXIT_NOT_RUNNING)
+    for key, value in handles.environment().items():
+        typer.echo(f"export {key}={shlex.quote(value)}")
 
 
 def report(
@@ -167,7 +189,7 @@ def report(
     from shared.clients.datastore import DatastoreClient
 
     if source not in ("prediction", "residual"):
-        err_console.print("[red]error:[/red] --source is prediction or residual")
+        _err().print("[red]error:[/red] --source is prediction or residual")
         raise typer.Exit(EXIT_ERROR)
     settings = _settings(data_dir)
     token = settings.api_token
@@ -182,7 +204,7 @@ def report(
     out_dir = out or settings.data_dir / "reports" / "-".join(runs)[:120]
     try:
         with DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s) as client:
-            with console.status("reading runs …") as st:
+            with _out().status("reading runs …") as st:
                 table, frames = read_study_inputs(
                     client, runs, building, delivered=delivered,
                     progress=lambda run_id: st.update(f"reading {run_id} …"),
@@ -191,7 +213,7 @@ def report(
                                         source=source)  # type: ignore[arg-type]
     except EmsError as exc:
         raise _fail(exc) from None
-    console.print(f"report: {result.report_md}")
+    _out().print(f"report: {result.report_md}")
 
 
 def register(app: typer.Typer) -> None:
@@ -201,4 +223,5 @@ def register(app: typer.Typer) -> None:
     app.command()(up)
     app.command()(status)
     app.command()(down)
+    app.command()(env)
     app.command()(report)

@@ -566,3 +566,55 @@ def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[S
                                  log_file=proc.log_file))
     return out
 
+
+
+# --- for `ems study`: use a running stack, or start one ------------------------------------
+
+
+@dataclass
+class Stack:
+    """Where the services are for a client, and whether this process started them."""
+
+    urls: ClientUrls
+    api_token: str | None
+    handles: ServiceHandles | None
+    started: bool
+
+    def close(self) -> None:
+        """Stop the services if this process started them (else leave them running)."""
+        if self.started and self.handles is not None:
+            stop_services(self.handles)
+
+
+def _all_ready(urls: Mapping[str, str], timeout_s: float) -> bool:
+    for url in urls.values():
+        with ServiceClient(url, timeout_s=timeout_s) as client:
+            if not client.is_ready():
+                return False
+    return True
+
+
+def connect_or_start(
+    settings: OrchestratorSettings | None = None, *, start: bool = True, probe_timeout_s: float = 2.0
+) -> Stack:
+    """The stack a client should talk to, in this order:
+
+    1. the one ``ems up`` recorded in ``<data_dir>/ems-up.json``, if all of it is ready;
+    2. the services at the ``EMS_*_URL`` settings (docker-compose, another host), if all
+       answer ready — with ``EMS_API_TOKEN`` as the token;
+    3. otherwise (``start=True``) a new stack started here; :meth:`Stack.close` stops it.
+    """
+    settings = settings or OrchestratorSettings()
+    handles = load_handles(settings.data_dir)
+    if handles is not None and all(p.alive() for p in handles.services.values()) and _all_ready(
+        {n: p.url for n, p in handles.services.items()}, probe_timeout_s
+    ):
+        return Stack(handles.client_urls(), handles.api_token, handles, started=False)
+    configured = {n: getattr(settings, f"{n}_url") for n in SERVICE_ORDER}
+    if _all_ready(configured, probe_timeout_s):
+        return Stack(ClientUrls(**{f"{n}_url": u for n, u in configured.items()}),
+                     settings.api_token, None, started=False)
+    if not start:
+        raise Unavailable("no running services found (`ems up` starts them)")
+    handles = start_services(settings)
+    return Stack(handles.client_urls(), handles.api_token, handles, started=True)
