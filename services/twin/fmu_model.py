@@ -315,6 +315,17 @@ def _fmt(value: float | int | bool) -> str:
     return repr(float(value))
 
 
+def start_values_text(building: Building) -> str:
+    """resources/start_values.txt: the parameters' start values, applied by fmi2Instantiate."""
+    code = {"Real": "R", "Integer": "I", "Boolean": "B"}
+    lines = []
+    for v in fmu_variables(building):
+        if v.causality == "parameter" and v.start is not None:
+            value = float(v.start)
+            lines.append(f"{code[v.type]} {v.vr} {value!r}")
+    return "\n".join(lines) + "\n"
+
+
 def model_description_xml(building: Building) -> str:
     """modelDescription.xml (FMI 2.0 co-simulation) of the twin for a building description."""
     variables = fmu_variables(building)
@@ -392,17 +403,21 @@ def assemble_fmu(building: Building, cache_dir: Path) -> AssembledFmu:
     from fmpy import read_model_description
 
     xml = model_description_xml(building)
+    starts = start_values_text(building)
     lib = binary_path().read_bytes()
-    key = hashlib.sha256(lib + xml.encode()).hexdigest()[:16]
+    key = hashlib.sha256(lib + xml.encode() + starts.encode()).hexdigest()[:16]
     target = Path(cache_dir) / key
     fmu_path = target / f"{MODEL_IDENTIFIER}.fmu"
     unzip_dir = target / "unzipped"
     if not (fmu_path.is_file() and (unzip_dir / "modelDescription.xml").is_file()):
         tmp = Path(cache_dir) / f".{key}.{uuid.uuid4().hex}"
         (tmp / "unzipped" / "binaries" / PLATFORM).mkdir(parents=True)
+        (tmp / "unzipped" / "resources").mkdir()
+        (tmp / "unzipped" / "resources" / "start_values.txt").write_text(starts)
         with zipfile.ZipFile(tmp / fmu_path.name, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", xml)
             zf.writestr(f"binaries/{PLATFORM}/{MODEL_IDENTIFIER}.so", lib)
+            zf.writestr("resources/start_values.txt", starts)
             zf.writestr("documentation/index.html",
                         "<html><body>resEMS digital twin, see DESIGN.md section 3.</body></html>")
         (tmp / "unzipped" / "modelDescription.xml").write_text(xml)

@@ -381,11 +381,67 @@ static void set_defaults(TwinState *s) {
     for (int i = 0; i < MAXZ; i++) { s->zp[i][ZP_C_TH] = 1.0; s->zp[i][ZP_AIR_FRACTION] = 0.2; }
 }
 
+/* FMI 2 requires the FMU's initial values to equal the start values of modelDescription.xml.
+ * Those come from the building description, so the assembler writes them to
+ * resources/start_values.txt ("R|I|B <value reference> <value>" per line) and they are
+ * applied here; an importer that sets no parameter gets the building's values. */
+static void percent_decode(char *s) {
+    char *o = s;
+    for (; *s; s++, o++) {
+        if (s[0] == '%' && s[1] && s[2]) {
+            char hex[3] = { s[1], s[2], 0 };
+            *o = (char)strtol(hex, NULL, 16);
+            s += 2;
+        } else {
+            *o = *s;
+        }
+    }
+    *o = 0;
+}
+
+static void load_start_values(TwinState *s, const char *resource_uri) {
+    char path[4096], line[256];
+    const char *p = resource_uri;
+    FILE *f;
+    if (p == NULL) return;
+    if (strncmp(p, "file://", 7) == 0) p += 7;
+    if (strncmp(p, "localhost/", 10) == 0) p += 9;
+    if (snprintf(path, sizeof path, "%s/start_values.txt", p) >= (int)sizeof path) return;
+    percent_decode(path);
+    f = fopen(path, "r");
+    if (f == NULL) return;
+    while (fgets(line, sizeof line, f) != NULL) {
+        char kind;
+        unsigned vr;
+        double value;
+        SlotKind slot_kind;
+        if (sscanf(line, " %c %u %lf", &kind, &vr, &value) != 3) continue;
+        if (kind == 'R') {
+            double *slot = real_slot(s, vr, &slot_kind);
+            if (slot == NULL || slot_kind == SLOT_OUTPUT) continue;
+            if (vr >= TWIN_VR_BETA_BASE && vr < TWIN_VR_BETA_BASE + MAXZ * MAXZ) {
+                unsigned idx = vr - TWIN_VR_BETA_BASE;
+                s->beta[idx / MAXZ][idx % MAXZ] = value;
+                s->beta[idx % MAXZ][idx / MAXZ] = value;
+            } else {
+                *slot = value;
+            }
+        } else if (kind == 'I') {
+            int32_t *slot = int_slot(s, vr);
+            if (slot != NULL) *slot = (int32_t)value;
+        } else if (kind == 'B') {
+            int32_t *slot = bool_slot(s, vr);
+            if (slot != NULL) *slot = value != 0.0;
+        }
+    }
+    fclose(f);
+}
+
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
                               fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
     Twin *t;
-    (void)fmuGUID; (void)fmuResourceLocation; (void)visible;
+    (void)fmuGUID; (void)visible;
     if (functions == NULL || fmuType != fmi2CoSimulation) return NULL;
     t = (Twin *)calloc(1, sizeof(Twin));
     if (t == NULL) return NULL;
@@ -395,6 +451,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     strcpy(t->instance_name, instanceName ? instanceName : "twin");
     t->logging_on = loggingOn ? 1 : 0;
     set_defaults(&t->s);
+    load_start_values(&t->s, fmuResourceLocation);
     return t;
 }
 
