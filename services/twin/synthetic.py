@@ -26,8 +26,8 @@ def synthetic_frame(building: Building, start_utc: pd.Timestamp, end_utc: pd.Tim
     step_no = np.round(t_h * 2).astype(np.int64)
     local = index.tz_convert(building.site.timezone)
     tod = (local.hour + local.minute / 60.0).to_numpy(float)
-    dow = local.dayofweek.to_numpy()
-    doy = local.dayofyear.to_numpy(float)
+    dow = local.day_of_week.to_numpy()
+    doy = local.day_of_year.to_numpy(float)
     workday = dow < 5
     # noise from a hash of the step number, so any span gives the same value at a timestamp
     rng_u = np.array([np.random.default_rng([seed, int(s) % (2**32)]).standard_normal(2)
