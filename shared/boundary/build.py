@@ -120,12 +120,12 @@ def build_year(year: int, seed: int, building: Building) -> pd.DataFrame:
 
     servers = [z for z in building.zones if z.kind == ZoneKind.server]
     server_kw = np.column_stack([
-        load.server_load_kw(index, z.server_mean_kw, workday, tod,
-                            _rng(seed, year, _STREAM_SERVER + j))
+        load.server_load_kw(index, z.server_mean_kw, workday, tod, year, seed,
+                            _STREAM_SERVER + j)
         for j, z in enumerate(servers)]) if servers else np.zeros((index.size, 0))
     hol = holiday_dates(range(year - 1, year + 2), building.site.holiday_subdivision)
     total_kw = load.total_load_kw(index, building.plant.mean_load_kw, server_kw, hol, tz,
-                                  _rng(seed, year, _STREAM_LOAD))
+                                  year, seed, _STREAM_LOAD)
     df["p_dem_kw"] = -total_kw
     for j in range(server_kw.shape[1]):
         df[server_column(j)] = -server_kw[:, j]

@@ -6,12 +6,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from shared.boundary import importer
-from shared.boundary.store import dataset_name, load_year
+from shared.boundary.store import DatasetMeta, dataset_name, load_year
+from shared.boundary.weather import reference_monthly_means_degc
 from shared.building import load_building
 from shared.errors import EmsError
 from shared.settings import ServiceSettings
@@ -49,7 +51,7 @@ def build(year: int = typer.Option(..., "--year", help="local calendar year"),
         _fail(exc)
     console.print(f"{name}/{year}: {len(df)} rows in {time.perf_counter() - t0:.2f} s "
                   f"→ {root / 'datasets' / name}")
-    _summary(df, meta, building.plant.pv_peak_kwp)
+    _summary(df, meta, building.plant.pv_peak_kwp, building.site.timezone)
 
 
 @app.command("import")
@@ -83,13 +85,11 @@ def show(name: str = typer.Argument(...), year: int = typer.Argument(...),
         df, meta = load_year(name, year, root, building=building, build_missing=False)
     except EmsError as exc:
         _fail(exc)
-    _summary(df, meta, building.plant.pv_peak_kwp)
+    _summary(df, meta, building.plant.pv_peak_kwp, building.site.timezone)
 
 
-def _summary(df, meta, pv_peak_kwp: float) -> None:
-    from shared.boundary.weather import reference_monthly_means_degc
-
-    local_month = df.index.tz_convert("Europe/Berlin").month
+def _summary(df: pd.DataFrame, meta: DatasetMeta, pv_peak_kwp: float, tz: str) -> None:
+    local_month = df.index.tz_convert(tz).month
     monthly = df.groupby(local_month).agg(theta=("theta_air_degc", "mean"),
                                           load=("p_dem_kw", "mean"), pv=("p_pv_kw", "sum"))
     ref = reference_monthly_means_degc()

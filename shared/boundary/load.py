@@ -16,6 +16,9 @@ import datetime as dt
 import numpy as np
 import pandas as pd
 from demandlib.bdew import G25
+from scipy.signal import lfilter
+
+from shared.boundary.weather import CHAIN_EPOCH_YEAR
 
 LOAD_SOURCE = "BDEW 2025 standard load profile G25 (demandlib 0.2.2), holidays package (HE)"
 LOAD_NOISE_PHI = 0.9          # AR(1) coefficient per half-hour [-]
@@ -28,15 +31,25 @@ SERVER_NOISE_PHI = 0.95
 SERVER_NOISE_SIGMA = 0.03
 WORK_START_H = 7.0
 WORK_END_H = 18.0
+DRIFT_EPOCH = pd.Timestamp("2000-01-01", tz="UTC")
+STEPS_PER_DAY = 48
 
 
-def ar1(n: int, phi: float, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """A stationary AR(1) series x(k) = φ·x(k−1) + e(k) with std(x) = ``sigma``."""
-    e = rng.standard_normal(n) * sigma * np.sqrt(1.0 - phi**2)
-    x = np.empty(n)
-    x[0] = rng.standard_normal() * sigma
-    for k in range(1, n):  # n = 17568 at most: a plain loop is fast enough
-        x[k] = phi * x[k - 1] + e[k]
+def ar1_continuous(year: int, seed: int, stream: int, phi: float, sigma: float) -> np.ndarray:
+    """The AR(1) series of local ``year``, part of one series running from CHAIN_EPOCH_YEAR.
+
+    Year y's innovations come from ``default_rng([seed, y, stream])``; the state carries over
+    New Year, so consecutive years join like any two half-hours. Cost: one normal draw per
+    half-hour since the epoch (~10 ms).
+    """
+    gain = sigma * np.sqrt(1.0 - phi**2)
+    state = np.random.default_rng([seed, stream]).standard_normal() * sigma
+    x = np.empty(0)
+    for y in range(CHAIN_EPOCH_YEAR, year + 1):
+        n = STEPS_PER_DAY * (dt.date(y + 1, 1, 1) - dt.date(y, 1, 1)).days  # DST shifts cancel
+        e = np.random.default_rng([seed, y, stream]).standard_normal(n) * gain
+        x, _ = lfilter([1.0], [1.0, -phi], e, zi=[phi * state])
+        state = x[-1]
     return x
 
 
@@ -53,22 +66,25 @@ def g25_shape(index: pd.DatetimeIndex, holidays: set[dt.date], tz: str) -> np.nd
 
 
 def server_load_kw(index: pd.DatetimeIndex, mean_kw: float, is_workday: np.ndarray,
-                   tod_h: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """One server load [kW, ≥ 0] with a weekly pattern, slow drift and noise; mean = mean_kw."""
-    n = index.size
+                   tod_h: np.ndarray, year: int, seed: int, stream: int) -> np.ndarray:
+    """One server load [kW, ≥ 0] with a weekly pattern, slow drift and noise; mean = mean_kw.
+
+    The drift (a sine of random phase, period 120 d, counted from 2000-01-01) and the AR(1)
+    noise run on across years, so a span over New Year has no jump.
+    """
     daytime = is_workday & (tod_h >= WORK_START_H) & (tod_h < WORK_END_H)
     weekly = 1.0 + SERVER_WEEKLY_AMPLITUDE * (daytime - daytime.mean())
-    days = (index - index[0]) / pd.Timedelta(days=1)
-    phase = rng.uniform(0, 2 * np.pi)
-    drift = SERVER_DRIFT_AMPLITUDE * np.sin(2 * np.pi * np.asarray(days, float)
-                                            / SERVER_DRIFT_PERIOD_DAYS + phase)
-    noise = ar1(n, SERVER_NOISE_PHI, SERVER_NOISE_SIGMA, rng)
+    days = np.asarray((index - DRIFT_EPOCH) / pd.Timedelta(days=1), float)
+    phase = np.random.default_rng([seed, stream]).uniform(0, 2 * np.pi)
+    drift = SERVER_DRIFT_AMPLITUDE * np.sin(2 * np.pi * days / SERVER_DRIFT_PERIOD_DAYS + phase)
+    noise = ar1_continuous(year, seed, stream, SERVER_NOISE_PHI, SERVER_NOISE_SIGMA)
     s = np.clip(weekly + drift + noise, NOISE_FLOOR, None)
     return mean_kw * s / s.mean()
 
 
 def total_load_kw(index: pd.DatetimeIndex, mean_total_kw: float, servers_kw: np.ndarray,
-                  holidays: set[dt.date], tz: str, rng: np.random.Generator) -> np.ndarray:
+                  holidays: set[dt.date], tz: str, year: int, seed: int,
+                  stream: int) -> np.ndarray:
     """Total load L = L_rest + Σ servers [kW, ≥ 0], mean(L) = ``mean_total_kw``.
 
     ``servers_kw`` is (T, n_server). L_rest is G25-shaped with AR(1) multiplicative noise,
@@ -79,8 +95,8 @@ def total_load_kw(index: pd.DatetimeIndex, mean_total_kw: float, servers_kw: np.
     if rest_mean <= 0:
         raise ValueError("server loads exceed the mean total load")
     shape = g25_shape(index, holidays, tz)
-    noise = np.clip(1.0 + ar1(index.size, LOAD_NOISE_PHI, LOAD_NOISE_SIGMA, rng), NOISE_FLOOR,
-                    None)
+    noise = np.clip(1.0 + ar1_continuous(year, seed, stream, LOAD_NOISE_PHI, LOAD_NOISE_SIGMA),
+                    NOISE_FLOOR, None)
     rest = shape * noise
     rest = rest * rest_mean / rest.mean()
     return rest + servers_total

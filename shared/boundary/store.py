@@ -34,7 +34,7 @@ from shared.boundary import weather
 from shared.boundary.build import GENERATOR_VERSION, build_year, column_units
 from shared.boundary.calendar import STEP, year_index
 from shared.building import Building, load_building
-from shared.errors import CorruptArtifact, InvalidInput, NotFound
+from shared.errors import Conflict, CorruptArtifact, InvalidInput, NotFound
 
 DATASETS_DIR = "datasets"
 FILE_MODE = 0o644
@@ -188,7 +188,10 @@ def load_year(name: str, year: int, data_dir: Path, *, building: Building | None
 
     The parquet's SHA-256 is checked against the metadata (:class:`CorruptArtifact` if not).
     Results are cached in memory per process (keyed by path and file time); callers get a
-    copy.
+    copy. Given a ``building`` whose zones need other columns than the stored ones (another
+    number of server zones, other zone names), raises :class:`Conflict`. Other changes to the
+    description (prices, weights) do not invalidate a data set; its metadata records the
+    fingerprint it was built with.
     """
     parquet_path, meta_path = _paths(name, year, data_dir)
     if not (parquet_path.exists() and meta_path.exists()):
@@ -214,6 +217,13 @@ def load_year(name: str, year: int, data_dir: Path, *, building: Building | None
             _CACHE[key] = (df, meta, stamp)
     else:
         df, meta = hit[0], hit[1]
+    if building is not None:
+        expected = list(column_units(building))
+        if list(df.columns) != expected:
+            raise Conflict(f"data set {name!r} {year} was made for another building description "
+                           f"(fingerprint {meta.building_fingerprint}): its columns differ from "
+                           f"the ones this building needs; use another name or data directory",
+                           name=name, year=year)
     return df.copy(), meta.model_copy()
 
 

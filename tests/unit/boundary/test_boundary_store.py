@@ -19,7 +19,7 @@ from shared.boundary.store import (
     load_year,
     parquet_bytes,
 )
-from shared.errors import CorruptArtifact, InvalidInput, NotFound
+from shared.errors import Conflict, CorruptArtifact, InvalidInput, NotFound
 
 NAME = "synthetic-seed42"
 
@@ -76,6 +76,10 @@ def test_span_across_a_year_boundary_is_continuous(year_2023, year_2022, data_di
     dtheta = np.abs(np.diff(span.theta_air_degc.to_numpy()))
     boundary = span.index.get_loc(pd.Timestamp("2022-12-31 23:00", tz="UTC"))
     assert dtheta[boundary - 1] <= np.percentile(dtheta, 99)
+    # so do the load noise and the server drift and noise
+    for col in ("p_dem_kw", "p_server_1_kw", "p_server_2_kw"):
+        step = np.abs(np.diff(span[col].to_numpy()))
+        assert step[boundary - 1] <= np.percentile(step, 99), col
 
 
 def test_span_is_quick_when_cached(year_2023, year_2022, data_dir, building):
@@ -107,6 +111,18 @@ def test_tampered_file_is_rejected(year_2023, data_dir, tmp_path, building):
     clear_cache()
     with pytest.raises(CorruptArtifact, match="does not match its metadata"):
         load_year(NAME, 2023, tmp_path, building=building)
+
+
+def test_a_building_with_other_zones_conflicts(year_2023, data_dir, building):
+    zones = [z for z in building.zones if z.name != "server_2"]
+    couplings = [c for c in building.couplings if "server_2" not in (c.a, c.b)]
+    other = building.model_copy(update={
+        "zones": zones, "couplings": couplings,
+        "plant": building.plant.model_copy(update={"server_loads_mean_kw": [30.0]}),
+        "initial_state": building.initial_state.model_copy(
+            update={"theta_degc": building.initial_state.theta_degc[:-1]})})
+    with pytest.raises(Conflict, match="another building description"):
+        load_year(NAME, 2023, data_dir, building=other)
 
 
 def test_unknown_names(tmp_path, building):

@@ -12,7 +12,7 @@ import pytest
 from shared.boundary import latent
 from shared.boundary.build import column_units
 from shared.boundary.calendar import calendar_features, year_index
-from shared.boundary.load import ar1, g25_shape
+from shared.boundary.load import ar1_continuous, g25_shape
 
 BERLIN = ZoneInfo("Europe/Berlin")
 STEP_H = 0.5
@@ -109,10 +109,23 @@ def test_load_follows_g25(df, building):
     assert weekday_mean > 1.3 * sunday_mean
 
 
-def test_ar1_has_the_stated_statistics():
-    x = ar1(200_000, 0.9, 0.05, np.random.default_rng(1))
-    assert x.std() == pytest.approx(0.05, rel=0.03)
-    assert np.corrcoef(x[:-1], x[1:])[0, 1] == pytest.approx(0.9, abs=0.01)
+def test_ar1_matches_a_hand_loop_and_runs_on_over_new_year():
+    phi, sigma = 0.9, 0.05
+    # independent: the recursion written out, from the epoch year 2000
+    x = np.random.default_rng([1, 3]).standard_normal() * sigma
+    series = {}
+    for y in (2000, 2001, 2002):
+        e = np.random.default_rng([1, y, 3]).standard_normal(len(year_index(y)))
+        out = np.empty(e.size)
+        for k in range(e.size):
+            x = phi * x + sigma * np.sqrt(1 - phi**2) * e[k]
+            out[k] = x
+        series[y] = out
+    for y in (2001, 2002):
+        np.testing.assert_allclose(ar1_continuous(y, 1, 3, phi, sigma), series[y], atol=1e-12)
+    joined = np.concatenate(list(series.values()))
+    assert joined.std() == pytest.approx(sigma, rel=0.1)
+    assert np.corrcoef(joined[:-1], joined[1:])[0, 1] == pytest.approx(phi, abs=0.01)
 
 
 def test_pv_yield_is_plausible(df, building):
