@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from services.orchestrator.processes import SERVICE_ORDER
+from services.orchestrator.settings import OrchestratorSettings
 from shared.errors import EmsError
 from shared.settings import DEFAULT_PORTS
 
@@ -37,9 +38,7 @@ DataDir = Annotated[
 ]
 
 
-def _settings(data_dir: Path | None = None, **overrides: object):  # type: ignore[no-untyped-def]
-    from services.orchestrator.settings import OrchestratorSettings
-
+def _settings(data_dir: Path | None = None, **overrides: object) -> OrchestratorSettings:
     base = OrchestratorSettings()
     changes = {k: v for k, v in overrides.items() if v is not None}
     if data_dir is not None:
@@ -176,8 +175,9 @@ def report(
         str | None, typer.Option(help="datastore URL (default: `ems up`'s, else EMS_DATASTORE_URL)")
     ] = None,
     delivered: Annotated[
-        bool, typer.Option(help="energy KPIs from the delivered power (reads full records)")
-    ] = True,
+        bool, typer.Option(help="energy KPIs from the delivered power (reads the full step "
+                                "records: slow for year-long runs); default: the plan")
+    ] = False,
     source: Annotated[str, typer.Option(help="r(k): prediction | residual")] = "prediction",
     title: Annotated[str, typer.Option(help="report title")] = "resEMS study report",
 ) -> None:
@@ -202,17 +202,19 @@ def report(
             url = settings.datastore_url
     building = load_building(settings.building_file)
     out_dir = out or settings.data_dir / "reports" / "-".join(runs)[:120]
+    client = DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s)
     try:
-        with DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s) as client:
-            with _out().status("reading runs …") as st:
-                table, frames = read_study_inputs(
-                    client, runs, building, delivered=delivered,
-                    progress=lambda run_id: st.update(f"reading {run_id} …"),
-                )
-            result = write_study_report(table, frames, out_dir, building, title=title,
-                                        source=source)  # type: ignore[arg-type]
+        with _out().status("reading runs …") as st:
+            table, frames = read_study_inputs(
+                client, runs, building, delivered=delivered,
+                progress=lambda run_id: st.update(f"reading {run_id} …"),
+            )
+        result = write_study_report(table, frames, out_dir, building, title=title,
+                                    source=source)  # type: ignore[arg-type]
     except EmsError as exc:
         raise _fail(exc) from None
+    finally:
+        client.close()
     _out().print(f"report: {result.report_md}")
 
 

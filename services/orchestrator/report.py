@@ -366,6 +366,17 @@ def write_study_report(
     return StudyReport(out_dir=out, report_md=report, files=files, tables=t)
 
 
+def _power_source(kpis: pd.DataFrame) -> str:
+    steps = int(kpis["n_steps"].sum()) if len(kpis) else 0
+    planned = int(kpis["n_planned_fallback"].sum()) if len(kpis) else 0
+    if steps == 0 or planned == steps:
+        return "from the controller's planned power (no delivered power was read)"
+    if planned == 0:
+        return "from the power the plant delivered"
+    return (f"from the power the plant delivered ({planned} of {steps} steps, where no "
+            "delivery was recorded, from the controller's plan)")
+
+
 def _report_text(title: str, t: StudyTables, pivot: pd.DataFrame, building: Building,
                  source: ErrorSource, notes: Sequence[str]) -> str:
     error_def = {
@@ -423,8 +434,8 @@ def _report_text(title: str, t: StudyTables, pivot: pd.DataFrame, building: Buil
         "",
         "## Energy and cost",
         "",
-        "Per run over the evaluated steps, from the power the plant delivered (the plan where "
-        "no delivery was recorded): grid import and export, gas for boilers (Q_rad/η_boiler) "
+        f"Per run over the evaluated steps, {_power_source(t.kpis)}: grid import and export, "
+        "gas for boilers (Q_rad/η_boiler) "
         "and CHP (P_chp/η_chp,el), the largest import, and cost with the building's prices "
         f"(gas {building.prices.c_gas_eur_per_kwh:g} €/kWh, import "
         f"{building.prices.c_buy_eur_per_kwh:g} €/kWh, export "

@@ -93,7 +93,11 @@ def _settings(data_dir: Path | None) -> OrchestratorSettings:
 def run(
     scenario: Annotated[str, typer.Option(help="S0 … S5")] = "S0",
     year: Annotated[int, typer.Option(help="evaluation year")] = 2023,
-    days: Annotated[int | None, typer.Option(help="only the first N days of the year")] = None,
+    days: Annotated[int | None, typer.Option(min=1, max=366,
+                                             help="only N days (from --start)")] = None,
+    start: Annotated[str | None, typer.Option(help="first evaluated day, YYYY-MM-DD (local); "
+                                                   "default 1 January")] = None,
+    warmup_days: Annotated[float, typer.Option(min=0, max=30, help="warm-up days")] = 7.0,
     quick: Annotated[bool, typer.Option(help="the quick study's short period")] = False,
     resume: Annotated[str | None, typer.Option(help="continue this run id")] = None,
     seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
@@ -116,9 +120,12 @@ def run(
                 tz = ZoneInfo(building.site.timezone)
                 if quick:
                     period, tag = quick_period(year, building.site.timezone), "quick"
-                elif days is not None:
-                    start = datetime(year, 1, 1, tzinfo=tz)
-                    period, tag = Period(start, start + timedelta(days=days)), f"{days}d"
+                elif days is not None or start is not None:
+                    first = (datetime.fromisoformat(start).replace(tzinfo=tz) if start
+                             else datetime(year, 1, 1, tzinfo=tz))
+                    n_days = days if days is not None else 365
+                    period = Period(first, first + timedelta(days=n_days), warmup_days)
+                    tag = f"{first:%m%d}-{n_days}d"
                 else:
                     period, tag = year_period(year, building.site.timezone), "full"
                 from services.orchestrator.runner import RunOptions
