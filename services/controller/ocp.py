@@ -22,7 +22,14 @@ import cvxpy as cp
 import numpy as np
 
 from shared.building import Building, Prices
-from shared.model import DiscreteModel, discrete_model, q_other_kw
+from shared.model import (
+    DiscreteModel,
+    discrete_model,
+    predict_horizon,
+    q_other_kw,
+    stack_disturbances,
+    stack_inputs,
+)
 
 POWER_SCALE_KW = 100.0
 """One unit of a power variable [kW]."""
@@ -36,7 +43,7 @@ SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
              "eps_duality_gap_abs": 1e-7, "eps_duality_gap_rel": 1e-8, "max_iter": 250},
     "CLARABEL": {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 200},
     # OSQP reaches 1e-4 only through solution polishing; without it ~1e-3 (see the benchmark)
-    "OSQP": {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iter": 20_000, "polish": True},
+    "OSQP": {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iter": 20_000, "polishing": True},
     "HIGHS": {},
     "GUROBI": {"BarConvTol": 1e-10, "OutputFlag": 0},
 }
@@ -129,6 +136,8 @@ class OcpResult:
     overhead_time_s: float | None = None  # cvxpy: parameters → data, interface, unpacking
     wall_time_s: float = 0.0
     error: str | None = None
+    solver_objective: float | None = None  # J as the solver reported it
+    consistency_change: float | None = None  # largest repair by consistent_plan [kW or K]
 
 
 class OcpProblem:
@@ -299,18 +308,23 @@ class OcpProblem:
             wall_time_s=wall,
         )
         if ok:
-            result.plan = self._plan(inputs)
+            result.plan, result.consistency_change = self._plan(inputs)
             result.cost_terms = cost_terms(self.building, result.plan, inputs, self.N)
-            result.objective = float(self.problem.value)
+            result.solver_objective = float(self.problem.value)
+            result.objective = result.cost_terms["objective"]
         return result
 
-    def _plan(self, inputs: OcpInputs) -> OcpPlan:
+    def _plan(self, inputs: OcpInputs) -> tuple[OcpPlan, float]:
+        """The solution in physical units, made exactly consistent (see :func:`consistent_plan`).
+
+        Returns the plan and the largest change the consistency step made [kW or K].
+        """
         ps, es = POWER_SCALE_KW, ENERGY_SCALE_KWH
         b = self.building
         theta = np.vstack([np.asarray(inputs.theta_degc, float)[None, :],
                            self.v_dev.value + b.ocp.theta_set_degc])
         e = np.concatenate([[float(inputs.e_bat_kwh)], self.v_e.value * es])
-        return OcpPlan(
+        raw = OcpPlan(
             q_heat_kw=self.v_qh.value * ps,
             q_cool_kw=self.v_qc.value * ps,
             p_bat_kw=self.v_pbat.value * ps,
@@ -321,6 +335,48 @@ class OcpProblem:
             theta_degc=theta,
             e_bat_kwh=e,
         )
+        plan = consistent_plan(b, self.model, self.q_other_kw, raw, inputs)
+        change = max(
+            float(np.max(np.abs(getattr(plan, f) - getattr(raw, f))))
+            for f in ("q_heat_kw", "q_cool_kw", "p_bat_kw", "p_chp_kw", "q_rad_kw",
+                      "p_import_kw", "p_export_kw", "theta_degc", "e_bat_kwh")
+        )
+        return plan, change
+
+
+def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarray,
+                    plan: OcpPlan, inputs: OcpInputs) -> OcpPlan:
+    """Make a solver's plan satisfy the equations exactly, not only to the solver's tolerance.
+
+    Inputs are clipped to their bounds; the boiler heat closes the heat coupling (CHP reduced
+    if it would have to be negative); the battery energy, the grid power (split into import
+    and export) and the zone temperatures follow from the model's equations. For the interior
+    point solvers the changes are ~1e-9; for OSQP they are up to its tolerance.
+    """
+    plant, ts_h = building.plant, building.ocp.ts_h
+    bi = building.building_idx
+    qh = np.clip(plan.q_heat_kw, 0.0, building.vector("q_heat_max_kw")[bi])
+    qc = np.clip(plan.q_cool_kw, -building.vector("q_cool_max_kw"), 0.0)
+    heat = qh.sum(axis=1)
+    p_chp = np.clip(plan.p_chp_kw, 0.0, np.minimum(plant.p_chp_max_kw, plant.c_cur * heat))
+    q_rad = heat - p_chp / plant.c_cur
+    p_bat = np.clip(plan.p_bat_kw, -plant.p_bat_max_kw, plant.p_bat_max_kw)
+    e = np.empty(p_bat.size + 1)
+    e[0] = inputs.e_bat_kwh
+    for n in range(p_bat.size):
+        p_bat[n] = np.clip(p_bat[n], (plant.e_bat_min_kwh - e[n]) / ts_h,
+                           (plant.e_bat_max_kwh - e[n]) / ts_h)
+        e[n + 1] = e[n] + p_bat[n] * ts_h
+    p_grid = (p_bat - p_chp - qc.sum(axis=1) / plant.eer_cooling
+              - np.asarray(inputs.p_dem_kw) - np.asarray(inputs.p_pv_kw))
+    u = stack_inputs(qh, qc)
+    d = stack_disturbances(np.asarray(inputs.theta_air_degc), q_other)
+    eps = (np.zeros((p_bat.size, building.n_zones)) if inputs.eps_tilde_k is None
+           else np.asarray(inputs.eps_tilde_k))
+    theta = predict_horizon(model, np.asarray(inputs.theta_degc, float), u, d, eps)
+    return OcpPlan(q_heat_kw=qh, q_cool_kw=qc, p_bat_kw=p_bat, p_chp_kw=p_chp, q_rad_kw=q_rad,
+                   p_import_kw=np.maximum(p_grid, 0.0), p_export_kw=np.maximum(-p_grid, 0.0),
+                   theta_degc=theta, e_bat_kwh=e)
 
 
 def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: int) -> dict[str, float]:
