@@ -64,6 +64,31 @@ def check_frame(frame: pd.DataFrame, building: Building, dataset: str) -> None:
                            dataset=dataset)
 
 
+class BoundaryBlock:
+    """A boundary frame as numpy columns, for fast per-step access by the service."""
+
+    def __init__(self, frame: pd.DataFrame, building: Building) -> None:
+        self.times = [t.to_pydatetime() for t in frame.index]
+        self.cols = {c: frame[c].to_numpy(float) for c in required_columns(building)}
+        self.servers = np.column_stack(
+            [self.cols[server_feature_name(j)] for j in range(len(building.server_idx))]
+        ) if len(building.server_idx) else np.zeros((len(frame), 0))
+        self.facades = np.column_stack([self.cols[facade_column(z)] for z in building.zone_names])
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    def row(self, i: int) -> BoundaryRow:
+        c = self.cols
+        return BoundaryRow(
+            theta_air_degc=float(c["theta_air_degc"][i]),
+            theta_ground_degc=float(c["theta_ground_degc"][i]),
+            p_dem_kw=float(c["p_dem_kw"][i]), p_pv_kw=float(c["p_pv_kw"][i]),
+            occupancy=float(c["occupancy"][i]),
+            p_server_kw=self.servers[i].copy(), irr_facade_w_m2=self.facades[i].copy(),
+        )
+
+
 def boundary_row(frame: pd.DataFrame, position: int, building: Building) -> BoundaryRow:
     """The engine's boundary signals from row ``position`` of a boundary frame."""
     row = frame.iloc[position]

@@ -24,15 +24,13 @@ import uuid
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
-import numpy as np
 import pandas as pd
 
-from services.twin.boundary import BoundarySource, boundary_row, check_frame
+from services.twin.boundary import BoundaryBlock, BoundarySource, check_frame
 from services.twin.engine import EngineFactory, EngineOptions, TwinEngine
 from services.twin.points import validate_inputs
 from shared.building import Building
 from shared.errors import Conflict, InvalidInput, NotFound
-from shared.features import server_feature_name
 from shared.schemas.gateway import (
     Delivered,
     Forecast,
@@ -50,7 +48,7 @@ PAST_STEPS = 2  # θ_air at k−2, k−1 for the estimator's lagged features (DE
 class _Sim:
     info: Simulation
     engine: TwinEngine
-    frame: pd.DataFrame
+    frame: BoundaryBlock
     frame_start_step: int
     pending: Inputs | None = None
     last_advanced_from: int | None = None
@@ -79,7 +77,7 @@ class SimulationManager:
     def _time(self, info: Simulation, step: int) -> pd.Timestamp:
         return pd.Timestamp(info.start_utc) + step * self.ts
 
-    def _load(self, info: Simulation, first_step: int, last_step: int) -> tuple[pd.DataFrame, int]:
+    def _load(self, info: Simulation, first_step: int, last_step: int) -> tuple[BoundaryBlock, int]:
         """Boundary rows for steps first_step..last_step−1 (first_step clipped for the past)."""
         try:
             frame = self.boundary.load_span(info.dataset, self._time(info, first_step),
@@ -87,20 +85,27 @@ class SimulationManager:
         except (NotFound, InvalidInput) as exc:
             raise InvalidInput(f"boundary data unavailable: {exc.detail}", dataset=info.dataset) from exc
         check_frame(frame, self.building, info.dataset)
-        return frame, first_step
+        return BoundaryBlock(frame, self.building), first_step
 
-    def _rows(self, sim: _Sim, first: int, last: int) -> pd.DataFrame:
-        """Boundary rows for steps first..last−1, loading a new chunk when needed."""
+    def _load_chunk(self, info: Simulation, first: int, last: int) -> tuple[BoundaryBlock, int]:
+        """Like ``_load`` but with the lagged past before ``first`` where the data set has it."""
+        try:
+            return self._load(info, first - PAST_STEPS, last)
+        except InvalidInput:  # the data set may begin at ``first``
+            return self._load(info, first, last)
+
+    def _rows(self, sim: _Sim, first: int, last: int) -> slice:
+        """Positions in ``sim.frame`` of steps first..last−1, loading a new chunk when needed."""
         have_first, have_last = sim.frame_start_step, sim.frame_start_step + len(sim.frame)
         if first < have_first or last > have_last:
-            sim.frame, sim.frame_start_step = self._load(
+            sim.frame, sim.frame_start_step = self._load_chunk(
                 sim.info, first, max(last, first + self.chunk_steps))
         i0 = first - sim.frame_start_step
-        return sim.frame.iloc[i0:i0 + (last - first)]
+        return slice(i0, min(i0 + (last - first), len(sim.frame)))
 
     def _new_sim(self, info: Simulation, options: EngineOptions) -> _Sim:
         first = info.step
-        frame, first = self._load(info, first, first + self.chunk_steps)
+        frame, first = self._load_chunk(info, first, first + self.chunk_steps)
         engine = self.engine_factory(self.building, options)
         return _Sim(info=info, engine=engine, frame=frame, frame_start_step=first)
 
@@ -171,9 +176,10 @@ class SimulationManager:
         sim = self._get(sim_id)
         with sim.lock:
             k = sim.info.step
-            row = self._rows(sim, k, k + 1).iloc[0]
+            i = self._rows(sim, k, k + 1).start
+            row = sim.frame.row(i)
             out = sim.engine.outputs()
-        servers = [float(row[server_feature_name(j)]) for j in range(len(self.building.server_idx))]
+        servers = [float(v) for v in row.p_server_kw]
         delivered = None
         if out.delivered is not None:
             d = out.delivered
@@ -183,9 +189,9 @@ class SimulationManager:
                                   p_grid_kw=d.p_grid_kw)
         return Measurement(step=k, time_utc=sim.info.time_utc,
                            theta_degc=[float(v) for v in out.theta_degc], e_bat_kwh=out.e_bat_kwh,
-                           theta_air_degc=float(row["theta_air_degc"]),
-                           p_dem_kw=float(row["p_dem_kw"]), p_server_kw=servers,
-                           p_pv_kw=float(row["p_pv_kw"]), delivered=delivered)
+                           theta_air_degc=row.theta_air_degc,
+                           p_dem_kw=row.p_dem_kw, p_server_kw=servers,
+                           p_pv_kw=row.p_pv_kw, delivered=delivered)
 
     def put_inputs(self, sim_id: str, inputs: Inputs) -> Simulation:
         sim = self._get(sim_id)
@@ -213,11 +219,14 @@ class SimulationManager:
                 raise Conflict(f"the simulation is at step {k}, not {expected_step}", step=k)
             if sim.pending is None:
                 raise Conflict(f"no inputs were written for step {k}; PUT them first", step=k)
-            rows = self._rows(sim, k, k + 2)  # k for the step, k+1 for the next measurement
-            if len(rows) < 2:
+            try:
+                rows = self._rows(sim, k, k + 2)  # k for the step, k+1 for the next measurement
+            except InvalidInput as exc:
+                raise Conflict(f"cannot advance past step {k}: {exc.detail}", step=k) from exc
+            if rows.stop - rows.start < 2:
                 raise Conflict(f"the data set ends before step {k + 1}", step=k)
             command = validate_inputs(self.building, sim.pending)
-            sim.engine.step(boundary_row(rows, 0, self.building), command, self.building.ocp.ts_s)
+            sim.engine.step(sim.frame.row(rows.start), command, self.building.ocp.ts_s)
             new_time = self._time(sim.info, k + 1).to_pydatetime()
             sim.info = sim.info.model_copy(update={"step": k + 1, "time_utc": new_time})
             sim.pending = None
@@ -232,22 +241,21 @@ class SimulationManager:
         with sim.lock:
             k = sim.info.step
             rows = self._rows(sim, k, k + horizon)
-            if len(rows) < horizon:
+            if rows.stop - rows.start < horizon:
                 raise InvalidInput(f"the data set ends before step {k + horizon - 1}",
                                    field="horizon")
             past = self._past_theta(sim, k)
-        n_server = len(self.building.server_idx)
-        servers = np.column_stack([rows[server_feature_name(j)].to_numpy(float)
-                                   for j in range(n_server)]) if n_server else np.zeros((horizon, 0))
+            block = sim.frame
+        c = block.cols
         return Forecast(
             start_step=k,
-            time_utc=[t.to_pydatetime() for t in rows.index],
-            theta_air_degc=rows["theta_air_degc"].astype(float).tolist(),
-            p_dem_kw=rows["p_dem_kw"].astype(float).tolist(),
-            p_server_kw=servers.tolist(),
-            p_pv_kw=rows["p_pv_kw"].astype(float).tolist(),
-            tod_h=rows["tod_h"].astype(float).tolist(),
-            dow=[int(v) for v in rows["dow"]],
+            time_utc=block.times[rows],
+            theta_air_degc=c["theta_air_degc"][rows].tolist(),
+            p_dem_kw=c["p_dem_kw"][rows].tolist(),
+            p_server_kw=block.servers[rows].tolist(),
+            p_pv_kw=c["p_pv_kw"][rows].tolist(),
+            tod_h=c["tod_h"][rows].tolist(),
+            dow=[int(v) for v in c["dow"][rows]],
             theta_air_past_degc=past,
         )
 
@@ -255,9 +263,9 @@ class SimulationManager:
         """θ_air at k−2, k−1; from the data set even before step 0 where it has them."""
         first = k - PAST_STEPS
         if first >= sim.frame_start_step:
-            return self._rows(sim, first, k)["theta_air_degc"].astype(float).tolist()
-        frame, _ = self._load(sim.info, first, k)
-        return frame["theta_air_degc"].astype(float).tolist()
+            return sim.frame.cols["theta_air_degc"][self._rows(sim, first, k)].tolist()
+        block, _ = self._load(sim.info, first, k)
+        return block.cols["theta_air_degc"].tolist()
 
     # --- snapshots ----------------------------------------------------------------------
 
@@ -329,7 +337,7 @@ class SimulationManager:
                                "or seed; create a new simulation from it instead",
                                field="simulation")
         with sim.lock:
-            frame, first = self._load(info, info.step, info.step + self.chunk_steps)
+            frame, first = self._load_chunk(info, info.step, info.step + self.chunk_steps)
             sim.engine.set_state(blob)
             sim.frame, sim.frame_start_step = frame, first
             sim.info = info.model_copy(update={"id": sim.info.id, "inputs_set": False})
