@@ -209,7 +209,10 @@ def fit_mlp(spec: MlpSpec, X: np.ndarray, Y: np.ndarray, seed: int) -> MlpRegres
 
     from sklearn.exceptions import ConvergenceWarning
 
-    with warnings.catch_warnings():
+    from threadpoolctl import threadpool_limits
+
+    # One BLAS thread: small matrices, and the machine's cores belong to several services.
+    with warnings.catch_warnings(), threadpool_limits(limits=1):
         warnings.simplefilter("ignore", ConvergenceWarning)  # max_iter is the user's budget
         pipe.fit(X, (Y - y_mean) / y_scale)
     scaler, mlp = pipe.named_steps["scale"], pipe.named_steps["mlp"]

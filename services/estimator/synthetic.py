@@ -124,3 +124,63 @@ def synthetic_run(building: Building, start_utc: datetime, n_steps: int, *, seed
     for i in range(building.n_zones):
         df[eps_column(i)] = eps[:, i]
     return df
+
+
+# ----------------------------------------------------------------- from a boundary data set
+
+WINDOW_G_VALUE = 0.35       # transmitted share of facade irradiance [-]
+PLUG_SHARE_UNMODELLED = 0.05  # share of the building load that ends up as unmodelled heat [-]
+
+
+def boundary_residual(building: Building, boundary: pd.DataFrame) -> np.ndarray:
+    """A twin-like residual [K] (rows × zones) from a boundary data set (DESIGN §4 columns).
+
+    Drivers the regressors do *not* see directly: the occupancy signal (people), facade
+    irradiance per zone (sun through the windows), and the unmodelled share of the plug load,
+    spread over the building zones by floor area. Server zones: as :func:`true_residual`.
+    """
+    ts_h = TS_S / 3600.0
+    occ = boundary["occupancy"].to_numpy(float)
+    p_dem = boundary["p_dem_kw"].to_numpy(float)
+    servers = sum(boundary[server_feature_name(j)].to_numpy(float)
+                  for j in range(len(building.server_idx)))
+    plug_kw = PLUG_SHARE_UNMODELLED * np.clip(-(p_dem - servers), 0.0, None)
+    floor = np.array([building.zones[i].floor_m2 for i in building.building_idx], float)
+    theta = boundary["theta_air_degc"].to_numpy(float)
+    lag_term = theta - np.concatenate([theta[:2], theta[:-2]])
+    eps = np.zeros((len(boundary), building.n_zones))
+    for n, i in enumerate(building.building_idx):
+        z = building.zones[i]
+        irr = boundary[f"irr_facade_{z.name}_w_m2"].to_numpy(float) / 1000.0  # [kW/m²]
+        q_kw = (z.floor_m2 * z.persons_per_m2 * PERSON_GAIN_KW * occ
+                + plug_kw * floor[n] / floor.sum() + WINDOW_G_VALUE * z.windows_m2 * irr)
+        eps[:, i] = q_kw * ts_h / z.c_th_kwh_per_k + LAG_GAIN_PER_K * lag_term
+    cols = {"theta_air_degc": theta, **{server_feature_name(j): boundary[server_feature_name(j)]
+                                        .to_numpy(float) for j in range(len(building.server_idx))}}
+    for j, i in enumerate(building.server_idx):
+        z = building.zones[i]
+        load_dev_kw = -cols[server_feature_name(j)] - z.server_mean_kw
+        q_kw = SERVER_LOAD_GAIN * load_dev_kw + SERVER_AMBIENT_KW_PER_K * (
+            theta - SERVER_AMBIENT_REF_DEGC)
+        eps[:, i] = q_kw * ts_h / z.c_th_kwh_per_k
+    return eps
+
+
+def boundary_run(building: Building, boundary: pd.DataFrame, *, seed: int,
+                 noise_k: float = DEFAULT_NOISE_K) -> pd.DataFrame:
+    """Training rows from a boundary data set (index ``time_utc``): the features the
+    controller would record (``shared.features.feature_columns``) and a twin-like residual
+    plus Gaussian noise. The first two rows only provide the θ_air lags."""
+    theta = boundary["theta_air_degc"].to_numpy(float)
+    servers = np.column_stack([boundary[server_feature_name(j)].to_numpy(float)
+                               for j in range(len(building.server_idx))])
+    cols = feature_columns(theta[2:], boundary["p_dem_kw"].to_numpy(float)[2:], servers[2:],
+                           boundary["tod_h"].to_numpy(float)[2:],
+                           boundary["dow"].to_numpy(float)[2:], theta[:2])
+    eps = boundary_residual(building, boundary)[2:]
+    eps = eps + np.random.default_rng(seed).normal(0.0, noise_k, eps.shape)
+    times = pd.DatetimeIndex(boundary.index[2:]).tz_convert("UTC")
+    df = pd.DataFrame({"step": np.arange(times.size), "time_utc": times, **cols})
+    for i in range(building.n_zones):
+        df[eps_column(i)] = eps[:, i]
+    return df

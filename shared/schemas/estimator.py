@@ -86,7 +86,7 @@ class XGBoostSpec(ApiModel):
 
     kind: Literal["xgboost"] = "xgboost"
     n_estimators: int = Field(default=100, ge=1, le=5000, description="boosting rounds")
-    max_depth: int = Field(default=4, ge=1, le=16)
+    max_depth: int = Field(default=6, ge=1, le=16)
     learning_rate: float = Field(default=0.1, gt=0, le=1)
     subsample: float = Field(default=1.0, gt=0, le=1)
     colsample_bytree: float = Field(default=1.0, gt=0, le=1)
@@ -104,7 +104,7 @@ class MlpSpec(ApiModel):
     activation: Literal["relu", "tanh", "logistic", "identity"] = "relu"
     alpha: float = Field(default=1e-4, ge=0, le=10, description="L2 penalty")
     learning_rate_init: float = Field(default=1e-3, gt=0, le=1)
-    max_iter: int = Field(default=100, ge=1, le=5000, description="epochs (adam)")
+    max_iter: int = Field(default=60, ge=1, le=5000, description="epochs (adam)")
     batch_size: int = Field(default=512, ge=1, le=100_000)
     early_stopping: bool = True
 
