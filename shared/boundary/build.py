@@ -4,6 +4,11 @@
 bit. Index ``time_utc`` (UTC, 30 min, local ``year``-01-01 00:00 to ``year+1``-01-01 00:00,
 right-open). Instantaneous quantities (temperatures, cloud, wind) are values at the timestamp;
 irradiance, powers and occupancy are means over the step [t, t + 30 min).
+
+Across New Year the weather chain, the load noise and the server drift and noise run on
+(each is one series from 2000 on), so a span over two years has no jump there. The ground
+temperature follows each year's own air-temperature harmonic (DESIGN §3: "from the weather's
+annual mean and amplitude"), which leaves a step of ~0.1–0.2 K at New Year.
 """
 
 from __future__ import annotations
