@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -69,26 +70,24 @@ def bench_dostep(building, fmu, frame, n: int) -> dict:
 
 
 def bench_http(building, data_dir: Path, dataset: str, start: pd.Timestamp, n: int) -> dict:
-    import uvicorn
-
-    from services.twin.app import create_app
-    from services.twin.settings import TwinSettings
+    """Advance latency against ``ems serve twin``-style uvicorn in a separate process."""
     from shared.clients.twin import TwinClient
     from shared.schemas.gateway import Inputs, SimulationCreate
 
     port = _free_port()
-    app = create_app(TwinSettings(data_dir=data_dir))
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
+    env = {**os.environ, "EMS_DATA_DIR": str(data_dir)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "--factory", "services.twin.app:create_app",
+         "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+        env=env, cwd=Path(__file__).resolve().parent.parent)
     client = TwinClient(f"http://127.0.0.1:{port}")
-    for _ in range(200):
-        if client.is_ready():
-            break
-        time.sleep(0.05)
     nb = len(building.building_idx)
     adv, cycle = [], []
     try:
+        for _ in range(300):
+            if client.is_ready():
+                break
+            time.sleep(0.05)
         sim = client.create_simulation(SimulationCreate(dataset=dataset, year=start.year,
                                                         start_utc=start.to_pydatetime()))
         for k in range(n):
@@ -107,11 +106,12 @@ def bench_http(building, data_dir: Path, dataset: str, start: pd.Timestamp, n: i
         client.delete_simulation(sim.id)
     finally:
         client.close()
-        server.should_exit = True
-        thread.join(timeout=10)
+        proc.terminate()
+        proc.wait(timeout=10)
     return {"n": n, "advance_median_ms": statistics.median(adv), "advance_p95_ms": _pct(adv, 95),
             "measure_inputs_advance_forecast48_median_ms": statistics.median(cycle),
-            "server": "uvicorn in a thread, loopback, one client"}
+            "measure_inputs_advance_forecast48_p95_ms": _pct(cycle, 95),
+            "server": "uvicorn --factory services.twin.app:create_app in a subprocess, loopback"}
 
 
 def week_plot(building, fmu, frame: pd.DataFrame, path: Path) -> dict:
