@@ -24,6 +24,7 @@ import uuid
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
+import numpy as np
 import pandas as pd
 
 from services.twin.boundary import BoundaryBlock, BoundarySource, check_frame
@@ -338,7 +339,13 @@ class SimulationManager:
                                field="simulation")
         with sim.lock:
             frame, first = self._load_chunk(info, info.step, info.step + self.chunk_steps)
+            previous = sim.engine.get_state()
             sim.engine.set_state(blob)
+            try:
+                _check_finite(sim.engine)
+            except InvalidInput:
+                sim.engine.set_state(previous)
+                raise
             sim.frame, sim.frame_start_step = frame, first
             sim.info = info.model_copy(update={"id": sim.info.id, "inputs_set": False})
             sim.pending, sim.last_advanced_from = pending, last
@@ -355,9 +362,18 @@ class SimulationManager:
         sim = self._new_sim(info, self._options(info.seed, info.sensor_noise_sigma_k))
         try:
             sim.engine.set_state(blob)
+            _check_finite(sim.engine)
         except Exception:
             sim.engine.close()
             raise
         sim.pending, sim.last_advanced_from = pending, last
         self._register(sim)
         return self._info(sim)
+
+
+def _check_finite(engine: TwinEngine) -> None:
+    """Refuse a restored state whose temperatures or battery energy are not finite numbers."""
+    out = engine.outputs()
+    if not (np.isfinite(out.theta_degc).all() and np.isfinite(out.e_bat_kwh)):
+        raise InvalidInput("the snapshot's state holds non-finite temperatures or energy",
+                           field="fmu_state_b64")

@@ -7,6 +7,8 @@ C twin FMU and with the fake twin. A real building gateway can be added as anoth
 
 from __future__ import annotations
 
+import base64
+import hashlib
 from collections.abc import Iterator
 
 import numpy as np
@@ -108,14 +110,17 @@ def test_advance_is_idempotent_and_checks_the_step(client, building):
     client.delete_simulation(sim)
 
 
-@pytest.mark.parametrize("change, point", [
-    ({"q_heat_kw": [500.0] + [0.0] * 6}, "q_heat_kw[office_north]"),
-    ({"q_cool_kw": [5.0] + [0.0] * 8}, "q_cool_kw[office_north]"),
-    ({"p_bat_kw": 1e4}, "p_bat_kw"),
-    ({"p_chp_kw": -1.0}, "p_chp_kw"),
-    ({"q_heat_kw": [0.0] * 3}, "q_heat_kw"),
-])
-def test_bad_inputs_are_422_naming_the_point_and_change_nothing(client, building, change, point):
+@pytest.mark.parametrize("case", ["heat_high", "cool_positive", "bat", "chp", "length"])
+def test_bad_inputs_are_422_naming_the_point_and_change_nothing(client, building, case):
+    nb, n = len(building.building_idx), building.n_zones
+    first = building.zone_names[building.building_idx[0]]
+    change, point = {
+        "heat_high": ({"q_heat_kw": [1e4] + [0.0] * (nb - 1)}, f"q_heat_kw[{first}]"),
+        "cool_positive": ({"q_cool_kw": [5.0] + [0.0] * (n - 1)}, f"q_cool_kw[{building.zone_names[0]}]"),
+        "bat": ({"p_bat_kw": 1e4}, "p_bat_kw"),
+        "chp": ({"p_chp_kw": -1.0}, "p_chp_kw"),
+        "length": ({"q_heat_kw": [0.0] * (nb + 1)}, "q_heat_kw"),
+    }[case]
     sim = _create(client)
     with pytest.raises(InvalidInput) as err:
         client.put_inputs(sim, _inputs(building, 0, **change))
@@ -179,23 +184,60 @@ def test_snapshot_restore_and_resume(client, building):
     client.put_inputs(sim, _inputs(building, 3))
     client.advance(sim, 3)
     assert client.measurements(sim) == after
-    # a tampered snapshot is refused
+    # a tampered snapshot is refused, and so is foreign state with a matching checksum
     bad = snap.model_copy(update={"fmu_state_b64": snap.fmu_state_b64[:-8] + "AAAAAAA="})
     with pytest.raises(InvalidInput):
         client.restore(sim, bad)
+    junk = base64.b64encode(bytes(range(256)) * 8)
+    forged = snap.model_copy(update={"fmu_state_b64": junk.decode(), "extra": {
+        **snap.extra, "state_sha256": hashlib.sha256(base64.b64decode(junk)).hexdigest()}})
+    before = client.measurements(sim)
+    with pytest.raises(InvalidInput):
+        client.restore(sim, forged)
+    assert client.measurements(sim) == before
     client.delete_simulation(sim)
+
+
+def test_advancing_past_the_end_of_the_data_set_is_409(building, tmp_path):
+    end = START + pd.Timedelta(hours=2)  # four steps of data
+    source = SyntheticBoundarySource(building, seed=5, end_utc=end)
+    app = create_app(TwinSettings(data_dir=tmp_path, twin_engine="fake", twin_boundary_chunk_steps=2),
+                     boundary_source=source)
+    with TestClient(app) as http:
+        client = TwinClient(http=http)
+        sim = _create(client)
+        for k in range(3):
+            client.put_inputs(sim, _inputs(building, k))
+            client.advance(sim, k)
+        client.put_inputs(sim, _inputs(building, 3))
+        with pytest.raises(Conflict, match="data set"):
+            client.advance(sim, 3)
+        assert client.get_simulation(sim).step == 3
+        with pytest.raises(InvalidInput):
+            client.forecast(sim, 48)
+
+
+def test_writes_need_the_token_when_one_is_set(building, tmp_path):
+    app = create_app(TwinSettings(data_dir=tmp_path, twin_engine="fake", api_token="s3cret"),
+                     boundary_source=SyntheticBoundarySource(building))
+    with TestClient(app) as http:
+        assert http.post("/simulations", json={}).status_code == 401
+        client = TwinClient(http=http, token="s3cret")
+        assert client.points().zones == building.zone_names
+        assert _create(client)
 
 
 def test_simulations_side_by_side_are_independent(client, building):
     a, b = _create(client), _create(client)
     assert {a, b} <= {s.id for s in client.list_simulations()}
-    client.put_inputs(a, _inputs(building, 0, q_heat_kw=[70.0] * 7))
+    nb = len(building.building_idx)
+    client.put_inputs(a, _inputs(building, 0, q_heat_kw=[70.0] * nb))
     client.advance(a, 0)
     assert client.get_simulation(b).step == 0
-    client.put_inputs(b, _inputs(building, 0, q_heat_kw=[0.0] * 7))
+    client.put_inputs(b, _inputs(building, 0, q_heat_kw=[0.0] * nb))
     client.advance(b, 0)
     ta, tb = client.measurements(a).theta_degc, client.measurements(b).theta_degc
-    assert all(x > y for x, y in zip(ta[:7], tb[:7], strict=True))
+    assert all(ta[i] > tb[i] for i in building.building_idx)
     client.delete_simulation(a)
     client.delete_simulation(b)
 
