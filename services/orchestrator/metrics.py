@@ -184,7 +184,7 @@ def monthly_metrics(
             ),
             "n_steps": int(mask.sum()),
         }
-    tracking = pd.DataFrame.from_dict(rows, orient="index")
+    tracking = pd.DataFrame.from_dict(rows, orient="index", columns=["rmse_k", "n_steps"])
     out = errors.join(tracking, how="outer").sort_index()
     out.index.name = MONTH
     out["n_error_steps"] = out["n_error_steps"].fillna(0).astype(int)

@@ -104,6 +104,14 @@ def test_gap_drops_only_the_step_before_it(building, run_frame) -> None:
     assert set(r_full["step"]) - set(r_gap["step"]) == {19, 20}
 
 
+def test_a_run_with_only_warmup_has_no_numbers(building, run_frame) -> None:
+    frame = run_frame(n_steps=10, warmup_steps=10)
+    got = metrics.run_metrics(frame, building)
+    assert got["n_steps"] == 0 and math.isnan(got["wmare_k"]) and math.isnan(got["rmse_k"])
+    assert metrics.monthly_metrics(frame, building).empty
+    assert metrics.energy_kpis(frame, building)["grid_import_kwh"] == 0.0
+
+
 def test_energy_kpis_by_hand(building: Building) -> None:
     n_b = len(building.building_idx)
     frame = pd.DataFrame(
