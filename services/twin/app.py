@@ -11,9 +11,11 @@ from __future__ import annotations
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, FastAPI, Path, Query, Request, Response
+from fastapi import APIRouter, FastAPI, Query, Request, Response
+from fastapi import Path as PathParam
 
 from services.twin.boundary import BoundarySource, StoreBoundarySource
 from services.twin.engine import EngineFactory
@@ -33,7 +35,7 @@ from shared.schemas.gateway import (
 )
 from shared.service import create_service_app
 
-SimId = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="simulation id")]
+SimId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="simulation id")]
 
 DESCRIPTION = """Building gateway API served by the resEMS digital twin (DESIGN.md §3, §7).
 
@@ -64,6 +66,9 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
                building: Building | None = None) -> FastAPI:
     """The twin app. Tests may inject an engine factory, a boundary source and a building."""
     settings = settings or TwinSettings()
+    # absolute paths: fmpy briefly changes the working directory while it loads an FMU library,
+    # and a relative data_dir read by another thread at that moment would point elsewhere
+    settings = settings.model_copy(update={"data_dir": Path(settings.data_dir).resolve()})
     lock = threading.Lock()
     holder: dict[str, SimulationManager] = {}
 
