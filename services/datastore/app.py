@@ -96,7 +96,7 @@ def _check_range(start_step: int | None, end_step: int | None,
 
 def _json_column(name: str, col: Any) -> list[Any]:
     if name == "time_utc":
-        return [codec.iso_utc(t) for t in col.tolist()]
+        return codec.iso_utc_many(col)
     if isinstance(col, np.ndarray) and col.dtype.kind == "f":
         nan = np.isnan(col)
         return np.where(nan, None, col).tolist() if nan.any() else col.tolist()

@@ -55,6 +55,14 @@ def iso_utc(us: int) -> str:
 FREE_FORM_FIELDS = frozenset({"delivered", "cost_terms"})  # dicts: key order is not content
 
 
+def iso_utc_many(us: Any) -> list[str]:
+    """:func:`iso_utc` of many times at once (numpy; the same text as pydantic writes)."""
+    a = np.asarray(us, dtype=np.int64)
+    if a.size and not (a % US_PER_S == 0).all():
+        return [iso_utc(t) for t in a.tolist()]
+    return np.datetime_as_string(a.astype("datetime64[us]"), unit="s", timezone="UTC").tolist()
+
+
 def canonical_json(record: StepRecord) -> str:
     """The record's JSON with dict keys sorted: equal content ⇔ equal text.
 

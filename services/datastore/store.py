@@ -18,7 +18,7 @@ from sqlalchemy.engine import Connection
 
 from services.datastore import codec
 from services.datastore.db import Database
-from services.datastore.tables import runs, steps
+from services.datastore.tables import runs, step_horizons, steps
 from services.datastore.training import StepArrays, months_before, training_rows
 from shared.errors import Conflict, InvalidInput, NotFound
 from shared.schemas.datastore import (
@@ -34,6 +34,7 @@ from shared.schemas.datastore import (
 )
 from shared.schemas.estimator import BUILDING_FEATURES
 
+HORIZON_KEYS = frozenset({"eps_tilde_horizon", "eps_tilde_horizon_rows"})
 INSERT_CHUNK_ROWS = 500  # rows per executemany call: bounded memory, few round trips
 CONFLICT_STEPS_SHOWN = 10
 STEP_S = 1800  # DESIGN §7: a step is 1800 s
@@ -59,6 +60,14 @@ def _run_from_row(row: Any) -> Run:
         created_utc=codec.from_us(m["created_utc_us"]),
         updated_utc=codec.from_us(m["updated_utc_us"]),
     )
+
+
+def _full_steps() -> sa.Select:
+    """Whole records: steps with their horizon (if any)."""
+    joined = steps.outerjoin(step_horizons, sa.and_(step_horizons.c.run_id == steps.c.run_id,
+                                                    step_horizons.c.step == steps.c.step))
+    return sa.select(steps, step_horizons.c.eps_tilde_horizon,
+                     step_horizons.c.eps_tilde_horizon_rows).select_from(joined)
 
 
 def _step_range(q: sa.Select, start_step: int | None, end_step: int | None,
@@ -214,8 +223,15 @@ class Store:
             new_rows = [r for r in rows if r["step"] not in stored]
             first = conn.execute(sa.select(sa.func.min(steps.c.step))
                                  .where(steps.c.run_id == run_id)).scalar()
-            for i in range(0, len(new_rows), INSERT_CHUNK_ROWS):
-                conn.execute(steps.insert(), new_rows[i:i + INSERT_CHUNK_ROWS])
+            horizons = [{"run_id": run_id, "step": r["step"],
+                         "eps_tilde_horizon": r["eps_tilde_horizon"],
+                         "eps_tilde_horizon_rows": r["eps_tilde_horizon_rows"]}
+                        for r in new_rows if r["eps_tilde_horizon"] is not None]
+            step_rows = [{k: v for k, v in r.items() if k not in HORIZON_KEYS} for r in new_rows]
+            for i in range(0, len(step_rows), INSERT_CHUNK_ROWS):
+                conn.execute(steps.insert(), step_rows[i:i + INSERT_CHUNK_ROWS])
+            for i in range(0, len(horizons), INSERT_CHUNK_ROWS):
+                conn.execute(step_horizons.insert(), horizons[i:i + INSERT_CHUNK_ROWS])
             if new_rows:
                 if first is not None and lo < first:
                     last_step = None  # steps before the first one: recount from the start
@@ -240,7 +256,7 @@ class Store:
                         end_utc: datetime | None = None,
                         limit: int | None = None) -> list[dict[str, Any]]:
         """Step records as JSON-able dicts, ordered by step, half-open ranges."""
-        q = _step_range(sa.select(steps).where(steps.c.run_id == run_id),
+        q = _step_range(_full_steps().where(steps.c.run_id == run_id),
                         start_step, end_step, start_utc, end_utc).order_by(steps.c.step)
         if limit is not None:
             q = q.limit(limit)
@@ -251,8 +267,8 @@ class Store:
     def get_step(self, run_id: str, step: int) -> StepRecord:
         with self.db.read() as conn:
             self._require_run(conn, run_id)
-            row = conn.execute(sa.select(steps).where(steps.c.run_id == run_id,
-                                                      steps.c.step == step)).first()
+            row = conn.execute(_full_steps().where(steps.c.run_id == run_id,
+                                                   steps.c.step == step)).first()
         if row is None:
             raise NotFound(f"run {run_id!r} has no step {step}", run_id=run_id, step=step)
         return codec.row_to_record(row)
@@ -366,7 +382,7 @@ class Store:
             part: dict[str, list[Any]] = {
                 "run_id": [sel.run_id] * len(fresh),
                 "step": rows.step[idx].tolist(),
-                "time_utc": [codec.iso_utc(t) for t in rows.time_utc_us[idx].tolist()],
+                "time_utc": codec.iso_utc_many(rows.time_utc_us[idx]),
             }
             for name, col in rows.features.items():
                 part[name] = col[idx].tolist()

@@ -3,7 +3,7 @@
 ``steps`` holds one row per (run, step). Scalars are columns; per-zone lists are float64
 little-endian blobs (``<f8``): a year of one run decodes with one ``numpy.frombuffer`` per
 field, which is what makes columnar reads fast. ``eps_tilde_horizon`` is a (rows × zones)
-blob with its row count beside it; small structured fields (``delivered``, ``cost_terms``,
+blob with its row count beside it, in its own table ``step_horizons``; small structured fields (``delivered``, ``cost_terms``,
 ``degraded``) are JSON. ``content_hash`` is the sha256 of the record's canonical JSON, the
 idempotence check of DESIGN §7.
 """
@@ -60,8 +60,6 @@ steps = sa.Table(
     # predictions
     sa.Column("x_hat_next_degc", sa.LargeBinary, nullable=False),
     sa.Column("eps_tilde_0", sa.LargeBinary, nullable=False),
-    sa.Column("eps_tilde_horizon", sa.LargeBinary, nullable=True),
-    sa.Column("eps_tilde_horizon_rows", sa.Integer, nullable=True),
     sa.Column("residual_prev", sa.LargeBinary, nullable=True),
     sa.Column("model_name", sa.Text, nullable=True),
     sa.Column("model_version", sa.Integer, nullable=True),
@@ -74,4 +72,18 @@ steps = sa.Table(
     sa.Column("cost_terms", sa.JSON, nullable=False),
     sa.Column("degraded", sa.JSON, nullable=False),
     sa.Index("ix_steps_run_time", "run_id", "time_utc_us"),
+)
+
+# ε̃(n|k) over the horizon: ~3.5 kB a step, 4× the rest of the record. Kept out of ``steps`` so
+# that scans for columns and training never page through it (in SQLite a wide row would
+# fill a page on its own).
+step_horizons = sa.Table(
+    "step_horizons",
+    metadata,
+    sa.Column("run_id", sa.String(64), primary_key=True),
+    sa.Column("step", sa.Integer, primary_key=True, autoincrement=False),
+    sa.Column("eps_tilde_horizon", sa.LargeBinary, nullable=False),
+    sa.Column("eps_tilde_horizon_rows", sa.Integer, nullable=False),
+    sa.ForeignKeyConstraint(["run_id", "step"], ["steps.run_id", "steps.step"],
+                            ondelete="CASCADE"),
 )

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from services.datastore import codec
 from services.datastore.store import contiguous_end
 from services.datastore.synthetic import synthetic_steps
+from services.datastore.tables import step_horizons
 from services.datastore.tables import steps as steps_table
 from shared.schemas.datastore import StepRecord
 
@@ -20,7 +21,7 @@ def test_every_step_field_has_a_storage_rule():
     mapped = set(codec.SCALAR_FIELDS) | set(codec.ARRAY_FIELDS) | set(codec.JSON_FIELDS) | set(
         codec.MATRIX_FIELDS) | set(codec.SPECIAL_FIELDS)
     assert mapped == set(StepRecord.model_fields)
-    columns = set(steps_table.c.keys())
+    columns = set(steps_table.c.keys()) | set(step_horizons.c.keys())
     stored = mapped - {"time_utc"} | {"time_utc_us", "eps_tilde_horizon_rows", "run_id",
                                       "content_hash"}
     assert stored == columns
@@ -52,6 +53,12 @@ def test_times_match_epoch_reference():
     t = datetime(2023, 1, 1, 0, 0, 0, 250, tzinfo=UTC)
     assert codec.to_us(t) == 1_672_531_200_000_250  # date -d 2023-01-01T00:00Z +%s
     assert codec.iso_utc(codec.to_us(t)) == "2023-01-01T00:00:00.000250Z"
+    whole = [codec.to_us(t.replace(microsecond=0)) + k * 1_800_000_000 for k in range(3)]
+    assert codec.iso_utc_many(whole) == [codec.iso_utc(u) for u in whole] == [
+        "2023-01-01T00:00:00Z", "2023-01-01T00:30:00Z", "2023-01-01T01:00:00Z"]
+    assert codec.iso_utc_many([whole[0], codec.to_us(t)]) == [
+        "2023-01-01T00:00:00Z", "2023-01-01T00:00:00.000250Z"]
+    assert codec.iso_utc_many([]) == []
 
 
 def test_decode_array_column_fast_and_ragged_paths():

@@ -1,4 +1,4 @@
-"""Initial tables: runs and steps.
+"""Initial tables: runs, steps and step_horizons.
 
 Revision ID: 0001
 Revises:
@@ -57,8 +57,6 @@ def upgrade() -> None:
         sa.Column("delivered", sa.JSON, nullable=True),
         sa.Column("x_hat_next_degc", sa.LargeBinary, nullable=False),
         sa.Column("eps_tilde_0", sa.LargeBinary, nullable=False),
-        sa.Column("eps_tilde_horizon", sa.LargeBinary, nullable=True),
-        sa.Column("eps_tilde_horizon_rows", sa.Integer, nullable=True),
         sa.Column("residual_prev", sa.LargeBinary, nullable=True),
         sa.Column("model_name", sa.Text, nullable=True),
         sa.Column("model_version", sa.Integer, nullable=True),
@@ -71,9 +69,19 @@ def upgrade() -> None:
         sa.Column("degraded", sa.JSON, nullable=False),
     )
     op.create_index("ix_steps_run_time", "steps", ["run_id", "time_utc_us"])
+    op.create_table(
+        "step_horizons",
+        sa.Column("run_id", sa.String(64), primary_key=True),
+        sa.Column("step", sa.Integer, primary_key=True, autoincrement=False),
+        sa.Column("eps_tilde_horizon", sa.LargeBinary, nullable=False),
+        sa.Column("eps_tilde_horizon_rows", sa.Integer, nullable=False),
+        sa.ForeignKeyConstraint(["run_id", "step"], ["steps.run_id", "steps.step"],
+                                ondelete="CASCADE"),
+    )
 
 
 def downgrade() -> None:
+    op.drop_table("step_horizons")
     op.drop_index("ix_steps_run_time", table_name="steps")
     op.drop_table("steps")
     op.drop_index("ix_runs_scenario_year", table_name="runs")
