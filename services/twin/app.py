@@ -131,7 +131,7 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
 
     @r.get("/simulations", response_model=list[Simulation], summary="all simulations")
     def list_simulations() -> list[Simulation]:
-        return manager().list()
+        return manager().list_all()
 
     @r.get("/simulations/{sim_id}", response_model=Simulation, summary="one simulation")
     def get_simulation(sim_id: SimId) -> Simulation:

@@ -188,7 +188,7 @@ class MappedFmuEngine:
         self.fmu, self.building, self.options = fmu, building, options
         self._e = float(building.initial_state.e_bat_kwh if options.e_bat_start_kwh is None
                         else options.e_bat_start_kwh)
-        self._delivered = None
+        self._delivered: dict | None = None
         self._time_s = 0.0
         self._rng = np.random.default_rng(options.seed)
         with INSTANTIATE_LOCK:

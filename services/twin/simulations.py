@@ -145,7 +145,7 @@ class SimulationManager:
             raise NotFound(f"no simulation {sim_id!r}", simulation=sim_id)
         return sim
 
-    def list(self) -> list[Simulation]:
+    def list_all(self) -> list[Simulation]:
         with self._lock:
             sims = list(self._sims.values())
         return [self._info(s) for s in sims]
