@@ -1,7 +1,8 @@
 """One contract suite for every implementation of the building gateway API (DESIGN §7).
 
 Runs over HTTP (FastAPI TestClient + the typed TwinClient) against the twin service with the
-C twin FMU and with the fake twin. A real building gateway can be added as another param
+C twin FMU, with the fake twin, and with a user FMU through a mapping file (the twin FMU
+addressed only by its variable names). A real building gateway can be added as another param
 (e.g. a ``TwinClient(base_url)``) as long as it has a simulation to create.
 """
 
@@ -14,9 +15,11 @@ from collections.abc import Iterator
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 from fastapi.testclient import TestClient
 
 from services.twin.app import create_app
+from services.twin.fmu_model import assemble_fmu
 from services.twin.settings import TwinSettings
 from services.twin.synthetic import SyntheticBoundarySource, synthetic_frame
 from shared.building import Building, load_building
@@ -32,10 +35,38 @@ def building() -> Building:
     return load_building()
 
 
-@pytest.fixture(params=["fmu", "fake"], scope="module")
+def _user_fmu_mapping(building: Building) -> dict:
+    """The twin FMU seen as a user FMU: every gateway point mapped by variable name."""
+    names = building.zone_names
+    entry = {"variable": "", "unit": ""}
+
+    def e(var: str, unit: str) -> dict:
+        return {**entry, "variable": var, "unit": unit}
+
+    boundary = {n: e(n, u) for n, u in [("theta_air_degc", "degC"), ("theta_ground_degc", "degC"),
+                                        ("p_dem_kw", "kW"), ("p_pv_kw", "kW"), ("occupancy", "1")]}
+    boundary |= {f"p_server_kw[{names[i]}]": e(f"p_server_kw[{names[i]}]", "kW")
+                 for i in building.server_idx}
+    boundary |= {f"irr_facade_w_m2[{z}]": e(f"irr_facade_w_m2[{z}]", "W/m2") for z in names}
+    inputs = {f"q_heat_kw[{names[i]}]": e(f"q_heat_kw[{names[i]}]", "kW") for i in building.building_idx}
+    inputs |= {f"q_cool_kw[{z}]": e(f"q_cool_kw[{z}]", "kW") for z in names}
+    inputs |= {"p_bat_kw": e("p_bat_kw", "kW"), "p_chp_kw": e("p_chp_kw", "kW")}
+    outputs = {f"theta_degc[{z}]": e(f"theta_air_node_degc[{z}]", "degC") for z in names}
+    outputs["e_bat_kwh"] = e("e_bat_kwh", "kWh")
+    return {"boundary": boundary, "inputs": inputs, "outputs": outputs}
+
+
+@pytest.fixture(params=["fmu", "fake", "mapped-fmu"], scope="module")
 def client(request, building, tmp_path_factory) -> Iterator[TwinClient]:
-    settings = TwinSettings(data_dir=tmp_path_factory.mktemp(f"twin-{request.param}"),
-                            twin_engine=request.param)
+    data_dir = tmp_path_factory.mktemp(f"twin-{request.param}")
+    if request.param == "mapped-fmu":
+        fmu = assemble_fmu(building, data_dir / "user")
+        mapping = data_dir / "mapping.yaml"
+        mapping.write_text(yaml.safe_dump(_user_fmu_mapping(building)))
+        settings = TwinSettings(data_dir=data_dir, twin_fmu_path=fmu.fmu_path,
+                                twin_fmu_mapping_file=mapping)
+    else:
+        settings = TwinSettings(data_dir=data_dir, twin_engine=request.param)
     app = create_app(settings, boundary_source=SyntheticBoundarySource(building, seed=5))
     with TestClient(app) as http:
         yield TwinClient(http=http)
