@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import re
 import shutil
 import threading
@@ -34,6 +35,8 @@ from services.twin.engine import (
 )
 from shared.building import Building
 from shared.errors import InvalidInput, Unavailable
+
+log = logging.getLogger("resems.twin")
 
 MODEL_IDENTIFIER = "resems_twin"
 PLATFORM = "linux64"
@@ -139,6 +142,11 @@ def binary_path() -> Path:
             f"the twin FMU library {path} is missing; build it with `pip install -e .` "
             "(setup.py compiles services/twin/fmu/resems_twin.c)"
         )
+    sources = [fmu_source_dir() / n for n in (f"{MODEL_IDENTIFIER}.c", LAYOUT_HEADER)]
+    newest = max((p.stat().st_mtime for p in sources if p.is_file()), default=0.0)
+    if newest > path.stat().st_mtime:
+        log.warning("the twin FMU library %s is older than its C source; rebuild it with "
+                    "`pip install --no-build-isolation -e .`", path)
     return path
 
 
@@ -578,3 +586,29 @@ class FmuEngineFactory:
             self._count += 1
             name = f"twin{self._count}"
         return FmuTwinEngine(fmu, building, options, instance_name=name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Write the twin FMU for a building description, e.g. to load it in another FMI tool.
+
+    ``python -m services.twin.fmu_model OUT.fmu [--building FILE]``
+    """
+    import argparse
+
+    from shared.building import load_building
+
+    ap = argparse.ArgumentParser(description=main.__doc__.splitlines()[0] if main.__doc__ else None)
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--building", type=Path, default=None)
+    args = ap.parse_args(argv)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        fmu = assemble_fmu(load_building(args.building), Path(tmp))
+        shutil.copyfile(fmu.fmu_path, args.out)
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -203,3 +203,22 @@ def test_internal_step_converges(building, twin_fmu):
     finally:
         a.close()
         b.close()
+
+
+def test_fmpy_simulate_fmu_uses_the_descriptions_start_values(building, twin_fmu):
+    """fmpy's generic master sets no parameters: the FMU must start from the XML start values."""
+    from fmpy import simulate_fmu
+
+    result = simulate_fmu(str(twin_fmu.fmu_path), stop_time=6 * 1800.0, output_interval=1800.0,
+                          output=[f"theta_air_node_degc[{z}]" for z in building.zone_names])
+    eng = FmuTwinEngine(twin_fmu, building, EngineOptions())
+    zero = BoundaryRow(0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(len(building.server_idx)),
+                       np.zeros(building.n_zones))
+    idle = Command(np.zeros(len(building.building_idx)), np.zeros(building.n_zones), 0.0, 0.0)
+    try:
+        for _ in range(6):
+            eng.step(zero, idle, TS_S)
+        last = np.array(list(result[-1])[1:])
+        np.testing.assert_allclose(last, eng.outputs().theta_air_node_degc, atol=1e-12)
+    finally:
+        eng.close()
