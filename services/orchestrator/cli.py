@@ -227,3 +227,6 @@ def register(app: typer.Typer) -> None:
     app.command()(down)
     app.command()(env)
     app.command()(report)
+    from services.orchestrator.run_cli import register as register_runs
+
+    register_runs(app)

@@ -32,34 +32,17 @@ DataDir = Annotated[
 
 @contextlib.contextmanager
 def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
-    """Settings that point at a running stack: ``ems up``'s, the configured one, or a new one."""
-    from services.orchestrator.processes import load_handles, start_services, stop_services
-    from shared.clients.base import ServiceClient
+    """Settings that point at a running stack (``processes.connect_or_start``)."""
+    from services.orchestrator.processes import connect_or_start
 
-    handles = load_handles(settings.data_dir)
-    if handles is not None and all(p.alive() for p in handles.services.values()):
-        yield _pointed(settings, handles)
-        return
-    urls = (settings.datastore_url, settings.estimator_url, settings.twin_url,
-            settings.controller_url)
-    if all(ServiceClient(u, timeout_s=2.0).is_ready() for u in urls):
-        yield settings
-        return
-    console.print("starting the services (ems up) for this command …")
-    handles = start_services(settings)
+    stack = connect_or_start(settings)
+    if stack.started:
+        console.print("started the services for this command (`ems up` keeps them running)")
     try:
-        yield _pointed(settings, handles)
+        yield settings.model_copy(update={"api_token": stack.api_token,
+                                          **stack.urls.model_dump()})
     finally:
-        stop_services(handles, timeout_s=settings.stop_timeout_s)
-
-
-def _pointed(settings: OrchestratorSettings, handles) -> OrchestratorSettings:  # type: ignore[no-untyped-def]
-    urls = handles.client_urls()
-    return settings.model_copy(update={
-        "api_token": handles.api_token, "twin_url": urls.twin_url,
-        "controller_url": urls.controller_url, "estimator_url": urls.estimator_url,
-        "datastore_url": urls.datastore_url,
-    })
+        stack.close()
 
 
 class RunProgress:
