@@ -140,23 +140,19 @@ class OcpResult:
     consistency_change: float | None = None  # largest repair by consistent_plan [kW or K]
 
 
-class OcpProblem:
-    """The §2.3 OCP for one building, as a DPP cvxpy problem built once.
+class _Formulation:
+    """One cvxpy problem of the OCP (cvxpy caches one solving chain per problem, so each solver
+    gets its own formulation; switching solvers on one problem would recompile every time)."""
 
-    ``horizon_steps`` overrides the building's N (tests use short horizons).
-    """
-
-    def __init__(self, building: Building, horizon_steps: int | None = None) -> None:
-        t0 = time.perf_counter()
+    def __init__(self, building: Building, model: DiscreteModel, horizon: int,
+                 q_other: np.ndarray) -> None:
         self.building = building
-        self.model: DiscreteModel = discrete_model(building)
-        self.N = int(horizon_steps or building.ocp.horizon_steps)
-        self.q_other_kw = q_other_kw(building, building.ocp.theta_ground_mean_degc)
+        self.model = model
+        self.N = horizon
+        self.q_other_kw = q_other
         self._build()
         if not self.problem.is_dpp():
             raise AssertionError("the OCP must be DPP so that only parameter values change")
-        self.build_time_s = time.perf_counter() - t0
-        self._compiled: set[str] = set()
 
     # --- construction ----------------------------------------------------------------
     def _build(self) -> None:
@@ -273,48 +269,7 @@ class OcpProblem:
         self.p_c_sell.value = prices.c_sell_eur_per_kwh
         self.p_c_peak.value = prices.c_peak_eur_per_kw
 
-    def solve(
-        self,
-        inputs: OcpInputs,
-        solver: str = DEFAULT_SOLVER,
-        *,
-        time_limit_s: float | None = None,
-        warm_start: bool = True,
-    ) -> OcpResult:
-        """Solve for one cycle. Never raises on solver trouble: ``ok`` is False instead."""
-        solver = solver.upper()
-        self.set_parameters(inputs)
-        opts = dict(SOLVER_OPTIONS.get(solver, {}))
-        if time_limit_s is not None and solver in SOLVER_TIME_LIMIT_OPTION:
-            opts[SOLVER_TIME_LIMIT_OPTION[solver]] = float(time_limit_s)
-        t0 = time.perf_counter()
-        try:
-            self.problem.solve(solver=solver, warm_start=warm_start, **opts)
-        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
-            return OcpResult(status="solver_error", ok=False, solver=solver, plan=None,
-                             objective=None, wall_time_s=time.perf_counter() - t0,
-                             error=f"{type(exc).__name__}: {exc}")
-        wall = time.perf_counter() - t0
-        stats = self.problem.solver_stats
-        solve_time = stats.solve_time if stats is not None else None
-        iters = stats.num_iters if stats is not None else None
-        status = str(self.problem.status)
-        ok = status in OK_STATUSES and self.v_dev_b.value is not None
-        result = OcpResult(
-            status=status, ok=ok, solver=solver, plan=None, objective=None,
-            iterations=None if iters is None else int(iters),
-            solve_time_s=None if solve_time is None else float(solve_time),
-            overhead_time_s=None if solve_time is None else max(wall - float(solve_time), 0.0),
-            wall_time_s=wall,
-        )
-        if ok:
-            result.plan, result.consistency_change = self._plan(inputs)
-            result.cost_terms = cost_terms(self.building, result.plan, inputs, self.N)
-            result.solver_objective = float(self.problem.value)
-            result.objective = result.cost_terms["objective"]
-        return result
-
-    def _plan(self, inputs: OcpInputs) -> tuple[OcpPlan, float]:
+    def plan(self, inputs: OcpInputs) -> tuple[OcpPlan, float]:
         """The solution in physical units, made exactly consistent (see :func:`consistent_plan`).
 
         Returns the plan and the largest change the consistency step made [kW or K].
@@ -342,6 +297,84 @@ class OcpProblem:
                       "p_import_kw", "p_export_kw", "theta_degc", "e_bat_kwh")
         )
         return plan, change
+
+
+
+class OcpProblem:
+    """The §2.3 OCP for one building, as DPP cvxpy problems built once (one per solver used).
+
+    ``horizon_steps`` overrides the building's N (tests use short horizons).
+    """
+
+    def __init__(self, building: Building, horizon_steps: int | None = None) -> None:
+        t0 = time.perf_counter()
+        self.building = building
+        self.model: DiscreteModel = discrete_model(building)
+        self.N = int(horizon_steps or building.ocp.horizon_steps)
+        self.q_other_kw = q_other_kw(building, building.ocp.theta_ground_mean_degc)
+        self._forms: dict[str, _Formulation] = {}
+        self._current = DEFAULT_SOLVER
+        self.formulation(DEFAULT_SOLVER)
+        self.build_time_s = time.perf_counter() - t0
+
+    def formulation(self, solver: str) -> _Formulation:
+        form = self._forms.get(solver)
+        if form is None:
+            form = _Formulation(self.building, self.model, self.N, self.q_other_kw)
+            self._forms[solver] = form
+        self._current = solver
+        return form
+
+    @property
+    def problem(self) -> cp.Problem:
+        """The cvxpy problem of the solver used last (the default's before any solve)."""
+        return self._forms[self._current].problem
+
+    def set_parameters(self, inputs: OcpInputs) -> None:
+        """Write one cycle's values into the current formulation's parameters."""
+        self._forms[self._current].set_parameters(inputs)
+
+    def solve(
+        self,
+        inputs: OcpInputs,
+        solver: str = DEFAULT_SOLVER,
+        *,
+        time_limit_s: float | None = None,
+        warm_start: bool = True,
+    ) -> OcpResult:
+        """Solve for one cycle. Never raises on solver trouble: ``ok`` is False instead."""
+        solver = solver.upper()
+        form = self.formulation(solver)
+        form.set_parameters(inputs)
+        opts = dict(SOLVER_OPTIONS.get(solver, {}))
+        if time_limit_s is not None and solver in SOLVER_TIME_LIMIT_OPTION:
+            opts[SOLVER_TIME_LIMIT_OPTION[solver]] = float(time_limit_s)
+        t0 = time.perf_counter()
+        try:
+            form.problem.solve(solver=solver, warm_start=warm_start, **opts)
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            return OcpResult(status="solver_error", ok=False, solver=solver, plan=None,
+                             objective=None, wall_time_s=time.perf_counter() - t0,
+                             error=f"{type(exc).__name__}: {exc}")
+        wall = time.perf_counter() - t0
+        stats = form.problem.solver_stats
+        solve_time = stats.solve_time if stats is not None else None
+        iters = stats.num_iters if stats is not None else None
+        status = str(form.problem.status)
+        ok = status in OK_STATUSES and form.v_dev_b.value is not None
+        result = OcpResult(
+            status=status, ok=ok, solver=solver, plan=None, objective=None,
+            iterations=None if iters is None else int(iters),
+            solve_time_s=None if solve_time is None else float(solve_time),
+            overhead_time_s=None if solve_time is None else max(wall - float(solve_time), 0.0),
+            wall_time_s=wall,
+        )
+        if ok:
+            result.plan, result.consistency_change = form.plan(inputs)
+            result.cost_terms = cost_terms(self.building, result.plan, inputs, self.N)
+            result.solver_objective = float(form.problem.value)
+            result.objective = result.cost_terms["objective"]
+        return result
 
 
 def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarray,
