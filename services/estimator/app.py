@@ -145,6 +145,7 @@ def create_app(settings: EstimatorSettings | None = None, *,
             source=source, building=load_building(settings.building_file),
             nthread=settings.estimator_nthread, cache_size=settings.estimator_cache_size,
             max_predict_rows=settings.estimator_max_predict_rows,
+            alias_ttl_s=settings.estimator_alias_ttl_s,
         )
         try:
             yield

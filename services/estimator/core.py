@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -91,7 +92,8 @@ def validate_features(frame: FeatureFrame, required: list[str], max_rows: int) -
 class EstimatorService:
     def __init__(self, *, registry: Registry, artifacts: ArtifactStore,
                  source: TrainingSource | None, building: Building, nthread: int = 1,
-                 cache_size: int = 32, max_predict_rows: int = 10_000) -> None:
+                 cache_size: int = 32, max_predict_rows: int = 10_000,
+                 alias_ttl_s: float = 1.0) -> None:
         self.registry = registry
         self.artifacts = artifacts
         self.source = source
@@ -101,6 +103,10 @@ class EstimatorService:
         self.max_predict_rows = max_predict_rows
         self._cache: OrderedDict[tuple[str, int], LoadedModel] = OrderedDict()
         self._cache_lock = threading.Lock()
+        # alias → (version, monotonic time read): this process's own moves update it at
+        # once; another process's moves are seen after at most ``alias_ttl_s``.
+        self.alias_ttl_s = alias_ttl_s
+        self._aliases: dict[tuple[str, str], tuple[int, float]] = {}
 
     # ------------------------------------------------------------------------------ train
 
@@ -207,7 +213,18 @@ class EstimatorService:
         """Promote / roll back: the target must load (artifact intact) before the alias moves."""
         self.registry.get_version(name, version, allow_deleted=False)
         self.load(name, version)
-        return self.registry.set_alias(name, alias, version)
+        moved = self.registry.set_alias(name, alias, version)
+        self._aliases[(name, alias)] = (version, time.monotonic())
+        return moved
+
+    def alias_version(self, name: str, alias: str) -> int:
+        hit = self._aliases.get((name, alias))
+        now = time.monotonic()
+        if hit is not None and now - hit[1] < self.alias_ttl_s:
+            return hit[0]
+        version = self.registry.alias_version(name, alias)
+        self._aliases[(name, alias)] = (version, now)
+        return version
 
     def get_alias(self, name: str, alias: str) -> Alias:
         return self.registry.get_alias(name, alias)
@@ -218,7 +235,7 @@ class EstimatorService:
         if req.version is not None:
             return self.load(req.model, req.version), []
         assert req.alias is not None
-        target = self.registry.get_alias(req.model, req.alias).version
+        target = self.alias_version(req.model, req.alias)
         try:
             return self.load(req.model, target), []
         except (CorruptArtifact, NotFound) as exc:

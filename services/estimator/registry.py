@@ -291,6 +291,15 @@ class Registry:
                          updated_utc=_utc(row.updated_utc),
                          previous_version=self._previous(s, name, alias, row.version))
 
+    def alias_version(self, name: str, alias: str) -> int:
+        """The version an alias points at (one light query; the predict path)."""
+        with self.engine.connect() as conn:
+            v = conn.execute(select(AliasRow.version).where(AliasRow.name == name,
+                                                            AliasRow.alias == alias)).scalar()
+        if v is None:
+            raise NotFound(f"model {name!r} has no alias {alias!r}")
+        return int(v)
+
     def alias_history(self, name: str, alias: str) -> list[int]:
         """Versions the alias has pointed at, newest first, each once (for fallbacks)."""
         with self._session() as s:

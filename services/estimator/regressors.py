@@ -208,7 +208,6 @@ def fit_mlp(spec: MlpSpec, X: np.ndarray, Y: np.ndarray, seed: int) -> MlpRegres
     import warnings
 
     from sklearn.exceptions import ConvergenceWarning
-
     from threadpoolctl import threadpool_limits
 
     # One BLAS thread: small matrices, and the machine's cores belong to several services.

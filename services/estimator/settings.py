@@ -24,6 +24,10 @@ class EstimatorSettings(ServiceSettings):
                                    description="xgboost threads for training and prediction")
     estimator_cache_size: int = Field(default=32, ge=1, le=10_000,
                                       description="loaded model versions kept in memory")
+    estimator_alias_ttl_s: float = Field(
+        default=1.0, ge=0, le=3600,
+        description="how long a prediction may reuse an alias read from the registry [s]; "
+        "moves made through this process apply at once")
     estimator_max_predict_rows: int = Field(default=10_000, ge=1, le=1_000_000,
                                             description="largest horizon of one prediction")
 

@@ -323,3 +323,16 @@ def test_ready_and_openapi(make_client) -> None:
     for p in ("/models", "/models/{name}/versions", "/models/{name}/versions/{version}",
               "/models/{name}/aliases/{alias}", "/predict"):
         assert p in paths
+
+
+def test_alias_moved_by_another_process_is_seen_after_the_ttl(tmp_path: Path, source) -> None:
+    settings = EstimatorSettings(data_dir=tmp_path, estimator_alias_ttl_s=0.0)
+    with TestClient(create_app(settings, training_source=source)) as ta, \
+            TestClient(create_app(settings, training_source=source)) as tb:
+        a, b = EstimatorClient(http=ta), EstimatorClient(http=tb)
+        a.train("m", _req(Selection(run_id="s0-2022")))
+        a.train("m", _req(Selection(run_id="s2-2023")))
+        a.set_alias("m", "active", 1)
+        assert b.predict(PredictRequest(model="m", alias="active", features=_horizon())).version == 1
+        a.set_alias("m", "active", 2)
+        assert b.predict(PredictRequest(model="m", alias="active", features=_horizon())).version == 2
