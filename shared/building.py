@@ -147,6 +147,7 @@ class TwinConfig(_Strict):
     ventilation_factor: NonNeg = 0.3
     window_g_value: Fraction = 0.5
     sun_share_on_air_node: Fraction = 0.7
+    hvac_share_on_air_node: Fraction = 0.2
     ground_depth_m: NonNeg = 1.5
     ground_diffusivity_m2_per_day: Pos = 0.05
     sensor_noise_sigma_k: NonNeg = 0.01

@@ -189,6 +189,7 @@ def fmu_parameters(building: Building, options: EngineOptions) -> Parameters:
         "ventilation_factor": tw.ventilation_factor if fx.ventilation else 0.0,
         "window_g_value": tw.window_g_value if fx.sun else 0.0,
         "sun_share_on_air_node": tw.sun_share_on_air_node,
+        "hvac_share_on_air_node": tw.hvac_share_on_air_node,
         "sensor_noise_sigma_k": options.sensor_noise_sigma_k,
         "max_internal_step_s": tw.max_internal_step_s,
         "c_cur": pl.c_cur,

@@ -207,7 +207,9 @@ static void derivatives(const TwinState *s, const Forcing *f, const double *ta, 
     double share = s->gp[P_H_AIR_SHARE_AIR];
     for (i = 0; i < n; i++) {
         double c = s->zp[i][ZP_C_TH], h_air = s->zp[i][ZP_H_AIR];
-        double q_air = f->q_heat[i] + f->q_cool[i] + f->q_internal[i] + f->q_sun_air[i]
+        double q_hvac = f->q_heat[i] + f->q_cool[i];
+        double hvac_air = two_nodes ? s->gp[P_HVAC_SHARE_AIR] : 1.0;
+        double q_air = hvac_air * q_hvac + f->q_internal[i] + f->q_sun_air[i]
                        + f->h_vent[i] * (theta_amb - ta[i]);
         for (j = 0; j < n; j++) {
             if (j != i) q_air += s->beta[i][j] * (ta[j] - ta[i]);
@@ -217,7 +219,8 @@ static void derivatives(const TwinState *s, const Forcing *f, const double *ta, 
             double c_air = alpha * c, c_mass = (1.0 - alpha) * c;
             double h_am = c_air * c_mass / (c * s->gp[P_AIR_MASS_TAU_H]);
             double q_mass = (1.0 - share) * h_air * (theta_amb - tm[i])
-                            + ground_flow(s, f, i, tm[i]) + f->q_sun_mass[i];
+                            + ground_flow(s, f, i, tm[i]) + f->q_sun_mass[i]
+                            + (1.0 - hvac_air) * q_hvac;
             q_air += share * h_air * (theta_amb - ta[i]) + h_am * (tm[i] - ta[i]);
             q_mass += h_am * (ta[i] - tm[i]);
             dta[i] = q_air / c_air;
