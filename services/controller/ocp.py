@@ -150,6 +150,8 @@ class _Formulation:
         self.model = model
         self.N = horizon
         self.q_other_kw = q_other
+        self.solution: dict[int, np.ndarray] | None = None  # set by the direct PIQP path
+        self.direct: Any = None
         self._build()
         if not self.problem.is_dpp():
             raise AssertionError("the OCP must be DPP so that only parameter values change")
@@ -250,24 +252,31 @@ class _Formulation:
         self.problem = cp.Problem(cp.Minimize(objective), self.constraints)
 
     # --- per cycle -------------------------------------------------------------------
-    def set_parameters(self, inputs: OcpInputs) -> None:
-        """Write one cycle's values into the parameters (validates shapes)."""
+    def parameter_values(self, inputs: OcpInputs) -> dict[cp.Parameter, np.ndarray | float]:
+        """One cycle's parameter values (scaled as the variables are); validates shapes."""
         b, N, n = self.building, self.N, self.building.n_zones
         theta0 = _shape(inputs.theta_degc, (n,), "theta_degc")
         eps = (np.zeros((N, n)) if inputs.eps_tilde_k is None
                else _shape(inputs.eps_tilde_k, (N, n), "eps_tilde_k"))
         prices = inputs.prices or b.prices
-        self.p_theta0.value = theta0 - b.ocp.theta_set_degc
-        self.p_e0.value = float(inputs.e_bat_kwh) / ENERGY_SCALE_KWH
-        self.p_theta_air.value = _shape(inputs.theta_air_degc, (N,), "theta_air_degc")
-        self.p_dem.value = _shape(inputs.p_dem_kw, (N,), "p_dem_kw") / POWER_SCALE_KW
-        self.p_pv.value = _shape(inputs.p_pv_kw, (N,), "p_pv_kw") / POWER_SCALE_KW
-        self.p_eps.value = eps
-        self.p_peak.value = max(float(inputs.month_peak_kw), 0.0) / POWER_SCALE_KW
-        self.p_c_gas.value = prices.c_gas_eur_per_kwh
-        self.p_c_buy.value = prices.c_buy_eur_per_kwh
-        self.p_c_sell.value = prices.c_sell_eur_per_kwh
-        self.p_c_peak.value = prices.c_peak_eur_per_kw
+        return {
+            self.p_theta0: theta0 - b.ocp.theta_set_degc,
+            self.p_e0: float(inputs.e_bat_kwh) / ENERGY_SCALE_KWH,
+            self.p_theta_air: _shape(inputs.theta_air_degc, (N,), "theta_air_degc"),
+            self.p_dem: _shape(inputs.p_dem_kw, (N,), "p_dem_kw") / POWER_SCALE_KW,
+            self.p_pv: _shape(inputs.p_pv_kw, (N,), "p_pv_kw") / POWER_SCALE_KW,
+            self.p_eps: eps,
+            self.p_peak: max(float(inputs.month_peak_kw), 0.0) / POWER_SCALE_KW,
+            self.p_c_gas: prices.c_gas_eur_per_kwh,
+            self.p_c_buy: prices.c_buy_eur_per_kwh,
+            self.p_c_sell: prices.c_sell_eur_per_kwh,
+            self.p_c_peak: prices.c_peak_eur_per_kw,
+        }
+
+    def set_parameters(self, inputs: OcpInputs) -> None:
+        """Write one cycle's values into the cvxpy parameters."""
+        for param, value in self.parameter_values(inputs).items():
+            param.value = value
 
     def plan(self, inputs: OcpInputs) -> tuple[OcpPlan, float]:
         """The solution in physical units, made exactly consistent (see :func:`consistent_plan`).
@@ -276,17 +285,23 @@ class _Formulation:
         """
         ps, es = POWER_SCALE_KW, ENERGY_SCALE_KWH
         b = self.building
+        sol = self.solution
+
+        def val(v: cp.Variable) -> np.ndarray:
+            return np.asarray(v.value if sol is None else sol[v.id], float)
+
+        dev = np.hstack([val(self.v_dev_b), val(self.v_dev_s)])
         theta = np.vstack([np.asarray(inputs.theta_degc, float)[None, :],
-                           self.v_dev.value + b.ocp.theta_set_degc])
-        e = np.concatenate([[float(inputs.e_bat_kwh)], self.v_e.value * es])
+                           dev + b.ocp.theta_set_degc])
+        e = np.concatenate([[float(inputs.e_bat_kwh)], val(self.v_e) * es])
         raw = OcpPlan(
-            q_heat_kw=self.v_qh.value * ps,
-            q_cool_kw=self.v_qc.value * ps,
-            p_bat_kw=self.v_pbat.value * ps,
-            p_chp_kw=self.v_pchp.value * ps,
-            q_rad_kw=self.v_qrad.value * ps,
-            p_import_kw=self.v_imp.value * ps,
-            p_export_kw=self.v_exp.value * ps,
+            q_heat_kw=val(self.v_qh) * ps,
+            q_cool_kw=val(self.v_qc) * ps,
+            p_bat_kw=val(self.v_pbat) * ps,
+            p_chp_kw=val(self.v_pchp) * ps,
+            q_rad_kw=val(self.v_qrad) * ps,
+            p_import_kw=val(self.v_imp) * ps,
+            p_export_kw=val(self.v_exp) * ps,
             theta_degc=theta,
             e_bat_kwh=e,
         )
@@ -303,11 +318,15 @@ class _Formulation:
 class OcpProblem:
     """The §2.3 OCP for one building, as DPP cvxpy problems built once (one per solver used).
 
-    ``horizon_steps`` overrides the building's N (tests use short horizons).
+    ``horizon_steps`` overrides the building's N (tests use short horizons). ``direct_piqp``:
+    PIQP runs on the same problem data without cvxpy in the per-solve loop
+    (:mod:`services.controller.direct`); False sends it through ``cvxpy.Problem.solve``.
     """
 
-    def __init__(self, building: Building, horizon_steps: int | None = None) -> None:
+    def __init__(self, building: Building, horizon_steps: int | None = None, *,
+                 direct_piqp: bool = True) -> None:
         t0 = time.perf_counter()
+        self.direct_piqp = direct_piqp
         self.building = building
         self.model: DiscreteModel = discrete_model(building)
         self.N = int(horizon_steps or building.ocp.horizon_steps)
@@ -345,7 +364,10 @@ class OcpProblem:
         """Solve for one cycle. Never raises on solver trouble: ``ok`` is False instead."""
         solver = solver.upper()
         form = self.formulation(solver)
+        if solver == "PIQP" and self.direct_piqp:
+            return self._solve_direct(form, inputs)
         form.set_parameters(inputs)
+        form.solution = None
         opts = dict(SOLVER_OPTIONS.get(solver, {}))
         if time_limit_s is not None and solver in SOLVER_TIME_LIMIT_OPTION:
             opts[SOLVER_TIME_LIMIT_OPTION[solver]] = float(time_limit_s)
@@ -369,10 +391,35 @@ class OcpProblem:
             overhead_time_s=None if solve_time is None else max(wall - float(solve_time), 0.0),
             wall_time_s=wall,
         )
-        if ok:
+        return self._finish(form, inputs, result)
+
+    def _solve_direct(self, form: _Formulation, inputs: OcpInputs) -> OcpResult:
+        """PIQP without cvxpy in the loop (services.controller.direct); same problem data."""
+        from services.controller.direct import DirectPiqp
+
+        values = form.parameter_values(inputs)
+        t0 = time.perf_counter()
+        if form.direct is None:
+            form.direct = DirectPiqp(form, dict(SOLVER_OPTIONS["PIQP"]))
+            t0 = time.perf_counter()
+        try:
+            status, iters, solve_time, _ = form.direct.solve(values)
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            return OcpResult(status="solver_error", ok=False, solver="PIQP", plan=None,
+                             objective=None, wall_time_s=time.perf_counter() - t0,
+                             error=f"{type(exc).__name__}: {exc}")
+        wall = time.perf_counter() - t0
+        result = OcpResult(status=status, ok=status in OK_STATUSES, solver="PIQP", plan=None,
+                           objective=None, iterations=iters, solve_time_s=solve_time,
+                           overhead_time_s=max(wall - solve_time, 0.0), wall_time_s=wall)
+        return self._finish(form, inputs, result)
+
+    def _finish(self, form: _Formulation, inputs: OcpInputs, result: OcpResult) -> OcpResult:
+        if result.ok:
             result.plan, result.consistency_change = form.plan(inputs)
             result.cost_terms = cost_terms(self.building, result.plan, inputs, self.N)
-            result.solver_objective = float(form.problem.value)
+            if form.solution is None:
+                result.solver_objective = float(form.problem.value)
             result.objective = result.cost_terms["objective"]
         return result
 

@@ -320,3 +320,30 @@ def test_balance_and_couplings_hold_in_every_plan(building: Building, full_ocp: 
     assert np.all(p.q_chp_kw >= -1e-6) and np.all(p.q_rad_kw >= -1e-6)
     assert np.all(p.q_heat_kw <= building.vector("q_heat_max_kw")[building.building_idx] + 1e-6)
     assert np.all(p.q_cool_kw >= -building.vector("q_cool_max_kw") - 1e-6)
+
+
+def test_direct_piqp_path_equals_cvxpy_path(building: Building) -> None:
+    """The cvxpy-free PIQP loop solves the very same problem: same objective and plan."""
+    direct = OcpProblem(building, horizon_steps=12)
+    via_cvxpy = OcpProblem(building, horizon_steps=12, direct_piqp=False)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        inp = realistic_inputs(building, 12, rng)
+        a, b = direct.solve(inp, "PIQP"), via_cvxpy.solve(inp, "PIQP")
+        assert a.ok and b.ok
+        assert a.objective == pytest.approx(b.objective, rel=1e-9)
+        np.testing.assert_allclose(a.plan.q_heat_kw, b.plan.q_heat_kw, atol=1e-5)
+    form = direct.formulation("PIQP")
+    assert form.direct.map_source == "cvxpy tensors"
+
+
+def test_direct_piqp_maps_by_probing_match_the_tensors(building: Building) -> None:
+    """The version-proof fallback (probing cvxpy at unit parameters) finds the same maps."""
+    ocp = OcpProblem(building, horizon_steps=3)
+    ocp.solve(realistic_inputs(building, 3, np.random.default_rng(0)), "PIQP")
+    direct = ocp.formulation("PIQP").direct
+    base = direct._data([np.zeros(p.shape) for p in direct.params])
+    vec0, maps = direct._maps_by_probing(base)
+    for key in ("q", "b", "G"):
+        np.testing.assert_allclose(vec0[key], direct.vec0[key], atol=1e-12)
+        np.testing.assert_allclose(maps[key].toarray(), direct.maps[key].toarray(), atol=1e-12)
