@@ -125,7 +125,8 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=48, help="ε̃ horizon rows per record (0: none)")
     ap.add_argument("--engines", default="sqlite,postgres")
     args = ap.parse_args()
-    out: dict = {"benchmark": "datastore", "transport": "uvicorn on loopback, typed client"}
+    out: dict = {"benchmark": "datastore", "transport": "uvicorn on loopback, typed client",
+                 "load_average_1min_before": round(os.getloadavg()[0], 2)}
     engines = args.engines.split(",")
     if "sqlite" in engines:
         with tempfile.TemporaryDirectory() as tmp, _service({"EMS_DATA_DIR": tmp}) as url:
@@ -140,6 +141,8 @@ def main() -> None:
         finally:
             with psycopg.connect(PG_DSN, autocommit=True) as conn:
                 conn.execute(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE')
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
+    out["cpu_count"] = os.cpu_count()
     print(json.dumps(out, indent=2))
 
 

@@ -2,13 +2,32 @@
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import Field
+from pydantic import AfterValidator, Field
 
 from shared.schemas.base import ApiModel, AwareDatetime, StepIndex
 from shared.schemas.estimator import Selection
+
+
+def _finite_json(value: Any) -> Any:
+    """Free-form JSON must be finite too: NaN/inf nested in it are refused like elsewhere."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError("NaN and infinite numbers are not allowed")
+        if isinstance(v, dict):
+            stack.extend(v.values())
+        elif isinstance(v, list | tuple):
+            stack.extend(v)
+    return value
+
+
+FreeJson = Annotated[dict[str, Any], AfterValidator(_finite_json)]
+"""A JSON object of any shape whose numbers are finite."""
 
 
 class RunStatus(StrEnum):
@@ -26,7 +45,7 @@ class RunCreate(ApiModel):
     dataset: str
     building_fingerprint: str
     code_version: str
-    config: dict[str, Any] = Field(default_factory=dict)
+    config: FreeJson = Field(default_factory=dict)
 
 
 class Run(RunCreate):
@@ -52,7 +71,7 @@ class RunStatusInfo(ApiModel):
 
 class RunUpdate(ApiModel):
     status: RunStatus | None = None
-    config: dict[str, Any] | None = None
+    config: FreeJson | None = None
 
 
 class StepRecord(ApiModel):
@@ -80,7 +99,7 @@ class StepRecord(ApiModel):
     p_chp_kw: float
     p_grid_kw: float = Field(description="planned grid power for step k [kW]")
     # delivered over k−1 → k, as the gateway reported at k
-    delivered: dict[str, Any] | None = None
+    delivered: FreeJson | None = None
     # predictions
     x_hat_next_degc: list[float] = Field(description="x̂(1|k) with ε̃(0|k) included [°C]")
     eps_tilde_0: list[float] = Field(description="ε̃(0|k) [K]")

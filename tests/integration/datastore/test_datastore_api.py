@@ -176,6 +176,7 @@ def _raw_step(rec: StepRecord) -> str:
     lambda s: s.replace('"p_grid_kw":', '"p_grid_kw":Infinity,"y":', 1),
     lambda s: s.replace('"e_bat_kwh":', '"unknown_field":1,"e_bat_kwh":', 1),
     lambda s: s.replace('"tod_h":', '"tod_h":25.0,"z":', 1),
+    lambda s: s.replace('"ok":true', '"ok":NaN', 1),                    # NaN nested in JSON
     lambda s: s[:-5],                                                   # truncated JSON
     lambda s: s.replace('"time_utc":"2022-12-24T23:', '"time_utc":"2022-12-24T23:', 1)
                 .replace("Z\"", "\"", 1),                               # naive timestamp
@@ -203,6 +204,23 @@ def test_oversized_payload_is_413_and_changes_nothing(client, http, make_run, se
                   headers={"Content-Type": "application/json"})
     assert r.status_code == 413
     assert client.run_status(run).n_steps == 0
+
+
+def test_bad_runs_are_422_and_change_nothing(client, http, make_run, tag):
+    run = make_run()
+    base = ('{"run_id":"%s","scenario":"%s","year":2022,"dataset":"d",'
+            '"building_fingerprint":"f","code_version":"v","config":%s}')
+    for config in ('{"a":NaN}', '{"a":[1,{"b":-Infinity}]}', '[1]'):
+        r = http.post("/runs", content=base % (f"{tag}-bad", tag, config),
+                      headers={"Content-Type": "application/json"})
+        assert r.status_code == 422, r.text
+    assert client.list_runs(scenario=tag) == [client.get_run(run)]
+    r = http.patch(f"/runs/{run}", content='{"config":{"x":NaN}}',
+                   headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert client.get_run(run).config == {}
+    assert http.post("/runs", content=base % ("bad id!", tag, "{}"),
+                     headers={"Content-Type": "application/json"}).status_code == 422
 
 
 def test_bad_queries_are_4xx(http, make_run):
