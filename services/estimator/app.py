@@ -14,7 +14,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, status
+from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, Response, status
 
 from services.estimator.core import EstimatorService
 from services.estimator.registry import ArtifactStore, Registry, make_engine
@@ -111,8 +111,11 @@ def get_alias(name: ModelName, alias: AliasName, svc: Svc) -> Alias:
              "NaN/inf, out-of-range ToD/DoW, an unknown model/version/alias → 4xx. If an "
              "alias's target fails its artifact check, the alias's previous target answers "
              "and `degraded` says so.")
-def predict(body: PredictRequest, svc: Svc) -> Prediction:
-    return svc.predict(body)
+async def predict(body: PredictRequest, svc: Svc) -> Response:
+    # Runs on the event loop, not in the thread pool: a prediction is ~1 ms of numpy/xgboost
+    # on cached models (and one indexed read for an alias), and the thread hand-off would
+    # cost as much again. Serialised once, here, instead of re-validated by FastAPI.
+    return Response(svc.predict(body).model_dump_json(), media_type="application/json")
 
 
 def _default_source(settings: EstimatorSettings) -> tuple[TrainingSource | None, object]:

@@ -82,10 +82,12 @@ class RegressorKind(StrEnum):
 
 
 class XGBoostSpec(ApiModel):
-    """Gradient-boosted trees (xgboost ``hist``), one output per tree for each zone."""
+    """Gradient-boosted trees (xgboost ``hist``). Default: one tree per round with a leaf
+    vector over all zones of the group (``multi_output_tree``) — as accurate as one tree per
+    zone in ``benchmarks/compare_regressors.py`` and half the prediction time."""
 
     kind: Literal["xgboost"] = "xgboost"
-    n_estimators: int = Field(default=100, ge=1, le=5000, description="boosting rounds")
+    n_estimators: int = Field(default=150, ge=1, le=5000, description="boosting rounds")
     max_depth: int = Field(default=6, ge=1, le=16)
     learning_rate: float = Field(default=0.1, gt=0, le=1)
     subsample: float = Field(default=1.0, gt=0, le=1)
@@ -93,7 +95,7 @@ class XGBoostSpec(ApiModel):
     min_child_weight: float = Field(default=1.0, ge=0, le=1e4)
     reg_lambda: float = Field(default=1.0, ge=0, le=1e4)
     max_bin: int = Field(default=256, ge=2, le=4096)
-    multi_strategy: Literal["one_output_per_tree", "multi_output_tree"] = "one_output_per_tree"
+    multi_strategy: Literal["one_output_per_tree", "multi_output_tree"] = "multi_output_tree"
 
 
 class MlpSpec(ApiModel):
