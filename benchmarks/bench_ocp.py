@@ -56,11 +56,12 @@ def boundary(step: np.ndarray, rng_noise: np.ndarray) -> tuple[np.ndarray, ...]:
     return theta_air, p_dem, p_pv, office
 
 
-def run(steps: int, solvers: list[str], highs_every: int, seed: int) -> dict:
+def run(steps: int, solvers: list[str], every: dict[str, int], seed: int) -> dict:
     b = load_building()
     t0 = time.perf_counter()
     ocp = OcpProblem(b)
     build_s = time.perf_counter() - t0
+    via_cvxpy = OcpProblem(b, direct_piqp=False)   # "PIQP_CVXPY": PIQP through Problem.solve
     N, n = ocp.N, b.n_zones
     model = discrete_model(b)
     q_other = q_other_kw(b, b.ocp.theta_ground_mean_degc)
@@ -92,12 +93,13 @@ def run(steps: int, solvers: list[str], highs_every: int, seed: int) -> dict:
                         month_peak_kw=month_peak)
         results = {}
         for s in solvers:
-            if s == "HIGHS" and j % highs_every:
+            if j % every.get(s, 1):
                 continue
-            res = ocp.solve(inp, s)
+            prob, name = (via_cvxpy, "PIQP") if s == "PIQP_CVXPY" else (ocp, s)
+            res = prob.solve(inp, name)
             if s not in first_solve_s:
                 first_solve_s[s] = res.wall_time_s
-                res = ocp.solve(inp, s)   # the first call compiles; time the warm one
+                res = prob.solve(inp, name)   # the first call compiles; time the warm one
             results[s] = res
             if not res.ok:
                 failures[s].append(f"step {j}: {res.status} {res.error or ''}")
@@ -110,9 +112,9 @@ def run(steps: int, solvers: list[str], highs_every: int, seed: int) -> dict:
             d["obj"].append(res.objective)
             d["balance"].append(plan_residuals_kw(b, res.plan, inp)["balance_kw"])
         if j % 10 == 0:   # cvxpy's parameter → problem-data step on its own
-            ocp.set_parameters(inp)
+            via_cvxpy.set_parameters(inp)
             t1 = time.perf_counter()
-            ocp.problem.get_problem_data(DEFAULT_SOLVER)
+            via_cvxpy.problem.get_problem_data(DEFAULT_SOLVER)
             param_s.append(time.perf_counter() - t1)
         ref = results.get("CLARABEL") if "CLARABEL" in results else results[DEFAULT_SOLVER]
         for s, res in results.items():
@@ -158,9 +160,12 @@ def run(steps: int, solvers: list[str], highs_every: int, seed: int) -> dict:
         "n_eq_constraints": ocp.problem.size_metrics.num_scalar_eq_constr,
         "n_ineq_constraints": ocp.problem.size_metrics.num_scalar_leq_constr,
         "build_time_ms": build_s * 1e3,
+        "piqp_direct_setup_ms": ocp.formulation("PIQP").direct.setup_time_s * 1e3,
+        "piqp_direct_map_source": ocp.formulation("PIQP").direct.map_source,
         "cvxpy_get_problem_data_median_ms": q(param_s, 50),
         "default_solver": DEFAULT_SOLVER,
-        "highs_every": highs_every,
+        "solve_every_kth_step": every,
+        "load_average_1_5_15": list(os.getloadavg()),
         "target": {"wall_median_ms": 15, "wall_p95_ms": 30, "rel_agreement": 1e-4},
         "solvers": table,
         "python": sys.version.split()[0],
@@ -172,20 +177,36 @@ def run(steps: int, solvers: list[str], highs_every: int, seed: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--solvers", default="PIQP,CLARABEL,OSQP,HIGHS")
-    ap.add_argument("--highs-every", type=int, default=50,
-                    help="HiGHS solves only every k-th step (it takes ~1 s per solve)")
+    ap.add_argument("--solvers", default="PIQP,PIQP_CVXPY,CLARABEL,OSQP,HIGHS",
+                    help="PIQP is the cvxpy-free fast path; PIQP_CVXPY the same through cvxpy")
+    ap.add_argument("--every", default="HIGHS=50,OSQP=25",
+                    help="slow solvers solve only every k-th step (HiGHS, OSQP take ~1 s)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", help="also write the JSON to this file")
     args = ap.parse_args()
     wanted = [s.strip().upper() for s in args.solvers.split(",") if s.strip()]
-    have = available_solvers()
+    have = [*available_solvers(), "PIQP_CVXPY"]
     solvers = [s for s in wanted if s in have]
     if DEFAULT_SOLVER not in solvers:
         solvers.insert(0, DEFAULT_SOLVER)
-    out = run(args.steps, solvers, args.highs_every, args.seed)
+    # solvers print banners on the C-level stdout (HiGHS): send fd 1 to stderr while running
+    sys.stdout.flush()
+    real_stdout = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        every = {k.strip().upper(): int(v) for k, v in
+                 (item.split("=") for item in args.every.split(",") if item.strip())}
+        out = run(args.steps, solvers, every, args.seed)
+    finally:
+        sys.stdout.flush()
+        os.dup2(real_stdout, 1)
+        os.close(real_stdout)
     out["skipped_solvers"] = [s for s in wanted if s not in have]
-    json.dump(out, sys.stdout, indent=2)
-    sys.stdout.write("\n")
+    text = json.dumps(out, indent=2)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
+    print(text)
 
 
 if __name__ == "__main__":
