@@ -54,7 +54,7 @@ class RunProgress:
 
     def __call__(self, p) -> None:  # type: ignore[no-untyped-def]
         if p.run_id not in self.tasks:
-            self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps)
+            self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
         local = p.time_utc.astimezone(ZoneInfo("Europe/Berlin"))
         self.progress.update(self.tasks[p.run_id], completed=p.step,
                              sim=local.strftime("%Y-%m-%d %H:%M"), rate=f"{p.steps_per_s:5.1f}")
