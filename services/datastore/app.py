@@ -98,8 +98,12 @@ def _json_column(name: str, col: Any) -> list[Any]:
     if name == "time_utc":
         return codec.iso_utc_many(col)
     if isinstance(col, np.ndarray) and col.dtype.kind == "f":
+        values = col.tolist()
         nan = np.isnan(col)
-        return np.where(nan, None, col).tolist() if nan.any() else col.tolist()
+        if nan.any():  # JSON has no NaN: a missing value is null
+            for i in np.flatnonzero(nan).tolist():
+                values[i] = None
+        return values
     return col.tolist() if isinstance(col, np.ndarray) else list(col)
 
 

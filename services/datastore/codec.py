@@ -158,7 +158,8 @@ def decode_array_column(blobs: list[bytes | None]) -> tuple[np.ndarray, np.ndarr
         return np.empty((n, 0)), present
     if len(lengths) == 1 and present.all():
         width = lengths.pop() // FLOAT_DTYPE.itemsize
-        return np.frombuffer(b"".join(blobs), dtype=FLOAT_DTYPE).reshape(n, width), present
+        joined = b"".join(b for b in blobs if b is not None)  # all present here
+        return np.frombuffer(joined, dtype=FLOAT_DTYPE).reshape(n, width), present
     width = max(lengths) // FLOAT_DTYPE.itemsize
     out = np.full((n, width), np.nan)
     for i, b in enumerate(blobs):

@@ -221,8 +221,10 @@ class Store:
                                "different content; nothing was written",
                                steps=conflicts[:CONFLICT_STEPS_SHOWN], run_id=run_id)
             new_rows = [r for r in rows if r["step"] not in stored]
-            first = conn.execute(sa.select(sa.func.min(steps.c.step))
-                                 .where(steps.c.run_id == run_id)).scalar()
+            # The run's first step matters only if this batch may reach below it; when
+            # appending (the common case) last_step already bounds it.
+            first = last_step if last_step is not None and lo > last_step else conn.execute(
+                sa.select(sa.func.min(steps.c.step)).where(steps.c.run_id == run_id)).scalar()
             horizons = [{"run_id": run_id, "step": r["step"],
                          "eps_tilde_horizon": r["eps_tilde_horizon"],
                          "eps_tilde_horizon_rows": r["eps_tilde_horizon_rows"]}
