@@ -156,6 +156,9 @@ def test_bad_predictions_are_4xx_problem_details(make_client) -> None:
         {"model": "m", "features": {"columns": good}},
         {"model": "m", "version": 1, "alias": "active", "features": {"columns": good}},
         {"model": "m", "version": 1, "features": {"columns": {}}},
+        {"model": "m", "version": 1, "features": {"columns": {k: v * 2501 for k, v in
+                                                              good.items()}}},  # > 10 000 rows
+        {"model": "m", "version": 0, "features": {"columns": good}},
     ]
     for body in cases:
         r = tc.post("/predict", json=body)
@@ -164,6 +167,9 @@ def test_bad_predictions_are_4xx_problem_details(make_client) -> None:
     nan_body = json.dumps({"model": "m", "version": 1,
                            "features": {"columns": {**good, "p_dem_kw": [float("nan")] * 4}}})
     r = tc.post("/predict", content=nan_body.replace('"NaN"', "NaN"),
+                headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    r = tc.post("/predict", content=nan_body.replace('NaN', "Infinity"),
                 headers={"Content-Type": "application/json"})
     assert r.status_code == 422
     with pytest.raises(InvalidInput):
