@@ -54,6 +54,8 @@ def create_app(settings: ControllerSettings | None = None, *, ports: Any | None 
             building, gateway, estimator, recorder, pool=pool, solver=settings.solver,
             time_limit_s=settings.solver_time_limit_s, horizon_steps=settings.horizon_steps,
         )
+        if settings.solver.upper() in available_solvers():
+            pool.warm(controller.horizon, settings.solver.upper())
         app.state.building = building
         app.state.pool = pool
         app.state.controller = controller

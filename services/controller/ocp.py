@@ -36,13 +36,14 @@ POWER_SCALE_KW = 100.0
 ENERGY_SCALE_KWH = 50.0
 """One unit of the battery-energy variable [kWh]."""
 
-# Tolerances chosen so that every listed solver agrees on the objective to 1e-4 relative on the
-# receding-horizon sequences of benchmarks/bench_ocp.py (measured there and in the tests).
+# Tolerances: PIQP, Clarabel and HiGHS agree on the objective to ~1e-9 relative on the
+# receding-horizon sequences of benchmarks/bench_ocp.py and in the tests. OSQP (first order)
+# reaches only ~1e-4..3e-4 even with polishing and needs thousands of iterations (~1 s) on this
+# problem, so it is not a candidate for the default; HiGHS's QP solver is exact but ~0.5-3 s.
 SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
     "PIQP": {"compute_timings": True, "eps_abs": 1e-7, "eps_rel": 1e-8,
              "eps_duality_gap_abs": 1e-7, "eps_duality_gap_rel": 1e-8, "max_iter": 250},
     "CLARABEL": {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 200},
-    # OSQP reaches 1e-4 only through solution polishing; without it ~1e-3 (see the benchmark)
     "OSQP": {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iter": 20_000, "polishing": True},
     "HIGHS": {},
     "GUROBI": {"BarConvTol": 1e-10, "OutputFlag": 0},

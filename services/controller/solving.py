@@ -103,6 +103,17 @@ class OcpPool:
             self._problems.move_to_end(horizon)
             return prob
 
+    def warm(self, horizon: int, solver: str) -> OcpResult:
+        """Build and compile the OCP for a horizon with one neutral solve (app start-up), so
+        the first real cycle does not pay cvxpy's compilation."""
+        b = self.building
+        inputs = OcpInputs(
+            theta_degc=np.array(b.initial_state.theta_degc, float),
+            e_bat_kwh=b.initial_state.e_bat_kwh,
+            theta_air_degc=np.full(horizon, b.ocp.theta_ground_mean_degc),
+            p_dem_kw=np.full(horizon, -b.plant.mean_load_kw), p_pv_kw=np.zeros(horizon))
+        return self.solve(inputs, solver, None)[0]
+
     def solve(self, inputs: OcpInputs, solver: str, time_limit_s: float | None) -> tuple[
             OcpResult, float]:
         """Solve; returns the result and the problem's build time [s]."""
