@@ -182,7 +182,10 @@ def test_killed_orchestrator_resumes(stack: ServiceHandles, clients: StackClient
     assert run.status.value == "finished" and run.last_step == n - 1
     cols = _cols(clients, run_id)
     np.testing.assert_array_equal(cols["step"].astype(int), np.arange(n))
-    # the resumed twin continued from its snapshot: past the start-up transient of the
-    # warm-up, temperatures move smoothly through the kill and the resume
-    theta = _zones(cols, "theta_degc")
-    assert np.abs(np.diff(theta[12:], axis=0)).max() < 2.0
+    # the same run without the interruption measures the same temperatures: the resumed twin
+    # continued from its snapshot and nothing was applied twice
+    period = Period(datetime(2023, 1, 31, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 0.5)
+    ref = _driver(clients, settings, "e2e-ref").run(RunSpec("S0", 2023, period, DATASET))
+    ref_cols = _cols(clients, ref.run_id)
+    np.testing.assert_allclose(_zones(cols, "theta_degc"), _zones(ref_cols, "theta_degc"),
+                               atol=1e-3)
