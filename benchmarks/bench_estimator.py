@@ -8,7 +8,10 @@ Prints JSON:
   (XGBoost building zones, linear server zones); wall and CPU seconds and each group's fit time.
 * ``predict_http`` — latency of one 48-step horizon through ``EstimatorClient.predict`` and
   through a raw ``httpx`` POST against the service run by uvicorn in its own process on
-  loopback, by alias; plus the in-process core latency for reference.
+  loopback, by alias; the server-side time of the prediction (``Server-Timing`` header), and
+  the ``GET /health`` round trip measured alongside as the HTTP floor of the machine at that
+  moment; plus the in-process core latency for reference. ``machine.load_avg_1m`` says how
+  busy the shared cores were.
 
 XGBoost is limited to ``--nthread`` threads (default 1) and the MLP to one BLAS thread.
 
@@ -117,8 +120,11 @@ def bench_predict(data_dir: Path, frame: FeatureFrame, n_requests: int, nthread:
         for _ in range(20):  # warm: model load and cache, connections
             client.predict(req)
             raw.post("/predict", content=body, headers={"Content-Type": "application/json"})
-        typed, plain = [], []
+        typed, plain, server, floor = [], [], [], []
         for _ in range(n_requests):
+            t0 = time.perf_counter()
+            raw.get("/health")
+            floor.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             p = client.predict(req)
             typed.append(time.perf_counter() - t0)
@@ -126,10 +132,12 @@ def bench_predict(data_dir: Path, frame: FeatureFrame, n_requests: int, nthread:
             r = raw.post("/predict", content=body, headers={"Content-Type": "application/json"})
             plain.append(time.perf_counter() - t0)
             assert r.status_code == 200
+            server.append(float(r.headers["server-timing"].split("dur=")[1]) / 1e3)
         assert len(p.eps_k) == HORIZON
         client.close()
         raw.close()
         return {"horizon": HORIZON, "typed_client": _stats(typed), "raw_httpx": _stats(plain),
+                "server_side_predict": _stats(server), "health_round_trip": _stats(floor),
                 "served_version": p.version}
     finally:
         proc.terminate()

@@ -10,6 +10,7 @@ nothing is built at import time. Run it with ``ems serve estimator`` or
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Annotated
@@ -115,7 +116,11 @@ async def predict(body: PredictRequest, svc: Svc) -> Response:
     # Runs on the event loop, not in the thread pool: a prediction is ~1 ms of numpy/xgboost
     # on cached models (and one indexed read for an alias), and the thread hand-off would
     # cost as much again. Serialised once, here, instead of re-validated by FastAPI.
-    return Response(svc.predict(body).model_dump_json(), media_type="application/json")
+    t0 = time.perf_counter()
+    out = svc.predict(body).model_dump_json()
+    took_ms = (time.perf_counter() - t0) * 1e3
+    return Response(out, media_type="application/json",
+                    headers={"Server-Timing": f"predict;dur={took_ms:.3f}"})
 
 
 def _default_source(settings: EstimatorSettings) -> tuple[TrainingSource | None, object]:
