@@ -7,6 +7,10 @@ benchmarked solver solves the same parameters, so their objectives can be compar
 noisy estimate of the true residual; the month's peak is carried along as the controller does.
 
 Run on one core:  taskset -c 0 python benchmarks/bench_ocp.py --steps 500 > bench.json
+
+``wall_*`` is the elapsed time of the solve (parameters → solver → solution), ``cpu_*`` the
+thread CPU time of the whole ``OcpProblem.solve`` call (incl. building the plan and cost
+terms): on a shared machine wall times include waiting for the core, CPU times do not.
 """
 
 from __future__ import annotations
@@ -79,7 +83,8 @@ def run(steps: int, solvers: list[str], every: dict[str, int], seed: int) -> dic
     e_bat = float(b.initial_state.e_bat_kwh)
     month_peak = 0.0
     per: dict[str, dict[str, list[float]]] = {
-        s: {"wall": [], "solve": [], "overhead": [], "iters": [], "obj": [], "balance": []}
+        s: {"wall": [], "cpu": [], "solve": [], "overhead": [], "iters": [], "obj": [],
+            "balance": []}
         for s in solvers}
     failures: dict[str, list[str]] = {s: [] for s in solvers}
     rel_dev: dict[str, list[float]] = {s: [] for s in solvers}
@@ -96,16 +101,18 @@ def run(steps: int, solvers: list[str], every: dict[str, int], seed: int) -> dic
             if j % every.get(s, 1):
                 continue
             prob, name = (via_cvxpy, "PIQP") if s == "PIQP_CVXPY" else (ocp, s)
+            if s not in first_solve_s:   # the first call compiles; time the warm ones
+                first_solve_s[s] = prob.solve(inp, name).wall_time_s
+            c0 = time.thread_time()
             res = prob.solve(inp, name)
-            if s not in first_solve_s:
-                first_solve_s[s] = res.wall_time_s
-                res = prob.solve(inp, name)   # the first call compiles; time the warm one
+            cpu_s = time.thread_time() - c0
             results[s] = res
             if not res.ok:
                 failures[s].append(f"step {j}: {res.status} {res.error or ''}")
                 continue
             d = per[s]
             d["wall"].append(res.wall_time_s)
+            d["cpu"].append(cpu_s)
             d["solve"].append(res.solve_time_s or np.nan)
             d["overhead"].append(res.overhead_time_s or np.nan)
             d["iters"].append(res.iterations or 0)
@@ -116,9 +123,9 @@ def run(steps: int, solvers: list[str], every: dict[str, int], seed: int) -> dic
             t1 = time.perf_counter()
             via_cvxpy.problem.get_problem_data(DEFAULT_SOLVER)
             param_s.append(time.perf_counter() - t1)
-        ref = results.get("CLARABEL") if "CLARABEL" in results else results[DEFAULT_SOLVER]
+        ref = results.get("CLARABEL")
         for s, res in results.items():
-            if res.ok and ref.ok:
+            if ref is not None and res.ok and ref.ok:
                 rel_dev[s].append(abs(res.objective - ref.objective) / max(abs(ref.objective),
                                                                             1e-9))
         # apply the default solver's first move to the true building
@@ -143,6 +150,7 @@ def run(steps: int, solvers: list[str], every: dict[str, int], seed: int) -> dic
             "failures": len(failures[s]),
             "first_solve_ms": first_solve_s.get(s, np.nan) * 1e3,
             "wall_median_ms": q(d["wall"], 50), "wall_p95_ms": q(d["wall"], 95),
+            "cpu_median_ms": q(d["cpu"], 50), "cpu_p95_ms": q(d["cpu"], 95),
             "solver_median_ms": q(d["solve"], 50), "solver_p95_ms": q(d["solve"], 95),
             "cvxpy_overhead_median_ms": q(d["overhead"], 50),
             "iterations_median": float(np.median(d["iters"])) if d["iters"] else None,
