@@ -1,0 +1,144 @@
+"""SiL benchmark (issue 7, DESIGN §10): one S0 run over REST with every service a process.
+
+Prints JSON: step latency (median, p95) split by the calls the orchestrator makes, the run's
+wall time, each service's memory (RSS) at the start and the end, and extrapolations to a full
+year and to the full study (13 year-long runs, ``--workers`` in parallel).
+
+    python benchmarks/bench_sil.py --days 30          # the issue's 30-day run
+    python benchmarks/bench_sil.py --days 3 --warmup-days 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import psutil
+
+from services.orchestrator.processes import start_services, stop_services
+from services.orchestrator.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.settings import OrchestratorSettings
+from shared.boundary.store import dataset_name, load_year
+from shared.building import load_building
+
+STEPS_PER_YEAR = 365 * 48 + 7 * 48
+STUDY_RUNS = 13
+
+
+def _timed(store: dict[str, list[float]], name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        t = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            store[name].append(time.perf_counter() - t)
+
+    return wrapper
+
+
+def _rss_mb(handles: Any) -> dict[str, float]:
+    out = {}
+    for name, proc in handles.services.items():
+        p = proc.process()
+        if p is None:
+            out[name] = float("nan")
+            continue
+        procs = [p, *p.children(recursive=True)]
+        out[name] = round(sum(q.memory_info().rss for q in procs) / 2**20, 1)
+    return out
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values) * 1000
+    return {"median_ms": round(float(np.median(a)), 2),
+            "p95_ms": round(float(np.percentile(a, 95)), 2),
+            "mean_ms": round(float(a.mean()), 2), "n": int(a.size)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--days", type=int, default=30)
+    ap.add_argument("--warmup-days", type=float, default=7.0)
+    ap.add_argument("--scenario", default="S0")
+    ap.add_argument("--year", type=int, default=2023)
+    ap.add_argument("--workers", type=int, default=2, help="for the study extrapolation")
+    ap.add_argument("--data-dir", type=Path, default=None)
+    args = ap.parse_args()
+
+    data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="bench-sil-"))
+    building = load_building()
+    name = dataset_name(42)
+    for y in (args.year - 1, args.year, args.year + 1):   # build outside the timed loop
+        load_year(name, y, data_dir, building=building)
+    settings = OrchestratorSettings(data_dir=data_dir)
+    tz = ZoneInfo(building.site.timezone)
+    start = datetime(args.year, 1, 1, tzinfo=tz)
+    period = Period(start, start + timedelta(days=args.days), args.warmup_days)
+    t_up = time.perf_counter()
+    handles = start_services(settings)
+    up_s = time.perf_counter() - t_up
+    try:
+        live = settings.model_copy(update={"api_token": handles.api_token,
+                                           **handles.client_urls().model_dump()})
+        clients = StackClients.from_settings(live)
+        calls: dict[str, list[float]] = defaultdict(list)
+        clients.controller.cycle = _timed(calls, "controller_cycle", clients.controller.cycle)
+        clients.twin.advance = _timed(calls, "twin_advance", clients.twin.advance)
+        clients.twin.snapshot = _timed(calls, "twin_snapshot", clients.twin.snapshot)
+        clients.estimator.train = _timed(calls, "estimator_train", clients.estimator.train)
+        step_times: list[float] = []
+        last = [time.perf_counter()]
+
+        def progress(_p: Any) -> None:
+            now = time.perf_counter()
+            step_times.append(now - last[0])
+            last[0] = now
+
+        mem_start = _rss_mb(handles)
+        driver = RunDriver(clients, building, data_dir, options=RunOptions(tag="bench"),
+                           progress=progress)
+        t0 = time.perf_counter()
+        last[0] = t0
+        run = driver.run(RunSpec(args.scenario, args.year, period, name))
+        wall = time.perf_counter() - t0
+        mem_end = _rss_mb(handles)
+        solve = clients.datastore.read_columns(run.run_id, ["solve_time_s"])["solve_time_s"]
+        clients.close()
+    finally:
+        stop_services(handles)
+
+    n = len(step_times)
+    per_step = statistics.fmean(step_times)
+    out = {
+        "run_id": run.run_id,
+        "steps": n,
+        "services_up_s": round(up_s, 1),
+        "wall_time_s": round(wall, 1),
+        "step": _stats(step_times),
+        "by_call": {k: _stats(v) for k, v in calls.items()},
+        "controller_solver": _stats([s for s in solve if s is not None]),
+        "memory_rss_mb": {"start": mem_start, "end": mem_end},
+        "cpu_count": psutil.cpu_count(),
+        "extrapolated": {
+            "year_run_min": round(per_step * STEPS_PER_YEAR / 60, 1),
+            "study_min": round(per_step * STEPS_PER_YEAR * STUDY_RUNS / 60 / args.workers, 1),
+            "study_assumes": f"{args.workers} runs in parallel scale perfectly (an upper bound "
+                             "on speed; the services are shared)",
+        },
+    }
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
