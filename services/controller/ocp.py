@@ -25,7 +25,6 @@ from shared.building import Building, Prices
 from shared.model import (
     DiscreteModel,
     discrete_model,
-    predict_horizon,
     q_other_kw,
     stack_disturbances,
     stack_inputs,
@@ -442,19 +441,23 @@ def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarra
     p_chp = np.clip(plan.p_chp_kw, 0.0, np.minimum(plant.p_chp_max_kw, plant.c_cur * heat))
     q_rad = heat - p_chp / plant.c_cur
     p_bat = np.clip(plan.p_bat_kw, -plant.p_bat_max_kw, plant.p_bat_max_kw)
-    e = np.empty(p_bat.size + 1)
-    e[0] = inputs.e_bat_kwh
-    for n in range(p_bat.size):
-        p_bat[n] = np.clip(p_bat[n], (plant.e_bat_min_kwh - e[n]) / ts_h,
-                           (plant.e_bat_max_kwh - e[n]) / ts_h)
-        e[n + 1] = e[n] + p_bat[n] * ts_h
+    e = float(inputs.e_bat_kwh) + np.concatenate([[0.0], np.cumsum(p_bat * ts_h)])
+    if np.any(e[1:] < plant.e_bat_min_kwh) or np.any(e[1:] > plant.e_bat_max_kwh):
+        for n in range(p_bat.size):   # rare: walk the battery back inside its limits
+            p_bat[n] = np.clip(p_bat[n], (plant.e_bat_min_kwh - e[n]) / ts_h,
+                               (plant.e_bat_max_kwh - e[n]) / ts_h)
+            e[n + 1] = e[n] + p_bat[n] * ts_h
     p_grid = (p_bat - p_chp - qc.sum(axis=1) / plant.eer_cooling
               - np.asarray(inputs.p_dem_kw) - np.asarray(inputs.p_pv_kw))
     u = stack_inputs(qh, qc)
     d = stack_disturbances(np.asarray(inputs.theta_air_degc), q_other)
     eps = (np.zeros((p_bat.size, building.n_zones)) if inputs.eps_tilde_k is None
            else np.asarray(inputs.eps_tilde_k))
-    theta = predict_horizon(model, np.asarray(inputs.theta_degc, float), u, d, eps)
+    drive = u @ model.B.T + d @ model.S.T + eps   # everything but A x, for all steps at once
+    theta = np.empty((p_bat.size + 1, building.n_zones))
+    theta[0] = np.asarray(inputs.theta_degc, float)
+    for n in range(p_bat.size):
+        theta[n + 1] = model.A @ theta[n] + drive[n]
     return OcpPlan(q_heat_kw=qh, q_cool_kw=qc, p_bat_kw=p_bat, p_chp_kw=p_chp, q_rad_kw=q_rad,
                    p_import_kw=np.maximum(p_grid, 0.0), p_export_kw=np.maximum(-p_grid, 0.0),
                    theta_degc=theta, e_bat_kwh=e)
