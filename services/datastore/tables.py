@@ -76,7 +76,9 @@ steps = sa.Table(
 
 # ε̃(n|k) over the horizon: ~3.5 kB a step, 4× the rest of the record. Kept out of ``steps`` so
 # that scans for columns and training never page through it (in SQLite a wide row would
-# fill a page on its own).
+# fill a page on its own). No foreign key to ``steps``: the store writes both in one
+# transaction, and PostgreSQL's per-row FK check would use a plan cached while ``steps`` was
+# small (a sequential scan per inserted row: measured 5× slower year writes).
 step_horizons = sa.Table(
     "step_horizons",
     metadata,
@@ -84,6 +86,4 @@ step_horizons = sa.Table(
     sa.Column("step", sa.Integer, primary_key=True, autoincrement=False),
     sa.Column("eps_tilde_horizon", sa.LargeBinary, nullable=False),
     sa.Column("eps_tilde_horizon_rows", sa.Integer, nullable=False),
-    sa.ForeignKeyConstraint(["run_id", "step"], ["steps.run_id", "steps.step"],
-                            ondelete="CASCADE"),
 )

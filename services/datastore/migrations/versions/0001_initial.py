@@ -75,8 +75,6 @@ def upgrade() -> None:
         sa.Column("step", sa.Integer, primary_key=True, autoincrement=False),
         sa.Column("eps_tilde_horizon", sa.LargeBinary, nullable=False),
         sa.Column("eps_tilde_horizon_rows", sa.Integer, nullable=False),
-        sa.ForeignKeyConstraint(["run_id", "step"], ["steps.run_id", "steps.step"],
-                                ondelete="CASCADE"),
     )
 
 
