@@ -65,7 +65,9 @@ class Database:
             self.write_engine = _sqlite_engine(self.url, settings, "BEGIN IMMEDIATE")
             self.read_engine = _sqlite_engine(self.url, settings, "BEGIN")
         elif self.dialect == "postgresql":
-            connect_args = {}
+            # No server-side prepared statements: a generic plan made while ``steps`` was
+            # small (a fresh study) would keep scanning it sequentially as it grows.
+            connect_args: dict[str, Any] = {"prepare_threshold": None}
             if settings.db_schema:
                 connect_args["options"] = f"-csearch_path={settings.db_schema}"
             self.write_engine = sa.create_engine(
