@@ -79,6 +79,9 @@ class Controller:
         self.q_other = q_other_kw(building, building.ocp.theta_ground_mean_degc)
         self.tz = ZoneInfo(building.site.timezone)
         self._last_plans: dict[str, _LastPlan] = {}
+        # The record this process wrote last per run: it is step k−1 of the next cycle, so the
+        # datastore need not be asked for it (nor whether step k exists, with one writer a run).
+        self._last_records: dict[str, StepRecord] = {}
         self._run_locks: dict[str, threading.Lock] = {}
         self._locks_lock = threading.Lock()
 
@@ -96,7 +99,9 @@ class Controller:
         if not lock.acquire(timeout=60.0):
             raise Conflict(f"a cycle of run {req.run_id} is still running")
         try:
-            existing = self.recorder.get_step(req.run_id, req.step)
+            cached = self._last_records.get(req.run_id)
+            follows = cached is not None and cached.step == req.step - 1
+            existing = None if follows else self.recorder.get_step(req.run_id, req.step)
             if existing is not None:
                 return CycleResult(run_id=req.run_id, step=req.step, replayed=True,
                                    inputs=_inputs_of(existing), record=existing,
@@ -116,7 +121,9 @@ class Controller:
         self._check_measurement(meas)
         fc = self.gateway.forecast(req.simulation_id, self.horizon)
         self._check_forecast(fc, k)
-        prev = self.recorder.get_step(req.run_id, k - 1)
+        cached = self._last_records.get(req.run_id)
+        prev = (cached if cached is not None and cached.step == k - 1
+                else self.recorder.get_step(req.run_id, k - 1))
 
         eps_prev = self._residual_prev(prev, meas, degraded)
         eps_tilde, model_version = self._eps_tilde(req, fc, degraded)
@@ -170,7 +177,9 @@ class Controller:
             solver_iterations=result.iterations, objective=result.objective,
             cost_terms=cost_terms, degraded=degraded,
         )
+        self._last_records.pop(req.run_id, None)   # a failed write must not leave it cached
         self.recorder.write_step(req.run_id, record)
+        self._last_records[req.run_id] = record
         return CycleResult(run_id=req.run_id, step=k, replayed=False, inputs=gw_inputs,
                            record=record, degraded=degraded)
 

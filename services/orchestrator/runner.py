@@ -7,12 +7,13 @@ For each step k, from the run's warm-up start to its end:
 2. one control cycle at the controller (it reads the twin, asks the estimator, solves, writes
    the first move and records the step in the datastore);
 3. advance the twin by one step (it takes the expected step, so a retry never advances twice);
-4. keep a snapshot of the twin after the advance (``<data_dir>/runs/<run_id>/state.json``).
+4. every ``snapshot_every`` steps, keep a snapshot of the twin
+   (``<data_dir>/runs/<run_id>/state.json``, with the trainings done so far).
 
 Resuming after any interruption restores the twin from its last snapshot s and continues at
-s. The datastore already has the records up to some L ∈ {s−1, s}: the controller answers an
+s. The datastore already has the records up to some L ≥ s−1: the controller answers an
 already recorded step from its record (``replayed``) and the runner writes those inputs to the
-restored twin again, so no step is lost or recorded twice. A service that goes away mid-run is
+restored twin again, so steps s..L are replayed exactly, none is lost or recorded twice. A service that goes away mid-run is
 waited for (up to ``retry_timeout_s``); a twin that lost the simulation gets it back from the
 snapshot.
 """
@@ -136,6 +137,7 @@ class RunDriver:
         *,
         options: RunOptions | None = None,
         retry_timeout_s: float = 120.0,
+        snapshot_every: int = 48,
         progress: ProgressFn | None = None,
     ) -> None:
         self.c = clients
@@ -143,6 +145,7 @@ class RunDriver:
         self.data_dir = Path(data_dir)
         self.options = options or RunOptions()
         self.retry_timeout_s = retry_timeout_s
+        self.snapshot_every = max(1, snapshot_every)
         self.progress = progress
 
     # --- public --------------------------------------------------------------------------
@@ -164,8 +167,10 @@ class RunDriver:
         failing_since: float | None = None
         while k < stop:
             try:
-                self._step(spec, run_id, period, sim.id, k, state, prior)
-                state.snapshot = self.c.twin.snapshot(sim.id).model_dump(mode="json")
+                self._step(spec, run_id, period, sim.id, k, state, prior, state_path)
+                if (k + 1) % self.snapshot_every == 0 or k + 1 == stop:
+                    state.snapshot = self.c.twin.snapshot(sim.id).model_dump(mode="json")
+                    state.save(state_path)
             except (Unavailable, NotFound) as exc:
                 now = time.monotonic()
                 failing_since = failing_since or now
@@ -178,7 +183,6 @@ class RunDriver:
                 continue
             failing_since = None
             k += 1
-            state.save(state_path)
             if self.progress is not None:
                 rate = (k - k0) / max(time.monotonic() - t0, 1e-9)
                 self.progress(StepProgress(run_id, k, period.n_steps, period.time_utc(k), rate))
@@ -192,7 +196,7 @@ class RunDriver:
 
     # --- one step ------------------------------------------------------------------------
     def _step(self, spec: RunSpec, run_id: str, period: Period, sim_id: str, k: int,
-              state: RunState, prior: str | None) -> None:
+              state: RunState, prior: str | None, state_path: Path) -> None:
         sc = scenario(spec.scenario)
         if retrain_due(sc, period, k) and str(k) not in state.trained:
             as_of = period.time_utc(k)
@@ -203,6 +207,7 @@ class RunDriver:
             mv = self.c.estimator.train(run_id, req)
             self.c.estimator.set_alias(run_id, ACTIVE_ALIAS, mv.version)
             state.trained[str(k)] = mv.version
+            state.save(state_path)   # a resume must not train this month again
         has_model = bool(state.trained)
         result = self.c.controller.cycle(CycleRequest(
             run_id=run_id, simulation_id=sim_id, step=k,
