@@ -91,8 +91,8 @@ class DirectPiqp:
         cols: dict[str, list[np.ndarray]] = {k: [] for k in _VECTORS}
         for i, param in enumerate(self.params):
             for j in range(self.sizes[i]):
-                values = [np.zeros(p.shape) for p in self.params]
-                flat = values[i].reshape(-1, order="F")
+                values: list[np.ndarray | float] = [np.zeros(p.shape) for p in self.params]
+                flat = np.zeros(param.shape).reshape(-1, order="F")
                 flat[j] = 1.0
                 values[i] = flat.reshape(param.shape, order="F") if param.shape else 1.0
                 probe = self._data(values)

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -32,9 +33,14 @@ _MIN_SCALE = 1e-12  # a constant column or target must not divide by zero
 
 
 class FittedRegressor(Protocol):
-    kind: str
-    n_features: int
-    n_targets: int
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def n_features(self) -> int: ...
+
+    @property
+    def n_targets(self) -> int: ...
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """(rows × features) → (rows × targets)."""
@@ -50,7 +56,8 @@ class FittedRegressor(Protocol):
 
 def _npz_bytes(meta: dict, arrays: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
-    np.savez(buf, __meta__=np.array(json.dumps(meta, sort_keys=True)), **arrays)
+    payload: dict[str, Any] = {"__meta__": np.array(json.dumps(meta, sort_keys=True)), **arrays}
+    np.savez(buf, **payload)
     return buf.getvalue()
 
 
@@ -115,7 +122,7 @@ def fit_linear(spec: LinearSpec, X: np.ndarray, Y: np.ndarray) -> LinearRegresso
 
 # ------------------------------------------------------------------------------------ mlp
 
-_ACTIVATIONS = {
+_ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "relu": lambda a: np.maximum(a, 0.0),
     "tanh": np.tanh,
     "logistic": lambda a: 1.0 / (1.0 + np.exp(-a)),

@@ -12,6 +12,7 @@ import logging
 import time
 from dataclasses import dataclass
 from datetime import datetime
+from typing import Literal
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -50,7 +51,10 @@ def server_features(building: Building) -> list[str]:
                                               for j in range(len(building.server_idx))]
 
 
-def group_layout(building: Building) -> dict[str, tuple[list[str], list[int]]]:
+Group = Literal["building", "server"]
+
+
+def group_layout(building: Building) -> dict[Group, tuple[list[str], list[int]]]:
     """group → (feature names, 0-based target zone indices), from the description."""
     return {
         "building": (building_features(building), [int(i) for i in building.building_idx]),
@@ -222,7 +226,7 @@ def mae_per_zone(y_true: np.ndarray, y_pred: np.ndarray) -> list[float]:
 
 @dataclass
 class TrainedGroup:
-    group: str
+    group: Group
     spec: RegressorSpec
     features: list[str]
     zone_idx: list[int]

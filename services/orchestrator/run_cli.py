@@ -12,14 +12,25 @@ import time
 from collections.abc import Iterator
 from datetime import datetime, timedelta
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 from zoneinfo import ZoneInfo
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
 
 from services.orchestrator.settings import OrchestratorSettings
+
+if TYPE_CHECKING:
+    from services.orchestrator.runner import RunOptions, StackClients, StepProgress
+    from services.orchestrator.scenarios import RunSpec
 from shared.errors import EmsError
 
 console = Console()
@@ -50,9 +61,9 @@ class RunProgress:
 
     def __init__(self, progress: Progress) -> None:
         self.progress = progress
-        self.tasks: dict[str, int] = {}
+        self.tasks: dict[str, TaskID] = {}
 
-    def __call__(self, p) -> None:  # type: ignore[no-untyped-def]
+    def __call__(self, p: StepProgress) -> None:
         if p.run_id not in self.tasks:
             self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
         local = p.time_utc.astimezone(ZoneInfo("Europe/Berlin"))
@@ -132,7 +143,7 @@ def run(
             clients.close()
 
 
-def _spec_of_run(clients, run_id: str):  # type: ignore[no-untyped-def]
+def _spec_of_run(clients: StackClients, run_id: str) -> tuple[RunSpec, RunOptions]:
     """The spec and options a run was created with, from its datastore record."""
     from services.orchestrator.runner import RunOptions
     from services.orchestrator.scenarios import Period, RunSpec
