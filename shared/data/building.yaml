@@ -78,10 +78,11 @@ twin:
   ventilation_factor: 0.3
   window_g_value: 0.5
   sun_share_on_air_node: 0.7
-  # Heating and cooling reach air and mass like the zone's capacity is split (radiant and
-  # convective delivery); DESIGN §3 is silent. All on the air node (1.0) makes a 2 h air–mass
-  # coupling open 10 K air–mass gaps under full heating, which the one-node gray-box MPC cannot
-  # follow: it oscillates with a period of two steps.
+  # Heating, cooling and the servers' heat reach air and mass like the zone's capacity is split
+  # (radiant and convective delivery; racks are part of a server room's mass); DESIGN §3 is
+  # silent. All on the air node (1.0) makes a 2 h air–mass coupling open 10 K air–mass gaps
+  # under full heating, which the one-node gray-box MPC cannot follow: it oscillates with a
+  # period of two steps.
   hvac_share_on_air_node: 0.2
   ground_depth_m: 1.5
   ground_diffusivity_m2_per_day: 0.05

@@ -207,9 +207,11 @@ static void derivatives(const TwinState *s, const Forcing *f, const double *ta, 
     double share = s->gp[P_H_AIR_SHARE_AIR];
     for (i = 0; i < n; i++) {
         double c = s->zp[i][ZP_C_TH], h_air = s->zp[i][ZP_H_AIR];
-        double q_hvac = f->q_heat[i] + f->q_cool[i];
+        /* heating, cooling and the servers' heat reach air and mass by the same share, so a
+         * server room's cooling and its servers' heat meet in the same node */
+        double q_hvac = f->q_heat[i] + f->q_cool[i] + f->q_server[i];
         double hvac_air = two_nodes ? s->gp[P_HVAC_SHARE_AIR] : 1.0;
-        double q_air = hvac_air * q_hvac + f->q_internal[i] + f->q_sun_air[i]
+        double q_air = hvac_air * q_hvac + f->q_plug[i] + f->q_occ[i] + f->q_sun_air[i]
                        + f->h_vent[i] * (theta_amb - ta[i]);
         for (j = 0; j < n; j++) {
             if (j != i) q_air += s->beta[i][j] * (ta[j] - ta[i]);

@@ -39,7 +39,7 @@
     X(P_E_BAT_START_KWH, 19, "e_bat_start_kwh", "kWh", "battery energy at the start") \
     X(P_THETA_SET_DEGC, 20, "theta_set_degc", "degC", "set-point of the gray-box ground loss (ground_seasonal = false)") \
     X(P_THETA_GROUND_MEAN_DEGC, 21, "theta_ground_mean_degc", "degC", "annual mean ground temperature (ground_seasonal = false)") \
-    X(P_HVAC_SHARE_AIR, 22, "hvac_share_on_air_node", "1", "share of the delivered heating and cooling on the air node (rest on the mass node)")
+    X(P_HVAC_SHARE_AIR, 22, "hvac_share_on_air_node", "1", "share of the delivered heating and cooling and of the server heat on the air node (rest on the mass node)")
 
 /* Real inputs of the whole building (causality input, variability continuous). */
 #define TWIN_GLOBAL_INPUTS(X) \

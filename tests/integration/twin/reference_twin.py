@@ -74,8 +74,8 @@ class ReferenceTwin:
         sun = self.windows * tw.window_g_value * np.maximum(s.irr_facade_w_m2, 0.0) / 1000.0
         q_heat = np.zeros(n)
         q_heat[b.building_idx] = s.q_heat_kw
-        hvac = q_heat + np.asarray(s.q_cool_kw, float)
-        src_air = (tw.hvac_share_on_air_node * hvac + q_plug + q_occ + q_srv
+        hvac = q_heat + np.asarray(s.q_cool_kw, float) + q_srv
+        src_air = (tw.hvac_share_on_air_node * hvac + q_plug + q_occ
                    + tw.sun_share_on_air_node * sun + g_air_amb * s.theta_air_degc)
         src_mass = ((1 - tw.hvac_share_on_air_node) * hvac
                     + (1 - tw.sun_share_on_air_node) * sun + g_mass_amb * s.theta_air_degc
