@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import signal
 import time
 from collections.abc import Iterator
 from datetime import datetime, timedelta
@@ -46,6 +47,9 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
     """Settings that point at a running stack (``processes.connect_or_start``)."""
     from services.orchestrator.processes import connect_or_start
 
+    # SIGTERM (`kill`, a supervisor) unwinds like Ctrl-C, so a stack started here is stopped
+    # and the run can be resumed; the default handler would leave the services orphaned.
+    signal.signal(signal.SIGTERM, _interrupt)
     stack = connect_or_start(settings)
     if stack.started:
         console.print("started the services for this command (`ems up` keeps them running)")
@@ -54,6 +58,10 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
                                           **stack.urls.model_dump()})
     finally:
         stack.close()
+
+
+def _interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 class RunProgress:
