@@ -32,9 +32,43 @@ JSON_FIELDS = ("delivered", "cost_terms", "degraded")
 MATRIX_FIELDS = ("eps_tilde_horizon",)
 SPECIAL_FIELDS = ("step", "time_utc")
 
-# What GET /runs/{id}/columns can return; nested ones (delivered, eps_tilde_horizon) are
-# only in the step records.
-COLUMN_FIELDS = ("step", "time_utc", *SCALAR_FIELDS, *ARRAY_FIELDS, "cost_terms", "degraded")
+# What GET /runs/{id}/columns can return; ``delivered`` is flattened to ``delivered_<key>``
+# (lists to ``delivered_<key>_<i>``); ε̃'s horizon is only in the step records.
+COLUMN_FIELDS = ("step", "time_utc", *SCALAR_FIELDS, *ARRAY_FIELDS, "cost_terms", "degraded",
+                 "delivered")
+
+
+def flatten_dicts(prefix: str, values: list[Any]) -> dict[str, np.ndarray]:
+    """Dicts of scalars and lists (one per row, or None) → float columns ``<prefix><key>``
+    and ``<prefix><key>_<i>``; NaN where a row lacks a value."""
+    rows = [v if isinstance(v, dict) else (json.loads(v) if isinstance(v, str) else {})
+            for v in values]
+    widths: dict[str, int | None] = {}
+    for row in rows:
+        for key, val in row.items():
+            if isinstance(val, list):
+                widths[key] = max(widths.get(key) or 0, len(val))
+            elif isinstance(val, int | float) and not isinstance(val, bool):
+                widths.setdefault(key, None)
+    out: dict[str, np.ndarray] = {}
+    n = len(rows)
+    for key in sorted(widths):
+        width = widths[key]
+        if width is None:
+            col = np.full(n, np.nan)
+            for r, row in enumerate(rows):
+                if isinstance(row.get(key), int | float):
+                    col[r] = row[key]
+            out[prefix + key] = col
+        else:
+            mat = np.full((n, width), np.nan)
+            for r, row in enumerate(rows):
+                vals = row.get(key)
+                if isinstance(vals, list):
+                    mat[r, : len(vals)] = vals
+            for i in range(width):
+                out[flat_name(prefix + key, i)] = mat[:, i]
+    return out
 
 
 def to_us(t: datetime) -> int:

@@ -311,6 +311,8 @@ class Store:
                     col = arr[:, i].copy()
                     col[~present] = np.nan
                     out[codec.flat_name(name, i)] = col
+            elif name == "delivered":
+                out.update(codec.flatten_dicts("delivered_", values))
             elif name == "time_utc":
                 out[name] = np.asarray(values, dtype=np.int64)
             elif name == "warmup":

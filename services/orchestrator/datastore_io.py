@@ -2,8 +2,8 @@
 
 The only I/O around :mod:`services.orchestrator.report`: runs come from
 ``DatastoreClient.get_run``, steps from ``read_columns_frame`` (Parquet; per-zone lists
-already flattened to ``<field>_<i>``) and, when asked, the ``delivered`` dicts from the full
-step records (the datastore does not serve them as columns).
+already flattened to ``<field>_<i>``, and, when asked, what the plant delivered as
+``delivered_<key>`` columns).
 """
 
 from __future__ import annotations
@@ -17,8 +17,6 @@ from services.orchestrator.report import runs_table
 from shared.building import Building
 from shared.clients.datastore import DatastoreClient
 
-DELIVERED_PAGE_STEPS = 2_000
-
 
 def read_run_frame(
     client: DatastoreClient,
@@ -28,11 +26,8 @@ def read_run_frame(
     delivered: bool = False,
 ) -> pd.DataFrame:
     """One run's step frame in the documented flat shape (``frames`` module)."""
-    frame = client.read_columns_frame(run_id, fields=list(REPORT_FIELDS))
-    if delivered:
-        records = client.read_steps(run_id, page_steps=DELIVERED_PAGE_STEPS)
-        by_step = {r.step: r.delivered for r in records}
-        frame["delivered"] = frame["step"].map(lambda k: by_step.get(int(k)))
+    fields = [*REPORT_FIELDS, "delivered"] if delivered else list(REPORT_FIELDS)
+    frame = client.read_columns_frame(run_id, fields=fields)
     return normalize_step_frame(frame, building)
 
 

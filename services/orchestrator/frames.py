@@ -55,7 +55,7 @@ DELIVERED_SCALARS = ("p_grid_kw", "p_chp_kw", "q_rad_kw", "p_bat_kw")
 
 # Columnar record fields the report reads (names of shared.schemas.datastore.StepRecord; the
 # datastore's GET /runs/{id}/columns flattens per-zone lists to ``<field>_<i>`` as here).
-# ``delivered`` is not columnar there: it comes from the step records when asked for.
+# ``delivered`` comes flattened to ``delivered_<key>`` / ``delivered_<key>_<i>``.
 REPORT_FIELDS = (
     "step", "time_utc", "warmup", "theta_degc", "x_hat_next_degc", "eps_tilde_0",
     "residual_prev", "p_grid_kw", "p_chp_kw", "q_heat_kw", "q_cool_kw",

@@ -160,6 +160,27 @@ def test_columns_json_and_parquet(client, make_run):
     assert empty == {"step": []}
 
 
+def test_delivered_is_flattened_into_columns(client, make_run):
+    run = make_run()
+    recs = synthetic_steps(6, seed=8)
+    recs[2] = recs[2].model_copy(update={"delivered": None})
+    recs[3] = recs[3].model_copy(update={"delivered": {"p_grid_kw": 12.5, "q_heat_kw": [1.0, 2.0]}})
+    client.write_steps(run, recs)
+    cols = client.read_columns(run, ["delivered"])
+    for k, rec in enumerate(recs):
+        d = rec.delivered or {}
+        for key, val in d.items():
+            if isinstance(val, list):
+                for i, v in enumerate(val, start=1):
+                    assert cols[f"delivered_{key}_{i}"][k] == v
+            elif isinstance(val, float):
+                assert cols[f"delivered_{key}"][k] == val
+    assert all(v is None for key, vals in cols.items() if key != "step" for v in [vals[2]])
+    assert cols["delivered_p_grid_kw"][3] == 12.5 and cols["delivered_q_heat_kw_3"][3] is None
+    frame = client.read_columns_frame(run, ["delivered"])
+    assert math.isnan(frame["delivered_q_heat_kw_1"].iloc[2])
+
+
 def test_unknown_run_is_404_and_writes_nothing(client, http, make_run):
     with pytest.raises(NotFound):
         client.write_steps("no-such-run", synthetic_steps(2, seed=1))
