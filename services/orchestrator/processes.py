@@ -274,6 +274,18 @@ def _port_free(host: str, port: int) -> bool:
     return True
 
 
+def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """``n`` distinct ports the OS says are free on ``host`` now (for stacks beside ``ems up``)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind((host, 0))
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
 @contextlib.contextmanager
 def _start_lock(data_dir: Path) -> Iterator[None]:
     with open(data_dir / LOCK_FILE_NAME, "a+") as lock:

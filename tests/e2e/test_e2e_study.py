@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,6 +23,7 @@ from services.orchestrator.processes import (
     SERVICE_ORDER,
     ServiceHandles,
     ServiceSpec,
+    free_ports,
     kill_service,
     restart_service,
     start_services,
@@ -45,12 +45,6 @@ PERIOD = Period(datetime(2023, 1, 29, tzinfo=BERLIN), datetime(2023, 2, 2, tzinf
 FEB_1_STEP = PERIOD.warmup_steps + 3 * 48
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
     return OrchestratorSettings(data_dir=tmp_path_factory.mktemp("e2e"), ready_timeout_s=180)
@@ -58,7 +52,8 @@ def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
 
 @pytest.fixture(scope="module")
 def stack(settings: OrchestratorSettings) -> Iterator[ServiceHandles]:
-    specs = [ServiceSpec.default(name, _free_port()) for name in SERVICE_ORDER]
+    ports = free_ports(len(SERVICE_ORDER))
+    specs = [ServiceSpec.default(name, port) for name, port in zip(SERVICE_ORDER, ports, strict=True)]
     handles = start_services(settings, specs=specs)
     try:
         yield handles

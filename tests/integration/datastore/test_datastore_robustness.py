@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +19,7 @@ import httpx
 
 from services.datastore.settings import DatastoreSettings
 from services.datastore.synthetic import synthetic_steps
+from services.orchestrator.processes import free_ports
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable
 from shared.schemas.datastore import RunCreate, StepRecord
@@ -27,16 +27,10 @@ from shared.schemas.datastore import RunCreate, StepRecord
 STARTUP_TIMEOUT_S = 30.0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def datastore_process(settings: DatastoreSettings) -> Iterator[tuple[subprocess.Popen, str]]:
     """A uvicorn datastore process on the given database; yields (process, base URL)."""
-    port = _free_port()
+    port = free_ports(1)[0]
     env = {k: v for k, v in os.environ.items() if not k.startswith("EMS_")}
     env.update(EMS_DATA_DIR=str(settings.data_dir),
                EMS_DATABASE_URL=settings.resolved_database_url())

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import httpx
@@ -23,16 +22,6 @@ ENV = {"PYTHONPATH": str(HERE)}
 pytestmark = pytest.mark.timeout(180)
 
 
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 @pytest.fixture
 def cli() -> tuple[CliRunner, typer.Typer]:
     app = typer.Typer()
@@ -42,14 +31,14 @@ def cli() -> tuple[CliRunner, typer.Typer]:
 
 def _nowhere() -> dict[str, str]:
     return {f"{n}_url": f"http://127.0.0.1:{p}"
-            for n, p in zip(proc.SERVICE_ORDER, _free_ports(4), strict=True)}
+            for n, p in zip(proc.SERVICE_ORDER, proc.free_ports(4), strict=True)}
 
 
 def test_status_env_down_from_another_shell(tmp_path: Path, cli) -> None:
     runner, app = cli
     data = tmp_path / "var"
     specs = [proc.ServiceSpec(n, f"orch_fake_app:create_{n}", p)
-             for n, p in zip(proc.SERVICE_ORDER, _free_ports(4), strict=True)]
+             for n, p in zip(proc.SERVICE_ORDER, proc.free_ports(4), strict=True)]
     handles = proc.start_services(OrchestratorSettings(data_dir=data, ready_timeout_s=30),
                                   specs=specs, extra_env=ENV)
     try:
@@ -89,7 +78,7 @@ def test_report_command_reads_the_datastore_alone(tmp_path: Path, cli) -> None:
     runner, app = cli
     data = tmp_path / "var"
     building = load_building()
-    spec = proc.ServiceSpec.default("datastore", _free_ports(1)[0])
+    spec = proc.ServiceSpec.default("datastore", proc.free_ports(1)[0])
     with proc.start_services(OrchestratorSettings(data_dir=data, ready_timeout_s=60),
                              specs=[spec]) as handles:
         with DatastoreClient(handles.url("datastore"), token=handles.api_token) as client:
@@ -112,7 +101,7 @@ def test_report_command_reads_the_datastore_alone(tmp_path: Path, cli) -> None:
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_the_real_services_come_up_and_down(tmp_path: Path) -> None:
-    ports = _free_ports(4)
+    ports = proc.free_ports(4)
     specs = [proc.ServiceSpec.default(n, p) for n, p in zip(proc.SERVICE_ORDER, ports, strict=True)]
     handles = proc.start_services(OrchestratorSettings(data_dir=tmp_path / "var",
                                                        ready_timeout_s=120), specs=specs)

@@ -18,20 +18,10 @@ ENV = {"PYTHONPATH": str(HERE)}
 pytestmark = pytest.mark.timeout(120)
 
 
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 def _specs(factories: list[str]) -> list[proc.ServiceSpec]:
     names = list(proc.SERVICE_ORDER)[: len(factories)]
     return [proc.ServiceSpec(n, f"orch_fake_app:{f}", p)
-            for n, f, p in zip(names, factories, _free_ports(len(factories)), strict=True)]
+            for n, f, p in zip(names, factories, proc.free_ports(len(factories)), strict=True)]
 
 
 def _settings(tmp_path: Path, **kw: object) -> OrchestratorSettings:
