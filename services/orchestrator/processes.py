@@ -234,11 +234,14 @@ def _child_environment(settings_env: Mapping[str, str], extra: Mapping[str, str]
 
 
 def uvicorn_command(
-    spec: ServiceSpec, host: str, *, log_level: str = "info", access_log: bool = False
+    spec: ServiceSpec, host: str, *, log_level: str = "info", access_log: bool = False,
+    workers: int = 1,
 ) -> list[str]:
     """The command line that serves one app factory with uvicorn (what ``ems serve`` runs)."""
     cmd = [sys.executable, "-m", "uvicorn", spec.app, "--factory", "--host", host,
            "--port", str(spec.port), "--log-level", log_level]
+    if workers > 1:
+        cmd += ["--workers", str(workers)]
     if not access_log:
         cmd.append("--no-access-log")
     return cmd
@@ -311,8 +314,11 @@ def _write_state(handles: ServiceHandles) -> None:
 def _spawn(
     spec: ServiceSpec, host: str, env: dict[str, str], log_file: Path, settings: OrchestratorSettings
 ) -> ServiceProcess:
+    # Only the controller is stateless enough for several processes (the twin holds its
+    # simulations in memory) and busy enough to need them: its solves are the SiL bottleneck.
+    workers = settings.controller_workers if spec.name == "controller" else 1
     cmd = uvicorn_command(spec, host, log_level=settings.service_log_level,
-                          access_log=settings.access_log)
+                          access_log=settings.access_log, workers=workers)
     with open(log_file, "ab") as log:
         log.write(f"\n--- {datetime.now(UTC).isoformat()} {' '.join(cmd)}\n".encode())
         log.flush()

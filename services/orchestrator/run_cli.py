@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
+import threading
 import time
 from collections.abc import Iterator
 from datetime import datetime, timedelta
@@ -193,11 +194,11 @@ def study(
             with _progress() as bar:
                 progress = RunProgress(bar)
 
-                def make_driver() -> RunDriver:
+                def make_driver(stop: threading.Event) -> RunDriver:
                     clients = StackClients.from_settings(live)
                     made.append(clients)
                     return RunDriver(clients, building, settings.data_dir, options=options,
-                                     progress=progress)
+                                     progress=progress, stop=stop)
 
                 outcome = run_all(specs, make_driver, workers=workers)
             notes = [f"wall time of the runs: {outcome.wall_time_s:.0f} s with {workers} workers",

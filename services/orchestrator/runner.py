@@ -23,12 +23,15 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any, TypeVar
+
+import httpx
 
 from services.orchestrator.scenarios import (
     Period,
@@ -69,9 +72,14 @@ class StackClients:
     @classmethod
     def from_settings(cls, settings: OrchestratorSettings) -> StackClients:
         kw: dict[str, Any] = {"token": settings.api_token, "timeout_s": settings.http_timeout_s}
+        # A new connection per cycle lets the kernel spread parallel runs over the
+        # controller's worker processes (a kept-alive connection stays with one of them).
+        controller_http = httpx.Client(base_url=settings.controller_url,
+                                       timeout=settings.http_timeout_s,
+                                       limits=httpx.Limits(max_keepalive_connections=0))
         return cls(
             twin=TwinClient(settings.twin_url, **kw),
-            controller=ControllerClient(settings.controller_url, **kw),
+            controller=ControllerClient(http=controller_http, token=settings.api_token),
             estimator=EstimatorClient(settings.estimator_url, **kw),
             datastore=DatastoreClient(settings.datastore_url, **kw),
         )
@@ -139,6 +147,7 @@ class RunDriver:
         retry_timeout_s: float = 120.0,
         snapshot_every: int = 48,
         progress: ProgressFn | None = None,
+        stop: threading.Event | None = None,
     ) -> None:
         self.c = clients
         self.building = building
@@ -147,6 +156,7 @@ class RunDriver:
         self.retry_timeout_s = retry_timeout_s
         self.snapshot_every = max(1, snapshot_every)
         self.progress = progress
+        self.stop = stop   # set: finish the current step, snapshot, return (resumable)
 
     # --- public --------------------------------------------------------------------------
     def run(self, spec: RunSpec, *, max_steps: int | None = None) -> Run:
@@ -166,9 +176,10 @@ class RunDriver:
         t0, k0 = time.monotonic(), k
         failing_since: float | None = None
         while k < stop:
+            stopping = self.stop is not None and self.stop.is_set()
             try:
                 self._step(spec, run_id, period, sim.id, k, state, prior, state_path)
-                if (k + 1) % self.snapshot_every == 0 or k + 1 == stop:
+                if (k + 1) % self.snapshot_every == 0 or k + 1 == stop or stopping:
                     state.snapshot = self.c.twin.snapshot(sim.id).model_dump(mode="json")
                     state.save(state_path)
             except (Unavailable, NotFound) as exc:
@@ -186,6 +197,8 @@ class RunDriver:
             if self.progress is not None:
                 rate = (k - k0) / max(time.monotonic() - t0, 1e-9)
                 self.progress(StepProgress(run_id, k, period.n_steps, period.time_utc(k), rate))
+            if stopping:
+                break
         if k >= period.n_steps:
             run = self._retry(
                 lambda: self.c.datastore.update_run(run_id, RunUpdate(status=RunStatus.finished)))

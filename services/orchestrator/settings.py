@@ -33,3 +33,7 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
     )
     service_log_level: str = Field(default="info", pattern="^(critical|error|warning|info|debug)$")
     access_log: bool = Field(default=False, description="uvicorn access logs (one line a request)")
+    controller_workers: int = Field(
+        default=2, ge=1, le=8,
+        description="controller processes under `ems up` (parallel runs share its solves)",
+    )

@@ -5,6 +5,7 @@ report. Finished runs are reused; interrupted ones resume.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
@@ -32,11 +33,17 @@ class StudyOutcome:
 
 def run_all(
     specs: Sequence[RunSpec],
-    make_driver: Callable[[], RunDriver],
+    make_driver: Callable[[threading.Event], RunDriver],
     *,
     workers: int = 2,
 ) -> StudyOutcome:
-    """Run every spec once its ``needs`` have finished; at most ``workers`` at a time."""
+    """Run every spec once its ``needs`` have finished; at most ``workers`` at a time.
+
+    ``make_driver(stop)`` builds a driver that returns (resumably) once ``stop`` is set; an
+    interrupt (Ctrl-C, SIGTERM) sets it, waits for the runs to reach their snapshot, and
+    re-raises.
+    """
+    stop = threading.Event()
     t0 = time.monotonic()
     done: dict[tuple[str, int], Run] = {}
     wall: dict[str, float] = {}
@@ -45,27 +52,39 @@ def run_all(
 
     def job(spec: RunSpec) -> tuple[Run, float]:
         start = time.monotonic()
-        run = make_driver().run(spec)
+        run = make_driver(stop).run(spec)
         return run, time.monotonic() - start
 
     with ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="run") as pool:
-        while pending or running:
-            ready = [s for s in pending if all(n in done for n in s.needs)]
-            for spec in ready[: max(0, workers - len(running))]:
-                pending.remove(spec)
-                running[pool.submit(job, spec)] = spec
-            if not running:
-                stuck = ", ".join(f"{s.scenario} {s.year}" for s in pending)
-                raise RuntimeError(f"runs wait for runs that cannot finish: {stuck}")
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                spec = running.pop(fut)
-                run, seconds = fut.result()   # a failed run stops the study with its error
-                if run.status is not RunStatus.finished:
-                    raise RuntimeError(f"run {run.run_id} stopped at step {run.last_step}")
-                done[spec.key] = run
-                wall[run.run_id] = seconds
+        try:
+            _schedule(pending, running, done, wall, pool, job, workers)
+        except BaseException:
+            stop.set()
+            raise
     return StudyOutcome(runs=done, wall_time_s=time.monotonic() - t0, run_wall_time_s=wall)
+
+
+def _schedule(pending: list[RunSpec], running: dict[Future[tuple[Run, float]], RunSpec],
+              done: dict[tuple[str, int], Run], wall: dict[str, float],
+              pool: ThreadPoolExecutor, job: Callable[[RunSpec], tuple[Run, float]],
+              workers: int) -> None:
+    """Submit runs as their needs finish, until every one has finished."""
+    while pending or running:
+        ready = [s for s in pending if all(n in done for n in s.needs)]
+        for spec in ready[: max(0, workers - len(running))]:
+            pending.remove(spec)
+            running[pool.submit(job, spec)] = spec
+        if not running:
+            stuck = ", ".join(f"{s.scenario} {s.year}" for s in pending)
+            raise RuntimeError(f"runs wait for runs that cannot finish: {stuck}")
+        finished, _ = wait(running, return_when=FIRST_COMPLETED)
+        for fut in finished:
+            spec = running.pop(fut)
+            run, seconds = fut.result()   # a failed run stops the study with its error
+            if run.status is not RunStatus.finished:
+                raise RuntimeError(f"run {run.run_id} stopped at step {run.last_step}")
+            done[spec.key] = run
+            wall[run.run_id] = seconds
 
 
 def write_report(
