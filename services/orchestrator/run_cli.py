@@ -108,10 +108,21 @@ def run(
 ) -> None:
     """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN)."""
     from services.orchestrator.runner import RunDriver, StackClients
-    from services.orchestrator.scenarios import Period, RunSpec, quick_period, year_period
+    from services.orchestrator.scenarios import (
+        Period,
+        RunSpec,
+        quick_period,
+        year_period,
+    )
+    from services.orchestrator.scenarios import scenario as scenario_of
     from shared.boundary.store import dataset_name
     from shared.building import load_building
 
+    try:
+        scenario_of(scenario)
+        first_day = datetime.fromisoformat(start) if start else None
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
     settings = _settings(data_dir)
     building = load_building(settings.building_file)
     with connected(settings) as live:
@@ -124,7 +135,7 @@ def run(
                 if quick:
                     period, tag = quick_period(year, building.site.timezone), "quick"
                 elif days is not None or start is not None:
-                    first = (datetime.fromisoformat(start).replace(tzinfo=tz) if start
+                    first = (first_day.replace(tzinfo=tz) if first_day
                              else datetime(year, 1, 1, tzinfo=tz))
                     n_days = days if days is not None else 365
                     period = Period(first, first + timedelta(days=n_days), warmup_days)
