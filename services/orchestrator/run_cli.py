@@ -11,7 +11,7 @@ import json
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import datetime, timedelta
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -31,7 +31,12 @@ from rich.progress import (
 from services.orchestrator.settings import OrchestratorSettings
 
 if TYPE_CHECKING:
-    from services.orchestrator.runner import RunOptions, StackClients, StepProgress
+    from services.orchestrator.runner import (
+        ProgressFn,
+        RunOptions,
+        StackClients,
+        StepProgress,
+    )
     from services.orchestrator.scenarios import RunSpec
 from shared.errors import EmsError
 
@@ -66,26 +71,72 @@ def _interrupt(signum: int, _frame: object) -> None:
 
 
 class RunProgress:
-    """One rich progress bar per run: steps, simulated date, steps per second."""
+    """One rich progress bar per run: steps, simulated date, steps per second.
 
-    def __init__(self, progress: Progress) -> None:
+    A bar is redrawn at most every ``every_s`` seconds per run (and at a run's last step):
+    updating rich on every step cost the orchestrator a sixth of its CPU time.
+    """
+
+    def __init__(self, progress: Progress, *, every_s: float = 0.25,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.progress = progress
+        self.every_s = every_s
+        self.clock = clock
         self.tasks: dict[str, TaskID] = {}
+        self.shown: dict[str, float] = {}
 
     def __call__(self, p: StepProgress) -> None:
+        now = self.clock()
         if p.run_id not in self.tasks:
             self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
-        local = p.time_utc.astimezone(ZoneInfo("Europe/Berlin"))
+        elif now - self.shown[p.run_id] < self.every_s and p.step < p.n_steps:
+            return
+        self.shown[p.run_id] = now
         self.progress.update(self.tasks[p.run_id], completed=p.step,
-                             sim=local.strftime("%Y-%m-%d %H:%M"), rate=f"{p.steps_per_s:5.1f}")
+                             sim=_local(p).strftime("%Y-%m-%d %H:%M"), rate=f"{p.steps_per_s:5.1f}")
 
 
-def _progress() -> Progress:
-    return Progress(
+class LineProgress:
+    """Progress as plain lines, for logs and pipes where a redrawn bar never shows.
+
+    A line per run at its first step, then every ``every_s`` seconds, and at its last step.
+    """
+
+    def __init__(self, out: Console, *, every_s: float = 60.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.out = out
+        self.every_s = every_s
+        self.clock = clock
+        self.shown: dict[str, float] = {}
+
+    def __call__(self, p: StepProgress) -> None:
+        now = self.clock()
+        last = self.shown.get(p.run_id)
+        if last is not None and now - last < self.every_s and p.step < p.n_steps:
+            return
+        self.shown[p.run_id] = now
+        self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps} "
+                       f"({100 * p.step / max(p.n_steps, 1):.1f} %), "
+                       f"{_local(p):%Y-%m-%d %H:%M}, {p.steps_per_s:.1f} steps/s",
+                       highlight=False, soft_wrap=True)
+
+
+def _local(p: StepProgress) -> datetime:
+    return p.time_utc.astimezone(ZoneInfo("Europe/Berlin"))
+
+
+@contextlib.contextmanager
+def step_progress() -> Iterator[ProgressFn]:
+    """Bars on a terminal, else a line per run and minute (``ems study > log`` shows progress)."""
+    if not console.is_terminal:
+        yield LineProgress(console)
+        return
+    with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
         TextColumn("{task.fields[sim]}"), TextColumn("{task.fields[rate]} steps/s"),
         TimeElapsedColumn(), console=console, refresh_per_second=4,
-    )
+    ) as bar:
+        yield RunProgress(bar)
 
 
 def _settings(data_dir: Path | None) -> OrchestratorSettings:
@@ -146,9 +197,9 @@ def run(
 
                 spec = RunSpec(scenario, year, period, dataset_name(seed))
                 options = RunOptions(seed=seed, tag=tag)
-            with _progress() as bar:
+            with step_progress() as progress:
                 driver = RunDriver(clients, building, settings.data_dir, options=options,
-                                   progress=RunProgress(bar))
+                                   progress=progress)
                 t0 = time.monotonic()
                 result = driver.run(spec)
             console.print(f"run {result.run_id}: {result.status.value}, last step "
@@ -202,9 +253,7 @@ def study(
     with connected(settings) as live:
         made: list[StackClients] = []
         try:
-            with _progress() as bar:
-                progress = RunProgress(bar)
-
+            with step_progress() as progress:
                 def make_driver(stop: threading.Event) -> RunDriver:
                     clients = StackClients.from_settings(live)
                     made.append(clients)

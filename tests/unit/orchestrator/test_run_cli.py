@@ -1,12 +1,18 @@
-"""`ems run` refuses bad arguments before it touches any service."""
+"""`ems run` refuses bad arguments before it touches any service; its progress display."""
 
 from __future__ import annotations
 
+import io
+from datetime import UTC, datetime, timedelta
+
 import pytest
 import typer
+from rich.console import Console
+from rich.progress import Progress
 from typer.testing import CliRunner
 
-from services.orchestrator.run_cli import register
+from services.orchestrator.run_cli import LineProgress, RunProgress, register
+from services.orchestrator.runner import StepProgress
 
 
 @pytest.fixture
@@ -26,3 +32,53 @@ def test_bad_arguments_are_usage_errors(app: typer.Typer, tmp_path, args: list[s
     assert result.exit_code == 2
     assert message in result.output
     assert not (tmp_path / "ems-up.json").exists()   # no services were started
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _steps(run_id: str, n_steps: int) -> list[StepProgress]:
+    t0 = datetime(2023, 1, 1, tzinfo=UTC)
+    return [StepProgress(run_id, k, n_steps, t0 + timedelta(minutes=30 * k), 12.5)
+            for k in range(1, n_steps + 1)]
+
+
+def test_line_progress_prints_first_every_interval_and_last_step() -> None:
+    out = Console(file=io.StringIO(), width=200)
+    clock = FakeClock()
+    progress = LineProgress(out, every_s=60.0, clock=clock)
+    for p in _steps("S0-2023", 100):
+        clock.t += 1.0          # one step a second: a line at steps 1, 61 and 100
+        progress(p)
+    lines = out.file.getvalue().splitlines()
+    assert [line.split(":")[1].split()[1] for line in lines] == ["1/100", "61/100", "100/100"]
+    assert lines[-1] == "S0-2023: step 100/100 (100.0 %), 2023-01-03 03:00, 12.5 steps/s"
+
+
+def test_line_progress_keeps_a_clock_per_run() -> None:
+    out = Console(file=io.StringIO(), width=200)
+    progress = LineProgress(out, every_s=60.0, clock=FakeClock())
+    for a, b in zip(_steps("A", 5), _steps("B", 5), strict=True):
+        progress(a)
+        progress(b)
+    lines = out.file.getvalue().splitlines()
+    assert [line.split(":")[0] for line in lines] == ["A", "B", "A", "B"]   # first and last
+
+
+def test_bar_progress_redraws_at_most_every_interval() -> None:
+    clock = FakeClock()
+    bar = Progress(console=Console(file=io.StringIO()), auto_refresh=False)
+    progress = RunProgress(bar, every_s=0.25, clock=clock)
+    seen: list[float] = []
+    for p in _steps("S1-2022", 10):
+        clock.t += 0.1
+        progress(p)
+        seen.append(bar.tasks[0].completed)
+    # drawn at steps 1, 4 (0.3 s later), 7 and the last one
+    assert seen == [1, 1, 1, 4, 4, 4, 7, 7, 7, 10]
+    assert bar.tasks[0].fields["sim"] == "2023-01-01 06:00"
