@@ -120,9 +120,11 @@ def _router(settings: ControllerSettings) -> APIRouter:
         "/cycles", response_model=CycleResult, summary="run one control cycle",
         description="One control cycle of run `run_id` at step k against gateway simulation "
         "`simulation_id`: reads the measurement (must be at step k, else 409) and forecast, "
-        "gets ε̃ from the estimator (model_name/alias/version; none: ε̃ = 0), solves, writes "
-        "the first move to the gateway and records the step in the datastore. A step that is "
-        "already recorded is answered from its record (`replayed: true`) without a new solve. "
+        "gets ε̃ from the estimator (model_name/alias/version; none: ε̃ = 0), solves, records "
+        "the step in the datastore and then writes the first move to the gateway. A step that "
+        "is already recorded (also by another controller process meanwhile) is answered from "
+        "its record (`replayed: true`) and its move is not written to the gateway: the caller "
+        "applies `inputs` to a restored plant. "
         "Estimator or solver trouble degrades the cycle (flags in `degraded`); an unreachable "
         "gateway or datastore answers 503.",
     )

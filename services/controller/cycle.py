@@ -80,7 +80,8 @@ class Controller:
         self.tz = ZoneInfo(building.site.timezone)
         self._last_plans: dict[str, _LastPlan] = {}
         # The record this process wrote last per run: it is step k−1 of the next cycle, so the
-        # datastore need not be asked for it (nor whether step k exists, with one writer a run).
+        # datastore need not be asked for it, nor whether step k exists (records are immutable;
+        # a step k another process recorded meanwhile makes the write refused, see _fresh_cycle).
         self._last_records: dict[str, StepRecord] = {}
         self._run_locks: dict[str, threading.Lock] = {}
         self._locks_lock = threading.Lock()
@@ -150,7 +151,6 @@ class Controller:
 
         gw_inputs = Inputs(step=k, q_heat_kw=move.q_heat_kw, q_cool_kw=move.q_cool_kw,
                            p_bat_kw=move.p_bat_kw, p_chp_kw=move.p_chp_kw)
-        self.gateway.put_inputs(req.simulation_id, gw_inputs)
 
         local = meas.time_utc.astimezone(self.tz)
         cost_terms = dict(result.cost_terms) if result.ok else {}
@@ -177,9 +177,22 @@ class Controller:
             solver_iterations=result.iterations, objective=result.objective,
             cost_terms=cost_terms, degraded=degraded,
         )
+        # The record is written before the move is applied: if another process recorded step k
+        # meanwhile (a second uvicorn worker, whose record this one had not cached), the datastore
+        # refuses this one and the gateway gets the recorded move, never a second, different one.
         self._last_records.pop(req.run_id, None)   # a failed write must not leave it cached
-        self.recorder.write_step(req.run_id, record)
+        try:
+            self.recorder.write_step(req.run_id, record)
+        except Conflict:
+            existing = self.recorder.get_step(req.run_id, k)
+            if existing is None:
+                raise
+            self._last_records[req.run_id] = existing
+            return CycleResult(run_id=req.run_id, step=k, replayed=True,
+                               inputs=_inputs_of(existing), record=existing,
+                               degraded=existing.degraded)
         self._last_records[req.run_id] = record
+        self.gateway.put_inputs(req.simulation_id, gw_inputs)
         return CycleResult(run_id=req.run_id, step=k, replayed=False, inputs=gw_inputs,
                            record=record, degraded=degraded)
 

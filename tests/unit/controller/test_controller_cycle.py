@@ -146,6 +146,28 @@ def test_a_recorded_step_is_replayed_not_resolved(building: Building, pool: OcpP
     assert gw.put_calls == 1 and rec.writes == 1
 
 
+def test_a_worker_with_an_older_record_replays_what_another_worker_recorded(
+        building: Building, pool: OcpPool) -> None:
+    """Two controller processes share the datastore; each caches only the record it wrote."""
+    gw, est, rec, a = make(building, pool)
+    b = Controller(building, gw, est, rec, pool=pool, horizon_steps=HORIZON)
+    a.run_cycle(req(0))
+    gw.advance()
+    snapshot = (gw.step, gw.theta.copy(), gw.e_bat, gw.delivered)
+    first = b.run_cycle(req(1))
+    gw.advance()
+    b.run_cycle(req(2))
+    gw.advance()
+    # the orchestrator resumes from the twin's snapshot at step 1 and reaches worker a, whose
+    # last record is step 0
+    gw.step, gw.theta, gw.e_bat, gw.delivered = snapshot
+    gw.inputs = {0: gw.inputs[0]}
+    again = a.run_cycle(req(1))
+    assert again.replayed and again.record == first.record and again.inputs == first.inputs
+    assert gw.put_calls == 3 and 1 not in gw.inputs   # the orchestrator applies the replay
+    assert rec.writes == 3 and rec.steps["r1"][1] == first.record
+
+
 def test_wrong_step_is_a_conflict_and_changes_nothing(building: Building, pool: OcpPool) -> None:
     gw, _, rec, ctl = make(building, pool)
     with pytest.raises(Conflict):
