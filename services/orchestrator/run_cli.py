@@ -70,6 +70,23 @@ def _interrupt(signum: int, _frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+class _Throttle:
+    """Per run: due at the first step, then once every ``every_s`` seconds, and at the last."""
+
+    def __init__(self, every_s: float, clock: Callable[[], float]) -> None:
+        self.every_s = every_s
+        self.clock = clock
+        self.shown: dict[str, float] = {}
+
+    def due(self, p: StepProgress) -> bool:
+        now = self.clock()
+        last = self.shown.get(p.run_id)
+        if last is not None and now - last < self.every_s and p.step < p.n_steps:
+            return False
+        self.shown[p.run_id] = now
+        return True
+
+
 class RunProgress:
     """One rich progress bar per run: steps, simulated date, steps per second.
 
@@ -80,20 +97,15 @@ class RunProgress:
     def __init__(self, progress: Progress, *, every_s: float = 0.25,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.progress = progress
-        self.every_s = every_s
-        self.clock = clock
+        self.throttle = _Throttle(every_s, clock)
         self.tasks: dict[str, TaskID] = {}
-        self.shown: dict[str, float] = {}
 
     def __call__(self, p: StepProgress) -> None:
-        now = self.clock()
         if p.run_id not in self.tasks:
             self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
-        elif now - self.shown[p.run_id] < self.every_s and p.step < p.n_steps:
-            return
-        self.shown[p.run_id] = now
-        self.progress.update(self.tasks[p.run_id], completed=p.step,
-                             sim=_local(p).strftime("%Y-%m-%d %H:%M"), rate=f"{p.steps_per_s:5.1f}")
+        if self.throttle.due(p):
+            self.progress.update(self.tasks[p.run_id], completed=p.step,
+                                 sim=f"{_local(p):%Y-%m-%d %H:%M}", rate=f"{p.steps_per_s:5.1f}")
 
 
 class LineProgress:
@@ -105,20 +117,14 @@ class LineProgress:
     def __init__(self, out: Console, *, every_s: float = 60.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.out = out
-        self.every_s = every_s
-        self.clock = clock
-        self.shown: dict[str, float] = {}
+        self.throttle = _Throttle(every_s, clock)
 
     def __call__(self, p: StepProgress) -> None:
-        now = self.clock()
-        last = self.shown.get(p.run_id)
-        if last is not None and now - last < self.every_s and p.step < p.n_steps:
-            return
-        self.shown[p.run_id] = now
-        self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps} "
-                       f"({100 * p.step / max(p.n_steps, 1):.1f} %), "
-                       f"{_local(p):%Y-%m-%d %H:%M}, {p.steps_per_s:.1f} steps/s",
-                       highlight=False, soft_wrap=True)
+        if self.throttle.due(p):
+            self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps} "
+                           f"({100 * p.step / max(p.n_steps, 1):.1f} %), "
+                           f"{_local(p):%Y-%m-%d %H:%M}, {p.steps_per_s:.1f} steps/s",
+                           highlight=False, soft_wrap=True)
 
 
 def _local(p: StepProgress) -> datetime:
