@@ -42,6 +42,9 @@ from shared.schemas.gateway import Forecast, Inputs, Measurement
 log = logging.getLogger("resems.controller")
 
 DEFAULT_MODEL_ALIAS = "active"
+# A measured battery energy this close outside its limits is rounding (the plant integrating
+# at a bound), clipped without a flag; further out it is flagged as a measurement problem.
+E_BAT_TOLERANCE_KWH = 1e-6
 MONTH_PEAK_KEY = "month_peak_kw"
 """cost_terms key of a record: the month's import peak before its step [kW] (restart-safe)."""
 
@@ -132,7 +135,7 @@ class Controller:
                       else self._month_peak(prev, meas))
 
         e_bat = float(np.clip(meas.e_bat_kwh, b.plant.e_bat_min_kwh, b.plant.e_bat_max_kwh))
-        if e_bat != meas.e_bat_kwh:
+        if abs(e_bat - meas.e_bat_kwh) > E_BAT_TOLERANCE_KWH:
             degraded.append(f"e_bat_clipped: measured {meas.e_bat_kwh} kWh outside the limits")
         inputs = OcpInputs(
             theta_degc=np.array(meas.theta_degc), e_bat_kwh=e_bat,

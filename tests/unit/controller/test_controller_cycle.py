@@ -198,3 +198,14 @@ def test_month_peak_from_the_request_wins(building: Building, pool: OcpPool) -> 
     _, _, _, ctl = make(building, pool)
     out = ctl.run_cycle(req(0, month_peak_kw=321.0))
     assert out.record.cost_terms[MONTH_PEAK_KEY] == 321.0
+
+
+@pytest.mark.parametrize(("below_kwh", "flagged"), [(1e-10, False), (5.0, True)])
+def test_battery_energy_outside_its_limits_is_clipped_and_flagged_beyond_rounding(
+        building: Building, pool: OcpPool, below_kwh: float, flagged: bool) -> None:
+    gw, _, _, ctl = make(building, pool)
+    gw.e_bat = building.plant.e_bat_min_kwh - below_kwh
+    out = ctl.run_cycle(req(0))
+    assert out.record.e_bat_kwh == gw.e_bat          # the record keeps what was measured
+    assert any(d.startswith("e_bat_clipped") for d in out.degraded) is flagged
+    assert out.inputs.p_bat_kw >= -1e-6              # the plan starts from the lower limit
