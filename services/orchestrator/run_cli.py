@@ -38,6 +38,7 @@ if TYPE_CHECKING:
         StepProgress,
     )
     from services.orchestrator.scenarios import RunSpec
+    from services.orchestrator.study import StudyOutcome
 from shared.errors import EmsError
 
 console = Console()
@@ -267,8 +268,7 @@ def study(
                                      progress=progress, stop=stop)
 
                 outcome = run_all(specs, make_driver, workers=workers)
-            notes = [f"wall time of the runs: {outcome.wall_time_s:.0f} s with {workers} workers",
-                     *(f"{k}: {v:.0f} s" for k, v in outcome.run_wall_time_s.items())]
+            notes = study_notes(outcome, workers)
             reader = StackClients.from_settings(live)
             made.append(reader)
             report = write_report(outcome, reader.datastore, building, out_dir,
@@ -287,7 +287,20 @@ def study(
     console.print(f"report: {report.report_md}  ({outcome.wall_time_s:.0f} s)")
     (out_dir / "wall_time.json").write_text(json.dumps(
         {"wall_time_s": outcome.wall_time_s, "workers": workers,
-         "runs": outcome.run_wall_time_s}, indent=2))
+         "runs": outcome.run_wall_time_s, "steps": outcome.run_steps}, indent=2))
+
+
+def study_notes(outcome: StudyOutcome, workers: int) -> list[str]:
+    """The report's lines on how long the study took: in all, per run, runs reused."""
+    steps = sum(outcome.run_steps.values())
+    rate = steps / outcome.wall_time_s if outcome.wall_time_s > 0 else 0.0
+    notes = [f"wall time of the runs: {outcome.wall_time_s:.0f} s with {workers} workers, "
+             f"{steps} steps driven ({rate:.1f} steps/s)"]
+    for run_id, seconds in outcome.run_wall_time_s.items():
+        n = outcome.run_steps.get(run_id, 0)
+        notes.append(f"{run_id}: {seconds:.0f} s, {n} steps" if n
+                     else f"{run_id}: finished before, reused")
+    return notes
 
 
 def register(app: typer.Typer) -> None:

@@ -157,11 +157,13 @@ class RunDriver:
         self.snapshot_every = max(1, snapshot_every)
         self.progress = progress
         self.stop = stop   # set: finish the current step, snapshot, return (resumable)
+        self.steps_run = 0   # steps the last run() drove (0: the run had finished before)
 
     # --- public --------------------------------------------------------------------------
     def run(self, spec: RunSpec, *, max_steps: int | None = None) -> Run:
         """Run ``spec`` to its end (or ``max_steps`` more steps), resuming where it stopped."""
         run_id = self.options.run_id(spec)
+        self.steps_run = 0
         run = self._retry(lambda: self.c.datastore.create_run(self._run_create(spec, run_id)))
         if run.status is RunStatus.finished:
             return run
@@ -194,6 +196,7 @@ class RunDriver:
                 continue
             failing_since = None
             k += 1
+            self.steps_run = k - k0
             if self.progress is not None:
                 rate = (k - k0) / max(time.monotonic() - t0, 1e-9)
                 self.progress(StepProgress(run_id, k, period.n_steps, period.time_utc(k), rate))

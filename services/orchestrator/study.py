@@ -28,7 +28,15 @@ class StudyOutcome:
     runs: dict[tuple[str, int], Run]
     wall_time_s: float
     run_wall_time_s: dict[str, float]
+    run_steps: dict[str, int]   # steps driven by this study per run; 0: finished before, reused
     report: StudyReport | None = None
+
+
+@dataclass(frozen=True)
+class _Driven:
+    run: Run
+    seconds: float
+    steps: int
 
 
 def run_all(
@@ -46,27 +54,30 @@ def run_all(
     stop = threading.Event()
     t0 = time.monotonic()
     done: dict[tuple[str, int], Run] = {}
-    wall: dict[str, float] = {}
+    timing: dict[str, tuple[float, int]] = {}
     pending = list(specs)
-    running: dict[Future[tuple[Run, float]], RunSpec] = {}
+    running: dict[Future[_Driven], RunSpec] = {}
 
-    def job(spec: RunSpec) -> tuple[Run, float]:
+    def job(spec: RunSpec) -> _Driven:
         start = time.monotonic()
-        run = make_driver(stop).run(spec)
-        return run, time.monotonic() - start
+        driver = make_driver(stop)
+        run = driver.run(spec)
+        return _Driven(run, time.monotonic() - start, driver.steps_run)
 
     with ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="run") as pool:
         try:
-            _schedule(pending, running, done, wall, pool, job, workers)
+            _schedule(pending, running, done, timing, pool, job, workers)
         except BaseException:
             stop.set()
             raise
-    return StudyOutcome(runs=done, wall_time_s=time.monotonic() - t0, run_wall_time_s=wall)
+    return StudyOutcome(runs=done, wall_time_s=time.monotonic() - t0,
+                        run_wall_time_s={r: t for r, (t, _) in timing.items()},
+                        run_steps={r: n for r, (_, n) in timing.items()})
 
 
-def _schedule(pending: list[RunSpec], running: dict[Future[tuple[Run, float]], RunSpec],
-              done: dict[tuple[str, int], Run], wall: dict[str, float],
-              pool: ThreadPoolExecutor, job: Callable[[RunSpec], tuple[Run, float]],
+def _schedule(pending: list[RunSpec], running: dict[Future[_Driven], RunSpec],
+              done: dict[tuple[str, int], Run], timing: dict[str, tuple[float, int]],
+              pool: ThreadPoolExecutor, job: Callable[[RunSpec], _Driven],
               workers: int) -> None:
     """Submit runs as their needs finish, until every one has finished."""
     while pending or running:
@@ -80,11 +91,12 @@ def _schedule(pending: list[RunSpec], running: dict[Future[tuple[Run, float]], R
         finished, _ = wait(running, return_when=FIRST_COMPLETED)
         for fut in finished:
             spec = running.pop(fut)
-            run, seconds = fut.result()   # a failed run stops the study with its error
+            driven = fut.result()   # a failed run stops the study with its error
+            run = driven.run
             if run.status is not RunStatus.finished:
                 raise RuntimeError(f"run {run.run_id} stopped at step {run.last_step}")
             done[spec.key] = run
-            wall[run.run_id] = seconds
+            timing[run.run_id] = (driven.seconds, driven.steps)
 
 
 def write_report(

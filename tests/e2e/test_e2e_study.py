@@ -132,9 +132,12 @@ def test_killed_estimator_degrades_and_recovers(stack: ServiceHandles, clients: 
     kill_service(stack, "estimator")
     outage = range(FEB_1_STEP + 4, FEB_1_STEP + 10)
     driver.run(spec, max_steps=len(outage))
+    assert driver.steps_run == len(outage)
     restart_service(stack, "estimator", settings)
     run = driver.run(spec)
     assert run.status.value == "finished"
+    assert driver.steps_run == PERIOD.n_steps - outage.stop
+    assert driver.run(spec).status.value == "finished" and driver.steps_run == 0   # reused
     cols = _cols(clients, run.run_id)
     np.testing.assert_array_equal(cols["step"].astype(int), np.arange(PERIOD.n_steps))
     eps0 = _zones(cols, "eps_tilde_0")

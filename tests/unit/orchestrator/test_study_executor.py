@@ -11,6 +11,7 @@ from datetime import UTC, datetime
 import pytest
 
 from services.orchestrator.scenarios import RunSpec, quick_period
+from services.orchestrator.run_cli import study_notes
 from services.orchestrator.study import run_all
 from shared.schemas.datastore import Run, RunStatus
 
@@ -25,6 +26,7 @@ class FakeDriver:
     def __init__(self, log: list[tuple[str, str]], lock: threading.Lock, active: list[int],
                  stop: threading.Event, block: bool = False) -> None:
         self.log, self.lock, self.active, self.stop, self.block = log, lock, active, stop, block
+        self.steps_run = 0
 
     def run(self, spec: RunSpec) -> Run:
         with self.lock:
@@ -37,6 +39,7 @@ class FakeDriver:
         else:
             time.sleep(0.05)
             status = RunStatus.finished
+            self.steps_run = 0 if spec.scenario == "S9" else 48   # S9 had finished before
         with self.lock:
             self.active[0] -= 1
             self.log.append(("end", spec.scenario))
@@ -53,6 +56,11 @@ def test_needs_finish_first_and_workers_limit_parallelism() -> None:
     assert set(out.runs) == {s.key for s in specs}
     assert active[1] == 2
     assert log.index(("end", "S0")) < log.index(("start", "S4"))
+    assert out.run_steps == {"S0-2022": 48, "S1-2023": 48, "S4-2023": 48, "S9-2023": 0}
+    notes = study_notes(out, workers=2)
+    assert notes[0].startswith(f"wall time of the runs: {out.wall_time_s:.0f} s with 2 workers, "
+                               "144 steps driven (")
+    assert "S4-2023: 0 s, 48 steps" in notes and "S9-2023: finished before, reused" in notes
 
 
 def test_interrupt_stops_the_runs_and_reraises() -> None:
