@@ -180,6 +180,8 @@ def report(
     ] = False,
     source: Annotated[str, typer.Option(help="r(k): prediction | residual")] = "prediction",
     title: Annotated[str, typer.Option(help="report title")] = "resEMS study report",
+    note: Annotated[list[str] | None, typer.Option(
+        help="a line for the report's head, e.g. how long the runs took (repeatable)")] = None,
 ) -> None:
     """Recompute metrics, figures and KPIs of the given runs from the datastore alone."""
     from services.orchestrator.datastore_io import read_study_inputs
@@ -210,7 +212,7 @@ def report(
                 progress=lambda run_id: st.update(f"reading {run_id} …"),
             )
         result = write_study_report(table, frames, out_dir, building, title=title,
-                                    source=source)  # type: ignore[arg-type]
+                                    source=source, notes=note or ())  # type: ignore[arg-type]
     except EmsError as exc:
         raise _fail(exc) from None
     finally:

@@ -89,12 +89,15 @@ def test_report_command_reads_the_datastore_alone(tmp_path: Path, cli) -> None:
                 client.write_steps(f"{sc}-2023", make_records(building, seed=len(sc)))
         out = tmp_path / "report"
         res = runner.invoke(app, ["report", "S0-2023", "S1-2023", "--data-dir", str(data),
-                                  "--out", str(out)])
+                                  "--out", str(out), "--note", "the runs took 5 s",
+                                  "--note", "second line"])
         assert res.exit_code == 0, res.output
         missing = runner.invoke(app, ["report", "nope", "--data-dir", str(data),
                                       "--out", str(tmp_path / "x")])
     assert (out / "report.md").exists() and (out / "ware_boxen.png").exists()
     assert "| S0 |" in (out / "summary.md").read_text()
+    text = (out / "report.md").read_text()
+    assert "> the runs took 5 s" in text and "> second line" in text
     assert missing.exit_code == 2 and "nope" in missing.output
 
 
