@@ -15,6 +15,12 @@ from shared.errors import EmsError, ErrorCode, Unavailable, error_from_code
 
 M = TypeVar("M", bound=BaseModel)
 
+# Sent again once when the connection broke under them (a keep-alive connection the server had
+# just closed: "connection reset by peer", "server disconnected without sending a response").
+# POSTs opt in per call (``idempotent=True``); DELETE is not repeated (a second one is a 404).
+IDEMPOTENT_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "PUT"})
+_BROKEN_CONNECTION = (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
+
 
 class ServiceClient:
     """Common plumbing; subclasses add one typed method per endpoint."""
@@ -48,13 +54,25 @@ class ServiceClient:
     def _headers(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self._token}"} if self._token else {}
 
-    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        """Send a request; a problem-details answer is raised as the matching typed error."""
+    def request(self, method: str, path: str, *, idempotent: bool | None = None,
+                **kwargs: Any) -> httpx.Response:
+        """Send a request; a problem-details answer is raised as the matching typed error.
+
+        An idempotent request (by its method, or ``idempotent=True``) whose connection broke
+        is sent once more on a fresh connection; timeouts and refused connections are not.
+        """
         headers = {**self._headers(), **kwargs.pop("headers", {})}
-        try:
-            resp = self._http.request(method, path, headers=headers, **kwargs)
-        except (httpx.TransportError, OSError) as exc:
-            raise Unavailable(f"{self.service} unreachable: {exc}") from exc
+        again = method.upper() in IDEMPOTENT_METHODS if idempotent is None else idempotent
+        while True:
+            try:
+                resp = self._http.request(method, path, headers=headers, **kwargs)
+                break
+            except _BROKEN_CONNECTION as exc:
+                if not again:
+                    raise Unavailable(f"{self.service} unreachable: {exc}") from exc
+                again = False
+            except (httpx.TransportError, OSError) as exc:
+                raise Unavailable(f"{self.service} unreachable: {exc}") from exc
         if resp.status_code >= 400:
             raise _error_from_response(self.service, resp)
         return resp
@@ -65,6 +83,7 @@ class ServiceClient:
     def send_model(
         self, method: str, path: str, body: BaseModel | None, model: type[M], **kwargs: Any
     ) -> M:
+        """Send ``body`` as JSON, validate the answer as ``model`` (kwargs go to ``request``)."""
         if body is not None:
             kwargs["content"] = body.model_dump_json()
             kwargs.setdefault("headers", {})["Content-Type"] = "application/json"

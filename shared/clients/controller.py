@@ -13,11 +13,12 @@ class ControllerClient(ServiceClient):
 
     def solve(self, request: SolveRequest) -> SolveResult:
         """``POST /solve``: the OCP for the given data (pure)."""
-        return self.send_model("POST", "/solve", request, SolveResult)
+        return self.send_model("POST", "/solve", request, SolveResult, idempotent=True)
 
     def cycle(self, request: CycleRequest) -> CycleResult:
         """``POST /cycles``: one control cycle of a run at step k (idempotent per step)."""
-        return self.send_model("POST", "/cycles", request, CycleResult)
+        return self.send_model("POST", "/cycles", request, CycleResult,
+                               idempotent=True)   # a recorded step is replayed
 
     def solvers(self) -> dict[str, Any]:
         return dict(self.request("GET", "/solvers").json())

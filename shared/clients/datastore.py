@@ -96,7 +96,7 @@ class DatastoreClient(ServiceClient):
             nonlocal written, unchanged, last_step, chunk, size
             body = '{"steps":[' + ",".join(chunk) + "]}"
             res = StepBatchResult.model_validate(self.request(
-                "POST", f"/runs/{run_id}/steps", content=body,
+                "POST", f"/runs/{run_id}/steps", content=body, idempotent=True,
                 headers={"Content-Type": "application/json"}).json())
             written += res.written
             unchanged += res.unchanged
@@ -172,7 +172,7 @@ class DatastoreClient(ServiceClient):
 
     def training_data(self, query: TrainingQuery) -> TrainingData:
         """Features and targets ε(j) for several (run, window) selections in one call."""
-        return self.send_model("POST", "/training-data", query, TrainingData)
+        return self.send_model("POST", "/training-data", query, TrainingData, idempotent=True)
 
 
 __all__ = ["DatastoreClient"]

@@ -58,4 +58,4 @@ class EstimatorClient(ServiceClient):
 
     def predict(self, request: PredictRequest) -> Prediction:
         """ε̃(n|k), n = 0..N−1, for the request's version or alias."""
-        return self.send_model("POST", "/predict", request, Prediction)
+        return self.send_model("POST", "/predict", request, Prediction, idempotent=True)

@@ -45,7 +45,8 @@ class TwinClient(ServiceClient):
 
     def advance(self, sim_id: str, expected_step: int) -> Simulation:
         return self.send_model("POST", f"/simulations/{sim_id}/advance",
-                               AdvanceRequest(expected_step=expected_step), Simulation)
+                               AdvanceRequest(expected_step=expected_step), Simulation,
+                               idempotent=True)   # a repeated k → k+1 answers, not steps
 
     def forecast(self, sim_id: str, horizon: int = 48) -> Forecast:
         return self.get_model(f"/simulations/{sim_id}/forecast", Forecast,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
@@ -102,3 +103,48 @@ def test_unreachable_service_is_unavailable() -> None:
     with pytest.raises(Unavailable):
         client.request("GET", "/health")
     assert client.is_ready() is False
+
+
+class BrokenOnce:
+    """A transport whose first ``failures`` requests die the way a closed keep-alive one does."""
+
+    def __init__(self, failures: int, error: type[httpx.TransportError] = httpx.ReadError) -> None:
+        self.failures, self.error, self.seen = failures, error, []
+
+    def __call__(self, request: httpx.Request) -> httpx.Response:
+        self.seen.append(request.method)
+        if len(self.seen) <= self.failures:
+            raise self.error("[Errno 104] Connection reset by peer", request=request)
+        return httpx.Response(200, json={"ok": True})
+
+
+def _client(transport: BrokenOnce) -> ServiceClient:
+    http = httpx.Client(base_url="http://svc", transport=httpx.MockTransport(transport))
+    return ServiceClient(http=http)
+
+
+@pytest.mark.parametrize(("method", "idempotent", "sent"), [
+    ("GET", None, 2), ("PUT", None, 2), ("POST", True, 2),      # sent again once
+    ("POST", None, 1), ("DELETE", None, 1), ("GET", False, 1),  # not repeated
+])
+def test_a_broken_connection_repeats_idempotent_requests_once(
+        method: str, idempotent: bool | None, sent: int) -> None:
+    transport = BrokenOnce(failures=1)
+    client = _client(transport)
+    if sent == 2:
+        assert client.request(method, "/x", idempotent=idempotent).json() == {"ok": True}
+    else:
+        with pytest.raises(Unavailable, match="Connection reset by peer"):
+            client.request(method, "/x", idempotent=idempotent)
+    assert transport.seen == [method] * sent
+
+
+def test_a_connection_broken_twice_or_refused_is_unavailable() -> None:
+    twice = BrokenOnce(failures=2, error=httpx.RemoteProtocolError)
+    with pytest.raises(Unavailable):
+        _client(twice).request("GET", "/x")
+    assert len(twice.seen) == 2
+    refused = BrokenOnce(failures=1, error=httpx.ConnectError)
+    with pytest.raises(Unavailable):
+        _client(refused).request("GET", "/x")
+    assert len(refused.seen) == 1                  # a down service is not asked again here
