@@ -175,9 +175,9 @@ def report(
         str | None, typer.Option(help="datastore URL (default: `ems up`'s, else EMS_DATASTORE_URL)")
     ] = None,
     delivered: Annotated[
-        bool, typer.Option(help="energy KPIs from the delivered power (reads the full step "
-                                "records: slow for year-long runs); default: the plan")
-    ] = False,
+        bool, typer.Option(help="energy KPIs from the power the plant delivered, as `ems study` "
+                                "reports them (--no-delivered: from the controller's plan)")
+    ] = True,
     source: Annotated[str, typer.Option(help="r(k): prediction | residual")] = "prediction",
     title: Annotated[str, typer.Option(help="report title")] = "resEMS study report",
     note: Annotated[list[str] | None, typer.Option(
