@@ -240,7 +240,9 @@ def _spec_of_run(clients: StackClients, run_id: str) -> tuple[RunSpec, RunOption
 
 def study(
     quick: Annotated[bool, typer.Option(help="a few weeks across a month boundary")] = False,
-    workers: Annotated[int, typer.Option(min=1, max=16, help="runs in parallel")] = 2,
+    workers: Annotated[int, typer.Option(
+        min=1, max=16, help="runs in parallel (a run's steps are sequential and keep about one "
+                            "core busy; 5 kept two cores busy here)")] = 5,
     seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
     out: Annotated[Path | None, typer.Option(help="report directory")] = None,
     data_dir: DataDir = None,
