@@ -12,6 +12,7 @@ throughput that sum allows on this machine's cores.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -34,11 +35,9 @@ def _tree(proc: psutil.Process) -> list[psutil.Process]:
 def _cpu_s(procs: list[psutil.Process]) -> float:
     total = 0.0
     for p in procs:
-        try:
+        with contextlib.suppress(psutil.NoSuchProcess):   # a worker that ended mid-window
             t = p.cpu_times()
             total += t.user + t.system
-        except psutil.NoSuchProcess:
-            pass
     return total
 
 
