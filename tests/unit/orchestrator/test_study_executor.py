@@ -10,8 +10,8 @@ from datetime import UTC, datetime
 
 import pytest
 
-from services.orchestrator.scenarios import RunSpec, quick_period
 from services.orchestrator.run_cli import study_notes
+from services.orchestrator.scenarios import RunSpec, quick_period
 from services.orchestrator.study import run_all
 from shared.schemas.datastore import Run, RunStatus
 
