@@ -95,9 +95,10 @@ class RunProgress:
     updating rich on every step cost the orchestrator a sixth of its CPU time.
     """
 
-    def __init__(self, progress: Progress, *, every_s: float = 0.25,
+    def __init__(self, progress: Progress, *, tz: str = "UTC", every_s: float = 0.25,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.progress = progress
+        self.tz = ZoneInfo(tz)
         self.throttle = _Throttle(every_s, clock)
         self.tasks: dict[str, TaskID] = {}
 
@@ -106,7 +107,8 @@ class RunProgress:
             self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
         if self.throttle.due(p):
             self.progress.update(self.tasks[p.run_id], completed=p.step,
-                                 sim=f"{_local(p):%Y-%m-%d %H:%M}", rate=f"{p.steps_per_s:5.1f}")
+                                 sim=f"{p.time_utc.astimezone(self.tz):%Y-%m-%d %H:%M}",
+                                 rate=f"{p.steps_per_s:5.1f}")
 
 
 class LineProgress:
@@ -115,35 +117,36 @@ class LineProgress:
     A line per run at its first step, then every ``every_s`` seconds, and at its last step.
     """
 
-    def __init__(self, out: Console, *, every_s: float = 60.0,
+    def __init__(self, out: Console, *, tz: str = "UTC", every_s: float = 60.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.out = out
+        self.tz = ZoneInfo(tz)
         self.throttle = _Throttle(every_s, clock)
 
     def __call__(self, p: StepProgress) -> None:
         if self.throttle.due(p):
             self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps} "
                            f"({100 * p.step / max(p.n_steps, 1):.1f} %), "
-                           f"{_local(p):%Y-%m-%d %H:%M}, {p.steps_per_s:.1f} steps/s",
+                           f"{p.time_utc.astimezone(self.tz):%Y-%m-%d %H:%M}, "
+                           f"{p.steps_per_s:.1f} steps/s",
                            highlight=False, soft_wrap=True)
 
 
-def _local(p: StepProgress) -> datetime:
-    return p.time_utc.astimezone(ZoneInfo("Europe/Berlin"))
-
-
 @contextlib.contextmanager
-def step_progress() -> Iterator[ProgressFn]:
-    """Bars on a terminal, else a line per run and minute (``ems study > log`` shows progress)."""
+def step_progress(tz: str) -> Iterator[ProgressFn]:
+    """Bars on a terminal, else a line per run and minute (``ems study > log`` shows progress).
+
+    Simulated times are shown in ``tz``, the building's timezone.
+    """
     if not console.is_terminal:
-        yield LineProgress(console)
+        yield LineProgress(console, tz=tz)
         return
     with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
         TextColumn("{task.fields[sim]}"), TextColumn("{task.fields[rate]} steps/s"),
         TimeElapsedColumn(), console=console, refresh_per_second=4,
     ) as bar:
-        yield RunProgress(bar)
+        yield RunProgress(bar, tz=tz)
 
 
 def _settings(data_dir: Path | None) -> OrchestratorSettings:
@@ -204,7 +207,7 @@ def run(
 
                 spec = RunSpec(scenario, year, period, dataset_name(seed))
                 options = RunOptions(seed=seed, tag=tag)
-            with step_progress() as progress:
+            with step_progress(building.site.timezone) as progress:
                 driver = RunDriver(clients, building, settings.data_dir, options=options,
                                    progress=progress)
                 t0 = time.monotonic()
@@ -262,7 +265,7 @@ def study(
     with connected(settings) as live:
         made: list[StackClients] = []
         try:
-            with step_progress() as progress:
+            with step_progress(building.site.timezone) as progress:
                 def make_driver(stop: threading.Event) -> RunDriver:
                     clients = StackClients.from_settings(live)
                     made.append(clients)

@@ -54,7 +54,7 @@ def run_all(
     stop = threading.Event()
     t0 = time.monotonic()
     done: dict[tuple[str, int], Run] = {}
-    timing: dict[str, tuple[float, int]] = {}
+    driven: dict[str, _Driven] = {}
     pending = list(specs)
     running: dict[Future[_Driven], RunSpec] = {}
 
@@ -66,17 +66,17 @@ def run_all(
 
     with ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="run") as pool:
         try:
-            _schedule(pending, running, done, timing, pool, job, workers)
+            _schedule(pending, running, done, driven, pool, job, workers)
         except BaseException:
             stop.set()
             raise
     return StudyOutcome(runs=done, wall_time_s=time.monotonic() - t0,
-                        run_wall_time_s={r: t for r, (t, _) in timing.items()},
-                        run_steps={r: n for r, (_, n) in timing.items()})
+                        run_wall_time_s={r: d.seconds for r, d in driven.items()},
+                        run_steps={r: d.steps for r, d in driven.items()})
 
 
 def _schedule(pending: list[RunSpec], running: dict[Future[_Driven], RunSpec],
-              done: dict[tuple[str, int], Run], timing: dict[str, tuple[float, int]],
+              done: dict[tuple[str, int], Run], driven: dict[str, _Driven],
               pool: ThreadPoolExecutor, job: Callable[[RunSpec], _Driven],
               workers: int) -> None:
     """Submit runs as their needs finish, until every one has finished."""
@@ -91,12 +91,12 @@ def _schedule(pending: list[RunSpec], running: dict[Future[_Driven], RunSpec],
         finished, _ = wait(running, return_when=FIRST_COMPLETED)
         for fut in finished:
             spec = running.pop(fut)
-            driven = fut.result()   # a failed run stops the study with its error
-            run = driven.run
+            result = fut.result()   # a failed run stops the study with its error
+            run = result.run
             if run.status is not RunStatus.finished:
                 raise RuntimeError(f"run {run.run_id} stopped at step {run.last_step}")
             done[spec.key] = run
-            timing[run.run_id] = (driven.seconds, driven.steps)
+            driven[run.run_id] = result
 
 
 def write_report(

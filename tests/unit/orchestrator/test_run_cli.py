@@ -51,7 +51,7 @@ def _steps(run_id: str, n_steps: int) -> list[StepProgress]:
 def test_line_progress_prints_first_every_interval_and_last_step() -> None:
     out = Console(file=io.StringIO(), width=200)
     clock = FakeClock()
-    progress = LineProgress(out, every_s=60.0, clock=clock)
+    progress = LineProgress(out, tz="Europe/Berlin", every_s=60.0, clock=clock)
     for p in _steps("S0-2023", 100):
         clock.t += 1.0          # one step a second: a line at steps 1, 61 and 100
         progress(p)
@@ -73,7 +73,7 @@ def test_line_progress_keeps_a_clock_per_run() -> None:
 def test_bar_progress_redraws_at_most_every_interval() -> None:
     clock = FakeClock()
     bar = Progress(console=Console(file=io.StringIO()), auto_refresh=False)
-    progress = RunProgress(bar, every_s=0.25, clock=clock)
+    progress = RunProgress(bar, tz="Europe/Berlin", every_s=0.25, clock=clock)
     seen: list[float] = []
     for p in _steps("S1-2022", 10):
         clock.t += 0.1
