@@ -1,0 +1,611 @@
+"""The gateway's point-mapping file (issue #12 item 1): which field device holds which API point.
+
+A mapping file (YAML) lists **devices** (a Modbus TCP server, an OPC UA server; BACnet/IP is
+admitted by the model, its driver is not part of this build) and **points**. A point maps one
+value of the building gateway API — a measurement such as ``theta_degc[hall_a]`` or a set-point
+such as ``q_heat_kw[hall_a]`` — or one of the gateway's own signals (``heartbeat``, ``enable``,
+``alive_counter``) to an address on a device.
+
+Engineering value and raw field value: ``value = raw * scale + offset`` (the API's unit, e.g.
+kW or °C, and the device's raw integer or float). Limits and ranges are in engineering units;
+the validator checks that they fit the raw data type after scaling.
+
+:func:`load_mapping` reads and validates a file and, given the building description, checks
+that every point the controller needs is mapped; every problem raises :class:`MappingError`
+whose message names the entry (``points[12] 'theta_degc[hall_a]': ...``).
+:func:`encode_registers` / :func:`decode_registers` are the Modbus register codec that both the
+gateway's driver and a (virtual) field server use.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any, Literal, Self
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.building import Building
+
+Ident = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\[\]-]{1,120}$")]
+MAPPING_VERSION = 1
+
+
+class MappingError(ValueError):
+    """A mapping file that the gateway refuses; ``problems`` lists every message."""
+
+    def __init__(self, problems: list[str], source: str = "mapping") -> None:
+        self.problems = problems
+        head = f"{source}: {len(problems)} problem(s)" if len(problems) > 1 else source
+        super().__init__(head + ": " + "; ".join(problems))
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --- devices -------------------------------------------------------------------------------
+class Protocol(StrEnum):
+    modbus_tcp = "modbus_tcp"
+    opcua = "opcua"
+    bacnet_ip = "bacnet_ip"
+
+
+class Order(StrEnum):
+    big = "big"
+    little = "little"
+
+
+class OpcuaSecurityMode(StrEnum):
+    none = "none"
+    sign = "sign"
+    sign_and_encrypt = "sign_and_encrypt"
+
+
+class Device(_Strict):
+    """One field device (one connection)."""
+
+    id: Ident
+    protocol: Protocol
+    host: str = Field(default="127.0.0.1", description="host name or IP address")
+    port: int = Field(ge=1, le=65535, description="TCP port (Modbus 502, OPC UA 4840, BACnet 47808)")
+    unit_id: int = Field(default=1, ge=0, le=4194303,
+                         description="Modbus unit (device) id 0–255, or BACnet device instance")
+    endpoint: str | None = Field(default=None, description="OPC UA endpoint URL; default "
+                                 "opc.tcp://host:port/")
+    security_mode: OpcuaSecurityMode = Field(default=OpcuaSecurityMode.none,
+                                             description="OPC UA message security mode")
+    security_policy: Literal["Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss"] = \
+        Field(default="Basic256Sha256", description="OPC UA security policy (when signing)")
+    certificate: Path | None = Field(default=None, description="client certificate (OPC UA)")
+    private_key: Path | None = Field(default=None, description="client private key (OPC UA)")
+    server_certificate: Path | None = Field(default=None, description="server certificate (OPC UA)")
+    timeout_s: float = Field(default=1.0, gt=0, le=30, description="request timeout [s]")
+    retries: int = Field(default=1, ge=0, le=10, description="retries of a failed request")
+    scan_period_s: float = Field(default=1.0, gt=0, le=3600, description="poll period [s]")
+    byte_order: Order = Field(default=Order.big, description="byte order within a 16-bit register")
+    word_order: Order = Field(default=Order.big, description="register order of 32/64-bit values")
+    max_registers_per_read: int = Field(default=120, ge=1, le=125,
+                                        description="Modbus: registers per read request")
+
+    @model_validator(mode="after")
+    def _protocol_rules(self) -> Self:
+        if self.protocol is Protocol.opcua:
+            if self.security_mode is not OpcuaSecurityMode.none and (
+                    self.certificate is None or self.private_key is None):
+                raise ValueError(f"device {self.id!r}: OPC UA security mode "
+                                 f"{self.security_mode.value} needs certificate and private_key")
+        elif self.security_mode is not OpcuaSecurityMode.none or self.endpoint is not None:
+            raise ValueError(f"device {self.id!r}: endpoint and security_mode are OPC UA settings, "
+                             f"not {self.protocol.value}")
+        return self
+
+    @property
+    def url(self) -> str:
+        """The OPC UA endpoint (``opc.tcp://host:port/`` unless set)."""
+        return self.endpoint or f"opc.tcp://{self.host}:{self.port}/"
+
+
+# --- addresses -------------------------------------------------------------------------------
+class DataType(StrEnum):
+    bool = "bool"
+    int16 = "int16"
+    uint16 = "uint16"
+    int32 = "int32"
+    uint32 = "uint32"
+    int64 = "int64"
+    uint64 = "uint64"
+    float32 = "float32"
+    float64 = "float64"
+
+
+#: registers per value, raw range (lo, hi), struct code
+_TYPE_INFO: dict[DataType, tuple[int, float, float, str]] = {
+    DataType.bool: (1, 0, 1, "H"),
+    DataType.int16: (1, -(2**15), 2**15 - 1, "h"),
+    DataType.uint16: (1, 0, 2**16 - 1, "H"),
+    DataType.int32: (2, -(2**31), 2**31 - 1, "i"),
+    DataType.uint32: (2, 0, 2**32 - 1, "I"),
+    DataType.int64: (4, -(2**63), 2**63 - 1, "q"),
+    DataType.uint64: (4, 0, 2**64 - 1, "Q"),
+    DataType.float32: (2, -3.4028234663852886e38, 3.4028234663852886e38, "f"),
+    DataType.float64: (4, -1.7976931348623157e308, 1.7976931348623157e308, "d"),
+}
+
+
+def raw_range(data_type: DataType) -> tuple[float, float]:
+    """The raw value range of a data type."""
+    _, lo, hi, _ = _TYPE_INFO[data_type]
+    return lo, hi
+
+
+def register_count(data_type: DataType) -> int:
+    """16-bit registers a value of this type takes (Modbus)."""
+    return _TYPE_INFO[data_type][0]
+
+
+def is_integer(data_type: DataType) -> bool:
+    return data_type not in (DataType.float32, DataType.float64)
+
+
+class ModbusTable(StrEnum):
+    holding = "holding"      # read/write registers (FC 3, 6, 16)
+    input = "input"          # read-only registers (FC 4)
+    coil = "coil"            # read/write bits (FC 1, 5, 15)
+    discrete = "discrete"    # read-only bits (FC 2)
+
+
+class ModbusAddress(_Strict):
+    table: ModbusTable
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    # "register" (the YAML key) would shadow ABCMeta.register
+    reg: int = Field(alias="register", ge=0, le=65535,
+                     description="0-based register or bit address")
+    type: DataType = DataType.uint16
+
+    @model_validator(mode="after")
+    def _fits(self) -> Self:
+        bits = self.table in (ModbusTable.coil, ModbusTable.discrete)
+        if bits and self.type is not DataType.bool:
+            raise ValueError(f"a {self.table.value} holds bits: type must be bool, not {self.type}")
+        if self.reg + register_count(self.type) - 1 > 65535:
+            raise ValueError(f"a {self.type} at register {self.reg} runs past 65535")
+        return self
+
+    @property
+    def writable(self) -> bool:
+        return self.table in (ModbusTable.holding, ModbusTable.coil)
+
+
+class OpcuaAddress(_Strict):
+    node_id: str = Field(pattern=r"^(ns=\d+;)?[isgb]=.+$",
+                         description="OPC UA node id, e.g. ns=2;s=resems.theta_degc.hall_a")
+    type: DataType = Field(default=DataType.float64,
+                           description="the variant type written (Boolean, Int16, …, Double)")
+
+    @property
+    def writable(self) -> bool:
+        return True
+
+
+class BacnetAddress(_Strict):
+    object_type: Literal["analog-input", "analog-output", "analog-value", "binary-input",
+                         "binary-output", "binary-value", "multi-state-value"]
+    instance: int = Field(ge=0, le=4194302)
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    prop: str = Field(default="present-value", alias="property")
+    type: DataType = DataType.float32
+
+    @property
+    def writable(self) -> bool:
+        return not self.object_type.endswith("-input")
+
+
+Address = ModbusAddress | OpcuaAddress | BacnetAddress
+_ADDRESS_OF = {Protocol.modbus_tcp: ModbusAddress, Protocol.opcua: OpcuaAddress,
+               Protocol.bacnet_ip: BacnetAddress}
+
+
+# --- points ----------------------------------------------------------------------------------
+class PointKind(StrEnum):
+    measurement = "measurement"      # an API measurement (read)
+    setpoint = "setpoint"            # an API input (written, read back)
+    heartbeat = "heartbeat"          # a counter the gateway writes for the site's watchdog
+    enable = "enable"                # 1: the EMS is in control; 0: local control
+    alive_counter = "alive_counter"  # a counter the device increments; stopped → its values stale
+
+
+class Fallback(StrEnum):
+    release = "release"            # give the point back (BACnet relinquish; Modbus/OPC UA release_value)
+    safe_value = "safe_value"      # write safe_value
+    clear_enable = "clear_enable"  # clear the enable point: the site's local control takes over
+
+
+class Point(_Strict):
+    """One mapped value. Engineering value = raw × scale + offset."""
+
+    id: Ident = Field(description="the API point name for measurements and set-points "
+                                  "(e.g. theta_degc[hall_a]); any unique id otherwise")
+    device: Ident
+    kind: PointKind
+    address: Address
+    unit: str = Field(default="", description="engineering unit of the API, e.g. kW, degC")
+    scale: float = Field(default=1.0, description="value = raw × scale + offset")
+    offset: float = 0.0
+    valid_range: tuple[float, float] | None = Field(
+        default=None, description="plausible engineering values; outside: quality out_of_range")
+    stale_after_s: float | None = Field(default=None, gt=0, description="a value older than "
+                                        "this is stale [s]; default 3 scan periods")
+    limits: tuple[float, float] | None = Field(default=None, description="set-point: written "
+                                               "values are clamped to [lo, hi] (engineering)")
+    max_rate_per_s: float | None = Field(default=None, gt=0, description="set-point: largest "
+                                         "change per second [unit/s]; None: unlimited")
+    lease_s: float | None = Field(default=None, gt=0, description="set-point: after this long "
+                                  "without a new write the fallback runs [s]; default 1.5 cycles")
+    fallback: Fallback | None = Field(default=None, description="set-point: what runs when the "
+                                      "lease ends")
+    safe_value: float | None = Field(default=None, description="fallback safe_value: the value")
+    enable_point: Ident | None = Field(default=None, description="fallback clear_enable: the "
+                                       "enable point; default the one on the same device")
+    release_value: float | None = Field(default=None, description="Modbus/OPC UA: the value "
+                                        "that hands the point to local control (fallback release)")
+    priority: int | None = Field(default=None, ge=1, le=16,
+                                 description="BACnet write priority (default 8)")
+    readback_tolerance: float | None = Field(default=None, ge=0, description="set-point: "
+                                             "largest read-back deviation [unit]; default one "
+                                             "raw step for integers, 1e-4 relative for floats")
+
+    @model_validator(mode="after")
+    def _rules(self) -> Self:
+        if self.scale == 0 or not math.isfinite(self.scale) or not math.isfinite(self.offset):
+            raise ValueError("scale must be finite and non-zero, offset finite")
+        for name in ("valid_range", "limits"):
+            rng = getattr(self, name)
+            if rng is not None and not rng[0] <= rng[1]:
+                raise ValueError(f"{name} must be [low, high] with low <= high, got {list(rng)}")
+        raw_lo, raw_hi = raw_range(self.address.type)
+        for name in ("valid_range", "limits"):
+            rng = getattr(self, name)
+            if rng is None:
+                continue
+            for v in rng:
+                r = (v - self.offset) / self.scale
+                if not raw_lo <= r <= raw_hi:
+                    raise ValueError(f"{name} value {v} {self.unit} is raw {r:g}, outside the "
+                                     f"range of {self.address.type} [{raw_lo:g}, {raw_hi:g}]")
+        for name in ("safe_value", "release_value"):
+            v = getattr(self, name)
+            if v is not None:
+                r = (v - self.offset) / self.scale
+                if not raw_lo <= r <= raw_hi:
+                    raise ValueError(f"{name} {v} is raw {r:g}, outside the range of "
+                                     f"{self.address.type}")
+        setpoint_only = ("limits", "max_rate_per_s", "lease_s", "fallback", "safe_value",
+                         "enable_point", "release_value")
+        if self.kind is PointKind.setpoint:
+            if self.limits is None:
+                raise ValueError("a setpoint needs limits [low, high]")
+            if self.fallback is None:
+                raise ValueError("a setpoint needs a fallback (release, safe_value or "
+                                 "clear_enable): what runs when its lease ends")
+            if self.fallback is Fallback.safe_value:
+                if self.safe_value is None:
+                    raise ValueError("fallback safe_value needs safe_value")
+                if not self.limits[0] <= self.safe_value <= self.limits[1]:
+                    raise ValueError(f"safe_value {self.safe_value} lies outside the limits "
+                                     f"{list(self.limits)}")
+        else:
+            extra = [n for n in setpoint_only if getattr(self, n) is not None]
+            if extra:
+                raise ValueError(f"{', '.join(extra)}: only set-points have these")
+        if self.kind in (PointKind.setpoint, PointKind.heartbeat, PointKind.enable) and \
+                not self.address.writable:
+            raise ValueError(f"a {self.kind.value} point is written: its address must be writable")
+        if self.kind in (PointKind.heartbeat, PointKind.alive_counter) and \
+                not is_integer(self.address.type):
+            raise ValueError(f"a {self.kind.value} is a counter: use an integer type")
+        return self
+
+    def to_raw(self, value: float) -> float:
+        """Engineering value → raw value (integers rounded)."""
+        r = (value - self.offset) / self.scale
+        return float(round(r)) if is_integer(self.address.type) else r
+
+    def to_eng(self, raw: float) -> float:
+        """Raw value → engineering value."""
+        return raw * self.scale + self.offset
+
+    def tolerance(self, value: float) -> float:
+        """The read-back tolerance at ``value`` [unit]."""
+        if self.readback_tolerance is not None:
+            return self.readback_tolerance
+        if is_integer(self.address.type):
+            return abs(self.scale) * 1.0001
+        return 1e-4 * max(1.0, abs(value))
+
+
+class GatewayMapping(_Strict):
+    """A whole mapping file."""
+
+    version: Literal[1] = 1
+    building: str | None = Field(default=None, description="the building description's name "
+                                 "this file is made for (checked when given)")
+    control_cycle_s: float = Field(default=1800, gt=0, description="the controller's cycle [s]; "
+                                   "set-point leases default to 1.5 cycles")
+    heartbeat_period_s: float = Field(default=5.0, gt=0, le=60,
+                                      description="how often the heartbeat counter is written [s]")
+    devices: list[Device] = Field(min_length=1)
+    points: list[Point]
+
+    @model_validator(mode="after")
+    def _references(self) -> Self:
+        problems: list[str] = []
+        seen: set[str] = set()
+        for i, d in enumerate(self.devices):
+            if d.id in seen:
+                problems.append(f"devices[{i}] {d.id!r}: duplicate device id")
+            seen.add(d.id)
+        devices = {d.id: d for d in self.devices}
+        ids: set[str] = set()
+        enables: dict[str, list[str]] = {}
+        alive: dict[str, str] = {}
+        for i, p in enumerate(self.points):
+            where = f"points[{i}] {p.id!r}"
+            if p.id in ids:
+                problems.append(f"{where}: duplicate point id")
+            ids.add(p.id)
+            dev = devices.get(p.device)
+            if dev is None:
+                problems.append(f"{where}: unknown device {p.device!r} (devices: "
+                                f"{sorted(devices)})")
+                continue
+            want = _ADDRESS_OF[dev.protocol]
+            if not isinstance(p.address, want):
+                problems.append(f"{where}: device {dev.id!r} speaks {dev.protocol.value}, the "
+                                f"address must be a {want.__name__}")
+            if p.kind is PointKind.enable:
+                enables.setdefault(p.device, []).append(p.id)
+            if p.kind is PointKind.alive_counter:
+                if p.device in alive:
+                    problems.append(f"{where}: device {p.device!r} already has the alive "
+                                    f"counter {alive[p.device]!r}")
+                alive[p.device] = p.id
+            if p.kind is PointKind.setpoint and p.fallback is Fallback.release and \
+                    dev.protocol is not Protocol.bacnet_ip and p.release_value is None:
+                problems.append(f"{where}: fallback release on a {dev.protocol.value} device "
+                                f"needs release_value ({dev.protocol.value} has no relinquish)")
+        by_id = {p.id: p for p in self.points}
+        for i, p in enumerate(self.points):
+            if p.kind is not PointKind.setpoint or p.fallback is not Fallback.clear_enable:
+                continue
+            where = f"points[{i}] {p.id!r}"
+            if p.enable_point is not None:
+                target = by_id.get(p.enable_point)
+                if target is None or target.kind is not PointKind.enable:
+                    problems.append(f"{where}: enable_point {p.enable_point!r} is not an "
+                                    f"enable point")
+            elif len(enables.get(p.device, [])) != 1:
+                problems.append(f"{where}: fallback clear_enable needs an enable point on device "
+                                f"{p.device!r} (found {len(enables.get(p.device, []))}) or "
+                                f"enable_point")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    # --- lookups -------------------------------------------------------------------------
+    def device(self, device_id: str) -> Device:
+        return next(d for d in self.devices if d.id == device_id)
+
+    def point(self, point_id: str) -> Point:
+        return next(p for p in self.points if p.id == point_id)
+
+    def points_of(self, device_id: str) -> list[Point]:
+        return [p for p in self.points if p.device == device_id]
+
+    def of_kind(self, kind: PointKind) -> list[Point]:
+        return [p for p in self.points if p.kind is kind]
+
+    def lease_s(self, point: Point) -> float:
+        """A set-point's lease [s]: its own, else 1.5 control cycles."""
+        return point.lease_s if point.lease_s is not None else 1.5 * self.control_cycle_s
+
+    def stale_after_s(self, point: Point) -> float:
+        """When a point's value turns stale [s]: its own, else 3 scan periods of its device."""
+        if point.stale_after_s is not None:
+            return point.stale_after_s
+        return 3.0 * self.device(point.device).scan_period_s
+
+    def enable_point_of(self, point: Point) -> Point | None:
+        """The enable point a clear_enable fallback clears."""
+        if point.enable_point is not None:
+            return self.point(point.enable_point)
+        found = [p for p in self.points_of(point.device) if p.kind is PointKind.enable]
+        return found[0] if len(found) == 1 else None
+
+
+# --- the API's point names ---------------------------------------------------------------------
+def zone_point(field: str, zone: str) -> str:
+    return f"{field}[{zone}]"
+
+
+def measurement_names(building: Building) -> tuple[list[str], list[str]]:
+    """(required, optional) API measurement names for a building.
+
+    Required: what ``Measurement`` carries. Optional as a group: ``delivered.*``, what the plant
+    delivered over the last step (without it the controller's residual uses the planned inputs).
+    """
+    names = building.zone_names
+    b_names = [names[i] for i in building.building_idx]
+    s_names = [names[i] for i in building.server_idx]
+    required = [zone_point("theta_degc", z) for z in names]
+    required += ["e_bat_kwh", "theta_air_degc", "p_dem_kw"]
+    required += [zone_point("p_server_kw", z) for z in s_names]
+    required += ["p_pv_kw"]
+    delivered = [zone_point("delivered.q_heat_kw", z) for z in b_names]
+    delivered += [zone_point("delivered.q_cool_kw", z) for z in names]
+    delivered += ["delivered.p_bat_kw", "delivered.p_chp_kw", "delivered.q_rad_kw",
+                  "delivered.p_grid_kw"]
+    return required, delivered
+
+
+def setpoint_bounds(building: Building) -> dict[str, tuple[float, float]]:
+    """API set-point names and the plant's bounds [kW] (``q_rad_kw`` is optional: the gateway
+    derives it as max(Σ Q_heat − P_chp/c_cur, 0) when it is mapped)."""
+    names = building.zone_names
+    p = building.plant
+    out = {zone_point("q_heat_kw", names[i]): (0.0, building.zones[i].q_heat_max_kw)
+           for i in building.building_idx}
+    out |= {zone_point("q_cool_kw", z.name): (-z.q_cool_max_kw, 0.0) for z in building.zones}
+    out["p_bat_kw"] = (-p.p_bat_max_kw, p.p_bat_max_kw)
+    out["p_chp_kw"] = (0.0, p.p_chp_max_kw)
+    out["q_rad_kw"] = (0.0, p.q_rad_max_kw)
+    return out
+
+
+OPTIONAL_SETPOINTS = frozenset({"q_rad_kw"})
+
+
+def check_against_building(mapping: GatewayMapping, building: Building) -> list[str]:
+    """Problems of a valid mapping for this building: unknown API names, limits wider than the
+    plant's bounds, and any point the controller needs that nothing maps."""
+    problems: list[str] = []
+    if mapping.building is not None and mapping.building != building.name:
+        problems.append(f"building: the file is for {mapping.building!r}, the building "
+                        f"description is {building.name!r}")
+    required, delivered = measurement_names(building)
+    bounds = setpoint_bounds(building)
+    known_meas = set(required) | set(delivered)
+    for i, p in enumerate(mapping.points):
+        where = f"points[{i}] {p.id!r}"
+        if p.kind is PointKind.measurement and p.id not in known_meas:
+            problems.append(f"{where}: not a measurement of the gateway API (e.g. "
+                            f"{required[0]!r}, {delivered[0]!r})")
+        if p.kind is PointKind.setpoint:
+            if p.id not in bounds:
+                problems.append(f"{where}: not a set-point of the gateway API (e.g. "
+                                f"{next(iter(bounds))!r})")
+            elif p.limits is not None:
+                lo, hi = bounds[p.id]
+                if p.limits[0] < lo - 1e-9 or p.limits[1] > hi + 1e-9:
+                    problems.append(f"{where}: limits {list(p.limits)} are wider than the "
+                                    f"plant's bounds [{lo:g}, {hi:g}]")
+    mapped = {p.id for p in mapping.points if p.kind in (PointKind.measurement,
+                                                           PointKind.setpoint)}
+    for name in required:
+        if name not in mapped:
+            problems.append(f"measurement {name!r}: the controller needs it and nothing maps it")
+    some_delivered = [n for n in delivered if n in mapped]
+    if some_delivered:
+        for name in delivered:
+            if name not in mapped:
+                problems.append(f"measurement {name!r}: delivered values are mapped as a group "
+                                f"and this one is missing")
+    for name in bounds:
+        if name not in mapped and name not in OPTIONAL_SETPOINTS:
+            problems.append(f"setpoint {name!r}: the controller writes it and nothing maps it")
+    return problems
+
+
+def _format_errors(exc: ValidationError, data: Any) -> list[str]:
+    out: list[str] = []
+    for err in exc.errors():
+        loc = list(err.get("loc", ()))
+        where = ""
+        if len(loc) >= 2 and loc[0] in ("points", "devices") and isinstance(loc[1], int):
+            entries = data.get(loc[0]) if isinstance(data, dict) else None
+            ident = None
+            if isinstance(entries, list) and loc[1] < len(entries) and \
+                    isinstance(entries[loc[1]], dict):
+                ident = entries[loc[1]].get("id")
+            where = f"{loc[0]}[{loc[1]}]" + (f" {ident!r}" if ident is not None else "")
+            rest = [str(x) for x in loc[2:] if not str(x).endswith("Address")]
+            if rest:
+                where += " " + ".".join(rest)
+        elif loc:
+            where = ".".join(str(x) for x in loc)
+        msg = str(err.get("msg", "")).removeprefix("Value error, ")
+        out.append(f"{where}: {msg}" if where else msg)
+    # one message per entry and text (the address union reports each alternative)
+    return list(dict.fromkeys(out))
+
+
+def parse_mapping(data: Any, building: Building | None = None,
+                  source: str = "mapping") -> GatewayMapping:
+    """Validate parsed YAML; with ``building``, also :func:`check_against_building`."""
+    try:
+        mapping = GatewayMapping.model_validate(data)
+    except ValidationError as exc:
+        raise MappingError(_format_errors(exc, data), source) from None
+    if building is not None:
+        problems = check_against_building(mapping, building)
+        if problems:
+            raise MappingError(problems, source)
+    return mapping
+
+
+def load_mapping(path: str | Path, building: Building | None = None) -> GatewayMapping:
+    """Read, validate and check a mapping file; :class:`MappingError` names each bad entry."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise MappingError([f"cannot read the file: {exc.strerror}"], str(path)) from None
+    except yaml.YAMLError as exc:
+        raise MappingError([f"not valid YAML: {exc}"], str(path)) from None
+    return parse_mapping(data, building, str(path))
+
+
+def json_schema() -> dict[str, Any]:
+    """The mapping file's JSON schema (committed as ``shared/data/gateway-points.schema.json``)."""
+    schema = GatewayMapping.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "resEMS gateway point mapping"
+    return schema
+
+
+def json_schema_text() -> str:
+    return json.dumps(json_schema(), indent=2, sort_keys=True) + "\n"
+
+
+# --- the Modbus register codec ------------------------------------------------------------------
+def encode_registers(raw: float, data_type: DataType, byte_order: Order = Order.big,
+                     word_order: Order = Order.big) -> list[int]:
+    """A raw value as 16-bit registers (word and byte order as the device uses them)."""
+    n, lo, hi, code = _TYPE_INFO[data_type]
+    if data_type is DataType.bool:
+        return [1 if raw else 0]
+    if is_integer(data_type):
+        iv = int(round(raw))
+        if not lo <= iv <= hi:
+            raise ValueError(f"raw value {raw} does not fit {data_type}")
+        blob = struct.pack(">" + code, iv)
+    else:
+        blob = struct.pack(">" + code, raw)
+    words = [blob[2 * i:2 * i + 2] for i in range(n)]
+    if word_order is Order.little:
+        words.reverse()
+    if byte_order is Order.little:
+        words = [w[::-1] for w in words]
+    return [int.from_bytes(w, "big") for w in words]
+
+
+def decode_registers(registers: list[int], data_type: DataType, byte_order: Order = Order.big,
+                     word_order: Order = Order.big) -> float:
+    """16-bit registers as a raw value (inverse of :func:`encode_registers`)."""
+    n, _, _, code = _TYPE_INFO[data_type]
+    if len(registers) != n:
+        raise ValueError(f"{data_type} takes {n} registers, got {len(registers)}")
+    if data_type is DataType.bool:
+        return 1.0 if registers[0] else 0.0
+    words = [int(r).to_bytes(2, "big") for r in registers]
+    if byte_order is Order.little:
+        words = [w[::-1] for w in words]
+    if word_order is Order.little:
+        words.reverse()
+    return float(struct.unpack(">" + code, b"".join(words))[0])
