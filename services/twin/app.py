@@ -28,6 +28,7 @@ from shared.schemas.gateway import (
     Forecast,
     Inputs,
     Measurement,
+    Observation,
     Points,
     Simulation,
     SimulationCreate,
@@ -43,6 +44,10 @@ A real building gateway serves the same API. Signs: supply positive, consumption
 Steps are 1800 s; step k counts from a simulation's start. Per step: read
 `measurements` (step k), `PUT inputs` for step k, `POST advance` with `expected_step = k`.
 Advancing without inputs for k is a 409; a retried advance does not advance twice.
+`GET observation` returns the measurement and the forecast of step k together. Every
+measurement carries a per-point `quality` (the twin's are all `good`, measured at the step's
+time); simulations run on the `simulated` clock (see `shared/schemas/gateway.py` for the
+`real_time` clock a building gateway serves).
 """
 
 
@@ -170,6 +175,15 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
            description="Perfect forecasts from the data set, plus θ_air at k−2 and k−1.")
     def forecast(sim_id: SimId, horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Forecast:
         return manager().forecast(sim_id, horizon)
+
+    @r.get("/simulations/{sim_id}/observation", response_model=Observation,
+           summary="measurement and forecast at step k in one answer",
+           description="The measurement at the current step k (as GET measurements) and the "
+                       "forecast for k..k+N−1 (as GET forecast), read together: one request "
+                       "per cycle instead of two, and both certainly of the same step.")
+    def observation(sim_id: SimId,
+                    horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Observation:
+        return manager().observation(sim_id, horizon)
 
     @r.get("/simulations/{sim_id}/state", response_model=Snapshot, summary="snapshot",
            description="Serialized engine (FMU) state, step, boundary position and the inputs "

@@ -29,17 +29,22 @@ import pandas as pd
 
 from services.twin.boundary import BoundaryBlock, BoundarySource, check_frame
 from services.twin.engine import EngineFactory, EngineOptions, TwinEngine
+from services.twin.points import points as gateway_points
 from services.twin.points import validate_inputs
 from shared.building import Building
 from shared.errors import Conflict, InvalidInput, NotFound
 from shared.schemas.gateway import (
+    DELIVERED_PREFIX,
     Delivered,
     Forecast,
     Inputs,
     Measurement,
+    Observation,
+    PointQuality,
     Simulation,
     SimulationCreate,
     Snapshot,
+    quality_names,
 )
 
 PAST_STEPS = 2  # θ_air at k−2, k−1 for the estimator's lagged features (DESIGN §5)
@@ -70,6 +75,10 @@ class SimulationManager:
         self.max_simulations = max_simulations
         self.max_horizon = max_horizon
         self.ts = pd.Timedelta(seconds=building.ocp.ts_s)
+        names = quality_names(gateway_points(building))
+        # the delivered values (delivered.*) exist from step 1 on
+        self._quality_names = {True: names,
+                               False: [n for n in names if not n.startswith(DELIVERED_PREFIX)]}
         self._sims: dict[str, _Sim] = {}
         self._lock = threading.Lock()
 
@@ -176,10 +185,14 @@ class SimulationManager:
     def measurements(self, sim_id: str) -> Measurement:
         sim = self._get(sim_id)
         with sim.lock:
-            k = sim.info.step
-            i = self._rows(sim, k, k + 1).start
-            row = sim.frame.row(i)
-            out = sim.engine.outputs()
+            return self._measure(sim)
+
+    def _measure(self, sim: _Sim) -> Measurement:
+        """The measurement at the current step (``sim.lock`` held)."""
+        k = sim.info.step
+        i = self._rows(sim, k, k + 1).start
+        row = sim.frame.row(i)
+        out = sim.engine.outputs()
         servers = [float(v) for v in row.p_server_kw]
         delivered = None
         if out.delivered is not None:
@@ -188,11 +201,24 @@ class SimulationManager:
                                   q_cool_kw=[float(v) for v in d.q_cool_kw],
                                   p_bat_kw=d.p_bat_kw, p_chp_kw=d.p_chp_kw, q_rad_kw=d.q_rad_kw,
                                   p_grid_kw=d.p_grid_kw)
-        return Measurement(step=k, time_utc=sim.info.time_utc,
+        # A simulation measures every point at the step's time, all of them good.
+        t = sim.info.time_utc
+        good = PointQuality(source_time_utc=t, receive_time_utc=t)
+        names = self._quality_names[delivered is not None]
+        return Measurement(step=k, time_utc=t,
                            theta_degc=[float(v) for v in out.theta_degc], e_bat_kwh=out.e_bat_kwh,
                            theta_air_degc=row.theta_air_degc,
                            p_dem_kw=row.p_dem_kw, p_server_kw=servers,
-                           p_pv_kw=row.p_pv_kw, delivered=delivered)
+                           p_pv_kw=row.p_pv_kw, delivered=delivered,
+                           quality={n: good for n in names})
+
+    def observation(self, sim_id: str, horizon: int) -> Observation:
+        """The measurement and the forecast at the same step k, read under one lock."""
+        self._check_horizon(horizon)
+        sim = self._get(sim_id)
+        with sim.lock:
+            return Observation(measurement=self._measure(sim),
+                               forecast=self._forecast(sim, horizon))
 
     def put_inputs(self, sim_id: str, inputs: Inputs) -> Simulation:
         sim = self._get(sim_id)
@@ -234,19 +260,26 @@ class SimulationManager:
             sim.last_advanced_from = k
             return self._info(sim)
 
-    def forecast(self, sim_id: str, horizon: int) -> Forecast:
+    def _check_horizon(self, horizon: int) -> None:
         if not 1 <= horizon <= self.max_horizon:
             raise InvalidInput(f"horizon must lie in 1..{self.max_horizon}, got {horizon}",
                                field="horizon")
+
+    def forecast(self, sim_id: str, horizon: int) -> Forecast:
+        self._check_horizon(horizon)
         sim = self._get(sim_id)
         with sim.lock:
-            k = sim.info.step
-            rows = self._rows(sim, k, k + horizon)
-            if rows.stop - rows.start < horizon:
-                raise InvalidInput(f"the data set ends before step {k + horizon - 1}",
-                                   field="horizon")
-            past = self._past_theta(sim, k)
-            block = sim.frame
+            return self._forecast(sim, horizon)
+
+    def _forecast(self, sim: _Sim, horizon: int) -> Forecast:
+        """Boundary signals for k..k+horizon−1 (``sim.lock`` held)."""
+        k = sim.info.step
+        rows = self._rows(sim, k, k + horizon)
+        if rows.stop - rows.start < horizon:
+            raise InvalidInput(f"the data set ends before step {k + horizon - 1}",
+                               field="horizon")
+        past = self._past_theta(sim, k)
+        block = sim.frame
         c = block.cols
         return Forecast(
             start_step=k,

@@ -10,6 +10,7 @@ from shared.schemas.gateway import (
     Forecast,
     Inputs,
     Measurement,
+    Observation,
     Points,
     Simulation,
     SimulationCreate,
@@ -44,12 +45,18 @@ class TwinClient(ServiceClient):
         return self.send_model("PUT", f"/simulations/{sim_id}/inputs", inputs, Simulation)
 
     def advance(self, sim_id: str, expected_step: int) -> Simulation:
+        """Step k → k+1 (a simulation); on a ``real_time`` gateway: wait until k+1 begins."""
         return self.send_model("POST", f"/simulations/{sim_id}/advance",
                                AdvanceRequest(expected_step=expected_step), Simulation,
                                idempotent=True)   # a repeated k → k+1 answers, not steps
 
     def forecast(self, sim_id: str, horizon: int = 48) -> Forecast:
         return self.get_model(f"/simulations/{sim_id}/forecast", Forecast,
+                              params={"horizon": horizon})
+
+    def observation(self, sim_id: str, horizon: int = 48) -> Observation:
+        """Measurement and forecast at the current step k in one request."""
+        return self.get_model(f"/simulations/{sim_id}/observation", Observation,
                               params={"horizon": horizon})
 
     def snapshot(self, sim_id: str) -> Snapshot:

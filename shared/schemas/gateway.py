@@ -1,7 +1,28 @@
-"""The building gateway API (DESIGN §7): what a twin — or a real building — serves.
+"""The building gateway API (DESIGN §7, §11): what a twin — or a real building — serves.
 
 Per-zone lists follow the order of the building description's zones (``GET /points`` names
 them). Signs follow DESIGN §2.2: supply positive, consumption negative.
+
+One API for a simulation and a building:
+
+* **Quality.** Every measurement carries ``quality``: per point name its :class:`Quality`,
+  source time and receive time — the measurements at step k under their ``GET /points`` names,
+  the delivered values as ``delivered.<field>``, e.g. ``delivered.q_heat_kw[office_north]``,
+  ``delivered.p_grid_kw`` (:func:`quality_names`; the gateway's mapping file uses the same ids). A point missing from the map is
+  ``good`` (the twin, and gateways older than the map, report nothing else). A value whose
+  quality is not ``good`` is the last one received (0 if none ever was) and must not be acted on.
+* **Observation.** ``GET /simulations/{id}/observation?horizon=N`` returns the measurement
+  and the forecast at the same step k in one answer (:class:`Observation`).
+* **Clock.** ``Simulation.clock`` says who moves time. ``simulated`` (the twin): step k moves
+  only by ``POST advance``. ``real_time`` (a building gateway, or a virtual building on an
+  accelerated clock): time comes from the gateway's clock, step k = ⌊(now − start_utc) / ts⌋
+  on it (``speed`` simulated seconds per wall-clock second, 1 for a real site), and
+  ``POST advance {expected_step: k}`` is a *wait*: it returns once step k+1 has begun
+  (at once if it has; inputs for k are not required, the site's fallback covers a missing
+  write), and answers 409 with ``retry_after_s`` when that boundary is further away than the
+  gateway waits in one request (``Simulation.max_advance_wait_s``). ``next_step_utc`` is when
+  k+1 begins. A building gateway serves one simulation (id ``building`` by default), which it
+  creates itself; ``POST /simulations`` and snapshots are a simulation's business only.
 """
 
 from __future__ import annotations
@@ -11,6 +32,32 @@ from enum import StrEnum
 from pydantic import Field
 
 from shared.schemas.base import ApiModel, AwareDatetime, StepIndex
+
+
+class Quality(StrEnum):
+    """How far a field value can be trusted (DESIGN §11)."""
+
+    good = "good"
+    stale = "stale"                # not updated within the point's stale_after_s, or frozen
+    comm_fail = "comm_fail"        # the device did not answer (timeout, refused, bad frame)
+    out_of_range = "out_of_range"  # read, but outside the point's valid range
+
+
+class ClockMode(StrEnum):
+    simulated = "simulated"   # steps move by POST advance only (the twin)
+    real_time = "real_time"   # steps move with the gateway's clock (a building)
+
+
+class PointQuality(ApiModel):
+    """Quality and times of one point's value in a measurement."""
+
+    quality: Quality = Quality.good
+    source_time_utc: AwareDatetime | None = Field(
+        default=None, description="when the value was measured at its source (the device's "
+                                  "timestamp, else the time of the read that returned it)")
+    receive_time_utc: AwareDatetime | None = Field(
+        default=None, description="when the gateway received the value")
+    detail: str | None = Field(default=None, description="why the quality is not good")
 
 
 class PointKind(StrEnum):
@@ -36,6 +83,24 @@ class Points(ApiModel):
     points: list[Point]
 
 
+DELIVERED_PREFIX = "delivered."
+OVER_LAST_STEP = ("q_rad_kw", "p_grid_kw")
+"""Measurement points of GET /points that are delivered values (``Delivered`` fields)."""
+
+
+def quality_names(points: Points) -> list[str]:
+    """The point names a measurement's ``quality`` map uses, in the order of ``points``.
+
+    The measurements at step k under their point names, then every ``Delivered`` field as
+    ``delivered.<field>`` (``delivered.q_heat_kw[<zone>]``, …, ``delivered.p_grid_kw``).
+    """
+    meas = [p.name for p in points.points if p.kind is PointKind.measurement]
+    out = [n for n in meas if n not in OVER_LAST_STEP]
+    out += [DELIVERED_PREFIX + p.name for p in points.points if p.kind is PointKind.input]
+    out += [DELIVERED_PREFIX + n for n in OVER_LAST_STEP if n in meas]
+    return out
+
+
 class SimulationCreate(ApiModel):
     dataset: str = Field(description="data set name, e.g. synthetic-seed42")
     year: int = Field(ge=1990, le=2100, description="calendar year of the data set")
@@ -55,8 +120,22 @@ class Simulation(ApiModel):
     time_utc: AwareDatetime = Field(description="simulated time of step k")
     seed: int = Field(default=0, ge=0, description="sensor-noise seed")
     sensor_noise_sigma_k: float = Field(default=0.0, ge=0, description="sensor noise σ [K]")
-    engine: str = Field(default="fmu", description="what simulates the building: fmu, mapped-fmu, fake")
+    engine: str = Field(default="fmu", description="what simulates the building: fmu, mapped-fmu, "
+                                                  "fake; a gateway: gateway")
     inputs_set: bool = Field(default=False, description="inputs for step k have been written")
+    clock: ClockMode = Field(default=ClockMode.simulated,
+                             description="simulated: advance moves time; real_time: the "
+                                         "gateway's clock does (see the module docs)")
+    speed: float = Field(default=1.0, gt=0, le=1e6,
+                         description="real_time: simulated seconds per wall-clock second (1 for "
+                                     "a real site, e.g. 1800 for a virtual building stepping "
+                                     "30 min per second); simulated: 1, meaningless")
+    next_step_utc: AwareDatetime | None = Field(
+        default=None, description="real_time: when step k+1 begins on the gateway's clock "
+                                  "(simulated time); simulated: None")
+    max_advance_wait_s: float | None = Field(
+        default=None, ge=0, description="real_time: longest wall-clock wait of one "
+                                        "POST advance [s]; simulated: None")
 
 
 class Delivered(ApiModel):
@@ -84,6 +163,20 @@ class Measurement(ApiModel):
     delivered: Delivered | None = Field(
         default=None, description="inputs delivered over step k−1 (None at the first step)"
     )
+    quality: dict[str, PointQuality] = Field(
+        default_factory=dict,
+        description="per point name (the measurements' GET /points names; delivered.<field> "
+                    "for delivered values, e.g. delivered.q_heat_kw[hall_a]): quality, source "
+                    "and receive time; a point not listed is good")
+
+    def quality_of(self, name: str) -> Quality:
+        """The quality of point ``name`` (good when the measurement does not list it)."""
+        q = self.quality.get(name)
+        return Quality.good if q is None else q.quality
+
+    def not_good(self) -> dict[str, Quality]:
+        """Every listed point whose quality is not good, by name."""
+        return {n: q.quality for n, q in self.quality.items() if q.quality is not Quality.good}
 
 
 class Inputs(ApiModel):
@@ -114,6 +207,13 @@ class Forecast(ApiModel):
     theta_air_past_degc: list[float] = Field(
         description="θ_air at k−2 and k−1 [°C] (the estimator's lagged features)"
     )
+
+
+class Observation(ApiModel):
+    """The measurement at step k and the forecast from k, in one answer."""
+
+    measurement: Measurement
+    forecast: Forecast
 
 
 class Snapshot(ApiModel):

@@ -25,7 +25,7 @@ from services.twin.synthetic import SyntheticBoundarySource, synthetic_frame
 from shared.building import Building, load_building
 from shared.clients.twin import TwinClient
 from shared.errors import Conflict, InvalidInput, NotFound
-from shared.schemas.gateway import Inputs, SimulationCreate
+from shared.schemas.gateway import ClockMode, Inputs, Quality, SimulationCreate, quality_names
 
 START = pd.Timestamp("2023-02-01T00:00:00Z")
 
@@ -288,3 +288,40 @@ def test_battery_respects_its_energy_limits(client, building):
 def test_unknown_simulation_is_404(client):
     with pytest.raises(NotFound):
         client.measurements("nosuchsim")
+
+
+def test_measurements_carry_a_quality_per_point(client, building):
+    sim = _create(client)
+    names = quality_names(client.points())
+    m0 = client.measurements(sim)
+    # before the first step nothing was delivered: no delivered.* / over-the-step points
+    assert list(m0.quality) == [n for n in names if not n.startswith("delivered.")]
+    assert m0.not_good() == {}
+    assert all(q.source_time_utc == m0.time_utc for q in m0.quality.values())
+    client.put_inputs(sim, _inputs(building, 0))
+    client.advance(sim, 0)
+    m1 = client.measurements(sim)
+    assert list(m1.quality) == names
+    assert {q.quality for q in m1.quality.values()} == {Quality.good}
+    assert m1.quality_of(f"theta_degc[{building.zone_names[0]}]") is Quality.good
+    assert m1.quality_of("no-such-point") is Quality.good   # not listed: good
+    info = client.get_simulation(sim)
+    assert info.clock is ClockMode.simulated and info.next_step_utc is None
+    client.delete_simulation(sim)
+
+
+def test_observation_is_measurement_and_forecast_of_one_step(client, building):
+    sim = _create(client)
+    client.put_inputs(sim, _inputs(building, 0))
+    client.advance(sim, 0)
+    obs = client.observation(sim, 24)
+    assert obs.measurement == client.measurements(sim)
+    assert obs.forecast == client.forecast(sim, 24)
+    assert obs.forecast.start_step == obs.measurement.step == 1
+    http = client._http
+    for bad in (0, 10**6):
+        r = http.get(f"/simulations/{sim}/observation", params={"horizon": bad})
+        assert r.status_code == 422
+    with pytest.raises(NotFound):
+        client.observation("nosuchsim", 48)
+    client.delete_simulation(sim)
