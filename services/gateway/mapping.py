@@ -581,7 +581,7 @@ def encode_registers(raw: float, data_type: DataType, byte_order: Order = Order.
     if data_type is DataType.bool:
         return [1 if raw else 0]
     if is_integer(data_type):
-        iv = int(round(raw))
+        iv = round(raw)
         if not lo <= iv <= hi:
             raise ValueError(f"raw value {raw} does not fit {data_type}")
         blob = struct.pack(">" + code, iv)

@@ -1,0 +1,30 @@
+"""Field drivers behind one async interface (:mod:`services.gateway.drivers.base`)."""
+
+from __future__ import annotations
+
+from services.gateway.drivers.base import (
+    DeviceUnavailable,
+    Driver,
+    DriverError,
+    DriverHealth,
+    PointRefused,
+    RawReading,
+)
+from services.gateway.mapping import Device, Protocol
+
+__all__ = ["DeviceUnavailable", "Driver", "DriverError", "DriverHealth", "PointRefused",
+           "RawReading", "make_driver"]
+
+
+def make_driver(device: Device) -> Driver:
+    """The driver for a device's protocol."""
+    if device.protocol is Protocol.modbus_tcp:
+        from services.gateway.drivers.modbus import ModbusTcpDriver
+
+        return ModbusTcpDriver(device)
+    if device.protocol is Protocol.opcua:
+        from services.gateway.drivers.opcua import OpcuaDriver
+
+        return OpcuaDriver(device)
+    raise DriverError(f"device {device.id!r}: no {device.protocol.value} driver in this build "
+                      f"(the mapping admits BACnet/IP; a bacpypes3 driver fits the interface)")

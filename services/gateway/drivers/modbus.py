@@ -1,0 +1,191 @@
+"""Modbus TCP driver (pymodbus 3.16 ``AsyncModbusTcpClient``; ``device_id=`` is the unit id).
+
+Reads are grouped per table into contiguous requests (gaps up to :data:`MAX_GAP` registers,
+at most the device's ``max_registers_per_read``); a Modbus exception response marks the
+points of that request refused, a timeout or a lost connection raises
+:class:`~services.gateway.drivers.base.DeviceUnavailable`. pymodbus's own reconnect is off:
+the runtime's poller reconnects with its backoff.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.exceptions import ModbusException
+
+from services.gateway.drivers.base import (
+    DeviceUnavailable,
+    Driver,
+    PointRefused,
+    RawReading,
+    release_raw,
+)
+from services.gateway.mapping import (
+    DataType,
+    Device,
+    ModbusAddress,
+    ModbusTable,
+    Point,
+    decode_registers,
+    encode_registers,
+    register_count,
+)
+
+# pymodbus logs every timeout and lost connection as an error; the driver reports them itself
+# (DriverHealth, point quality), so only pymodbus's critical messages pass
+logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+
+MAX_GAP = 8          # registers read across between two points rather than a second request
+MAX_BITS = 1968      # coils / discrete inputs per request (Modbus allows 2000)
+
+
+def _addr(point: Point) -> ModbusAddress:
+    if not isinstance(point.address, ModbusAddress):
+        raise PointRefused(f"point {point.id!r} has no Modbus address")
+    return point.address
+
+
+def plan_reads(points: Sequence[Point], max_registers: int) -> list[tuple[ModbusTable, int, int,
+                                                                          list[Point]]]:
+    """Group points into read requests: (table, start, count, points)."""
+    out: list[tuple[ModbusTable, int, int, list[Point]]] = []
+    for table in ModbusTable:
+        pts = sorted((p for p in points if _addr(p).table is table), key=lambda p: _addr(p).reg)
+        bits = table in (ModbusTable.coil, ModbusTable.discrete)
+        limit = MAX_BITS if bits else max_registers
+        group: list[Point] = []
+        start = end = 0
+        for p in pts:
+            a = _addr(p)
+            p_end = a.reg + (1 if bits else register_count(a.type))
+            if group and a.reg <= end + MAX_GAP and p_end - start <= limit:
+                group.append(p)
+                end = max(end, p_end)
+                continue
+            if group:
+                out.append((table, start, end - start, group))
+            group, start, end = [p], a.reg, p_end
+        if group:
+            out.append((table, start, end - start, group))
+    return out
+
+
+class ModbusTcpDriver(Driver):
+    """One Modbus TCP server (one unit id)."""
+
+    def __init__(self, device: Device) -> None:
+        super().__init__(device)
+        self._client: AsyncModbusTcpClient | None = None
+
+    def _new_client(self) -> AsyncModbusTcpClient:
+        d = self.device
+        return AsyncModbusTcpClient(d.host, port=d.port, timeout=d.timeout_s, retries=d.retries,
+                                    reconnect_delay=0, name=f"gateway-{d.id}")
+
+    async def connect(self) -> None:
+        await self.close()
+        client = self._new_client()
+
+        async def _connect() -> bool:
+            return bool(await client.connect())
+
+        try:
+            ok = await self._bounded(_connect(), "connect")
+        except DeviceUnavailable:
+            client.close()
+            raise
+        if not ok:
+            client.close()
+            self._failed(f"connect to {self.device.host}:{self.device.port} failed")
+            raise DeviceUnavailable(self._health.last_error)
+        self._client = client
+        self._health.connected = True
+        self._health.connects += 1
+
+    async def close(self) -> None:
+        if self._client is not None:
+            with contextlib.suppress(Exception):   # a broken connection may fail to close
+                self._client.close()
+        self._client = None
+        self._health.connected = False
+
+    def _require(self) -> AsyncModbusTcpClient:
+        if self._client is None or not self._client.connected:
+            self._health.connected = False
+            raise DeviceUnavailable(f"device {self.device.id!r}: not connected")
+        return self._client
+
+    async def _call(self, what: str, fn: Any, *args: Any, **kw: Any) -> Any:
+        client = self._require()
+
+        async def _run() -> Any:
+            try:
+                return await fn(client, *args, device_id=self.device.unit_id, **kw)
+            except ModbusException as exc:
+                raise DeviceUnavailable(f"{what}: {exc}") from None
+
+        try:
+            return await self._bounded(_run(), what)
+        except DeviceUnavailable:
+            await self.close()
+            raise
+
+    async def read_many(self, points: Sequence[Point]) -> dict[str, RawReading]:
+        out: dict[str, RawReading] = {}
+        readers = {ModbusTable.holding: AsyncModbusTcpClient.read_holding_registers,
+                   ModbusTable.input: AsyncModbusTcpClient.read_input_registers,
+                   ModbusTable.coil: AsyncModbusTcpClient.read_coils,
+                   ModbusTable.discrete: AsyncModbusTcpClient.read_discrete_inputs}
+        d = self.device
+        for table, start, count, group in plan_reads(points, d.max_registers_per_read):
+            rr = await self._call(f"read {table.value} {start}+{count}", readers[table], start,
+                                  count=count)
+            if rr.isError():
+                msg = f"Modbus exception {getattr(rr, 'exception_code', '?')} reading " \
+                      f"{table.value} {start}+{count}"
+                for p in group:
+                    out[p.id] = RawReading(None, error=msg)
+                continue
+            if table in (ModbusTable.coil, ModbusTable.discrete):
+                bits = list(rr.bits)
+                for p in group:
+                    out[p.id] = RawReading(1.0 if bits[_addr(p).reg - start] else 0.0)
+                continue
+            regs = list(rr.registers)
+            for p in group:
+                a = _addr(p)
+                off = a.reg - start
+                words = regs[off:off + register_count(a.type)]
+                out[p.id] = RawReading(decode_registers(words, a.type, d.byte_order,
+                                                        d.word_order))
+        return out
+
+    async def write(self, point: Point, raw: float, priority: int | None = None) -> None:
+        a = _addr(point)
+        if not a.writable:
+            raise PointRefused(f"point {point.id!r}: {a.table.value} is read-only")
+        if a.table is ModbusTable.coil:
+            rr = await self._call(f"write coil {a.reg}", AsyncModbusTcpClient.write_coil, a.reg,
+                                  bool(raw))
+        else:
+            try:
+                regs = encode_registers(raw, a.type, self.device.byte_order,
+                                        self.device.word_order)
+            except ValueError as exc:
+                raise PointRefused(f"point {point.id!r}: {exc}") from None
+            if len(regs) == 1 and a.type is not DataType.bool:
+                rr = await self._call(f"write register {a.reg}",
+                                      AsyncModbusTcpClient.write_register, a.reg, regs[0])
+            else:
+                rr = await self._call(f"write registers {a.reg}+{len(regs)}",
+                                      AsyncModbusTcpClient.write_registers, a.reg, regs)
+        if rr.isError():
+            raise PointRefused(f"point {point.id!r}: Modbus exception "
+                               f"{getattr(rr, 'exception_code', '?')} on write")
+
+    async def release(self, point: Point, priority: int | None = None) -> None:
+        await self.write(point, release_raw(point), priority)
