@@ -1,0 +1,196 @@
+"""The point-mapping file: the shipped examples, the validator's refusals, the codec."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from services.gateway import examples
+from services.gateway.mapping import (
+    DataType,
+    MappingError,
+    Order,
+    PointKind,
+    Protocol,
+    decode_registers,
+    encode_registers,
+    json_schema,
+    load_mapping,
+    measurement_names,
+    parse_mapping,
+)
+from shared.building import load_building
+
+BUILDING = load_building()
+
+
+def _example(protocol: Protocol = Protocol.modbus_tcp) -> dict:
+    return yaml.safe_load(examples.shipped_example(protocol).read_text())
+
+
+def _index(data: dict, point_id: str) -> int:
+    return next(i for i, p in enumerate(data["points"]) if p["id"] == point_id)
+
+
+def _refused(data: dict) -> str:
+    with pytest.raises(MappingError) as exc:
+        parse_mapping(data, BUILDING)
+    return str(exc.value)
+
+
+@pytest.mark.parametrize("protocol", [Protocol.modbus_tcp, Protocol.opcua])
+def test_shipped_examples_are_valid_and_complete(protocol: Protocol) -> None:
+    m = examples.load_example(protocol, BUILDING)
+    required, delivered = measurement_names(BUILDING)
+    ids = {p.id for p in m.points}
+    assert set(required) | set(delivered) <= ids
+    assert len(m.of_kind(PointKind.setpoint)) == 7 + 9 + 3     # q_heat, q_cool, bat/chp/rad
+    assert [len(m.of_kind(k)) for k in (PointKind.heartbeat, PointKind.enable,
+                                        PointKind.alive_counter)] == [1, 1, 1]
+    assert len(m.devices) == 1 and m.devices[0].protocol is protocol
+    # leases default to 1.5 control cycles; stale after 3 scan periods
+    sp = m.point("q_heat_kw[hall_a]")
+    assert m.lease_s(sp) == 1.5 * 1800
+    assert m.stale_after_s(m.point("theta_degc[hall_a]")) == 3.0
+
+
+def test_shipped_files_equal_the_generator() -> None:
+    for protocol in (Protocol.modbus_tcp, Protocol.opcua):
+        assert examples.shipped_example(protocol).read_text() == \
+            examples.example_text(BUILDING, protocol)
+    shipped = Path(examples.shipped_example(Protocol.modbus_tcp)).with_name(examples.SCHEMA_FILE)
+    assert json.loads(shipped.read_text()) == json_schema()
+
+
+def test_json_schema_describes_the_file() -> None:
+    s = json_schema()
+    assert s["title"] == "resEMS gateway point mapping"
+    assert {"devices", "points"} <= set(s["required"])
+    kinds = s["$defs"]["PointKind"]["enum"]
+    assert kinds == ["measurement", "setpoint", "heartbeat", "enable", "alive_counter"]
+    assert "bacnet_ip" in s["$defs"]["Protocol"]["enum"]
+
+
+def test_duplicate_point_id_is_named() -> None:
+    d = _example()
+    i = _index(d, "theta_degc[hall_b]")
+    d["points"][i]["id"] = "theta_degc[hall_a]"
+    msg = _refused(d)
+    assert f"points[{i}] 'theta_degc[hall_a]': duplicate point id" in msg
+
+
+def test_duplicate_device_id_is_named() -> None:
+    d = _example()
+    d["devices"].append(copy.deepcopy(d["devices"][0]))
+    assert "devices[1] 'plant_modbus': duplicate device id" in _refused(d)
+
+
+def test_unknown_device_is_named() -> None:
+    d = _example()
+    i = _index(d, "p_pv_kw")
+    d["points"][i]["device"] = "inverter_7"
+    msg = _refused(d)
+    assert f"points[{i}] 'p_pv_kw': unknown device 'inverter_7'" in msg
+
+
+def test_limits_outside_the_raw_type_are_named() -> None:
+    d = _example()
+    i = _index(d, "p_chp_kw")            # uint16 × 0.1 kW: at most 6553.5 kW
+    d["points"][i]["limits"] = [0, 7000]
+    msg = _refused(d)
+    assert f"points[{i}] 'p_chp_kw'" in msg and "outside the range of uint16" in msg
+    d = _example()
+    i = _index(d, "q_cool_kw[hall_a]")   # uint16 × −0.1: positive cooling kW cannot be raw
+    d["points"][i]["limits"] = [-80, 5]
+    msg = _refused(d)
+    assert f"points[{i}] 'q_cool_kw[hall_a]'" in msg and "raw -50" in msg
+
+
+def test_setpoint_without_fallback_is_named() -> None:
+    d = _example()
+    i = _index(d, "q_heat_kw[canteen]")
+    del d["points"][i]["fallback"]
+    msg = _refused(d)
+    assert f"points[{i}] 'q_heat_kw[canteen]'" in msg and "needs a fallback" in msg
+
+
+def test_unmapped_controller_point_is_named() -> None:
+    d = _example()
+    d["points"].pop(_index(d, "theta_degc[server_2]"))
+    assert "measurement 'theta_degc[server_2]': the controller needs it and nothing maps it" \
+        in _refused(d)
+    d = _example()
+    d["points"].pop(_index(d, "p_bat_kw"))
+    assert "setpoint 'p_bat_kw': the controller writes it and nothing maps it" in _refused(d)
+    d = _example()
+    d["points"].pop(_index(d, "delivered.p_grid_kw"))
+    assert "measurement 'delivered.p_grid_kw': delivered values are mapped as a group" \
+        in _refused(d)
+
+
+def test_other_refusals() -> None:
+    d = _example()
+    i = _index(d, "p_pv_kw")
+    d["points"][i]["id"] = "p_wind_kw"
+    assert f"points[{i}] 'p_wind_kw': not a measurement of the gateway API" in _refused(d)
+    d = _example()
+    i = _index(d, "p_bat_kw")
+    d["points"][i]["limits"] = [-60, 49]      # wider than the plant's ±49 kW
+    assert f"points[{i}] 'p_bat_kw': limits [-60.0, 49.0] are wider than the plant's bounds" \
+        in _refused(d)
+    d = _example()
+    i = _index(d, "p_pv_kw")
+    d["points"][i]["address"] = {"node_id": "ns=2;s=p_pv_kw", "type": "float64"}
+    assert f"points[{i}] 'p_pv_kw': device 'plant_modbus' speaks modbus_tcp" in _refused(d)
+    d = _example()
+    i = _index(d, "q_rad_kw")
+    d["points"][i]["fallback"] = "release"
+    assert "needs release_value" in _refused(d)
+    d = _example()
+    i = _index(d, "q_rad_kw")
+    d["points"][i]["address"] = {"table": "input", "register": 900, "type": "float32"}
+    assert f"points[{i}] 'q_rad_kw'" in _refused(d) and "writable" in _refused(d)
+    d = _example()
+    d["building"] = "another-site"
+    assert "the file is for 'another-site'" in _refused(d)
+    d = _example()
+    i = _index(d, "enable")
+    d["points"][i]["address"] = {"table": "coil", "register": 0, "type": "uint16"}
+    assert f"points[{i}] 'enable' address" in _refused(d)
+
+
+def test_load_mapping_reports_the_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("devices: [\n")
+    with pytest.raises(MappingError, match="bad.yaml: not valid YAML"):
+        load_mapping(bad)
+    with pytest.raises(MappingError, match="cannot read the file"):
+        load_mapping(tmp_path / "missing.yaml")
+
+
+@pytest.mark.parametrize("dtype,raw", [(DataType.int16, -12345), (DataType.uint16, 54321),
+                                       (DataType.int32, -2_000_000_000),
+                                       (DataType.uint32, 4_000_000_000),
+                                       (DataType.float32, 1.5), (DataType.float64, -1e-300),
+                                       (DataType.int64, -(2**62)), (DataType.bool, 1)])
+@pytest.mark.parametrize("byte_order", [Order.big, Order.little])
+@pytest.mark.parametrize("word_order", [Order.big, Order.little])
+def test_register_codec_round_trips(dtype: DataType, raw: float, byte_order: Order,
+                                    word_order: Order) -> None:
+    regs = encode_registers(raw, dtype, byte_order, word_order)
+    assert all(0 <= r <= 0xFFFF for r in regs)
+    assert decode_registers(regs, dtype, byte_order, word_order) == raw
+
+
+def test_register_codec_layout() -> None:
+    # 1.0 as float32 is 0x3F800000: big/big → [0x3F80, 0x0000]; word-swapped → [0, 0x3F80]
+    assert encode_registers(1.0, DataType.float32) == [0x3F80, 0x0000]
+    assert encode_registers(1.0, DataType.float32, word_order=Order.little) == [0, 0x3F80]
+    assert encode_registers(1.0, DataType.float32, Order.little, Order.big) == [0x803F, 0]
+    assert encode_registers(-2, DataType.int16) == [0xFFFE]
+    with pytest.raises(ValueError, match="does not fit int16"):
+        encode_registers(40000, DataType.int16)
