@@ -166,7 +166,7 @@ def test_other_refusals() -> None:
 def test_load_mapping_reports_the_file(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("devices: [\n")
-    with pytest.raises(MappingError, match="bad.yaml: not valid YAML"):
+    with pytest.raises(MappingError, match=r"bad\.yaml: not valid YAML"):
         load_mapping(bad)
     with pytest.raises(MappingError, match="cannot read the file"):
         load_mapping(tmp_path / "missing.yaml")

@@ -208,7 +208,7 @@ def test_rate_limit_ramps_to_the_target() -> None:
             written.append(rt.setpoints["p_chp_kw"].written)
         assert written[:3] == pytest.approx([15.0, 25.0, 35.0])
         assert written[-1] == pytest.approx(100.0)
-        assert all(b - a <= 10.0 + 1e-9 for a, b in zip([5.0] + written, written, strict=False))
+        assert all(b - a <= 10.0 + 1e-9 for a, b in zip([5.0, *written], written, strict=False))
         assert f.values["p_chp_kw"] == 1000               # uint16 × 0.1 kW
         assert {e.action for e in rt.audit.entries} >= {"ramp"}
     run(main())
@@ -256,7 +256,7 @@ def test_release_fallback_writes_the_release_value() -> None:
 
 def test_heartbeat_counts_and_wraps() -> None:
     async def main() -> None:
-        rt, f, clock = _runtime()
+        rt, f, _ = _runtime()
         await _connect(rt)
         for _ in range(3):
             await rt.beat()
