@@ -24,6 +24,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from services.datastore import codec
+from services.datastore.audit import audit_router
 from services.datastore.db import Database
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
@@ -259,4 +260,5 @@ def create_app(settings: DatastoreSettings | None = None) -> FastAPI:
     app = create_service_app(service="datastore", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready)
     app.include_router(_router())
+    app.include_router(audit_router())
     return app

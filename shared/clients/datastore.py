@@ -11,6 +11,7 @@ from pydantic import TypeAdapter
 
 from shared.clients.base import ServiceClient
 from shared.errors import NotFound
+from shared.schemas.audit import AuditBatch, AuditRecord, AuditWriteResult
 from shared.schemas.datastore import (
     Run,
     RunCreate,
@@ -32,6 +33,7 @@ READ_PAGE_STEPS = 5_000
 
 _RUNS = TypeAdapter(list[Run])
 _STEPS = TypeAdapter(list[StepRecord])
+_AUDIT = TypeAdapter(list[AuditRecord])
 
 
 def _ranges(start_step: int | None, end_step: int | None, start_utc: datetime | None,
@@ -173,6 +175,23 @@ class DatastoreClient(ServiceClient):
     def training_data(self, query: TrainingQuery) -> TrainingData:
         """Features and targets ε(j) for several (run, window) selections in one call."""
         return self.send_model("POST", "/training-data", query, TrainingData, idempotent=True)
+
+    # ---- the gateway audit trail ---------------------------------------------------------
+
+    def write_audit(self, records: Sequence[AuditRecord]) -> AuditWriteResult:
+        """Append gateway audit records (idempotent per entry_id)."""
+        return self.send_model("POST", "/audit", AuditBatch(records=list(records)),
+                               AuditWriteResult, idempotent=True)
+
+    def read_audit(self, gateway: str | None = None, point: str | None = None,
+                   action: str | None = None, start_utc: datetime | None = None,
+                   end_utc: datetime | None = None, limit: int = 1000) -> list[AuditRecord]:
+        """Audit records in time order, ``start_utc ≤ time_utc < end_utc``."""
+        params: dict[str, Any] = {k: v for k, v in {"gateway": gateway, "point": point,
+                                                     "action": action}.items() if v is not None}
+        params |= _ranges(None, None, start_utc, end_utc)
+        params["limit"] = limit
+        return _AUDIT.validate_python(self.request("GET", "/audit", params=params).json())
 
 
 __all__ = ["DatastoreClient"]

@@ -1,0 +1,41 @@
+"""The gateway's audit trail in the datastore (issue #12 item 3): every write and release."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from shared.schemas.base import ApiModel, AwareDatetime
+
+MAX_AUDIT_BATCH = 1000
+
+
+class AuditRecord(ApiModel):
+    """One write, ramp step, enable change, release or fallback a gateway made (or tried)."""
+
+    entry_id: str = Field(pattern=r"^[A-Za-z0-9_.:-]{1,64}$",
+                          description="unique id given by the gateway: a retried batch "
+                                      "stores each record once")
+    gateway: str = Field(min_length=1, max_length=128, description="which gateway (site)")
+    time_utc: AwareDatetime
+    device: str = Field(min_length=1, max_length=128)
+    point: str = Field(min_length=1, max_length=128)
+    action: str = Field(min_length=1, max_length=64,
+                        description="write, ramp, enable, fallback_safe_value, "
+                                    "fallback_release, fallback_clear_enable")
+    requested: float | None = Field(default=None, description="the value asked for [unit]")
+    written: float | None = Field(default=None, description="the value written [unit]")
+    readback: float | None = Field(default=None, description="the value read back [unit]")
+    confirmed: bool | None = Field(default=None, description="read-back within tolerance")
+    clamped: bool = False
+    rate_limited: bool = False
+    reason: str = Field(default="", max_length=512)
+    error: str | None = Field(default=None, max_length=2048)
+
+
+class AuditBatch(ApiModel):
+    records: list[AuditRecord] = Field(max_length=MAX_AUDIT_BATCH)
+
+
+class AuditWriteResult(ApiModel):
+    written: int = Field(description="records stored now")
+    duplicates: int = Field(description="records stored before (same entry_id), skipped")
