@@ -24,6 +24,13 @@ def _register() -> None:
 
     register_orchestrator(app)
 
+    try:
+        from services.gateway.vbuilding.cli import register as register_vbuilding
+    except ImportError as exc:
+        print(f"ems: `ems vbuilding` unavailable: {exc}", file=sys.stderr)
+    else:
+        register_vbuilding(app)
+
 
 def main() -> None:
     _register()

@@ -1,0 +1,81 @@
+"""The virtual building's control API: its state, and faults on request (loopback only).
+
+``GET /state`` — step, simulated time, PLC mode (ems | local) and why, the fault, heartbeat,
+enable and alive counter. ``POST /fault`` ``{"fault": "stop" | "hang" | "zeros" | "freeze" |
+"none"}`` — inject a fault or end it. ``GET /steps?since=k`` — what the plant applied per step
+(mode and set-points). ``POST /shutdown`` — stop the virtual building.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import asdict
+from datetime import datetime
+from typing import Annotated, Any
+
+from fastapi import FastAPI, Query
+from pydantic import Field
+
+from services.gateway.vbuilding.plant import Mode
+from services.gateway.vbuilding.runner import Fault, VirtualBuilding
+from shared.schemas.base import ApiModel
+
+
+class FaultRequest(ApiModel):
+    fault: Fault = Field(description="stop | hang | zeros | freeze | none (back to normal)")
+
+
+class StateOut(ApiModel):
+    step: int
+    time_utc: datetime
+    mode: Mode
+    reason: str
+    fault: Fault
+    enable: bool
+    heartbeat: int | None
+    heartbeat_age_s: float | None = Field(description="wall seconds since the heartbeat changed")
+    alive_counter: int
+    steps_ems: int
+    steps_local: int
+    port: int
+    protocol: str
+    speed: float
+    theta_degc: list[float]
+
+
+class StepOut(ApiModel):
+    step: int
+    time_utc: datetime
+    mode: Mode
+    reason: str
+    applied: dict[str, float] = Field(description="set-points held over the step [kW]")
+    theta_degc: list[float] = Field(description="measured at the step's start [°C]")
+
+
+def create_control_app(vb: VirtualBuilding, stop: asyncio.Event | None = None) -> FastAPI:
+    app = FastAPI(title="resEMS virtual building", version="1",
+                  description=__doc__ or "")
+
+    @app.get("/health")
+    def health() -> dict[str, str]:
+        return {"status": "ok", "service": "vbuilding"}
+
+    @app.get("/state", response_model=StateOut)
+    def state() -> StateOut:
+        return StateOut.model_validate(asdict(vb.state()))
+
+    @app.post("/fault", response_model=StateOut)
+    async def fault(body: FaultRequest) -> StateOut:
+        await vb.inject(body.fault)
+        return StateOut.model_validate(asdict(vb.state()))
+
+    @app.get("/steps", response_model=list[StepOut])
+    def steps(since: Annotated[int, Query(ge=0)] = 0) -> list[StepOut]:
+        return [StepOut.model_validate(asdict(s)) for s in vb.logs if s.step >= since]
+
+    @app.post("/shutdown", status_code=202)
+    def shutdown() -> dict[str, Any]:
+        vb.shutdown()
+        return {"stopping": True}
+
+    return app

@@ -1,0 +1,273 @@
+"""The virtual building over the wire: its register/node layout, its PLC, its faults.
+
+Talks to it with plain protocol clients (pymodbus, asyncua) — not the gateway — so the field
+side is checked on its own: values decode to what the plant simulates, written set-points
+drive it, the watchdog hands over to the local thermostat, and each fault looks as specified.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Iterator
+from datetime import UTC, datetime
+
+import pytest
+
+from services.gateway.examples import load_example
+from services.gateway.mapping import (
+    GatewayMapping,
+    ModbusAddress,
+    ModbusTable,
+    Point,
+    PointKind,
+    Protocol,
+    decode_registers,
+    encode_registers,
+    register_count,
+)
+from services.gateway.vbuilding.config import accelerated
+from services.gateway.vbuilding.plant import Mode, VirtualPlant
+from services.gateway.vbuilding.runner import BuildingThread, Fault, VirtualBuilding
+from services.orchestrator.processes import free_ports
+from services.twin.fake import fake_engine_factory
+from services.twin.synthetic import SyntheticBoundarySource
+from shared.building import Building, load_building
+from shared.clock import SiteClock
+
+START = datetime(2023, 2, 1, tzinfo=UTC)
+SPEED = 3600.0     # one step per 0.5 s
+
+
+@pytest.fixture(scope="module")
+def building() -> Building:
+    return load_building()
+
+
+def _make(building: Building, mapping: GatewayMapping, watchdog_s: float = 1.0):
+    def make() -> VirtualBuilding:
+        plant = VirtualPlant(building, fake_engine_factory, SyntheticBoundarySource(building, seed=5),
+                             dataset="synthetic", year=2023, start_utc=START, engine_kind="fake")
+        return VirtualBuilding(mapping, plant, SiteClock.accelerated(SPEED, START),
+                               watchdog_s=watchdog_s, anchor_clock=True)
+    return make
+
+
+# --- Modbus TCP -----------------------------------------------------------------------------
+class Mb:
+    """A pymodbus client that reads and writes the mapping's points."""
+
+    def __init__(self, mapping: GatewayMapping) -> None:
+        from pymodbus.client import ModbusTcpClient
+
+        logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+        self.m, self.dev = mapping, mapping.devices[0]
+        self.c = ModbusTcpClient(self.dev.host, port=self.dev.port, timeout=0.5, retries=0)
+        self.c.connect()
+
+    def read(self, pid: str) -> float:
+        p = self.m.point(pid)
+        a = p.address
+        assert isinstance(a, ModbusAddress)
+        u = self.dev.unit_id
+        if a.table is ModbusTable.coil:
+            return float(self.c.read_coils(a.reg, count=1, device_id=u).bits[0])
+        n = register_count(a.type)
+        fn = (self.c.read_input_registers if a.table is ModbusTable.input
+              else self.c.read_holding_registers)
+        regs = fn(a.reg, count=n, device_id=u).registers
+        return p.to_eng(decode_registers(regs, a.type, self.dev.byte_order, self.dev.word_order))
+
+    def write(self, pid: str, value: float) -> None:
+        p: Point = self.m.point(pid)
+        a = p.address
+        assert isinstance(a, ModbusAddress)
+        if a.table is ModbusTable.coil:
+            self.c.write_coil(a.reg, bool(value), device_id=self.dev.unit_id)
+            return
+        regs = encode_registers(p.to_raw(value), a.type, self.dev.byte_order, self.dev.word_order)
+        self.c.write_registers(a.reg, regs, device_id=self.dev.unit_id)
+
+    def close(self) -> None:
+        self.c.close()
+
+
+@pytest.fixture
+def modbus(building) -> Iterator[tuple[BuildingThread, GatewayMapping]]:
+    port, = free_ports(1)
+    mapping = accelerated(load_example(Protocol.modbus_tcp, building), port=port, speed=SPEED)
+    with BuildingThread(_make(building, mapping)) as bt:
+        yield bt, mapping
+
+
+def _wait(pred, timeout_s: float = 5.0, every_s: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(every_s)
+    return False
+
+
+def test_modbus_layout_serves_the_plants_values(modbus, building):
+    bt, mapping = modbus
+    mb = Mb(mapping)
+    plant = bt.building.plant
+    values = plant.values()
+    step = plant.step_index
+    for p in mapping.of_kind(PointKind.measurement):
+        if plant.step_index != step:   # a step boundary passed meanwhile: read again
+            values, step = plant.values(), plant.step_index
+        tol = abs(p.scale) / 2 + 1e-6 * max(1.0, abs(values[p.id]))
+        assert mb.read(p.id) == pytest.approx(values[p.id], abs=tol), p.id
+    a0 = mb.read("alive_counter")
+    assert _wait(lambda: mb.read("alive_counter") != a0, 1.0)
+    mb.close()
+
+
+def test_modbus_setpoints_drive_the_plant_while_enabled_and_the_heartbeat_lives(modbus, building):
+    bt, mapping = modbus
+    mb = Mb(mapping)
+    names = building.zone_names
+    zone = names[building.building_idx[0]]
+    hb = [0]
+
+    def beat(enable: bool = True) -> None:
+        hb[0] += 1
+        mb.write("heartbeat", hb[0])
+        mb.write("enable", 1.0 if enable else 0.0)
+        mb.write(f"q_heat_kw[{zone}]", 42.0)
+        mb.write("p_chp_kw", 30.0)
+
+    assert bt.state().mode is Mode.local          # nobody enabled it yet
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline and bt.state().steps_ems < 2:
+        beat()
+        time.sleep(0.1)
+    s = bt.state()
+    assert s.mode is Mode.ems and s.steps_ems >= 2
+    ems_steps = [e for e in bt.building.logs if e.mode is Mode.ems]
+    assert ems_steps[-1].applied[f"q_heat_kw[{zone}]"] == pytest.approx(42.0, abs=1e-4)
+    assert _wait(lambda: mb.read(f"delivered.q_heat_kw[{zone}]") == pytest.approx(42.0, abs=1e-3))
+    assert mb.read("delivered.p_chp_kw") == pytest.approx(30.0, abs=1e-3)
+    # the heartbeat stops: the watchdog (1 s) hands over to the local thermostat
+    t0 = time.monotonic()
+    assert _wait(lambda: bt.state().mode is Mode.local, 3.0)
+    assert 0.9 <= time.monotonic() - t0 <= 2.0
+    assert "heartbeat stopped" in bt.state().reason
+    n_local = bt.state().steps_local
+    assert _wait(lambda: bt.state().steps_local > n_local, 2.0)
+    local = bt.building.logs[-1]
+    assert local.mode is Mode.local and local.applied["p_chp_kw"] == 0.0
+    # enable cleared while the heartbeat goes on: local as well
+    for _ in range(5):
+        beat(enable=False)
+        time.sleep(0.05)
+    assert bt.state().mode is Mode.local and bt.state().reason == "enable point cleared"
+    mb.close()
+
+
+def test_modbus_faults(modbus, building):
+    from pymodbus.exceptions import ModbusIOException
+
+    bt, mapping = modbus
+    mb = Mb(mapping)
+    theta = f"theta_degc[{building.zone_names[0]}]"
+    # freeze: the server answers, values and the alive counter stand still across steps
+    bt.inject(Fault.freeze)
+    a, t, k = mb.read("alive_counter"), mb.read(theta), bt.state().step
+    assert _wait(lambda: bt.state().step >= k + 2, 3.0)
+    assert (mb.read("alive_counter"), mb.read(theta)) == (a, t)
+    bt.inject(Fault.none)
+    assert _wait(lambda: mb.read("alive_counter") != a, 1.0)
+    # hang: connections are accepted, requests never answered
+    bt.inject(Fault.hang)
+    mb.close()
+    hung = Mb(mapping)
+    assert hung.c.connected
+    t0 = time.monotonic()
+    with pytest.raises(ModbusIOException):
+        hung.read(theta)
+    assert time.monotonic() - t0 >= 0.4          # it waited for the 0.5 s timeout
+    hung.close()
+    # stop: connections are refused
+    bt.inject(Fault.stop)
+    refused = Mb(mapping)
+    assert not refused.c.connected
+    refused.close()
+    # zeros: the server is back, every value 0, the alive counter stopped at 0, enable cleared
+    bt.inject(Fault.zeros)
+    z = Mb(mapping)
+    assert all(z.read(p.id) == 0.0 for p in mapping.points if p.kind is not PointKind.setpoint
+               or p.scale > 0)
+    assert z.read("alive_counter") == 0.0 and bt.state().enable is False
+    time.sleep(0.3)
+    assert z.read("alive_counter") == 0.0
+    # back to normal: the plant ran on meanwhile, its values are served again
+    bt.inject(Fault.none)
+    assert _wait(lambda: z.read(theta) != 0.0, 2.0)
+    assert bt.state().step > k + 2
+    z.close()
+
+
+# --- OPC UA --------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_opcua_layout_setpoints_watchdog_and_faults(building):
+    from asyncua import Client, ua
+
+    logging.getLogger("asyncua").setLevel(logging.CRITICAL)
+    port, = free_ports(1)
+    mapping = accelerated(load_example(Protocol.opcua, building), port=port, speed=SPEED)
+    url = mapping.devices[0].url
+    zone = building.zone_names[building.building_idx[0]]
+
+    async def session(bt: BuildingThread) -> None:
+        async with Client(url, timeout=2) as c:
+            assert await c.get_namespace_index("urn:resems:building") == 2
+            plant = bt.building.plant
+            k = plant.step_index
+            want = plant.values()
+            got = await c.get_node(f"ns=2;s=theta_degc[{zone}]").read_value()
+            if plant.step_index == k:
+                assert got == pytest.approx(want[f"theta_degc[{zone}]"])
+            with pytest.raises(ua.UaStatusCodeError):    # measurements are read-only
+                await c.get_node(f"ns=2;s=theta_degc[{zone}]").write_value(1.0)
+            hb, en = c.get_node("ns=2;s=heartbeat"), c.get_node("ns=2;s=enable")
+            q = c.get_node(f"ns=2;s=q_heat_kw[{zone}]")
+            for i in range(12):
+                await hb.write_value(ua.DataValue(ua.Variant(i + 1, ua.VariantType.UInt16)))
+                await en.write_value(ua.DataValue(ua.Variant(True, ua.VariantType.Boolean)))
+                await q.write_value(ua.DataValue(ua.Variant(55.0, ua.VariantType.Double)))
+                await asyncio.sleep(0.1)
+            assert bt.state().mode is Mode.ems
+            assert await c.get_node(f"ns=2;s=delivered.q_heat_kw[{zone}]").read_value() == \
+                pytest.approx(55.0)
+            alive = c.get_node("ns=2;s=alive_counter")
+            a0 = await alive.read_value()
+            await asyncio.sleep(0.2)
+            assert await alive.read_value() != a0
+            bt.inject(Fault.freeze)
+            a1 = await alive.read_value()
+            await asyncio.sleep(0.6)
+            assert await alive.read_value() == a1
+
+    with BuildingThread(_make(building, mapping)) as bt:
+        asyncio.run(session(bt))
+        assert _wait(lambda: bt.state().mode is Mode.local, 3.0)   # no heartbeat any more
+        bt.inject(Fault.zeros)
+
+        async def zeros() -> None:
+            async with Client(url, timeout=2) as c:
+                assert await c.get_node(f"ns=2;s=theta_degc[{zone}]").read_value() == 0.0
+                assert await c.get_node("ns=2;s=alive_counter").read_value() == 0
+
+        asyncio.run(zeros())
+        bt.inject(Fault.stop)
+
+        async def refused() -> None:
+            with pytest.raises((OSError, TimeoutError, asyncio.TimeoutError)):
+                async with Client(url, timeout=1):
+                    pass
+
+        asyncio.run(refused())
