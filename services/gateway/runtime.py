@@ -593,31 +593,33 @@ class FieldRuntime:
                                          rate_limited=abs(value - st.target) > 1e-12,
                                          reason=st.reason)
 
-    async def beat(self) -> None:
-        """Write the next heartbeat counter to every heartbeat point of a connected device."""
-        hbs = self.mapping.of_kind(PointKind.heartbeat)
+    async def beat(self) -> int:
+        """Write the next heartbeat counter to every heartbeat point of a connected device;
+        the number of points written (0: none connected, the counter stays)."""
+        hbs = [p for p in self.mapping.of_kind(PointKind.heartbeat)
+               if self.devices[p.device].connected]
         if not hbs:
-            return
+            return 0
         self.heartbeat_value += 1
+        written = 0
         for p in hbs:
-            if not self.devices[p.device].connected:
-                continue
             hi = int(raw_range(p.address.type)[1])
             raw = self.heartbeat_value % (min(hi, 2**31 - 1) + 1)
             try:
                 async with self._lock(p.device):
                     await self.drivers[p.device].write(p, float(raw), p.priority)
                 self.counters.heartbeats += 1
+                written += 1
             except (DriverError, OSError, DeviceUnavailable):
                 self.counters.heartbeat_failures += 1
+        return written
 
     async def _loop(self) -> None:
         next_beat = self._mono()
         while True:
             try:
-                if self._mono() >= next_beat:
+                if self._mono() >= next_beat and await self.beat():
                     next_beat = self._mono() + self.mapping.heartbeat_period_s
-                    await self.beat()
                 await self.tick()
             except Exception:   # the loop must survive anything a device does
                 log.exception("set-point loop")

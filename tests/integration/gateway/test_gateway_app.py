@@ -1,0 +1,296 @@
+"""The gateway app's HTTP API (TestClient) over the in-memory driver: the building gateway
+API on the site clock, writes, status, audit; the security refusals."""
+
+from __future__ import annotations
+
+import datetime as dt
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from gw_helpers import TOKEN, fast_mapping  # type: ignore[import-not-found]
+
+from services.gateway.app import create_app
+from services.gateway.drivers.fake import FakeDriver, FakeField
+from services.gateway.mapping import GatewayMapping, Protocol
+from services.gateway.security import GatewaySecurityError
+from services.gateway.settings import GatewaySettings
+from shared.clock import SiteClock
+from shared.forecast.persistence import PersistenceForecast
+from shared.schemas.gateway import Measurement, Quality, Simulation
+
+DEV = "plant_modbus"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+SIM_EPOCH = dt.datetime(2023, 3, 1, tzinfo=dt.UTC)
+
+
+class CountingDriver(FakeDriver):
+    """The in-memory device whose PLC counts its alive counter on every read."""
+
+    async def read_many(self, points):
+        self.field.values["alive_counter"] = self.field.values.get("alive_counter", 0.0) + 1
+        return await super().read_many(points)
+
+
+def _field(m: GatewayMapping) -> FakeField:
+    f = FakeField()
+    for p in m.points:
+        f.values[p.id] = 0.0
+    for i, z in enumerate(["office_north", "office_south", "hall_a", "hall_b", "workshop",
+                           "emissions_lab", "canteen", "server_1", "server_2"]):
+        f.values[f"theta_degc[{z}]"] = m.point(f"theta_degc[{z}]").to_raw(20.0 + i / 10)
+    f.values["e_bat_kwh"] = m.point("e_bat_kwh").to_raw(49.0)
+    f.values["theta_air_degc"] = m.point("theta_air_degc").to_raw(4.5)
+    f.values["p_dem_kw"] = -250.0
+    f.values["p_pv_kw"] = 12.5
+    f.values["p_server_kw[server_1]"] = -30.0
+    f.values["p_server_kw[server_2]"] = -22.0
+    return f
+
+
+def _settings(**kw: Any) -> GatewaySettings:
+    base: dict[str, Any] = dict(api_token=TOKEN, gateway_audit_to_datastore=False,
+                                gateway_max_advance_wait_s=5.0, gateway_tick_s=0.02)
+    base.update(kw)
+    return GatewaySettings(**base)
+
+
+@pytest.fixture
+def gateway() -> Iterator[tuple[TestClient, FakeField, GatewayMapping, SiteClock]]:
+    m = fast_mapping(Protocol.modbus_tcp, control_cycle_s=1.0)
+    f = _field(m)
+    clock = SiteClock.accelerated(1800.0, SIM_EPOCH + dt.timedelta(seconds=900))
+    app = create_app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
+                     drivers={DEV: CountingDriver(m.device(DEV), f)},
+                     forecast=PersistenceForecast(_building()))
+    with TestClient(app) as tc:
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:      # the first good reads
+            q = tc.get("/simulations/building/measurements", headers=AUTH).json()["quality"]
+            if all(v["quality"] == "good" for v in q.values()):
+                break
+            time.sleep(0.05)
+        yield tc, f, m, clock
+
+
+def _building():
+    from shared.building import load_building
+
+    return load_building()
+
+
+def _inputs(step: int, **kw: Any) -> dict[str, Any]:
+    body = dict(step=step, q_heat_kw=[10.0] * 7, q_cool_kw=[0.0] * 7 + [-20.0, -15.0],
+                p_bat_kw=-12.0, p_chp_kw=50.0)
+    body.update(kw)
+    return body
+
+
+def test_reads_need_the_token_health_does_not(gateway) -> None:
+    tc, *_ = gateway
+    r = tc.get("/simulations")
+    assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"
+    assert "reads included" in r.json()["detail"]
+    assert tc.get("/simulations", headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert tc.get("/health").status_code == 200
+    assert tc.put("/simulations/building/inputs", json=_inputs(0)).status_code == 401
+
+
+def test_one_building_on_the_site_clock(gateway) -> None:
+    tc, _, _, clock = gateway
+    sims = tc.get("/simulations", headers=AUTH).json()
+    assert len(sims) == 1
+    sim = Simulation.model_validate(sims[0])
+    assert sim.id == "building" and sim.engine == "gateway" and sim.clock.value == "real_time"
+    assert sim.speed == 1800.0 and sim.start_utc == SIM_EPOCH
+    expected = int((clock.now() - SIM_EPOCH).total_seconds() // 1800)
+    assert sim.step in (expected, expected - 1)
+    assert sim.time_utc == SIM_EPOCH + dt.timedelta(seconds=1800 * sim.step)
+    assert sim.next_step_utc == sim.time_utc + dt.timedelta(seconds=1800)
+    r = tc.get("/simulations/sim-1", headers=AUTH)
+    assert r.status_code == 404 and "serves one building" in r.json()["detail"]
+    r = tc.post("/simulations", json={}, headers=AUTH)
+    assert r.status_code == 409 and "simulation's business" in r.json()["detail"]
+    assert tc.get("/simulations/building/state", headers=AUTH).status_code == 409
+    pts = tc.get("/points", headers=AUTH).json()
+    assert pts["zones"][0] == "office_north" and pts["ts_s"] == 1800
+
+
+def test_measurement_is_scaled_with_quality_per_point(gateway) -> None:
+    tc, f, m, _ = gateway
+    meas = Measurement.model_validate(tc.get("/simulations/building/measurements",
+                                             headers=AUTH).json())
+    assert meas.theta_degc == pytest.approx([20.0 + i / 10 for i in range(9)])
+    assert meas.e_bat_kwh == pytest.approx(49.0) and meas.theta_air_degc == pytest.approx(4.5)
+    assert meas.p_dem_kw == -250.0 and meas.p_server_kw == [-30.0, -22.0]
+    assert meas.delivered is not None and meas.delivered.p_grid_kw == 0.0
+    assert set(meas.quality) == {p.id for p in m.points if p.kind.value == "measurement"}
+    assert meas.not_good() == {}
+    f.values["theta_degc[hall_a]"] = 9999            # 99.99 °C from the field
+    time.sleep(0.2)
+    meas = Measurement.model_validate(tc.get("/simulations/building/measurements",
+                                             headers=AUTH).json())
+    assert meas.not_good() == {"theta_degc[hall_a]": Quality.out_of_range}
+    assert meas.theta_degc[2] == pytest.approx(20.2)  # the last good value
+    assert "outside the valid range" in meas.quality["theta_degc[hall_a]"].detail
+
+
+def test_inputs_are_validated_written_and_audited(gateway) -> None:
+    tc, f, _, _ = gateway
+    k = tc.get("/simulations/building", headers=AUTH).json()["step"]
+    before = list(f.writes)
+    bad = tc.put("/simulations/building/inputs", json=_inputs(k, p_bat_kw=80.0), headers=AUTH)
+    assert bad.status_code == 422 and bad.json()["point"] == "p_bat_kw"
+    assert tc.put("/simulations/building/inputs", json=_inputs(k, q_heat_kw=[1.0] * 6),
+                  headers=AUTH).status_code == 422
+    assert [w for w in f.writes if w[0] != "heartbeat"] == \
+        [w for w in before if w[0] != "heartbeat"]      # nothing written
+    r = tc.put("/simulations/building/inputs", json=_inputs(k + 5), headers=AUTH)
+    assert r.status_code == 409 and r.json()["expected_step"] in (k, k + 1)
+    r = tc.put("/simulations/building/inputs", json=_inputs(k), headers=AUTH)
+    if r.status_code == 409:                          # the step turned meanwhile
+        k = r.json()["expected_step"]
+        r = tc.put("/simulations/building/inputs", json=_inputs(k), headers=AUTH)
+    assert r.status_code == 200 and r.json()["inputs_set"]
+    assert f.values["p_bat_kw"] == -120.0             # int16 × 0.1 kW
+    assert f.values["q_cool_kw[server_1]"] == 200.0   # uint16 × −0.1 kW
+    assert f.values["enable"] == 1.0
+    # the boiler: max(Σ Q_heat − P_chp / c_cur, 0) = 70 − 50/0.677
+    assert f.values["q_rad_kw"] == pytest.approx(max(70 - 50 / 0.677, 0.0))
+    again = tc.put("/simulations/building/inputs", json=_inputs(k), headers=AUTH)
+    assert again.status_code in (200, 409)            # 409 only if the step turned
+    status = tc.get("/gateway/status", headers=AUTH).json()
+    assert status["confirmed_writes"] >= 19 and status["failed_writes"] == 0
+    sp = {s["id"]: s for s in status["setpoints"]}
+    assert sp["p_bat_kw"]["written"] == -12.0 and sp["p_bat_kw"]["confirmed"]
+    audit = tc.get("/gateway/audit?limit=1000", headers=AUTH).json()
+    assert audit[0]["action"] == "enable"
+    writes = [a for a in audit if a["action"] == "write" and a["reason"] == f"step {k}"]
+    assert len(writes) == 19 and all(a["confirmed"] for a in writes)
+
+
+def test_lease_runs_out_and_the_fallback_runs(gateway) -> None:
+    tc, f, _, _ = gateway       # control cycle 1 s: leases of 1.5 s
+    k = tc.get("/simulations/building", headers=AUTH).json()["step"]
+    r = tc.put("/simulations/building/inputs", json=_inputs(k), headers=AUTH)
+    if r.status_code == 409:
+        r = tc.put("/simulations/building/inputs", json=_inputs(r.json()["expected_step"]),
+                   headers=AUTH)
+    assert f.values["enable"] == 1.0 and f.values["p_bat_kw"] == -120.0
+    time.sleep(2.0)
+    assert f.values["enable"] == 0.0 and f.values["p_bat_kw"] == 0.0
+    actions = [a["action"] for a in tc.get("/gateway/audit?limit=1000", headers=AUTH).json()]
+    assert "fallback_clear_enable" in actions and actions.count("fallback_safe_value") == 2
+    st = tc.get("/gateway/status", headers=AUTH).json()
+    assert st["fallbacks"] == 19 and st["enabled"] == {"enable": False}
+
+
+def test_advance_waits_for_the_next_step(gateway) -> None:
+    tc, *_ = gateway
+    k = tc.get("/simulations/building", headers=AUTH).json()["step"]
+    t0 = time.monotonic()
+    r = tc.post("/simulations/building/advance", json={"expected_step": k}, headers=AUTH)
+    waited = time.monotonic() - t0
+    assert r.status_code == 200 and r.json()["step"] == k + 1
+    assert waited <= 1.5                              # one step is one wall second
+    r = tc.post("/simulations/building/advance", json={"expected_step": k}, headers=AUTH)
+    assert r.status_code == 200 and r.json()["step"] >= k + 1       # past: at once
+    r = tc.post("/simulations/building/advance", json={"expected_step": k + 10}, headers=AUTH)
+    assert r.status_code == 409
+
+
+def test_advance_too_far_away_says_when_to_retry() -> None:
+    m = fast_mapping(Protocol.modbus_tcp)
+    clock = SiteClock()                               # real time: 30-min steps
+    app = create_app(_settings(gateway_max_advance_wait_s=0.0), mapping=m, clock=clock,
+                     drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
+                     forecast=PersistenceForecast(_building()))
+    with TestClient(app) as tc:
+        k = tc.get("/simulations/building", headers=AUTH).json()["step"]
+        r = tc.post("/simulations/building/advance", json={"expected_step": k}, headers=AUTH)
+        assert r.status_code == 409 and 0 < r.json()["retry_after_s"] <= 1800
+
+
+def test_observation_and_forecast_from_the_provider(gateway) -> None:
+    tc, *_ = gateway
+    obs = tc.get("/simulations/building/observation?horizon=4", headers=AUTH)
+    assert obs.status_code == 200
+    o = obs.json()
+    assert o["forecast"]["start_step"] == o["measurement"]["step"]
+    assert o["forecast"]["p_dem_kw"] == [-250.0] * 4  # persistence of what was measured
+    assert tc.get("/simulations/building/forecast?horizon=0", headers=AUTH).status_code == 422
+
+
+def test_status_and_values(gateway) -> None:
+    tc, _, m, _ = gateway
+    st = tc.get("/gateway/status", headers=AUTH).json()
+    assert st["devices"][0]["id"] == DEV and st["devices"][0]["connected"]
+    assert st["heartbeats"] >= 1
+    vals = tc.get("/gateway/values", headers=AUTH).json()
+    assert [v["id"] for v in vals] == [p.id for p in m.points]
+    assert tc.get("/ready").json()["ready"] is True
+    assert "/gateway/status" in tc.get("/openapi.json", headers=AUTH).json()["paths"]
+
+
+# --- security ------------------------------------------------------------------------------
+def test_a_writing_gateway_needs_a_token() -> None:
+    m = fast_mapping(Protocol.modbus_tcp)
+    with pytest.raises(GatewaySecurityError, match="refuses to start without an API token"):
+        create_app(_settings(api_token=None), mapping=m)
+    with pytest.raises(GatewaySecurityError, match="needs at least 16"):
+        create_app(_settings(api_token="short"), mapping=m)
+    create_app(_settings(api_token=None, gateway_read_only=True), mapping=m)   # reads only
+
+
+def test_a_non_loopback_bind_needs_tls(tmp_path: Path) -> None:
+    m = fast_mapping(Protocol.modbus_tcp)
+    with pytest.raises(GatewaySecurityError, match=r"refuses to bind 0\.0\.0\.0 .* without TLS"):
+        create_app(_settings(gateway_host="0.0.0.0"), mapping=m)
+    create_app(_settings(gateway_host="::1"), mapping=m)                     # loopback
+    with pytest.raises(GatewaySecurityError, match="needs both"):
+        create_app(_settings(gateway_tls_cert_file=tmp_path / "c.pem"), mapping=m)
+    with pytest.raises(GatewaySecurityError, match="no such file"):
+        create_app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=tmp_path / "c.pem",
+                             gateway_tls_key_file=tmp_path / "k.pem"), mapping=m)
+    cert, key = _self_signed(tmp_path)
+    (tmp_path / "bad.pem").write_text("not a key")
+    with pytest.raises(GatewaySecurityError, match="do not load"):
+        create_app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=cert,
+                             gateway_tls_key_file=tmp_path / "bad.pem"), mapping=m)
+    create_app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=cert,
+                         gateway_tls_key_file=key), mapping=m)
+
+
+def test_a_missing_mapping_file_is_named(tmp_path: Path) -> None:
+    from services.gateway.mapping import MappingError
+
+    with pytest.raises(MappingError, match="EMS_GATEWAY_MAPPING_FILE is not set"):
+        create_app(_settings())
+    bad = tmp_path / "site.yaml"
+    bad.write_text("devices: []\npoints: []\n")
+    with pytest.raises(MappingError, match=r"site\.yaml"):
+        create_app(_settings(gateway_mapping_file=bad))
+
+
+def _self_signed(tmp_path: Path) -> tuple[Path, Path]:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "gateway.test")])
+    now = dt.datetime.now(dt.UTC)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
+            .public_key(key.public_key()).serial_number(1)
+            .not_valid_before(now).not_valid_after(now + dt.timedelta(days=1))
+            .sign(key, hashes.SHA256()))
+    c, k = tmp_path / "cert.pem", tmp_path / "key.pem"
+    c.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    k.write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                    serialization.PrivateFormat.PKCS8,
+                                    serialization.NoEncryption()))
+    return c, k
