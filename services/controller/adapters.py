@@ -12,7 +12,7 @@ from typing import Any
 from shared.errors import NotFound
 from shared.schemas.datastore import Run, StepRecord
 from shared.schemas.estimator import Prediction, PredictRequest
-from shared.schemas.gateway import Forecast, Inputs, Measurement
+from shared.schemas.gateway import Forecast, Inputs, Measurement, Observation
 
 
 class GatewayAdapter:
@@ -26,6 +26,10 @@ class GatewayAdapter:
 
     def forecast(self, simulation_id: str, horizon: int) -> Forecast:
         return self.client.forecast(simulation_id, horizon)
+
+    def observation(self, simulation_id: str, horizon: int) -> Observation:
+        """Measurement and forecast in one request (NotFound from a gateway without it)."""
+        return self.client.observation(simulation_id, horizon)
 
     def put_inputs(self, simulation_id: str, inputs: Inputs) -> object:
         return self.client.put_inputs(simulation_id, inputs)

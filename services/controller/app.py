@@ -53,6 +53,7 @@ def create_app(settings: ControllerSettings | None = None, *, ports: Any | None 
         controller = Controller(
             building, gateway, estimator, recorder, pool=pool, solver=settings.solver,
             time_limit_s=settings.solver_time_limit_s, horizon_steps=settings.horizon_steps,
+            hold_lease_cycles=settings.hold_lease_cycles,
         )
         if settings.solver.upper() in available_solvers():
             pool.warm(controller.horizon, settings.solver.upper())
@@ -64,12 +65,14 @@ def create_app(settings: ControllerSettings | None = None, *, ports: Any | None 
         if (settings.schedule_enabled and settings.gateway_url and settings.schedule_run_id
                 and settings.schedule_start_utc is not None):
             from services.controller.scheduler import CycleScheduler
+            from shared.clock import ClockSettings
 
             scheduler = CycleScheduler(
                 controller, run_id=settings.schedule_run_id,
                 simulation_id=settings.schedule_simulation_id,
                 start_utc=settings.schedule_start_utc, model_name=settings.schedule_model_name,
                 model_alias=settings.schedule_model_alias, retry_s=settings.schedule_retry_s,
+                clock=ClockSettings().clock(), offset_s=settings.schedule_offset_s,
             )
             scheduler.start()
         app.state.scheduler = scheduler

@@ -24,10 +24,12 @@ from services.controller.solving import (
     rule_based_move,
 )
 from shared.building import Building
-from shared.errors import Conflict, EmsError, InvalidInput, Unavailable
+from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
 from shared.features import horizon_features
 from shared.model import (
+    battery_energy_next_kwh,
     discrete_model,
+    grid_power_kw,
     predict_one_step,
     q_other_kw,
     residual,
@@ -37,7 +39,7 @@ from shared.model import (
 from shared.schemas.controller import CycleRequest, CycleResult, Move
 from shared.schemas.datastore import StepRecord
 from shared.schemas.estimator import PredictRequest
-from shared.schemas.gateway import Forecast, Inputs, Measurement
+from shared.schemas.gateway import DELIVERED_PREFIX, Forecast, Inputs, Measurement, Quality
 
 log = logging.getLogger("resems.controller")
 
@@ -47,6 +49,15 @@ DEFAULT_MODEL_ALIAS = "active"
 E_BAT_TOLERANCE_KWH = 1e-6
 MONTH_PEAK_KEY = "month_peak_kw"
 """cost_terms key of a record: the month's import peak before its step [kW] (restart-safe)."""
+STATE_NOT_GOOD_KEY = "state_not_good"
+"""cost_terms key (1.0): the record's measured state (θ, E) was not good; it is not learnt
+from, and the next cycle forms no residual from it."""
+HELD_SINCE_KEY = "held_since_step"
+"""cost_terms key: a held step's last step with a good state (the plan it holds is from then)."""
+RELEASED_KEY = "released"
+"""cost_terms key (1.0): nothing was written at this step; the site's own control runs it."""
+DEFAULT_HOLD_LEASE_CYCLES = 1.5
+"""A plan is held for (k − j) < this many cycles after its last good measurement at step j."""
 
 
 @dataclass
@@ -69,6 +80,7 @@ class Controller:
         solver: str = DEFAULT_SOLVER,
         time_limit_s: float | None = 10.0,
         horizon_steps: int | None = None,
+        hold_lease_cycles: float = DEFAULT_HOLD_LEASE_CYCLES,
     ) -> None:
         self.building = building
         self.gateway = gateway
@@ -81,6 +93,11 @@ class Controller:
         self.model = discrete_model(building)
         self.q_other = q_other_kw(building, building.ocp.theta_ground_mean_degc)
         self.tz = ZoneInfo(building.site.timezone)
+        self.hold_lease_cycles = hold_lease_cycles
+        names = building.zone_names
+        self.state_points = [f"theta_degc[{z}]" for z in names] + ["e_bat_kwh"]
+        self.boundary_points = ["theta_air_degc", "p_dem_kw", "p_pv_kw",
+                                *(f"p_server_kw[{names[i]}]" for i in building.server_idx)]
         self._last_plans: dict[str, _LastPlan] = {}
         # The record this process wrote last per run: it is step k−1 of the next cycle, so the
         # datastore need not be asked for it, nor whether step k exists (records are immutable;
@@ -118,27 +135,44 @@ class Controller:
         assert self.gateway is not None and self.recorder is not None
         b, k = self.building, req.step
         degraded: list[str] = []
-        meas = self.gateway.measurements(req.simulation_id)
+        meas, fc = self._observe(req.simulation_id)
         if meas.step != k:
             raise Conflict(f"the gateway is at step {meas.step}, the cycle asked for {k}",
                            gateway_step=meas.step)
-        self._check_measurement(meas)
-        fc = self.gateway.forecast(req.simulation_id, self.horizon)
+        bad_state = self._not_good(meas, self.state_points)
+        if not bad_state:
+            self._check_measurement(meas)
         self._check_forecast(fc, k)
         cached = self._last_records.get(req.run_id)
         prev = (cached if cached is not None and cached.step == k - 1
                 else self.recorder.get_step(req.run_id, k - 1))
+        extra_terms: dict[str, float] = {}
+        bad_boundary = self._not_good(meas, self.boundary_points)
+        if bad_boundary:
+            degraded.append(f"boundary_not_good: {_describe(bad_boundary)}; recorded as "
+                            "reported, the forecast drives the plan")
 
-        eps_prev = self._residual_prev(prev, meas, degraded)
+        if bad_state:
+            held = self._held_state(prev, k)
+            if held is None:
+                return self._release(req, meas, fc, prev, bad_state, degraded)
+            theta_k, e_bat_k, since = held
+            degraded.append(f"held_previous_plan: {_describe(bad_state)}; acted on the plan's "
+                            f"predicted state x̂(k|k−1) (last good state at step {since})")
+            extra_terms = {STATE_NOT_GOOD_KEY: 1.0, HELD_SINCE_KEY: float(since)}
+            eps_prev = None
+        else:
+            theta_k, e_bat_k = np.array(meas.theta_degc, float), float(meas.e_bat_kwh)
+            eps_prev = self._residual_prev(prev, meas, degraded)
         eps_tilde, model_version = self._eps_tilde(req, fc, degraded)
         month_peak = (req.month_peak_kw if req.month_peak_kw is not None
                       else self._month_peak(prev, meas))
 
-        e_bat = float(np.clip(meas.e_bat_kwh, b.plant.e_bat_min_kwh, b.plant.e_bat_max_kwh))
-        if abs(e_bat - meas.e_bat_kwh) > E_BAT_TOLERANCE_KWH:
-            degraded.append(f"e_bat_clipped: measured {meas.e_bat_kwh} kWh outside the limits")
+        e_bat = float(np.clip(e_bat_k, b.plant.e_bat_min_kwh, b.plant.e_bat_max_kwh))
+        if abs(e_bat - e_bat_k) > E_BAT_TOLERANCE_KWH:
+            degraded.append(f"e_bat_clipped: measured {e_bat_k} kWh outside the limits")
         inputs = OcpInputs(
-            theta_degc=np.array(meas.theta_degc), e_bat_kwh=e_bat,
+            theta_degc=theta_k, e_bat_kwh=e_bat,
             theta_air_degc=np.array(fc.theta_air_degc), p_dem_kw=np.array(fc.p_dem_kw),
             p_pv_kw=np.array(fc.p_pv_kw), eps_tilde_k=eps_tilde, month_peak_kw=month_peak,
         )
@@ -148,8 +182,9 @@ class Controller:
             x_hat_next = result.plan.theta_degc[1]
             self._last_plans[req.run_id] = _LastPlan(step=k, plan=result.plan)
         else:
-            move = self._fallback(req.run_id, k, meas, fc, result.status, result.error, degraded)
-            x_hat_next = self._predict_next(meas, move, eps_tilde[0])
+            move = self._fallback(req.run_id, k, meas, fc, result.status, result.error, degraded,
+                                  theta_k, e_bat)
+            x_hat_next = self._predict_next(meas, move, eps_tilde[0], theta_k)
             self._last_plans.pop(req.run_id, None)
 
         gw_inputs = Inputs(step=k, q_heat_kw=move.q_heat_kw, q_cool_kw=move.q_cool_kw,
@@ -159,6 +194,7 @@ class Controller:
         cost_terms = dict(result.cost_terms) if result.ok else {}
         cost_terms[MONTH_PEAK_KEY] = float(month_peak)
         cost_terms["q_rad_kw"] = move.q_rad_kw
+        cost_terms.update(extra_terms)
         if result.overhead_time_s is not None:
             cost_terms["solver_overhead_s"] = result.overhead_time_s
         record = StepRecord(
@@ -180,6 +216,13 @@ class Controller:
             solver_iterations=result.iterations, objective=result.objective,
             cost_terms=cost_terms, degraded=degraded,
         )
+        return self._record_and_apply(req, record, gw_inputs)
+
+    def _record_and_apply(self, req: CycleRequest, record: StepRecord,
+                          gw_inputs: Inputs | None) -> CycleResult:
+        """Record step k, then write its move (``None``: released, nothing is written)."""
+        assert self.gateway is not None and self.recorder is not None
+        k = record.step
         # The record is written before the move is applied: if another process recorded step k
         # meanwhile (a second uvicorn worker, whose record this one had not cached), the datastore
         # refuses this one and the gateway gets the recorded move, never a second, different one.
@@ -195,11 +238,87 @@ class Controller:
                                inputs=_inputs_of(existing), record=existing,
                                degraded=existing.degraded)
         self._last_records[req.run_id] = record
-        self.gateway.put_inputs(req.simulation_id, gw_inputs)
-        return CycleResult(run_id=req.run_id, step=k, replayed=False, inputs=gw_inputs,
-                           record=record, degraded=degraded)
+        if gw_inputs is not None:
+            self.gateway.put_inputs(req.simulation_id, gw_inputs)
+        return CycleResult(run_id=req.run_id, step=k, replayed=False,
+                           inputs=gw_inputs if gw_inputs is not None else _inputs_of(record),
+                           record=record, degraded=list(record.degraded))
 
     # --- pieces --------------------------------------------------------------------------
+    def _observe(self, simulation_id: str) -> tuple[Measurement, Forecast]:
+        """Measurement and forecast of step k: one ``observation`` request where the gateway
+        serves it, else the two requests of older gateways."""
+        assert self.gateway is not None
+        observe = getattr(self.gateway, "observation", None)
+        if observe is not None:
+            try:
+                obs = observe(simulation_id, self.horizon)
+                return obs.measurement, obs.forecast
+            except NotFound:
+                pass   # no such endpoint (an unknown simulation fails again just below)
+        meas = self.gateway.measurements(simulation_id)
+        return meas, self.gateway.forecast(simulation_id, self.horizon)
+
+    @staticmethod
+    def _not_good(meas: Measurement, names: list[str]) -> dict[str, Quality]:
+        return {n: q for n in names if (q := meas.quality_of(n)) is not Quality.good}
+
+    def _held_state(self, prev: StepRecord | None, k: int) -> tuple[np.ndarray, float, int] | None:
+        """x̂(k|k−1), Ê(k|k−1) from the previous record while the lease of its plan lasts.
+
+        The plan made at the last step j with a good state is held — re-solved from the state
+        it predicted, which continues it — for the steps k with k − j < the lease in cycles;
+        after that (or with no previous plan) None: release.
+        """
+        if prev is None or prev.step != k - 1 or prev.cost_terms.get(RELEASED_KEY):
+            return None
+        since = int(prev.cost_terms.get(HELD_SINCE_KEY, prev.step))
+        if k - since >= self.hold_lease_cycles:
+            return None
+        e_next = battery_energy_next_kwh(self.building, prev.e_bat_kwh, prev.p_bat_kw)
+        return np.array(prev.x_hat_next_degc, float), float(e_next), since
+
+    def _release(self, req: CycleRequest, meas: Measurement, fc: Forecast,
+                 prev: StepRecord | None, bad: dict[str, Quality],
+                 degraded: list[str]) -> CycleResult:
+        """Record step k as released to local control; nothing is written to the gateway.
+
+        The set-points' leases end at the gateway, whose fallbacks hand the plant to the site's
+        own control. The record holds zero moves (nothing was commanded), the state as
+        reported (flagged ``state_not_good``) and the month's peak carried on.
+        """
+        b, k = self.building, meas.step
+        why = ("no previous plan to hold" if prev is None or prev.step != k - 1
+               or prev.cost_terms.get(RELEASED_KEY) else
+               f"the lease of the plan from step "
+               f"{int(prev.cost_terms.get(HELD_SINCE_KEY, prev.step))} has ended")
+        degraded.append(f"released_to_local_control: {_describe(bad)}; {why}; nothing written")
+        n_b, n = len(b.building_idx), b.n_zones
+        p_grid = float(grid_power_kw(b, 0.0, 0.0, 0.0, fc.p_dem_kw[0], fc.p_pv_kw[0]))
+        local = meas.time_utc.astimezone(self.tz)
+        month_peak = (req.month_peak_kw if req.month_peak_kw is not None
+                      else self._month_peak(prev, meas))
+        x_hat = (prev.x_hat_next_degc if prev is not None and prev.step == k - 1
+                 else list(meas.theta_degc))
+        record = StepRecord(
+            step=k, time_utc=meas.time_utc, warmup=req.warmup,
+            theta_degc=meas.theta_degc, e_bat_kwh=meas.e_bat_kwh,
+            theta_air_degc=meas.theta_air_degc, p_dem_kw=meas.p_dem_kw,
+            p_server_kw=meas.p_server_kw, p_pv_kw=meas.p_pv_kw,
+            tod_h=local.hour + local.minute / 60 + local.second / 3600, dow=local.weekday(),
+            q_heat_kw=[0.0] * n_b, q_cool_kw=[0.0] * n, p_bat_kw=0.0, p_chp_kw=0.0,
+            p_grid_kw=p_grid,
+            delivered=None if meas.delivered is None else meas.delivered.model_dump(),
+            x_hat_next_degc=list(x_hat), eps_tilde_0=[0.0] * n, eps_tilde_horizon=None,
+            residual_prev=None, model_name=req.model_name, model_version=None,
+            solver=None, solver_status="released", solve_time_s=None, solver_iterations=None,
+            objective=None,
+            cost_terms={MONTH_PEAK_KEY: float(month_peak), STATE_NOT_GOOD_KEY: 1.0,
+                        RELEASED_KEY: 1.0},
+            degraded=degraded,
+        )
+        return self._record_and_apply(req, record, None)
+
     def _check_measurement(self, meas: Measurement) -> None:
         b = self.building
         if len(meas.theta_degc) != b.n_zones:
@@ -221,9 +340,15 @@ class Controller:
     def _residual_prev(self, prev: StepRecord | None, meas: Measurement,
                        degraded: list[str]) -> np.ndarray | None:
         """ε(k−1) = x(k) − (A x(k−1) + B u(k−1) + S d(k−1)) with the delivered inputs (§5)."""
-        if prev is None:
-            return None
-        if meas.delivered is not None:
+        if prev is None or prev.cost_terms.get(STATE_NOT_GOOD_KEY):
+            return None   # no residual from a state that was not good
+        bad_delivered = [n for n, q in meas.quality.items()
+                         if n.startswith(DELIVERED_PREFIX) and q.quality is not Quality.good]
+        if meas.delivered is not None and bad_delivered:
+            degraded.append(f"residual_planned_inputs: delivered values not good "
+                            f"({', '.join(bad_delivered[:3])}{' …' if len(bad_delivered) > 3 else ''})")
+            u = stack_inputs(np.array(prev.q_heat_kw), np.array(prev.q_cool_kw))
+        elif meas.delivered is not None:
             u = stack_inputs(np.array(meas.delivered.q_heat_kw), np.array(meas.delivered.q_cool_kw))
         else:
             degraded.append("residual_planned_inputs: the gateway reported no delivered inputs")
@@ -268,25 +393,35 @@ class Controller:
         if prev is None or self._month_key(prev.time_utc) != self._month_key(meas.time_utc):
             return 0.0
         before = float(prev.cost_terms.get(MONTH_PEAK_KEY, 0.0))
-        imported = meas.delivered.p_grid_kw if meas.delivered is not None else prev.p_grid_kw
+        grid_good = meas.quality_of(DELIVERED_PREFIX + "p_grid_kw") is Quality.good
+        imported = (meas.delivered.p_grid_kw if meas.delivered is not None and grid_good
+                    else prev.p_grid_kw)
         return max(before, float(imported), 0.0)
 
     def _fallback(self, run_id: str, k: int, meas: Measurement, fc: Forecast, status: str,
-                  error: str | None, degraded: list[str]) -> Move:
+                  error: str | None, degraded: list[str], theta_k: np.ndarray,
+                  e_bat_k: float) -> Move:
         reason = f"solver_failed: {status}" + (f" ({error})" if error else "")
         last = self._last_plans.get(run_id)
         if last is not None and last.step == k - 1 and last.plan.p_bat_kw.size >= 2:
             degraded.append(reason + "; applied the previous plan's next move")
-            return rebalanced_move(self.building, plan_move(last.plan, 1), meas.e_bat_kwh,
+            return rebalanced_move(self.building, plan_move(last.plan, 1), e_bat_k,
                                    fc.p_dem_kw[0], fc.p_pv_kw[0])
         degraded.append(reason + "; applied the rule-based fallback")
-        return rule_based_move(self.building, np.array(meas.theta_degc), fc.p_dem_kw[0],
-                               fc.p_pv_kw[0])
+        return rule_based_move(self.building, theta_k, fc.p_dem_kw[0], fc.p_pv_kw[0])
 
-    def _predict_next(self, meas: Measurement, move: Move, eps0: np.ndarray) -> np.ndarray:
+    def _predict_next(self, meas: Measurement, move: Move, eps0: np.ndarray,
+                      theta_k: np.ndarray) -> np.ndarray:
         u = stack_inputs(np.array(move.q_heat_kw), np.array(move.q_cool_kw))
         d = stack_disturbances(meas.theta_air_degc, self.q_other)
-        return predict_one_step(self.model, np.array(meas.theta_degc), u, d, eps0)
+        return predict_one_step(self.model, theta_k, u, d, eps0)
+
+
+def _describe(bad: dict[str, Quality], most: int = 4) -> str:
+    """``theta_degc[a] stale, e_bat_kwh comm_fail, …`` for a degraded flag."""
+    parts = [f"{n} {q.value}" for n, q in list(bad.items())[:most]]
+    more = f" and {len(bad) - most} more" if len(bad) > most else ""
+    return ", ".join(parts) + more + " not good"
 
 
 def _inputs_of(record: StepRecord) -> Inputs:

@@ -23,7 +23,15 @@ from shared.model import (
 )
 from shared.schemas.datastore import Run, StepRecord
 from shared.schemas.estimator import Prediction, PredictRequest
-from shared.schemas.gateway import Delivered, Forecast, Inputs, Measurement
+from shared.schemas.gateway import (
+    Delivered,
+    Forecast,
+    Inputs,
+    Measurement,
+    Observation,
+    PointQuality,
+    Quality,
+)
 
 STEP_S = 1800
 
@@ -64,6 +72,8 @@ class FakeGateway:
         self.delivered: Delivered | None = None
         self.put_calls = 0
         self.down = False
+        self.quality: dict[str, Quality] = {}   # points to report with another quality than good
+        self.theta_override: np.ndarray | None = None   # what a broken sensor reports
 
     def _check(self, simulation_id: str) -> None:
         if self.down:
@@ -78,11 +88,13 @@ class FakeGateway:
         self._check(simulation_id)
         theta_air, p_dem, p_pv = self.boundary(self.step)
         n_srv = len(self.b.server_idx)
+        theta = self.theta if self.theta_override is None else self.theta_override
         return Measurement(
-            step=self.step, time_utc=self.time_utc(self.step), theta_degc=self.theta.tolist(),
+            step=self.step, time_utc=self.time_utc(self.step), theta_degc=theta.tolist(),
             e_bat_kwh=self.e_bat, theta_air_degc=theta_air, p_dem_kw=p_dem,
             p_server_kw=[-m for m in self.b.plant.server_loads_mean_kw][:n_srv], p_pv_kw=p_pv,
             delivered=self.delivered,
+            quality={n: PointQuality(quality=q, detail="fake") for n, q in self.quality.items()},
         )
 
     def forecast(self, simulation_id: str, horizon: int) -> Forecast:
@@ -129,6 +141,19 @@ class FakeGateway:
             p_grid_kw=p_grid,
         )
         self.step += 1
+
+
+class FakeObservingGateway(FakeGateway):
+    """A fake gateway that also serves ``observation`` (one request per cycle)."""
+
+    def __init__(self, building: Building, **kw: object) -> None:
+        super().__init__(building, **kw)  # type: ignore[arg-type]
+        self.observations = 0
+
+    def observation(self, simulation_id: str, horizon: int) -> Observation:
+        self.observations += 1
+        return Observation(measurement=self.measurements(simulation_id),
+                           forecast=self.forecast(simulation_id, horizon))
 
 
 class FakeEstimator:

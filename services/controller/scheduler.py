@@ -1,6 +1,9 @@
 """Deployment mode (DESIGN §8): the control cycle on the wall clock, every T_s.
 
-The due step is ``floor((now − start) / T_s)``. After a restart the scheduler reads the last
+The due step is ``floor((now − start − offset) / T_s)``: a cycle runs ``offset_s`` after its
+step boundary (``EMS_SCHEDULE_OFFSET_S``; the gateway reads the field meanwhile). The clock is
+the site clock (``shared/clock.py``): the wall clock at a site, an accelerated one in front of
+a virtual building — ``now`` and ``wait`` are then in simulated time. After a restart the scheduler reads the last
 recorded step from the datastore and runs the step that is due now — a real gateway only
 measures the present, so steps missed while down cannot be replayed; they are counted and
 logged as skipped. Two cycles for the same step never run: one lock in this process, the
@@ -58,6 +61,7 @@ class CycleScheduler:
         model_name: str | None = None,
         model_alias: str | None = None,
         retry_s: float = 60.0,
+        offset_s: float = 0.0,
     ) -> None:
         if start_utc.tzinfo is None:
             raise ValueError("start_utc must be timezone-aware")
@@ -70,16 +74,19 @@ class CycleScheduler:
         self.model_alias = model_alias if model_name else None
         self.retry_s = retry_s
         self.step_s = controller.building.ocp.ts_s
+        if not 0 <= offset_s < self.step_s:
+            raise ValueError(f"offset_s must lie in [0, {self.step_s}) s")
+        self.offset_s = offset_s
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def due_step(self, now: datetime) -> int:
-        return int((now - self.start_utc).total_seconds() // self.step_s)
+        return int(((now - self.start_utc).total_seconds() - self.offset_s) // self.step_s)
 
     def next_boundary_s(self, now: datetime) -> float:
-        """Seconds from ``now`` to the start of the next step."""
-        elapsed = (now - self.start_utc).total_seconds()
+        """Seconds from ``now`` to the next cycle time (a step's start plus the offset)."""
+        elapsed = (now - self.start_utc).total_seconds() - self.offset_s
         return self.step_s * (elapsed // self.step_s + 1) - elapsed
 
     def tick(self) -> TickOutcome:
@@ -92,7 +99,11 @@ class CycleScheduler:
             if due < 0:
                 return TickOutcome(due, None, 0)
             recorder = self.controller.recorder
-            last = recorder.last_step(self.run_id) if recorder is not None else None
+            try:
+                last = recorder.last_step(self.run_id) if recorder is not None else None
+            except EmsError as exc:   # datastore down, or the run not created yet
+                log.error("scheduled cycle %d: the run's last step is unknown: %s", due, exc)
+                return TickOutcome(due, None, 0, f"{exc.code.value}: {exc.detail}")
             if last is not None and last >= due:
                 return TickOutcome(due, None, 0)
             skipped = due - (0 if last is None else last + 1)

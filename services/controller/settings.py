@@ -11,8 +11,9 @@ from shared.settings import ClientUrls, ServiceSettings
 
 
 class ControllerSettings(ServiceSettings, ClientUrls):
-    """``EMS_SOLVER``, ``EMS_SOLVER_TIME_LIMIT_S``, the other services' URLs, and the
-    deployment scheduler (``EMS_GATEWAY_URL`` + ``EMS_SCHEDULE_*``)."""
+    """``EMS_SOLVER``, ``EMS_SOLVER_TIME_LIMIT_S``, the other services' URLs, the
+    deployment scheduler (``EMS_GATEWAY_URL`` + ``EMS_SCHEDULE_*``, on the site clock of
+    ``EMS_CLOCK_*``, see ``shared/clock.py``) and ``EMS_HOLD_LEASE_CYCLES``."""
 
     solver: str = Field(default=DEFAULT_SOLVER, description="default OCP solver")
     solver_time_limit_s: float = Field(default=10.0, gt=0, le=600,
@@ -32,3 +33,12 @@ class ControllerSettings(ServiceSettings, ClientUrls):
     schedule_model_alias: str | None = "active"
     schedule_retry_s: float = Field(default=60.0, gt=0,
                                     description="wait after a failed scheduled cycle [s]")
+    schedule_offset_s: float = Field(
+        default=0.0, ge=0, lt=1800,
+        description="a scheduled cycle runs this long after its step boundary [s, site clock]: "
+                    "time for the gateway to read the field after the boundary")
+    hold_lease_cycles: float = Field(
+        default=1.5, gt=0, le=48,
+        description="a cycle whose state points (θ, E) are not good holds the plan of the "
+                    "last good step j while k − j < this many cycles, else releases to local "
+                    "control")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -13,6 +14,7 @@ from services.controller.fakes import FakeGateway, FakeRecorder
 from services.controller.scheduler import CycleScheduler
 from services.controller.solving import OcpPool
 from shared.building import load_building
+from shared.errors import NotFound
 
 START = datetime(2024, 3, 1, tzinfo=UTC)
 
@@ -112,3 +114,45 @@ def test_gateway_down_is_retried_not_fatal(setup) -> None:
     gw.down = False
     assert sched.tick().ran is not None and rec.writes == 1
     assert np.isfinite(rec.steps["live"][0].objective)
+
+
+def test_offset_runs_the_cycle_after_the_boundary(setup) -> None:
+    _, clock, _, rec, ctl, _ = setup
+    sched = CycleScheduler(ctl, run_id="live", simulation_id="building", start_utc=START,
+                           clock=clock, offset_s=15 * 60)
+    assert sched.tick().due_step == -1 and rec.writes == 0     # 00:10 < 00:15
+    assert sched.next_boundary_s(clock.t) == pytest.approx(5 * 60)
+    clock.t += timedelta(minutes=5)
+    assert sched.tick().ran is not None and rec.writes == 1
+    with pytest.raises(ValueError):
+        CycleScheduler(ctl, run_id="live", simulation_id="building", start_utc=START,
+                       clock=clock, offset_s=1800)
+
+
+def test_a_missing_run_is_an_error_outcome_not_a_dead_thread(setup) -> None:
+    _, _, _, rec, ctl, _ = setup
+    sched = CycleScheduler(ctl, run_id="nope", simulation_id="building", start_utc=START,
+                           clock=setup[1])
+    rec.last_step = lambda run_id: (_ for _ in ()).throw(NotFound(f"no run {run_id!r}"))
+    out = sched.tick()
+    assert out.ran is None and out.error is not None and out.error.startswith("not_found")
+
+
+def test_the_site_clock_drives_it_in_simulated_time() -> None:
+    from shared.clock import SiteClock
+
+    b = load_building()
+    clock = SiteClock.accelerated(1800.0, START + timedelta(minutes=10))
+    gw = FakeGateway(b, start_utc=START, simulation_id="building")
+    rec = FakeRecorder()
+    rec.add_run("live")
+    sched = CycleScheduler(Controller(b, gw, None, rec, pool=OcpPool(b), horizon_steps=6),
+                           run_id="live", simulation_id="building", start_utc=START, clock=clock)
+    assert sched.due_step(clock.now()) == 0
+    left = sched.next_boundary_s(clock.now())
+    assert 1100 < left <= 1200                 # 20 simulated minutes, less what has passed
+    stop = threading.Event()
+    t0 = time.monotonic()
+    clock.wait(left, stop)                     # 20 simulated minutes take 2/3 s of wall clock
+    assert 0.5 <= time.monotonic() - t0 < 1.5
+    assert sched.due_step(clock.now()) == 1
