@@ -23,6 +23,7 @@ DEFAULT_PORTS = {
     "twin": 8703,
     "controller": 8704,
     "orchestrator": 8705,
+    "gateway": 8706,   # a building's field gateway (ems serve gateway; not part of ems up)
 }
 
 

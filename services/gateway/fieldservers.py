@@ -144,6 +144,8 @@ class FieldServer(abc.ABC):
         if zeros:
             await self.zero()
             self.frozen = True
+        if self.running:
+            return
         await self._serve()
         self.running = True
         if self.alive_point is not None and self.alive_period_s and self._ticker is None:
@@ -306,7 +308,7 @@ class OpcuaPointServer(FieldServer):
 
     async def _push(self, point_id: str) -> None:
         node = self._nodes.get(point_id)
-        if node is not None and self.running:
+        if node is not None and self._server is not None:
             # straight into the address space, as the device's own logic would
             from asyncua import ua
 
@@ -316,7 +318,7 @@ class OpcuaPointServer(FieldServer):
 
     def _pull(self, point_id: str) -> None:
         node = self._nodes.get(point_id)
-        if node is not None and self.running:
+        if node is not None and self._server is not None:
             from asyncua import ua
 
             dv = self._server.iserver.aspace.read_attribute_value(node.nodeid,
@@ -328,10 +330,13 @@ class OpcuaPointServer(FieldServer):
     async def _serve(self) -> None:
         from asyncua import Server, ua
 
+        if self._server is not None:     # a restart: the address space is kept
+            await self._server.start()
+            return
         for name in ("asyncua", "asyncua.server", "asyncua.common"):
             logging.getLogger(name).setLevel(logging.ERROR)
         server = Server()
-        await server.init()
+        await server.init()     # ~4 s: the standard address space; restarts reuse it
         server.set_endpoint(self.device.url)
         server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
         idx = await server.register_namespace(self.NAMESPACE)
@@ -345,18 +350,13 @@ class OpcuaPointServer(FieldServer):
                                              self._variant(pid, self.raw[pid]))
             await node.set_writable()
             self._nodes[pid] = node
-        await server.start()
         self._server = server
+        await server.start()
 
     async def _unserve(self) -> None:
-        for pid in self.points:      # keep the values a client wrote
-            self._pull(pid)
-        server, self._server = self._server, None
-        self.running = False
-        self._nodes = {}
-        if server is not None:
+        if self._server is not None:
             with contextlib.suppress(Exception):
-                await server.stop()
+                await self._server.stop()
 
 
 def field_server(mapping: GatewayMapping, device_id: str, **kw: Any) -> FieldServer:

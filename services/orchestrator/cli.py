@@ -52,7 +52,7 @@ def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
 
 
 def serve(
-    service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}")],
+    service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}, gateway")],
     host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
     port: Annotated[int | None, typer.Option(help="port (default: the service's)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
@@ -63,6 +63,10 @@ def serve(
 
     from services.orchestrator.processes import ServiceSpec
 
+    if service == "gateway":    # not part of `ems up`: it runs at a site, beside a building
+        from services.gateway.serve import serve_gateway
+
+        raise typer.Exit(serve_gateway(host, port, log_level, access_log))
     if service not in SERVICE_ORDER:
         _err().print(f"[red]error:[/red] unknown service {service!r}; "
                           f"known: {', '.join(SERVICE_ORDER)}")
@@ -223,7 +227,8 @@ def report(
 def register(app: typer.Typer) -> None:
     """Add the orchestrator's commands to the ``ems`` app."""
     app.command(help="Run one service in the foreground: "
-                     + ", ".join(f"{n} (:{DEFAULT_PORTS[n]})" for n in SERVICE_ORDER))(serve)
+                     + ", ".join(f"{n} (:{DEFAULT_PORTS[n]})" for n in SERVICE_ORDER)
+                     + f", gateway (:{DEFAULT_PORTS['gateway']})")(serve)
     app.command()(up)
     app.command()(status)
     app.command()(down)

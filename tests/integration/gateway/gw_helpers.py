@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Any
+import asyncio
+import threading
+from collections.abc import Coroutine
+from typing import Any, TypeVar
 
 from services.gateway.examples import load_example
 from services.gateway.fieldservers import with_port
@@ -27,3 +30,25 @@ def fast_mapping(protocol: Protocol, *, port: int | None = None, scan_s: float =
             p["stale_after_s"] = alive_stale_s
     data.update(top)
     return parse_mapping(data, load_building())
+
+
+T = TypeVar("T")
+
+
+class LoopThread:
+    """An event loop in a thread: servers that outlive one test (an asyncua server takes ~4 s
+    to build its address space) and coroutines run on it from synchronous tests."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="test-loop",
+                                        daemon=True)
+        self._thread.start()
+
+    def run(self, coro: Coroutine[Any, Any, T], timeout_s: float = 60.0) -> T:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(5.0)
+        self.loop.close()
