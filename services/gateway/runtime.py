@@ -429,9 +429,12 @@ class FieldRuntime:
         return rb, abs(rb - p.to_eng(raw)) <= p.tolerance(value)
 
     async def _ensure_enabled(self, device_id: str, reason: str) -> None:
+        """Write enable = 1 on the device (with every set-point write: after a PLC restart
+        that cleared it the EMS takes control again); audited when it was not set before."""
         for ep in self.mapping.points_of(device_id):
-            if ep.kind is not PointKind.enable or self.enabled.get(ep.id) is True:
+            if ep.kind is not PointKind.enable:
                 continue
+            was = self.enabled.get(ep.id)
             entry = dict(device=device_id, point=ep.id, action="enable", requested=1.0,
                          written=1.0, reason=reason)
             try:
@@ -441,8 +444,9 @@ class FieldRuntime:
                                              **entry))  # type: ignore[arg-type]
                 raise
             self.enabled[ep.id] = True
-            self.audit.record(AuditEntry(self._utcnow(), readback=rb, confirmed=ok,
-                                         **entry))  # type: ignore[arg-type]
+            if was is not True:
+                self.audit.record(AuditEntry(self._utcnow(), readback=rb, confirmed=ok,
+                                             **entry))  # type: ignore[arg-type]
 
     async def write_setpoints(self, values: dict[str, float], *,
                               reason: str = "controller") -> list[WriteResult]:

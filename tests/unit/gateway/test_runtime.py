@@ -323,3 +323,15 @@ def test_ingest_ignores_nothing_it_cannot_parse() -> None:
     assert rt.state("p_dem_kw").quality is Quality.comm_fail
     assert rt.values(kinds=(PointKind.setpoint,)).keys() == {
         p.id for p in rt.mapping.of_kind(PointKind.setpoint)}
+
+
+def test_every_write_sets_enable_again() -> None:
+    async def main() -> None:
+        rt, f, clock = _runtime()
+        await _alive_counting(rt, f, clock)
+        await rt.write_setpoints({"p_bat_kw": 5.0})
+        f.values["enable"] = 0.0                          # the PLC restarted and cleared it
+        await rt.write_setpoints({"p_bat_kw": 6.0})
+        assert f.values["enable"] == 1.0
+        assert [e.action for e in rt.audit.entries].count("enable") == 1   # audited once
+    run(main())
