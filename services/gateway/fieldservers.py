@@ -259,7 +259,7 @@ class ModbusPointServer(FieldServer):
         from pymodbus.simulator import DataType as SimType
         from pymodbus.simulator import SimData, SimDevice
 
-        logging.getLogger("pymodbus").setLevel(logging.ERROR)
+        logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
         t = self.tables
 
         def regs(table: ModbusTable) -> list[SimData]:

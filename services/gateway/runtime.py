@@ -320,14 +320,26 @@ class FieldRuntime:
             c.read_quality, c.detail = Quality.comm_fail, message
 
     def ingest(self, device: Device, readings: dict[str, RawReading]) -> None:
-        """Put one poll's readings into the cache (public for tests of bad field values)."""
+        """Put one poll's readings into the cache (public for tests of bad field values).
+
+        The alive counter goes first: while it says the device's program is not running
+        (stopped, or not counted since the connection), the other values are recorded as
+        ``stale`` and do not replace the last good ones — a device restarted serving zeros
+        never overwrites what was known.
+        """
         st = self.devices[device.id]
         st.reads += 1
         now_utc, now = self._utcnow(), self._mono()
-        for pid, r in readings.items():
+        ap = self._alive.get(device.id)
+        order = sorted(readings, key=lambda pid: 0 if ap is not None and pid == ap.id else 1)
+        problem: str | None = None
+        for pid in order:
+            r = readings[pid]
             p = self._points[pid]
             c = self.cache[pid]
             c.receive_time = now_utc
+            if ap is not None and pid != ap.id and problem is None:
+                problem = self._alive_problem(device.id, now) or ""
             if r.error is not None or r.value is None:
                 c.read_quality, c.detail = Quality.comm_fail, r.error or "no value"
                 continue
@@ -341,6 +353,9 @@ class FieldRuntime:
                 c.read_quality = Quality.out_of_range
                 c.detail = f"{eng:g} {p.unit} lies outside the valid range " \
                            f"[{p.valid_range[0]:g}, {p.valid_range[1]:g}]"
+                continue
+            if problem:
+                c.read_quality, c.detail = Quality.stale, f"{problem} (read {eng:g} {p.unit})"
                 continue
             c.value, c.read_quality, c.detail = eng, Quality.good, None
             c.source_time = r.source_time or now_utc

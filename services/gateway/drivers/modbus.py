@@ -126,6 +126,10 @@ class ModbusTcpDriver(Driver):
             try:
                 return await fn(client, *args, device_id=self.device.unit_id, **kw)
             except ModbusException as exc:
+                if "No response" in str(exc):     # pymodbus's own timeout
+                    d = self.device
+                    raise DeviceUnavailable(f"{what}: no answer within {d.timeout_s:g} s "
+                                            f"({d.retries + 1} attempt(s))") from None
                 raise DeviceUnavailable(f"{what}: {exc}") from None
 
         try:

@@ -18,6 +18,14 @@ from shared.schemas.gateway import Quality
 DEV = "plant_modbus"
 
 
+class CountingDriver(FakeDriver):
+    """The in-memory device whose program counts its alive counter on every read."""
+
+    async def read_many(self, points):
+        self.field.values["alive_counter"] = self.field.values.get("alive_counter", 0.0) + 1
+        return await super().read_many(points)
+
+
 class Clock:
     def __init__(self) -> None:
         self.t = 1000.0
@@ -292,7 +300,7 @@ def test_poller_marks_a_dead_device_and_reconnects() -> None:
                                "address": {"table": "input", "register": 0, "type": "uint16"}})
         m = parse_mapping(base)
         f1, f2 = _field(m), FakeField(values={"extra": 5.0})
-        rt = FieldRuntime(m, {DEV: FakeDriver(m.device(DEV), f1),
+        rt = FieldRuntime(m, {DEV: CountingDriver(m.device(DEV), f1),
                               "meter": FakeDriver(m.device("meter"), f2)},
                           backoff_base_s=0.05, seed=3)
         await rt.start()
