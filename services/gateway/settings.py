@@ -7,9 +7,9 @@ from pathlib import Path
 
 from pydantic import Field
 
-from shared.settings import ServiceSettings
+from shared.settings import DEFAULT_PORTS, ServiceSettings
 
-GATEWAY_PORT = 8706   # 8705 is the orchestrator's in shared.settings.DEFAULT_PORTS
+GATEWAY_PORT = DEFAULT_PORTS["gateway"]   # 8706: 8705 is the orchestrator's
 
 
 class GatewaySettings(ServiceSettings):
