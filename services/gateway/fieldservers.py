@@ -166,7 +166,8 @@ class FieldServer(abc.ABC):
         self.running = False
 
     async def hang(self) -> None:
-        """The device hangs: its port accepts connections and never answers."""
+        """The device hangs: its port accepts connections and never answers (open
+        connections are closed; the Modbus server keeps them open and stops answering)."""
         await self.stop()
         self._hole = _BlackHole(self.host, self.port)
         await self._hole.start()
@@ -206,6 +207,20 @@ class ModbusPointServer(FieldServer):
             size[a.table] = max(size[a.table], a.reg + register_count(a.type) + 1)
         self.tables: dict[ModbusTable, list[int]] = {t: [0] * size[t] for t in ModbusTable}
         self._server: Any = None
+        self._hung: asyncio.Event | None = None
+
+    async def hang(self) -> None:
+        """The device hangs with its connections open: requests are taken and never answered
+        (new connections too)."""
+        if not self.running:
+            await self.start()
+        self._hung = asyncio.Event()
+
+    async def start(self, *, zeros: bool = False) -> None:
+        if self._hung is not None:     # answers again (the requests held meanwhile too)
+            self._hung.set()
+            self._hung = None
+        await super().start(zeros=zeros)
 
     def _addr(self, point_id: str) -> ModbusAddress:
         a = self.points[point_id].address
@@ -235,6 +250,8 @@ class ModbusPointServer(FieldServer):
                       registers: list[int], values: list[int] | list[bool] | None) -> None:
         from pymodbus.simulator.simutils import SimUtils
 
+        if self._hung is not None:
+            await self._hung.wait()
         table = _TABLE_OF_FC.get(fc)
         if table is None:
             return None
@@ -278,6 +295,9 @@ class ModbusPointServer(FieldServer):
         await self._server.serve_forever(background=True)
 
     async def _unserve(self) -> None:
+        if self._hung is not None:
+            self._hung.set()
+            self._hung = None
         if self._server is not None:
             await self._server.shutdown()
         self._server = None
