@@ -609,3 +609,39 @@ def decode_registers(registers: list[int], data_type: DataType, byte_order: Orde
     if word_order is Order.little:
         words.reverse()
     return float(struct.unpack(">" + code, b"".join(words))[0])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.gateway.mapping schema`` prints the JSON schema;
+    ``… check FILE [--building B]`` validates a mapping file against a building description
+    (exit 0 when valid, 2 with every problem otherwise)."""
+    import argparse
+    import sys
+
+    from shared.building import load_building
+
+    ap = argparse.ArgumentParser(prog="python -m services.gateway.mapping",
+                                 description="the gateway's point-mapping files")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("schema", help="print the JSON schema of a mapping file")
+    check = sub.add_parser("check", help="validate a mapping file")
+    check.add_argument("file", type=Path)
+    check.add_argument("--building", type=Path, default=None,
+                       help="building description (default: the shipped one)")
+    args = ap.parse_args(argv)
+    if args.cmd == "schema":
+        sys.stdout.write(json_schema_text())
+        return 0
+    try:
+        m = load_mapping(args.file, load_building(args.building))
+    except MappingError as exc:
+        for problem in exc.problems:
+            print(f"{args.file}: {problem}", file=sys.stderr)
+        return 2
+    kinds = {k.value: len(m.of_kind(k)) for k in PointKind}
+    print(f"{args.file}: valid — {len(m.devices)} device(s), {len(m.points)} points {kinds}")
+    return 0
+
+
+if __name__ == "__main__":   # pragma: no cover
+    raise SystemExit(main())

@@ -194,3 +194,18 @@ def test_register_codec_layout() -> None:
     assert encode_registers(-2, DataType.int16) == [0xFFFE]
     with pytest.raises(ValueError, match="does not fit int16"):
         encode_registers(40000, DataType.int16)
+
+
+def test_the_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from services.gateway.mapping import main
+
+    assert main(["check", str(examples.shipped_example(Protocol.opcua))]) == 0
+    assert "valid — 1 device(s), 57 points" in capsys.readouterr().out
+    d = _example()
+    d["points"].pop(_index(d, "p_pv_kw"))
+    bad = tmp_path / "site.yaml"
+    bad.write_text(yaml.safe_dump(d))
+    assert main(["check", str(bad)]) == 2
+    assert "measurement 'p_pv_kw': the controller needs it" in capsys.readouterr().err
+    assert main(["schema"]) == 0
+    assert json.loads(capsys.readouterr().out) == json_schema()
