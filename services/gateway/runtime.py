@@ -290,7 +290,9 @@ class FieldRuntime:
                     st.next_retry_s = delay
                     await asyncio.sleep(delay)
                     continue
-                st.connected, st.attempts, st.next_retry_s = True, 0, None
+                # the backoff resets on the first good read, not on the connect: a device
+                # that accepts connections and never answers is not asked ever faster
+                st.connected = True
                 st.connected_mono = self._mono()
                 st.alive_last, st.alive_changed_mono, st.alive_counted = None, None, False
             t0 = self._mono()
@@ -306,6 +308,7 @@ class FieldRuntime:
                 st.next_retry_s = delay
                 await asyncio.sleep(delay)
                 continue
+            st.attempts, st.next_retry_s = 0, None
             self.ingest(device, readings)
             await asyncio.sleep(max(device.scan_period_s - (self._mono() - t0), 0.0))
 

@@ -343,3 +343,30 @@ def test_every_write_sets_enable_again() -> None:
         assert f.values["enable"] == 1.0
         assert [e.action for e in rt.audit.entries].count("enable") == 1   # audited once
     run(main())
+
+
+@pytest.mark.slow
+def test_a_device_that_connects_but_never_answers_backs_off() -> None:
+    """Connects succeed, reads time out: the reconnect delay still grows."""
+    class Mute(FakeDriver):
+        async def read_many(self, points):
+            self.field.hung = True
+            try:
+                return await super().read_many(points)
+            finally:
+                self.field.hung = False
+
+    async def main() -> None:
+        base = _mapping().model_dump(mode="json", by_alias=True, exclude_none=True)
+        base["devices"][0].update(scan_period_s=0.01, timeout_s=0.01)
+        m = parse_mapping(base)
+        rt = FieldRuntime(m, {DEV: Mute(m.device(DEV), _field(m))}, backoff_base_s=0.01,
+                          seed=5)
+        await rt.start()
+        await asyncio.sleep(2.0)                      # each read waits ~0.27 s
+        st = rt.devices[DEV]
+        await rt.stop(fall_back=False)
+        # without the fix the attempts would restart at 0 on every successful connect
+        assert st.attempts >= 3
+        assert st.next_retry_s is not None and st.next_retry_s >= 0.01 * 2 ** 2 * 0.5
+    run(main())
