@@ -1,16 +1,27 @@
-"""One contract suite for every implementation of the building gateway API (DESIGN §7).
+"""One contract suite for every implementation of the building gateway API (DESIGN §7, §11).
 
-Runs over HTTP (FastAPI TestClient + the typed TwinClient) against the twin service with the
-C twin FMU, with the fake twin, and with a user FMU through a mapping file (the twin FMU
-addressed only by its variable names). A real building gateway can be added as another param
-(e.g. a ``TwinClient(base_url)``) as long as it has a simulation to create.
+Runs over HTTP (FastAPI TestClient + the typed client) against
+
+* the twin service with the C twin FMU, with the fake twin, and with a user FMU through a
+  mapping file (the twin FMU addressed only by its variable names) — ``simulated`` clock;
+* the gateway service (``services.gateway``) in front of the virtual building
+  (``services.gateway.vbuilding``, the twin FMU behind a field server) over Modbus TCP and over
+  OPC UA — ``real_time`` clock, accelerated 1800× (one step per wall-clock second).
+
+What a simulation alone can do (create several, snapshots, run off the data set's end, the
+battery over eight steps) is tested on the twin backends; a building gateway serves one
+building whose time moves by itself, and the same contract tests read its current step.
+Field values reach the gateway through the mapping's scaled registers: comparisons with the
+boundary data allow the register resolution (0.01 °C for temperatures on Modbus).
 """
 
 from __future__ import annotations
 
 import base64
 import hashlib
+import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -26,6 +37,9 @@ from shared.building import Building, load_building
 from shared.clients.twin import TwinClient
 from shared.errors import Conflict, InvalidInput, NotFound
 from shared.schemas.gateway import ClockMode, Inputs, Quality, SimulationCreate, quality_names
+
+GATEWAYS = {"gateway-modbus": "modbus_tcp", "gateway-opcua": "opcua"}
+SPEED = 1800.0   # the gateway backends' clock: one 30-minute step per wall-clock second
 
 START = pd.Timestamp("2023-02-01T00:00:00Z")
 
@@ -56,9 +70,75 @@ def _user_fmu_mapping(building: Building) -> dict:
     return {"boundary": boundary, "inputs": inputs, "outputs": outputs}
 
 
-@pytest.fixture(params=["fmu", "fake", "mapped-fmu"], scope="module")
-def client(request, building, tmp_path_factory) -> Iterator[TwinClient]:
+@dataclass
+class Backend:
+    """One implementation under test, and what differs between a simulation and a building."""
+
+    kind: str
+    client: TwinClient
+    site: object | None = None     # the virtual site of a gateway backend
+
+    @property
+    def building_gateway(self) -> bool:
+        return self.kind in GATEWAYS
+
+    @property
+    def theta_tol(self) -> float:
+        """Resolution of a temperature as the field reports it [K]."""
+        return 0.005 + 1e-9 if self.kind == "gateway-modbus" else 1e-9
+
+    def sim(self) -> str:
+        """A simulation at its step 0 (twin), or the building (gateway)."""
+        return "building" if self.building_gateway else _create(self.client)
+
+    def done(self, sim: str) -> None:
+        if not self.building_gateway:
+            self.client.delete_simulation(sim)
+
+    def fresh_step(self, sim: str) -> int:
+        """The current step, its field values read and most of it still ahead (a building's
+        step runs by itself: wait for the next one unless 30–50 % of it have passed at most)."""
+        info = self.client.get_simulation(sim)
+        if not self.building_gateway:
+            return info.step
+        step_s = self.site.step_wall_s()
+        left = (self.site.clock.to_wall(info.next_step_utc) - _now()).total_seconds()
+        if left < 0.5 * step_s:
+            self.client.advance(sim, info.step)   # wait for the next boundary
+            time.sleep(0.3 * step_s)              # and for its values to be read
+            return info.step + 1
+        if left > 0.7 * step_s:
+            time.sleep(left - 0.7 * step_s)
+        return info.step
+
+    def advance(self, sim: str, k: int) -> int:
+        step = self.client.advance(sim, k).step
+        if self.building_gateway:
+            time.sleep(0.3 * self.site.step_wall_s())   # the field is read after the boundary
+        return step
+
+    @property
+    def auth(self) -> dict[str, str]:
+        return self.site.auth if self.building_gateway else {}
+
+
+def _now():
+    from datetime import UTC, datetime
+
+    return datetime.now(UTC)
+
+
+@pytest.fixture(params=["fmu", "fake", "mapped-fmu", *GATEWAYS], scope="module")
+def backend(request, building, tmp_path_factory) -> Iterator[Backend]:
     data_dir = tmp_path_factory.mktemp(f"twin-{request.param}")
+    if request.param in GATEWAYS:
+        from services.gateway.mapping import Protocol
+        from services.gateway.vbuilding.site import virtual_site
+
+        with virtual_site(building, Protocol(GATEWAYS[request.param]), data_dir, engine="fmu",
+                          start_utc=START.to_pydatetime(), speed=SPEED) as site:
+            yield Backend(request.param, site.client, site)
+        return
     if request.param == "mapped-fmu":
         fmu = assemble_fmu(building, data_dir / "user")
         mapping = data_dir / "mapping.yaml"
@@ -69,7 +149,19 @@ def client(request, building, tmp_path_factory) -> Iterator[TwinClient]:
         settings = TwinSettings(data_dir=data_dir, twin_engine=request.param)
     app = create_app(settings, boundary_source=SyntheticBoundarySource(building, seed=5))
     with TestClient(app) as http:
-        yield TwinClient(http=http)
+        yield Backend(request.param, TwinClient(http=http))
+
+
+@pytest.fixture
+def client(backend) -> TwinClient:
+    return backend.client
+
+
+@pytest.fixture
+def simulation_only(backend) -> None:
+    if backend.building_gateway:
+        pytest.skip("a building gateway serves one building on its own clock: no simulations "
+                    "to create, snapshot or step by hand")
 
 
 def _create(client: TwinClient, **kw) -> str:
@@ -98,31 +190,37 @@ def test_points_cover_inputs_and_measurements(client, building):
     assert all(p.description for p in pts.points)
 
 
-def test_step_cycle_measurement_inputs_advance(client, building):
-    sim = _create(client)
+def test_step_cycle_measurement_inputs_advance(backend, building):
+    client = backend.client
+    sim = backend.sim()
+    k = backend.fresh_step(sim)
+    t_k = START + pd.Timedelta(minutes=30) * k
     m0 = client.measurements(sim)
-    assert m0.step == 0 and m0.delivered is None
-    np.testing.assert_allclose(m0.theta_degc, building.initial_state.theta_degc)
-    frame = synthetic_frame(building, START, START + pd.Timedelta(hours=2), seed=5)
-    assert m0.theta_air_degc == pytest.approx(frame["theta_air_degc"].iloc[0])
-    client.put_inputs(sim, _inputs(building, 0))
-    assert client.advance(sim, 0).step == 1
+    assert m0.step == k
+    if not backend.building_gateway:
+        assert m0.delivered is None
+        np.testing.assert_allclose(m0.theta_degc, building.initial_state.theta_degc)
+    frame = synthetic_frame(building, t_k, t_k + pd.Timedelta(hours=2), seed=5)
+    assert m0.theta_air_degc == pytest.approx(frame["theta_air_degc"].iloc[0], abs=backend.theta_tol)
+    client.put_inputs(sim, _inputs(building, k))
+    assert backend.advance(sim, k) == k + 1
     m1 = client.measurements(sim)
-    assert m1.step == 1
-    assert m1.theta_air_degc == pytest.approx(frame["theta_air_degc"].iloc[1])  # boundary at k
+    assert m1.step == k + 1
+    assert m1.theta_air_degc == pytest.approx(frame["theta_air_degc"].iloc[1],   # boundary at k
+                                              abs=backend.theta_tol)
     d = m1.delivered
     assert d is not None and d.q_heat_kw == [30.0] * len(building.building_idx)
-    # DESIGN §2.2 balance with the delivered values and the boundary over step 0
+    # DESIGN §2.2 balance with the delivered values and the boundary over step k
     p0 = frame.iloc[0]
     balance = (d.p_grid_kw - d.p_bat_kw + d.p_chp_kw + sum(d.q_cool_kw) / building.plant.eer_cooling
                + p0["p_dem_kw"] + p0["p_pv_kw"])
-    assert balance == pytest.approx(0.0, abs=1e-9)
+    assert balance == pytest.approx(0.0, abs=1e-9 if not backend.building_gateway else 1e-3)
     q_chp = d.p_chp_kw / building.plant.c_cur
-    assert d.q_rad_kw == pytest.approx(max(sum(d.q_heat_kw) - q_chp, 0.0))
-    client.delete_simulation(sim)
+    assert d.q_rad_kw == pytest.approx(max(sum(d.q_heat_kw) - q_chp, 0.0), abs=1e-4)
+    backend.done(sim)
 
 
-def test_advance_is_idempotent_and_checks_the_step(client, building):
+def test_advance_is_idempotent_and_checks_the_step(client, building, simulation_only):
     sim = _create(client)
     with pytest.raises(Conflict):
         client.advance(sim, 0)  # no inputs for step 0
@@ -141,8 +239,33 @@ def test_advance_is_idempotent_and_checks_the_step(client, building):
     client.delete_simulation(sim)
 
 
+def test_real_time_advance_waits_for_the_boundary_and_checks_the_step(backend, building):
+    if not backend.building_gateway:
+        pytest.skip("the simulated clock's advance is tested above")
+    client = backend.client
+    k = backend.fresh_step("building")
+    info = client.get_simulation("building")
+    assert info.clock is ClockMode.real_time and info.speed == pytest.approx(SPEED)
+    assert info.next_step_utc == info.time_utc + pd.Timedelta(minutes=30)
+    client.put_inputs("building", _inputs(building, k))
+    client.put_inputs("building", _inputs(building, k))          # same content: no-op
+    with pytest.raises(Conflict):
+        client.put_inputs("building", _inputs(building, k, p_bat_kw=-5.0))
+    with pytest.raises(Conflict):
+        client.put_inputs("building", _inputs(building, k + 1))  # not the current step
+    with pytest.raises(Conflict):
+        client.advance("building", k + 3)                        # ahead of the clock
+    t0 = time.monotonic()
+    assert client.advance("building", k).step == k + 1           # waits for the boundary
+    assert time.monotonic() - t0 <= backend.site.step_wall_s() + 0.2
+    t1 = time.monotonic()
+    assert client.advance("building", k).step >= k + 1           # past: answered at once
+    assert time.monotonic() - t1 < 0.2
+
+
 @pytest.mark.parametrize("case", ["heat_high", "cool_positive", "bat", "chp", "length"])
-def test_bad_inputs_are_422_naming_the_point_and_change_nothing(client, building, case):
+def test_bad_inputs_are_422_naming_the_point_and_change_nothing(backend, building, case):
+    client = backend.client
     nb, n = len(building.building_idx), building.n_zones
     first = building.zone_names[building.building_idx[0]]
     change, point = {
@@ -152,45 +275,56 @@ def test_bad_inputs_are_422_naming_the_point_and_change_nothing(client, building
         "chp": ({"p_chp_kw": -1.0}, "p_chp_kw"),
         "length": ({"q_heat_kw": [0.0] * (nb + 1)}, "q_heat_kw"),
     }[case]
-    sim = _create(client)
+    sim = backend.sim()
+    k = backend.fresh_step(sim)
+    before = client.get_simulation(sim).inputs_set
     with pytest.raises(InvalidInput) as err:
-        client.put_inputs(sim, _inputs(building, 0, **change))
+        client.put_inputs(sim, _inputs(building, k, **change))
     assert point in str(err.value)
-    assert client.get_simulation(sim).inputs_set is False
-    client.delete_simulation(sim)
+    after = client.get_simulation(sim)
+    assert after.inputs_set is before or after.step != k
+    backend.done(sim)
 
 
-def test_raw_http_rejects_nan_unknown_fields_and_bad_ids(client, building):
-    sim = _create(client)
+def test_raw_http_rejects_nan_unknown_fields_and_bad_ids(backend, building):
+    client = backend.client
+    sim = backend.sim()
+    k = backend.fresh_step(sim)
+    before = client.get_simulation(sim).inputs_set
     http = client._http
-    body = _inputs(building, 0).model_dump()
+    body = _inputs(building, k).model_dump()
+    headers = {"Content-Type": "application/json", **backend.auth}
     for bad in ('{"step": 0, "q_heat_kw": [NaN], "q_cool_kw": [], "p_bat_kw": 0, "p_chp_kw": 0}',
                 str(body | {"extra": 1}).replace("'", '"'),
                 "not json"):
-        r = http.put(f"/simulations/{sim}/inputs", content=bad,
-                     headers={"Content-Type": "application/json"})
+        r = http.put(f"/simulations/{sim}/inputs", content=bad, headers=headers)
         assert r.status_code == 422, bad
         assert r.headers["content-type"].startswith("application/problem+json")
-    assert http.get("/simulations/..%2F/measurements").status_code in (404, 422)
-    assert http.get(f"/simulations/{sim}/forecast", params={"horizon": 0}).status_code == 422
-    assert client.get_simulation(sim).inputs_set is False
-    client.delete_simulation(sim)
+    assert http.get("/simulations/..%2F/measurements", headers=backend.auth).status_code in (404, 422)
+    assert http.get(f"/simulations/{sim}/forecast", params={"horizon": 0},
+                    headers=backend.auth).status_code == 422
+    after = client.get_simulation(sim)
+    assert after.inputs_set is before or after.step != k
+    backend.done(sim)
 
 
-def test_forecast_is_perfect_with_past_ambient(client, building):
-    sim = _create(client)
+def test_forecast_is_perfect_with_past_ambient(backend, building):
+    client = backend.client
+    sim = backend.sim()
+    k = backend.fresh_step(sim)
     fc = client.forecast(sim, 48)
-    frame = synthetic_frame(building, START - pd.Timedelta(hours=1), START + pd.Timedelta(days=1),
+    t_k = START + pd.Timedelta(minutes=30) * fc.start_step
+    frame = synthetic_frame(building, t_k - pd.Timedelta(hours=1), t_k + pd.Timedelta(days=1),
                             seed=5)
     np.testing.assert_allclose(fc.theta_air_degc, frame["theta_air_degc"].iloc[2:50])
     np.testing.assert_allclose(fc.theta_air_past_degc, frame["theta_air_degc"].iloc[0:2])
     np.testing.assert_allclose(fc.p_dem_kw, frame["p_dem_kw"].iloc[2:50])
     np.testing.assert_allclose(np.asarray(fc.p_server_kw)[:, 1], frame["p_server_2_kw"].iloc[2:50])
-    assert fc.start_step == 0 and len(fc.time_utc) == 48
-    client.delete_simulation(sim)
+    assert fc.start_step in (k, k + 1) and len(fc.time_utc) == 48 and fc.time_utc[0] == t_k
+    backend.done(sim)
 
 
-def test_snapshot_restore_and_resume(client, building):
+def test_snapshot_restore_and_resume(client, building, simulation_only):
     sim = _create(client, sensor_noise_sigma_k=0.05, seed=9)
     for k in range(3):
         client.put_inputs(sim, _inputs(building, k))
@@ -258,7 +392,7 @@ def test_writes_need_the_token_when_one_is_set(building, tmp_path):
         assert _create(client)
 
 
-def test_simulations_side_by_side_are_independent(client, building):
+def test_simulations_side_by_side_are_independent(client, building, simulation_only):
     a, b = _create(client), _create(client)
     assert {a, b} <= {s.id for s in client.list_simulations()}
     nb = len(building.building_idx)
@@ -273,7 +407,7 @@ def test_simulations_side_by_side_are_independent(client, building):
     client.delete_simulation(b)
 
 
-def test_battery_respects_its_energy_limits(client, building):
+def test_battery_respects_its_energy_limits(client, building, simulation_only):
     sim = _create(client)
     p = building.plant
     for k in range(8):
@@ -290,38 +424,71 @@ def test_unknown_simulation_is_404(client):
         client.measurements("nosuchsim")
 
 
-def test_measurements_carry_a_quality_per_point(client, building):
-    sim = _create(client)
+def test_measurements_carry_a_quality_per_point(backend, building):
+    client = backend.client
+    sim = backend.sim()
     names = quality_names(client.points())
     m0 = client.measurements(sim)
-    # before the first step nothing was delivered: no delivered.* / over-the-step points
-    assert list(m0.quality) == [n for n in names if not n.startswith("delivered.")]
-    assert m0.not_good() == {}
-    assert all(q.source_time_utc == m0.time_utc for q in m0.quality.values())
-    client.put_inputs(sim, _inputs(building, 0))
-    client.advance(sim, 0)
-    m1 = client.measurements(sim)
-    assert list(m1.quality) == names
-    assert {q.quality for q in m1.quality.values()} == {Quality.good}
-    assert m1.quality_of(f"theta_degc[{building.zone_names[0]}]") is Quality.good
-    assert m1.quality_of("no-such-point") is Quality.good   # not listed: good
-    info = client.get_simulation(sim)
-    assert info.clock is ClockMode.simulated and info.next_step_utc is None
-    client.delete_simulation(sim)
+    if backend.building_gateway:
+        assert list(m0.quality) == names                    # every point, delivered included
+        assert m0.not_good() == {}
+        assert all(q.source_time_utc is not None and q.receive_time_utc is not None
+                   for q in m0.quality.values())
+    else:
+        # before the first step nothing was delivered: no delivered.* points
+        assert list(m0.quality) == [n for n in names if not n.startswith("delivered.")]
+        assert m0.not_good() == {}
+        assert all(q.source_time_utc == m0.time_utc for q in m0.quality.values())
+        client.put_inputs(sim, _inputs(building, 0))
+        client.advance(sim, 0)
+        m1 = client.measurements(sim)
+        assert list(m1.quality) == names
+        assert {q.quality for q in m1.quality.values()} == {Quality.good}
+        info = client.get_simulation(sim)
+        assert info.clock is ClockMode.simulated and info.next_step_utc is None
+    assert m0.quality_of(f"theta_degc[{building.zone_names[0]}]") is Quality.good
+    assert m0.quality_of("no-such-point") is Quality.good   # not listed: good
+    backend.done(sim)
 
 
-def test_observation_is_measurement_and_forecast_of_one_step(client, building):
-    sim = _create(client)
-    client.put_inputs(sim, _inputs(building, 0))
-    client.advance(sim, 0)
+def test_observation_is_measurement_and_forecast_of_one_step(backend, building):
+    client = backend.client
+    sim = backend.sim()
+    if not backend.building_gateway:
+        client.put_inputs(sim, _inputs(building, 0))
+        client.advance(sim, 0)
+    k = backend.fresh_step(sim)
     obs = client.observation(sim, 24)
-    assert obs.measurement == client.measurements(sim)
+    assert obs.forecast.start_step == obs.measurement.step == k
     assert obs.forecast == client.forecast(sim, 24)
-    assert obs.forecast.start_step == obs.measurement.step == 1
+    m = client.measurements(sim)
+    if backend.building_gateway:   # the field is read continuously: the same step and points
+        assert m.step == k and list(m.quality) == list(obs.measurement.quality)
+    else:
+        assert m == obs.measurement
     http = client._http
     for bad in (0, 10**6):
-        r = http.get(f"/simulations/{sim}/observation", params={"horizon": bad})
+        r = http.get(f"/simulations/{sim}/observation", params={"horizon": bad},
+                     headers=backend.auth)
         assert r.status_code == 422
     with pytest.raises(NotFound):
         client.observation("nosuchsim", 48)
-    client.delete_simulation(sim)
+    backend.done(sim)
+
+
+def test_reads_need_the_token_on_a_building_gateway(backend):
+    if not backend.building_gateway:
+        pytest.skip("the twin authenticates writes only (DESIGN §7)")
+    http = backend.client._http
+    assert http.get("/points").status_code == 401
+    assert http.get("/simulations/building/measurements").status_code == 401
+    assert http.put("/simulations/building/inputs", json={}).status_code == 401
+    assert http.get("/points", headers=backend.auth).status_code == 200
+
+
+def test_a_building_gateway_creates_no_simulations(backend):
+    if not backend.building_gateway:
+        pytest.skip("a twin creates simulations")
+    assert [s.id for s in backend.client.list_simulations()] == ["building"]
+    with pytest.raises(Conflict):
+        _create(backend.client)
