@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from shared.errors import NotFound
-from shared.schemas.datastore import Run, StepRecord
+from shared.schemas.datastore import Run, RunCreate, StepRecord
 from shared.schemas.estimator import Prediction, PredictRequest
 from shared.schemas.gateway import Forecast, Inputs, Measurement, Observation
 
@@ -63,6 +63,9 @@ class RecorderAdapter:
 
     def last_step(self, run_id: str) -> int | None:
         return self.client.run_status(run_id).last_step
+
+    def create_run(self, body: RunCreate) -> Run:
+        return self.client.create_run(body)
 
 
 @dataclass

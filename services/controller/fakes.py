@@ -21,7 +21,7 @@ from shared.model import (
     stack_disturbances,
     stack_inputs,
 )
-from shared.schemas.datastore import Run, StepRecord
+from shared.schemas.datastore import Run, RunCreate, StepRecord
 from shared.schemas.estimator import Prediction, PredictRequest
 from shared.schemas.gateway import (
     Delivered,
@@ -212,3 +212,9 @@ class FakeRecorder:
     def last_step(self, run_id: str) -> int | None:
         steps = self.steps.get(run_id) or {}
         return max(steps) if steps else None
+
+    def create_run(self, body: RunCreate) -> Run:
+        run = self.runs.get(body.run_id or "")
+        if run is None:
+            run = self.add_run(body.run_id or "run", scenario=body.scenario, year=body.year)
+        return run

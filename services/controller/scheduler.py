@@ -6,7 +6,8 @@ the site clock (``shared/clock.py``): the wall clock at a site, an accelerated o
 a virtual building — ``now`` and ``wait`` are then in simulated time. After a restart the scheduler reads the last
 recorded step from the datastore and runs the step that is due now — a real gateway only
 measures the present, so steps missed while down cannot be replayed; they are counted and
-logged as skipped. Two cycles for the same step never run: one lock in this process, the
+logged as skipped. The run is created in the datastore on the first tick if it does not exist
+(scenario ``site``). Two cycles for the same step never run: one lock in this process, the
 datastore's last step, and the controller's replay of an already recorded step.
 """
 
@@ -80,6 +81,7 @@ class CycleScheduler:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._run_checked = False
 
     def due_step(self, now: datetime) -> int:
         return int(((now - self.start_utc).total_seconds() - self.offset_s) // self.step_s)
@@ -100,6 +102,7 @@ class CycleScheduler:
                 return TickOutcome(due, None, 0)
             recorder = self.controller.recorder
             try:
+                self._ensure_run()
                 last = recorder.last_step(self.run_id) if recorder is not None else None
             except EmsError as exc:   # datastore down, or the run not created yet
                 log.error("scheduled cycle %d: the run's last step is unknown: %s", due, exc)
@@ -120,6 +123,24 @@ class CycleScheduler:
             return TickOutcome(due, result, skipped)
         finally:
             self._lock.release()
+
+    def _ensure_run(self) -> None:
+        """Create the scheduled run in the datastore on the first tick if it does not exist."""
+        recorder = self.controller.recorder
+        if self._run_checked or recorder is None:
+            return
+        if recorder.get_run(self.run_id) is None and hasattr(recorder, "create_run"):
+            from shared.schemas.datastore import RunCreate
+            from shared.service import CODE_VERSION
+
+            b = self.controller.building
+            recorder.create_run(RunCreate(
+                run_id=self.run_id, scenario="site", year=self.start_utc.year,
+                dataset="site", building_fingerprint=b.fingerprint(), code_version=CODE_VERSION,
+                config={"kind": "scheduled", "start_utc": self.start_utc.isoformat(),
+                        "simulation_id": self.simulation_id}))
+            log.info("created run %s in the datastore", self.run_id)
+        self._run_checked = True
 
     def run_forever(self) -> None:
         while not self._stop.is_set():

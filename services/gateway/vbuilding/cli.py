@@ -177,3 +177,8 @@ def register(app: typer.Typer) -> None:
     """Add ``ems vbuilding`` (and ``ems building-demo``) to the ``ems`` app."""
     app.command(help="Serve the twin as a virtual building over Modbus TCP or OPC UA "
                      "(a PLC with watchdog and local thermostat; fault injection).")(vbuilding)
+    from services.gateway.vbuilding.demo import building_demo
+
+    app.command("building-demo", help="Run a building on an accelerated clock: virtual "
+                "building, gateway and controller; a summary (cycles, degraded cycles, "
+                "tracking RMSE, writes).")(building_demo)

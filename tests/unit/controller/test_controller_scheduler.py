@@ -156,3 +156,15 @@ def test_the_site_clock_drives_it_in_simulated_time() -> None:
     clock.wait(left, stop)                     # 20 simulated minutes take 2/3 s of wall clock
     assert 0.5 <= time.monotonic() - t0 < 1.5
     assert sched.due_step(clock.now()) == 1
+
+
+def test_the_scheduled_run_is_created_when_missing() -> None:
+    b = load_building()
+    clock = FakeClock(START + timedelta(minutes=10))
+    gw = RealBuilding(b, clock)
+    rec = FakeRecorder()
+    sched = CycleScheduler(Controller(b, gw, None, rec, pool=OcpPool(b), horizon_steps=6),
+                           run_id="site-run", simulation_id="building", start_utc=START,
+                           clock=clock)
+    assert sched.tick().ran is not None
+    assert "site-run" in rec.runs and sorted(rec.steps["site-run"]) == [0]
