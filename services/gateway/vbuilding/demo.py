@@ -37,7 +37,7 @@ from zoneinfo import ZoneInfo
 import typer
 
 STEP_S = 1800
-LEAD_S = 25.0           # wall seconds between starting the processes and step 0
+LEAD_S = 30.0           # wall seconds between starting the processes and step 0
 OFFSET_FRACTION = 0.3   # a cycle runs this far into its step (the field is read meanwhile)
 
 
@@ -137,7 +137,7 @@ def summarize(records: list[Any], building: Any, n_steps: int) -> dict[str, Any]
     from services.controller.cycle import HELD_SINCE_KEY, RELEASED_KEY, STATE_NOT_GOOD_KEY
     from services.orchestrator.metrics import tracking_rmse
 
-    recs = [r for r in records if r.step < n_steps]
+    recs = [r for r in records if 0 <= r.step < n_steps]
     reasons: dict[str, int] = {}
     for r in recs:
         for flag in r.degraded:
@@ -239,16 +239,6 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                                   "--start", start.isoformat(), "--data-dir", str(data_dir)],
                     {**common, **clock_env}, log_dir, f"http://127.0.0.1:{p_ctrl}")
         procs.append(vb)
-        # the controller's scheduler waits for step 0 by itself: start it meanwhile
-        ctl = _spawn("controller", _uvicorn("services.controller.app:create_app", p_ctl),
-                     {**common, **clock_env, "EMS_GATEWAY_URL": f"http://127.0.0.1:{p_gw}",
-                      "EMS_SCHEDULE_ENABLED": "true", "EMS_SCHEDULE_RUN_ID": run_id,
-                      "EMS_SCHEDULE_SIMULATION_ID": "building",
-                      "EMS_SCHEDULE_START_UTC": start.isoformat(),
-                      "EMS_SCHEDULE_OFFSET_S": repr(OFFSET_FRACTION * STEP_S),
-                      "EMS_SCHEDULE_RETRY_S": repr(max(60.0, 0.05 * speed))},
-                     log_dir, f"http://127.0.0.1:{p_ctl}")
-        procs.append(ctl)
         _wait_http(vb, "/state", 90)
         gw_env = {**common, **clock_env, "EMS_GATEWAY_MAPPING_FILE": str(mapping_file),
                   "EMS_GATEWAY_START_UTC": start.isoformat(),
@@ -257,22 +247,36 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
         gw_cmd = _uvicorn("services.gateway.app:create_app", p_gw)
         gw = _spawn("gateway", gw_cmd, gw_env, log_dir, f"http://127.0.0.1:{p_gw}")
         procs.append(gw)
+        count_from = start   # the gateway's (and the scheduler's) step 0
         try:
             _wait_http(gw, "/health", 60)
         except RuntimeError:
             if "lies in the future" not in _tail(gw.log, 40):
                 raise
-            # a gateway that refuses a step 0 in its clock's future starts at step 0
+            # A gateway that refuses a step 0 in its clock's future counts its steps from a
+            # day earlier; the cycles before the run's start (the building waits at its
+            # initial state until then) are left out of the summary.
             procs.remove(gw)
-            clock.sleep_until(start + timedelta(seconds=0.01 * STEP_S))
+            count_from = start - timedelta(days=1)
+            gw_env["EMS_GATEWAY_START_UTC"] = count_from.isoformat()
             gw = _spawn("gateway", gw_cmd, gw_env, log_dir, f"http://127.0.0.1:{p_gw}")
             procs.append(gw)
             _wait_http(gw, "/health", 60)
+        ctl = _spawn("controller", _uvicorn("services.controller.app:create_app", p_ctl),
+                     {**common, **clock_env, "EMS_GATEWAY_URL": gw.url,
+                      "EMS_SCHEDULE_ENABLED": "true", "EMS_SCHEDULE_RUN_ID": run_id,
+                      "EMS_SCHEDULE_SIMULATION_ID": "building",
+                      "EMS_SCHEDULE_START_UTC": count_from.isoformat(),
+                      "EMS_SCHEDULE_OFFSET_S": repr(OFFSET_FRACTION * STEP_S),
+                      "EMS_SCHEDULE_RETRY_S": repr(max(60.0, 0.05 * speed))},
+                     log_dir, f"http://127.0.0.1:{p_ctl}")
+        procs.append(ctl)
         _wait_http(ctl, "/health", 90)
+        first_step = round((start - count_from).total_seconds() / STEP_S)
         if datetime.now(UTC) > clock.to_wall(start):
             late = (datetime.now(UTC) - clock.to_wall(start)).total_seconds()
-            typer.echo(f"note: the gateway came up {late:.1f} s (wall) after step 0 began "
-                       f"({late / step_wall_s:.2f} steps)", err=True)
+            typer.echo(f"note: the services came up {late:.1f} s (wall) after the first step "
+                       f"began ({late / step_wall_s:.2f} steps)", err=True)
         # the run: n steps of the site clock, then one more cycle offset to record the last one
         end = start + timedelta(seconds=STEP_S * n_steps)
         deadline = clock.to_wall(end) + timedelta(seconds=30 + 2 * step_wall_s)
@@ -281,14 +285,17 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                 if not p.alive():
                     raise RuntimeError(f"{p.name} died; see {p.log}:\n{_tail(p.log)}")
             last = store.run_status(run_id).last_step
-            if last is not None and last >= n_steps - 1:
+            if last is not None and last >= first_step + n_steps - 1:
                 break
             time.sleep(min(1.0, step_wall_s / 2))
         plc = _json_get(vb.url + "/state")
         ctl.stop()
         gw.stop()
-        records = store.read_steps(run_id)
-        writes = len(store.read_audit(action="write", limit=100_000))
+        records = [r.model_copy(update={"step": r.step - first_step})
+                   for r in store.read_steps(run_id, start_utc=start)]
+        writes = len(store.read_audit(action="write", limit=100_000,   # wall-clock times
+                                      start_utc=clock.to_wall(start),
+                                      end_utc=clock.to_wall(end)))
         vb.stop()
         s = summarize(records, building, n_steps)
         summary = Summary(run_id=run_id, protocol=protocol, speed=speed, hours=hours,
