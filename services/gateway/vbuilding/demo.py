@@ -304,7 +304,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                           wall_s=round(time.monotonic() - t_wall0, 1), **s)
         if compare:
             summary.compare = _compare(store, common, log_dir, ds.url, building, start, n_steps,
-                                       year, dataset, data_dir)
+                                       year, dataset, data_dir, demo_dir / "sil")
         store.close()
         (demo_dir / "summary.json").write_text(json.dumps(asdict(summary), indent=2))
         return summary
@@ -324,7 +324,7 @@ def _json_get(url: str) -> dict[str, Any]:
 
 def _compare(store: Any, common: dict[str, str], log_dir: Path, datastore_url: str,
              building: Any, start: datetime, n_steps: int, year: int, dataset: str,
-             data_dir: Path) -> dict[str, Any]:
+             data_dir: Path, state_dir: Path) -> dict[str, Any]:
     """The same period through the SiL loop: ``ems run --scenario S0 --days … --warmup-days 0``."""
     from services.orchestrator.processes import free_ports
     from services.orchestrator.runner import RunDriver, RunOptions, StackClients
@@ -350,7 +350,7 @@ def _compare(store: Any, common: dict[str, str], log_dir: Path, datastore_url: s
             "datastore_url": datastore_url, "estimator_url": common["EMS_ESTIMATOR_URL"]})
         clients = StackClients.from_settings(settings)
         t0 = time.monotonic()
-        run = RunDriver(clients, building, data_dir / "building-demo" / "sil", options=options,
+        run = RunDriver(clients, building, state_dir, options=options,   # a fresh run
                         snapshot_every=10_000).run(spec)
         wall = time.monotonic() - t0
         clients.close()
