@@ -65,7 +65,8 @@ class _BlackHole:
             for w in self._writers:
                 w.close()
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._server.wait_closed(), 1.0)
+                async with asyncio.timeout(1.0):
+                    await self._server.wait_closed()
         self._server = None
         self._writers = []
 

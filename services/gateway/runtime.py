@@ -227,6 +227,7 @@ class FieldRuntime:
         self._points = {p.id: p for p in mapping.points}
         self._alive = {p.device: p for p in mapping.of_kind(PointKind.alive_counter)}
         self.started = False
+        self._stopping = False
 
     # --- life cycle ------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -234,17 +235,22 @@ class FieldRuntime:
         if self.started:
             return
         self.started = True
+        self._stopping = False
         for d in self.mapping.devices:
             self._tasks.append(asyncio.create_task(self._poll(d), name=f"poll-{d.id}"))
         self._tasks.append(asyncio.create_task(self._loop(), name="setpoint-loop"))
 
     async def stop(self, *, fall_back: bool = True) -> None:
         """Stop; with ``fall_back`` every set-point still leased runs its fallback first."""
-        for t in self._tasks:
-            t.cancel()
+        self._stopping = True          # the loops also end by themselves at their next turn
+        pending = set(self._tasks)
+        while pending:
+            for t in pending:
+                t.cancel()
+            _, pending = await asyncio.wait(pending, timeout=1.0)
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
+                t.result()
         self._tasks = []
         if fall_back:
             now = self._mono()
@@ -278,7 +284,7 @@ class FieldRuntime:
         drv = self.drivers[device.id]
         st = self.devices[device.id]
         points = self._readable(device.id)
-        while True:
+        while not self._stopping:
             if not st.connected:
                 try:
                     async with self._lock(device.id):
@@ -638,7 +644,7 @@ class FieldRuntime:
 
     async def _loop(self) -> None:
         next_beat = self._mono()
-        while True:
+        while not self._stopping:
             try:
                 if self._mono() >= next_beat and await self.beat():
                     next_beat = self._mono() + self.mapping.heartbeat_period_s

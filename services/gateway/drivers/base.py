@@ -81,7 +81,10 @@ class Driver(abc.ABC):
         """Run ``aw`` within :attr:`call_timeout_s`; failures become :class:`DeviceUnavailable`."""
         self._health.requests += 1
         try:
-            result = await asyncio.wait_for(aw, self.call_timeout_s)
+            # asyncio.timeout, not wait_for: wait_for of Python 3.11 can swallow a
+            # cancellation that arrives as the call completes, and a poller would never stop
+            async with asyncio.timeout(self.call_timeout_s):
+                result = await aw
         except TimeoutError:
             self._failed(f"{what}: no answer within {self.call_timeout_s:.2f} s")
             raise DeviceUnavailable(self._health.last_error) from None

@@ -98,7 +98,8 @@ class OpcuaDriver(Driver):
     @staticmethod
     async def _quiet_disconnect(client: Client) -> None:
         try:
-            await asyncio.wait_for(client.disconnect(), 0.5)
+            async with asyncio.timeout(0.5):
+                await client.disconnect()
         except Exception:   # the connection is broken already: drop the socket
             with contextlib.suppress(Exception):
                 client.disconnect_socket()
