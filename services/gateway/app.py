@@ -178,9 +178,12 @@ class BuildingGateway:
         start = settings.gateway_start_utc or now.replace(hour=0, minute=0, second=0,
                                                           microsecond=0)
         start = start.astimezone(UTC)
-        if start > now:
-            raise InvalidInput(f"EMS_GATEWAY_START_UTC {start.isoformat()} lies in the future "
-                               f"of the site clock ({now.isoformat()})", field="gateway_start_utc")
+        # a start in the future is allowed (a run that begins when everything is up): the
+        # step count is negative until then; StepIndex goes down to −100 000
+        if (start - now).total_seconds() > 99_999 * self.ts:
+            raise InvalidInput(f"EMS_GATEWAY_START_UTC {start.isoformat()} lies more than "
+                               f"99 999 steps in the future of the site clock "
+                               f"({now.isoformat()})", field="gateway_start_utc")
         self.start_utc = start
         self._inputs: _InputsState | None = None
         _, delivered = measurement_names(building)

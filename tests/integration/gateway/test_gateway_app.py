@@ -294,3 +294,22 @@ def _self_signed(tmp_path: Path) -> tuple[Path, Path]:
                                     serialization.PrivateFormat.PKCS8,
                                     serialization.NoEncryption()))
     return c, k
+
+
+def test_a_start_in_the_future_counts_negative_steps() -> None:
+    m = fast_mapping(Protocol.modbus_tcp)
+    clock = SiteClock.accelerated(1800.0, SIM_EPOCH - dt.timedelta(seconds=3 * 1800 + 900))
+    app = create_app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
+                     drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
+                     forecast=PersistenceForecast(_building()))
+    with TestClient(app) as tc:
+        sim = tc.get("/simulations/building", headers=AUTH).json()
+        assert sim["step"] in (-4, -3, -2)           # 3.5 steps before step 0, one per second
+        assert sim["time_utc"] == (SIM_EPOCH + dt.timedelta(seconds=1800 * sim["step"])) \
+            .isoformat().replace("+00:00", "Z")
+    far = create_app(_settings(gateway_start_utc=dt.datetime(2999, 1, 1, tzinfo=dt.UTC)),
+                     mapping=m, clock=clock,
+                     drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
+                     forecast=PersistenceForecast(_building()))
+    with pytest.raises(Exception, match="99 999 steps in the future"), TestClient(far):
+        pass
