@@ -164,6 +164,8 @@ def building_demo(
         help="then run the same period through the SiL loop (S0, twin) and compare")] = False,
     data_dir: Annotated[Path | None, typer.Option("--data-dir",
                                                   help="data directory (default EMS_DATA_DIR)")] = None,
+    lead: Annotated[float, typer.Option(
+        min=5, max=600, help="wall seconds from starting the services to the first step")] = LEAD_S,
 ) -> None:
     """Run a building on an accelerated clock: the virtual building (twin FMU behind Modbus TCP
     or OPC UA), the gateway and the controller's wall-clock scheduler; print a summary."""
@@ -172,7 +174,7 @@ def building_demo(
         raise typer.Exit(2)
     try:
         summary = run_demo(protocol=protocol, hours=hours, speed=speed, day=start,
-                           dataset=dataset, compare=compare, data_dir=data_dir)
+                           dataset=dataset, compare=compare, data_dir=data_dir, lead_s=lead)
     except RuntimeError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -180,7 +182,7 @@ def building_demo(
 
 
 def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: str,
-             compare: bool, data_dir: Path | None) -> Summary:
+             compare: bool, data_dir: Path | None, lead_s: float = LEAD_S) -> Summary:
     from services.orchestrator.processes import free_ports
     from shared.boundary.store import load_span
     from shared.building import load_building
@@ -226,7 +228,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
             building_fingerprint=building.fingerprint(), code_version=CODE_VERSION,
             config={"kind": "building-demo", "protocol": protocol, "speed": speed,
                     "start_utc": start.isoformat(), "n_steps": n_steps}))
-        clock = SiteClock(speed=speed, wall_epoch_utc=datetime.now(UTC) + timedelta(seconds=LEAD_S),
+        clock = SiteClock(speed=speed, wall_epoch_utc=datetime.now(UTC) + timedelta(seconds=lead_s),
                           sim_epoch_utc=start)
         clock_env = clock.settings().environment()
         mapping_file = demo_dir / "mapping.yaml"

@@ -1,0 +1,19 @@
+"""`ems building-demo` end to end: every process started, cycles on the wall clock, a summary."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.gateway.vbuilding.demo import run_demo
+
+
+@pytest.mark.slow
+def test_building_demo_runs_two_hours_over_modbus(tmp_path):
+    s = run_demo(protocol="modbus", hours=2.0, speed=900.0, day="2023-01-16",
+                 dataset="synthetic-seed42", compare=False, data_dir=tmp_path, lead_s=15.0)
+    assert s.steps_expected == 4 and s.cycles == 4
+    assert s.released_cycles == 0 and s.held_cycles == 0
+    assert s.writes >= 4 * 18                   # every set-point of every cycle, audited
+    assert s.plc_steps_local == 0               # the building never fell back
+    assert 0.0 < s.rmse_k < 5.0 and s.rmse_steps == 4
+    assert (tmp_path / "building-demo" / s.run_id / "summary.json").exists()
