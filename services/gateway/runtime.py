@@ -228,6 +228,7 @@ class FieldRuntime:
         self._alive = {p.device: p for p in mapping.of_kind(PointKind.alive_counter)}
         self.started = False
         self._stopping = False
+        self._wake: asyncio.Event = asyncio.Event()
 
     # --- life cycle ------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -236,32 +237,52 @@ class FieldRuntime:
             return
         self.started = True
         self._stopping = False
+        self._wake = asyncio.Event()
         for d in self.mapping.devices:
             self._tasks.append(asyncio.create_task(self._poll(d), name=f"poll-{d.id}"))
         self._tasks.append(asyncio.create_task(self._loop(), name="setpoint-loop"))
 
     async def stop(self, *, fall_back: bool = True) -> None:
         """Stop; with ``fall_back`` every set-point still leased runs its fallback first."""
-        self._stopping = True          # the loops also end by themselves at their next turn
-        pending = set(self._tasks)
-        while pending:
-            for t in pending:
+        self._stopping = True          # the loops end by themselves at their next turn
+        self._wake.set()
+        grace = max((d.call_timeout_s for d in self.drivers.values()), default=1.0) + 0.5
+        running: set[asyncio.Task[None]] = set(self._tasks)
+        if running:
+            _, running = await asyncio.wait(running, timeout=grace)
+        while running:                 # a call that outlasts its own bound: cancelled
+            for t in running:
                 t.cancel()
-            _, pending = await asyncio.wait(pending, timeout=1.0)
+            _, running = await asyncio.wait(running, timeout=1.0)
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 t.result()
         self._tasks = []
         if fall_back:
-            now = self._mono()
-            for pid, st in self.setpoints.items():
-                if not st.fallback_done:
+            # a connection may have broken meanwhile: a fallback that fails is tried once
+            # more on a fresh connection
+            for attempt in range(2):
+                pending = [pid for pid, st in self.setpoints.items() if not st.fallback_done]
+                if not pending:
+                    break
+                if attempt:
+                    for dev in dict.fromkeys(self._points[pid].device for pid in pending):
+                        with contextlib.suppress(Exception):
+                            await self.drivers[dev].connect()
+                now = self._mono()
+                for pid in pending:
                     with contextlib.suppress(Exception):
                         await self._fallback(self._points[pid], now, reason="gateway stopping")
         for drv in self.drivers.values():
             with contextlib.suppress(Exception):
                 await drv.close()
         self.started = False
+
+    async def _pause(self, seconds: float) -> None:
+        """Sleep ``seconds``, or less when :meth:`stop` is called."""
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(seconds):
+                await self._wake.wait()
 
     def _lock(self, device_id: str) -> asyncio.Lock:
         lock = self._locks.get(device_id)
@@ -294,7 +315,7 @@ class FieldRuntime:
                     delay = self.backoff_s(st.attempts, device)
                     st.attempts += 1
                     st.next_retry_s = delay
-                    await asyncio.sleep(delay)
+                    await self._pause(delay)
                     continue
                 # the backoff resets on the first good read, not on the connect: a device
                 # that accepts connections and never answers is not asked ever faster
@@ -312,11 +333,11 @@ class FieldRuntime:
                 delay = self.backoff_s(st.attempts, device)
                 st.attempts += 1
                 st.next_retry_s = delay
-                await asyncio.sleep(delay)
+                await self._pause(delay)
                 continue
             st.attempts, st.next_retry_s = 0, None
             self.ingest(device, readings)
-            await asyncio.sleep(max(device.scan_period_s - (self._mono() - t0), 0.0))
+            await self._pause(max(device.scan_period_s - (self._mono() - t0), 0.0))
 
     def _device_down(self, device: Device, message: str) -> None:
         st = self.devices[device.id]
@@ -651,4 +672,4 @@ class FieldRuntime:
                 await self.tick()
             except Exception:   # the loop must survive anything a device does
                 log.exception("set-point loop")
-            await asyncio.sleep(self.tick_s)
+            await self._pause(self.tick_s)

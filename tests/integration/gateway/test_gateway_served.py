@@ -170,7 +170,8 @@ def test_served_gateway_audit_reaches_the_datastore(loop: LoopThread, tmp_path: 
         records = ds_client.read_audit(gateway="offenbach-industrial")
         actions = [r.action for r in records]
         assert actions[0] == "enable" and actions.count("write") >= 19
-        assert "fallback_clear_enable" in actions and actions.count("fallback_safe_value") == 2
+        done = [r for r in records if r.action.startswith("fallback_") and r.confirmed]
+        assert sorted(r.point for r in done) == ["enable", "p_bat_kw", "p_chp_kw"]
         chp = [r for r in records if r.point == "p_chp_kw" and r.action == "write"]
         assert chp[0].written == 100.0 and chp[0].confirmed
     finally:
