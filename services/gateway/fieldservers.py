@@ -4,7 +4,7 @@ benchmark.
 
 A server holds one raw value per point of one device and lets the caller play the faults of a
 real site: :meth:`~FieldServer.stop` (the process dies: connections close, the port refuses),
-:meth:`~FieldServer.hang` (the port accepts connections and never answers),
+:meth:`~FieldServer.hang` (connections stay open and requests are never answered),
 :meth:`~FieldServer.start` again after a stop (with ``zeros=True`` every value is 0, as a
 device restarted without its configuration), and :meth:`~FieldServer.freeze` (values and the
 alive counter stop changing). The alive counter, if the mapping has one, counts up every
@@ -167,8 +167,9 @@ class FieldServer(abc.ABC):
         self.running = False
 
     async def hang(self) -> None:
-        """The device hangs: its port accepts connections and never answers (open
-        connections are closed; the Modbus server keeps them open and stops answering)."""
+        """The device hangs: its port accepts connections and never answers (this base
+        version closes the open connections; the Modbus and OPC UA servers keep them open
+        and stop answering)."""
         await self.stop()
         self._hole = _BlackHole(self.host, self.port)
         await self._hole.start()
@@ -317,8 +318,27 @@ class OpcuaPointServer(FieldServer):
             raise ValueError(f"device {device_id!r} is not an OPC UA device")
         self._server: Any = None
         self._nodes: dict[str, Any] = {}
-        self._sync: asyncio.Task[None] | None = None
-        self._pending: dict[str, float] = {}
+
+    async def hang(self) -> None:
+        """The server hangs with its connections open: every request that arrives (on open
+        connections and new ones) is swallowed, never answered."""
+        if not self.running:
+            await self.start()
+        _install_hang_hook()
+        _HUNG_SERVERS.add(id(self._server.iserver))
+
+    async def _release_hold(self) -> None:
+        if self._server is None or id(self._server.iserver) not in _HUNG_SERVERS:
+            return
+        _HUNG_SERVERS.discard(id(self._server.iserver))
+        # the swallowed bytes broke those connections' framing: close them, clients reconnect
+        for client in list(self._server.bserver.clients if self._server.bserver else []):
+            if client.transport is not None:
+                client.transport.close()
+
+    async def start(self, *, zeros: bool = False) -> None:
+        await self._release_hold()
+        await super().start(zeros=zeros)
 
     def _variant(self, point_id: str, raw: float) -> Any:
         from services.gateway.drivers.opcua import variant
@@ -375,9 +395,31 @@ class OpcuaPointServer(FieldServer):
         await server.start()
 
     async def _unserve(self) -> None:
+        await self._release_hold()
         if self._server is not None:
             with contextlib.suppress(Exception):
                 await self._server.stop()
+
+
+_HUNG_SERVERS: set[int] = set()   # id() of the asyncua internal servers that hang
+
+
+def _install_hang_hook() -> None:
+    """Let :meth:`OpcuaPointServer.hang` swallow requests: asyncua's server protocol drops the
+    data it receives while its server hangs (installed once; other servers are untouched)."""
+    from asyncua.server.binary_server_asyncio import OPCUAProtocol
+
+    if getattr(OPCUAProtocol, "_resems_hang_hook", False):
+        return
+    original = OPCUAProtocol.data_received
+
+    def data_received(self: Any, data: bytes) -> None:
+        if id(self.iserver) in _HUNG_SERVERS:
+            return
+        original(self, data)
+
+    OPCUAProtocol.data_received = data_received  # type: ignore[method-assign]
+    OPCUAProtocol._resems_hang_hook = True       # type: ignore[attr-defined]
 
 
 def field_server(mapping: GatewayMapping, device_id: str, **kw: Any) -> FieldServer:

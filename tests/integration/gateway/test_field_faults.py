@@ -16,7 +16,7 @@ import pytest
 from gw_helpers import LoopThread, fast_mapping  # type: ignore[import-not-found]
 
 from services.gateway.drivers import make_driver
-from services.gateway.fieldservers import FieldServer, ModbusPointServer, field_server
+from services.gateway.fieldservers import FieldServer, field_server
 from services.gateway.mapping import GatewayMapping, PointKind, Protocol
 from services.gateway.runtime import FieldRuntime, MemoryAudit
 from shared.schemas.gateway import Quality
@@ -110,9 +110,8 @@ def test_hung_server_turns_comm_fail_after_the_timeout(loop, site) -> None:
         await server.hang()
         took = await _wait(_all(rt, m, Quality.comm_fail), 3.0)
         assert took is not None
-        assert took < 3.0
-        if isinstance(server, ModbusPointServer):   # the connection stays open, unanswered:
-            assert took >= TIMEOUT_S * 0.8           # it shows after the timeout
+        # the connection stays open and unanswered: it shows after the timeout
+        assert TIMEOUT_S * 0.8 <= took < 3.0
         detail = rt.state("p_dem_kw").detail or ""
         assert detail
         await asyncio.sleep(1.0)          # reconnects hit the hung port: still comm_fail
