@@ -85,10 +85,10 @@ class OpcuaDriver(Driver):
         try:
             await self._bounded(client.connect(), f"connect to {d.url}")
         except DeviceUnavailable:
-            await self._quiet_disconnect(client)
+            await self._quiet_disconnect(client, graceful=False)
             raise
         except ua.UaError as exc:
-            await self._quiet_disconnect(client)
+            await self._quiet_disconnect(client, graceful=False)
             self._failed(f"connect to {d.url}: {exc}")
             raise DeviceUnavailable(self._health.last_error) from None
         self._client = client
@@ -96,19 +96,28 @@ class OpcuaDriver(Driver):
         self._health.connects += 1
 
     @staticmethod
-    async def _quiet_disconnect(client: Client) -> None:
-        try:
-            async with asyncio.timeout(0.5):
-                await client.disconnect()
-        except Exception:   # the connection is broken already: drop the socket
-            with contextlib.suppress(Exception):
-                client.disconnect_socket()
+    async def _quiet_disconnect(client: Client, graceful: bool = True) -> None:
+        """Close the session (``graceful``, at most 0.5 s), else or then drop the socket."""
+        if graceful:
+            try:
+                async with asyncio.timeout(0.5):
+                    await client.disconnect()
+                return
+            except Exception:   # the connection is broken already: drop the socket
+                pass
+        with contextlib.suppress(Exception):
+            client.disconnect_socket()
 
-    async def close(self) -> None:
+    async def close(self, graceful: bool = True) -> None:
         if self._client is not None:
-            await self._quiet_disconnect(self._client)
+            await self._quiet_disconnect(self._client, graceful)
         self._client = None
         self._health.connected = False
+
+    async def _abort(self) -> None:
+        """After a failed call: drop the connection at once (a broken or hung server would
+        not answer a graceful close either)."""
+        await self.close(graceful=False)
 
     def _require(self) -> Client:
         if self._client is None:
@@ -125,13 +134,13 @@ class OpcuaDriver(Driver):
         try:
             return await self._bounded(aw, what)
         except DeviceUnavailable:
-            await self.close()
+            await self._abort()
             raise
         except (ua.UaError, ConnectionError) as exc:
             if isinstance(exc, ua.UaStatusCodeError):
                 raise
             self._failed(f"{what}: {type(exc).__name__}: {exc}")
-            await self.close()
+            await self._abort()
             raise DeviceUnavailable(self._health.last_error) from None
 
     async def read_many(self, points: Sequence[Point]) -> dict[str, RawReading]:
@@ -145,7 +154,7 @@ class OpcuaDriver(Driver):
                                                                    ua.AttributeIds.Value))
         except ua.UaStatusCodeError as exc:
             self._failed(f"read: {exc}")
-            await self.close()
+            await self._abort()
             raise DeviceUnavailable(self._health.last_error) from None
         out: dict[str, RawReading] = {}
         for p, dv in zip(points, dvs, strict=True):
