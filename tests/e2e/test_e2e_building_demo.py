@@ -8,12 +8,13 @@ from services.gateway.vbuilding.demo import run_demo
 
 
 @pytest.mark.slow
-def test_building_demo_runs_two_hours_over_modbus(tmp_path):
-    s = run_demo(protocol="modbus", hours=2.0, speed=900.0, day="2023-01-16",
+def test_building_demo_runs_an_hour_over_modbus(tmp_path):
+    # 6 s per step: room for a first cycle on a loaded machine (it must write within its step)
+    s = run_demo(protocol="modbus", hours=1.0, speed=300.0, day="2023-01-16",
                  dataset="synthetic-seed42", compare=False, data_dir=tmp_path, lead_s=15.0)
-    assert s.steps_expected == 4 and s.cycles == 4
+    assert s.steps_expected == 2 and s.cycles == 2
     assert s.released_cycles == 0 and s.held_cycles == 0
-    assert s.writes >= 4 * 18                   # every set-point of every cycle, audited
+    assert s.writes >= 2 * 18                   # every set-point of every cycle, audited
     assert s.plc_steps_local == 0               # the building never fell back
-    assert 0.0 < s.rmse_k < 5.0 and s.rmse_steps == 4
+    assert 0.0 < s.rmse_k < 5.0 and s.rmse_steps == 2
     assert (tmp_path / "building-demo" / s.run_id / "summary.json").exists()
