@@ -14,8 +14,11 @@ class ErrorCode(StrEnum):
     INVALID_INPUT = "invalid_input"          # 422: malformed, out of range, NaN
     NOT_FOUND = "not_found"                  # 404
     CONFLICT = "conflict"                    # 409: idempotence violations, wrong step
+    GONE = "gone"                            # 410: a soft-deleted resource
     UNAUTHORIZED = "unauthorized"            # 401
     PAYLOAD_TOO_LARGE = "payload_too_large"  # 413
+    UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"  # 415: a body that is not JSON
+    METHOD_NOT_ALLOWED = "method_not_allowed"  # 405: a method the path does not have
     EMPTY_SELECTION = "empty_selection"      # 422: a training selection with no rows
     CORRUPT_ARTIFACT = "corrupt_artifact"    # 422: a model artifact failed its checks
     UNAVAILABLE = "unavailable"              # 503: a dependency is unreachable
@@ -26,8 +29,11 @@ ERROR_CODE_TO_HTTP_STATUS: dict[ErrorCode, int] = {
     ErrorCode.INVALID_INPUT: 422,
     ErrorCode.NOT_FOUND: 404,
     ErrorCode.CONFLICT: 409,
+    ErrorCode.GONE: 410,
     ErrorCode.UNAUTHORIZED: 401,
     ErrorCode.PAYLOAD_TOO_LARGE: 413,
+    ErrorCode.UNSUPPORTED_MEDIA_TYPE: 415,
+    ErrorCode.METHOD_NOT_ALLOWED: 405,
     ErrorCode.EMPTY_SELECTION: 422,
     ErrorCode.CORRUPT_ARTIFACT: 422,
     ErrorCode.UNAVAILABLE: 503,
@@ -64,6 +70,12 @@ class Conflict(EmsError):
     code = ErrorCode.CONFLICT
 
 
+class Gone(EmsError):
+    """A resource that existed and was (soft-)deleted: 410 with what is known about it."""
+
+    code = ErrorCode.GONE
+
+
 class Unavailable(EmsError):
     code = ErrorCode.UNAVAILABLE
 
@@ -80,6 +92,7 @@ _BY_CODE: dict[ErrorCode, type[EmsError]] = {
     ErrorCode.INVALID_INPUT: InvalidInput,
     ErrorCode.NOT_FOUND: NotFound,
     ErrorCode.CONFLICT: Conflict,
+    ErrorCode.GONE: Gone,
     ErrorCode.UNAVAILABLE: Unavailable,
     ErrorCode.EMPTY_SELECTION: EmptySelection,
     ErrorCode.CORRUPT_ARTIFACT: CorruptArtifact,

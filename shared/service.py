@@ -5,18 +5,21 @@ A service's ``create_app(settings)`` calls :func:`create_service_app` and adds i
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import secrets
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from contextlib import AbstractAsyncContextManager
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from shared.errors import EmsError, ErrorCode
@@ -29,7 +32,16 @@ PROBLEM_JSON = "application/problem+json"
 CODE_VERSION = "0.1.0"
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
+BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
+JSON_MEDIA_TYPES = ("application/json", "application/problem+json")
+
 ReadyCheck = Callable[[FastAPI], Awaitable[dict[str, bool]]]
+
+_HTTP_CODES = {
+    404: ErrorCode.NOT_FOUND.value,
+    405: ErrorCode.METHOD_NOT_ALLOWED.value,
+    415: ErrorCode.UNSUPPORTED_MEDIA_TYPE.value,
+}
 
 
 def _finite(obj: Any) -> Any:
@@ -43,6 +55,10 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+PROBLEM_MEMBERS = frozenset({"type", "title", "status", "detail", "instance", "code"})
+"""Members of a problem-details body that an error's ``extra`` must not override."""
+
+
 def problem_response(
     status: int,
     title: str,
@@ -50,12 +66,17 @@ def problem_response(
     *,
     code: str | None = None,
     instance: str | None = None,
+    headers: Mapping[str, str] | None = None,
     **extra: Any,
 ) -> JSONResponse:
+    # ``extra`` of an error relayed from another service carries that service's own
+    # status/instance: this answer's members win.
+    fields = {k: v for k, v in extra.items() if k not in PROBLEM_MEMBERS}
     body = Problem(
-        title=title, status=status, detail=detail, code=code, instance=instance, **extra
+        title=title, status=status, detail=detail, code=code, instance=instance, **fields
     ).model_dump(exclude_none=True)
-    return JSONResponse(_finite(jsonable_encoder(body)), status_code=status, media_type=PROBLEM_JSON)
+    return JSONResponse(_finite(jsonable_encoder(body)), status_code=status, media_type=PROBLEM_JSON,
+                        headers=dict(headers) if headers else None)
 
 
 def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
@@ -101,8 +122,16 @@ def install_problem_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        # Starlette's own 404 (no such path) and 405 (with its Allow header, RFC 9110 §15.5.6)
+        code = _HTTP_CODES.get(exc.status_code)
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # Starlette names the methods of the first route on the path; a path served by
+            # several routes (GET and POST /runs) has all of theirs.
+            headers["Allow"] = ", ".join(_allowed_methods(request))
         return problem_response(
-            exc.status_code, str(exc.detail), str(exc.detail), instance=str(request.url.path)
+            exc.status_code, str(exc.detail), str(exc.detail), code=code,
+            instance=str(request.url.path), headers=headers,
         )
 
     @app.exception_handler(Exception)
@@ -115,6 +144,16 @@ def install_problem_handlers(app: FastAPI) -> None:
             code=ErrorCode.INTERNAL.value,
             instance=str(request.url.path),
         )
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app answers on the request's path."""
+    methods: set[str] = set()
+    for route in request.app.routes:
+        match, _ = route.matches(request.scope)
+        if match is not Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
 
 
 class GuardMiddleware:
@@ -148,6 +187,15 @@ class GuardMiddleware:
         if length is not None and length.isdigit() and int(length) > self.max_body_bytes:
             await self._too_large(scope, receive, send, path)
             return
+        if scope["method"] in BODY_METHODS and not _json_content_type(headers):
+            resp = problem_response(
+                415, "unsupported media type",
+                f"request bodies are JSON (Content-Type: application/json), not "
+                f"{headers.get('content-type')!r}",
+                code=ErrorCode.UNSUPPORTED_MEDIA_TYPE.value, instance=path,
+            )
+            await resp(scope, receive, send)
+            return
         received = 0
         too_large = False
 
@@ -178,6 +226,123 @@ class _BodyTooLarge(Exception):
     pass
 
 
+def _json_content_type(headers: Mapping[str, str]) -> bool:
+    """A request without a Content-Type is read as JSON; one with another type is refused."""
+    given = headers.get("content-type")
+    if given is None:
+        return True
+    media = given.split(";", 1)[0].strip().lower()
+    return media in JSON_MEDIA_TYPES or (media.startswith("application/")
+                                         and media.endswith("+json"))
+
+
+# ---------------------------------------------------------------------------- OpenAPI
+
+PROBLEM_SCHEMA = "ProblemDetails"
+PROBLEM_REF = f"#/components/schemas/{PROBLEM_SCHEMA}"
+BEARER_SCHEME = "bearerAuth"
+
+STATUS_MEANINGS: dict[int, str] = {
+    401: "the bearer token is missing or wrong (state-changing requests need it)",
+    404: "no such resource (the problem names it)",
+    405: "the path does not have this method; `Allow` lists the ones it has",
+    409: "the request conflicts with the stored state (the problem names what)",
+    410: "the resource was deleted; the problem carries its record",
+    413: "the request body exceeds the service's limit (EMS_MAX_BODY_BYTES)",
+    415: "the request body is not JSON",
+    422: "a value is malformed, out of range or impossible (the problem names the field)",
+    503: "a dependency (database or another service) is unreachable; retry later",
+}
+
+_REPLACED_SCHEMAS = ("HTTPValidationError", "ValidationError", "Problem")
+
+
+def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` of a route: the error statuses it answers beyond the generic ones
+    (401, 404, 413, 415, 422), as problem details; e.g. ``problem_responses(409)``."""
+    return {code: {"description": STATUS_MEANINGS[code]} for code in codes}
+
+
+def _problem_content() -> dict[str, Any]:
+    return {PROBLEM_JSON: {"schema": {"$ref": PROBLEM_REF}}}
+
+
+def _is_problem_response(response: dict[str, Any]) -> bool:
+    """A declared error answer without its own content, or with FastAPI's default."""
+    content = response.get("content")
+    if not content:
+        return True
+    refs = {str(c.get("schema", {}).get("$ref", "")).rsplit("/", 1)[-1] for c in content.values()}
+    return refs <= {*_REPLACED_SCHEMAS, PROBLEM_SCHEMA}
+
+
+def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
+                              dependency_unavailable: bool) -> dict[str, Any]:
+    """Make an OpenAPI document say what the app answers (DESIGN §7, §10).
+
+    Every operation declares, as ``application/problem+json`` with the ``ProblemDetails``
+    schema: 401 for a state-changing method when a token is configured (plus the bearer
+    security scheme), 404 when the path names a resource, 413 and 415 when it takes a body,
+    422 when it takes parameters or a body, 503 when the service depends on something that
+    may be unreachable — and what its route declares itself (409, 410, …). Error answers the
+    route declared with FastAPI's default schema are rewritten to problem details.
+    """
+    components = schema.setdefault("components", {})
+    schemas = components.setdefault("schemas", {})
+    problem = Problem.model_json_schema()
+    problem["title"] = PROBLEM_SCHEMA
+    problem["description"] = ("RFC 9457 problem details; `code` is the resEMS error code and "
+                              "further members name the offending field, step or resource.")
+    schemas[PROBLEM_SCHEMA] = problem
+    if auth:
+        components.setdefault("securitySchemes", {})[BEARER_SCHEME] = {
+            "type": "http", "scheme": "bearer",
+            "description": "EMS_API_TOKEN; needed by every state-changing request"}
+    for path, item in schema.get("paths", {}).items():
+        for method, op in item.items():
+            if not isinstance(op, dict) or method.upper() not in {
+                    "GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"}:
+                continue
+            responses: dict[str, Any] = op.setdefault("responses", {})
+            codes: set[int] = set()
+            writes = method.upper() not in SAFE_METHODS
+            if auth and writes:
+                codes.add(401)
+                op["security"] = [{BEARER_SCHEME: []}]
+            if "{" in path:
+                codes.add(404)
+            if "requestBody" in op:
+                codes |= {413, 415}
+            if op.get("parameters") or "requestBody" in op:
+                codes.add(422)
+            if dependency_unavailable and path != "/health":
+                codes.add(503)
+            for code in sorted(codes):
+                responses.setdefault(str(code), {"description": STATUS_MEANINGS[code]})
+            for code, response in responses.items():
+                if code[:1] in "45" and _is_problem_response(response):
+                    response["content"] = _problem_content()
+                    if not response.get("description") or response["description"] in {
+                            "Validation Error", "Unprocessable Content"}:
+                        response["description"] = STATUS_MEANINGS.get(int(code), "error")
+    text = json.dumps(schema)
+    for name in _REPLACED_SCHEMAS:
+        if f'"#/components/schemas/{name}"' not in text:
+            schemas.pop(name, None)
+    return schema
+
+
+# ------------------------------------------------------------------------------- factory
+
+PROTOCOL_NOTE = """
+
+**Errors** are RFC 9457 problem details (`application/problem+json`, schema
+`ProblemDetails`) with a resEMS `code`; every operation lists the statuses it can answer.
+A method a path does not have is answered 405 with an `Allow` header; a body that is not
+JSON, 415; a body over the size limit, 413. When the service has an API token, every
+state-changing request needs it as a bearer token (else 401)."""
+
+
 def create_service_app(
     *,
     service: str,
@@ -186,17 +351,18 @@ def create_service_app(
     lifespan: Callable[[FastAPI], AbstractAsyncContextManager[None]] | None = None,
     ready_check: ReadyCheck | None = None,
     version: str = CODE_VERSION,
+    dependency_unavailable: bool = False,
 ) -> FastAPI:
-    """A FastAPI app with problem details, ``/health``, ``/ready``, auth and a body limit."""
+    """A FastAPI app with problem details, ``/health``, ``/ready``, auth and a body limit.
+
+    ``dependency_unavailable``: the service needs a database or another service, so every
+    operation but ``/health`` may answer 503 (declared in the OpenAPI document).
+    """
     app = FastAPI(
         title=f"resEMS {service}",
-        description=description,
+        description=description + PROTOCOL_NOTE,
         version=version,
         lifespan=lifespan,
-        responses={
-            422: {"model": Problem, "description": "invalid input (problem details)"},
-            "4XX": {"model": Problem, "description": "client error (problem details)"},
-        },
     )
     app.state.settings = settings
     install_problem_handlers(app)
@@ -204,11 +370,26 @@ def create_service_app(
         GuardMiddleware, api_token=settings.api_token, max_body_bytes=settings.max_body_bytes
     )
 
+    def openapi() -> dict[str, Any]:
+        # Built on first use, after the service has added its routes.
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version,
+                                 openapi_version=app.openapi_version,
+                                 description=app.description, routes=app.routes)
+            app.openapi_schema = declare_problem_responses(
+                schema, auth=bool(settings.api_token),
+                dependency_unavailable=dependency_unavailable)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
     @app.get("/health", response_model=Health, tags=["meta"], summary="liveness")
     async def health() -> Health:
         return Health(service=service, version=version)
 
-    @app.get("/ready", response_model=Readiness, tags=["meta"], summary="dependencies reachable")
+    @app.get("/ready", response_model=Readiness, tags=["meta"], summary="dependencies reachable",
+             responses={503: {"model": Readiness,
+                              "description": "a dependency is not reachable (see `checks`)"}})
     async def ready() -> JSONResponse:
         checks = await ready_check(app) if ready_check else {}
         ok = all(checks.values())

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import datetime
@@ -18,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pydantic_core
+import sqlalchemy as sa
 from fastapi import APIRouter, FastAPI, Path, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
@@ -25,10 +27,11 @@ from pydantic import ValidationError
 
 from services.datastore import codec
 from services.datastore.db import Database
+from services.datastore.rules import RecordRules
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
 from shared.building import load_building
-from shared.errors import InvalidInput
+from shared.errors import ErrorCode, InvalidInput
 from shared.schemas.base import AwareDatetime
 from shared.schemas.datastore import (
     Run,
@@ -43,7 +46,9 @@ from shared.schemas.datastore import (
     TrainingData,
     TrainingQuery,
 )
-from shared.service import create_service_app
+from shared.service import create_service_app, problem_response, problem_responses
+
+log = logging.getLogger("resems.datastore")
 
 PARQUET_MEDIA_TYPE = "application/vnd.apache.parquet"
 RUN_ID = Annotated[str, Path(pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="run id")]
@@ -59,10 +64,18 @@ DESCRIPTION = """The system of record: runs and one record per control step.
 """
 
 
-def _step_batch_schema() -> dict[str, Any]:
+def _step_batch_schema(rules: RecordRules) -> dict[str, Any]:
+    """StepBatch with the building's bounds on every record (what ``RecordRules`` checks)."""
     schema = StepBatch.model_json_schema(ref_template="#/components/schemas/{model}")
-    schema.pop("$defs", None)  # StepRecord is in the components (GET …/steps answers it)
+    schema.pop("$defs", None)
+    record = StepRecord.model_json_schema(ref_template="#/components/schemas/{model}")
+    schema["properties"]["steps"]["items"] = rules.record_json_schema(record)
     return schema
+
+
+# One field name of GET …/columns, and a comma-separated list of them (blank: all).
+_FIELD = "(?:" + "|".join(codec.COLUMN_FIELDS) + ")"
+FIELDS_PATTERN = rf"^(?:\s*{_FIELD}\s*(?:,\s*{_FIELD}\s*)*)?$"
 
 
 def _store(request: Request) -> Store:
@@ -119,13 +132,14 @@ def _arrow_column(name: str, col: Any) -> pa.Array:
     return pa.array(col)
 
 
-def _router() -> APIRouter:
+def _router(rules: RecordRules) -> APIRouter:
     r = APIRouter(tags=["datastore"])
 
     @r.post("/runs", response_model=Run, status_code=201, summary="create a run",
             description="Creates a run (201). The same `run_id` with the same content again "
             "answers 200 with the stored run; with different content 409.",
-            responses={200: {"model": Run, "description": "the run existed already"}})
+            responses={200: {"model": Run, "description": "the run existed already"},
+                       **problem_responses(409)})
     def create_run(body: RunCreate, request: Request, response: Response) -> Run:
         run, created = _store(request).create_run(body)
         response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
@@ -145,7 +159,11 @@ def _router() -> APIRouter:
 
     @r.patch("/runs/{run_id}", response_model=Run, summary="update status or configuration",
              description="Sets the fields given (status, config); the creation content that "
-             "`POST /runs` compares against stays as created.")
+             "`POST /runs` compares against stays as created. The status only moves forward: "
+             "created → running → finished | failed, and failed → running (a resume); setting "
+             "the status a run has is a no-op. A finished run is final (its config too). "
+             "Anything else is refused with 409 naming the field, and nothing changes.",
+             responses=problem_responses(409))
     def update_run(run_id: RUN_ID, body: RunUpdate, request: Request) -> Run:
         return _store(request).update_run(run_id, body)
 
@@ -160,9 +178,15 @@ def _router() -> APIRouter:
             description="Body: `StepBatch`. All or nothing. A step already stored with the same "
             "content is a no-op (`unchanged`); with different content the whole batch is "
             "refused with 409 naming the steps (`steps` in the problem details). Updates the "
-            "run's `last_step` (end of the contiguous steps from the first stored one).",
+            "run's `last_step` (end of the contiguous steps from the first stored one).\n\n"
+            "Refused with nothing written: a value outside the building's bounds or a list "
+            "without the building's zone count (422 naming the field, e.g. "
+            "`steps[3].theta_degc[8]`); a new step into a finished run, or a `time_utc` other "
+            "than the run's start + step·T_s — the first stored step (or the batch's first "
+            "record) fixes the start — (409 naming `status` or `time_utc`).",
+            responses=problem_responses(409),
             openapi_extra={"requestBody": {"required": True, "content": {
-                "application/json": {"schema": _step_batch_schema()}}}})
+                "application/json": {"schema": _step_batch_schema(rules)}}}})
     async def write_steps(run_id: RUN_ID, request: Request) -> StepBatchResult:
         # Parsed by pydantic-core straight from the bytes: a year of records with their
         # horizons is tens of MB, and json.loads first would double the parse time.
@@ -205,7 +229,8 @@ def _router() -> APIRouter:
            "(`time_utc` as timestamp[us, UTC], `cost_terms` as JSON text).",
            responses={200: {"content": {PARQUET_MEDIA_TYPE: {}}}})
     def read_columns(run_id: RUN_ID, request: Request,
-                     fields: Annotated[str | None, Query(max_length=2000)] = None,
+                     fields: Annotated[str | None, Query(max_length=2000,
+                                                         pattern=FIELDS_PATTERN)] = None,
                      start_step: StepQuery = None, end_step: StepQuery = None,
                      start_utc: Annotated[AwareDatetime | None, Query()] = None,
                      end_utc: Annotated[AwareDatetime | None, Query()] = None,
@@ -224,6 +249,7 @@ def _router() -> APIRouter:
 
     @r.post("/training-data", response_model=TrainingData,
             summary="residuals and features for several runs and windows",
+            responses=problem_responses(404),
             description="One row per usable step j: the features at j (built with "
             "`shared.features.feature_columns`) and `eps_<i>` = ε_i(j), the residual_prev "
             "of step j+1. Warm-up steps and steps without a target are left out.")
@@ -241,12 +267,14 @@ def store_settings(request: Request) -> DatastoreSettings:
 def create_app(settings: DatastoreSettings | None = None) -> FastAPI:
     settings = settings or DatastoreSettings()
 
+    building = load_building(settings.building_file)
+    rules = RecordRules.from_building(building)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         db = await run_in_threadpool(Database, settings)
-        timezone = load_building(settings.building_file).site.timezone
         app.state.db = db
-        app.state.store = Store(db, default_timezone=timezone)
+        app.state.store = Store(db, default_timezone=building.site.timezone, rules=rules)
         try:
             yield
         finally:
@@ -257,6 +285,15 @@ def create_app(settings: DatastoreSettings | None = None) -> FastAPI:
         return {"database": db is not None and await run_in_threadpool(db.ping)}
 
     app = create_service_app(service="datastore", settings=settings, description=DESCRIPTION,
-                             lifespan=lifespan, ready_check=ready)
-    app.include_router(_router())
+                             lifespan=lifespan, ready_check=ready, dependency_unavailable=True)
+
+    @app.exception_handler(sa.exc.OperationalError)
+    async def _database_down(request: Request, exc: sa.exc.OperationalError) -> Response:
+        # The database is unreachable or busy beyond its timeout: the request may be retried.
+        log.warning("database error on %s: %s", request.url.path, exc)
+        return problem_response(503, "unavailable", "the database is unreachable or busy; "
+                                "retry", code=ErrorCode.UNAVAILABLE.value,
+                                instance=str(request.url.path))
+
+    app.include_router(_router(rules))
     return app

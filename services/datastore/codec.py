@@ -57,18 +57,29 @@ def flatten_dicts(prefix: str, values: list[Any]) -> dict[str, np.ndarray]:
         if width is None:
             col = np.full(n, np.nan)
             for r, row in enumerate(rows):
-                if isinstance(row.get(key), int | float):
-                    col[r] = row[key]
+                col[r] = _as_float(row.get(key))
             out[prefix + key] = col
         else:
             mat = np.full((n, width), np.nan)
             for r, row in enumerate(rows):
                 vals = row.get(key)
                 if isinstance(vals, list):
-                    mat[r, : len(vals)] = vals
+                    mat[r, : len(vals)] = [_as_float(v) for v in vals]
             for i in range(width):
                 out[flat_name(prefix + key, i)] = mat[:, i]
     return out
+
+
+def _as_float(value: Any) -> float:
+    """A stored free-form value as a column float; NaN for what is not a usable number (a text,
+    a flag, a number beyond float64 — rows written before the datastore checked them)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return float("nan")
+    try:
+        f = float(value)
+    except OverflowError:
+        return float("nan")
+    return f if np.isfinite(f) else float("nan")
 
 
 def to_us(t: datetime) -> int:

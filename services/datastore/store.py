@@ -18,6 +18,7 @@ from sqlalchemy.engine import Connection
 
 from services.datastore import codec
 from services.datastore.db import Database
+from services.datastore.rules import RecordRules
 from services.datastore.tables import runs, step_horizons, steps
 from services.datastore.training import StepArrays, months_before, training_rows
 from shared.errors import Conflict, InvalidInput, NotFound
@@ -37,13 +38,40 @@ from shared.schemas.estimator import BUILDING_FEATURES
 HORIZON_KEYS = frozenset({"eps_tilde_horizon", "eps_tilde_horizon_rows"})
 INSERT_CHUNK_ROWS = 500  # rows per executemany call: bounded memory, few round trips
 CONFLICT_STEPS_SHOWN = 10
-STEP_S = 1800  # DESIGN §7: a step is 1800 s
 TRAINING_PAD_STEPS = 3  # read around a window: lags j−1, j−2 before, target j+1 after
 WRITE_RETRIES = 3  # a concurrent first insert of the same step (PostgreSQL race) is retried
 
 
+# A run's status only moves forward (DESIGN §10); failed → running is a resume. Setting the
+# status a run already has is a no-op (a retried request).
+STATUS_MOVES: dict[RunStatus, frozenset[RunStatus]] = {
+    RunStatus.created: frozenset({RunStatus.running}),
+    RunStatus.running: frozenset({RunStatus.finished, RunStatus.failed}),
+    RunStatus.failed: frozenset({RunStatus.running}),
+    RunStatus.finished: frozenset(),
+}
+
+
+def check_status_move(run_id: str, current: RunStatus, new: RunStatus) -> None:
+    """Raise :class:`Conflict` unless ``current → new`` is a move of :data:`STATUS_MOVES`."""
+    if new is current or new in STATUS_MOVES[current]:
+        return
+    allowed = sorted(s.value for s in STATUS_MOVES[current])
+    raise Conflict(f"run {run_id!r} is {current.value}; its status cannot become {new.value} "
+                   f"(allowed: {', '.join(allowed) or 'none, a finished run is final'})",
+                   field="status", run_id=run_id, status_now=current.value)
+
+
 def _now_us() -> int:
     return codec.to_us(datetime.now(UTC))
+
+
+def _time_text(us: int) -> str:
+    """ISO text of a time, or its µs count where it lies outside the calendar (years 1–9999)."""
+    try:
+        return codec.iso_utc(us)
+    except (OverflowError, ValueError):
+        return f"{us} µs after 1970-01-01T00:00:00Z"
 
 
 def _create_hash(body: RunCreate) -> str:
@@ -99,9 +127,11 @@ def contiguous_end(stored_steps: Sequence[int], after: int | None) -> int | None
 
 
 class Store:
-    def __init__(self, db: Database, *, default_timezone: str) -> None:
+    def __init__(self, db: Database, *, default_timezone: str, rules: RecordRules) -> None:
         self.db = db
         self.default_timezone = default_timezone
+        self.rules = rules
+        self.step_us = rules.ts_s * codec.US_PER_S
 
     # ---- runs -------------------------------------------------------------------------
 
@@ -153,15 +183,27 @@ class Store:
             return [_run_from_row(r) for r in conn.execute(q)]
 
     def update_run(self, run_id: str, body: RunUpdate) -> Run:
-        values: dict[str, Any] = {"updated_utc_us": _now_us()}
-        if body.status is not None:
-            values["status"] = body.status.value
-        if body.config is not None:
-            values["config"] = body.config
+        """Set status and/or config. The status only moves forward (:data:`STATUS_MOVES`);
+        a finished run is final, its configuration included (409, nothing changes)."""
         with self.db.write() as conn:
-            res = conn.execute(runs.update().where(runs.c.run_id == run_id).values(**values))
-            if res.rowcount == 0:
+            row = conn.execute(sa.select(runs.c.status, runs.c.config)
+                               .where(runs.c.run_id == run_id).with_for_update()).first()
+            if row is None:
                 raise NotFound(f"no run {run_id!r}", run_id=run_id)
+            current = RunStatus(row.status)
+            values: dict[str, Any] = {}
+            if body.status is not None:
+                check_status_move(run_id, current, body.status)
+                if body.status is not current:
+                    values["status"] = body.status.value
+            if body.config is not None and body.config != row.config:
+                if current is RunStatus.finished:
+                    raise Conflict(f"run {run_id!r} is finished; its config is final",
+                                   field="config", run_id=run_id, status_now=current.value)
+                values["config"] = body.config
+            if values:
+                values["updated_utc_us"] = _now_us()
+                conn.execute(runs.update().where(runs.c.run_id == run_id).values(**values))
         return self.get_run(run_id)
 
     def run_status(self, run_id: str) -> RunStatusInfo:
@@ -180,6 +222,8 @@ class Store:
     def write_steps(self, run_id: str, records: Sequence[StepRecord]) -> StepBatchResult:
         """Store a batch all or nothing: known steps with equal content are no-ops, with other
         content a 409 naming them (and nothing is written)."""
+        for i, rec in enumerate(records):
+            self.rules.check(rec, where=f"steps[{i}].")
         by_step: dict[int, tuple[StepRecord, str]] = {}
         for rec in records:
             digest = codec.content_hash(rec)
@@ -202,8 +246,8 @@ class Store:
     def _write_rows(self, run_id: str, rows: list[dict[str, Any]],
                     digests: dict[int, str]) -> StepBatchResult:
         with self.db.write() as conn:
-            run = conn.execute(sa.select(runs.c.last_step).where(runs.c.run_id == run_id)
-                               .with_for_update()).first()
+            run = conn.execute(sa.select(runs.c.last_step, runs.c.status)
+                               .where(runs.c.run_id == run_id).with_for_update()).first()
             if run is None:
                 raise NotFound(f"no run {run_id!r}", run_id=run_id)
             last_step = run.last_step
@@ -221,6 +265,11 @@ class Store:
                                "different content; nothing was written",
                                steps=conflicts[:CONFLICT_STEPS_SHOWN], run_id=run_id)
             new_rows = [r for r in rows if r["step"] not in stored]
+            if new_rows and run.status == RunStatus.finished.value:
+                raise Conflict(f"run {run_id!r} is finished; no step is written into it "
+                               f"(steps {new_rows[0]['step']}…); nothing was written",
+                               field="status", run_id=run_id, status_now=run.status)
+            self._check_time_axis(conn, run_id, new_rows)
             # The run's first step matters only if this batch may reach below it; when
             # appending (the common case) last_step already bounds it.
             first = last_step if last_step is not None and lo > last_step else conn.execute(
@@ -246,6 +295,29 @@ class Store:
                              .values(last_step=last_step, updated_utc_us=_now_us()))
         return StepBatchResult(written=len(new_rows), unchanged=len(rows) - len(new_rows),
                                last_step=last_step)
+
+    def _check_time_axis(self, conn: Connection, run_id: str,
+                         new_rows: list[dict[str, Any]]) -> None:
+        """Every step k lies at the run's start + k·T_s; the first stored step fixes the start
+        (for a run without steps, the batch's first record). Else 409 naming ``time_utc``."""
+        if not new_rows:
+            return
+        anchor = conn.execute(sa.select(steps.c.step, steps.c.time_utc_us)
+                              .where(steps.c.run_id == run_id)
+                              .order_by(steps.c.step).limit(1)).first()
+        a_step, a_us = ((anchor.step, anchor.time_utc_us) if anchor is not None
+                        else (new_rows[0]["step"], new_rows[0]["time_utc_us"]))
+        start_us = a_us - a_step * self.step_us
+        for r in new_rows:
+            expected = start_us + r["step"] * self.step_us
+            if r["time_utc_us"] != expected:
+                raise Conflict(
+                    f"run {run_id!r}: step {r['step']} has time_utc "
+                    f"{_time_text(r['time_utc_us'])}, but the run's steps lie at its start "
+                    f"{_time_text(start_us)} + k·{self.rules.ts_s} s, i.e. "
+                    f"{_time_text(expected)}; nothing was written",
+                    field="time_utc", step=r["step"], run_id=run_id,
+                    expected_time_utc=_time_text(expected))
 
     # ---- steps: reads -----------------------------------------------------------------
 
@@ -329,7 +401,7 @@ class Store:
 
     def _step_arrays(self, run_id: str, start_us: int | None, end_us: int | None) -> StepArrays:
         # Lags need the two steps before the window, the target the step after it.
-        pad_us = TRAINING_PAD_STEPS * STEP_S * codec.US_PER_S
+        pad_us = TRAINING_PAD_STEPS * self.step_us
         raw = self.read_raw_columns(
             run_id,
             ["time_utc", "warmup", "theta_air_degc", "p_dem_kw", "p_server_kw", "tod_h",

@@ -10,6 +10,7 @@ from shared.schemas.datastore import StepRecord
 
 STEP_S = 1800
 WARMUP_STEPS = 336  # 7 days of half-hour steps (DESIGN §6)
+E_BAT_RANGE_KWH = (10.0, 88.0)  # the shipped building's battery limits (DESIGN §2.2)
 
 
 def synthetic_steps(
@@ -26,9 +27,11 @@ def synthetic_steps(
     """``n`` plausible, fully populated records from ``first_step`` on, drawn from ``seed``.
 
     Step k's ``residual_prev`` is None for the run's first step (step 0), as the controller
-    writes it.
+    writes it. Heating lists hold the heated zones (``n_zones − n_server``), as the controller
+    writes them; every value lies within the datastore's bounds for the shipped building.
     """
     rng = np.random.default_rng(seed)
+    n_heated = n_zones - n_server
     out = []
     for k in range(first_step, first_step + n):
         t = start_utc + timedelta(seconds=STEP_S * k)
@@ -36,14 +39,14 @@ def synthetic_steps(
         out.append(StepRecord(
             step=k, time_utc=t, warmup=k < warmup_steps,
             theta_degc=(21.0 + rng.normal(0, 0.5, n_zones)).tolist(),
-            e_bat_kwh=float(rng.uniform(0, 100)), theta_air_degc=float(rng.normal(5, 4)),
+            e_bat_kwh=float(rng.uniform(*E_BAT_RANGE_KWH)), theta_air_degc=float(rng.normal(5, 4)),
             p_dem_kw=float(-rng.uniform(20, 80)), p_server_kw=(-rng.uniform(5, 15, n_server)).tolist(),
             p_pv_kw=float(rng.uniform(0, 30)), tod_h=tod, dow=t.weekday(),
-            q_heat_kw=rng.uniform(0, 20, n_zones).tolist(),
+            q_heat_kw=rng.uniform(0, 20, n_heated).tolist(),
             q_cool_kw=(-rng.uniform(0, 5, n_zones)).tolist(),
             p_bat_kw=float(rng.normal(0, 10)), p_chp_kw=float(rng.uniform(0, 50)),
             p_grid_kw=float(rng.normal(0, 40)),
-            delivered={"q_heat_kw": rng.uniform(0, 20, n_zones).tolist(), "ok": True},
+            delivered={"q_heat_kw": rng.uniform(0, 20, n_heated).tolist(), "ok": True},
             x_hat_next_degc=(21.0 + rng.normal(0, 0.5, n_zones)).tolist(),
             eps_tilde_0=rng.normal(0, 0.05, n_zones).tolist(),
             eps_tilde_horizon=(rng.normal(0, 0.05, (horizon, n_zones)).tolist()

@@ -107,9 +107,11 @@ def _error_from_response(service: str, resp: httpx.Response) -> EmsError:
     detail = str(body.get("detail") or body.get("title") or resp.text[:200])
     code = body.get("code")
     if code is None:
-        code = {404: "not_found", 409: "conflict", 401: "unauthorized", 413: "payload_too_large",
+        code = {404: "not_found", 409: "conflict", 410: "gone", 401: "unauthorized",
+                413: "payload_too_large", 415: "unsupported_media_type",
                 422: "invalid_input", 503: "unavailable"}.get(resp.status_code, "internal")
-    extra = {k: v for k, v in body.items() if k not in {"detail", "code", "title", "type"}}
+    extra = {k: v for k, v in body.items()
+             if k not in {"detail", "code", "title", "type", "status", "instance"}}
     err = error_from_code(code, f"{service}: {detail}", **extra)
     if err.code is ErrorCode.INTERNAL and resp.status_code >= 500:
         return Unavailable(f"{service} failed: {detail}", status_code=resp.status_code)

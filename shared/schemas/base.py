@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
 
 class ApiModel(BaseModel):
@@ -14,13 +15,25 @@ class ApiModel(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, populate_by_name=True)
 
 
+def _iso_text(value: Any) -> Any:
+    """Timestamps are ISO 8601 text (or datetimes): a bare number is not read as Unix time."""
+    if isinstance(value, datetime):
+        return value
+    if not isinstance(value, str) or not _ISO_DATE.match(value):
+        raise ValueError("timestamps must be ISO 8601 text, e.g. 2023-01-01T00:00:00Z")
+    return value
+
+
+_ISO_DATE = re.compile(r"^\d{4}-\d{2}-\d{2}[T ]")
+
+
 def _aware_utc(value: datetime) -> datetime:
     if value.tzinfo is None or value.utcoffset() is None:
         raise ValueError("timestamps must be timezone-aware ISO 8601 (e.g. 2023-01-01T00:00:00Z)")
     return value.astimezone(UTC)
 
 
-AwareDatetime = Annotated[datetime, AfterValidator(_aware_utc)]
+AwareDatetime = Annotated[datetime, BeforeValidator(_iso_text), AfterValidator(_aware_utc)]
 """A timezone-aware timestamp, normalised to UTC (DESIGN §7: aware at the API, UTC inside)."""
 
 StepIndex = Annotated[int, Field(ge=-100_000, le=10_000_000, description="step k from the run's start")]

@@ -6,9 +6,9 @@ import math
 from enum import StrEnum
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, Field
+from pydantic import AfterValidator, Field, WithJsonSchema
 
-from shared.schemas.base import ApiModel, AwareDatetime, StepIndex
+from shared.schemas.base import ApiModel, AwareDatetime
 from shared.schemas.estimator import Selection
 
 
@@ -28,6 +28,58 @@ def _finite_json(value: Any) -> Any:
 
 FreeJson = Annotated[dict[str, Any], AfterValidator(_finite_json)]
 """A JSON object of any shape whose numbers are finite."""
+
+JSON_NUMBER_ABS_MAX = 1e15
+"""Largest magnitude of a number in a record's free-form parts (``delivered``) and its
+diagnostics (objective, cost terms): far beyond any kW, kWh, € or K a building produces, and
+small enough that every such number converts to a float64 exactly enough to store and sum."""
+
+MODEL_VERSION_MAX = 2**31 - 1
+SOLVER_ITERATIONS_MAX = 2**31 - 1
+SOLVE_TIME_MAX_S = 86_400.0
+"""A day: no solve of a 30-minute control cycle takes longer [s]."""
+
+STEP_MAX = 10_000_000
+"""Largest step index: 570 years of 30-minute steps."""
+
+_DELIVERED_SCALARS = (bool, int, float, str, type(None))
+
+
+def _delivered_json(value: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What the gateway delivered: per key a number, a flat list of numbers (or nulls), a flag
+    or a text — the shapes the columnar reads flatten to ``delivered_<key>[_<i>]``."""
+    if value is None:
+        return None
+    for key, v in value.items():
+        items = v if isinstance(v, list) else [v]
+        for item in items:
+            if not isinstance(item, _DELIVERED_SCALARS) or (
+                    isinstance(v, list) and isinstance(item, bool | str)):
+                raise ValueError(f"delivered.{key}: a number, a flag, a text, null or a flat "
+                                 "list of numbers")
+            if isinstance(item, int | float) and not isinstance(item, bool) and not (
+                    math.isfinite(item) and abs(item) <= JSON_NUMBER_ABS_MAX):
+                raise ValueError(f"delivered.{key}: numbers must be finite and at most "
+                                 f"{JSON_NUMBER_ABS_MAX:g} in magnitude")
+    return value
+
+
+_DELIVERED_NUMBER = {"type": "number", "minimum": -JSON_NUMBER_ABS_MAX,
+                     "maximum": JSON_NUMBER_ABS_MAX}
+DELIVERED_VALUE_SCHEMA: dict[str, Any] = {"anyOf": [
+    _DELIVERED_NUMBER, {"type": "boolean"}, {"type": "string"}, {"type": "null"},
+    {"type": "array", "items": {"anyOf": [_DELIVERED_NUMBER, {"type": "null"}]}},
+]}
+
+DeliveredJson = Annotated[
+    dict[str, Any] | None,
+    AfterValidator(_delivered_json),
+    WithJsonSchema({"anyOf": [{"type": "object", "additionalProperties": DELIVERED_VALUE_SCHEMA},
+                              {"type": "null"}]}),
+]
+"""``StepRecord.delivered``: free-form keys (the gateway's), values validated by shape."""
+
+DiagnosticNumber = Annotated[float, Field(ge=-JSON_NUMBER_ABS_MAX, le=JSON_NUMBER_ABS_MAX)]
 
 
 class RunStatus(StrEnum):
@@ -80,8 +132,9 @@ class StepRecord(ApiModel):
     Per-zone lists follow the building description's zone order.
     """
 
-    step: StepIndex
-    time_utc: AwareDatetime
+    step: int = Field(ge=0, le=STEP_MAX, description="step k from the run's start, ≥ 0")
+    time_utc: AwareDatetime = Field(description="the run's start + k·T_s (the first stored "
+                                    "step fixes the start)")
     warmup: bool = Field(description="warm-up step: excluded from metrics and training")
     # measured at k
     theta_degc: list[float] = Field(description="measured x(k) [°C]")
@@ -99,7 +152,7 @@ class StepRecord(ApiModel):
     p_chp_kw: float
     p_grid_kw: float = Field(description="planned grid power for step k [kW]")
     # delivered over k−1 → k, as the gateway reported at k
-    delivered: FreeJson | None = None
+    delivered: DeliveredJson = None
     # predictions
     x_hat_next_degc: list[float] = Field(description="x̂(1|k) with ε̃(0|k) included [°C]")
     eps_tilde_0: list[float] = Field(description="ε̃(0|k) [K]")
@@ -108,14 +161,14 @@ class StepRecord(ApiModel):
         default=None, description="ε(k−1) from x(k−1), x(k), delivered u(k−1), measured d(k−1) [K]"
     )
     model_name: str | None = None
-    model_version: int | None = None
+    model_version: int | None = Field(default=None, ge=1, le=MODEL_VERSION_MAX)
     # solver
     solver: str | None = None
     solver_status: str | None = None
-    solve_time_s: float | None = None
-    solver_iterations: int | None = None
-    objective: float | None = None
-    cost_terms: dict[str, float] = Field(default_factory=dict)
+    solve_time_s: float | None = Field(default=None, ge=0, le=SOLVE_TIME_MAX_S)
+    solver_iterations: int | None = Field(default=None, ge=0, le=SOLVER_ITERATIONS_MAX)
+    objective: DiagnosticNumber | None = None
+    cost_terms: dict[str, DiagnosticNumber] = Field(default_factory=dict)
     degraded: list[str] = Field(default=[], description="degradation flags with reasons")
 
 

@@ -164,7 +164,7 @@ def test_delivered_is_flattened_into_columns(client, make_run):
     run = make_run()
     recs = synthetic_steps(6, seed=8)
     recs[2] = recs[2].model_copy(update={"delivered": None})
-    recs[3] = recs[3].model_copy(update={"delivered": {"p_grid_kw": 12.5, "q_heat_kw": [1.0, 2.0]}})
+    recs[3] = recs[3].model_copy(update={"delivered": {"p_grid_kw": 12.5, "q_aux_kw": [1.0, 2.0]}})
     client.write_steps(run, recs)
     cols = client.read_columns(run, ["delivered"])
     for k, rec in enumerate(recs):
