@@ -123,6 +123,11 @@ def install_problem_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         # Starlette's own 404 (no such path) and 405 (with its Allow header, RFC 9110 §15.5.6)
+        if exc.status_code == 400:
+            # FastAPI's "error parsing the body" (e.g. a body that is not UTF-8): bad input
+            return problem_response(
+                422, "invalid input", f"the request body cannot be read: {exc.detail}",
+                code=ErrorCode.INVALID_INPUT.value, instance=str(request.url.path))
         code = _HTTP_CODES.get(exc.status_code)
         headers = dict(exc.headers or {})
         if exc.status_code == 405:

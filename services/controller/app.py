@@ -17,7 +17,7 @@ from services.controller.ocp import SOLVER_OPTIONS, available_solvers
 from services.controller.settings import ControllerSettings
 from shared.building import load_building
 from shared.schemas.controller import CycleRequest, CycleResult, SolveRequest, SolveResult
-from shared.service import create_service_app
+from shared.service import create_service_app, problem_responses
 
 DESCRIPTION = """Model predictive controller of resEMS.
 
@@ -93,7 +93,8 @@ def create_app(settings: ControllerSettings | None = None, *, ports: Any | None 
         return checks
 
     app = create_service_app(service="controller", settings=settings, description=DESCRIPTION,
-                             lifespan=lifespan, ready_check=ready_check)
+                             lifespan=lifespan, ready_check=ready_check,
+                             dependency_unavailable=True)
     app.include_router(_router(settings))
     return app
 
@@ -125,8 +126,10 @@ def _router(settings: ControllerSettings) -> APIRouter:
         "is already recorded (also by another controller process meanwhile) is answered from "
         "its record (`replayed: true`) and its move is not written to the gateway: the caller "
         "applies `inputs` to a restored plant. "
-        "Estimator or solver trouble degrades the cycle (flags in `degraded`); an unreachable "
-        "gateway or datastore answers 503.",
+        "Estimator or solver trouble degrades the cycle (flags in `degraded`); an unknown "
+        "run or simulation answers 404, a gateway at another step 409, an unreachable "
+        "gateway or datastore 503.",
+        responses=problem_responses(404, 409),
     )
     def cycles(req: CycleRequest, request: Request) -> CycleResult:
         return request.app.state.controller.run_cycle(req)

@@ -126,7 +126,7 @@ class RecordRules:
                 _check_value(f"{where}{name}", record.step, value, bound)
         for key, bound in self.delivered.items():
             value = (record.delivered or {}).get(key)
-            if value is not None and not isinstance(value, bool | str):
+            if value is not None:
                 _check_value(f"{where}delivered.{key}", record.step, value, bound)
 
     # --- the OpenAPI document ----------------------------------------------------------
@@ -163,15 +163,23 @@ def _invalid(field: str, step: int, what: str) -> InvalidInput:
     return InvalidInput(f"step {step}: {field} {what}", field=field, step=step)
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 def _check_value(field: str, step: int, value: Any, bound: Bound) -> None:
     if bound.width is None:
+        if not _is_number(value):
+            raise _invalid(field, step, f"= {value!r} is not a number")
         if not bound.holds(float(value)):
             raise _invalid(field, step, f"= {value!r} lies outside [{bound.lo:g}, {bound.hi:g}]")
         return
+    if not isinstance(value, list):
+        raise _invalid(field, step, f"= {value!r} is not a list of {bound.width} numbers")
     if len(value) != bound.width:
         raise _invalid(field, step, f"has {len(value)} values; the building needs {bound.width}")
     for i, v in enumerate(value):
-        if not isinstance(v, int | float) or isinstance(v, bool) or not bound.holds(float(v)):
+        if not _is_number(v) or not bound.holds(float(v)):
             raise _invalid(f"{field}[{i}]", step,
                            f"= {v!r} lies outside [{bound.lo:g}, {bound.hi:g}]")
 

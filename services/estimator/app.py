@@ -33,7 +33,7 @@ from shared.schemas.estimator import (
     PredictRequest,
     TrainRequest,
 )
-from shared.service import create_service_app
+from shared.service import create_service_app, problem_responses
 
 log = logging.getLogger("resems.estimator")
 
@@ -56,8 +56,11 @@ router = APIRouter(tags=["estimator"])
              description="Reads the selections from the datastore (rolling windows relative to "
              "`as_of`), fits the building-zone and server-zone regressors, scores a "
              "chronological hold-out, stores the artifacts and returns the new immutable "
-             "version with its lineage. A selection without rows → 422 `empty_selection`, "
-             "and no version is created.")
+             "version with its lineage. A selection without usable rows (a run without "
+             "stored steps, a window before its start, only warm-up steps) → 422 "
+             "`empty_selection` naming the selection (`selection`); an unknown run → 404; "
+             "no version is created.",
+             responses=problem_responses(409))
 def train(name: ModelName, body: TrainRequest, svc: Svc) -> ModelVersion:
     return svc.train(name, body)
 
@@ -78,15 +81,21 @@ def list_versions(name: ModelName, svc: Svc,
 
 
 @router.get("/models/{name}/versions/{version}", response_model=ModelVersion,
-            summary="one version's lineage")
+            summary="one version's lineage",
+            description="The version's record. A soft-deleted version is still answered (200): "
+            "its lineage stays readable, and `deleted: true` says it was deleted. Using a "
+            "deleted version — predicting from it, pointing an alias at it — is 410 Gone "
+            "with the version's record in the problem's `version_record`.")
 def get_version(name: ModelName, version: VersionNo, svc: Svc) -> ModelVersion:
     return svc.version(name, version)
 
 
 @router.delete("/models/{name}/versions/{version}", response_model=ModelVersion,
                summary="soft-delete a version",
-               description="Marks the version deleted (its lineage and artifacts stay); "
-               "refused with 409 while an alias points at it.")
+               description="Marks the version deleted (its lineage and artifacts stay) and "
+               "answers its record with `deleted: true` (again for a version deleted before); "
+               "refused with 409 while an alias points at it.",
+               responses=problem_responses(409))
 def delete_version(name: ModelName, version: VersionNo, svc: Svc) -> ModelVersion:
     return svc.delete_version(name, version)
 
@@ -95,8 +104,9 @@ def delete_version(name: ModelName, version: VersionNo, svc: Svc) -> ModelVersio
             summary="promote / roll back: move an alias",
             description="Points the alias at a version after checking that the version's "
             "artifacts load and match their sha256; a corrupt version → 422 "
-            "`corrupt_artifact` and the alias keeps its previous version. Versions are never "
-            "rewritten.")
+            "`corrupt_artifact` and the alias keeps its previous version; a deleted version → "
+            "410 with its record. Versions are never rewritten.",
+            responses=problem_responses(409, 410))
 def set_alias(name: ModelName, alias: AliasName, body: AliasUpdate, svc: Svc) -> Alias:
     return svc.set_alias(name, alias, body.version)
 
@@ -109,9 +119,10 @@ def get_alias(name: ModelName, alias: AliasName, svc: Svc) -> Alias:
 @router.post("/predict", response_model=Prediction, summary="ε̃(n|k) over a horizon",
              description="One row of `eps_k` per feature row (n = 0..N−1), one column per "
              "zone in the description's order [K]. Missing feature columns, unequal lengths, "
-             "NaN/inf, out-of-range ToD/DoW, an unknown model/version/alias → 4xx. If an "
-             "alias's target fails its artifact check, the alias's previous target answers "
-             "and `degraded` says so.")
+             "NaN/inf, out-of-range ToD/DoW → 422; an unknown model, version or alias → 404; "
+             "a deleted version → 410 with its record. If an alias's target fails its "
+             "artifact check, the alias's previous target answers and `degraded` says so.",
+             responses=problem_responses(404, 410))
 async def predict(body: PredictRequest, svc: Svc) -> Response:
     # Runs on the event loop, not in the thread pool: a prediction is ~1 ms of numpy/xgboost
     # on cached models (and one indexed read for an alias), and the thread hand-off would
@@ -177,6 +188,7 @@ def create_app(settings: EstimatorSettings | None = None, *,
 
     app = create_service_app(
         service="estimator", settings=settings, lifespan=lifespan, ready_check=ready,
+        dependency_unavailable=True,
         description="Residual estimators (DESIGN §5): training from datastore selections, a "
         "versioned model registry with aliases and lineage, and ε̃(n|k) over a horizon.",
     )

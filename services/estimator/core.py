@@ -26,7 +26,14 @@ from services.estimator.training import (
     train_groups,
 )
 from shared.building import Building
-from shared.errors import CorruptArtifact, EmptySelection, InvalidInput, NotFound, Unavailable
+from shared.errors import (
+    CorruptArtifact,
+    EmptySelection,
+    Gone,
+    InvalidInput,
+    NotFound,
+    Unavailable,
+)
 from shared.schemas.datastore import TrainingQuery
 from shared.schemas.estimator import (
     Alias,
@@ -180,7 +187,7 @@ class EstimatorService:
             if hit is not None:
                 self._cache.move_to_end(key)
                 return hit
-        mv = self.registry.get_version(name, version, allow_deleted=False)
+        mv = self._live_version(name, version)
         groups = []
         for g in mv.groups:
             blob = self.artifacts.get(g.artifact)  # sha256-checked
@@ -191,6 +198,14 @@ class EstimatorService:
         model = LoadedModel(mv, groups, sorted({f for g in mv.groups for f in g.features}))
         self._remember(model)
         return model
+
+    def _live_version(self, name: str, version: int) -> ModelVersion:
+        """The version's record; a soft-deleted version is :class:`Gone` (410) with it."""
+        mv = self.registry.get_version(name, version)
+        if mv.deleted:
+            raise Gone(f"version {version} of model {name!r} was deleted; it cannot serve "
+                       "or be aliased", version_record=mv.model_dump(mode="json"))
+        return mv
 
     def list_models(self) -> list[ModelSummary]:
         return self.registry.list_models()
@@ -211,7 +226,7 @@ class EstimatorService:
 
     def set_alias(self, name: str, alias: str, version: int) -> Alias:
         """Promote / roll back: the target must load (artifact intact) before the alias moves."""
-        self.registry.get_version(name, version, allow_deleted=False)
+        self._live_version(name, version)
         self.load(name, version)
         moved = self.registry.set_alias(name, alias, version)
         self._aliases[(name, alias)] = (version, time.monotonic())
@@ -238,7 +253,7 @@ class EstimatorService:
         target = self.alias_version(req.model, req.alias)
         try:
             return self.load(req.model, target), []
-        except (CorruptArtifact, NotFound) as exc:
+        except (CorruptArtifact, NotFound, Gone) as exc:
             # The alias's target broke after it was promoted: the version it pointed at
             # before keeps serving, and the answer says so.
             for previous in self.registry.alias_history(req.model, req.alias):
@@ -246,7 +261,7 @@ class EstimatorService:
                     continue
                 try:
                     model = self.load(req.model, previous)
-                except (CorruptArtifact, NotFound):
+                except (CorruptArtifact, NotFound, Gone):
                     continue
                 reason = (f"alias {req.alias!r} → version {target} cannot serve ({exc.detail}); "
                           f"version {previous}, its previous target, answered")

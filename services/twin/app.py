@@ -167,8 +167,10 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
 
     @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
            summary="boundary signals for k..k+N−1",
-           description="Perfect forecasts from the data set, plus θ_air at k−2 and k−1.")
-    def forecast(sim_id: SimId, horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Forecast:
+           description="Perfect forecasts from the data set, plus θ_air at k−2 and k−1; "
+                       "a horizon past the data set's end → 422.")
+    def forecast(sim_id: SimId,
+                 horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)) -> Forecast:
         return manager().forecast(sim_id, horizon)
 
     @r.get("/simulations/{sim_id}/state", response_model=Snapshot, summary="snapshot",

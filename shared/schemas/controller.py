@@ -141,7 +141,7 @@ class CycleRequest(ApiModel):
         default=None, max_length=128, description="residual model; None: ε̃ = 0 (scenario S0)")
     model_alias: str | None = Field(default=None, max_length=64,
                                     description="alias such as 'active' (default when a model)")
-    model_version: int | None = Field(default=None, ge=1)
+    model_version: int | None = Field(default=None, ge=1, le=2**31 - 1)
     month_peak_kw: float | None = Field(
         default=None, ge=0, le=1e5,
         description="this month's import peak before k [kW]; None: derived from the datastore")

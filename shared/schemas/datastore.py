@@ -6,7 +6,7 @@ import math
 from enum import StrEnum
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, Field, WithJsonSchema
+from pydantic import AfterValidator, Field, Strict, WithJsonSchema, model_validator
 
 from shared.schemas.base import ApiModel, AwareDatetime
 from shared.schemas.estimator import Selection
@@ -79,7 +79,13 @@ DeliveredJson = Annotated[
 ]
 """``StepRecord.delivered``: free-form keys (the gateway's), values validated by shape."""
 
-DiagnosticNumber = Annotated[float, Field(ge=-JSON_NUMBER_ABS_MAX, le=JSON_NUMBER_ABS_MAX)]
+Number = Annotated[float, Strict()]
+"""A float field of a record: JSON numbers only (integers too; not a flag or a text)."""
+_INTEGER_FIELDS = ("step", "dow", "model_version", "solver_iterations")
+
+DiagnosticNumber = Annotated[float, Strict(),
+                             Field(ge=-JSON_NUMBER_ABS_MAX, le=JSON_NUMBER_ABS_MAX)]
+"""A solver diagnostic or cost term: a number (a flag is not read as 0 or 1)."""
 
 
 class RunStatus(StrEnum):
@@ -135,29 +141,30 @@ class StepRecord(ApiModel):
     step: int = Field(ge=0, le=STEP_MAX, description="step k from the run's start, ≥ 0")
     time_utc: AwareDatetime = Field(description="the run's start + k·T_s (the first stored "
                                     "step fixes the start)")
-    warmup: bool = Field(description="warm-up step: excluded from metrics and training")
+    warmup: Annotated[bool, Strict()] = Field(
+        description="warm-up step: excluded from metrics and training")
     # measured at k
-    theta_degc: list[float] = Field(description="measured x(k) [°C]")
-    e_bat_kwh: float
-    theta_air_degc: float
-    p_dem_kw: float
-    p_server_kw: list[float]
-    p_pv_kw: float
-    tod_h: float = Field(ge=0, lt=24, description="local time of day [h]")
+    theta_degc: list[Number] = Field(description="measured x(k) [°C]")
+    e_bat_kwh: Number
+    theta_air_degc: Number
+    p_dem_kw: Number
+    p_server_kw: list[Number]
+    p_pv_kw: Number
+    tod_h: Number = Field(ge=0, lt=24, description="local time of day [h]")
     dow: int = Field(ge=0, le=6, description="local day of week, Monday = 0")
     # decided at k (the plan's first move, written to the gateway)
-    q_heat_kw: list[float]
-    q_cool_kw: list[float]
-    p_bat_kw: float
-    p_chp_kw: float
-    p_grid_kw: float = Field(description="planned grid power for step k [kW]")
+    q_heat_kw: list[Number]
+    q_cool_kw: list[Number]
+    p_bat_kw: Number
+    p_chp_kw: Number
+    p_grid_kw: Number = Field(description="planned grid power for step k [kW]")
     # delivered over k−1 → k, as the gateway reported at k
     delivered: DeliveredJson = None
     # predictions
-    x_hat_next_degc: list[float] = Field(description="x̂(1|k) with ε̃(0|k) included [°C]")
-    eps_tilde_0: list[float] = Field(description="ε̃(0|k) [K]")
-    eps_tilde_horizon: list[list[float]] | None = Field(default=None, description="ε̃(n|k) [K]")
-    residual_prev: list[float] | None = Field(
+    x_hat_next_degc: list[Number] = Field(description="x̂(1|k) with ε̃(0|k) included [°C]")
+    eps_tilde_0: list[Number] = Field(description="ε̃(0|k) [K]")
+    eps_tilde_horizon: list[list[Number]] | None = Field(default=None, description="ε̃(n|k) [K]")
+    residual_prev: list[Number] | None = Field(
         default=None, description="ε(k−1) from x(k−1), x(k), delivered u(k−1), measured d(k−1) [K]"
     )
     model_name: str | None = None
@@ -165,11 +172,21 @@ class StepRecord(ApiModel):
     # solver
     solver: str | None = None
     solver_status: str | None = None
-    solve_time_s: float | None = Field(default=None, ge=0, le=SOLVE_TIME_MAX_S)
+    solve_time_s: Annotated[Number, Field(ge=0, le=SOLVE_TIME_MAX_S)] | None = None
     solver_iterations: int | None = Field(default=None, ge=0, le=SOLVER_ITERATIONS_MAX)
     objective: DiagnosticNumber | None = None
     cost_terms: dict[str, DiagnosticNumber] = Field(default_factory=dict)
     degraded: list[str] = Field(default=[], description="degradation flags with reasons")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _integers_are_numbers(cls, data: Any) -> Any:
+        # pydantic's lax mode reads true as 1 and "3" as 3; a record's integers are numbers
+        if isinstance(data, dict):
+            for name in _INTEGER_FIELDS:
+                if isinstance(data.get(name), bool | str | bytes):
+                    raise ValueError(f"{name}: an integer is required")
+        return data
 
 
 class StepBatch(ApiModel):

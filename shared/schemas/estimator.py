@@ -37,9 +37,14 @@ class FeatureFrame(ApiModel):
         return len(next(iter(self.columns.values()))) if self.columns else 0
 
 
+VERSION_MAX = 2**31 - 1
+"""Largest model version number."""
+
+
 class PredictRequest(ApiModel):
     model: str = Field(description="model name, e.g. run-<id>")
-    version: int | None = Field(default=None, ge=1, description="a version, or give an alias")
+    version: int | None = Field(default=None, ge=1, le=VERSION_MAX,
+                                description="a version, or give an alias")
     alias: str | None = Field(default=None, description="an alias such as 'active'")
     features: FeatureFrame
 
@@ -220,7 +225,7 @@ class ModelSummary(ApiModel):
 
 
 class AliasUpdate(ApiModel):
-    version: int = Field(ge=1)
+    version: int = Field(ge=1, le=VERSION_MAX)
 
 
 class Alias(ApiModel):
