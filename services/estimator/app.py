@@ -57,8 +57,8 @@ router = APIRouter(tags=["estimator"])
              "`as_of`), fits the building-zone and server-zone regressors, scores a "
              "chronological hold-out, stores the artifacts and returns the new immutable "
              "version with its lineage. A selection without usable rows (a run without "
-             "stored steps, a window before its start, only warm-up steps) → 422 "
-             "`empty_selection` naming the selection (`selection`); an unknown run → 404; "
+             "stored steps or unknown to the datastore, a window before its start, only "
+             "warm-up steps) → 422 `empty_selection` naming the selection (`selection`); "
              "no version is created.",
              responses=problem_responses(409))
 def train(name: ModelName, body: TrainRequest, svc: Svc) -> ModelVersion:

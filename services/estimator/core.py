@@ -129,7 +129,16 @@ class EstimatorService:
                                      f"window [{sel.start_utc}, {sel.end_utc})",
                                      selection=sel.model_dump(mode="json"))
         log.info("training %s from %d selection(s)", name, len(resolved))
-        data = self.source.training_data(TrainingQuery(selections=resolved))
+        try:
+            data = self.source.training_data(TrainingQuery(selections=resolved))
+        except NotFound as exc:
+            # A selection of a run the datastore does not have holds no rows: the request's
+            # fault (422 naming the selection), not a missing resource of this service.
+            run_id = exc.extra.get("run_id")
+            sel = next((s for s in resolved if s.run_id == run_id), None)
+            raise EmptySelection(
+                f"selection of run {run_id!r} holds no training rows: {exc.detail}",
+                selection=None if sel is None else sel.model_dump(mode="json")) from exc
         ds, dropped = dataset_from_training_data(data, b)
         if dropped:
             log.warning("training %s: dropped %d row(s) with non-finite values", name, dropped)

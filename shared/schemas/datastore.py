@@ -57,8 +57,9 @@ def _delivered_json(value: dict[str, Any] | None) -> dict[str, Any] | None:
                     isinstance(v, list) and isinstance(item, bool | str)):
                 raise ValueError(f"delivered.{key}: a number, a flag, a text, null or a flat "
                                  "list of numbers")
+            # abs() before any float(): an int beyond float64 compares without overflowing
             if isinstance(item, int | float) and not isinstance(item, bool) and not (
-                    math.isfinite(item) and abs(item) <= JSON_NUMBER_ABS_MAX):
+                    abs(item) <= JSON_NUMBER_ABS_MAX):
                 raise ValueError(f"delivered.{key}: numbers must be finite and at most "
                                  f"{JSON_NUMBER_ABS_MAX:g} in magnitude")
     return value

@@ -68,3 +68,20 @@ def test_cycles_drive_the_twin_and_record_in_the_datastore(stack) -> None:
     again = ctl.cycle(CycleRequest(run_id=run_id, simulation_id=sim_id, step=4, warmup=True))
     assert again.replayed and again.record == records[4]
     assert twin.measurements(sim_id).step == 5
+
+
+def test_cycle_for_an_unknown_run_or_simulation_is_404_and_changes_nothing(stack) -> None:
+    """Issue #11: these were a 500 (KeyError relaying the datastore's or twin's 404)."""
+    twin, ds, ctl, sim_id, run_id = stack
+    step = twin.measurements(sim_id).step
+    n_before = ds.run_status(run_id).n_steps
+    for body in ({"run_id": "no-such-run", "simulation_id": sim_id, "step": step},
+                 {"run_id": run_id, "simulation_id": "no-such-sim", "step": step}):
+        r = ctl._http.post("/cycles", json=body)
+        assert r.status_code == 404, r.text
+        assert r.headers["content-type"].startswith("application/problem+json")
+        problem = r.json()
+        assert problem["code"] == "not_found" and problem["instance"] == "/cycles"
+        assert "no-such" in problem["detail"]
+    assert ds.run_status(run_id).n_steps == n_before
+    assert twin.measurements(sim_id).step == step

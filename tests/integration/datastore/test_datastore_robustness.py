@@ -6,6 +6,7 @@ uvicorn processes on one database.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -16,13 +17,15 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import httpx
+import pytest
 
+from services.datastore import codec
 from services.datastore.settings import DatastoreSettings
 from services.datastore.synthetic import synthetic_steps
 from services.orchestrator.processes import free_ports
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable
-from shared.schemas.datastore import RunCreate, StepRecord
+from shared.schemas.datastore import RunCreate, RunStatus, RunUpdate, StepRecord
 
 STARTUP_TIMEOUT_S = 30.0
 
@@ -175,3 +178,129 @@ def test_killed_process_loses_no_committed_step(settings, tag):
         res = client.write_steps(run, recs)
         assert (res.unchanged, res.written, res.last_step) == (n, len(recs) - n, len(recs) - 1)
         client.close()
+
+
+# ---- issue #11: what a fuzzer with the token wrote, and what it may no longer write --------
+
+def _post_steps(http, run: str, records: list[dict]) -> httpx.Response:
+    return http.post(f"/runs/{run}/steps", content=json.dumps({"steps": records}),
+                     headers={"Content-Type": "application/json"})
+
+
+def _as_dict(rec: StepRecord, **changes) -> dict:
+    return {**json.loads(rec.model_dump_json()), **changes}
+
+
+def _problem(r: httpx.Response, status: int) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    return r.json()
+
+
+@pytest.mark.parametrize("changes", [
+    {"model_version": 10**30},                        # was an OverflowError (SQLite INTEGER)
+    {"solver_iterations": 10**20},
+    {"p_grid_kw": 1.7976931348623157e308},            # finite, absurd
+    {"objective": 1e300},
+    {"cost_terms": {"energy_eur": 1e300}},
+    {"delivered": {"q_aux_kw": 10**400}},             # a number no float holds
+    {"delivered": {"q_aux_kw": ["a"]}},               # was a ValueError reading /columns
+    {"delivered": {"p_grid_kw": [1.0, 2.0]}},         # a known key with the wrong shape
+    {"x_hat_next_degc": [6.8e299] * 9},
+    {"theta_degc": [21.0] * 8},                        # the building has 9 zones
+    {"q_heat_kw": [0.0] * 9},                          # and 7 heated ones
+    {"e_bat_kwh": 150.0},                              # beyond the 98 kWh capacity
+    {"warmup": 0},
+    {"step": True},
+])
+def test_huge_or_impossible_values_are_422_never_500(client, http, make_run, changes):
+    run = make_run()
+    good = synthetic_steps(2, seed=31, horizon=4)
+    client.write_steps(run, good[:1])
+    problem = _problem(_post_steps(http, run, [_as_dict(good[1], **changes)]), 422)
+    assert problem["code"] == "invalid_input"
+    named = problem.get("field") or problem["detail"]
+    assert any(key in named for key in changes), problem      # the field is named
+    st = client.run_status(run)
+    assert (st.n_steps, st.last_step) == (1, 0)
+    cols = http.get(f"/runs/{run}/columns")
+    assert cols.status_code == 200 and cols.json()["n_rows"] == 1
+
+
+def test_negative_steps_with_year_130_times_into_a_finished_run_are_refused(client, http,
+                                                                              make_run):
+    """The quick study's S0-2023 reported last_step −99999 after such a write."""
+    run = make_run()
+    recs = synthetic_steps(6, seed=32, horizon=4)
+    client.write_steps(run, recs)
+    client.update_run(run, RunUpdate(status=RunStatus.running))
+    client.update_run(run, RunUpdate(status=RunStatus.finished))
+    junk = _as_dict(recs[0], step=-99999, time_utc="0130-06-01T00:00:00Z")
+    assert _problem(_post_steps(http, run, [junk]), 422)["code"] == "invalid_input"
+    late = synthetic_steps(1, seed=33, first_step=6, horizon=4)[0]   # on the time axis
+    problem = _problem(_post_steps(http, run, [_as_dict(late)]), 409)
+    assert problem["field"] == "status" and "finished" in problem["detail"]
+    assert client.write_steps(run, recs).unchanged == 6               # a repeat is a no-op
+    st = client.run_status(run)
+    assert (st.status, st.n_steps, st.last_step) == (RunStatus.finished, 6, 5)
+    assert client.read_steps(run) == recs
+
+
+def test_a_step_off_the_runs_time_axis_is_409_naming_time_utc(client, http, make_run):
+    run = make_run()
+    recs = synthetic_steps(4, seed=34, horizon=4)
+    client.write_steps(run, recs[2:3])            # the first stored step fixes the start
+    shifted = _as_dict(recs[3], time_utc="2022-12-25T00:31:00Z")   # 1 min off 00:30
+    problem = _problem(_post_steps(http, run, [_as_dict(recs[0]), shifted]), 409)
+    assert problem["field"] == "time_utc" and problem["step"] == 3
+    assert problem["expected_time_utc"] == "2022-12-25T00:30:00Z"
+    assert client.run_status(run).n_steps == 1    # the batch's good step 0 was not written
+    other = make_run()                            # a run without steps: the batch's first
+    problem = _problem(_post_steps(http, other, [_as_dict(recs[1]), shifted]), 409)
+    assert problem["field"] == "time_utc"
+    assert client.run_status(other).n_steps == 0
+    assert client.write_steps(run, recs).written == 3      # the right times are accepted
+
+
+@pytest.mark.parametrize(("path", "refused"), [
+    (["running", "finished"], ["created", "running", "failed"]),   # finished is final
+    (["running", "failed"], ["created", "finished"]),
+    (["running"], ["created"]),
+    ([], ["finished", "failed"]),                                  # created must run first
+])
+def test_status_only_moves_forward(client, http, make_run, path, refused):
+    run = make_run()
+    for status in path:
+        assert client.update_run(run, RunUpdate(status=RunStatus(status))).status.value == status
+    before = client.get_run(run)
+    for status in refused:
+        problem = _problem(http.patch(f"/runs/{run}", json={"status": status}), 409)
+        assert problem["field"] == "status" and problem["status_now"] == before.status.value
+        assert client.get_run(run) == before          # nothing changed, updated_utc included
+    again = client.update_run(run, RunUpdate(status=before.status))     # a retry: a no-op
+    assert again == before
+
+
+def test_a_failed_run_resumes_and_a_finished_runs_config_is_final(client, http, make_run):
+    run = make_run(config={"seed": 1})
+    for status in ("running", "failed", "running", "running", "finished"):
+        assert client.update_run(run, RunUpdate(status=RunStatus(status))).status.value == status
+    problem = _problem(http.patch(f"/runs/{run}", json={"config": {"seed": 2}}), 409)
+    assert problem["field"] == "config"
+    assert client.get_run(run).config == {"seed": 1}
+    assert client.update_run(run, RunUpdate(config={"seed": 1})).config == {"seed": 1}
+
+
+def test_columns_of_rows_stored_before_the_rules_read_as_null(client, http, make_run):
+    """Rows with junk in ``delivered`` (written before this datastore checked it) are read,
+    not a 500: what is not a number is null."""
+    run = make_run()
+    rec = synthetic_steps(1, seed=35, horizon=None)[0]
+    junk = StepRecord.model_construct(**{**dict(rec), "delivered": {"q_aux_kw": ["a", 2.0],
+                                                                     "big": 10**400}})
+    store = http.app.state.store
+    row = codec.record_to_row(run, junk)
+    store._write_rows(run, [row], {rec.step: row["content_hash"]})
+    cols = http.get(f"/runs/{run}/columns", params={"fields": "delivered"}).json()["columns"]
+    assert cols["delivered_q_aux_kw_1"] == [None] and cols["delivered_q_aux_kw_2"] == [2.0]
+    assert cols["delivered_big"] == [None]

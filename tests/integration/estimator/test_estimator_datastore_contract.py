@@ -50,3 +50,26 @@ def test_train_from_datastore_rows(tmp_path: Path) -> None:
                 est.train("run-s0", TrainRequest(selections=[Selection(
                     run_id="s0-2023", end_utc=datetime(2020, 1, 1, tzinfo=UTC))]))
             assert [v.version for v in est.versions("run-s0")] == [1]
+
+
+def test_selections_without_usable_rows_are_422_naming_the_selection(tmp_path: Path) -> None:
+    """Issue #11: a run unknown to the datastore was a 500 (KeyError); a run without steps, with
+    warm-up steps only or with too few steps is a 422 ``empty_selection`` too."""
+    (tmp_path / "ds").mkdir()
+    with TestClient(create_datastore(DatastoreSettings(data_dir=tmp_path / "ds"))) as ds_tc:
+        ds = DatastoreClient(http=ds_tc)
+        for run_id in ("empty", "warm", "few"):
+            ds.create_run(RunCreate(run_id=run_id, scenario="S0", year=2023, dataset="d",
+                                    building_fingerprint=B.fingerprint(), code_version="t"))
+        ds.write_steps("warm", synthetic_steps(40, seed=1, horizon=None))
+        ds.write_steps("few", synthetic_steps(3, seed=1, horizon=None, warmup_steps=0))
+        est_settings = EstimatorSettings(data_dir=tmp_path / "est")
+        with TestClient(create_estimator(est_settings, training_source=ds)) as tc:
+            for run_id in ("no-such-run", "empty", "warm", "few"):
+                r = tc.post("/models/m/versions", json={"selections": [{"run_id": run_id}]})
+                assert r.status_code == 422, r.text
+                assert r.headers["content-type"].startswith("application/problem+json")
+                problem = r.json()
+                assert problem["code"] == "empty_selection"
+                assert problem["selection"]["run_id"] == run_id and run_id in problem["detail"]
+            assert tc.get("/models").json() == []          # no version was created

@@ -23,7 +23,7 @@ from services.estimator.sources import InMemoryTrainingSource
 from services.estimator.synthetic import synthetic_features, synthetic_run
 from shared.building import load_building
 from shared.clients.estimator import EstimatorClient
-from shared.errors import CorruptArtifact, EmptySelection, InvalidInput, NotFound
+from shared.errors import CorruptArtifact, EmptySelection, Gone, InvalidInput, NotFound
 from shared.schemas.estimator import (
     FeatureFrame,
     LinearSpec,
@@ -287,9 +287,19 @@ def test_soft_delete(make_client) -> None:
     assert d.deleted
     assert [v.version for v in c.versions("m")] == [2]
     assert [v.version for v in c.versions("m", include_deleted=True)] == [1, 2]
-    assert c.version("m", 1).deleted
-    with pytest.raises(NotFound):
+    assert c.version("m", 1).deleted   # the record stays readable and says it was deleted
+    assert tc.get("/models/m/versions/1").json()["deleted"] is True
+    # using a deleted version is 410 Gone, with the version's record
+    with pytest.raises(Gone) as gone:
         c.predict(PredictRequest(model="m", version=1, features=_horizon()))
+    assert gone.value.extra["version_record"]["version"] == 1
+    assert gone.value.extra["version_record"]["deleted"] is True
+    r = tc.put("/models/m/aliases/old", json={"version": 1})
+    assert r.status_code == 410 and r.headers["content-type"].startswith("application/problem")
+    assert r.json()["code"] == "gone" and r.json()["version_record"]["name"] == "m"
+    with pytest.raises(NotFound):
+        c.get_alias("m", "old")                          # nothing changed
+    assert c.delete_version("m", 1).deleted              # deleting again: the same record
     assert c.train("m", _req(Selection(run_id="s0-2022"))).version == 3  # numbers not reused
 
 
