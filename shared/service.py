@@ -232,7 +232,8 @@ class _BodyTooLarge(Exception):
 
 
 def _json_content_type(headers: Mapping[str, str]) -> bool:
-    """A request without a Content-Type is read as JSON; one with another type is refused."""
+    """A request without a Content-Type passes (FastAPI then answers 422 for a body it needs);
+    one with a type other than JSON is refused with 415."""
     given = headers.get("content-type")
     if given is None:
         return True

@@ -148,3 +148,97 @@ def test_a_connection_broken_twice_or_refused_is_unavailable() -> None:
     with pytest.raises(Unavailable):
         _client(refused).request("GET", "/x")
     assert len(refused.seen) == 1                  # a down service is not asked again here
+
+
+# ---- issue #11: what the OpenAPI document says, and 405 / 415 / relayed errors -----------
+
+def test_undeclared_method_is_405_problem_with_every_allowed_method() -> None:
+    app, _ = _app()
+
+    @app.get("/things")
+    def list_things() -> list:
+        return []
+
+    c = TestClient(app)
+    for method in ("DELETE", "PATCH", "TRACE", "OPTIONS"):
+        r = c.request(method, "/things")
+        assert r.status_code == 405
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert r.headers["allow"] == "GET, POST"           # both routes of the path
+        assert r.json()["code"] == "method_not_allowed"
+
+
+def test_a_body_that_is_not_json_is_415_and_changes_nothing() -> None:
+    app, state = _app()
+    c = TestClient(app)
+    r = c.post("/things", content="value_kw=1", headers={"Content-Type": "text/plain"})
+    assert r.status_code == 415 and r.json()["code"] == "unsupported_media_type"
+    assert c.post("/things", content='{"value_kw": 1}',
+                  headers={"Content-Type": "application/json; charset=utf-8"}).status_code == 200
+    assert state == [1.0]
+
+
+def test_an_unreadable_body_is_422() -> None:
+    app, state = _app()
+    r = TestClient(app).post("/things", content=b"\xff\xfe{", headers={
+        "Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json()["code"] == "invalid_input"
+    assert state == []
+
+
+def test_an_error_relayed_from_another_service_keeps_this_answers_members() -> None:
+    """The estimator and controller answered a 500 (KeyError 'instance') when they passed on
+    a 404 of the datastore or twin, whose problem carried its own status and instance."""
+    app, _ = _app()
+
+    @app.get("/relay")
+    def relay() -> None:
+        upstream = ServiceClient(http=TestClient(_app()[0]))
+        upstream.request("GET", "/things/7")           # 404 from the other app
+
+    r = TestClient(app).get("/relay")
+    assert r.status_code == 404
+    assert r.json()["instance"] == "/relay" and r.json()["thing"] == 7
+
+
+def _operations(schema: dict):
+    for path, item in schema["paths"].items():
+        for method, op in item.items():
+            yield path, method.upper(), op
+
+
+@pytest.mark.parametrize("service", ["datastore", "estimator", "twin", "controller"])
+def test_every_operation_declares_its_error_answers_as_problem_details(service: str,
+                                                                        tmp_path) -> None:
+    from services.controller.app import create_app as controller
+    from services.controller.settings import ControllerSettings
+    from services.datastore.app import create_app as datastore
+    from services.datastore.settings import DatastoreSettings
+    from services.estimator.app import create_app as estimator
+    from services.estimator.settings import EstimatorSettings
+    from services.twin.app import create_app as twin
+    from services.twin.settings import TwinSettings
+
+    make = {"datastore": (datastore, DatastoreSettings), "estimator": (estimator,
+            EstimatorSettings), "twin": (twin, TwinSettings),
+            "controller": (controller, ControllerSettings)}[service]
+    schema = make[0](make[1](data_dir=tmp_path, api_token="t")).openapi()
+    assert schema["components"]["securitySchemes"]["bearerAuth"]["scheme"] == "bearer"
+    assert "ProblemDetails" in schema["components"]["schemas"]
+    assert "HTTPValidationError" not in schema["components"]["schemas"]
+    for path, method, op in _operations(schema):
+        codes = set(op["responses"])
+        writes = method not in {"GET", "HEAD", "OPTIONS"}
+        assert ("401" in codes) == writes, (path, method)
+        assert (op.get("security") == [{"bearerAuth": []}]) == writes
+        if "{" in path:
+            assert "404" in codes, (path, method)
+        if "requestBody" in op:
+            assert {"413", "415", "422"} <= codes, (path, method)
+        if path not in ("/health", "/ready") and service != "twin":
+            assert "503" in codes, (path, method)
+        for code, response in op["responses"].items():
+            if code.startswith(("4", "5")) and path != "/ready":
+                assert response["content"] == {"application/problem+json": {
+                    "schema": {"$ref": "#/components/schemas/ProblemDetails"}}}, (path, code)
+    assert "405" in schema["info"]["description"]
