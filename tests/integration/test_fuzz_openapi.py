@@ -43,8 +43,8 @@ from shared.clients.twin import TwinClient
 
 TOKEN = "fuzz-token"
 SEED = 20261215
-MAX_EXAMPLES = 5
-"""Hypothesis examples per operation and phase: all four services in about a minute here."""
+MAX_EXAMPLES = 20
+"""Hypothesis examples per operation and phase: the four services in about 75 s here."""
 
 CHECK_SETTINGS: dict[str, dict[str, Any]] = {
     # A body over EMS_MAX_BODY_BYTES is refused with 413 before it is parsed: a rejection,
@@ -82,6 +82,7 @@ class FuzzResult:
         default_factory=collections.Counter)
     examples: dict[tuple[str, str, str], str] = field(default_factory=dict)
     errors: list[str] = field(default_factory=list)
+    checks_run: set[str] = field(default_factory=set)
     seconds: float = 0.0
 
     def count(self, check: str) -> int:
@@ -92,7 +93,8 @@ class FuzzResult:
                 f"{self.seconds:.1f} s; server errors {self.count('not_a_server_error')}, "
                 f"response-schema violations {self.count('response_schema_conformance')}, "
                 f"failed checks {sum(self.failures.values())}; statuses "
-                f"{dict(sorted(self.statuses.items()))}")
+                f"{dict(sorted(self.statuses.items()))}; checks run: "
+                f"{', '.join(sorted(self.checks_run))}")
 
     def report(self) -> str:
         lines = [self.summary(), *self.errors]
@@ -137,6 +139,7 @@ def fuzz(service: str, app: FastAPI) -> FuzzResult:
                 text = "" if answer is None or answer.response is None else (
                     f" → {answer.response.status_code} {answer.response.content[:300]!r}")
                 for check in checks:
+                    result.checks_run.add(check.name)
                     if check.status.value != "failure":
                         continue
                     info = check.failure_info
@@ -196,6 +199,9 @@ def _check(result: FuzzResult) -> None:
     assert result.count("not_a_server_error") == 0, result.report()
     assert result.count("response_schema_conformance") == 0, result.report()
     assert not result.failures, result.report()
+
+
+pytestmark = pytest.mark.slow   # about 75 s for the four; in the default selection
 
 
 def test_fuzz_datastore(data_dir: Path, datastore_client: TestClient) -> None:
