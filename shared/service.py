@@ -323,14 +323,14 @@ def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
                 codes.add(422)
             if dependency_unavailable and path != "/health":
                 codes.add(503)
-            for code in sorted(codes):
-                responses.setdefault(str(code), {"description": STATUS_MEANINGS[code]})
-            for code, response in responses.items():
-                if code[:1] in "45" and _is_problem_response(response):
+            for status in sorted(codes):
+                responses.setdefault(str(status), {"description": STATUS_MEANINGS[status]})
+            for key, response in responses.items():
+                if key[:1] in "45" and _is_problem_response(response):
                     response["content"] = _problem_content()
                     if not response.get("description") or response["description"] in {
                             "Validation Error", "Unprocessable Content"}:
-                        response["description"] = STATUS_MEANINGS.get(int(code), "error")
+                        response["description"] = STATUS_MEANINGS.get(int(key), "error")
     text = json.dumps(schema)
     for name in _REPLACED_SCHEMAS:
         if f'"#/components/schemas/{name}"' not in text:

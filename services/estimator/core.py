@@ -135,10 +135,10 @@ class EstimatorService:
             # A selection of a run the datastore does not have holds no rows: the request's
             # fault (422 naming the selection), not a missing resource of this service.
             run_id = exc.extra.get("run_id")
-            sel = next((s for s in resolved if s.run_id == run_id), None)
+            named = next((s for s in resolved if s.run_id == run_id), None)
             raise EmptySelection(
                 f"selection of run {run_id!r} holds no training rows: {exc.detail}",
-                selection=None if sel is None else sel.model_dump(mode="json")) from exc
+                selection=None if named is None else named.model_dump(mode="json")) from exc
         ds, dropped = dataset_from_training_data(data, b)
         if dropped:
             log.warning("training %s: dropped %d row(s) with non-finite values", name, dropped)
