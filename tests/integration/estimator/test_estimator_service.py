@@ -177,6 +177,10 @@ def test_bad_predictions_are_4xx_problem_details(make_client) -> None:
             columns={k: v for k, v in good.items() if k != "dow"})))
     with pytest.raises(NotFound):
         c.predict(PredictRequest(model="m", version=7, features=FeatureFrame(columns=good)))
+    for unknown in ({"model": "nope", "version": 1}, {"model": "nope", "alias": "active"},
+                    {"model": "m", "alias": "nope"}):            # unknown model or alias: 404
+        r = tc.post("/predict", json={**unknown, "features": {"columns": good}})
+        assert r.status_code == 404 and r.json()["code"] == "not_found", r.text
     for path, body in [("/models/bad name!/versions", {"selections": [{"run_id": "x"}]}),
                        ("/models/m/versions", {"selections": []}),
                        ("/models/m/versions", {"selections": [{"run_id": "x"}],
