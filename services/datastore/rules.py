@@ -178,6 +178,9 @@ def _check_value(field: str, step: int, value: Any, bound: Bound) -> None:
         raise _invalid(field, step, f"= {value!r} is not a list of {bound.width} numbers")
     if len(value) != bound.width:
         raise _invalid(field, step, f"has {len(value)} values; the building needs {bound.width}")
+    if value and all(type(v) is float for v in value) and bound.lo <= min(value) \
+            and max(value) <= bound.hi:
+        return  # the common case, at C speed (a validated record's floats are finite)
     for i, v in enumerate(value):
         if not _is_number(v) or not bound.holds(float(v)):
             raise _invalid(f"{field}[{i}]", step,
