@@ -120,10 +120,13 @@ class RecordRules:
                 if len(value) > self.horizon_rows_max:
                     raise _invalid(f"{where}{name}", record.step,
                                    f"has {len(value)} rows, at most {self.horizon_rows_max}")
+                if value and all(len(row) == bound.width for row in value) and \
+                        bound.lo <= min(map(min, value)) and max(map(max, value)) <= bound.hi:
+                    continue  # the common case at C speed; else find the row at fault
                 for r, row in enumerate(value):
                     _check_value(f"{where}{name}[{r}]", record.step, row, bound)
             else:
-                _check_value(f"{where}{name}", record.step, value, bound)
+                _check_value(f"{where}{name}", record.step, value, bound, typed=True)
         for key, bound in self.delivered.items():
             value = (record.delivered or {}).get(key)
             if value is not None:
@@ -167,7 +170,8 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
-def _check_value(field: str, step: int, value: Any, bound: Bound) -> None:
+def _check_value(field: str, step: int, value: Any, bound: Bound, *, typed: bool = False) -> None:
+    """``typed``: a field of a validated record, whose list items are floats (never NaN)."""
     if bound.width is None:
         if not _is_number(value):
             raise _invalid(field, step, f"= {value!r} is not a number")
@@ -178,9 +182,9 @@ def _check_value(field: str, step: int, value: Any, bound: Bound) -> None:
         raise _invalid(field, step, f"= {value!r} is not a list of {bound.width} numbers")
     if len(value) != bound.width:
         raise _invalid(field, step, f"has {len(value)} values; the building needs {bound.width}")
-    if value and all(type(v) is float for v in value) and bound.lo <= min(value) \
-            and max(value) <= bound.hi:
-        return  # the common case, at C speed (a validated record's floats are finite)
+    if value and (typed or all(type(v) is float for v in value)) and \
+            bound.lo <= min(value) and max(value) <= bound.hi:
+        return  # the common case, at C speed (floats, and no NaN: the schema refused it)
     for i, v in enumerate(value):
         if not _is_number(v) or not bound.holds(float(v)):
             raise _invalid(f"{field}[{i}]", step,
