@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import collections
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -27,6 +27,7 @@ import schemathesis
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from schemathesis.engine import events, from_schema
+from schemathesis.python import asgi
 
 from services.controller.adapters import EstimatorAdapter, GatewayAdapter, RecorderAdapter
 from services.controller.app import create_app as controller_app
@@ -126,7 +127,16 @@ def fuzz(service: str, app: FastAPI) -> FuzzResult:
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=_config())
     result = FuzzResult(service)
     t0 = time.perf_counter()
-    for event in from_schema(schema).execute():
+    try:
+        _collect(from_schema(schema).execute(), result)
+    finally:
+        asgi.shutdown_lifespans()   # the app's lifespan ran for the fuzzing only
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def _collect(stream: Iterable[events.EngineEvent], result: FuzzResult) -> None:
+    for event in stream:
         if isinstance(event, events.ScenarioFinished):
             result.cases += len(event.recorder.cases)
             for interaction in event.recorder.interactions.values():
@@ -152,8 +162,6 @@ def fuzz(service: str, app: FastAPI) -> FuzzResult:
             result.errors.append(f"error in {event.label}: {event.value!r}")
         elif isinstance(event, events.FatalError):
             result.errors.append(f"fatal: {event.exception!r}")
-    result.seconds = time.perf_counter() - t0
-    return result
 
 
 # ----------------------------------------------------------------------------- the apps
