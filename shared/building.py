@@ -126,6 +126,11 @@ class OcpConfig(_Strict):
     weight_server: NonNeg = 1.0
     weight_monetary: NonNeg = 0.01
     theta_ground_mean_degc: float = 11.13
+    input_regularization: NonNeg = 1e-5
+    """Weight of Σ (P/100 kW)² over every power decision of the horizon in J_opt. It makes the
+    optimum unique: equal-cost plans (which zone takes the CHP heat that is cooled away, say)
+    would otherwise be chosen by solver round-off. Tolerance: it moves DESIGN's J by less than
+    1e-6 relative (≤ 1.6e-7 measured over 12 horizons, docs/architecture.md)."""
 
     @property
     def ts_h(self) -> float:

@@ -5,7 +5,7 @@ unpacks the solution afterwards — about a third of a warm solve here. In this 
 vectors depend on the parameters (P, A, G and the variable bounds do not; checked at setup), and
 they are affine in the parameter values. So the map is identified once, exactly, by probing
 cvxpy's own ``get_problem_data`` at zero and at every unit parameter vector; each cycle then
-costs one sparse mat-vec, a PIQP ``update`` and ``solve``, and slicing the solution.
+costs one sparse mat-vec, a PIQP ``setup`` and ``solve``, and slicing the solution.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ _MATRICES = ("P", "A", "F")
 
 
 class DirectPiqp:
-    """A persistent PIQP solver fed by an exact affine parameter → data map."""
+    """PIQP fed by an exact affine parameter → data map, set up afresh for every solve."""
 
     def __init__(self, form: _Formulation, settings: dict[str, Any]) -> None:
         import piqp
@@ -50,13 +50,10 @@ class DirectPiqp:
         for p, v in zip(self.params, saved, strict=True):
             if v is not None:
                 p.value = v
-        self.solver = piqp.SparseSolver()
-        for key, value in settings.items():
-            setattr(self.solver.settings, key, value)
-        self.solver.settings.compute_timings = True
-        self.solver.setup(P=base["P"], c=self.vec0["q"], A=base["A"], b=self.vec0["b"],
-                          G=base["F"], h_u=self.vec0["G"], x_l=base["lower_bounds"],
-                          x_u=base["upper_bounds"])
+        self._piqp = piqp
+        self._settings = {**settings, "compute_timings": True}
+        self._constant = {"P": base["P"], "A": base["A"], "G": base["F"],
+                          "x_l": base["lower_bounds"], "x_u": base["upper_bounds"]}
         self._solved = piqp.PIQP_SOLVED
         self._max_iter = piqp.PIQP_MAX_ITER_REACHED
         self.setup_time_s = time.perf_counter() - t0
@@ -130,6 +127,20 @@ class DirectPiqp:
             if not np.array_equal(a[k], b[k]):
                 raise AssertionError(f"the OCP's {k} depend on its parameters")
 
+    def _new_solver(self, **vectors: np.ndarray) -> Any:
+        """A PIQP solver set up afresh for one solve.
+
+        A solver updated in place keeps state from the problems it solved before, which moves
+        its answer at the 1e-10 level (issue 18: a plan then depends on which worker, and what
+        that worker solved last). A fresh set-up costs ~1.4 ms and gives the same bits for the
+        same data, whatever came before.
+        """
+        solver = self._piqp.SparseSolver()
+        for key, value in self._settings.items():
+            setattr(solver.settings, key, value)
+        solver.setup(**self._constant, **vectors)
+        return solver
+
     def solve(self, values: dict[cp.Parameter, Any]) -> tuple[str, int, float, float]:
         """Solve for parameter values; the solution lands in ``form.solution``.
 
@@ -137,12 +148,12 @@ class DirectPiqp:
         """
         t0 = time.perf_counter()
         theta = self._theta([values[p] for p in self.params])
-        self.solver.update(c=self.vec0["q"] + self.maps["q"] @ theta,
-                           b=self.vec0["b"] + self.maps["b"] @ theta,
-                           h_u=self.vec0["G"] + self.maps["G"] @ theta)
+        solver = self._new_solver(c=self.vec0["q"] + self.maps["q"] @ theta,
+                                  b=self.vec0["b"] + self.maps["b"] @ theta,
+                                  h_u=self.vec0["G"] + self.maps["G"] @ theta)
         t_map = time.perf_counter() - t0
-        status = self.solver.solve()
-        res = self.solver.result
+        status = solver.solve()
+        res = solver.result
         if status == self._solved:
             x = np.asarray(res.x)
             self.form.solution = {

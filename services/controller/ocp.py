@@ -247,9 +247,18 @@ class _Formulation:
         self.e_export = self.p_c_sell * e_per_unit * cp.sum(self.v_exp)
         self.e_peak = self.p_c_peak * ps * self.v_peak
         e_mon = self.e_gas + self.e_import - self.e_export + self.e_peak
+        # A strictly convex term on every power decision: without it the optimum is not unique
+        # (heat the CHP makes can be cooled away in any zone at the same cost) and the plan
+        # returned would depend on solver round-off (issue 18).
+        self.e_reg = sum(cp.sum_squares(v) for v in self.power_variables())
         objective = (ocp.weight_comfort * self.e_comf + ocp.weight_server * self.e_server
-                     + ocp.weight_monetary * e_mon)
+                     + ocp.weight_monetary * e_mon + ocp.input_regularization * self.e_reg)
         self.problem = cp.Problem(cp.Minimize(objective), self.constraints)
+
+    def power_variables(self) -> list[cp.Variable]:
+        """The power decisions (in units of POWER_SCALE_KW) that the regularisation acts on."""
+        return [self.v_qh, self.v_qc, self.v_pbat, self.v_pchp, self.v_qrad, self.v_imp,
+                self.v_exp]
 
     # --- per cycle -------------------------------------------------------------------
     def parameter_values(self, inputs: OcpInputs) -> dict[cp.Parameter, np.ndarray | float]:
@@ -359,7 +368,7 @@ class OcpProblem:
         solver: str = DEFAULT_SOLVER,
         *,
         time_limit_s: float | None = None,
-        warm_start: bool = True,
+        warm_start: bool = False,
     ) -> OcpResult:
         """Solve for one cycle. Never raises on solver trouble: ``ok`` is False instead."""
         solver = solver.upper()
@@ -466,7 +475,8 @@ def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarra
 def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: int) -> dict[str, float]:
     """Every term of J (DESIGN §2.3) from a plan, in € (monetary), K² (comfort), K (server).
 
-    Keys ending in ``_weighted`` are the contributions to J_opt; they sum to ``objective``.
+    Keys ending in ``_weighted`` are the contributions to J_opt; they sum to ``objective``
+    (``regularization_weighted`` is the uniqueness term, not part of DESIGN's J).
     """
     ocp, plant = building.ocp, building.plant
     prices = inputs.prices or building.prices
@@ -484,6 +494,9 @@ def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: in
     peak_excess = max(float(np.max(plan.p_import_kw)) - max(inputs.month_peak_kw, 0.0), 0.0)
     peak = prices.c_peak_eur_per_kw * peak_excess
     monetary = gas_boiler + gas_chp + imp - exp + peak
+    reg = float(sum(np.sum((np.asarray(x) / POWER_SCALE_KW) ** 2) for x in (
+        plan.q_heat_kw, plan.q_cool_kw, plan.p_bat_kw, plan.p_chp_kw, plan.q_rad_kw,
+        plan.p_import_kw, plan.p_export_kw)))
     terms = {
         "comfort_k2": comfort,
         "server_k": server,
@@ -502,9 +515,11 @@ def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: in
         "import_weighted": ocp.weight_monetary * imp,
         "export_credit_weighted": ocp.weight_monetary * exp,
         "peak_weighted": ocp.weight_monetary * peak,
+        "regularization": reg,
+        "regularization_weighted": ocp.input_regularization * reg,
     }
-    terms["objective"] = terms["comfort_weighted"] + terms["server_weighted"] + terms[
-        "monetary_weighted"]
+    terms["objective"] = (terms["comfort_weighted"] + terms["server_weighted"]
+                          + terms["monetary_weighted"] + terms["regularization_weighted"])
     return terms
 
 

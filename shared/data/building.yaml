@@ -69,6 +69,9 @@ ocp:
   # θ̄_ground of the gray-box model's Q_other (§2.2): the annual mean air temperature of
   # DWD TRY 2010 region 12 (11.13 °C), which is the Kusuda–Achenbach mean ground temperature.
   theta_ground_mean_degc: 11.13
+  # λ of the uniqueness term λ·Σ (P / 100 kW)² on every power decision (issue 18): without it,
+  # equal-cost plans exist and the solver's round-off picks one. Moves J by < 1e-6 relative.
+  input_regularization: 1.0e-5
 
 twin:
   air_mass_time_constant_h: 2.0

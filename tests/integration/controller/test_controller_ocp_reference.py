@@ -35,8 +35,10 @@ def full_ocp(building: Building) -> OcpProblem:
 
 
 def tiny_building(base: Building) -> Building:
-    """One heated zone and one server room, uncoupled: the tracking heat has a closed form."""
+    """One heated zone and one server room, uncoupled: the tracking heat has a closed form (for
+    DESIGN's J, so without the uniqueness term, which would trade 1e-5 of comfort for it)."""
     data = base.model_dump()
+    data["ocp"]["input_regularization"] = 0.0
     office = dict(data["zones"][0])
     server = dict(data["zones"][7])
     data["zones"] = [office, server]
@@ -103,7 +105,8 @@ def test_full_building_without_prices_tracks_22(building: Building, full_ocp: Oc
 
 
 def _dense_qp_reference(building: Building, inp: OcpInputs, n_steps: int) -> float:
-    """The §2.3 OCP written out densely in physical units and solved by SciPy's SLSQP."""
+    """The §2.3 OCP (with the uniqueness term of ``OcpConfig.input_regularization``) written out
+    densely in physical units and solved by SciPy's SLSQP."""
     b, plant, ocp = building, building.plant, building.ocp
     prices = inp.prices or b.prices
     m = discrete_model(b)
@@ -217,6 +220,9 @@ def _dense_qp_reference(building: Building, inp: OcpInputs, n_steps: int) -> flo
         for i in b.building_idx:
             quad[idx("theta", t, i, n)] = ocp.weight_comfort * b.comfort_weights[i]
             target[idx("theta", t, i, n)] = ocp.theta_set_degc
+    # the uniqueness term: λ·Σ (P / 100 kW)² over every power decision
+    for key in ("qh", "qc", "pbat", "pchp", "qrad", "imp", "exp"):
+        quad[sl(key)] = ocp.input_regularization / 100.0**2
 
     def f(z: np.ndarray) -> float:
         return float(np.sum(quad * (z - target) ** 2) + lin @ z)
