@@ -308,6 +308,50 @@ def study_notes(outcome: StudyOutcome, workers: int) -> list[str]:
     return notes
 
 
+def compare(
+    run_a: Annotated[str, typer.Argument(help="first run id")],
+    run_b: Annotated[str | None, typer.Argument(
+        help="second run id (default: the same id, in --data-dir-b)")] = None,
+    data_dir: DataDir = None,
+    data_dir_b: Annotated[Path | None, typer.Option(
+        help="data directory of the second run (default: --data-dir)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the comparison as JSON")] = False,
+) -> None:
+    """Compare two runs step by step, bit for bit (solver timings excluded): the first step and
+    field where they differ and the largest difference of every field. Exit code 0 if the runs
+    are identical, 1 if they differ."""
+    from rich.table import Table
+
+    from services.orchestrator.compare import compare_stored_runs
+
+    if run_b is None and data_dir_b is None:
+        raise typer.BadParameter("give a second run id or --data-dir-b")
+    settings_a = _settings(data_dir)
+    settings_b = _settings(data_dir_b) if data_dir_b is not None else settings_a
+    try:
+        result = compare_stored_runs(run_a, run_b or run_a, settings_a, settings_b)
+    except EmsError as exc:
+        err_console.print(f"[red]error:[/red] {exc.detail}")
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(result.to_json(), indent=2, default=str))
+        raise typer.Exit(0 if result.identical else 1)
+    console.print(f"{result.common_steps} common steps, {result.identical_steps} identical; "
+                  f"{len(result.only_in_a)} only in A, {len(result.only_in_b)} only in B")
+    if result.identical:
+        console.print("[green]identical[/green], bit for bit")
+        raise typer.Exit(0)
+    console.print(f"first differing step {result.first_step}: "
+                  + ", ".join(result.first_leaves))
+    table = Table("field", "steps differing", "first step", "max |Δ|", "at step", "where")
+    for f in sorted(result.fields.values(), key=lambda f: (f.first_step or 0, f.name)):
+        table.add_row(f.name, str(f.steps_differing), str(f.first_step), f"{f.max_abs:.3g}",
+                      str(f.max_abs_step), f.max_abs_leaf or "")
+    console.print(table)
+    raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
     app.command("run")(run)
     app.command("study")(study)
+    app.command("compare")(compare)

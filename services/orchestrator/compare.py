@@ -1,0 +1,64 @@
+"""``ems compare``: two runs' step records side by side (issue 18, reproducibility).
+
+The I/O around :func:`shared.records.compare_runs`: each run is read from the datastore of its
+data directory — the one ``ems up`` runs there, or else one started for the read on a free port
+and stopped afterwards.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from pathlib import Path
+
+from services.orchestrator.processes import (
+    ServiceSpec,
+    free_ports,
+    load_handles,
+    start_services,
+    stop_services,
+)
+from services.orchestrator.settings import OrchestratorSettings
+from shared.clients.datastore import DatastoreClient
+from shared.records import RunComparison, compare_runs
+
+
+@contextlib.contextmanager
+def datastore_of(settings: OrchestratorSettings) -> Iterator[DatastoreClient]:
+    """A client of the datastore that holds ``settings.data_dir``'s runs."""
+    handles = load_handles(settings.data_dir)
+    if handles is not None and "datastore" in handles.services and \
+            handles.services["datastore"].alive():
+        client = DatastoreClient(handles.url("datastore"), token=handles.api_token,
+                                 timeout_s=settings.http_timeout_s)
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    spec = ServiceSpec.default("datastore", free_ports(1, settings.host)[0])
+    started = start_services(settings, specs=[spec], write_state=False)
+    client = DatastoreClient(started.url("datastore"), token=started.api_token,
+                             timeout_s=settings.http_timeout_s)
+    try:
+        yield client
+    finally:
+        client.close()
+        stop_services(started)
+
+
+def compare_stored_runs(run_a: str, run_b: str, settings_a: OrchestratorSettings,
+                        settings_b: OrchestratorSettings) -> RunComparison:
+    """Read both runs' records (a run may be in two data directories) and compare them."""
+    with datastore_of(settings_a) as client:
+        records_a = client.read_steps(run_a)
+        records_b = client.read_steps(run_b) if _same_dir(settings_a, settings_b) else None
+    if records_b is None:
+        with datastore_of(settings_b) as client:
+            records_b = client.read_steps(run_b)
+    return compare_runs(records_a, records_b, run_a=run_a, run_b=run_b)
+
+
+def _same_dir(a: OrchestratorSettings, b: OrchestratorSettings) -> bool:
+    return Path(a.data_dir).resolve() == Path(b.data_dir).resolve() and \
+        a.database_url == b.database_url
