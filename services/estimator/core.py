@@ -38,7 +38,7 @@ from shared.schemas.estimator import (
     PredictRequest,
     TrainRequest,
 )
-from shared.service import CODE_VERSION
+from shared.version import code_version
 
 log = logging.getLogger("resems.estimator")
 
@@ -144,7 +144,7 @@ class EstimatorService:
                                       load_regressor(g.spec.kind, blob, fmt, nthread=self.nthread)))
         runs, counts = np.unique(ds.run_id.astype(str), return_counts=True)
         draft = ModelVersion(
-            name=name, version=1, created_utc=datetime.now(UTC), code_version=CODE_VERSION,
+            name=name, version=1, created_utc=datetime.now(UTC), code_version=code_version(),
             building_fingerprint=b.fingerprint(), zone_names=b.zone_names,
             selections=req.selections, resolved_selections=resolved, as_of=req.as_of,
             holdout_fraction=req.holdout_fraction, refit_full=req.refit_full, seed=req.seed,

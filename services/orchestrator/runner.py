@@ -51,7 +51,7 @@ from shared.schemas.controller import CycleRequest
 from shared.schemas.datastore import Run, RunCreate, RunStatus, RunUpdate
 from shared.schemas.estimator import TrainRequest
 from shared.schemas.gateway import Simulation, SimulationCreate, Snapshot
-from shared.service import CODE_VERSION
+from shared.version import code_version
 
 log = logging.getLogger("resems.orchestrator")
 
@@ -164,7 +164,8 @@ class RunDriver:
         """Run ``spec`` to its end (or ``max_steps`` more steps), resuming where it stopped."""
         run_id = self.options.run_id(spec)
         self.steps_run = 0
-        run = self._retry(lambda: self.c.datastore.create_run(self._run_create(spec, run_id)))
+        body = self._run_create(spec, run_id, self._recorded_code_version(run_id))
+        run = self._retry(lambda: self.c.datastore.create_run(body))
         if run.status is RunStatus.finished:
             return run
         self._retry(lambda: self.c.datastore.update_run(run_id, RunUpdate(status=RunStatus.running)))
@@ -237,11 +238,24 @@ class RunDriver:
         self.c.twin.advance(sim_id, expected_step=k)
 
     # --- helpers -------------------------------------------------------------------------
-    def _run_create(self, spec: RunSpec, run_id: str) -> RunCreate:
+    def _recorded_code_version(self, run_id: str) -> str:
+        """The code version a run records: the one it was created by, if it exists (a resume
+        after a code change keeps its identity, and says so), else this code's."""
+        mine = code_version()
+        try:
+            recorded = self._retry(lambda: self.c.datastore.get_run(run_id)).code_version
+        except NotFound:
+            return mine
+        if recorded != mine:
+            log.warning("run %s was created by code %s and continues with %s", run_id,
+                        recorded, mine)
+        return recorded
+
+    def _run_create(self, spec: RunSpec, run_id: str, code: str) -> RunCreate:
         p = spec.period
         return RunCreate(
             run_id=run_id, scenario=spec.scenario, year=spec.year, dataset=spec.dataset,
-            building_fingerprint=self.building.fingerprint(), code_version=CODE_VERSION,
+            building_fingerprint=self.building.fingerprint(), code_version=code,
             config={
                 "start_local": p.start_local.isoformat(), "end_local": p.end_local.isoformat(),
                 "warmup_days": p.warmup_days, "sim_start_utc": p.sim_start_utc.isoformat(),
