@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from shared.errors import CorruptArtifact
 from shared.schemas.estimator import LinearSpec, MlpSpec, RegressorSpec, XGBoostSpec
@@ -289,14 +290,19 @@ def fit_xgboost(spec: XGBoostSpec, X: np.ndarray, Y: np.ndarray, seed: int,
 
 def fit_regressor(spec: RegressorSpec, X: np.ndarray, Y: np.ndarray, *, seed: int,
                   nthread: int = 1) -> FittedRegressor:
-    """Fit the regressor ``spec`` describes on X (rows × features) → Y (rows × targets)."""
+    """Fit the regressor ``spec`` describes on X (rows × features) → Y (rows × targets).
+
+    BLAS runs on ``nthread`` threads too: a model must not depend on the machine's core count
+    (issue 18), and XGBoost is given the same count.
+    """
     X = np.asarray(X, float)
     Y = np.asarray(Y, float).reshape(X.shape[0], -1)
-    if isinstance(spec, XGBoostSpec):
-        return fit_xgboost(spec, X, Y, seed, nthread)
-    if isinstance(spec, MlpSpec):
-        return fit_mlp(spec, X, Y, seed)
-    return fit_linear(spec, X, Y)
+    with threadpool_limits(limits=nthread, user_api="blas"):
+        if isinstance(spec, XGBoostSpec):
+            return fit_xgboost(spec, X, Y, seed, nthread)
+        if isinstance(spec, MlpSpec):
+            return fit_mlp(spec, X, Y, seed)
+        return fit_linear(spec, X, Y)
 
 
 def load_regressor(kind: str, data: bytes, fmt: str, *, nthread: int = 1) -> FittedRegressor:
