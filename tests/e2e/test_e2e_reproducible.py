@@ -1,0 +1,110 @@
+"""Bit-for-bit reproducible runs (issue 18): the same scenario, run alone and run beside other
+runs, against a controller with two uvicorn workers that the runs' cycles reach in turn
+(the orchestrator opens a connection per cycle), stores the same result in every step record —
+across a retraining at the month boundary.
+
+Before the fix this failed: PIQP kept state between solves (its answer moved at the 1e-10 level
+with what the worker had solved before) and the OCP had equal-cost optima, so plans differed
+from step 0 on, and the runs' trained models with them.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from datetime import datetime
+from zoneinfo import ZoneInfo
+
+import pytest
+
+from services.orchestrator.processes import (
+    SERVICE_ORDER,
+    ServiceHandles,
+    ServiceSpec,
+    free_ports,
+    start_services,
+    stop_services,
+)
+from services.orchestrator.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.settings import OrchestratorSettings
+from shared.building import load_building
+from shared.records import compare_runs
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+BERLIN = ZoneInfo("Europe/Berlin")
+BUILDING = load_building()
+DATASET = "synthetic-seed42"
+# Half a day of warm-up, then 31 January .. 2 February 2023 (local): S1 trains at 1 February.
+PERIOD = Period(datetime(2023, 1, 31, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 0.5)
+OTHER = Period(datetime(2023, 7, 10, tzinfo=BERLIN), datetime(2023, 7, 12, tzinfo=BERLIN), 0.5)
+
+
+@pytest.fixture(scope="module")
+def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
+    return OrchestratorSettings(data_dir=tmp_path_factory.mktemp("repro"), ready_timeout_s=180,
+                                controller_workers=2)
+
+
+@pytest.fixture(scope="module")
+def stack(settings: OrchestratorSettings) -> Iterator[ServiceHandles]:
+    ports = free_ports(len(SERVICE_ORDER))
+    specs = [ServiceSpec.default(n, p) for n, p in zip(SERVICE_ORDER, ports, strict=True)]
+    handles = start_services(settings, specs=specs)
+    try:
+        yield handles
+    finally:
+        stop_services(handles)
+
+
+def _run(settings: OrchestratorSettings, stack: ServiceHandles, spec: RunSpec, tag: str) -> str:
+    live = settings.model_copy(update={"api_token": stack.api_token,
+                                       **stack.client_urls().model_dump()})
+    clients = StackClients.from_settings(live)
+    try:
+        driver = RunDriver(clients, BUILDING, settings.data_dir,
+                           options=RunOptions(seed=42, tag=tag), retry_timeout_s=60)
+        run = driver.run(spec)
+        assert run.status.value == "finished"
+        return run.run_id
+    finally:
+        clients.close()
+
+
+def test_a_run_beside_others_equals_the_run_alone(stack: ServiceHandles,
+                                                  settings: OrchestratorSettings) -> None:
+    s1, s0 = RunSpec("S1", 2023, PERIOD, DATASET), RunSpec("S0", 2023, PERIOD, DATASET)
+    alone = [_run(settings, stack, s1, "alone"), _run(settings, stack, s0, "alone")]
+
+    errors: list[BaseException] = []
+    crowd: dict[str, str] = {}
+
+    def drive(key: str, spec: RunSpec, tag: str) -> None:
+        try:
+            crowd[key] = _run(settings, stack, spec, tag)
+        except BaseException as exc:   # re-raised below, in the test's thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=drive, args=a) for a in (
+        ("S1", s1, "crowd"), ("S0", s0, "crowd"),
+        ("other", RunSpec("S1", 2023, OTHER, DATASET), "other"))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=600)
+    assert not errors, errors
+    live = settings.model_copy(update={"api_token": stack.api_token,
+                                       **stack.client_urls().model_dump()})
+    clients = StackClients.from_settings(live)
+    try:
+        for run_a, run_b in zip(alone, (crowd["S1"], crowd["S0"]), strict=True):
+            a = clients.datastore.read_steps(run_a)
+            b = clients.datastore.read_steps(run_b)
+            assert len(a) == PERIOD.n_steps
+            cmp = compare_runs(a, b, run_a=run_a, run_b=run_b)
+            assert cmp.identical, cmp.to_json()
+        trained = [r.model_version for r in clients.datastore.read_steps(crowd["S1"])]
+        assert trained[-1] == 1 and trained[0] is None   # the retraining happened in between
+    finally:
+        clients.close()
