@@ -84,7 +84,8 @@ def main() -> None:
     settings = OrchestratorSettings(data_dir=data_dir)
     tz = ZoneInfo(building.site.timezone)
     start = datetime(args.year, 1, 1, tzinfo=tz)
-    period = Period(start, start + timedelta(days=args.days), args.warmup_days)
+    period = Period(start, start + timedelta(days=args.days), args.warmup_days,
+                    building.ocp.ts_s)
     t_up = time.perf_counter()
     handles = start_services(settings)
     up_s = time.perf_counter() - t_up

@@ -146,7 +146,8 @@ def compare_runs(a: Sequence[StepRecord], b: Sequence[StepRecord], *,
                 fd.steps_differing += 1
                 if fd.first_step is None:
                     fd.first_step = k
-            va, vb = la.get(leaf), lb.get(leaf)
+            va: Any = la.get(leaf)
+            vb: Any = lb.get(leaf)
             if _is_number(va) and _is_number(vb):
                 d = abs(float(va) - float(vb))
                 if d > fd.max_abs or (math.isnan(d) and not math.isnan(fd.max_abs)):

@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     )
     from services.orchestrator.scenarios import RunSpec
     from services.orchestrator.study import StudyOutcome
+from shared.building import Building
 from shared.errors import EmsError
 
 console = Console()
@@ -190,19 +191,20 @@ def run(
         clients = StackClients.from_settings(live)
         try:
             if resume is not None:
-                spec, options = _spec_of_run(clients, resume)
+                spec, options = _spec_of_run(clients, resume, building)
             else:
                 tz = ZoneInfo(building.site.timezone)
                 if quick:
-                    period, tag = quick_period(year, building.site.timezone), "quick"
+                    period, tag = quick_period(year, building), "quick"
                 elif days is not None or start is not None:
                     first = (first_day.replace(tzinfo=tz) if first_day
                              else datetime(year, 1, 1, tzinfo=tz))
                     n_days = days if days is not None else 365
-                    period = Period(first, first + timedelta(days=n_days), warmup_days)
+                    period = Period(first, first + timedelta(days=n_days), warmup_days,
+                                    building.ocp.ts_s)
                     tag = f"{first:%m%d}-{n_days}d"
                 else:
-                    period, tag = year_period(year, building.site.timezone), "full"
+                    period, tag = year_period(year, building), "full"
                 from services.orchestrator.runner import RunOptions
 
                 spec = RunSpec(scenario, year, period, dataset_name(seed))
@@ -224,15 +226,19 @@ def run(
             clients.close()
 
 
-def _spec_of_run(clients: StackClients, run_id: str) -> tuple[RunSpec, RunOptions]:
-    """The spec and options a run was created with, from its datastore record."""
+def _spec_of_run(clients: StackClients, run_id: str,
+                 building: Building) -> tuple[RunSpec, RunOptions]:
+    """The spec and options a run was created with, from its datastore record (its times are
+    read back in the building's time zone: the record holds only their UTC offsets)."""
     from services.orchestrator.runner import RunOptions
     from services.orchestrator.scenarios import Period, RunSpec
 
     run = clients.datastore.get_run(run_id)
     cfg = run.config
-    period = Period(datetime.fromisoformat(cfg["start_local"]),
-                    datetime.fromisoformat(cfg["end_local"]), float(cfg["warmup_days"]))
+    tz = ZoneInfo(building.site.timezone)
+    period = Period(datetime.fromisoformat(cfg["start_local"]).astimezone(tz),
+                    datetime.fromisoformat(cfg["end_local"]).astimezone(tz),
+                    float(cfg["warmup_days"]), building.ocp.ts_s)
     spec = RunSpec(run.scenario, run.year, period, run.dataset)
     options = RunOptions(seed=int(cfg["seed"]), sensor_noise_sigma_k=cfg.get("sensor_noise_sigma_k"),
                          tag=str(cfg["tag"]))
@@ -260,7 +266,7 @@ def study(
     settings = _settings(data_dir)
     building = load_building(settings.building_file)
     options = RunOptions(seed=seed, tag="quick" if quick else "full")
-    specs = study_runs(quick=quick, dataset=dataset_name(seed))
+    specs = study_runs(building, quick=quick, dataset=dataset_name(seed))
     out_dir = out or settings.data_dir / "reports" / ("study-quick" if quick else "study")
     with connected(settings) as live:
         made: list[StackClients] = []

@@ -11,9 +11,10 @@ from datetime import datetime, timedelta
 from enum import StrEnum
 from zoneinfo import ZoneInfo
 
+from shared.building import Building
 from shared.schemas.estimator import Selection
 
-STEP = timedelta(minutes=30)
+S_PER_DAY = 86_400
 
 
 class Retrain(StrEnum):
@@ -66,21 +67,36 @@ def scenario(name: str) -> Scenario:
 
 @dataclass(frozen=True)
 class Period:
-    """A run's simulated period in local time: warm-up, then [start, end)."""
+    """A run's simulated period in local time: warm-up, then [start, end), in steps of ``ts_s``.
+
+    The time zone of ``start_local`` is the building's: local days, months and the retraining
+    month boundaries are counted in it.
+    """
 
     start_local: datetime
     end_local: datetime
-    warmup_days: float = 7.0
+    warmup_days: float
+    ts_s: int
 
     def __post_init__(self) -> None:
         if self.start_local.tzinfo is None or self.end_local.tzinfo is None:
             raise ValueError("period bounds must be timezone-aware")
         if self.end_local <= self.start_local:
             raise ValueError("period end must come after its start")
+        if self.ts_s <= 0 or S_PER_DAY % self.ts_s:
+            raise ValueError(f"a step of {self.ts_s} s does not divide a day")
+
+    @property
+    def step(self) -> timedelta:
+        return timedelta(seconds=self.ts_s)
+
+    @property
+    def steps_per_day(self) -> int:
+        return S_PER_DAY // self.ts_s
 
     @property
     def warmup_steps(self) -> int:
-        return round(self.warmup_days * 48)
+        return round(self.warmup_days * self.steps_per_day)
 
     @property
     def sim_start_utc(self) -> datetime:
@@ -91,38 +107,42 @@ class Period:
     def n_steps(self) -> int:
         """Steps from the warm-up start to the period end (exclusive)."""
         span = self.end_local.astimezone(ZoneInfo("UTC")) - self.sim_start_utc
-        return int(span / STEP)
+        return int(span / self.step)
 
     def time_utc(self, step: int) -> datetime:
-        return self.sim_start_utc + step * STEP
+        return self.sim_start_utc + step * self.step
+
+    def local_time(self, step: int) -> datetime:
+        """Step ``step``'s time in the period's (the building's) time zone."""
+        return self.time_utc(step).astimezone(self.start_local.tzinfo)
 
     def is_warmup(self, step: int) -> bool:
         return step < self.warmup_steps
 
 
-def year_period(year: int, tz: str = "Europe/Berlin", warmup_days: float = 7.0) -> Period:
+def year_period(year: int, building: Building, warmup_days: float = 7.0) -> Period:
     """A full study year: 1 January 00:00 local to the next 1 January, 7-day warm-up."""
-    z = ZoneInfo(tz)
-    return Period(datetime(year, 1, 1, tzinfo=z), datetime(year + 1, 1, 1, tzinfo=z), warmup_days)
+    z = ZoneInfo(building.site.timezone)
+    return Period(datetime(year, 1, 1, tzinfo=z), datetime(year + 1, 1, 1, tzinfo=z),
+                  warmup_days, building.ocp.ts_s)
 
 
-def quick_period(year: int, tz: str = "Europe/Berlin", *, start_day: int = 22, days: int = 14,
+def quick_period(year: int, building: Building, *, start_day: int = 22, days: int = 14,
                  warmup_days: float = 2.0) -> Period:
     """A short period across the January/February boundary, so monthly retraining happens."""
-    z = ZoneInfo(tz)
-    start = datetime(year, 1, start_day, tzinfo=z)
-    return Period(start, start + timedelta(days=days), warmup_days)
+    start = datetime(year, 1, start_day, tzinfo=ZoneInfo(building.site.timezone))
+    return Period(start, start + timedelta(days=days), warmup_days, building.ocp.ts_s)
 
 
-def retrain_due(sc: Scenario, period: Period, step: int, tz: str = "Europe/Berlin") -> bool:
-    """Whether the estimator is (re)trained just before the cycle at ``step``."""
+def retrain_due(sc: Scenario, period: Period, step: int) -> bool:
+    """Whether the estimator is (re)trained just before the cycle at ``step`` (month starts in
+    the period's time zone)."""
     if sc.retrain is Retrain.never or period.is_warmup(step):
         return False
     first = step == period.warmup_steps
     if sc.retrain is Retrain.once:
         return first
-    now = period.time_utc(step).astimezone(ZoneInfo(tz))
-    prev = period.time_utc(step - 1).astimezone(ZoneInfo(tz))
+    now, prev = period.local_time(step), period.local_time(step - 1)
     month_start = (now.year, now.month) != (prev.year, prev.month)
     if sc.prior_source is None:
         # Own data only: nothing to learn from at the first step (S1's January is uncompensated).
@@ -169,6 +189,7 @@ class RunSpec:
 
 
 def study_runs(
+    building: Building,
     *,
     s0_years: tuple[int, ...] = (2021, 2022, 2023),
     eval_years: tuple[int, ...] = (2022, 2023),
@@ -177,7 +198,9 @@ def study_runs(
     dataset: str = "synthetic-seed42",
 ) -> list[RunSpec]:
     """The protocol: S0 for every year, then S1–S5 for each evaluation year with their needs."""
-    period = quick_period if quick else year_period
+    def period(year: int) -> Period:
+        return quick_period(year, building) if quick else year_period(year, building)
+
     runs = [RunSpec("S0", y, period(y), dataset) for y in s0_years]
     for y in eval_years:
         for name in scenarios:

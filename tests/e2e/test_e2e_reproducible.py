@@ -33,12 +33,15 @@ from shared.records import compare_runs
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-BERLIN = ZoneInfo("Europe/Berlin")
 BUILDING = load_building()
+BERLIN = ZoneInfo(BUILDING.site.timezone)
+TS_S = BUILDING.ocp.ts_s
 DATASET = "synthetic-seed42"
 # Half a day of warm-up, then 31 January .. 2 February 2023 (local): S1 trains at 1 February.
-PERIOD = Period(datetime(2023, 1, 31, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 0.5)
-OTHER = Period(datetime(2023, 7, 10, tzinfo=BERLIN), datetime(2023, 7, 12, tzinfo=BERLIN), 0.5)
+PERIOD = Period(datetime(2023, 1, 31, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 0.5,
+                TS_S)
+OTHER = Period(datetime(2023, 7, 10, tzinfo=BERLIN), datetime(2023, 7, 12, tzinfo=BERLIN), 0.5,
+               TS_S)
 
 
 @pytest.fixture(scope="module")

@@ -36,12 +36,14 @@ from shared.building import load_building
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-BERLIN = ZoneInfo("Europe/Berlin")
 BUILDING = load_building()
+BERLIN = ZoneInfo(BUILDING.site.timezone)
+TS_S = BUILDING.ocp.ts_s
 DATASET = "synthetic-seed42"
 N = BUILDING.n_zones
 # 1 day of warm-up, then 29 January .. 2 February 2023 (local): 1 February is a month start.
-PERIOD = Period(datetime(2023, 1, 29, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 1.0)
+PERIOD = Period(datetime(2023, 1, 29, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 1.0,
+                TS_S)
 FEB_1_STEP = PERIOD.warmup_steps + 3 * 48
 
 
@@ -182,7 +184,8 @@ def test_killed_orchestrator_resumes(stack: ServiceHandles, clients: StackClient
     np.testing.assert_array_equal(cols["step"].astype(int), np.arange(n))
     # the same run without the interruption measures the same temperatures: the resumed twin
     # continued from its snapshot and nothing was applied twice
-    period = Period(datetime(2023, 1, 31, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 0.5)
+    period = Period(datetime(2023, 1, 31, tzinfo=BERLIN), datetime(2023, 2, 2, tzinfo=BERLIN), 0.5,
+                    TS_S)
     ref = _driver(clients, settings, "e2e-ref").run(RunSpec("S0", 2023, period, DATASET))
     ref_cols = _cols(clients, ref.run_id)
     np.testing.assert_allclose(_zones(cols, "theta_degc"), _zones(ref_cols, "theta_degc"),

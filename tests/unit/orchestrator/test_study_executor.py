@@ -13,6 +13,7 @@ import pytest
 from services.orchestrator.run_cli import study_notes
 from services.orchestrator.scenarios import RunSpec, quick_period
 from services.orchestrator.study import run_all
+from shared.building import load_building
 from shared.schemas.datastore import Run, RunStatus
 
 
@@ -47,7 +48,7 @@ class FakeDriver:
 
 
 def test_needs_finish_first_and_workers_limit_parallelism() -> None:
-    p = quick_period(2023)
+    p = quick_period(2023, load_building())
     specs = [RunSpec("S0", 2022, p), RunSpec("S1", 2023, p), RunSpec("S4", 2023, p, needs=(("S0", 2022),)),
              RunSpec("S9", 2023, p)]
     log: list[tuple[str, str]] = []
@@ -64,7 +65,7 @@ def test_needs_finish_first_and_workers_limit_parallelism() -> None:
 
 
 def test_interrupt_stops_the_runs_and_reraises() -> None:
-    p = quick_period(2023)
+    p = quick_period(2023, load_building())
     specs = [RunSpec("S0", 2022, p), RunSpec("S0", 2023, p)]
     log: list[tuple[str, str]] = []
     lock, active = threading.Lock(), [0, 0]
