@@ -130,12 +130,17 @@ def predict_horizon(
     d: np.ndarray,
     eps: np.ndarray | None = None,
 ) -> np.ndarray:
-    """States x(0..N) for inputs u (N, n_u), disturbances d (N, n_d), residual estimates (N, n_x)."""
-    n_steps = u.shape[0]
-    xs = np.empty((n_steps + 1, model.n_x))
+    """States x(0..N) for inputs u (N, n_u), disturbances d (N, n_d), residual estimates (N, n_x).
+
+    Everything but A x is summed for all steps at once, then x(n+1) = A x(n) + drive(n).
+    """
+    drive = u @ model.B.T + d @ model.S.T
+    if eps is not None:
+        drive = drive + eps
+    xs = np.empty((u.shape[0] + 1, model.n_x))
     xs[0] = x0
-    for n in range(n_steps):
-        xs[n + 1] = predict_one_step(model, xs[n], u[n], d[n], None if eps is None else eps[n])
+    for n in range(u.shape[0]):
+        xs[n + 1] = model.A @ xs[n] + drive[n]
     return xs
 
 
@@ -152,35 +157,3 @@ def residual(
 def steady_state(cmodel: ContinuousModel, u: np.ndarray, d: np.ndarray) -> np.ndarray:
     """The zone temperatures where dx/dt = 0 for constant u and d [°C]."""
     return np.linalg.solve(cmodel.Ac, -(cmodel.Bc @ u + cmodel.Sc @ d))
-
-
-# --- electrical side (DESIGN §2.2) -----------------------------------------------------
-
-
-def grid_power_kw(
-    building: Building,
-    p_bat_kw: np.ndarray | float,
-    p_chp_kw: np.ndarray | float,
-    q_cool_total_kw: np.ndarray | float,
-    p_dem_kw: np.ndarray | float,
-    p_pv_kw: np.ndarray | float,
-) -> np.ndarray:
-    """P_grid from the balance 0 = P_grid − P_bat + P_chp + Q_cool/ε_c + P_dem + P_pv [kW].
-
-    Supply positive, consumption negative: Q_cool ≤ 0 and P_dem ≤ 0 are consumption,
-    P_bat > 0 charges the battery, P_grid > 0 imports.
-    """
-    eer = building.plant.eer_cooling
-    return np.asarray(
-        p_bat_kw - p_chp_kw - np.asarray(q_cool_total_kw) / eer - p_dem_kw - p_pv_kw, float
-    )
-
-
-def battery_energy_next_kwh(building: Building, e_kwh: float, p_bat_kw: float) -> float:
-    """E(k+1) = E(k) + P_bat(k)·T_s [kWh] (gray-box: lossless)."""
-    return e_kwh + p_bat_kw * building.ocp.ts_h
-
-
-def chp_heat_kw(building: Building, p_chp_kw: np.ndarray | float) -> np.ndarray:
-    """Q_chp = P_chp / c_cur [kW]."""
-    return np.asarray(p_chp_kw, float) / building.plant.c_cur

@@ -21,6 +21,7 @@ from shared.model import (
     stack_disturbances,
     stack_inputs,
 )
+from shared.plant import battery_energy_next_kwh, boiler_heat_kw, grid_power_kw
 from shared.schemas.datastore import Run, StepRecord
 from shared.schemas.estimator import Prediction, PredictRequest
 from shared.schemas.gateway import Delivered, Forecast, Inputs, Measurement
@@ -119,14 +120,14 @@ class FakeGateway:
         u = stack_inputs(np.array(inp.q_heat_kw), np.array(inp.q_cool_kw))
         d = stack_disturbances(theta_air, self.q_other)
         self.theta = predict_one_step(self.model, self.theta, u, d, self.extra_eps_k)
-        self.e_bat = self.e_bat + inp.p_bat_kw * self.b.ocp.ts_h
-        q_chp = inp.p_chp_kw / self.b.plant.c_cur
-        p_grid = (inp.p_bat_kw - inp.p_chp_kw - sum(inp.q_cool_kw) / self.b.plant.eer_cooling
-                  - p_dem - p_pv)
+        plant = self.b.plant
+        self.e_bat = battery_energy_next_kwh(self.e_bat, inp.p_bat_kw, self.b.ocp.ts_h)
         self.delivered = Delivered(
             q_heat_kw=inp.q_heat_kw, q_cool_kw=inp.q_cool_kw, p_bat_kw=inp.p_bat_kw,
-            p_chp_kw=inp.p_chp_kw, q_rad_kw=max(sum(inp.q_heat_kw) - q_chp, 0.0),
-            p_grid_kw=p_grid,
+            p_chp_kw=inp.p_chp_kw,
+            q_rad_kw=max(boiler_heat_kw(plant, sum(inp.q_heat_kw), inp.p_chp_kw), 0.0),
+            p_grid_kw=grid_power_kw(plant, inp.p_bat_kw, inp.p_chp_kw, sum(inp.q_cool_kw),
+                                    p_dem, p_pv),
         )
         self.step += 1
 

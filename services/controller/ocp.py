@@ -25,9 +25,26 @@ from shared.building import Building, Prices
 from shared.model import (
     DiscreteModel,
     discrete_model,
+    predict_horizon,
     q_other_kw,
     stack_disturbances,
     stack_inputs,
+)
+from shared.plant import (
+    battery_energy_next_kwh,
+    boiler_gas_kwh,
+    boiler_heat_kw,
+    chp_gas_kwh,
+    comfort_k2,
+    energy_cost_eur,
+    export_credit_eur,
+    gas_cost_eur,
+    grid_balance_kw,
+    grid_power_kw,
+    heat_supply_kw,
+    import_cost_eur,
+    peak_cost_eur,
+    server_k,
 )
 
 POWER_SCALE_KW = 100.0
@@ -140,6 +157,17 @@ class OcpResult:
     consistency_change: float | None = None  # largest repair by consistent_plan [kW or K]
 
 
+@dataclass(frozen=True)
+class _PriceParameters:
+    """The prices as cvxpy parameters, named as :class:`Prices` names them (shared.plant's cost
+    functions take either)."""
+
+    c_gas_eur_per_kwh: cp.Parameter
+    c_buy_eur_per_kwh: cp.Parameter
+    c_sell_eur_per_kwh: cp.Parameter
+    c_peak_eur_per_kw: cp.Parameter
+
+
 class _Formulation:
     """One cvxpy problem of the OCP (cvxpy caches one solving chain per problem, so each solver
     gets its own formulation; switching solvers on one problem would recompile every time)."""
@@ -221,32 +249,30 @@ class _Formulation:
             + np.tile(const, (N, 1))
             + self.p_eps
         )
-        # battery: E(n+1) = E(n) + P_bat·T_s
+        # battery: E(n+1) = E(n) + P_bat·T_s, energy in ENERGY_SCALE units
         e_prev = cp.hstack([cp.reshape(self.p_e0, (1,), order="C"), self.v_e[:-1]])
-        battery = self.v_e == e_prev + self.v_pbat * (ps * ts_h / es)
-        # balance 0 = P_grid − P_bat + P_chp + Q_cool/ε_c + P_dem + P_pv (scaled by POWER_SCALE)
-        balance = (self.v_imp - self.v_exp - self.v_pbat + self.v_pchp
-                   + cp.sum(self.v_qc, axis=1) / plant.eer_cooling + self.p_dem + self.p_pv == 0)
-        # heat: Σ Q_heat,i = Q_rad + Q_chp with P_chp = c_cur·Q_chp
-        heat = cp.sum(self.v_qh, axis=1) == self.v_qrad + self.v_pchp / plant.c_cur
+        battery = self.v_e == battery_energy_next_kwh(e_prev, self.v_pbat * (ps / es), ts_h)
+        # the balance and the heat coupling, in POWER_SCALE units (they are homogeneous)
+        balance = grid_balance_kw(plant, self.v_imp - self.v_exp, self.v_pbat, self.v_pchp,
+                                  cp.sum(self.v_qc, axis=1), self.p_dem, self.p_pv) == 0
+        heat = cp.sum(self.v_qh, axis=1) == heat_supply_kw(plant, self.v_qrad, self.v_pchp)
         lo, hi = ocp.server_band_degc
         dev_srv = self.v_dev_s
         server = [self.v_slo >= (lo - theta_set) - dev_srv, self.v_shi >= dev_srv - (hi - theta_set)]
         peak = [self.v_peak >= self.v_imp - self.p_peak]
         self.constraints = [dynamics, battery, balance, heat, *server, *peak]
 
-        # costs
-        wb = b.comfort_weights
-        ws = b.server_weights
-        self.e_comf = cp.sum(cp.multiply(np.tile(wb, (N, 1)), cp.square(self.v_dev_b)))
-        self.e_server = cp.sum((self.v_slo + self.v_shi) @ ws)
+        # costs (shared.plant: the same functions price a plan in numpy, see cost_terms)
+        self.e_comf = comfort_k2(b.comfort_weights, self.v_dev_b)
+        self.e_server = server_k(b.server_weights, self.v_slo, self.v_shi)
         e_per_unit = ps * ts_h   # kWh per step for one power unit
-        self.e_gas = self.p_c_gas * e_per_unit * cp.sum(
-            self.v_qrad / plant.eta_boiler + self.v_pchp / plant.eta_chp_el)
-        self.e_import = self.p_c_buy * e_per_unit * cp.sum(self.v_imp)
-        self.e_export = self.p_c_sell * e_per_unit * cp.sum(self.v_exp)
-        self.e_peak = self.p_c_peak * ps * self.v_peak
-        e_mon = self.e_gas + self.e_import - self.e_export + self.e_peak
+        prices = _PriceParameters(self.p_c_gas, self.p_c_buy, self.p_c_sell, self.p_c_peak)
+        self.e_energy = energy_cost_eur(
+            prices, plant, import_kwh=e_per_unit * cp.sum(self.v_imp),
+            export_kwh=e_per_unit * cp.sum(self.v_exp), q_rad_kwh=e_per_unit * cp.sum(self.v_qrad),
+            p_chp_kwh=e_per_unit * cp.sum(self.v_pchp))
+        self.e_peak = peak_cost_eur(prices, ps * self.v_peak)
+        e_mon = self.e_energy + self.e_peak
         # A strictly convex term on every power decision: without it the optimum is not unique
         # (heat the CHP makes can be cooled away in any zone at the same cost) and the plan
         # returned would depend on solver round-off (issue 18).
@@ -448,25 +474,21 @@ def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarra
     qc = np.clip(plan.q_cool_kw, -building.vector("q_cool_max_kw"), 0.0)
     heat = qh.sum(axis=1)
     p_chp = np.clip(plan.p_chp_kw, 0.0, np.minimum(plant.p_chp_max_kw, plant.c_cur * heat))
-    q_rad = heat - p_chp / plant.c_cur
+    q_rad = boiler_heat_kw(plant, heat, p_chp)
     p_bat = np.clip(plan.p_bat_kw, -plant.p_bat_max_kw, plant.p_bat_max_kw)
     e = float(inputs.e_bat_kwh) + np.concatenate([[0.0], np.cumsum(p_bat * ts_h)])
     if np.any(e[1:] < plant.e_bat_min_kwh) or np.any(e[1:] > plant.e_bat_max_kwh):
         for n in range(p_bat.size):   # rare: walk the battery back inside its limits
             p_bat[n] = np.clip(p_bat[n], (plant.e_bat_min_kwh - e[n]) / ts_h,
                                (plant.e_bat_max_kwh - e[n]) / ts_h)
-            e[n + 1] = e[n] + p_bat[n] * ts_h
-    p_grid = (p_bat - p_chp - qc.sum(axis=1) / plant.eer_cooling
-              - np.asarray(inputs.p_dem_kw) - np.asarray(inputs.p_pv_kw))
+            e[n + 1] = battery_energy_next_kwh(e[n], p_bat[n], ts_h)
+    p_grid = grid_power_kw(plant, p_bat, p_chp, qc.sum(axis=1), np.asarray(inputs.p_dem_kw),
+                           np.asarray(inputs.p_pv_kw))
     u = stack_inputs(qh, qc)
     d = stack_disturbances(np.asarray(inputs.theta_air_degc), q_other)
     eps = (np.zeros((p_bat.size, building.n_zones)) if inputs.eps_tilde_k is None
            else np.asarray(inputs.eps_tilde_k))
-    drive = u @ model.B.T + d @ model.S.T + eps   # everything but A x, for all steps at once
-    theta = np.empty((p_bat.size + 1, building.n_zones))
-    theta[0] = np.asarray(inputs.theta_degc, float)
-    for n in range(p_bat.size):
-        theta[n + 1] = model.A @ theta[n] + drive[n]
+    theta = predict_horizon(model, np.asarray(inputs.theta_degc, float), u, d, eps)
     return OcpPlan(q_heat_kw=qh, q_cool_kw=qc, p_bat_kw=p_bat, p_chp_kw=p_chp, q_rad_kw=q_rad,
                    p_import_kw=np.maximum(p_grid, 0.0), p_export_kw=np.maximum(-p_grid, 0.0),
                    theta_degc=theta, e_bat_kwh=e)
@@ -483,16 +505,20 @@ def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: in
     ts_h = ocp.ts_h
     bi, si = building.building_idx, building.server_idx
     theta = plan.theta_degc[1:]
-    comfort = float(np.sum(building.comfort_weights * (theta[:, bi] - ocp.theta_set_degc) ** 2))
+    comfort = float(comfort_k2(building.comfort_weights, theta[:, bi] - ocp.theta_set_degc))
     lo, hi = ocp.server_band_degc
-    hinge = np.maximum(lo - theta[:, si], 0.0) + np.maximum(theta[:, si] - hi, 0.0)
-    server = float(np.sum(hinge @ building.server_weights))
-    gas_boiler = prices.c_gas_eur_per_kwh * ts_h * float(np.sum(plan.q_rad_kw)) / plant.eta_boiler
-    gas_chp = prices.c_gas_eur_per_kwh * ts_h * float(np.sum(plan.p_chp_kw)) / plant.eta_chp_el
-    imp = prices.c_buy_eur_per_kwh * ts_h * float(np.sum(plan.p_import_kw))
-    exp = prices.c_sell_eur_per_kwh * ts_h * float(np.sum(plan.p_export_kw))
+    server = float(server_k(building.server_weights, np.maximum(lo - theta[:, si], 0.0),
+                            np.maximum(theta[:, si] - hi, 0.0)))
+
+    def kwh(power_kw: np.ndarray) -> float:
+        return ts_h * float(np.sum(power_kw))
+
+    gas_boiler = float(gas_cost_eur(prices, boiler_gas_kwh(plant, kwh(plan.q_rad_kw))))
+    gas_chp = float(gas_cost_eur(prices, chp_gas_kwh(plant, kwh(plan.p_chp_kw))))
+    imp = float(import_cost_eur(prices, kwh(plan.p_import_kw)))
+    exp = float(export_credit_eur(prices, kwh(plan.p_export_kw)))
     peak_excess = max(float(np.max(plan.p_import_kw)) - max(inputs.month_peak_kw, 0.0), 0.0)
-    peak = prices.c_peak_eur_per_kw * peak_excess
+    peak = float(peak_cost_eur(prices, peak_excess))
     monetary = gas_boiler + gas_chp + imp - exp + peak
     reg = float(sum(np.sum((np.asarray(x) / POWER_SCALE_KW) ** 2) for x in (
         plan.q_heat_kw, plan.q_cool_kw, plan.p_bat_kw, plan.p_chp_kw, plan.q_rad_kw,
@@ -526,11 +552,12 @@ def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: in
 def plan_residuals_kw(building: Building, plan: OcpPlan, inputs: OcpInputs) -> dict[str, float]:
     """Largest violation of the balance and couplings in a plan [kW] (and battery [kWh])."""
     plant = building.plant
-    balance = (plan.p_grid_kw - plan.p_bat_kw + plan.p_chp_kw
-               + plan.q_cool_kw.sum(axis=1) / plant.eer_cooling
-               + np.asarray(inputs.p_dem_kw) + np.asarray(inputs.p_pv_kw))
-    heat = plan.q_heat_kw.sum(axis=1) - plan.q_rad_kw - plan.p_chp_kw / plant.c_cur
-    battery = plan.e_bat_kwh[1:] - plan.e_bat_kwh[:-1] - plan.p_bat_kw * building.ocp.ts_h
+    balance = grid_balance_kw(plant, plan.p_grid_kw, plan.p_bat_kw, plan.p_chp_kw,
+                              plan.q_cool_kw.sum(axis=1), np.asarray(inputs.p_dem_kw),
+                              np.asarray(inputs.p_pv_kw))
+    heat = plan.q_heat_kw.sum(axis=1) - heat_supply_kw(plant, plan.q_rad_kw, plan.p_chp_kw)
+    battery = plan.e_bat_kwh[1:] - battery_energy_next_kwh(plan.e_bat_kwh[:-1], plan.p_bat_kw,
+                                                           building.ocp.ts_h)
     return {"balance_kw": float(np.max(np.abs(balance))), "heat_kw": float(np.max(np.abs(heat))),
             "battery_kwh": float(np.max(np.abs(battery)))}
 

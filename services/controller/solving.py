@@ -21,7 +21,7 @@ from services.controller.ocp import (
 )
 from shared.building import Building, Prices
 from shared.errors import InvalidInput
-from shared.model import grid_power_kw
+from shared.plant import grid_power_kw
 from shared.schemas.controller import (
     Move,
     Plan,
@@ -199,7 +199,7 @@ def rule_based_move(building: Building, theta_degc: np.ndarray, p_dem_kw: float,
     q_rad = float(min(q_heat.sum(), plant.q_rad_max_kw))
     if q_rad < q_heat.sum():   # boilers saturate: scale the zone heat down to what they give
         q_heat *= q_rad / q_heat.sum()
-    p_grid = float(grid_power_kw(building, 0.0, 0.0, q_cool.sum(), p_dem_kw, p_pv_kw))
+    p_grid = float(grid_power_kw(plant, 0.0, 0.0, q_cool.sum(), p_dem_kw, p_pv_kw))
     return Move(q_heat_kw=q_heat.tolist(), q_cool_kw=q_cool.tolist(), p_bat_kw=0.0, p_chp_kw=0.0,
                 q_rad_kw=q_rad, p_grid_kw=p_grid)
 
@@ -212,6 +212,6 @@ def rebalanced_move(building: Building, move: Move, e_bat_kwh: float, p_dem_kw: 
     p_bat = float(np.clip(move.p_bat_kw, (plant.e_bat_min_kwh - e_bat_kwh) / ts_h,
                           (plant.e_bat_max_kwh - e_bat_kwh) / ts_h))
     p_bat = float(np.clip(p_bat, -plant.p_bat_max_kw, plant.p_bat_max_kw))
-    p_grid = float(grid_power_kw(building, p_bat, move.p_chp_kw, sum(move.q_cool_kw), p_dem_kw,
+    p_grid = float(grid_power_kw(plant, p_bat, move.p_chp_kw, sum(move.q_cool_kw), p_dem_kw,
                                  p_pv_kw))
     return move.model_copy(update={"p_bat_kw": p_bat, "p_grid_kw": p_grid})

@@ -27,6 +27,13 @@ from services.orchestrator.frames import (
 )
 from shared.building import Building
 from shared.errors import InvalidInput
+from shared.plant import (
+    boiler_gas_kwh,
+    boiler_heat_kw,
+    chp_gas_kwh,
+    energy_cost_eur,
+    peak_cost_eur,
+)
 
 ErrorSource = Literal["prediction", "residual"]
 """How r(k) is formed: ``prediction`` is x(k+1) − x̂(1|k) (DESIGN §6); ``residual`` is
@@ -202,9 +209,9 @@ def _planned_q_rad_kw(frame: pd.DataFrame, building: Building) -> np.ndarray:
     if not has_zone_columns(frame, "q_heat_kw", n_b) or "p_chp_kw" not in frame.columns:
         return np.full(len(frame), np.nan)
     q_heat = zone_matrix(frame, "q_heat_kw", n_b).sum(axis=1)
-    q_chp = frame["p_chp_kw"].to_numpy(dtype=float) / building.plant.c_cur
     # Q_heat = Q_rad + Q_chp (DESIGN §2.2); CHP heat beyond the demand is not boiler gas.
-    return np.maximum(q_heat - q_chp, 0.0)
+    return np.maximum(boiler_heat_kw(building.plant, q_heat,
+                                     frame["p_chp_kw"].to_numpy(dtype=float)), 0.0)
 
 
 def step_powers(frame: pd.DataFrame, building: Building) -> pd.DataFrame:
@@ -247,8 +254,10 @@ def _energy_table(powers: pd.DataFrame, building: Building) -> pd.DataFrame:
     p_grid = powers["p_grid_kw"].to_numpy(dtype=float)
     import_kw = np.maximum(p_grid, 0.0)
     export_kw = np.maximum(-p_grid, 0.0)
-    gas_boiler = powers["q_rad_kw"].to_numpy(dtype=float) / plant.eta_boiler * ts_h
-    gas_chp = powers["p_chp_kw"].to_numpy(dtype=float) / plant.eta_chp_el * ts_h
+    q_rad_kwh = powers["q_rad_kw"].to_numpy(dtype=float) * ts_h
+    p_chp_kwh = powers["p_chp_kw"].to_numpy(dtype=float) * ts_h
+    gas_boiler = boiler_gas_kwh(plant, q_rad_kwh)
+    gas_chp = chp_gas_kwh(plant, p_chp_kwh)
     return pd.DataFrame(
         {
             MONTH: local_month(powers["time_utc"], building.site.timezone).to_numpy(),
@@ -257,11 +266,11 @@ def _energy_table(powers: pd.DataFrame, building: Building) -> pd.DataFrame:
             "grid_export_kwh": export_kw * ts_h,
             "gas_boiler_kwh": gas_boiler,
             "gas_chp_kwh": gas_chp,
-            "chp_electricity_kwh": powers["p_chp_kw"].to_numpy(dtype=float) * ts_h,
-            # ℓ_mon of DESIGN §2.3: gas at c_gas, import at c_buy, export credited at c_sell
-            "energy_cost_eur": prices.c_buy_eur_per_kwh * import_kw * ts_h
-            - prices.c_sell_eur_per_kwh * export_kw * ts_h
-            + prices.c_gas_eur_per_kwh * (gas_boiler + gas_chp),
+            "chp_electricity_kwh": p_chp_kwh,
+            # ℓ_mon of DESIGN §2.3 without the peak, as the OCP prices it (shared.plant)
+            "energy_cost_eur": energy_cost_eur(prices, plant, import_kwh=import_kw * ts_h,
+                                               export_kwh=export_kw * ts_h, q_rad_kwh=q_rad_kwh,
+                                               p_chp_kwh=p_chp_kwh),
             "delivered": powers["delivered"].to_numpy(dtype=bool),
         }
     )
@@ -284,7 +293,7 @@ def monthly_energy(frame: pd.DataFrame, building: Building) -> pd.DataFrame:
         n_planned_fallback=("delivered", lambda s: int((~s).sum())),
     )
     out["gas_total_kwh"] = out["gas_boiler_kwh"] + out["gas_chp_kwh"]
-    out["peak_cost_eur"] = building.prices.c_peak_eur_per_kw * out["peak_import_kw"]
+    out["peak_cost_eur"] = peak_cost_eur(building.prices, out["peak_import_kw"])
     out["total_cost_eur"] = out["energy_cost_eur"] + out["peak_cost_eur"]
     return out.sort_index()
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from services.twin.engine import Command, DeliveredValues
 from shared.building import Building
+from shared.plant import boiler_heat_kw, chp_heat_kw, grid_power_kw
 
 
 @dataclass(frozen=True)
@@ -35,14 +36,14 @@ def actuate(building: Building, command: Command) -> Actuation:
     q_heat = np.clip(np.asarray(command.q_heat_kw, float), 0.0, heat_max)
     q_cool = np.clip(np.asarray(command.q_cool_kw, float), -cool_max, 0.0)
     p_chp = float(np.clip(command.p_chp_kw, 0.0, p.p_chp_max_kw))
-    q_chp = p_chp / p.c_cur
+    q_chp = chp_heat_kw(p, p_chp)
     available = q_chp + p.q_rad_max_kw
     total = float(q_heat.sum())
     if total > available and total > 0:
         q_heat = q_heat * (available / total)
         total = available
     return Actuation(q_heat_kw=q_heat, q_cool_kw=q_cool, p_chp_kw=p_chp, q_chp_kw=q_chp,
-                     q_rad_kw=max(total - q_chp, 0.0))
+                     q_rad_kw=max(boiler_heat_kw(p, total, p_chp), 0.0))
 
 
 def battery_step(building: Building, e_kwh: float, p_bat_kw: float, dt_h: float,
@@ -66,18 +67,11 @@ def battery_step(building: Building, e_kwh: float, p_bat_kw: float, dt_h: float,
     return 0.0, e_kwh
 
 
-def grid_kw(building: Building, p_bat_kw: float, p_chp_kw: float, q_cool_total_kw: float,
-            p_dem_kw: float, p_pv_kw: float) -> float:
-    """P_grid from the balance of DESIGN §2.2 with delivered values [kW]."""
-    return (p_bat_kw - p_chp_kw - q_cool_total_kw / building.plant.eer_cooling - p_dem_kw
-            - p_pv_kw)
-
-
 def delivered(building: Building, act: Actuation, p_bat_kw: float, p_dem_kw: float,
               p_pv_kw: float) -> DeliveredValues:
     return DeliveredValues(
         q_heat_kw=act.q_heat_kw, q_cool_kw=act.q_cool_kw, p_bat_kw=p_bat_kw, p_chp_kw=act.p_chp_kw,
         q_rad_kw=act.q_rad_kw,
-        p_grid_kw=grid_kw(building, p_bat_kw, act.p_chp_kw, float(act.q_cool_kw.sum()), p_dem_kw,
-                          p_pv_kw),
+        p_grid_kw=grid_power_kw(building.plant, p_bat_kw, act.p_chp_kw,
+                                float(act.q_cool_kw.sum()), p_dem_kw, p_pv_kw),
     )

@@ -4,17 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from shared.building import load_building
 from shared.model import (
-    battery_energy_next_kwh,
-    chp_heat_kw,
     continuous_model,
     discrete_model,
-    grid_power_kw,
     predict_horizon,
     q_other_kw,
     residual,
@@ -139,18 +134,3 @@ def test_coupling_conserves_heat() -> None:
     sol = solve_ivp(lambda _t, y: Ac @ y, (0, 10), x0, rtol=1e-10, atol=1e-10)
     assert c @ sol.y[:, -1] == pytest.approx(c @ x0, rel=1e-9)
 
-
-@settings(max_examples=50, deadline=None)
-@given(
-    p_bat=st.floats(-49, 49), p_chp=st.floats(0, 199), q_cool=st.floats(-660, 0),
-    p_dem=st.floats(-600, 0), p_pv=st.floats(0, 750),
-)
-def test_electrical_balance_holds(p_bat: float, p_chp: float, q_cool: float, p_dem: float,
-                                  p_pv: float) -> None:
-    p_grid = float(grid_power_kw(B, p_bat, p_chp, q_cool, p_dem, p_pv))
-    assert p_grid - p_bat + p_chp + q_cool / 1.78 + p_dem + p_pv == pytest.approx(0, abs=1e-9)
-
-
-def test_battery_and_chp_relations() -> None:
-    assert battery_energy_next_kwh(B, 50.0, 20.0) == pytest.approx(60.0)
-    assert float(chp_heat_kw(B, 67.7)) == pytest.approx(100.0)

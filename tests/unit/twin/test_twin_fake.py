@@ -11,7 +11,8 @@ from services.twin.engine import BoundaryRow, Command, Effects, EngineOptions
 from services.twin.fake import FakeTwin
 from services.twin.plant import actuate, delivered
 from shared.building import load_building
-from shared.model import discrete_model, grid_power_kw, q_other_kw
+from shared.model import discrete_model, q_other_kw
+from shared.plant import grid_power_kw
 
 B = load_building()
 NB = len(B.building_idx)
@@ -76,6 +77,6 @@ def test_delivered_values_respect_limits_and_the_balance(q_heat, q_cool, p_bat, 
     assert act.q_rad_kw == pytest.approx(max(act.q_heat_kw.sum() - act.p_chp_kw / B.plant.c_cur, 0.0),
                                          abs=1e-9)
     dv = delivered(B, act, 7.0, p_dem, p_pv)
-    # the same balance as the gray-box model's electrical side (shared.model)
+    # the same balance as the OCP's electrical side (shared.plant)
     assert dv.p_grid_kw == pytest.approx(
-        float(grid_power_kw(B, 7.0, act.p_chp_kw, act.q_cool_kw.sum(), p_dem, p_pv)), abs=1e-9)
+        float(grid_power_kw(B.plant, 7.0, act.p_chp_kw, act.q_cool_kw.sum(), p_dem, p_pv)), abs=1e-9)
