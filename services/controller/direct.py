@@ -11,14 +11,14 @@ costs one sparse mat-vec, a PIQP ``setup`` and ``solve``, and slicing the soluti
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cvxpy as cp
 import numpy as np
+import piqp
 import scipy.sparse as sp
 
-if TYPE_CHECKING:
-    from services.controller.ocp import _Formulation
+from services.controller.formulation import Formulation, Solution
 
 _VECTORS = ("q", "b", "G")   # cvxpy's PIQP data keys: cost, equality rhs, inequality rhs
 _MATRICES = ("P", "A", "F")
@@ -27,9 +27,7 @@ _MATRICES = ("P", "A", "F")
 class DirectPiqp:
     """PIQP fed by an exact affine parameter → data map, set up afresh for every solve."""
 
-    def __init__(self, form: _Formulation, settings: dict[str, Any]) -> None:
-        import piqp
-
+    def __init__(self, form: Formulation, settings: dict[str, Any]) -> None:
         t0 = time.perf_counter()
         self.form = form
         self.params: list[cp.Parameter] = list(form.problem.parameters())
@@ -50,7 +48,6 @@ class DirectPiqp:
         for p, v in zip(self.params, saved, strict=True):
             if v is not None:
                 p.value = v
-        self._piqp = piqp
         self._settings = {**settings, "compute_timings": True}
         self._constant = {"P": base["P"], "A": base["A"], "G": base["F"],
                           "x_l": base["lower_bounds"], "x_u": base["upper_bounds"]}
@@ -135,16 +132,18 @@ class DirectPiqp:
         that worker solved last). A fresh set-up costs ~1.4 ms and gives the same bits for the
         same data, whatever came before.
         """
-        solver = self._piqp.SparseSolver()
+        solver = piqp.SparseSolver()
         for key, value in self._settings.items():
             setattr(solver.settings, key, value)
         solver.setup(**self._constant, **vectors)
         return solver
 
-    def solve(self, values: dict[cp.Parameter, Any]) -> tuple[str, int, float, float]:
-        """Solve for parameter values; the solution lands in ``form.solution``.
+    def solve(self, values: dict[cp.Parameter, Any]) -> tuple[
+            str, int, float, float, Solution | None]:
+        """Solve for parameter values.
 
-        Returns (cvxpy-style status, iterations, solver time [s], parameter-map time [s]).
+        Returns (cvxpy-style status, iterations, solver time [s], parameter-map time [s], the
+        solution as variable id → value, or None when PIQP did not solve it).
         """
         t0 = time.perf_counter()
         theta = self._theta([values[p] for p in self.params])
@@ -154,13 +153,12 @@ class DirectPiqp:
         t_map = time.perf_counter() - t0
         status = solver.solve()
         res = solver.result
+        solution: Solution | None = None
         if status == self._solved:
             x = np.asarray(res.x)
-            self.form.solution = {
-                vid: x[col:col + size].reshape(shape, order="F")
-                for vid, (col, size, shape) in self._layout.items()}
+            solution = {vid: x[col:col + size].reshape(shape, order="F")
+                        for vid, (col, size, shape) in self._layout.items()}
             name = cp.OPTIMAL
         else:
-            self.form.solution = None
             name = cp.USER_LIMIT if status == self._max_iter else cp.SOLVER_ERROR
-        return name, int(res.info.iter), float(res.info.run_time), t_map
+        return name, int(res.info.iter), float(res.info.run_time), t_map, solution

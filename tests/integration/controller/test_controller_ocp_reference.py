@@ -339,15 +339,15 @@ def test_direct_piqp_path_equals_cvxpy_path(building: Building) -> None:
         assert a.ok and b.ok
         assert a.objective == pytest.approx(b.objective, rel=1e-9)
         np.testing.assert_allclose(a.plan.q_heat_kw, b.plan.q_heat_kw, atol=1e-5)
-    form = direct.formulation("PIQP")
-    assert form.direct.map_source == "cvxpy tensors"
+    assert direct.direct is not None and direct.direct.map_source == "cvxpy tensors"
 
 
 def test_direct_piqp_maps_by_probing_match_the_tensors(building: Building) -> None:
     """The version-proof fallback (probing cvxpy at unit parameters) finds the same maps."""
     ocp = OcpProblem(building, horizon_steps=3)
     ocp.solve(realistic_inputs(building, 3, np.random.default_rng(0)), "PIQP")
-    direct = ocp.formulation("PIQP").direct
+    direct = ocp.direct
+    assert direct is not None
     base = direct._data([np.zeros(p.shape) for p in direct.params])
     vec0, maps = direct._maps_by_probing(base)
     for key in ("q", "b", "G"):
