@@ -9,20 +9,31 @@ content-addressed by their sha256. Rules:
   kept as an event;
 * deletes are soft (a version is marked deleted, its row and artifacts stay);
 * an artifact is only trusted when its bytes hash to the sha256 recorded in the lineage.
+
+The schema is under Alembic (``services/estimator/migrations``, version table
+``estimator_alembic_version``): :func:`upgrade` runs at start, one migrator at a time, and
+adopts a registry made before the migrations existed (tables, no version table).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import os
 import tempfile
 import threading
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
+from alembic import command
+from alembic.config import Config
 from sqlalchemy import (
     DateTime,
     ForeignKey,
+    Index,
     Integer,
     String,
     Text,
@@ -30,9 +41,11 @@ from sqlalchemy import (
     create_engine,
     event,
     func,
+    inspect,
     select,
+    text,
 )
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
@@ -40,6 +53,10 @@ from shared.errors import Conflict, CorruptArtifact, NotFound
 from shared.schemas.estimator import Alias, ArtifactRef, ModelSummary, ModelVersion
 
 _VERSION_RETRIES = 20  # concurrent trainers racing for the next number
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+VERSION_TABLE = "estimator_alembic_version"
+BASELINE_REVISION = "0001"  # the schema `Base.metadata.create_all` made before Alembic
+MIGRATION_LOCK_KEY = 0x7265_734E  # PostgreSQL advisory lock id (the datastore's is ...4D)
 
 
 class Base(DeclarativeBase):
@@ -76,9 +93,10 @@ class AliasRow(Base):
 
 class AliasEventRow(Base):
     __tablename__ = "estimator_alias_events"
+    __table_args__ = (Index("ix_estimator_alias_events_name_alias", "name", "alias", "id"),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    name: Mapped[str] = mapped_column(String(64), index=True)
+    name: Mapped[str] = mapped_column(String(64))
     alias: Mapped[str] = mapped_column(String(64))
     from_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     to_version: Mapped[int] = mapped_column(Integer)
@@ -103,6 +121,69 @@ def make_engine(url: str) -> Engine:
 
         return engine
     return create_engine(url, pool_pre_ping=True)
+
+
+def alembic_config() -> Config:
+    """Alembic configuration pointing at the packaged migrations (no ini file needed)."""
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    return cfg
+
+
+@contextlib.contextmanager
+def _migration_lock(engine: Engine) -> Iterator[None]:
+    """One migrator at a time: several estimator processes may start on one registry."""
+    url = engine.url
+    if url.get_backend_name() == "sqlite":
+        if not url.database or url.database == ":memory:":
+            yield  # a private in-memory database has no other migrator
+            return
+        with open(f"{url.database}.migrate.lock", "a+") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+        return
+    yield  # PostgreSQL: the advisory lock taken inside the transaction (migration_connection)
+
+
+@contextlib.contextmanager
+def migration_connection(engine: Engine) -> Iterator[Connection]:
+    """A transaction holding the migration lock, for alembic to run on."""
+    with _migration_lock(engine), engine.begin() as conn:
+        if engine.url.get_backend_name() == "postgresql":
+            conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK_KEY})
+        yield conn
+
+
+def _is_pre_alembic(conn: Connection) -> bool:
+    tables = set(inspect(conn).get_table_names())
+    return VERSION_TABLE not in tables and ModelRow.__tablename__ in tables
+
+
+def upgrade(engine: Engine, revision: str = "head") -> None:
+    """``alembic upgrade`` on the registry's database.
+
+    A registry created before the migrations (today's tables, no version table) is stamped at
+    the baseline revision first — its schema is exactly that revision's — so its rows stay and
+    only the later migrations run on it.
+    """
+    cfg = alembic_config()
+    with migration_connection(engine) as conn:
+        cfg.attributes["connection"] = conn
+        if _is_pre_alembic(conn):
+            command.stamp(cfg, BASELINE_REVISION)
+        command.upgrade(cfg, revision)
+
+
+def current_revision(engine: Engine) -> str | None:
+    """The revision the registry's schema is at (None: not under Alembic)."""
+    with engine.connect() as conn:
+        if VERSION_TABLE not in inspect(conn).get_table_names():
+            return None
+        row: Any = conn.execute(text(f"SELECT version_num FROM {VERSION_TABLE}")).scalar()
+        return None if row is None else str(row)
 
 
 class ArtifactStore:
@@ -156,11 +237,12 @@ class ArtifactStore:
 class Registry:
     """Versions, aliases and lineage in SQL."""
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: Engine, *, migrate: bool = True) -> None:
         self.engine = engine
         self._session = sessionmaker(engine, expire_on_commit=False)
         self._lock = threading.Lock()
-        Base.metadata.create_all(engine)
+        if migrate:
+            upgrade(engine)
 
     def ping(self) -> bool:
         with self._session() as s:

@@ -1,0 +1,1 @@
+"""Alembic migrations of the model registry (run by ``Registry`` at start, see ``registry.upgrade``)."""
