@@ -1,4 +1,4 @@
-"""``ems serve``, ``ems up``, ``ems status``, ``ems down`` and ``ems report`` (DESIGN §8).
+"""``ems serve``, ``up``, ``status``, ``restart``, ``down``, ``env``, ``report`` (DESIGN §8).
 
 Registered on the top-level ``ems`` app by :func:`register`. Heavy imports (uvicorn,
 pandas, matplotlib) happen inside the commands so ``ems --help`` stays fast.
@@ -80,7 +80,7 @@ def up(
     host: Annotated[str | None, typer.Option(help="interface to bind (default 127.0.0.1)")] = None,
     timeout: Annotated[float | None, typer.Option(help="seconds to wait for /ready")] = None,
 ) -> None:
-    """Start every service as its own process on loopback and wait until each is ready."""
+    """Start every service on loopback under a supervisor that keeps them running."""
     from services.orchestrator.processes import start_services
 
     settings = _settings(data_dir, database_url=database_url, host=host,
@@ -97,13 +97,20 @@ def up(
         table.add_row(name, proc.url, str(proc.pid), str(proc.log_file))
     _out().print(table)
     _out().print(f"store: {handles.database_url}")
+    if handles.supervisor is not None:
+        _out().print(f"supervisor: pid {handles.supervisor.pid}, log "
+                     f"{handles.supervisor.log_file} (restarts a service that dies)")
     _out().print(f"state (with the API token): {handles.state_file}")
-    _out().print("`ems status` checks them, `ems down` stops them.")
+    _out().print("`ems status` checks them, `ems restart SERVICE` restarts one, "
+                 "`ems down` stops them.")
 
 
 def status(data_dir: DataDir = None) -> None:
-    """Health and readiness of the services `ems up` started (exit 1 if one is not ready)."""
-    from services.orchestrator.processes import load_handles, service_status
+    """Health, readiness, restarts and last exit of each service `ems up` started.
+
+    Exit 1 if a service is not ready or the supervisor is not running.
+    """
+    from services.orchestrator.processes import describe_exit, load_handles, service_status
 
     settings = _settings(data_dir)
     try:
@@ -116,7 +123,8 @@ def status(data_dir: DataDir = None) -> None:
         raise typer.Exit(EXIT_NOT_RUNNING)
     rows = service_status(handles)
     table = Table(title=f"resEMS services (started {handles.started_utc})")
-    for col in ("service", "url", "pid", "process", "health", "ready", "detail"):
+    for col in ("service", "url", "pid", "process", "health", "ready", "restarts",
+                "last exit", "detail"):
         table.add_column(col)
 
     def mark(ok: bool) -> str:
@@ -125,19 +133,54 @@ def status(data_dir: DataDir = None) -> None:
     for s in rows:
         detail = s.detail if s.ready else f"{s.detail} (log: {s.log_file})"
         table.add_row(s.name, s.url, str(s.pid), mark(s.alive),
-                      f"{mark(s.healthy)} {s.version or ''}", mark(s.ready),
-                      "" if s.ready else detail)
+                      f"{mark(s.healthy)} {s.version or ''}", mark(s.ready), str(s.restarts),
+                      describe_exit(s.last_exit), "" if s.ready else detail)
     _out().print(table)
-    if not all(s.ready for s in rows):
+    sup = handles.supervisor
+    sup_alive = sup is not None and sup.alive()
+    if sup is not None and sup_alive:
+        _out().print(f"supervisor: pid {sup.pid} [green]running[/green] (log {sup.log_file})",
+                     highlight=False)
+    else:
+        _out().print("supervisor: [red]not running[/red] — nothing restarts a service that "
+                     "dies; `ems down` then `ems up` starts a supervised stack", highlight=False)
+    if not all(s.ready for s in rows) or not sup_alive:
         raise typer.Exit(EXIT_NOT_READY)
+
+
+def restart(
+    service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}")],
+    data_dir: DataDir = None,
+) -> None:
+    """Restart one service of the stack `ems up` started and wait until it is ready."""
+    from services.orchestrator.processes import load_handles, restart_service
+
+    settings = _settings(data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+        if handles is None:
+            _err().print(f"no services started from {settings.data_dir.resolve()} "
+                         "(`ems up` starts them)")
+            raise typer.Exit(EXIT_NOT_RUNNING)
+        with _out().status(f"restarting {service} …"):
+            proc = restart_service(handles, service, settings)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    _out().print(f"{service}: restarted, pid {proc.pid}, ready at {proc.url} "
+                 f"({proc.restarts} restart(s) since `ems up`)")
 
 
 def down(
     data_dir: DataDir = None,
     timeout: Annotated[float | None, typer.Option(help="seconds before SIGKILL")] = None,
 ) -> None:
-    """Stop the services `ems up` started: SIGTERM, then SIGKILL after the timeout."""
-    from services.orchestrator.processes import load_handles, stop_services
+    """Stop the stack `ems up` started, orphans included: SIGTERM, SIGKILL after the timeout."""
+    from services.orchestrator.processes import (
+        ServiceHandles,
+        load_handles,
+        stack_orphans,
+        stop_services,
+    )
 
     settings = _settings(data_dir, stop_timeout_s=timeout)
     try:
@@ -145,11 +188,17 @@ def down(
     except EmsError as exc:
         raise _fail(exc) from None
     if handles is None:
-        _out().print(f"nothing to stop in {settings.data_dir.resolve()}")
-        return
+        left = stack_orphans(settings.data_dir)
+        if not left:
+            _out().print(f"nothing to stop in {settings.data_dir.resolve()}")
+            return
+        # No state file, yet processes of this data directory run: stop them all the same.
+        handles = ServiceHandles(services={}, api_token="", data_dir=settings.data_dir.resolve(),
+                                 database_url="", host="", state_file=None, started_utc="")
     outcome = stop_services(handles, timeout_s=settings.stop_timeout_s)
     for name, what in outcome.items():
-        _out().print(f"{name}: {what}")
+        _out().print(f"{name}: {what}" if name != "orphans"
+                     else f"stopped leftover processes: {what}")
 
 
 def env(data_dir: DataDir = None) -> None:
@@ -226,6 +275,7 @@ def register(app: typer.Typer) -> None:
                      + ", ".join(f"{n} (:{DEFAULT_PORTS[n]})" for n in SERVICE_ORDER))(serve)
     app.command()(up)
     app.command()(status)
+    app.command()(restart)
     app.command()(down)
     app.command()(env)
     app.command()(report)

@@ -1,10 +1,19 @@
-"""Running the services as local processes (DESIGN §8): ``ems up``, ``ems status``, ``ems down``.
+"""Running the services as local processes (DESIGN §8): ``ems up``, ``status``, ``restart``, ``down``.
 
-Each service runs as its own uvicorn process (``services.<name>.app:create_app``, a factory)
-on loopback, in its own session so it outlives the shell command that started it. Settings
-reach it only through the ``EMS_*`` variables of ``shared.settings``; the token is generated
-per start. A state file ``<data_dir>/ems-up.json`` (mode 0600: it holds the token) records
-pids, ports, URLs and log files, so another shell can ask for the status or stop them.
+``ems up`` starts one small detached process, the supervisor (``services.orchestrator.
+supervisor``), and returns once it reports every service ready. The supervisor runs each
+service as its own uvicorn process (``services.<name>.app:create_app``, a factory) on
+loopback, in its own session and process group, restarts one that exits or is killed (with
+backoff), and records pids, ports, URLs, log files, restart counts and last exits in the
+state file ``<data_dir>/ems-up.json`` (mode 0600: it holds the token), so another shell can
+ask for the status, restart one service or stop them all. Settings reach a service only
+through the ``EMS_*`` variables of ``shared.settings``; the token is generated per start.
+
+No process outlives its stack: a multi-worker uvicorn's workers die with their master
+(``supervised_app``), the supervisor kills a dead master's whole group before it restarts
+it, and ``ems down`` stops the supervisor, every service group and then any process still
+marked with the stack's data directory (``EMS_STACK_DIR``), orphans of a killed supervisor
+included. A stack started for one command (``ems run`` without ``ems up``) dies with it.
 
 Python API for tests and ``ems study``::
 
@@ -45,11 +54,14 @@ SERVICE_ORDER = ("datastore", "estimator", "twin", "controller")
 STATE_FILE_NAME = "ems-up.json"
 LOCK_FILE_NAME = "ems-up.lock"
 LOG_DIR_NAME = "logs"
+SUPERVISOR_LOG_NAME = "supervisor.log"
 SQLITE_FILE_NAME = "resems.db"  # the datastore's own default (services.datastore.settings)
-STATE_VERSION = 1
+STATE_VERSION = 2
 READY_POLL_S = 0.2
 LOG_TAIL_LINES = 20
 TOKEN_BYTES = 32
+SUPERVISOR_REQUEST_MARGIN_S = 30.0
+"""Added to the stack's own timeouts when waiting for the supervisor's answer [s]."""
 
 # The EMS_* variable of each setting ems up hands to the services (names of shared.settings).
 ENV_API_TOKEN = "EMS_API_TOKEN"
@@ -57,6 +69,7 @@ ENV_DATA_DIR = "EMS_DATA_DIR"
 ENV_BUILDING_FILE = "EMS_BUILDING_FILE"
 ENV_DATABASE_URL = "EMS_DATABASE_URL"
 ENV_PREFIX = "EMS_"
+ENV_STACK_DIR = "EMS_STACK_DIR"  # the marker of a stack's processes (supervised_app)
 
 
 def url_env_name(service: str) -> str:
@@ -88,9 +101,25 @@ def default_specs() -> list[ServiceSpec]:
     return [ServiceSpec.default(name) for name in SERVICE_ORDER]
 
 
+def _live(pid: int, create_time: float) -> psutil.Process | None:
+    """The process ``pid`` if it is the one started at ``create_time`` and not a zombie."""
+    try:
+        p = psutil.Process(pid)
+        if abs(p.create_time() - create_time) > 1.0 or p.status() == psutil.STATUS_ZOMBIE:
+            return None
+        return p
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return None
+
+
 @dataclass
 class ServiceProcess:
-    """A started service: where it listens, its process and its log."""
+    """A supervised service: where it listens, its master process, its log and history.
+
+    ``state``: starting | running | backoff (dead, restart due) | held (stopped or killed on
+    request, not restarted until ``ems restart``) | stopped. ``last_exit``: ``{"code",
+    "signal", "at_utc"}`` of the master's last exit, None if it never exited.
+    """
 
     name: str
     app: str
@@ -99,26 +128,41 @@ class ServiceProcess:
     pid: int
     create_time: float
     log_file: Path
-    popen: subprocess.Popen[bytes] | None = field(default=None, repr=False, compare=False)
+    pgid: int = 0
+    workers: int = 1
+    state: str = "running"
+    restarts: int = 0
+    last_exit: dict[str, Any] | None = None
+    started_utc: str | None = None
 
     def process(self) -> psutil.Process | None:
-        """The live process, or None when it is gone (or its pid now belongs to another)."""
-        try:
-            proc = psutil.Process(self.pid)
-            if abs(proc.create_time() - self.create_time) > 1.0:
-                return None
-            if proc.status() == psutil.STATUS_ZOMBIE:
-                return None
-            return proc
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            return None
+        """The live master, or None when it is gone (or its pid now belongs to another)."""
+        return _live(self.pid, self.create_time) if self.pid else None
 
     def alive(self) -> bool:
         return self.process() is not None
 
-    def to_json(self) -> dict[str, Any]:
-        return {"app": self.app, "port": self.port, "url": self.url, "pid": self.pid,
-                "create_time": self.create_time, "log_file": str(self.log_file)}
+    @classmethod
+    def from_json(cls, name: str, s: Mapping[str, Any]) -> ServiceProcess:
+        return cls(name=name, app=s["app"], port=int(s["port"]), url=s["url"],
+                   pid=int(s["pid"]), create_time=float(s["create_time"]),
+                   log_file=Path(s["log_file"]), pgid=int(s.get("pgid") or s["pid"]),
+                   workers=int(s.get("workers", 1)), state=str(s.get("state", "running")),
+                   restarts=int(s.get("restarts", 0)), last_exit=s.get("last_exit"),
+                   started_utc=s.get("started_utc"))
+
+
+@dataclass
+class SupervisorInfo:
+    """The supervisor process of a stack and where it takes requests."""
+
+    pid: int
+    create_time: float
+    socket: str
+    log_file: Path
+
+    def alive(self) -> bool:
+        return _live(self.pid, self.create_time) is not None
 
 
 @dataclass
@@ -132,6 +176,9 @@ class ServiceHandles:
     host: str
     state_file: Path | None
     started_utc: str
+    supervisor: SupervisorInfo | None = None
+    phase: str = "running"
+    error: dict[str, Any] | None = field(default=None, repr=False)
 
     def url(self, name: str) -> str:
         try:
@@ -150,28 +197,32 @@ class ServiceHandles:
         return client_environment(api_token=self.api_token, data_dir=self.data_dir,
                                   urls={n: p.url for n, p in self.services.items()})
 
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "version": STATE_VERSION, "started_utc": self.started_utc, "host": self.host,
-            "data_dir": str(self.data_dir), "database_url": self.database_url,
-            "api_token": self.api_token,
-            "services": {n: p.to_json() for n, p in self.services.items()},
-        }
-
     @classmethod
     def from_json(cls, body: Mapping[str, Any], state_file: Path | None) -> ServiceHandles:
         if body.get("version") != STATE_VERSION:
             raise InvalidInput(f"state file {state_file} has version {body.get('version')!r}, "
                                f"expected {STATE_VERSION}")
-        services = {
-            name: ServiceProcess(name=name, app=s["app"], port=int(s["port"]), url=s["url"],
-                                 pid=int(s["pid"]), create_time=float(s["create_time"]),
-                                 log_file=Path(s["log_file"]))
-            for name, s in body["services"].items()
-        }
-        return cls(services=services, api_token=body["api_token"],
-                   data_dir=Path(body["data_dir"]), database_url=body["database_url"],
-                   host=body["host"], state_file=state_file, started_utc=body["started_utc"])
+        sup = body.get("supervisor")
+        return cls(
+            services={n: ServiceProcess.from_json(n, s) for n, s in body["services"].items()},
+            api_token=body["api_token"], data_dir=Path(body["data_dir"]),
+            database_url=body["database_url"], host=body["host"], state_file=state_file,
+            started_utc=body["started_utc"], phase=str(body.get("phase", "running")),
+            error=body.get("error"),
+            supervisor=None if not sup else SupervisorInfo(
+                pid=int(sup["pid"]), create_time=float(sup["create_time"]),
+                socket=str(sup["socket"]), log_file=Path(sup["log_file"])),
+        )
+
+    def refresh(self) -> ServiceHandles:
+        """Re-read the state file (the supervisor's pids, restarts, exits); self when gone."""
+        if self.state_file is None:
+            return self
+        fresh = load_handles(self.data_dir)
+        if fresh is not None:
+            self.services, self.supervisor = fresh.services, fresh.supervisor
+            self.phase, self.error = fresh.phase, fresh.error
+        return self
 
     def __enter__(self) -> ServiceHandles:
         return self
@@ -250,6 +301,11 @@ def uvicorn_command(
 # --- start ------------------------------------------------------------------------------
 
 
+
+
+# --- start ------------------------------------------------------------------------------
+
+
 def state_file_path(data_dir: Path) -> Path:
     return data_dir / STATE_FILE_NAME
 
@@ -289,6 +345,8 @@ def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
             s.close()
 
 
+
+
 @contextlib.contextmanager
 def _start_lock(data_dir: Path) -> Iterator[None]:
     with open(data_dir / LOCK_FILE_NAME, "a+") as lock:
@@ -302,41 +360,30 @@ def _start_lock(data_dir: Path) -> Iterator[None]:
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
-def _write_state(handles: ServiceHandles) -> None:
-    assert handles.state_file is not None
-    tmp = handles.state_file.with_suffix(".json.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(handles.to_json(), fh, indent=2)
-    os.replace(tmp, handles.state_file)
-
-
-def _spawn(
-    spec: ServiceSpec, host: str, env: dict[str, str], log_file: Path, settings: OrchestratorSettings
-) -> ServiceProcess:
-    # Only the controller is stateless enough for several processes (the twin holds its
-    # simulations in memory) and busy enough to need them: its solves are the SiL bottleneck.
-    workers = settings.controller_workers if spec.name == "controller" else 1
-    cmd = uvicorn_command(spec, host, log_level=settings.service_log_level,
-                          access_log=settings.access_log, workers=workers)
-    with open(log_file, "ab") as log:
-        log.write(f"\n--- {datetime.now(UTC).isoformat()} {' '.join(cmd)}\n".encode())
-        log.flush()
-        popen = subprocess.Popen(
-            cmd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True, close_fds=True,
-        )
-    try:
-        create_time = psutil.Process(popen.pid).create_time()
-    except psutil.NoSuchProcess:
-        create_time = time.time()
-    return ServiceProcess(name=spec.name, app=spec.app, port=spec.port,
-                          url=f"http://{_url_host(host)}:{spec.port}", pid=popen.pid,
-                          create_time=create_time, log_file=log_file, popen=popen)
-
-
 def _url_host(host: str) -> str:
     return "127.0.0.1" if host in ("0.0.0.0", "") else host
+
+
+def stack_orphans(data_dir: Path | str) -> list[psutil.Process]:
+    """Processes still marked as part of the stack in ``data_dir`` (``EMS_STACK_DIR``)."""
+    from services.orchestrator.supervisor import stack_processes
+
+    return stack_processes(str(Path(data_dir).resolve()))
+
+
+def _check_existing(data_dir: Path, settings: OrchestratorSettings) -> None:
+    """Refuse when a stack of this data directory runs; clear a stale record of one."""
+    existing = load_handles(data_dir)
+    if existing is None:
+        return
+    live = [n for n, p in existing.services.items() if p.alive()]
+    if live:
+        raise AlreadyRunning(
+            f"services already running from {existing.state_file} ({', '.join(live)}); "
+            "`ems status` shows them, `ems down` stops them"
+        )
+    # Nothing of it serves (dead, or killed and held): stale — its supervisor goes too.
+    stop_services(existing, timeout_s=settings.stop_timeout_s)
 
 
 def start_services(
@@ -345,65 +392,117 @@ def start_services(
     specs: Sequence[ServiceSpec] | None = None,
     extra_env: Mapping[str, str] | None = None,
     write_state: bool = True,
+    exit_with_parent: bool = False,
 ) -> ServiceHandles:
-    """Start every service, wait until each answers ``/ready``, and return the handles.
+    """Start the supervisor, which starts every service; return once each answers ``/ready``.
 
     ``specs`` replaces the default services (tests pass tiny apps); ``extra_env`` is added to
-    each child's environment (e.g. ``PYTHONPATH`` for such a test app). Refuses to start when
-    the data directory's state file names a live stack, or a port is taken. On any failure the
-    services already started are stopped again and :class:`ServiceStartError` names the log.
+    each child's environment (e.g. ``PYTHONPATH`` for such a test app). ``exit_with_parent``:
+    the stack dies with this process (a stack started for one command). Refuses to start when
+    the data directory's state file names a live stack, or a port is taken. On any failure
+    nothing stays running and :class:`ServiceStartError` names the log. ``write_state`` is
+    kept for compatibility: the supervisor always keeps the state file.
     """
+    del write_state
     settings = settings or OrchestratorSettings()
     specs = list(specs) if specs is not None else default_specs()
     data_dir = settings.data_dir.resolve()
     log_dir = data_dir / LOG_DIR_NAME
     log_dir.mkdir(parents=True, exist_ok=True)
     with _start_lock(data_dir):
-        existing = load_handles(data_dir)
-        if existing is not None:
-            live = [n for n, p in existing.services.items() if p.alive()]
-            if live:
-                raise AlreadyRunning(
-                    f"services already running from {existing.state_file} ({', '.join(live)}); "
-                    "`ems status` shows them, `ems down` stops them"
-                )
-            assert existing.state_file is not None
-            existing.state_file.unlink(missing_ok=True)  # stale: nothing of it runs
+        _check_existing(data_dir, settings)
         taken = [f"{s.name} ({settings.host}:{s.port})" for s in specs
                  if not _port_free(settings.host, s.port)]
         if taken:
-            raise AlreadyRunning(f"ports in use: {', '.join(taken)}; another process listens there")
+            orphans = stack_orphans(data_dir)
+            hint = (f"; {len(orphans)} leftover process(es) of this data directory "
+                    f"(pids {[p.pid for p in orphans]}): `ems down` stops them" if orphans
+                    else "; another process listens there")
+            raise AlreadyRunning(f"ports in use: {', '.join(taken)}{hint}")
+        state_file_path(data_dir).unlink(missing_ok=True)
         token = settings.api_token or secrets.token_urlsafe(TOKEN_BYTES)
         database_url = settings.database_url or default_database_url(data_dir)
         urls = {s.name: f"http://{_url_host(settings.host)}:{s.port}" for s in specs}
-        handles = ServiceHandles(
-            services={}, api_token=token, data_dir=data_dir, database_url=database_url,
-            host=settings.host, state_file=state_file_path(data_dir) if write_state else None,
-            started_utc=datetime.now(UTC).isoformat(),
-        )
+        plan = {
+            "data_dir": str(data_dir), "api_token": token, "host": settings.host,
+            "database_url": database_url, "started_utc": datetime.now(UTC).isoformat(),
+            "exit_with_parent": os.getpid() if exit_with_parent else None,
+            "settings": {
+                "ready_timeout_s": settings.ready_timeout_s,
+                "stop_timeout_s": settings.stop_timeout_s,
+                "restart_backoff_s": settings.restart_backoff_s,
+                "restart_backoff_max_s": settings.restart_backoff_max_s,
+                "restart_stable_s": settings.restart_stable_s,
+                "auto_restart": settings.auto_restart,
+                "service_log_level": settings.service_log_level,
+                "access_log": settings.access_log,
+            },
+            "services": [
+                {"name": s.name, "app": s.app, "port": s.port, "url": urls[s.name],
+                 # Only the controller is stateless enough for several processes (the twin
+                 # holds its simulations in memory) and busy enough to need them.
+                 "workers": settings.controller_workers if s.name == "controller" else 1,
+                 "log_file": str(log_dir / f"{s.name}.log"),
+                 "env": _child_environment(service_environment(
+                     s.name, api_token=token, data_dir=data_dir, urls=urls,
+                     database_url=database_url, building_file=settings.building_file,
+                 ), extra_env or {})}
+                for s in specs
+            ],
+        }
+        sup_log = log_dir / SUPERVISOR_LOG_NAME
+        with open(sup_log, "ab") as fh:
+            popen = subprocess.Popen(
+                [sys.executable, "-m", "services.orchestrator.supervisor"],
+                env={**os.environ, "PYTHONUNBUFFERED": "1", **(extra_env or {}),
+                     ENV_STACK_DIR: str(data_dir)},
+                stdin=subprocess.PIPE, stdout=fh, stderr=subprocess.STDOUT,
+                start_new_session=True, close_fds=True,
+            )
         try:
-            for spec in specs:
-                env = service_environment(
-                    spec.name, api_token=token, data_dir=data_dir, urls=urls,
-                    database_url=database_url, building_file=settings.building_file,
-                )
-                handles.services[spec.name] = _spawn(
-                    spec, settings.host, _child_environment(env, extra_env or {}),
-                    log_dir / f"{spec.name}.log", settings,
-                )
-                if write_state:
-                    _write_state(handles)
-            wait_ready(handles, timeout_s=settings.ready_timeout_s)
+            assert popen.stdin is not None
+            popen.stdin.write(json.dumps(plan).encode())
+            popen.stdin.close()
+            return _wait_started(popen, data_dir, settings, sup_log)
         except BaseException:
             # KeyboardInterrupt included: never leave half a stack behind.
-            stop_services(handles, timeout_s=settings.stop_timeout_s)
+            popen.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                popen.wait(timeout=settings.stop_timeout_s + SUPERVISOR_REQUEST_MARGIN_S)
+            _sweep(data_dir, settings.stop_timeout_s)
+            state_file_path(data_dir).unlink(missing_ok=True)
             raise
-    return handles
 
 
-def _ready(proc: ServiceProcess, timeout_s: float) -> tuple[bool, str]:
-    """(ready?, why not) from GET /ready."""
-    with ServiceClient(proc.url, timeout_s=timeout_s) as client:
+def _wait_started(popen: subprocess.Popen[bytes], data_dir: Path,
+                  settings: OrchestratorSettings, sup_log: Path) -> ServiceHandles:
+    """Wait until the supervisor reports the stack running (or failed, or dies)."""
+    deadline = time.monotonic() + settings.ready_timeout_s + SUPERVISOR_REQUEST_MARGIN_S
+    while True:
+        code = popen.poll()
+        handles = None
+        with contextlib.suppress(InvalidInput):  # half-written: read again
+            handles = load_handles(data_dir)
+        if handles is not None and handles.phase == "running":
+            return handles
+        if (handles is not None and handles.phase == "failed") or code is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                popen.wait(timeout=settings.stop_timeout_s + SUPERVISOR_REQUEST_MARGIN_S)
+            err = (handles.error if handles is not None else None) or {
+                "detail": f"the supervisor exited (code {popen.returncode}); see {sup_log}:\n"
+                          f"{tail(sup_log)}", "log_file": str(sup_log)}
+            state_file_path(data_dir).unlink(missing_ok=True)
+            detail = str(err.pop("detail"))
+            raise ServiceStartError(detail, **err)
+        if time.monotonic() > deadline:
+            raise ServiceStartError(f"the supervisor did not report the stack ready; see "
+                                    f"{sup_log}:\n{tail(sup_log)}", log_file=str(sup_log))
+        time.sleep(READY_POLL_S)
+
+
+def ready_at(url: str, timeout_s: float) -> tuple[bool, str]:
+    """(ready?, why not) from ``GET {url}/ready``."""
+    with ServiceClient(url, timeout_s=timeout_s) as client:
         try:
             client.request("GET", "/ready")
             return True, ""
@@ -426,126 +525,126 @@ def tail(path: Path, lines: int = LOG_TAIL_LINES) -> str:
     return "\n".join(text.splitlines()[-lines:])
 
 
+
+
 def wait_ready(handles: ServiceHandles, *, timeout_s: float, names: Sequence[str] | None = None
                ) -> None:
-    """Poll each service's ``/ready`` until all answer ready; a dead process fails at once."""
+    """Poll each service's ``/ready`` until all answer ready (the supervisor restarts the dead)."""
     pending = {n: handles.services[n] for n in (names or handles.services)}
     deadline = time.monotonic() + timeout_s
     why: dict[str, str] = {}
     while pending:
         for name, proc in list(pending.items()):
-            if not proc.alive():
-                code = proc.popen.poll() if proc.popen is not None else None
-                raise ServiceStartError(
-                    f"{name} exited during start (exit code {code}); see {proc.log_file}:\n"
-                    f"{tail(proc.log_file)}",
-                    service=name, log_file=str(proc.log_file),
-                )
-            ok, why[name] = _ready(proc, timeout_s=min(2.0, timeout_s))
+            ok, why[name] = ready_at(proc.url, timeout_s=min(2.0, timeout_s))
             if ok:
                 del pending[name]
         if not pending:
+            handles.refresh()
             return
         if time.monotonic() > deadline:
             name, proc = next(iter(pending.items()))
             raise ServiceStartError(
                 f"{name} was not ready after {timeout_s:.0f} s ({why.get(name) or 'no answer'}); "
                 f"see its log {proc.log_file}:\n{tail(proc.log_file)}",
-                service=name, log_file=str(proc.log_file),
-                not_ready=sorted(pending),
+                service=name, log_file=str(proc.log_file), not_ready=sorted(pending),
             )
         time.sleep(READY_POLL_S)
 
 
-# --- stop, status, faults ------------------------------------------------------------------
+# --- requests to the supervisor: stop, restart, faults -------------------------------------
 
 
-def _processes(proc: ServiceProcess) -> list[psutil.Process]:
-    main = proc.process()
-    if main is None:
-        return []
-    try:
-        return [main, *main.children(recursive=True)]
-    except psutil.NoSuchProcess:
-        return [main]
+def supervisor_request(handles: ServiceHandles, op: str, *, timeout_s: float,
+                       **args: Any) -> Any:
+    """Ask the stack's supervisor (``op``: status, restart, kill, stop, shutdown)."""
+    from services.orchestrator.supervisor import request
+
+    if handles.supervisor is None or not handles.supervisor.alive():
+        raise Unavailable(f"the supervisor of {handles.data_dir} is not running")
+    return request(handles.supervisor.socket,
+                   {"op": op, "token": handles.api_token, **args}, timeout_s)
 
 
-def _signal_all(procs: Sequence[psutil.Process], kill: bool) -> None:
-    for p in procs:
-        with contextlib.suppress(psutil.NoSuchProcess):
-            p.kill() if kill else p.terminate()
+def _sweep(data_dir: Path, timeout_s: float) -> list[int]:
+    """Stop every process still marked with the stack's data directory; their pids."""
+    from services.orchestrator.supervisor import stop_processes
 
-
-def _reap(proc: ServiceProcess) -> None:
-    if proc.popen is not None:
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.popen.wait(timeout=1.0)
+    left = stack_orphans(data_dir)
+    if left:
+        stop_processes(lambda: stack_orphans(data_dir), timeout_s)
+    return [p.pid for p in left]
 
 
 def stop_services(
     handles: ServiceHandles, *, timeout_s: float = 10.0, names: Sequence[str] | None = None
 ) -> dict[str, str]:
-    """SIGTERM each service (and its children), SIGKILL what still runs after ``timeout_s``.
+    """Stop services: SIGTERM to each one's process group, SIGKILL after ``timeout_s``.
 
     Returns ``{name: "terminated" | "killed" | "not running"}``. Stopping the whole stack
-    removes the state file; stopping some (``names``) keeps it.
+    stops the supervisor too, then any process still marked as the stack's (orphans of a
+    killed master or supervisor: ``"orphans"`` lists their pids when there were any), and
+    removes the state file. Stopping some (``names``) holds them down until a restart.
     """
-    chosen = [n for n in reversed(list(handles.services)) if names is None or n in names]
-    outcome: dict[str, str] = {}
-    procs = {n: _processes(handles.services[n]) for n in chosen}
-    for n in chosen:
-        outcome[n] = "terminated" if procs[n] else "not running"
-        _signal_all(procs[n], kill=False)
-    everything = [p for ps in procs.values() for p in ps]
-    _, alive = psutil.wait_procs(everything, timeout=timeout_s)
-    if alive:
-        _signal_all(alive, kill=True)
-        psutil.wait_procs(alive, timeout=timeout_s)
-        pids = {p.pid for p in alive}
-        for n in chosen:
-            if any(p.pid in pids for p in procs[n]):
-                outcome[n] = "killed"
-    for n in chosen:
-        _reap(handles.services[n])
-    if names is None and handles.state_file is not None:
+    from services.orchestrator.supervisor import group_members, stop_processes
+
+    stack_dir = str(handles.data_dir)
+    sup_alive = handles.supervisor is not None and handles.supervisor.alive()
+    wait_s = timeout_s * (len(handles.services) + 1) + SUPERVISOR_REQUEST_MARGIN_S
+    if names is not None:
+        out = {}
+        for n in names:
+            if sup_alive:
+                out[n] = supervisor_request(handles, "stop", service=n, timeout_s=wait_s)["outcome"]
+            else:
+                pgid = handles.services[n].pgid
+                out[n] = stop_processes(lambda g=pgid: group_members(g, stack_dir), timeout_s)
+        handles.refresh()
+        return out
+    outcome: dict[str, str] | None = None
+    if sup_alive:
+        with contextlib.suppress(Unavailable):
+            outcome = supervisor_request(handles, "shutdown", timeout_s=wait_s)
+        assert handles.supervisor is not None
+        sup = psutil.Process(handles.supervisor.pid) if handles.supervisor.alive() else None
+        if sup is not None:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                sup.wait(timeout=wait_s)
+    if outcome is None:  # no supervisor: stop the recorded groups ourselves
+        outcome = {}
+        for n in reversed(list(handles.services)):
+            pgid = handles.services[n].pgid
+            outcome[n] = stop_processes(lambda g=pgid: group_members(g, stack_dir), timeout_s)
+    if handles.state_file is not None:
         handles.state_file.unlink(missing_ok=True)
+    orphans = _sweep(handles.data_dir, timeout_s)
+    if orphans:
+        outcome["orphans"] = " ".join(map(str, orphans))
     return outcome
 
 
-def kill_service(handles: ServiceHandles, name: str) -> None:
-    """SIGKILL one service at once (fault-injection for the e2e tests)."""
-    proc = handles.services[name]
-    _signal_all(_processes(proc), kill=True)
-    psutil.wait_procs([p for p in [proc.process()] if p is not None], timeout=5.0)
-    _reap(proc)
+def kill_service(handles: ServiceHandles, name: str, *, hold: bool = True) -> None:
+    """SIGKILL one service's whole process group at once (fault injection for the tests).
+
+    ``hold``: it stays down until :func:`restart_service`; otherwise supervision restarts it
+    after its backoff, as after any crash.
+    """
+    supervisor_request(handles, "kill", service=name, hold=hold, timeout_s=30.0)
+    handles.refresh()
 
 
 def restart_service(
     handles: ServiceHandles,
     name: str,
     settings: OrchestratorSettings | None = None,
-    *,
-    extra_env: Mapping[str, str] | None = None,
 ) -> ServiceProcess:
-    """Start one service again (after a stop or a kill) with the stack's settings; wait ready."""
+    """Stop one service if it runs, start it again with its start environment; wait ready."""
     settings = settings or OrchestratorSettings()
-    old = handles.services[name]
-    if old.alive():
-        stop_services(handles, names=[name], timeout_s=settings.stop_timeout_s)
-    urls = {n: p.url for n, p in handles.services.items()}
-    env = service_environment(
-        name, api_token=handles.api_token, data_dir=handles.data_dir, urls=urls,
-        database_url=handles.database_url, building_file=settings.building_file,
-    )
-    spec = ServiceSpec(name, old.app, old.port)
-    deadline = time.monotonic() + settings.ready_timeout_s
-    while not _port_free(handles.host, spec.port) and time.monotonic() < deadline:
-        time.sleep(READY_POLL_S)
-    handles.services[name] = _spawn(spec, handles.host, _child_environment(env, extra_env or {}),
-                                    old.log_file, settings)
-    if handles.state_file is not None:
-        _write_state(handles)
-    wait_ready(handles, timeout_s=settings.ready_timeout_s, names=[name])
+    if name not in handles.services:
+        raise NotFound(f"service {name!r} is not part of this stack")
+    supervisor_request(handles, "restart", service=name,
+                       timeout_s=settings.ready_timeout_s + settings.stop_timeout_s
+                       + SUPERVISOR_REQUEST_MARGIN_S)
+    handles.refresh()
     return handles.services[name]
 
 
@@ -560,10 +659,22 @@ class ServiceStatus:
     version: str | None
     detail: str
     log_file: Path
+    state: str = "running"
+    restarts: int = 0
+    last_exit: dict[str, Any] | None = None
+
+
+def describe_exit(last_exit: Mapping[str, Any] | None) -> str:
+    """``SIGKILL at 12:03:04`` / ``exit 1 at …`` / ``""`` for a service's last exit."""
+    if not last_exit:
+        return ""
+    at = str(last_exit.get("at_utc", ""))[11:19]
+    what = last_exit.get("signal") or f"exit {last_exit.get('code')}"
+    return f"{what} at {at} UTC" if at else str(what)
 
 
 def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[ServiceStatus]:
-    """Process, ``/health`` and ``/ready`` of every service of the stack."""
+    """Process, ``/health`` and ``/ready`` of every service, with its restarts and last exit."""
     out = []
     for name, proc in handles.services.items():
         alive = proc.alive()
@@ -576,14 +687,16 @@ def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[S
                 except EmsError as exc:
                     detail = str(exc.detail)
             if healthy:
-                ready, detail = _ready(proc, timeout_s)
+                ready, detail = ready_at(proc.url, timeout_s)
         else:
-            detail = "process not running"
+            detail = {"held": "process not running (held down: `ems restart` starts it)",
+                      "backoff": "process not running (restart pending)"}.get(
+                          proc.state, "process not running")
         out.append(ServiceStatus(name=name, url=proc.url, pid=proc.pid, alive=alive,
                                  healthy=healthy, ready=ready, version=version, detail=detail,
-                                 log_file=proc.log_file))
+                                 log_file=proc.log_file, state=proc.state,
+                                 restarts=proc.restarts, last_exit=proc.last_exit))
     return out
-
 
 
 # --- for `ems study`: use a running stack, or start one ------------------------------------
@@ -620,7 +733,8 @@ def connect_or_start(
     1. the one ``ems up`` recorded in ``<data_dir>/ems-up.json``, if all of it is ready;
     2. the services at the ``EMS_*_URL`` settings (docker-compose, another host), if all
        answer ready — with ``EMS_API_TOKEN`` as the token;
-    3. otherwise (``start=True``) a new stack started here; :meth:`Stack.close` stops it.
+    3. otherwise (``start=True``) a new stack started here, which dies with this process
+       (even with a SIGKILL of it); :meth:`Stack.close` stops it.
     """
     settings = settings or OrchestratorSettings()
     handles = load_handles(settings.data_dir)
@@ -634,5 +748,5 @@ def connect_or_start(
                      settings.api_token, None, started=False)
     if not start:
         raise Unavailable("no running services found (`ems up` starts them)")
-    handles = start_services(settings)
+    handles = start_services(settings, exit_with_parent=True)
     return Stack(handles.client_urls(), handles.api_token, handles, started=True)

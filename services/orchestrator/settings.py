@@ -37,3 +37,17 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
         default=2, ge=1, le=8,
         description="controller processes under `ems up` (parallel runs share its solves)",
     )
+    auto_restart: bool = Field(
+        default=True, description="the supervisor restarts a service that exits or is killed"
+    )
+    restart_backoff_s: float = Field(
+        default=0.5, gt=0, le=60,
+        description="first wait before restarting a dead service [s]; doubles per crash",
+    )
+    restart_backoff_max_s: float = Field(
+        default=30.0, gt=0, le=3600, description="longest wait before a restart [s]"
+    )
+    restart_stable_s: float = Field(
+        default=30.0, gt=0,
+        description="uptime after which a service's backoff starts again from the first [s]",
+    )

@@ -64,7 +64,7 @@ def test_start_status_stop(tmp_path: Path) -> None:
         proc.kill_service(handles, "estimator")
         assert not handles.services["estimator"].alive()
         assert [s.ready for s in proc.service_status(other)][1] is False
-        proc.restart_service(handles, "estimator", _settings(tmp_path), extra_env=ENV)
+        proc.restart_service(handles, "estimator", _settings(tmp_path))
         assert httpx.get(f"{handles.url('estimator')}/ready").json()["ready"] is True
     finally:
         outcome = proc.stop_services(proc.load_handles(tmp_path / "var") or handles, timeout_s=5)
