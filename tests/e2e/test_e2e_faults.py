@@ -337,6 +337,7 @@ def test_a_fuzzer_beside_two_runs_changes_neither(stack: ServiceHandles,
     n_requests = sum(fuzzer.statuses.values())
     assert n_requests > 200, fuzzer.statuses
     assert fuzzer.transport_errors == []            # every request got an HTTP answer
+    assert fuzzer.server_errors == [], Counter(fuzzer.server_errors)
     assert {n: (s.pid, s.restarts) for n, s in stack.refresh().services.items()} == before
     for scenario, run_id in runs.items():
         records = _steps(settings, stack, run_id)
