@@ -1,4 +1,5 @@
-"""``ems serve``, ``up``, ``status``, ``restart``, ``down``, ``env``, ``report`` (DESIGN §8).
+"""``ems serve``, ``up``, ``status``, ``restart``, ``down``, ``env``, ``report``, ``backup``,
+``restore`` (DESIGN §8).
 
 Registered on the top-level ``ems`` app by :func:`register`. Heavy imports (uvicorn,
 pandas, matplotlib) happen inside the commands so ``ems --help`` stays fast.
@@ -269,6 +270,67 @@ def report(
     _out().print(f"report: {result.report_md}")
 
 
+def _print_manifest(manifest: dict, verb: str, where: Path) -> None:
+    table = Table(title=f"{verb} {where}")
+    for col in ("part", "backend", "file", "size", "revision", "rows"):
+        table.add_column(col)
+    for name, part in manifest["parts"].items():
+        rows = ", ".join(f"{k} {v}" for k, v in part["rows"].items())
+        table.add_row(name, part["backend"], part["file"], f"{part['size_bytes']:,} B",
+                      str(part["revision"]), rows)
+    n_art = len(manifest["artifacts"])
+    size = sum(a["size_bytes"] for a in manifest["artifacts"].values())
+    table.add_row("artifacts", "files", "artifacts/", f"{size:,} B", "", f"{n_art} files")
+    _out().print(table)
+
+
+def backup(
+    dest: Annotated[Path, typer.Argument(help="a new (or empty) directory for the backup")],
+    data_dir: DataDir = None,
+) -> None:
+    """Back up the store and the model registry (online: the services may keep running)."""
+    from services.orchestrator.backup import StoreLocations
+    from services.orchestrator.backup import backup as do_backup
+    from services.orchestrator.processes import load_handles
+
+    settings = _settings(data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+        locs = StoreLocations.of(settings.data_dir, datastore_url=(
+            handles.database_url if handles is not None else settings.database_url))
+        with _out().status(f"backing up into {dest} …"):
+            manifest = do_backup(locs, dest)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    _print_manifest(manifest, "backed up into", dest.resolve())
+
+
+def restore(
+    src: Annotated[Path, typer.Argument(help="a directory `ems backup` wrote")],
+    data_dir: DataDir = None,
+    force: Annotated[bool, typer.Option(help="replace a store that already holds data")] = False,
+) -> None:
+    """Restore the store and the model registry from a backup (services stopped)."""
+    from services.orchestrator.backup import StoreLocations
+    from services.orchestrator.backup import restore as do_restore
+    from services.orchestrator.processes import load_handles
+
+    settings = _settings(data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+        if handles is not None and any(p.alive() for p in handles.services.values()):
+            _err().print(f"[red]error:[/red] services are running on {settings.data_dir.resolve()}"
+                         ": `ems down` first", highlight=False)
+            raise typer.Exit(EXIT_ERROR)
+        locs = StoreLocations.of(settings.data_dir, datastore_url=settings.database_url)
+        with _out().status(f"restoring from {src} …"):
+            manifest = do_restore(src, locs, force=force)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    _print_manifest(manifest, "restored from", src.resolve())
+    _out().print(f"into {settings.data_dir.resolve()}; `ems up` serves it")
+
+
 def register(app: typer.Typer) -> None:
     """Add the orchestrator's commands to the ``ems`` app."""
     app.command(help="Run one service in the foreground: "
@@ -279,6 +341,8 @@ def register(app: typer.Typer) -> None:
     app.command()(down)
     app.command()(env)
     app.command()(report)
+    app.command()(backup)
+    app.command()(restore)
     from services.orchestrator.run_cli import register as register_runs
 
     register_runs(app)
