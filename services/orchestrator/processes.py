@@ -738,6 +738,15 @@ def connect_or_start(
     """
     settings = settings or OrchestratorSettings()
     handles = load_handles(settings.data_dir)
+    if handles is not None and handles.supervisor is not None and handles.supervisor.alive() \
+            and handles.phase == "running":
+        # A supervised stack: a service it is restarting right now is waited for.
+        held = [n for n, p in handles.services.items() if p.state in ("held", "stopped")]
+        if held:
+            raise Unavailable(f"{', '.join(held)} of the stack in {handles.data_dir} stopped "
+                              f"and not restarted: `ems restart {held[0]}` starts it")
+        wait_ready(handles, timeout_s=settings.ready_timeout_s)
+        return Stack(handles.client_urls(), handles.api_token, handles, started=False)
     if handles is not None and all(p.alive() for p in handles.services.values()) and _all_ready(
         {n: p.url for n, p in handles.services.items()}, probe_timeout_s
     ):
