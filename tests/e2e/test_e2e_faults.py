@@ -12,8 +12,8 @@ estimator after it.
    it: after the training a missing estimator is, by design, a degraded step (ε̃ = 0), not a
    fault to hide.
 2. A seeded junk-request loop (random methods, ids, query values and bodies, with the token)
-   against every endpoint of the four services while two runs go on: both equal their solo
-   runs bit for bit, and no service died. schemathesis is not in this branch's test extra
+   against every endpoint of the four services while two runs of S1 (under two run ids) go
+   on: both equal the solo run bit for bit, no request got a server error, no service died. schemathesis is not in this branch's test extra
    (the fuzzing item of issue 11 adds it); this loop stands in for it here.
 """
 
@@ -60,7 +60,6 @@ PERIOD = Period(datetime(2023, 1, 31, tzinfo=TZ), datetime(2023, 2, 2, tzinfo=TZ
                 BUILDING.ocp.ts_s)
 TRAIN_STEP = PERIOD.warmup_steps + PERIOD.steps_per_day   # 1 February, local
 S1 = RunSpec("S1", 2023, PERIOD, DATASET)
-S0 = RunSpec("S0", 2023, PERIOD, DATASET)
 THETA_ATOL_K = 1e-6
 # (service, the run's step after which its master is killed): the estimator before S1's
 # training, the others anywhere; each kill waits until the previous service is back.
@@ -119,13 +118,10 @@ class Solo:
 
 
 @pytest.fixture(scope="module")
-def solo(settings: OrchestratorSettings, stack: ServiceHandles) -> dict[str, Solo]:
-    """S1 and S0 run alone, undisturbed: the reference."""
-    out = {}
-    for spec in (S1, S0):
-        run_id = _run(settings, stack, spec, "solo")
-        out[spec.scenario] = Solo(run_id, _steps(settings, stack, run_id))
-    return out
+def solo(settings: OrchestratorSettings, stack: ServiceHandles) -> Solo:
+    """S1 run alone, undisturbed: the reference."""
+    run_id = _run(settings, stack, S1, "solo")
+    return Solo(run_id, _steps(settings, stack, run_id))
 
 
 def _theta(records: list[StepRecord]) -> np.ndarray:
@@ -175,7 +171,7 @@ class Killer:
 
 
 def test_each_master_killed_mid_run(stack: ServiceHandles, settings: OrchestratorSettings,
-                                    solo: dict[str, Solo]) -> None:
+                                    solo: Solo) -> None:
     before = {n: s.restarts for n, s in stack.refresh().services.items()}
     killer = Killer(stack)
     thread = threading.Thread(target=killer.run)
@@ -191,7 +187,7 @@ def test_each_master_killed_mid_run(stack: ServiceHandles, settings: Orchestrato
     assert [k["service"] for k in killer.log] == [n for n, _ in KILLS]
     records = _steps(settings, stack, run_id)
     _assert_every_step_once(records)
-    ref = solo["S1"].records
+    ref = solo.records
     diff_k = float(np.abs(_theta(records) - _theta(ref)).max())
     assert diff_k <= THETA_ATOL_K, diff_k
     assert [r.model_version is not None for r in records] == \
@@ -202,7 +198,7 @@ def test_each_master_killed_mid_run(stack: ServiceHandles, settings: Orchestrato
     for name, _ in KILLS:
         assert after[name].restarts == before[name] + 1, (name, after[name])
         assert after[name].last_exit is not None and after[name].last_exit["signal"] == "SIGKILL"
-    cmp = compare_runs(ref, records, run_a=solo["S1"].run_id, run_b=run_id)
+    cmp = compare_runs(ref, records, run_a=solo.run_id, run_b=run_id)
     print(json.dumps({"fault_test": {"wall_s": round(wall_s, 1), "kills": killer.log,
                                      "max_theta_diff_k": diff_k,
                                      "bit_identical": cmp.identical}}, indent=1))
@@ -310,22 +306,22 @@ class Fuzzer:
 
 def test_a_fuzzer_beside_two_runs_changes_neither(stack: ServiceHandles,
                                                   settings: OrchestratorSettings,
-                                                  solo: dict[str, Solo]) -> None:
+                                                  solo: Solo) -> None:
     before = {n: (s.pid, s.restarts) for n, s in stack.refresh().services.items()}
     fuzzer = Fuzzer(stack)
     errors: list[BaseException] = []
     runs: dict[str, str] = {}
 
-    def drive(spec: RunSpec) -> None:
+    def drive(tag: str) -> None:
         try:
-            runs[spec.scenario] = _run(settings, stack, spec, "fuzzed")
+            runs[tag] = _run(settings, stack, S1, tag)
         except BaseException as exc:   # re-raised below, in the test's thread
             errors.append(exc)
 
     fuzz = threading.Thread(target=fuzzer.run)
     fuzz.start()
     t0 = time.monotonic()
-    threads = [threading.Thread(target=drive, args=(spec,)) for spec in (S1, S0)]
+    threads = [threading.Thread(target=drive, args=(tag,)) for tag in ("fuzzA", "fuzzB")]
     for t in threads:
         t.start()
     for t in threads:
@@ -339,12 +335,12 @@ def test_a_fuzzer_beside_two_runs_changes_neither(stack: ServiceHandles,
     assert fuzzer.transport_errors == []            # every request got an HTTP answer
     assert fuzzer.server_errors == [], Counter(fuzzer.server_errors)
     assert {n: (s.pid, s.restarts) for n, s in stack.refresh().services.items()} == before
-    for scenario, run_id in runs.items():
+    assert len(runs) == 2
+    for run_id in runs.values():
         records = _steps(settings, stack, run_id)
         _assert_every_step_once(records)
-        ref = solo[scenario].records
-        assert float(np.abs(_theta(records) - _theta(ref)).max()) <= THETA_ATOL_K
-        cmp = compare_runs(ref, records, run_a=solo[scenario].run_id, run_b=run_id)
+        assert float(np.abs(_theta(records) - _theta(solo.records)).max()) <= THETA_ATOL_K
+        cmp = compare_runs(solo.records, records, run_a=solo.run_id, run_b=run_id)
         assert cmp.identical, cmp.to_json()
     print(json.dumps({"fuzz_test": {"wall_s": round(wall_s, 1), "requests": n_requests,
                                     "by_status": dict(sorted(fuzzer.statuses.items())),

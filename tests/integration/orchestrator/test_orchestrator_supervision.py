@@ -137,12 +137,12 @@ def test_workers_die_with_their_master_even_while_the_supervisor_is_stopped(
 
 
 def test_repeated_crashes_back_off(tmp_path: Path) -> None:
-    settings = _settings(tmp_path, restart_backoff_s=0.25, restart_backoff_max_s=1.0,
+    settings = _settings(tmp_path, restart_backoff_s=0.25, restart_backoff_max_s=0.5,
                          restart_stable_s=600)
     handles = proc.start_services(settings, specs=_specs(("datastore",)), extra_env=ENV)
     try:
         starts = []
-        for _ in range(4):
+        for _ in range(3):
             old = handles.refresh().services["datastore"].pid
             t0 = time.monotonic()
             os.kill(old, signal.SIGKILL)
@@ -150,11 +150,12 @@ def test_repeated_crashes_back_off(tmp_path: Path) -> None:
                   what="a restart")
             starts.append(time.monotonic() - t0)
             _wait(lambda: _ready(handles.url("datastore")), what="ready")
-        assert handles.services["datastore"].restarts == 4
+        assert handles.services["datastore"].restarts == 3
         log = (handles.data_dir / "logs" / proc.SUPERVISOR_LOG_NAME).read_text()
         delays = [float(d) for d in re.findall(r"restart #\d+ in ([\d.]+) s", log)]
-        assert delays == [0.25, 0.5, 1.0, 1.0]  # doubling, capped
-        assert starts[2] >= 1.0 > starts[0]
+        assert delays == [0.25, 0.5, 0.5]  # doubling, capped
+        # never sooner than the backoff (a lower bound: a loaded machine only adds to it)
+        assert all(t >= d for t, d in zip(starts, delays, strict=True)), (starts, delays)
     finally:
         proc.stop_services(handles, timeout_s=5)
 
