@@ -50,8 +50,14 @@ def _groups(handles: ServiceHandles, orchestrator_pid: int | None) -> dict[str, 
             raise SystemExit(f"service {name} (pid {svc.pid}) is not running")
         groups[name] = _tree(proc)
         parents.add(proc.ppid())
+    if handles.supervisor is not None and handles.supervisor.alive():
+        # the services' parent is the stack's supervisor; a stack `ems study` / `ems run`
+        # started itself has that command as the supervisor's parent
+        sup = psutil.Process(handles.supervisor.pid)
+        groups["supervisor"] = [sup]
+        parents = {sup.ppid()}
     if orchestrator_pid is None:
-        # `ems study` / `ems run` that started the stack itself is the services' parent
+        # `ems study` / `ems run` that started the stack itself
         candidates = [pid for pid in parents if pid > 1]
         orchestrator_pid = candidates[0] if len(candidates) == 1 else None
     if orchestrator_pid is not None:

@@ -12,7 +12,7 @@ through the ``EMS_*`` variables of ``shared.settings``; the token is generated p
 No process outlives its stack: a multi-worker uvicorn's workers die with their master
 (``supervised_app``), the supervisor kills a dead master's whole group before it restarts
 it, and ``ems down`` stops the supervisor, every service group and then any process still
-marked with the stack's data directory (``EMS_STACK_DIR``), orphans of a killed supervisor
+marked as the stack's (``EMS_STACK_ID``: its state file's path), orphans of a killed supervisor
 included. A stack started for one command (``ems run`` without ``ems up``) dies with it.
 
 Python API for tests and ``ems study``::
@@ -69,7 +69,7 @@ ENV_DATA_DIR = "EMS_DATA_DIR"
 ENV_BUILDING_FILE = "EMS_BUILDING_FILE"
 ENV_DATABASE_URL = "EMS_DATABASE_URL"
 ENV_PREFIX = "EMS_"
-ENV_STACK_DIR = "EMS_STACK_DIR"  # the marker of a stack's processes (supervised_app)
+ENV_STACK_ID = "EMS_STACK_ID"  # the marker of a stack's processes (supervised_app)
 
 
 def url_env_name(service: str) -> str:
@@ -218,7 +218,7 @@ class ServiceHandles:
         """Re-read the state file (the supervisor's pids, restarts, exits); self when gone."""
         if self.state_file is None:
             return self
-        fresh = load_handles(self.data_dir)
+        fresh = load_state(self.state_file)
         if fresh is not None:
             self.services, self.supervisor = fresh.services, fresh.supervisor
             self.phase, self.error = fresh.phase, fresh.error
@@ -312,7 +312,11 @@ def state_file_path(data_dir: Path) -> Path:
 
 def load_handles(data_dir: Path | str) -> ServiceHandles | None:
     """The stack recorded in ``<data_dir>/ems-up.json``, or None when there is none."""
-    path = state_file_path(Path(data_dir).resolve())
+    return load_state(state_file_path(Path(data_dir).resolve()))
+
+
+def load_state(path: Path) -> ServiceHandles | None:
+    """The stack recorded in the state file ``path``, or None when there is none."""
     try:
         body = json.loads(path.read_text())
     except FileNotFoundError:
@@ -364,11 +368,12 @@ def _url_host(host: str) -> str:
     return "127.0.0.1" if host in ("0.0.0.0", "") else host
 
 
-def stack_orphans(data_dir: Path | str) -> list[psutil.Process]:
-    """Processes still marked as part of the stack in ``data_dir`` (``EMS_STACK_DIR``)."""
+def stack_orphans(data_dir: Path | str, state_file: Path | None = None) -> list[psutil.Process]:
+    """Processes still marked as part of ``data_dir``'s stack (``EMS_STACK_ID``); of the
+    private stack of ``state_file`` when given."""
     from services.orchestrator.supervisor import stack_processes
 
-    return stack_processes(str(Path(data_dir).resolve()))
+    return stack_processes(str(state_file or state_file_path(Path(data_dir).resolve())))
 
 
 def _check_existing(data_dir: Path, settings: OrchestratorSettings) -> None:
@@ -400,17 +405,23 @@ def start_services(
     each child's environment (e.g. ``PYTHONPATH`` for such a test app). ``exit_with_parent``:
     the stack dies with this process (a stack started for one command). Refuses to start when
     the data directory's state file names a live stack, or a port is taken. On any failure
-    nothing stays running and :class:`ServiceStartError` names the log. ``write_state`` is
-    kept for compatibility: the supervisor always keeps the state file.
+    nothing stays running and :class:`ServiceStartError` names the log.
+
+    ``write_state=False``: a private stack beside whatever else runs on the data directory
+    (``ems compare`` reading a store): its state goes to a hidden file of its own that
+    ``ems status`` does not read, and it dies with this process.
     """
-    del write_state
     settings = settings or OrchestratorSettings()
     specs = list(specs) if specs is not None else default_specs()
     data_dir = settings.data_dir.resolve()
     log_dir = data_dir / LOG_DIR_NAME
     log_dir.mkdir(parents=True, exist_ok=True)
+    state_path = state_file_path(data_dir) if write_state else \
+        data_dir / f".ems-private-{secrets.token_hex(8)}.json"
+    exit_with_parent = exit_with_parent or not write_state
     with _start_lock(data_dir):
-        _check_existing(data_dir, settings)
+        if write_state:
+            _check_existing(data_dir, settings)
         taken = [f"{s.name} ({settings.host}:{s.port})" for s in specs
                  if not _port_free(settings.host, s.port)]
         if taken:
@@ -419,12 +430,13 @@ def start_services(
                     f"(pids {[p.pid for p in orphans]}): `ems down` stops them" if orphans
                     else "; another process listens there")
             raise AlreadyRunning(f"ports in use: {', '.join(taken)}{hint}")
-        state_file_path(data_dir).unlink(missing_ok=True)
+        state_path.unlink(missing_ok=True)
         token = settings.api_token or secrets.token_urlsafe(TOKEN_BYTES)
         database_url = settings.database_url or default_database_url(data_dir)
         urls = {s.name: f"http://{_url_host(settings.host)}:{s.port}" for s in specs}
         plan = {
-            "data_dir": str(data_dir), "api_token": token, "host": settings.host,
+            "data_dir": str(data_dir), "state_file": str(state_path), "api_token": token,
+            "host": settings.host,
             "database_url": database_url, "started_utc": datetime.now(UTC).isoformat(),
             "exit_with_parent": os.getpid() if exit_with_parent else None,
             "settings": {
@@ -455,7 +467,7 @@ def start_services(
             popen = subprocess.Popen(
                 [sys.executable, "-m", "services.orchestrator.supervisor"],
                 env={**os.environ, "PYTHONUNBUFFERED": "1", **(extra_env or {}),
-                     ENV_STACK_DIR: str(data_dir)},
+                     ENV_STACK_ID: str(state_path)},
                 stdin=subprocess.PIPE, stdout=fh, stderr=subprocess.STDOUT,
                 start_new_session=True, close_fds=True,
             )
@@ -463,18 +475,18 @@ def start_services(
             assert popen.stdin is not None
             popen.stdin.write(json.dumps(plan).encode())
             popen.stdin.close()
-            return _wait_started(popen, data_dir, settings, sup_log)
+            return _wait_started(popen, state_path, settings, sup_log)
         except BaseException:
             # KeyboardInterrupt included: never leave half a stack behind.
             popen.terminate()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 popen.wait(timeout=settings.stop_timeout_s + SUPERVISOR_REQUEST_MARGIN_S)
-            _sweep(data_dir, settings.stop_timeout_s)
-            state_file_path(data_dir).unlink(missing_ok=True)
+            _sweep(state_path, settings.stop_timeout_s)
+            state_path.unlink(missing_ok=True)
             raise
 
 
-def _wait_started(popen: subprocess.Popen[bytes], data_dir: Path,
+def _wait_started(popen: subprocess.Popen[bytes], state_path: Path,
                   settings: OrchestratorSettings, sup_log: Path) -> ServiceHandles:
     """Wait until the supervisor reports the stack running (or failed, or dies)."""
     deadline = time.monotonic() + settings.ready_timeout_s + SUPERVISOR_REQUEST_MARGIN_S
@@ -482,7 +494,7 @@ def _wait_started(popen: subprocess.Popen[bytes], data_dir: Path,
         code = popen.poll()
         handles = None
         with contextlib.suppress(InvalidInput):  # half-written: read again
-            handles = load_handles(data_dir)
+            handles = load_state(state_path)
         if handles is not None and handles.phase == "running":
             return handles
         if (handles is not None and handles.phase == "failed") or code is not None:
@@ -491,7 +503,7 @@ def _wait_started(popen: subprocess.Popen[bytes], data_dir: Path,
             err = (handles.error if handles is not None else None) or {
                 "detail": f"the supervisor exited (code {popen.returncode}); see {sup_log}:\n"
                           f"{tail(sup_log)}", "log_file": str(sup_log)}
-            state_file_path(data_dir).unlink(missing_ok=True)
+            state_path.unlink(missing_ok=True)
             detail = str(err.pop("detail"))
             raise ServiceStartError(detail, **err)
         if time.monotonic() > deadline:
@@ -565,13 +577,13 @@ def supervisor_request(handles: ServiceHandles, op: str, *, timeout_s: float,
                    {"op": op, "token": handles.api_token, **args}, timeout_s)
 
 
-def _sweep(data_dir: Path, timeout_s: float) -> list[int]:
-    """Stop every process still marked with the stack's data directory; their pids."""
+def _sweep(state_file: Path, timeout_s: float) -> list[int]:
+    """Stop every process still marked as the stack of ``state_file``; their pids."""
     from services.orchestrator.supervisor import stop_processes
 
-    left = stack_orphans(data_dir)
+    left = stack_orphans(state_file.parent, state_file)
     if left:
-        stop_processes(lambda: stack_orphans(data_dir), timeout_s)
+        stop_processes(lambda: stack_orphans(state_file.parent, state_file), timeout_s)
     return [p.pid for p in left]
 
 
@@ -587,7 +599,8 @@ def stop_services(
     """
     from services.orchestrator.supervisor import group_members, stop_processes
 
-    stack_dir = str(handles.data_dir)
+    state_file = handles.state_file or state_file_path(handles.data_dir)
+    stack_id = str(state_file)
     sup_alive = handles.supervisor is not None and handles.supervisor.alive()
     wait_s = timeout_s * (len(handles.services) + 1) + SUPERVISOR_REQUEST_MARGIN_S
     if names is not None:
@@ -597,7 +610,7 @@ def stop_services(
                 out[n] = supervisor_request(handles, "stop", service=n, timeout_s=wait_s)["outcome"]
             else:
                 pgid = handles.services[n].pgid
-                out[n] = stop_processes(lambda g=pgid: group_members(g, stack_dir), timeout_s)
+                out[n] = stop_processes(lambda g=pgid: group_members(g, stack_id), timeout_s)
         handles.refresh()
         return out
     outcome: dict[str, str] | None = None
@@ -613,10 +626,10 @@ def stop_services(
         outcome = {}
         for n in reversed(list(handles.services)):
             pgid = handles.services[n].pgid
-            outcome[n] = stop_processes(lambda g=pgid: group_members(g, stack_dir), timeout_s)
+            outcome[n] = stop_processes(lambda g=pgid: group_members(g, stack_id), timeout_s)
     if handles.state_file is not None:
         handles.state_file.unlink(missing_ok=True)
-    orphans = _sweep(handles.data_dir, timeout_s)
+    orphans = _sweep(state_file, timeout_s)
     if orphans:
         outcome["orphans"] = " ".join(map(str, orphans))
     return outcome

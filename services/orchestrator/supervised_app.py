@@ -10,8 +10,8 @@ and the supervisor cleans its whole process group after it exits.
 Settings (pydantic-settings, ``EMS_`` prefix), both set by the supervisor only:
 
 * ``EMS_SUPERVISED_APP`` — the service's factory, ``module:function``;
-* ``EMS_STACK_DIR`` — the data directory of the stack; every process of a stack carries it
-  in its environment, so ``ems down`` finds orphans by it.
+* ``EMS_STACK_ID`` — the stack's identity (the path of its state file); every process of a
+  stack carries it in its environment, so ``ems down`` finds orphans by it.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import ctypes
 import multiprocessing
 import os
 import signal
-from pathlib import Path
 from typing import Any
 
 from pydantic import Field
@@ -35,8 +34,8 @@ class SupervisedAppSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EMS_", extra="ignore")
 
     supervised_app: str = Field(description="the service's app factory, module:function")
-    stack_dir: Path | None = Field(default=None,
-                                   description="data directory of the stack (orphan marker)")
+    stack_id: str | None = Field(default=None,
+                                 description="the stack's state file path (orphan marker)")
 
 
 def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> None:

@@ -56,7 +56,7 @@ PORT_WAIT_S = 0.2
 REQUEST_MAX_BYTES = 64 * 1024
 
 ENV_SUPERVISED_APP = "EMS_SUPERVISED_APP"
-ENV_STACK_DIR = "EMS_STACK_DIR"
+ENV_STACK_ID = "EMS_STACK_ID"
 
 
 def _now_iso() -> str:
@@ -76,14 +76,14 @@ def signal_name(returncode: int | None) -> str | None:
 # --- process groups --------------------------------------------------------------------------
 
 
-def _marked(p: psutil.Process, stack_dir: str) -> bool:
+def _marked(p: psutil.Process, stack_id: str) -> bool:
     try:
-        return p.environ().get(ENV_STACK_DIR) == stack_dir
+        return p.environ().get(ENV_STACK_ID) == stack_id
     except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess, OSError):
         return False
 
 
-def group_members(pgid: int, stack_dir: str) -> list[psutil.Process]:
+def group_members(pgid: int, stack_id: str) -> list[psutil.Process]:
     """Live (non-zombie) processes of process group ``pgid`` that belong to the stack.
 
     The marker check keeps a reused group id of some other program out of reach.
@@ -97,18 +97,18 @@ def group_members(pgid: int, stack_dir: str) -> list[psutil.Process]:
                 continue
         except (ProcessLookupError, PermissionError):
             continue
-        if _marked(p, stack_dir):
+        if _marked(p, stack_id):
             out.append(p)
     return out
 
 
-def stack_processes(stack_dir: str) -> list[psutil.Process]:
-    """Every live process whose environment marks it as part of the stack in ``stack_dir``."""
+def stack_processes(stack_id: str) -> list[psutil.Process]:
+    """Every live process whose environment marks it as part of the stack ``stack_id``."""
     out = []
     for p in psutil.process_iter(["status"]):
         if p.pid == os.getpid() or p.info["status"] == psutil.STATUS_ZOMBIE:
             continue
-        if _marked(p, stack_dir):
+        if _marked(p, stack_id):
             out.append(p)
     return out
 
@@ -188,7 +188,8 @@ class Supervisor:
         self.plan = plan
         self.data_dir = Path(plan["data_dir"])
         self.stack_dir = str(self.data_dir)
-        self.state_file = proc.state_file_path(self.data_dir)
+        self.state_file = Path(plan["state_file"])
+        self.stack_id = str(self.state_file)
         self.token: str = plan["api_token"]
         self.host: str = plan["host"]
         s = plan["settings"]
@@ -213,7 +214,7 @@ class Supervisor:
         self.outcome: dict[str, str] | None = None
         self.state_lock = threading.RLock()
         self.started_utc: str = plan["started_utc"]
-        self.socket_address = socket_address(self.data_dir)
+        self.socket_address = socket_address(self.state_file)
         self.server: socketserver.BaseServer | None = None
 
     # ---------------------------------------------------------------- state file
@@ -246,7 +247,7 @@ class Supervisor:
         spec = proc.ServiceSpec(c.name, FACTORY, c.port)
         cmd = proc.uvicorn_command(spec, self.host, log_level=self.log_level,
                                    access_log=self.access_log, workers=c.workers)
-        env = {**c.env, ENV_SUPERVISED_APP: c.app, ENV_STACK_DIR: self.stack_dir}
+        env = {**c.env, ENV_SUPERVISED_APP: c.app, ENV_STACK_ID: self.stack_id}
         with open(c.log_file, "ab") as fh:
             fh.write(f"\n--- {_now_iso()} {c.app} :{c.port} ({c.workers} worker(s))\n".encode())
             fh.flush()
@@ -264,7 +265,7 @@ class Supervisor:
         log.info("%s: started pid %d on :%d", c.name, c.pid, c.port)
 
     def _members(self, c: Child) -> list[psutil.Process]:
-        return group_members(c.pid, self.stack_dir) if c.pid else []
+        return group_members(c.pid, self.stack_id) if c.pid else []
 
     def _reap(self, c: Child) -> int | None:
         return c.popen.poll() if c.popen is not None else None
@@ -497,9 +498,9 @@ class Supervisor:
                 with c.lock:
                     outcome[c.name] = self._stop_child(c, self.stop_timeout_s)
                     c.state = "stopped"
-            for p in stack_processes(self.stack_dir):  # anything a service left behind
+            for p in stack_processes(self.stack_id):  # anything a service left behind
                 log.warning("stopping leftover process %d (%s)", p.pid, p.name())
-            stop_processes(lambda: stack_processes(self.stack_dir), self.stop_timeout_s)
+            stop_processes(lambda: stack_processes(self.stack_id), self.stop_timeout_s)
             log.info("stopped: %s", outcome)
             self.outcome = outcome
             return outcome
@@ -596,11 +597,11 @@ class Supervisor:
             self.server.server_close()
 
 
-def socket_address(data_dir: Path) -> str:
-    """The supervisor's abstract Unix socket address for a data directory (Linux)."""
+def socket_address(state_file: Path) -> str:
+    """The supervisor's abstract Unix socket address for a stack's state file (Linux)."""
     import hashlib
 
-    digest = hashlib.sha256(str(data_dir.resolve()).encode()).hexdigest()[:32]
+    digest = hashlib.sha256(str(state_file.resolve()).encode()).hexdigest()[:32]
     return f"\0resems-supervisor-{digest}"
 
 

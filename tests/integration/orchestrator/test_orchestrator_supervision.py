@@ -100,7 +100,7 @@ def test_a_killed_master_with_two_workers_is_restarted_and_leaves_nothing(
     new = stack.services["controller"]
     assert new.restarts == before["controller"] + 1 and new.last_exit is not None
     assert new.last_exit["signal"] == "SIGKILL"
-    assert group_members(ctl.pid, str(stack.data_dir)) == []  # nothing of the old group left
+    assert group_members(ctl.pid, str(stack.state_file)) == []  # nothing of the old group left
     assert len(_workers(stack, "controller")) == 2
     # the others were not touched
     assert all(stack.services[n].restarts == before[n] for n in ("datastore", "estimator", "twin"))
@@ -184,7 +184,7 @@ def test_down_stops_orphans_of_a_killed_supervisor(tmp_path: Path) -> None:
     stray = subprocess.Popen(
         [sys.executable, "-c", "import socket, time; s = socket.socket(); "
          f"s.bind(('127.0.0.1', {port})); s.listen(); time.sleep(600)"],
-        env={**os.environ, proc.ENV_STACK_DIR: str(handles.data_dir)},
+        env={**os.environ, proc.ENV_STACK_ID: str(handles.state_file)},
         start_new_session=True)
     _wait(lambda: not proc._port_free("127.0.0.1", port), what="the stray's port")
     # `ems up` refuses and says why
@@ -228,3 +228,27 @@ def test_a_stack_started_for_one_command_dies_with_it(tmp_path: Path) -> None:
     _wait(lambda: proc.stack_orphans(data) == [], timeout_s=30, what="the stack to stop")
     assert all(proc._port_free("127.0.0.1", p) for p in ports.values())
     assert not proc.state_file_path(data.resolve()).exists()
+
+
+def test_a_private_stack_beside_the_data_dirs_own(stack: proc.ServiceHandles) -> None:
+    """`ems compare`'s kind: a datastore for one read beside `ems up`'s, neither touching the
+    other's state, processes or `ems status`."""
+    settings = OrchestratorSettings(data_dir=stack.data_dir, ready_timeout_s=30, stop_timeout_s=5)
+    main_state = stack.state_file.read_text()
+    private = proc.start_services(settings, specs=_specs(("datastore",)), extra_env=ENV,
+                                  write_state=False)
+    try:
+        assert private.state_file != stack.state_file and private.state_file.exists()
+        assert _ready(private.url("datastore"))
+        assert proc.load_handles(stack.data_dir).services["datastore"].pid == \
+            stack.services["datastore"].pid
+        mine = {p.pid for p in proc.stack_orphans(stack.data_dir, private.state_file)}
+        theirs = {p.pid for p in proc.stack_orphans(stack.data_dir)}
+        assert mine and theirs and not mine & theirs
+    finally:
+        proc.stop_services(private, timeout_s=5)
+    assert not private.state_file.exists()
+    assert proc.stack_orphans(stack.data_dir, private.state_file) == []
+    assert all(p.alive() for p in stack.refresh().services.values())
+    assert json.loads(stack.state_file.read_text())["services"].keys() == \
+        json.loads(main_state)["services"].keys()
