@@ -1,4 +1,5 @@
-"""``ems serve``, ``ems up``, ``ems status``, ``ems down`` and ``ems report`` (DESIGN §8).
+"""``ems serve``, ``up``, ``status``, ``restart``, ``down``, ``env``, ``report``, ``backup``,
+``restore`` (DESIGN §8).
 
 Registered on the top-level ``ems`` app by :func:`register`. Heavy imports (uvicorn,
 pandas, matplotlib) happen inside the commands so ``ems --help`` stays fast.
@@ -80,7 +81,7 @@ def up(
     host: Annotated[str | None, typer.Option(help="interface to bind (default 127.0.0.1)")] = None,
     timeout: Annotated[float | None, typer.Option(help="seconds to wait for /ready")] = None,
 ) -> None:
-    """Start every service as its own process on loopback and wait until each is ready."""
+    """Start every service on loopback under a supervisor that keeps them running."""
     from services.orchestrator.processes import start_services
 
     settings = _settings(data_dir, database_url=database_url, host=host,
@@ -97,13 +98,20 @@ def up(
         table.add_row(name, proc.url, str(proc.pid), str(proc.log_file))
     _out().print(table)
     _out().print(f"store: {handles.database_url}")
+    if handles.supervisor is not None:
+        _out().print(f"supervisor: pid {handles.supervisor.pid}, log "
+                     f"{handles.supervisor.log_file} (restarts a service that dies)")
     _out().print(f"state (with the API token): {handles.state_file}")
-    _out().print("`ems status` checks them, `ems down` stops them.")
+    _out().print("`ems status` checks them, `ems restart SERVICE` restarts one, "
+                 "`ems down` stops them.")
 
 
 def status(data_dir: DataDir = None) -> None:
-    """Health and readiness of the services `ems up` started (exit 1 if one is not ready)."""
-    from services.orchestrator.processes import load_handles, service_status
+    """Health, readiness, restarts and last exit of each service `ems up` started.
+
+    Exit 1 if a service is not ready or the supervisor is not running.
+    """
+    from services.orchestrator.processes import describe_exit, load_handles, service_status
 
     settings = _settings(data_dir)
     try:
@@ -116,7 +124,8 @@ def status(data_dir: DataDir = None) -> None:
         raise typer.Exit(EXIT_NOT_RUNNING)
     rows = service_status(handles)
     table = Table(title=f"resEMS services (started {handles.started_utc})")
-    for col in ("service", "url", "pid", "process", "health", "ready", "detail"):
+    for col in ("service", "url", "pid", "process", "health", "ready", "restarts",
+                "last exit", "detail"):
         table.add_column(col)
 
     def mark(ok: bool) -> str:
@@ -125,19 +134,54 @@ def status(data_dir: DataDir = None) -> None:
     for s in rows:
         detail = s.detail if s.ready else f"{s.detail} (log: {s.log_file})"
         table.add_row(s.name, s.url, str(s.pid), mark(s.alive),
-                      f"{mark(s.healthy)} {s.version or ''}", mark(s.ready),
-                      "" if s.ready else detail)
+                      f"{mark(s.healthy)} {s.version or ''}", mark(s.ready), str(s.restarts),
+                      describe_exit(s.last_exit), "" if s.ready else detail)
     _out().print(table)
-    if not all(s.ready for s in rows):
+    sup = handles.supervisor
+    sup_alive = sup is not None and sup.alive()
+    if sup is not None and sup_alive:
+        _out().print(f"supervisor: pid {sup.pid} [green]running[/green] (log {sup.log_file})",
+                     highlight=False)
+    else:
+        _out().print("supervisor: [red]not running[/red] — nothing restarts a service that "
+                     "dies; `ems down` then `ems up` starts a supervised stack", highlight=False)
+    if not all(s.ready for s in rows) or not sup_alive:
         raise typer.Exit(EXIT_NOT_READY)
+
+
+def restart(
+    service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}")],
+    data_dir: DataDir = None,
+) -> None:
+    """Restart one service of the stack `ems up` started and wait until it is ready."""
+    from services.orchestrator.processes import load_handles, restart_service
+
+    settings = _settings(data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+        if handles is None:
+            _err().print(f"no services started from {settings.data_dir.resolve()} "
+                         "(`ems up` starts them)")
+            raise typer.Exit(EXIT_NOT_RUNNING)
+        with _out().status(f"restarting {service} …"):
+            proc = restart_service(handles, service, settings)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    _out().print(f"{service}: restarted, pid {proc.pid}, ready at {proc.url} "
+                 f"({proc.restarts} restart(s) since `ems up`)")
 
 
 def down(
     data_dir: DataDir = None,
     timeout: Annotated[float | None, typer.Option(help="seconds before SIGKILL")] = None,
 ) -> None:
-    """Stop the services `ems up` started: SIGTERM, then SIGKILL after the timeout."""
-    from services.orchestrator.processes import load_handles, stop_services
+    """Stop the stack `ems up` started, orphans included: SIGTERM, SIGKILL after the timeout."""
+    from services.orchestrator.processes import (
+        ServiceHandles,
+        load_handles,
+        stack_orphans,
+        stop_services,
+    )
 
     settings = _settings(data_dir, stop_timeout_s=timeout)
     try:
@@ -145,11 +189,17 @@ def down(
     except EmsError as exc:
         raise _fail(exc) from None
     if handles is None:
-        _out().print(f"nothing to stop in {settings.data_dir.resolve()}")
-        return
+        left = stack_orphans(settings.data_dir)
+        if not left:
+            _out().print(f"nothing to stop in {settings.data_dir.resolve()}")
+            return
+        # No state file, yet processes of this data directory run: stop them all the same.
+        handles = ServiceHandles(services={}, api_token="", data_dir=settings.data_dir.resolve(),
+                                 database_url="", host="", state_file=None, started_utc="")
     outcome = stop_services(handles, timeout_s=settings.stop_timeout_s)
     for name, what in outcome.items():
-        _out().print(f"{name}: {what}")
+        _out().print(f"{name}: {what}" if name != "orphans"
+                     else f"stopped leftover processes: {what}")
 
 
 def env(data_dir: DataDir = None) -> None:
@@ -220,15 +270,79 @@ def report(
     _out().print(f"report: {result.report_md}")
 
 
+def _print_manifest(manifest: dict, verb: str, where: Path) -> None:
+    table = Table(title=f"{verb} {where}")
+    for col in ("part", "backend", "file", "size", "revision", "rows"):
+        table.add_column(col)
+    for name, part in manifest["parts"].items():
+        rows = ", ".join(f"{k} {v}" for k, v in part["rows"].items())
+        table.add_row(name, part["backend"], part["file"], f"{part['size_bytes']:,} B",
+                      str(part["revision"]), rows)
+    n_art = len(manifest["artifacts"])
+    size = sum(a["size_bytes"] for a in manifest["artifacts"].values())
+    table.add_row("artifacts", "files", "artifacts/", f"{size:,} B", "", f"{n_art} files")
+    _out().print(table)
+
+
+def backup(
+    dest: Annotated[Path, typer.Argument(help="a new (or empty) directory for the backup")],
+    data_dir: DataDir = None,
+) -> None:
+    """Back up the store and the model registry (online: the services may keep running)."""
+    from services.orchestrator.backup import StoreLocations
+    from services.orchestrator.backup import backup as do_backup
+    from services.orchestrator.processes import load_handles
+
+    settings = _settings(data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+        locs = StoreLocations.of(settings.data_dir, datastore_url=(
+            handles.database_url if handles is not None else settings.database_url))
+        with _out().status(f"backing up into {dest} …"):
+            manifest = do_backup(locs, dest)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    _print_manifest(manifest, "backed up into", dest.resolve())
+
+
+def restore(
+    src: Annotated[Path, typer.Argument(help="a directory `ems backup` wrote")],
+    data_dir: DataDir = None,
+    force: Annotated[bool, typer.Option(help="replace a store that already holds data")] = False,
+) -> None:
+    """Restore the store and the model registry from a backup (services stopped)."""
+    from services.orchestrator.backup import StoreLocations
+    from services.orchestrator.backup import restore as do_restore
+    from services.orchestrator.processes import load_handles
+
+    settings = _settings(data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+        if handles is not None and any(p.alive() for p in handles.services.values()):
+            _err().print(f"[red]error:[/red] services are running on {settings.data_dir.resolve()}"
+                         ": `ems down` first", highlight=False)
+            raise typer.Exit(EXIT_ERROR)
+        locs = StoreLocations.of(settings.data_dir, datastore_url=settings.database_url)
+        with _out().status(f"restoring from {src} …"):
+            manifest = do_restore(src, locs, force=force)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    _print_manifest(manifest, "restored from", src.resolve())
+    _out().print(f"into {settings.data_dir.resolve()}; `ems up` serves it")
+
+
 def register(app: typer.Typer) -> None:
     """Add the orchestrator's commands to the ``ems`` app."""
     app.command(help="Run one service in the foreground: "
                      + ", ".join(f"{n} (:{DEFAULT_PORTS[n]})" for n in SERVICE_ORDER))(serve)
     app.command()(up)
     app.command()(status)
+    app.command()(restart)
     app.command()(down)
     app.command()(env)
     app.command()(report)
+    app.command()(backup)
+    app.command()(restore)
     from services.orchestrator.run_cli import register as register_runs
 
     register_runs(app)
