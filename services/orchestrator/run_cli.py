@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     )
     from services.orchestrator.scenarios import RunSpec
     from services.orchestrator.study import StudyOutcome
+from shared.building import Building
 from shared.errors import EmsError
 
 console = Console()
@@ -190,19 +191,20 @@ def run(
         clients = StackClients.from_settings(live)
         try:
             if resume is not None:
-                spec, options = _spec_of_run(clients, resume)
+                spec, options = _spec_of_run(clients, resume, building)
             else:
                 tz = ZoneInfo(building.site.timezone)
                 if quick:
-                    period, tag = quick_period(year, building.site.timezone), "quick"
+                    period, tag = quick_period(year, building), "quick"
                 elif days is not None or start is not None:
                     first = (first_day.replace(tzinfo=tz) if first_day
                              else datetime(year, 1, 1, tzinfo=tz))
                     n_days = days if days is not None else 365
-                    period = Period(first, first + timedelta(days=n_days), warmup_days)
+                    period = Period(first, first + timedelta(days=n_days), warmup_days,
+                                    building.ocp.ts_s)
                     tag = f"{first:%m%d}-{n_days}d"
                 else:
-                    period, tag = year_period(year, building.site.timezone), "full"
+                    period, tag = year_period(year, building), "full"
                 from services.orchestrator.runner import RunOptions
 
                 spec = RunSpec(scenario, year, period, dataset_name(seed))
@@ -224,15 +226,19 @@ def run(
             clients.close()
 
 
-def _spec_of_run(clients: StackClients, run_id: str) -> tuple[RunSpec, RunOptions]:
-    """The spec and options a run was created with, from its datastore record."""
+def _spec_of_run(clients: StackClients, run_id: str,
+                 building: Building) -> tuple[RunSpec, RunOptions]:
+    """The spec and options a run was created with, from its datastore record (its times are
+    read back in the building's time zone: the record holds only their UTC offsets)."""
     from services.orchestrator.runner import RunOptions
     from services.orchestrator.scenarios import Period, RunSpec
 
     run = clients.datastore.get_run(run_id)
     cfg = run.config
-    period = Period(datetime.fromisoformat(cfg["start_local"]),
-                    datetime.fromisoformat(cfg["end_local"]), float(cfg["warmup_days"]))
+    tz = ZoneInfo(building.site.timezone)
+    period = Period(datetime.fromisoformat(cfg["start_local"]).astimezone(tz),
+                    datetime.fromisoformat(cfg["end_local"]).astimezone(tz),
+                    float(cfg["warmup_days"]), building.ocp.ts_s)
     spec = RunSpec(run.scenario, run.year, period, run.dataset)
     options = RunOptions(seed=int(cfg["seed"]), sensor_noise_sigma_k=cfg.get("sensor_noise_sigma_k"),
                          tag=str(cfg["tag"]))
@@ -260,7 +266,7 @@ def study(
     settings = _settings(data_dir)
     building = load_building(settings.building_file)
     options = RunOptions(seed=seed, tag="quick" if quick else "full")
-    specs = study_runs(quick=quick, dataset=dataset_name(seed))
+    specs = study_runs(building, quick=quick, dataset=dataset_name(seed))
     out_dir = out or settings.data_dir / "reports" / ("study-quick" if quick else "study")
     with connected(settings) as live:
         made: list[StackClients] = []
@@ -308,6 +314,50 @@ def study_notes(outcome: StudyOutcome, workers: int) -> list[str]:
     return notes
 
 
+def compare(
+    run_a: Annotated[str, typer.Argument(help="first run id")],
+    run_b: Annotated[str | None, typer.Argument(
+        help="second run id (default: the same id, in --data-dir-b)")] = None,
+    data_dir: DataDir = None,
+    data_dir_b: Annotated[Path | None, typer.Option(
+        help="data directory of the second run (default: --data-dir)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the comparison as JSON")] = False,
+) -> None:
+    """Compare two runs step by step, bit for bit (solver timings excluded): the first step and
+    field where they differ and the largest difference of every field. Exit code 0 if the runs
+    are identical, 1 if they differ."""
+    from rich.table import Table
+
+    from services.orchestrator.compare import compare_stored_runs
+
+    if run_b is None and data_dir_b is None:
+        raise typer.BadParameter("give a second run id or --data-dir-b")
+    settings_a = _settings(data_dir)
+    settings_b = _settings(data_dir_b) if data_dir_b is not None else settings_a
+    try:
+        result = compare_stored_runs(run_a, run_b or run_a, settings_a, settings_b)
+    except EmsError as exc:
+        err_console.print(f"[red]error:[/red] {exc.detail}")
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(result.to_json(), indent=2, default=str))
+        raise typer.Exit(0 if result.identical else 1)
+    console.print(f"{result.common_steps} common steps, {result.identical_steps} identical; "
+                  f"{len(result.only_in_a)} only in A, {len(result.only_in_b)} only in B")
+    if result.identical:
+        console.print("[green]identical[/green], bit for bit")
+        raise typer.Exit(0)
+    console.print(f"first differing step {result.first_step}: "
+                  + ", ".join(result.first_leaves))
+    table = Table("field", "steps differing", "first step", "max |Δ|", "at step", "where")
+    for f in sorted(result.fields.values(), key=lambda f: (f.first_step or 0, f.name)):
+        table.add_row(f.name, str(f.steps_differing), str(f.first_step), f"{f.max_abs:.3g}",
+                      str(f.max_abs_step), f.max_abs_leaf or "")
+    console.print(table)
+    raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
     app.command("run")(run)
     app.command("study")(study)
+    app.command("compare")(compare)
