@@ -27,15 +27,14 @@ from shared.building import Building
 from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
 from shared.features import horizon_features
 from shared.model import (
-    battery_energy_next_kwh,
     discrete_model,
-    grid_power_kw,
     predict_one_step,
     q_other_kw,
     residual,
     stack_disturbances,
     stack_inputs,
 )
+from shared.plant import battery_energy_next_kwh, grid_power_kw
 from shared.schemas.controller import CycleRequest, CycleResult, Move
 from shared.schemas.datastore import StepRecord
 from shared.schemas.estimator import PredictRequest
@@ -275,7 +274,7 @@ class Controller:
         since = int(prev.cost_terms.get(HELD_SINCE_KEY, prev.step))
         if k - since >= self.hold_lease_cycles:
             return None
-        e_next = battery_energy_next_kwh(self.building, prev.e_bat_kwh, prev.p_bat_kw)
+        e_next = battery_energy_next_kwh(prev.e_bat_kwh, prev.p_bat_kw, self.building.ocp.ts_h)
         return np.array(prev.x_hat_next_degc, float), float(e_next), since
 
     def _release(self, req: CycleRequest, meas: Measurement, fc: Forecast,
@@ -294,7 +293,7 @@ class Controller:
                f"{int(prev.cost_terms.get(HELD_SINCE_KEY, prev.step))} has ended")
         degraded.append(f"released_to_local_control: {_describe(bad)}; {why}; nothing written")
         n_b, n = len(b.building_idx), b.n_zones
-        p_grid = float(grid_power_kw(b, 0.0, 0.0, 0.0, fc.p_dem_kw[0], fc.p_pv_kw[0]))
+        p_grid = float(grid_power_kw(b.plant, 0.0, 0.0, 0.0, fc.p_dem_kw[0], fc.p_pv_kw[0]))
         local = meas.time_utc.astimezone(self.tz)
         month_peak = (req.month_peak_kw if req.month_peak_kw is not None
                       else self._month_peak(prev, meas))

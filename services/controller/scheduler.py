@@ -131,12 +131,12 @@ class CycleScheduler:
             return
         if recorder.get_run(self.run_id) is None and hasattr(recorder, "create_run"):
             from shared.schemas.datastore import RunCreate
-            from shared.service import CODE_VERSION
+            from shared.version import code_version
 
             b = self.controller.building
             recorder.create_run(RunCreate(
                 run_id=self.run_id, scenario="site", year=self.start_utc.year,
-                dataset="site", building_fingerprint=b.fingerprint(), code_version=CODE_VERSION,
+                dataset="site", building_fingerprint=b.fingerprint(), code_version=code_version(),
                 config={"kind": "scheduled", "start_utc": self.start_utc.isoformat(),
                         "simulation_id": self.simulation_id}))
             log.info("created run %s in the datastore", self.run_id)

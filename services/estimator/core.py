@@ -26,7 +26,14 @@ from services.estimator.training import (
     train_groups,
 )
 from shared.building import Building
-from shared.errors import CorruptArtifact, EmptySelection, InvalidInput, NotFound, Unavailable
+from shared.errors import (
+    CorruptArtifact,
+    EmptySelection,
+    Gone,
+    InvalidInput,
+    NotFound,
+    Unavailable,
+)
 from shared.schemas.datastore import TrainingQuery
 from shared.schemas.estimator import (
     Alias,
@@ -38,7 +45,7 @@ from shared.schemas.estimator import (
     PredictRequest,
     TrainRequest,
 )
-from shared.service import CODE_VERSION
+from shared.version import code_version
 
 log = logging.getLogger("resems.estimator")
 
@@ -122,7 +129,16 @@ class EstimatorService:
                                      f"window [{sel.start_utc}, {sel.end_utc})",
                                      selection=sel.model_dump(mode="json"))
         log.info("training %s from %d selection(s)", name, len(resolved))
-        data = self.source.training_data(TrainingQuery(selections=resolved))
+        try:
+            data = self.source.training_data(TrainingQuery(selections=resolved))
+        except NotFound as exc:
+            # A selection of a run the datastore does not have holds no rows: the request's
+            # fault (422 naming the selection), not a missing resource of this service.
+            run_id = exc.extra.get("run_id")
+            named = next((s for s in resolved if s.run_id == run_id), None)
+            raise EmptySelection(
+                f"selection of run {run_id!r} holds no training rows: {exc.detail}",
+                selection=None if named is None else named.model_dump(mode="json")) from exc
         ds, dropped = dataset_from_training_data(data, b)
         if dropped:
             log.warning("training %s: dropped %d row(s) with non-finite values", name, dropped)
@@ -144,7 +160,7 @@ class EstimatorService:
                                       load_regressor(g.spec.kind, blob, fmt, nthread=self.nthread)))
         runs, counts = np.unique(ds.run_id.astype(str), return_counts=True)
         draft = ModelVersion(
-            name=name, version=1, created_utc=datetime.now(UTC), code_version=CODE_VERSION,
+            name=name, version=1, created_utc=datetime.now(UTC), code_version=code_version(),
             building_fingerprint=b.fingerprint(), zone_names=b.zone_names,
             selections=req.selections, resolved_selections=resolved, as_of=req.as_of,
             holdout_fraction=req.holdout_fraction, refit_full=req.refit_full, seed=req.seed,
@@ -180,7 +196,7 @@ class EstimatorService:
             if hit is not None:
                 self._cache.move_to_end(key)
                 return hit
-        mv = self.registry.get_version(name, version, allow_deleted=False)
+        mv = self._live_version(name, version)
         groups = []
         for g in mv.groups:
             blob = self.artifacts.get(g.artifact)  # sha256-checked
@@ -191,6 +207,14 @@ class EstimatorService:
         model = LoadedModel(mv, groups, sorted({f for g in mv.groups for f in g.features}))
         self._remember(model)
         return model
+
+    def _live_version(self, name: str, version: int) -> ModelVersion:
+        """The version's record; a soft-deleted version is :class:`Gone` (410) with it."""
+        mv = self.registry.get_version(name, version)
+        if mv.deleted:
+            raise Gone(f"version {version} of model {name!r} was deleted; it cannot serve "
+                       "or be aliased", version_record=mv.model_dump(mode="json"))
+        return mv
 
     def list_models(self) -> list[ModelSummary]:
         return self.registry.list_models()
@@ -211,7 +235,7 @@ class EstimatorService:
 
     def set_alias(self, name: str, alias: str, version: int) -> Alias:
         """Promote / roll back: the target must load (artifact intact) before the alias moves."""
-        self.registry.get_version(name, version, allow_deleted=False)
+        self._live_version(name, version)
         self.load(name, version)
         moved = self.registry.set_alias(name, alias, version)
         self._aliases[(name, alias)] = (version, time.monotonic())
@@ -238,7 +262,7 @@ class EstimatorService:
         target = self.alias_version(req.model, req.alias)
         try:
             return self.load(req.model, target), []
-        except (CorruptArtifact, NotFound) as exc:
+        except (CorruptArtifact, NotFound, Gone) as exc:
             # The alias's target broke after it was promoted: the version it pointed at
             # before keeps serving, and the answer says so.
             for previous in self.registry.alias_history(req.model, req.alias):
@@ -246,7 +270,7 @@ class EstimatorService:
                     continue
                 try:
                     model = self.load(req.model, previous)
-                except (CorruptArtifact, NotFound):
+                except (CorruptArtifact, NotFound, Gone):
                     continue
                 reason = (f"alias {req.alias!r} → version {target} cannot serve ({exc.detail}); "
                           f"version {previous}, its previous target, answered")

@@ -36,7 +36,6 @@ from zoneinfo import ZoneInfo
 
 import typer
 
-STEP_S = 1800
 LEAD_S = 30.0           # wall seconds between starting the processes and step 0
 OFFSET_FRACTION = 0.3   # a cycle runs this far into its step (the field is read meanwhile)
 
@@ -189,21 +188,22 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
     from shared.clients.datastore import DatastoreClient
     from shared.clock import SiteClock
     from shared.schemas.datastore import RunCreate
-    from shared.service import CODE_VERSION
     from shared.settings import ServiceSettings
+    from shared.version import code_version
 
     base = ServiceSettings()
     data_dir = Path(data_dir or base.data_dir).resolve()
     building = load_building(base.building_file)
     start = start_of_day(day, building.site.timezone)
-    n_steps = round(hours * 3600 / STEP_S)
+    step_s = building.ocp.ts_s
+    n_steps = round(hours * 3600 / step_s)
     year = start.astimezone(ZoneInfo(building.site.timezone)).year
     run_id = f"building-{protocol}-{start:%Y%m%d}-{hours:g}h-{datetime.now(UTC):%H%M%S}"
     demo_dir = data_dir / "building-demo" / run_id
     log_dir = demo_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     # the data set exists before the clock starts (a synthetic year is built on first use)
-    load_span(dataset, start, start + timedelta(seconds=STEP_S * (n_steps + 400)), data_dir,
+    load_span(dataset, start, start + timedelta(seconds=step_s * (n_steps + 400)), data_dir,
               building=building)
     token = secrets.token_urlsafe(24)
     p_ds, p_gw, p_ctl, p_field, p_ctrl, p_none = free_ports(6)
@@ -215,7 +215,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
         common["EMS_BUILDING_FILE"] = str(base.building_file)
     procs: list[Proc] = []
     t_wall0 = time.monotonic()
-    step_wall_s = STEP_S / speed
+    step_wall_s = step_s / speed
     try:
         ds = _spawn("datastore", _uvicorn("services.datastore.app:create_app", p_ds),
                     {**common, "EMS_DATABASE_URL": f"sqlite:///{demo_dir / 'resems.db'}"},
@@ -225,7 +225,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
         store = DatastoreClient(ds.url, token=token, timeout_s=30)
         store.create_run(RunCreate(
             run_id=run_id, scenario="S0", year=year, dataset=dataset,
-            building_fingerprint=building.fingerprint(), code_version=CODE_VERSION,
+            building_fingerprint=building.fingerprint(), code_version=code_version(),
             config={"kind": "building-demo", "protocol": protocol, "speed": speed,
                     "start_utc": start.isoformat(), "n_steps": n_steps}))
         clock = SiteClock(speed=speed, wall_epoch_utc=datetime.now(UTC) + timedelta(seconds=lead_s),
@@ -269,18 +269,18 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                       "EMS_SCHEDULE_ENABLED": "true", "EMS_SCHEDULE_RUN_ID": run_id,
                       "EMS_SCHEDULE_SIMULATION_ID": "building",
                       "EMS_SCHEDULE_START_UTC": count_from.isoformat(),
-                      "EMS_SCHEDULE_OFFSET_S": repr(OFFSET_FRACTION * STEP_S),
+                      "EMS_SCHEDULE_OFFSET_S": repr(OFFSET_FRACTION * step_s),
                       "EMS_SCHEDULE_RETRY_S": repr(max(60.0, 0.05 * speed))},
                      log_dir, f"http://127.0.0.1:{p_ctl}")
         procs.append(ctl)
         _wait_http(ctl, "/health", 90)
-        first_step = round((start - count_from).total_seconds() / STEP_S)
+        first_step = round((start - count_from).total_seconds() / step_s)
         if datetime.now(UTC) > clock.to_wall(start):
             late = (datetime.now(UTC) - clock.to_wall(start)).total_seconds()
             typer.echo(f"note: the services came up {late:.1f} s (wall) after the first step "
                        f"began ({late / step_wall_s:.2f} steps)", err=True)
         # the run: n steps of the site clock, then one more cycle offset to record the last one
-        end = start + timedelta(seconds=STEP_S * n_steps)
+        end = start + timedelta(seconds=step_s * n_steps)
         deadline = clock.to_wall(end) + timedelta(seconds=30 + 2 * step_wall_s)
         while datetime.now(UTC) < deadline:
             for p in procs:
@@ -344,7 +344,8 @@ def _compare(store: Any, common: dict[str, str], log_dir: Path, datastore_url: s
         _wait_http(ctl, "/health", 90)
         tz = ZoneInfo(building.site.timezone)
         first = start.astimezone(tz)
-        period = Period(first, first + timedelta(seconds=STEP_S * n_steps), 0.0)
+        period = Period(first, first + timedelta(seconds=building.ocp.ts_s * n_steps), 0.0,
+                        building.ocp.ts_s)
         spec = RunSpec("S0", year, period, dataset)
         options = RunOptions(seed=42, tag=f"{first:%m%d}-sil")
         settings = OrchestratorSettings(data_dir=data_dir).model_copy(update={

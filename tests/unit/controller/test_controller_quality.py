@@ -16,7 +16,7 @@ from services.controller.cycle import (
 from services.controller.fakes import FakeGateway, FakeObservingGateway, FakeRecorder
 from services.controller.solving import OcpPool
 from shared.building import Building, load_building
-from shared.model import battery_energy_next_kwh
+from shared.plant import battery_energy_next_kwh
 from shared.schemas.controller import CycleRequest
 from shared.schemas.gateway import Quality
 
@@ -69,7 +69,8 @@ def test_a_stale_temperature_holds_the_plan_from_its_predicted_state(building, p
     ref.run_cycle(req(0))
     ref_gw.advance()
     ref_gw.theta = np.array(first.record.x_hat_next_degc)
-    ref_gw.e_bat = battery_energy_next_kwh(building, first.record.e_bat_kwh, first.record.p_bat_kw)
+    ref_gw.e_bat = battery_energy_next_kwh(first.record.e_bat_kwh, first.record.p_bat_kw,
+                                          building.ocp.ts_h)
     expected = ref.run_cycle(req(1))
     assert expected.degraded == []
     np.testing.assert_allclose(held.inputs.q_heat_kw, expected.inputs.q_heat_kw, atol=1e-6)
