@@ -184,7 +184,8 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
                        "forecast for k..k+N−1 (as GET forecast), read together: one request "
                        "per cycle instead of two, and both certainly of the same step.")
     def observation(sim_id: SimId,
-                    horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Observation:
+                    horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)
+                    ) -> Observation:
         return manager().observation(sim_id, horizon)
 
     @r.get("/simulations/{sim_id}/state", response_model=Snapshot, summary="snapshot",

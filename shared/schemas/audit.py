@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Annotated
+
+from pydantic import Field, Strict, StrictBool
 
 from shared.schemas.base import ApiModel, AwareDatetime
 
 MAX_AUDIT_BATCH = 1000
+Value = Annotated[float, Strict()]
+"""A number, never a flag or a text read as one."""
 
 
 class AuditRecord(ApiModel):
@@ -22,12 +26,12 @@ class AuditRecord(ApiModel):
     action: str = Field(min_length=1, max_length=64,
                         description="write, ramp, enable, fallback_safe_value, "
                                     "fallback_release, fallback_clear_enable")
-    requested: float | None = Field(default=None, description="the value asked for [unit]")
-    written: float | None = Field(default=None, description="the value written [unit]")
-    readback: float | None = Field(default=None, description="the value read back [unit]")
-    confirmed: bool | None = Field(default=None, description="read-back within tolerance")
-    clamped: bool = False
-    rate_limited: bool = False
+    requested: Value | None = Field(default=None, description="the value asked for [unit]")
+    written: Value | None = Field(default=None, description="the value written [unit]")
+    readback: Value | None = Field(default=None, description="the value read back [unit]")
+    confirmed: StrictBool | None = Field(default=None, description="read-back within tolerance")
+    clamped: StrictBool = False
+    rate_limited: StrictBool = False
     reason: str = Field(default="", max_length=512)
     error: str | None = Field(default=None, max_length=2048)
 
