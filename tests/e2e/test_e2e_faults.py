@@ -39,17 +39,15 @@ import pytest
 from services.orchestrator.processes import (
     SERVICE_ORDER,
     ServiceHandles,
-    ServiceSpec,
-    free_ports,
-    start_services,
-    stop_services,
 )
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients, StepProgress
+from services.orchestrator.runner import RunDriver, RunOptions, StepProgress
 from services.orchestrator.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
 from shared.building import load_building
 from shared.records import compare_runs
 from shared.schemas.datastore import StepRecord
+
+from e2e_stack import stack_clients, stack_on_free_ports  # isort: skip
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -75,18 +73,11 @@ def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
 
 @pytest.fixture(scope="module")
 def stack(settings: OrchestratorSettings) -> Iterator[ServiceHandles]:
-    ports = free_ports(len(SERVICE_ORDER))
-    specs = [ServiceSpec.default(n, p) for n, p in zip(SERVICE_ORDER, ports, strict=True)]
-    handles = start_services(settings, specs=specs)
-    try:
+    with stack_on_free_ports(settings) as handles:
         yield handles
-    finally:
-        stop_services(handles)
 
 
-def _clients(settings: OrchestratorSettings, stack: ServiceHandles) -> StackClients:
-    return StackClients.from_settings(settings.model_copy(update={
-        "api_token": stack.api_token, **stack.client_urls().model_dump()}))
+_clients = stack_clients
 
 
 def _run(settings: OrchestratorSettings, stack: ServiceHandles, spec: RunSpec, tag: str,

@@ -18,18 +18,15 @@ from zoneinfo import ZoneInfo
 import pytest
 
 from services.orchestrator.processes import (
-    SERVICE_ORDER,
     ServiceHandles,
-    ServiceSpec,
-    free_ports,
-    start_services,
-    stop_services,
 )
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.runner import RunDriver, RunOptions
 from services.orchestrator.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
 from shared.building import load_building
 from shared.records import compare_runs
+
+from e2e_stack import stack_clients, stack_on_free_ports  # isort: skip
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -52,19 +49,12 @@ def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
 
 @pytest.fixture(scope="module")
 def stack(settings: OrchestratorSettings) -> Iterator[ServiceHandles]:
-    ports = free_ports(len(SERVICE_ORDER))
-    specs = [ServiceSpec.default(n, p) for n, p in zip(SERVICE_ORDER, ports, strict=True)]
-    handles = start_services(settings, specs=specs)
-    try:
+    with stack_on_free_ports(settings) as handles:
         yield handles
-    finally:
-        stop_services(handles)
 
 
 def _run(settings: OrchestratorSettings, stack: ServiceHandles, spec: RunSpec, tag: str) -> str:
-    live = settings.model_copy(update={"api_token": stack.api_token,
-                                       **stack.client_urls().model_dump()})
-    clients = StackClients.from_settings(live)
+    clients = stack_clients(settings, stack)
     try:
         driver = RunDriver(clients, BUILDING, settings.data_dir,
                            options=RunOptions(seed=42, tag=tag), retry_timeout_s=60)
@@ -97,9 +87,7 @@ def test_a_run_beside_others_equals_the_run_alone(stack: ServiceHandles,
     for t in threads:
         t.join(timeout=600)
     assert not errors, errors
-    live = settings.model_copy(update={"api_token": stack.api_token,
-                                       **stack.client_urls().model_dump()})
-    clients = StackClients.from_settings(live)
+    clients = stack_clients(settings, stack)
     try:
         for run_a, run_b in zip(alone, (crowd["S1"], crowd["S0"]), strict=True):
             a = clients.datastore.read_steps(run_a)

@@ -20,19 +20,16 @@ import numpy as np
 import pytest
 
 from services.orchestrator.processes import (
-    SERVICE_ORDER,
     ServiceHandles,
-    ServiceSpec,
-    free_ports,
     kill_service,
     restart_service,
-    start_services,
-    stop_services,
 )
 from services.orchestrator.runner import RunDriver, RunOptions, StackClients
 from services.orchestrator.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
 from shared.building import load_building
+
+from e2e_stack import live_settings, stack_on_free_ports  # isort: skip
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -54,18 +51,11 @@ def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
 
 @pytest.fixture(scope="module")
 def stack(settings: OrchestratorSettings) -> Iterator[ServiceHandles]:
-    ports = free_ports(len(SERVICE_ORDER))
-    specs = [ServiceSpec.default(name, port) for name, port in zip(SERVICE_ORDER, ports, strict=True)]
-    handles = start_services(settings, specs=specs)
-    try:
+    with stack_on_free_ports(settings) as handles:
         yield handles
-    finally:
-        stop_services(handles)
 
 
-def _live(settings: OrchestratorSettings, handles: ServiceHandles) -> OrchestratorSettings:
-    return settings.model_copy(update={"api_token": handles.api_token,
-                                       **handles.client_urls().model_dump()})
+_live = live_settings
 
 
 @pytest.fixture

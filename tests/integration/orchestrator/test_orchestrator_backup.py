@@ -11,6 +11,7 @@ from __future__ import annotations
 import shutil
 import sqlite3
 import threading
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -64,7 +65,7 @@ def test_online_sqlite_backup_is_a_transaction_snapshot(tmp_path: Path) -> None:
     try:
         for i in range(5):
             while written[0] < 20 * (i + 1):
-                pass
+                time.sleep(0.001)   # let the writer run (a bare spin holds the GIL)
             out = tmp_path / f"copy{i}.sqlite"
             bk.sqlite_online_backup(db, out)
             c = sqlite3.connect(out)
