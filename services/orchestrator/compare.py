@@ -26,25 +26,17 @@ from shared.records import RunComparison, compare_runs
 @contextlib.contextmanager
 def datastore_of(settings: OrchestratorSettings) -> Iterator[DatastoreClient]:
     """A client of the datastore that holds ``settings.data_dir``'s runs."""
-    handles = load_handles(settings.data_dir)
-    if handles is not None and "datastore" in handles.services and \
-            handles.services["datastore"].alive():
+    with contextlib.ExitStack() as stack:
+        handles = load_handles(settings.data_dir)
+        if handles is None or "datastore" not in handles.services or \
+                not handles.services["datastore"].alive():
+            spec = ServiceSpec.default("datastore", free_ports(1, settings.host)[0])
+            handles = start_services(settings, specs=[spec], write_state=False)
+            stack.callback(stop_services, handles)
         client = DatastoreClient(handles.url("datastore"), token=handles.api_token,
                                  timeout_s=settings.http_timeout_s)
-        try:
-            yield client
-        finally:
-            client.close()
-        return
-    spec = ServiceSpec.default("datastore", free_ports(1, settings.host)[0])
-    started = start_services(settings, specs=[spec], write_state=False)
-    client = DatastoreClient(started.url("datastore"), token=started.api_token,
-                             timeout_s=settings.http_timeout_s)
-    try:
+        stack.callback(client.close)
         yield client
-    finally:
-        client.close()
-        stop_services(started)
 
 
 def compare_stored_runs(run_a: str, run_b: str, settings_a: OrchestratorSettings,
