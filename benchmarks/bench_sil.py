@@ -1,17 +1,23 @@
-"""SiL benchmark (issue 7, DESIGN §10): one S0 run over REST with every service a process.
+"""SiL benchmark (issues 7 and 13, DESIGN §10): one run over REST with every service a process.
 
 Prints JSON: step latency (median, p95) split by the calls the orchestrator makes, the run's
-wall time, each service's memory (RSS) at the start and the end, and extrapolations to a full
-year and to the full study (13 year-long runs, ``--workers`` in parallel).
+wall time, the CPU time (user + system) per step of every process (each service with its
+workers, and this orchestrator), each service's memory (RSS) at the start and the end, and
+extrapolations to a full year and to the full study (13 year-long runs, ``--workers`` in
+parallel). ``--count-requests`` runs the services with access logs and counts the HTTP
+requests each one served per step, by method and route (the logs cost a little CPU, so the
+CPU figures of such a run are slightly high).
 
     python benchmarks/bench_sil.py --days 30          # the issue's 30-day run
-    python benchmarks/bench_sil.py --days 3 --warmup-days 1
+    python benchmarks/bench_sil.py --days 3 --warmup-days 1 --count-requests
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import re
 import statistics
 import tempfile
 import time
@@ -59,6 +65,42 @@ def _rss_mb(handles: Any) -> dict[str, float]:
     return out
 
 
+def _cpu_s(handles: Any) -> dict[str, float]:
+    """CPU seconds (user + system) of every service's process tree and of this process."""
+    out = {}
+    for name, proc in handles.services.items():
+        p = proc.process()
+        total = 0.0
+        for q in [] if p is None else [p, *p.children(recursive=True)]:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                t = q.cpu_times()
+                total += t.user + t.system
+        out[name] = total
+    me = psutil.Process().cpu_times()
+    out["orchestrator"] = me.user + me.system
+    return out
+
+
+_ACCESS = re.compile(r'"(GET|POST|PUT|PATCH|DELETE) ([^ ?"]+)[^"]*" (\d{3})')
+
+
+def _requests(log_dir: Path) -> dict[str, dict[str, int]]:
+    """Requests per service, by ``METHOD route`` (ids replaced by ``{}``), from access logs."""
+    out: dict[str, dict[str, int]] = {}
+    for log in sorted(log_dir.glob("*.log")):
+        counts: dict[str, int] = defaultdict(int)
+        for line in log.read_text(errors="replace").splitlines():
+            if (m := _ACCESS.search(line)) is None:
+                continue
+            route = "/".join("{}" if part.isdigit() or (len(part) > 3 and any(
+                c.isdigit() for c in part)) else part
+                             for part in m.group(2).split("/"))
+            counts[f"{m.group(1)} {route}"] += 1
+        if counts:
+            out[log.stem] = dict(sorted(counts.items()))
+    return out
+
+
 def _stats(values: list[float]) -> dict[str, float]:
     a = np.asarray(values) * 1000
     return {"median_ms": round(float(np.median(a)), 2),
@@ -74,6 +116,8 @@ def main() -> None:
     ap.add_argument("--year", type=int, default=2023)
     ap.add_argument("--workers", type=int, default=2, help="for the study extrapolation")
     ap.add_argument("--data-dir", type=Path, default=None)
+    ap.add_argument("--count-requests", action="store_true",
+                    help="access logs on: count the requests per service and route per step")
     args = ap.parse_args()
 
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="bench-sil-"))
@@ -81,7 +125,7 @@ def main() -> None:
     name = dataset_name(42)
     for y in (args.year - 1, args.year, args.year + 1):   # build outside the timed loop
         load_year(name, y, data_dir, building=building)
-    settings = OrchestratorSettings(data_dir=data_dir)
+    settings = OrchestratorSettings(data_dir=data_dir, access_log=args.count_requests)
     tz = ZoneInfo(building.site.timezone)
     start = datetime(args.year, 1, 1, tzinfo=tz)
     period = Period(start, start + timedelta(days=args.days), args.warmup_days,
@@ -107,12 +151,14 @@ def main() -> None:
             last[0] = now
 
         mem_start = _rss_mb(handles)
+        cpu_start = _cpu_s(handles)
         driver = RunDriver(clients, building, data_dir, options=RunOptions(tag="bench"),
                            progress=progress)
         t0 = time.perf_counter()
         last[0] = t0
         run = driver.run(RunSpec(args.scenario, args.year, period, name))
         wall = time.perf_counter() - t0
+        cpu_end = _cpu_s(handles)
         mem_end = _rss_mb(handles)
         solve = clients.datastore.read_columns(run.run_id, ["solve_time_s"])["solve_time_s"]
         clients.close()
@@ -121,6 +167,9 @@ def main() -> None:
 
     n = len(step_times)
     per_step = statistics.fmean(step_times)
+    cpu_ms = {k: round(1000 * (cpu_end[k] - cpu_start[k]) / n, 2) for k in cpu_start}
+    cpu_total = sum(cpu_ms.values())
+    requests = _requests(data_dir / "logs") if args.count_requests else None
     out = {
         "run_id": run.run_id,
         "steps": n,
@@ -129,6 +178,13 @@ def main() -> None:
         "step": _stats(step_times),
         "by_call": {k: _stats(v) for k, v in calls.items()},
         "controller_solver": _stats([s for s in solve if s is not None]),
+        "cpu_ms_per_step": cpu_ms,
+        "cpu_ms_per_step_total": round(cpu_total, 2),
+        "steps_per_s_the_cores_allow": round(1000 * (psutil.cpu_count() or 1) / cpu_total, 1),
+        "requests_per_step": None if requests is None else {
+            svc: {"total": round(sum(c.values()) / n, 2),
+                  **{r: round(v / n, 3) for r, v in c.items()}}
+            for svc, c in requests.items()},
         "memory_rss_mb": {"start": mem_start, "end": mem_end},
         "cpu_count": psutil.cpu_count(),
         "extrapolated": {
