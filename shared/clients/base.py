@@ -1,16 +1,19 @@
 """The base of every typed service client: token, timeouts, problem details → typed errors.
 
-A client wraps an ``httpx.Client``. Production code builds one from a URL; tests pass a
-``fastapi.testclient.TestClient`` (an ``httpx.Client``) to talk to an app in-process.
+A client built from a URL talks through a urllib3 connection pool
+(:class:`~shared.clients.transport.PooledSession`, half httpx's CPU per request); tests pass a
+``fastapi.testclient.TestClient`` (an ``httpx.Client``) to talk to an app in-process. Either
+answers ``httpx.Response`` objects and raises httpx's exceptions.
 """
 
 from __future__ import annotations
 
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import httpx
 from pydantic import BaseModel
 
+from shared.clients.transport import POOL_CONNECTIONS, PooledSession
 from shared.errors import EmsError, ErrorCode, Unavailable, error_from_code
 
 M = TypeVar("M", bound=BaseModel)
@@ -20,6 +23,16 @@ M = TypeVar("M", bound=BaseModel)
 # POSTs opt in per call (``idempotent=True``); DELETE is not repeated (a second one is a 404).
 IDEMPOTENT_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "PUT"})
 _BROKEN_CONNECTION = (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
+
+
+class HttpSession(Protocol):
+    """What a client needs of its HTTP session: ``httpx.Client`` or :class:`PooledSession`."""
+
+    def request(self, method: str, url: str, **kwargs: Any) -> httpx.Response: ...
+
+    def get(self, url: str, **kwargs: Any) -> httpx.Response: ...
+
+    def close(self) -> None: ...
 
 
 class ServiceClient:
@@ -33,13 +46,15 @@ class ServiceClient:
         *,
         token: str | None = None,
         timeout_s: float = 30.0,
-        http: httpx.Client | None = None,
+        http: HttpSession | None = None,
+        connections: int = POOL_CONNECTIONS,
     ) -> None:
+        """``connections``: kept-alive connections of a client built from ``base_url``."""
         if http is None:
             if base_url is None:
                 raise ValueError("give a base_url or an httpx.Client")
-            http = httpx.Client(base_url=base_url, timeout=timeout_s)
-        self._http = http
+            http = PooledSession(base_url, timeout_s=timeout_s, pool_connections=connections)
+        self._http: HttpSession = http
         self._token = token
 
     def close(self) -> None:

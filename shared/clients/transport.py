@@ -1,0 +1,88 @@
+"""The HTTP session a service client uses when it is given a URL: a urllib3 connection pool.
+
+The services call each other several times per control step, and the client side of a request
+costs CPU as much as the server side: httpx took about 0.85 ms of CPU per request here, urllib3
+0.4 ms (issue 13, ``benchmarks/bench_sil.py``). :class:`PooledSession` offers the part of
+``httpx.Client`` that :class:`~shared.clients.base.ServiceClient` uses (``request``, ``get``,
+``close``) over a urllib3 pool with kept-alive connections, answers ``httpx.Response`` objects,
+and raises httpx's exception types, so the client's error handling (a broken kept-alive
+connection retried once, a timeout or a refused connection → ``Unavailable``) is the same for
+both. Tests still hand a client an ``httpx.Client`` (``fastapi.testclient.TestClient``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+from urllib.parse import urlencode, urlsplit
+
+import httpx
+import urllib3
+from urllib3.exceptions import (
+    ConnectTimeoutError,
+    HTTPError,
+    NewConnectionError,
+    ProtocolError,
+    ReadTimeoutError,
+)
+
+POOL_CONNECTIONS = 8
+"""Kept-alive connections per client (threads sharing one client beyond this open more)."""
+
+
+class PooledSession:
+    """``request``/``get``/``close`` of ``httpx.Client`` over one urllib3 connection pool."""
+
+    def __init__(self, base_url: str, *, timeout_s: float,
+                 pool_connections: int = POOL_CONNECTIONS) -> None:
+        parts = urlsplit(base_url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"not an http(s) URL: {base_url!r}")
+        self.base_url = base_url.rstrip("/")
+        self._prefix = parts.path.rstrip("/")
+        pool_cls = (urllib3.HTTPSConnectionPool if parts.scheme == "https"
+                    else urllib3.HTTPConnectionPool)
+        self._pool = pool_cls(
+            parts.hostname, parts.port or (443 if parts.scheme == "https" else 80),
+            maxsize=pool_connections, block=False, retries=False,
+            timeout=urllib3.Timeout(connect=timeout_s, read=timeout_s))
+
+    def request(self, method: str, path: str, *, headers: Mapping[str, str] | None = None,
+                params: Mapping[str, Any] | None = None, content: str | bytes | None = None,
+                timeout: float | None = None) -> httpx.Response:
+        url = self._prefix + path
+        if params:
+            url += "?" + urlencode({k: _param(v) for k, v in params.items()}, doseq=True)
+        body = content.encode() if isinstance(content, str) else content
+        kwargs: dict[str, Any] = {}
+        if timeout is not None:
+            kwargs["timeout"] = urllib3.Timeout(connect=timeout, read=timeout)
+        request = httpx.Request(method, self.base_url + url)
+        try:
+            resp = self._pool.urlopen(method, url, body=body, headers=dict(headers or {}),
+                                      redirect=False, preload_content=True, **kwargs)
+        except (ConnectTimeoutError, ReadTimeoutError) as exc:
+            raise httpx.TimeoutException(str(exc), request=request) from exc
+        except NewConnectionError as exc:
+            raise httpx.ConnectError(str(exc), request=request) from exc
+        except ProtocolError as exc:
+            # a kept-alive connection the server closed, reset or dropped mid-answer
+            raise httpx.RemoteProtocolError(str(exc), request=request) from exc
+        except HTTPError as exc:
+            raise httpx.TransportError(str(exc), request=request) from exc
+        return httpx.Response(resp.status, headers=list(resp.headers.items()),
+                              content=resp.data, request=request)
+
+    def get(self, path: str, **kwargs: Any) -> httpx.Response:
+        return self.request("GET", path, **kwargs)
+
+    def close(self) -> None:
+        self._pool.close()
+
+
+def _param(value: Any) -> Any:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return [_param(v) for v in value]
+    return value
