@@ -51,6 +51,8 @@ from shared.service import create_service_app, problem_response, problem_respons
 
 log = logging.getLogger("resems.datastore")
 
+INLINE_PARSE_BYTES = 64 * 1024
+"""Step batches up to this size are parsed on the event loop, bigger ones in the thread pool."""
 PARQUET_MEDIA_TYPE = "application/vnd.apache.parquet"
 RUN_ID = Annotated[str, Path(pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="run id")]
 StepQuery = Annotated[int | None, Query(ge=-100_000, le=10_000_000)]
@@ -193,7 +195,10 @@ def _router(rules: RecordRules) -> APIRouter:
         # horizons is tens of MB, and json.loads first would double the parse time.
         raw = await request.body()
         try:
-            batch = await run_in_threadpool(StepBatch.model_validate_json, raw)
+            # A cycle's one record (a few kB) is parsed on the event loop: a thread-pool hop
+            # costs more CPU than its parse (issue 13); big batches go to the pool.
+            batch = (StepBatch.model_validate_json(raw) if len(raw) <= INLINE_PARSE_BYTES
+                     else await run_in_threadpool(StepBatch.model_validate_json, raw))
         except ValidationError as exc:
             raise RequestValidationError(
                 [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]

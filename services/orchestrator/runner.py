@@ -31,8 +31,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
-import httpx
-
 from services.orchestrator.scenarios import (
     Period,
     RunSpec,
@@ -72,14 +70,13 @@ class StackClients:
     @classmethod
     def from_settings(cls, settings: OrchestratorSettings) -> StackClients:
         kw: dict[str, Any] = {"token": settings.api_token, "timeout_s": settings.http_timeout_s}
-        # A new connection per cycle lets the kernel spread parallel runs over the
-        # controller's worker processes (a kept-alive connection stays with one of them).
-        controller_http = httpx.Client(base_url=settings.controller_url,
-                                       timeout=settings.http_timeout_s,
-                                       limits=httpx.Limits(max_keepalive_connections=0))
+        # One kept-alive connection to the controller per run (each run drives its own
+        # clients): the run's cycles all reach the same controller worker, whose cache holds
+        # the record it wrote at k−1, so it never reads it back (issue 13). Parallel runs open
+        # their own connections, which the kernel spreads over the workers.
         return cls(
             twin=TwinClient(settings.twin_url, **kw),
-            controller=ControllerClient(http=controller_http, token=settings.api_token),
+            controller=ControllerClient(settings.controller_url, connections=1, **kw),
             estimator=EstimatorClient(settings.estimator_url, **kw),
             datastore=DatastoreClient(settings.datastore_url, **kw),
         )

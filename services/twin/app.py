@@ -113,6 +113,10 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
                              lifespan=lifespan, ready_check=ready_check)
     app.state.twin_manager = manager
     r = APIRouter(tags=["gateway"])
+    # The per-step endpoints (measurements, forecast, observation, inputs, advance) are
+    # ``async def``: they run on the event loop, because their work (an FMU step, slicing the
+    # data set) takes well under a millisecond and a hop to the thread pool cost more CPU
+    # than that (issue 13). The rest stay in the pool (data-set loading, snapshots).
 
     @r.get("/points", response_model=Points, summary="every measurement and input",
            description="Name, kind, unit, bounds and description of every point; the zone order "
@@ -151,7 +155,7 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
            summary="the measurement at the current step k",
            description="Zone temperatures and battery energy at k, boundary values at time k, "
                        "and what the plant delivered over k−1 → k (None at step 0).")
-    def get_measurements(sim_id: SimId) -> Measurement:
+    async def get_measurements(sim_id: SimId) -> Measurement:
         return manager().measurements(sim_id)
 
     @r.put("/simulations/{sim_id}/inputs", response_model=Simulation,
@@ -159,7 +163,7 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
            description="Validated against the bounds of GET /points (422 naming the point; "
                        "nothing changes). Inputs for another step: 409. The same inputs twice: "
                        "no-op; different inputs for the same step: 409.")
-    def put_inputs(sim_id: SimId, body: Inputs) -> Simulation:
+    async def put_inputs(sim_id: SimId, body: Inputs) -> Simulation:
         return manager().put_inputs(sim_id, body)
 
     @r.post("/simulations/{sim_id}/advance", response_model=Simulation,
@@ -167,14 +171,14 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
             description="Steps the building with the inputs written for k. expected_step must "
                         "be k; repeating a request whose advance already happened returns the "
                         "simulation unchanged; any other step, or no inputs for k: 409.")
-    def advance(sim_id: SimId, body: AdvanceRequest) -> Simulation:
+    async def advance(sim_id: SimId, body: AdvanceRequest) -> Simulation:
         return manager().advance(sim_id, body.expected_step)
 
     @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
            summary="boundary signals for k..k+N−1",
            description="Perfect forecasts from the data set, plus θ_air at k−2 and k−1; "
                        "a horizon past the data set's end → 422.")
-    def forecast(sim_id: SimId,
+    async def forecast(sim_id: SimId,
                  horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)) -> Forecast:
         return manager().forecast(sim_id, horizon)
 
@@ -183,7 +187,7 @@ def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFa
            description="The measurement at the current step k (as GET measurements) and the "
                        "forecast for k..k+N−1 (as GET forecast), read together: one request "
                        "per cycle instead of two, and both certainly of the same step.")
-    def observation(sim_id: SimId,
+    async def observation(sim_id: SimId,
                     horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)
                     ) -> Observation:
         return manager().observation(sim_id, horizon)
