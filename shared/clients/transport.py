@@ -73,8 +73,8 @@ class PooledSession:
         return httpx.Response(resp.status, headers=list(resp.headers.items()),
                               content=resp.data, request=request)
 
-    def get(self, path: str, **kwargs: Any) -> httpx.Response:
-        return self.request("GET", path, **kwargs)
+    def get(self, path: str) -> httpx.Response:
+        return self.request("GET", path)
 
     def close(self) -> None:
         self._pool.close()
