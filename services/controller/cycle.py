@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass
 from datetime import datetime
 from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from services.controller.ocp import DEFAULT_SOLVER, OcpInputs, OcpPlan
+from services.controller.ocp import DEFAULT_SOLVER, OcpInputs
 from services.controller.ports import Estimator, Gateway, Recorder
 from services.controller.solving import (
     OcpPool,
@@ -59,12 +58,6 @@ DEFAULT_HOLD_LEASE_CYCLES = 1.5
 """A plan is held for (k − j) < this many cycles after its last good measurement at step j."""
 
 
-@dataclass
-class _LastPlan:
-    step: int
-    plan: OcpPlan
-
-
 class Controller:
     """The control cycle for any number of runs against one building."""
 
@@ -97,7 +90,6 @@ class Controller:
         self.state_points = [f"theta_degc[{z}]" for z in names] + ["e_bat_kwh"]
         self.boundary_points = ["theta_air_degc", "p_dem_kw", "p_pv_kw",
                                 *(f"p_server_kw[{names[i]}]" for i in building.server_idx)]
-        self._last_plans: dict[str, _LastPlan] = {}
         # The record this process wrote last per run: it is step k−1 of the next cycle, so the
         # datastore need not be asked for it, nor whether step k exists (records are immutable;
         # a step k another process recorded meanwhile makes the write refused, see _fresh_cycle).
@@ -121,7 +113,10 @@ class Controller:
         try:
             cached = self._last_records.get(req.run_id)
             follows = cached is not None and cached.step == req.step - 1
-            existing = None if follows else self.recorder.get_step(req.run_id, req.step)
+            if cached is not None and cached.step == req.step:
+                existing: StepRecord | None = cached   # a retry of the cycle this process ran
+            else:
+                existing = None if follows else self.recorder.get_step(req.run_id, req.step)
             if existing is not None:
                 return CycleResult(run_id=req.run_id, step=req.step, replayed=True,
                                    inputs=_inputs_of(existing), record=existing,
@@ -176,15 +171,16 @@ class Controller:
             p_pv_kw=np.array(fc.p_pv_kw), eps_tilde_k=eps_tilde, month_peak_kw=month_peak,
         )
         result, _ = self.pool.solve(inputs, solver, self.time_limit_s)
+        next_move: Move | None = None
         if result.ok and result.plan is not None:
             move = plan_move(result.plan, 0)
             x_hat_next = result.plan.theta_degc[1]
-            self._last_plans[req.run_id] = _LastPlan(step=k, plan=result.plan)
+            if result.plan.p_bat_kw.size >= 2:
+                next_move = plan_move(result.plan, 1)
         else:
-            move = self._fallback(req.run_id, k, meas, fc, result.status, result.error, degraded,
-                                  theta_k, e_bat)
+            move = self._fallback(prev, k, fc, result.status, result.error, degraded, theta_k,
+                                  e_bat)
             x_hat_next = self._predict_next(meas, move, eps_tilde[0], theta_k)
-            self._last_plans.pop(req.run_id, None)
 
         gw_inputs = Inputs(step=k, q_heat_kw=move.q_heat_kw, q_cool_kw=move.q_cool_kw,
                            p_bat_kw=move.p_bat_kw, p_chp_kw=move.p_chp_kw)
@@ -205,7 +201,7 @@ class Controller:
             q_heat_kw=move.q_heat_kw, q_cool_kw=move.q_cool_kw, p_bat_kw=move.p_bat_kw,
             p_chp_kw=move.p_chp_kw, p_grid_kw=move.p_grid_kw,
             delivered=None if meas.delivered is None else meas.delivered.model_dump(),
-            x_hat_next_degc=np.asarray(x_hat_next).tolist(),
+            next_move=next_move, x_hat_next_degc=np.asarray(x_hat_next).tolist(),
             eps_tilde_0=eps_tilde[0].tolist(), eps_tilde_horizon=eps_tilde.tolist(),
             residual_prev=None if eps_prev is None else eps_prev.tolist(),
             model_name=req.model_name, model_version=model_version,
@@ -397,14 +393,16 @@ class Controller:
                     else prev.p_grid_kw)
         return max(before, float(imported), 0.0)
 
-    def _fallback(self, run_id: str, k: int, meas: Measurement, fc: Forecast, status: str,
+    def _fallback(self, prev: StepRecord | None, k: int, fc: Forecast, status: str,
                   error: str | None, degraded: list[str], theta_k: np.ndarray,
                   e_bat_k: float) -> Move:
+        """The move of a cycle whose solve failed: the previous plan's move for k, kept in the
+        record of k−1 (so any controller process, or one restarted, applies the same), else
+        the rule-based move."""
         reason = f"solver_failed: {status}" + (f" ({error})" if error else "")
-        last = self._last_plans.get(run_id)
-        if last is not None and last.step == k - 1 and last.plan.p_bat_kw.size >= 2:
+        if prev is not None and prev.step == k - 1 and prev.next_move is not None:
             degraded.append(reason + "; applied the previous plan's next move")
-            return rebalanced_move(self.building, plan_move(last.plan, 1), e_bat_k,
+            return rebalanced_move(self.building, prev.next_move, e_bat_k,
                                    fc.p_dem_kw[0], fc.p_pv_kw[0])
         degraded.append(reason + "; applied the rule-based fallback")
         return rule_based_move(self.building, theta_k, fc.p_dem_kw[0], fc.p_pv_kw[0])

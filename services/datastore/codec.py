@@ -160,6 +160,7 @@ def record_to_row(run_id: str, record: StepRecord, digest: str | None = None) ->
         row["eps_tilde_horizon"] = pack_floats(np.asarray(horizon, dtype=FLOAT_DTYPE).ravel())
         row["eps_tilde_horizon_rows"] = len(horizon)
     row["delivered"] = record.delivered
+    row["next_move"] = None if record.next_move is None else record.next_move.model_dump()
     row["cost_terms"] = dict(record.cost_terms)
     row["degraded"] = list(record.degraded)
     return row
@@ -181,6 +182,7 @@ def row_to_dict(row: Any) -> dict[str, Any]:
         flat = np.frombuffer(blob, dtype=FLOAT_DTYPE)
         out["eps_tilde_horizon"] = flat.reshape(n_rows, -1).tolist() if n_rows else []
     out["delivered"] = m["delivered"]
+    out["next_move"] = m["next_move"]
     out["cost_terms"] = m["cost_terms"]
     out["degraded"] = m["degraded"]
     return out

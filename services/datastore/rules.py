@@ -131,6 +131,10 @@ class RecordRules:
             value = (record.delivered or {}).get(key)
             if value is not None:
                 _check_value(f"{where}delivered.{key}", record.step, value, bound)
+        if record.next_move is not None:   # a move: the same keys and bounds as delivered
+            for key, bound in self.delivered.items():
+                _check_value(f"{where}next_move.{key}", record.step,
+                             getattr(record.next_move, key), bound, typed=True)
 
     # --- the OpenAPI document ----------------------------------------------------------
     def record_json_schema(self, base: dict[str, Any]) -> dict[str, Any]:

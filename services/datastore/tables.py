@@ -57,6 +57,7 @@ steps = sa.Table(
     sa.Column("p_chp_kw", sa.Float, nullable=False),
     sa.Column("p_grid_kw", sa.Float, nullable=False),
     sa.Column("delivered", sa.JSON, nullable=True),
+    sa.Column("next_move", sa.JSON, nullable=True),   # migration 0003
     # predictions
     sa.Column("x_hat_next_degc", sa.LargeBinary, nullable=False),
     sa.Column("eps_tilde_0", sa.LargeBinary, nullable=False),

@@ -13,7 +13,7 @@ from typing import Annotated, Self
 from pydantic import Field, model_validator
 
 from shared.schemas.base import ApiModel, StepIndex
-from shared.schemas.datastore import StepRecord
+from shared.schemas.datastore import Move, StepRecord
 from shared.schemas.gateway import Inputs
 
 MAX_HORIZON_STEPS = 336
@@ -88,17 +88,6 @@ class Plan(ApiModel):
     e_bat_kwh: list[float] = Field(description="battery energy E(n|k) [kWh], N+1 values")
     theta_degc: list[list[float]] = Field(
         description="predicted zone temperatures θ(n|k) [°C], N+1 rows, row 0 = x(k)")
-
-
-class Move(ApiModel):
-    """One step's set-points (the plan's first move, or a fallback)."""
-
-    q_heat_kw: list[float]
-    q_cool_kw: list[float]
-    p_bat_kw: float
-    p_chp_kw: float
-    q_rad_kw: float
-    p_grid_kw: float
 
 
 class SolveDiagnostics(ApiModel):

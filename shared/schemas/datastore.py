@@ -133,6 +133,18 @@ class RunUpdate(ApiModel):
     config: FreeJson | None = None
 
 
+class Move(ApiModel):
+    """One step's set-points (the plan's first move, or a fallback; the plan's next move is
+    kept with the record as ``StepRecord.next_move``)."""
+
+    q_heat_kw: list[Number]
+    q_cool_kw: list[Number]
+    p_bat_kw: Number
+    p_chp_kw: Number
+    q_rad_kw: Number
+    p_grid_kw: Number
+
+
 class StepRecord(ApiModel):
     """Everything one control cycle at step k saw, decided and predicted (DESIGN §5–7).
 
@@ -161,6 +173,9 @@ class StepRecord(ApiModel):
     p_grid_kw: Number = Field(description="planned grid power for step k [kW]")
     # delivered over k−1 → k, as the gateway reported at k
     delivered: DeliveredJson = None
+    next_move: Move | None = Field(
+        default=None, description="the plan's move for step k+1 (planned at k): what the "
+        "controller applies at k+1 if its solve then fails")
     # predictions
     x_hat_next_degc: list[Number] = Field(description="x̂(1|k) with ε̃(0|k) included [°C]")
     eps_tilde_0: list[Number] = Field(description="ε̃(0|k) [K]")

@@ -2,18 +2,24 @@
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 import pytest
+import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from fastapi.testclient import TestClient
 
+from services.datastore import codec
 from services.datastore.app import create_app
 from services.datastore.db import Database, alembic_config
-from services.datastore.tables import metadata
+from services.datastore.settings import DatastoreSettings
+from services.datastore.synthetic import synthetic_steps
+from services.datastore.tables import metadata, runs, steps
 from shared.clients.datastore import DatastoreClient
 from shared.errors import EmsError
-from shared.schemas.datastore import RunCreate
+from shared.schemas.datastore import Move, RunCreate
 
 
 def test_head_schema_matches_tables_and_upgrade_is_idempotent(settings):
@@ -42,3 +48,45 @@ def test_auth_token_guards_writes(settings, tag):
         assert anonymous.list_runs(scenario=tag) == []  # reads need no token
         authorised = DatastoreClient(http=tc, token="s3cret")
         assert authorised.create_run(body).run_id == f"{tag}-auth"
+
+
+def test_upgrade_to_0003_keeps_records_and_adds_next_move(tmp_path):
+    """A store at revision 0002 with records upgrades in place: the records read back as
+    before (no next move), and new records keep theirs."""
+    settings = DatastoreSettings(data_dir=tmp_path, database_url=None, db_schema=None,
+                                 api_token=None)
+    db = Database(settings, migrate=False)
+    try:
+        db.upgrade("0002")
+        recs = [r.model_copy(update={"eps_tilde_horizon": None})
+                for r in synthetic_steps(3, seed=5)]
+        run_id = "old-run"
+        with db.write() as conn:
+            conn.execute(sa.insert(runs).values(
+                run_id=run_id, scenario="S0", year=2022, dataset="synthetic",
+                building_fingerprint="abc", code_version="test", config={}, status="created",
+                last_step=1, create_hash="0" * 64, created_utc_us=0, updated_utc_us=0))
+            columns = {c["name"] for c in sa.inspect(conn).get_columns("steps")}
+            assert "next_move" not in columns
+            for rec in recs[:2]:
+                row = codec.record_to_row(run_id, rec)
+                conn.execute(sa.insert(steps).values(
+                    {k: v for k, v in row.items() if k in columns}))
+        db.upgrade()
+        assert db.current_revision() == "0003"
+    finally:
+        db.dispose()
+    with TestClient(create_app(settings)) as http:
+        client = DatastoreClient(http=http)
+        assert client.get_step(run_id, 1) == recs[1]
+        assert client.get_step(run_id, 1).next_move is None
+        move = Move(q_heat_kw=[1.0] * 7, q_cool_kw=[-0.5] * 9, p_bat_kw=2.0, p_chp_kw=3.0,
+                    q_rad_kw=4.0, p_grid_kw=5.0)
+        new = recs[2].model_copy(update={"next_move": move})
+        client.write_steps(run_id, [new])
+        assert client.get_step(run_id, 2).next_move == move
+        bad = new.model_copy(update={"step": 3, "time_utc": new.time_utc + timedelta(minutes=30),
+                                     "next_move": move.model_copy(update={"p_chp_kw": 1e6})})
+        with pytest.raises(EmsError) as exc:
+            client.write_steps(run_id, [bad])
+        assert "next_move.p_chp_kw" in str(exc.value)

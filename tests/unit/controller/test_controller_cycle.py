@@ -102,19 +102,28 @@ def _failing(pool: OcpPool):
     return solve
 
 
+@pytest.mark.parametrize("process", ["same", "another"])
 def test_solver_failure_applies_the_previous_plans_next_move(
-        building: Building, pool: OcpPool, monkeypatch: pytest.MonkeyPatch) -> None:
-    gw, _, _, ctl = make(building, pool)
-    ctl.run_cycle(req(0))
-    planned = ctl._last_plans["r1"].plan
+        building: Building, pool: OcpPool, monkeypatch: pytest.MonkeyPatch,
+        process: str) -> None:
+    """The fallback is the k−1 plan's move for k, read from the k−1 record: the same whether
+    the process that planned it serves step k or another one (a second worker, a restart)."""
+    gw, est, recorder, ctl = make(building, pool)
+    first = ctl.run_cycle(req(0))
+    planned = first.record.next_move
+    assert planned is not None
     gw.advance()
     fresh = OcpPool(building)
-    ctl.pool = fresh
     monkeypatch.setattr(fresh, "solve", _failing(fresh))
+    if process == "same":
+        ctl.pool = fresh
+    else:
+        ctl = Controller(building, gw, est, recorder, pool=fresh, horizon_steps=HORIZON)
     out = ctl.run_cycle(req(1))
     assert any("previous plan's next move" in f for f in out.degraded)
-    np.testing.assert_allclose(out.inputs.q_heat_kw, planned.q_heat_kw[1], atol=1e-9)
-    np.testing.assert_allclose(out.inputs.q_cool_kw, planned.q_cool_kw[1], atol=1e-9)
+    np.testing.assert_allclose(out.inputs.q_heat_kw, planned.q_heat_kw, atol=1e-9)
+    np.testing.assert_allclose(out.inputs.q_cool_kw, planned.q_cool_kw, atol=1e-9)
+    assert out.record.next_move is None   # no plan at k: a failure at k+1 uses the rule
     assert out.record.solver_status == "solver_error"
     rec = out.record
     balance = (rec.p_grid_kw - rec.p_bat_kw + rec.p_chp_kw
