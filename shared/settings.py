@@ -24,6 +24,7 @@ DEFAULT_PORTS = {
     "controller": 8704,
     "orchestrator": 8705,
     "gateway": 8706,   # a building's field gateway (ems serve gateway; not part of ems up)
+    "ui": 8707,        # the operator's page (services/ui); 8705 is the orchestrator's
 }
 
 

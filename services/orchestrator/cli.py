@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from services.orchestrator.processes import SERVICE_ORDER
+from services.orchestrator.processes import SERVICE_ORDER, UI_SERVICE
 from services.orchestrator.settings import OrchestratorSettings
 from shared.errors import EmsError
 from shared.settings import DEFAULT_PORTS
@@ -68,9 +68,9 @@ def serve(
         from services.gateway.serve import serve_gateway
 
         raise typer.Exit(serve_gateway(host, port, log_level, access_log))
-    if service not in SERVICE_ORDER:
+    if service not in (*SERVICE_ORDER, UI_SERVICE):
         _err().print(f"[red]error:[/red] unknown service {service!r}; "
-                          f"known: {', '.join(SERVICE_ORDER)}")
+                          f"known: {', '.join((*SERVICE_ORDER, UI_SERVICE))}")
         raise typer.Exit(EXIT_ERROR)
     spec = ServiceSpec.default(service, port)
     uvicorn.run(spec.app, factory=True, host=host, port=spec.port, log_level=log_level,
@@ -106,6 +106,9 @@ def up(
         _out().print(f"supervisor: pid {handles.supervisor.pid}, log "
                      f"{handles.supervisor.log_file} (restarts a service that dies)")
     _out().print(f"state (with the API token): {handles.state_file}")
+    if UI_SERVICE in handles.services:
+        _out().print(f"operator's page: {handles.services[UI_SERVICE].url}/ (log in with the "
+                     "API token: `api_token` in the state file)")
     _out().print("`ems status` checks them, `ems restart SERVICE` restarts one, "
                  "`ems down` stops them.")
 
@@ -339,7 +342,8 @@ def register(app: typer.Typer) -> None:
     """Add the orchestrator's commands to the ``ems`` app."""
     app.command(help="Run one service in the foreground: "
                      + ", ".join(f"{n} (:{DEFAULT_PORTS[n]})" for n in SERVICE_ORDER)
-                     + f", gateway (:{DEFAULT_PORTS['gateway']})")(serve)
+                     + f", gateway (:{DEFAULT_PORTS['gateway']})"
+                     + f", ui (:{DEFAULT_PORTS[UI_SERVICE]})")(serve)
     app.command()(up)
     app.command()(status)
     app.command()(restart)

@@ -50,6 +50,9 @@ from shared.settings import DEFAULT_PORTS, ClientUrls
 
 SERVICE_ORDER = ("datastore", "estimator", "twin", "controller")
 """The services ``ems up`` starts, in dependency order (each one's dependencies come first)."""
+UI_SERVICE = "ui"
+"""The operator's page (``services/ui``), a client of all the others: ``ems up`` starts it
+last; a stack started for one command (``ems study``, ``ems compare``) does without it."""
 
 STATE_FILE_NAME = "ems-up.json"
 LOCK_FILE_NAME = "ems-up.lock"
@@ -97,8 +100,9 @@ def app_factory(name: str) -> str:
     return f"services.{name}.app:create_app"
 
 
-def default_specs() -> list[ServiceSpec]:
-    return [ServiceSpec.default(name) for name in SERVICE_ORDER]
+def default_specs(*, ui: bool = False) -> list[ServiceSpec]:
+    names = (*SERVICE_ORDER, UI_SERVICE) if ui else SERVICE_ORDER
+    return [ServiceSpec.default(name) for name in names]
 
 
 def _live(pid: int, create_time: float) -> psutil.Process | None:
@@ -412,7 +416,8 @@ def start_services(
     ``ems status`` does not read, and it dies with this process.
     """
     settings = settings or OrchestratorSettings()
-    specs = list(specs) if specs is not None else default_specs()
+    specs = list(specs) if specs is not None else default_specs(
+        ui=write_state and not exit_with_parent)
     data_dir = settings.data_dir.resolve()
     log_dir = data_dir / LOG_DIR_NAME
     log_dir.mkdir(parents=True, exist_ok=True)

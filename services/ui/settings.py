@@ -1,0 +1,29 @@
+"""Settings of the ui service (``EMS_`` prefix, like every service)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from shared.settings import ClientUrls, ServiceSettings
+
+
+class UiSettings(ServiceSettings, ClientUrls):
+    """Where the services are (``EMS_*_URL``), the token, and how the page reads them.
+
+    ``EMS_API_TOKEN`` set: every ``/api/…`` read needs a session cookie (from the login form,
+    which posts the token as a bearer header) or the bearer token itself.
+    """
+
+    gateway_url: str | None = Field(
+        default=None, description="a building gateway (EMS_GATEWAY_URL); unset: the twin at "
+        "EMS_TWIN_URL is asked for live forecasts and point qualities")
+    ui_history_points: int = Field(
+        default=1000, ge=16, le=20_000,
+        description="most points per series a history answer holds (min/max buckets)")
+    ui_poll_s: float = Field(
+        default=2.0, gt=0, le=600,
+        description="how often the live-update stream asks the datastore for a new step [s]")
+    ui_session_hours: float = Field(
+        default=12.0, gt=0, le=24 * 30, description="lifetime of a login session cookie [h]")
+    ui_cookie_secure: bool = Field(
+        default=False, description="mark the session cookie Secure (behind a TLS proxy)")

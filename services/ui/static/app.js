@@ -1,0 +1,393 @@
+// The operator's page of resEMS: reads /api/… of the ui service (read-only), plots with uPlot.
+"use strict";
+
+const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+  "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#637939"];
+const VIEWS = ["now", "plan", "history", "models", "study"];
+const REFRESH_DEBOUNCE_MS = 500;
+
+const state = { overview: null, run: null, view: "now", charts: {}, marks: {}, events: null,
+  refreshTimer: null };
+// What the browser test reads: the last render time of each view [ms] and the views rendered.
+window.emsRender = { done: {}, ms: {}, at: {} };
+
+const $ = (id) => document.getElementById(id);
+
+class ApiError extends Error {
+  constructor(status, body) {
+    super((body && (body.detail || body.title)) || `HTTP ${status}`);
+    this.status = status;
+    this.body = body;
+  }
+}
+
+async function api(path, params) {
+  const url = new URL(path, location.origin);
+  for (const [k, v] of Object.entries(params || {})) {
+    if (v !== null && v !== undefined && v !== "") url.searchParams.set(k, v);
+  }
+  const resp = await fetch(url, { credentials: "same-origin" });
+  const body = await resp.json().catch(() => null);
+  if (!resp.ok) throw new ApiError(resp.status, body);
+  return body;
+}
+
+function el(tag, attrs, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (k === "class") e.className = v; else e.setAttribute(k, v);
+  }
+  for (const c of children) {
+    if (c === null || c === undefined) continue;
+    e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
+  return e;
+}
+
+const fmt = (v, d = 1) => (v === null || v === undefined || Number.isNaN(v)) ? "–" : Number(v).toFixed(d);
+const utc = (iso) => iso ? iso.replace("T", " ").replace(/(\.\d+)?(\+00:00|Z)$/, " UTC") : "–";
+
+function message(text) {
+  const m = $("message");
+  m.hidden = !text;
+  m.textContent = text || "";
+}
+
+// --- charts ------------------------------------------------------------------------------
+
+function destroyCharts(prefix) {
+  for (const key of Object.keys(state.charts)) {
+    if (key.startsWith(prefix)) { state.charts[key].destroy(); delete state.charts[key]; }
+  }
+}
+
+function chartWidth(container) {
+  return Math.max(320, container.clientWidth - 16);
+}
+
+// A line chart of series over shared x (UNIX seconds). series: [{label, values, dash?}]
+function lineChart(key, container, title, x, series, yLabel, opts = {}) {
+  if (state.charts[key]) { state.charts[key].destroy(); delete state.charts[key]; }
+  container.replaceChildren();
+  const data = [x, ...series.map((s) => s.values)];
+  const u = new uPlot({
+    title, width: chartWidth(container), height: opts.height || 260,
+    scales: { x: { time: true } },
+    axes: [{}, { label: yLabel, size: 60 }],
+    series: [{ label: "time (local)" }, ...series.map((s, i) => ({
+      label: s.label, stroke: s.color || PALETTE[i % PALETTE.length], width: 1.2,
+      dash: s.dash, paths: opts.stepped ? uPlot.paths.stepped({ align: 1 }) : undefined,
+      spanGaps: false,
+    }))],
+    legend: { live: true },
+  }, data, container);
+  state.charts[key] = u;
+  return u;
+}
+
+function column(series, prefix, names) {
+  return names.map((name, i) => ({ label: name, values: series[`${prefix}_${i + 1}`] }))
+    .filter((s) => s.values);
+}
+
+// --- auth and start-up ---------------------------------------------------------------------
+
+async function login(evt) {
+  evt.preventDefault();
+  const token = $("token").value.trim();
+  const resp = await fetch("/api/session", { method: "POST", credentials: "same-origin",
+    headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" }, body: "{}" });
+  if (resp.status === 204) {
+    $("token").value = "";
+    $("login").hidden = true;
+    await start();
+  } else {
+    $("login-error").textContent = "That token was not accepted.";
+  }
+}
+
+async function start() {
+  const session = await api("/api/session");
+  if (session.auth_required && !session.authenticated) {
+    $("login").hidden = false;
+    $("token").focus();
+    return;
+  }
+  state.overview = await api("/api/overview");
+  renderServices(state.overview.services);
+  fillRuns(state.overview.runs);
+  openEvents();
+  route();
+}
+
+function renderServices(services) {
+  $("services").replaceChildren(...Object.entries(services).map(([name, ok]) =>
+    el("span", { class: ok ? "up" : "down", title: ok ? "ready" : "not ready" }, `${name} ${ok ? "✓" : "✗"}`)));
+}
+
+function fillRuns(runs) {
+  const select = $("run");
+  const wanted = new URLSearchParams(location.search).get("run") || state.run;
+  select.replaceChildren(...runs.map((r) =>
+    el("option", { value: r.run_id }, `${r.run_id} (${r.status}, step ${r.last_step ?? "–"})`)));
+  const ids = runs.map((r) => r.run_id);
+  // default: the run that moved last (the last created), or the one asked for
+  state.run = ids.includes(wanted) ? wanted : (ids[ids.length - 1] || null);
+  if (state.run) select.value = state.run;
+}
+
+function openEvents() {
+  if (state.events) return;
+  const es = new EventSource("/api/events");
+  state.events = es;
+  es.addEventListener("open", () => $("live").classList.add("on"));
+  es.addEventListener("error", () => $("live").classList.remove("on"));
+  es.addEventListener("runs", (e) => {
+    $("live").classList.add("on");
+    const body = JSON.parse(e.data);
+    const before = state.marks;
+    state.marks = body.runs;
+    const known = Object.keys(before);
+    if (known.length && Object.keys(body.runs).some((id) => !known.includes(id))) {
+      api("/api/overview").then((o) => { state.overview = o; fillRuns(o.runs); }).catch(() => {});
+    }
+    const mine = state.run && JSON.stringify(before[state.run]) !== JSON.stringify(body.runs[state.run]);
+    if (known.length && mine && ["now", "plan", "models"].includes(state.view)) scheduleRefresh();
+  });
+}
+
+function scheduleRefresh() {
+  clearTimeout(state.refreshTimer);
+  state.refreshTimer = setTimeout(() => render(state.view), REFRESH_DEBOUNCE_MS);
+}
+
+function route() {
+  const view = (location.hash || "#now").slice(1);
+  state.view = VIEWS.includes(view) ? view : "now";
+  for (const v of VIEWS) $(`view-${v}`).hidden = v !== state.view;
+  for (const a of document.querySelectorAll("#nav a")) {
+    a.classList.toggle("active", a.dataset.view === state.view);
+  }
+  render(state.view);
+}
+
+async function render(view) {
+  const t0 = performance.now();
+  message("");
+  try {
+    if (view !== "study" && !state.run) {
+      message("No runs in the datastore yet: `ems run` or `ems study` records some.");
+      window.emsRender.done[view] = true;
+      return;
+    }
+    await RENDER[view]();
+    await new Promise((r) => requestAnimationFrame(() => r()));
+    window.emsRender.ms[view] = performance.now() - t0;
+    window.emsRender.at[view] = performance.now();  // since navigation start
+  } catch (err) {
+    if (err instanceof ApiError && err.status === 401) { $("login").hidden = false; return; }
+    message(`${view}: ${err.message}`);
+  }
+  window.emsRender.done[view] = true;
+}
+
+// --- now -------------------------------------------------------------------------------------
+
+async function renderNow() {
+  const d = await api("/api/now", { run_id: state.run });
+  const c = d.cycle;
+  $("now-cycle").replaceChildren(
+    el("h4", {}, "Last cycle"),
+    el("div", { class: "big" }, `step ${d.step}`),
+    el("div", {}, utc(d.time_utc), d.warmup ? " (warm-up)" : ""),
+    el("div", {}, `solver ${c.solver ?? "–"}: ${c.solver_status ?? "–"}, ${fmt((c.solve_time_s ?? NaN) * 1000, 1)} ms`),
+    el("div", {}, `model ${c.model_name ?? "none (ε̃ = 0)"}${c.model_version ? ` v${c.model_version}` : ""}`),
+    c.degraded.length ? el("ul", { class: "flags" }, ...c.degraded.map((f) => el("li", {}, f)))
+      : el("div", { class: "info" }, "not degraded"));
+  const b = d.battery;
+  const frac = (b.e_bat_kwh - b.min_kwh) / (b.max_kwh - b.min_kwh);
+  $("now-battery").replaceChildren(
+    el("h4", {}, "Battery"),
+    el("div", { class: "big" }, `${fmt(b.e_bat_kwh)} kWh`),
+    el("div", { class: "bar" }, el("div", { style: `width:${Math.max(0, Math.min(1, frac)) * 100}%` })),
+    el("div", {}, `limits ${fmt(b.min_kwh, 0)}–${fmt(b.max_kwh, 0)} kWh, P_bat ${fmt(b.p_bat_kw)} kW`));
+  const g = d.grid;
+  $("now-grid").replaceChildren(
+    el("h4", {}, "Grid"),
+    el("div", { class: "big" }, `${fmt(g.p_grid_kw)} kW`),
+    el("div", { class: "bar" }, el("div", { style: `width:${g.month_peak_kw > 0 ? Math.max(0, Math.min(1, g.p_grid_kw / g.month_peak_kw)) * 100 : 0}%` })),
+    el("div", {}, `this month's peak ${fmt(g.month_peak_kw)} kW (before this step ${fmt(g.month_peak_before_kw)} kW)`),
+    el("div", {}, `CHP ${fmt(g.p_chp_kw)} kW · PV ${fmt(g.p_pv_kw)} kW · load ${fmt(g.p_dem_kw)} kW`));
+  const zones = state.overview.building.zones;
+  lineChart("now", $("now-chart"), "Zone temperatures, last 24 h [°C]", d.recent.x_time_s,
+    column(d.recent.series, "theta_degc", zones), "°C");
+  $("now-zones").replaceChildren(
+    el("tr", {}, ...["zone", "θ [°C]", "reference [°C]", "band [°C]", "deviation [K]", "x̂(k+1) [°C]"].map((h) => el("th", {}, h))),
+    ...d.zones.map((z) => el("tr", {},
+      el("td", {}, z.zone),
+      el("td", { class: z.outside_band ? "bad" : "" }, fmt(z.theta_degc, 2)),
+      el("td", {}, fmt(z.reference_degc, 1)),
+      el("td", {}, z.low_degc === null ? "–" : `${fmt(z.low_degc, 0)}–${fmt(z.high_degc, 0)}`),
+      el("td", {}, fmt(z.deviation_k, 2)),
+      el("td", {}, fmt(z.x_hat_next_degc, 2)))));
+  const q = d.qualities;
+  if (!q.available) {
+    $("now-qualities").replaceChildren(el("p", { class: "info" }, q.detail));
+  } else {
+    $("now-qualities").replaceChildren(
+      el("p", {}, `${q.simulation_id} at step ${q.step}: ${q.n_good} of ${q.n_points} points good`),
+      q.not_good.length ? el("table", { class: "data" },
+        el("tr", {}, el("th", {}, "point"), el("th", {}, "quality"), el("th", {}, "detail")),
+        ...q.not_good.map((p) => el("tr", {}, el("td", {}, p.point), el("td", { class: "bad" }, p.quality),
+          el("td", {}, p.detail ?? "")))) : el("p", { class: "info" }, "every point good"));
+  }
+}
+
+// --- plan ------------------------------------------------------------------------------------
+
+async function renderPlan() {
+  const d = await api("/api/plan", { run_id: state.run });
+  const b = state.overview.building;
+  const p = d.plan;
+  const n = p.p_bat_kw.length;
+  const xs = d.x_time_s;           // N+1 instants: k .. k+N
+  const xu = xs.slice(0, n);       // the moves: k .. k+N−1
+  const cols = (rows, names) => names.map((name, i) => ({ label: name, values: rows.map((r) => r[i]) }));
+  $("plan-info").textContent = `Plan of step ${d.step} (${utc(d.time_utc)}), re-solved by the controller `
+    + `(${d.solver}) from ${d.state_from}; forecast: ${d.forecast_source}. `
+    + `Its first move differs from the recorded one by at most ${d.first_move_max_abs_diff_kw.toExponential(1)} kW. `
+    + `Objective ${fmt(d.objective, 3)}.`;
+  lineChart("plan-temps", $("plan-temps"), "Predicted temperatures θ(n|k) [°C]", xs, cols(p.theta_degc, b.zones), "°C");
+  lineChart("plan-eps", $("plan-eps"), "ε̃(n|k) per zone [K]", xu, cols(d.eps_tilde_k, b.zones), "K", { stepped: true });
+  lineChart("plan-heat", $("plan-heat"), "Heating per zone [kW]", xu, cols(p.q_heat_kw, b.building_zones), "kW", { stepped: true });
+  lineChart("plan-cool", $("plan-cool"), "Cooling per zone [kW]", xu, cols(p.q_cool_kw, b.zones), "kW", { stepped: true });
+  lineChart("plan-plant", $("plan-plant"), "CHP, boiler, battery, grid [kW]", xu, [
+    { label: "P_chp", values: p.p_chp_kw }, { label: "Q_chp", values: p.q_chp_kw },
+    { label: "Q_boiler", values: p.q_rad_kw }, { label: "P_bat", values: p.p_bat_kw },
+    { label: "P_grid", values: p.p_grid_kw }], "kW", { stepped: true });
+  lineChart("plan-battery", $("plan-battery"), "Battery energy E(n|k) [kWh]", xs,
+    [{ label: "E_bat", values: p.e_bat_kwh }], "kWh");
+}
+
+// --- history ---------------------------------------------------------------------------------
+
+function isoFromLocalInput(v) { return v ? `${v}:00Z` : null; }
+
+async function renderHistory() {
+  const group = $("history-group").value;
+  const t0 = performance.now();
+  const d = await api("/api/history", { run_id: state.run, group,
+    start_utc: isoFromLocalInput($("history-start").value),
+    end_utc: isoFromLocalInput($("history-end").value), points: $("history-points").value });
+  const tData = performance.now() - t0;
+  const box = $("history-charts");
+  destroyCharts("history");
+  box.replaceChildren();
+  const zones = d.zones;
+  const b = state.overview.building;
+  const s = d.series;
+  const panels = {
+    temperatures: [["Zone temperatures [°C]", [...column(s, "theta_degc", zones)], "°C"],
+      ["Ambient temperature [°C]", [{ label: "θ_air", values: s.theta_air_degc }], "°C"]],
+    inputs: [["Heating per zone [kW]", column(s, "q_heat_kw", b.building_zones), "kW"],
+      ["Cooling per zone [kW]", column(s, "q_cool_kw", zones), "kW"],
+      ["CHP, battery, grid, PV, load [kW]", [{ label: "P_chp", values: s.p_chp_kw },
+        { label: "P_bat", values: s.p_bat_kw }, { label: "P_grid", values: s.p_grid_kw },
+        { label: "P_pv", values: s.p_pv_kw }, { label: "P_dem", values: s.p_dem_kw }], "kW"],
+      ["Battery energy [kWh]", [{ label: "E_bat", values: s.e_bat_kwh }], "kWh"]],
+    residuals: [["Residuals ε(k−1) per zone [K]", column(s, "residual_prev", zones), "K"],
+      ["Estimates ε̃(0|k) per zone [K]", column(s, "eps_tilde_0", zones), "K"]],
+  }[group];
+  panels.forEach(([title, series, unit], i) => {
+    const div = el("div", { class: "chart" });
+    box.append(div);
+    lineChart(`history-${i}`, div, title, d.x_time_s, series.filter((x) => x.values), unit);
+  });
+  await new Promise((r) => requestAnimationFrame(() => r()));
+  const total = performance.now() - t0;
+  window.emsRender.history = { n_steps: d.n_steps, rows: d.x_time_s.length, bucket_steps: d.bucket_steps,
+    data_ms: tData, total_ms: total };
+  $("history-info").textContent = `${d.n_steps} steps, ${d.x_time_s.length} rows drawn `
+    + `(min/max of ${d.bucket_steps} step${d.bucket_steps > 1 ? "s" : ""} per pair); `
+    + `data ${tData.toFixed(0)} ms, first render ${total.toFixed(0)} ms.`;
+}
+
+// --- models ----------------------------------------------------------------------------------
+
+async function renderModels() {
+  const [usage, models] = await Promise.all([api("/api/model-usage", { run_id: state.run }), api("/api/models")]);
+  const segs = usage.segments;
+  const x = [], y = [];
+  for (const sgm of segs) {
+    for (const t of [sgm.first_utc, sgm.last_utc]) {
+      x.push(Date.parse(t) / 1000);
+      y.push(sgm.model_version ?? 0);
+    }
+  }
+  lineChart("models-usage", $("models-usage-chart"), "Model version per step (0: none, ε̃ = 0)", x,
+    [{ label: "version", values: y }], "version", { stepped: true, height: 180 });
+  $("models-usage").replaceChildren(
+    el("tr", {}, ...["model", "version", "steps", "from", "to"].map((h) => el("th", {}, h))),
+    ...segs.map((sgm) => el("tr", {}, el("td", {}, sgm.model_name ?? "none (ε̃ = 0)"),
+      el("td", {}, sgm.model_version ?? "–"), el("td", {}, `${sgm.first_step}–${sgm.last_step} (${sgm.n_steps})`),
+      el("td", {}, utc(sgm.first_utc)), el("td", {}, utc(sgm.last_utc)))));
+  const list = $("models-list");
+  if (!models.length) { list.replaceChildren(el("p", { class: "info" }, "The registry holds no models.")); return; }
+  list.replaceChildren(...models.map((m) => el("div", { class: "model" },
+    el("h4", {}, m.name, " ", ...Object.entries(m.aliases).map(([a, v]) => el("span", { class: "alias" }, `${a} → v${v}`))),
+    el("table", { class: "data" },
+      el("tr", {}, ...["version", "created", "as of", "trained on", "rows (train/hold-out)", "hold-out MAE [K]", "aliases"].map((h) => el("th", {}, h))),
+      ...m.versions.map((v) => {
+        const maes = v.groups.flatMap((g) => g.holdout_mae_k || []);
+        const mean = maes.length ? maes.reduce((a, b) => a + b, 0) / maes.length : null;
+        const runs = v.selections.map((s) => `${s.run_id} ${utc(s.start_utc)} → ${utc(s.end_utc)}`).join("; ");
+        return el("tr", {}, el("td", {}, `v${v.version}${v.deleted ? " (deleted)" : ""}`),
+          el("td", {}, utc(v.created_utc)), el("td", {}, utc(v.as_of)), el("td", {}, runs),
+          el("td", {}, `${v.n_rows} (${v.n_train}/${v.n_holdout})`), el("td", {}, fmt(mean, 4)),
+          el("td", {}, v.aliases.join(", ")));
+      })))));
+}
+
+// --- study -----------------------------------------------------------------------------------
+
+async function renderStudy() {
+  const studies = await api("/api/studies");
+  const select = $("study");
+  const chosen = select.value;
+  select.replaceChildren(...studies.map((s) => el("option", { value: s.study }, s.study)));
+  if (!studies.length) {
+    $("study-body").replaceChildren(el("p", { class: "info" }, "No study reports in the data directory (ems study writes them)."));
+    return;
+  }
+  if (studies.some((s) => s.study === chosen)) select.value = chosen;
+  const d = await api(`/api/studies/${encodeURIComponent(select.value)}`);
+  const base = `/api/studies/${encodeURIComponent(d.study)}/files/`;
+  const figures = d.figures.map((f) => {
+    const img = el("img", { src: base + encodeURIComponent(f), alt: f });
+    const loaded = new Promise((resolve) => {
+      img.addEventListener("load", resolve);
+      img.addEventListener("error", resolve);
+    });
+    return { loaded, figure: el("figure", { class: "figure" }, img, el("figcaption", {}, f)) };
+  });
+  $("study-body").replaceChildren(
+    ...d.tables.map((t) => el("div", {}, el("h3", {}, t.title, " ", el("a", { href: base + t.file }, t.file)),
+      el("table", { class: "data" }, el("tr", {}, ...t.header.map((h) => el("th", {}, h))),
+        ...t.rows.map((r) => el("tr", {}, ...r.map((c) => el("td", {}, c))))))),
+    ...figures.map((f) => f.figure));
+  await Promise.all(figures.map((f) => f.loaded));
+}
+
+const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, models: renderModels, study: renderStudy };
+
+// --- wiring ----------------------------------------------------------------------------------
+
+window.addEventListener("hashchange", route);
+$("run").addEventListener("change", (e) => { state.run = e.target.value; render(state.view); });
+$("history-form").addEventListener("submit", (e) => { e.preventDefault(); render("history"); });
+$("study").addEventListener("change", () => render("study"));
+$("login-form").addEventListener("submit", (e) => { login(e).catch((err) => { $("login-error").textContent = err.message; }); });
+window.addEventListener("resize", () => {
+  for (const u of Object.values(state.charts)) u.setSize({ width: chartWidth(u.root.parentElement), height: u.height });
+});
+start().catch((err) => message(`start: ${err.message}`));
