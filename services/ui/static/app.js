@@ -371,8 +371,8 @@ async function renderStudy() {
     return { loaded, figure: el("figure", { class: "figure" }, img, el("figcaption", {}, f)) };
   });
   $("study-body").replaceChildren(
-    ...d.tables.map((t) => el("div", {}, el("h3", {}, t.title, " ", el("a", { href: base + t.file }, t.file)),
-      el("table", { class: "data" }, el("tr", {}, ...t.header.map((h) => el("th", {}, h))),
+    ...d.tables.map((t) => el("div", { class: "scroll" }, el("h3", {}, t.title, " ", el("a", { href: base + t.file }, t.file)),
+      el("table", { class: "data nowrap" }, el("tr", {}, ...t.header.map((h) => el("th", {}, h))),
         ...t.rows.map((r) => el("tr", {}, ...r.map((c) => el("td", {}, c))))))),
     ...figures.map((f) => f.figure));
   await Promise.all(figures.map((f) => f.loaded));

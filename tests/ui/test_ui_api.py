@@ -1,0 +1,236 @@
+"""Every endpoint the operator's page reads, against a seeded stack of real services.
+
+The numbers are checked against what the datastore, the estimator and the report files hold,
+read here independently of the ui (the datastore's own columns, the CSV files).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import httpx
+import numpy as np
+import pytest
+
+from services.ui.app import SESSION_COOKIE
+from shared.schemas.datastore import RunStatus
+
+from ui_stack import (  # isort: skip
+    BUILDING, FEB_1_STEP, LIVE_STEPS, RUN_LIVE, RUN_YEAR, STUDY, YEAR_STEPS, UiStack)
+
+pytestmark = pytest.mark.slow
+
+READS = [("/api/overview", {}), ("/api/now", {"run_id": RUN_LIVE}),
+         ("/api/plan", {"run_id": RUN_LIVE}), ("/api/history", {"run_id": RUN_LIVE}),
+         ("/api/models", {}), ("/api/model-usage", {"run_id": RUN_LIVE}),
+         ("/api/studies", {}), (f"/api/studies/{STUDY}", {}),
+         (f"/api/studies/{STUDY}/files/summary.csv", {}), ("/api/events", {"limit": 1})]
+"""Every read the page makes (one of each)."""
+
+
+@pytest.fixture(scope="module")
+def ui(ui_stack: UiStack) -> httpx.Client:
+    with httpx.Client(base_url=ui_stack.ui_url, timeout=60,
+                      headers={"Authorization": f"Bearer {ui_stack.token}"}) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def anon(ui_stack: UiStack) -> httpx.Client:
+    with httpx.Client(base_url=ui_stack.ui_url, timeout=60) as c:
+        yield c
+
+
+# --- auth ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("path", "params"), READS)
+def test_reads_need_the_token(anon: httpx.Client, path: str, params: dict) -> None:
+    r = anon.get(path, params=params)
+    assert r.status_code == 401
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert r.json()["code"] == "unauthorized"
+
+
+def test_page_and_static_files_load_without_token(anon: httpx.Client) -> None:
+    page = anon.get("/")
+    assert page.status_code == 200 and "uPlot.iife.min.js" in page.text
+    lib = anon.get("/static/vendor/uPlot.iife.min.js")
+    assert lib.status_code == 200 and len(lib.content) > 40_000 and b"uPlot" in lib.content
+    assert anon.get("/api/session").json() == {"auth_required": True, "authenticated": False}
+
+
+def test_login_sets_a_session_cookie(ui_stack: UiStack) -> None:
+    with httpx.Client(base_url=ui_stack.ui_url, timeout=60) as c:
+        bad = c.post("/api/session", json={}, headers={"Authorization": "Bearer wrong"})
+        assert bad.status_code == 401 and SESSION_COOKIE not in c.cookies
+        assert c.post("/api/session", json={}).status_code == 401
+        ok = c.post("/api/session", json={}, headers={"Authorization": f"Bearer {ui_stack.token}"})
+        assert ok.status_code == 204
+        cookie = ok.headers["set-cookie"]
+        assert "HttpOnly" in cookie and "SameSite=strict" in cookie
+        assert ui_stack.token not in cookie
+        assert c.get("/api/session").json() == {"auth_required": True, "authenticated": True}
+        assert c.get("/api/overview").status_code == 200          # the cookie alone reads
+        c.cookies.set(SESSION_COOKIE, "9999999999." + "0" * 64)   # a forged one does not
+        assert c.get("/api/overview").status_code == 401
+
+
+def test_openapi_declares_401_on_every_read(ui: httpx.Client) -> None:
+    doc = ui.get("/openapi.json").json()
+    for path, item in doc["paths"].items():
+        if path.startswith("/api/") and path != "/api/session":
+            assert "401" in item["get"]["responses"], path
+
+
+# --- views ---------------------------------------------------------------------------------
+
+def test_overview(ui: httpx.Client, ui_stack: UiStack) -> None:
+    body = ui.get("/api/overview").json()
+    assert body["services"] == {"datastore": True, "estimator": True, "controller": True,
+                                "twin": True}
+    runs = {r["run_id"]: r for r in body["runs"]}
+    assert runs[RUN_LIVE]["last_step"] == LIVE_STEPS - 1
+    assert runs[RUN_YEAR]["last_step"] == YEAR_STEPS - 1
+    assert body["building"]["zones"] == BUILDING.zone_names
+
+
+def test_now_is_the_last_record(ui: httpx.Client, ui_stack: UiStack) -> None:
+    body = ui.get("/api/now", params={"run_id": RUN_LIVE}).json()
+    status = ui_stack.clients.datastore.run_status(RUN_LIVE)
+    rec = ui_stack.clients.datastore.get_step(RUN_LIVE, status.last_step)
+    assert rec is not None and body["step"] == rec.step == LIVE_STEPS - 1
+    assert [z["theta_degc"] for z in body["zones"]] == rec.theta_degc
+    assert [z["zone"] for z in body["zones"]] == BUILDING.zone_names
+    ref = BUILDING.ocp.theta_set_degc
+    for z, theta in zip(body["zones"][:7], rec.theta_degc, strict=False):
+        assert z["deviation_k"] == pytest.approx(theta - ref)
+    assert body["battery"]["e_bat_kwh"] == rec.e_bat_kwh
+    assert body["cycle"]["model_version"] == 1 and body["cycle"]["degraded"] == rec.degraded
+    # this month's peak: the grid imports of the month's steps so far, from the columns
+    cols = ui_stack.clients.datastore.read_columns(RUN_LIVE, ["time_utc", "delivered"],
+                                                   start_step=FEB_1_STEP)
+    delivered = [v for v in cols["delivered_p_grid_kw"][1:] if v is not None]
+    # delivered over step j is reported at j+1: the imports over FEB_1 .. k−1
+    assert body["grid"]["month_peak_before_kw"] == pytest.approx(max(0.0, *delivered))
+    # the last day of temperatures: 48 steps, each zone
+    assert body["recent"]["n_steps"] == 48 + 1
+    assert body["recent"]["series"]["theta_degc_3"][-1] == rec.theta_degc[2]
+    q = body["qualities"]
+    assert q["available"] and q["step"] == LIVE_STEPS and q["n_points"] > 0
+    assert q["n_good"] == q["n_points"] and not q["not_good"]   # the twin's are all good
+
+
+def test_plan_reproduces_the_last_cycle(ui: httpx.Client, ui_stack: UiStack) -> None:
+    body = ui.get("/api/plan", params={"run_id": RUN_LIVE}).json()
+    k = LIVE_STEPS - 1
+    rec = ui_stack.clients.datastore.get_step(RUN_LIVE, k)
+    assert rec is not None and body["step"] == k
+    assert "live forecast" in body["forecast_source"]   # the twin stands at k+1
+    plan, n, ts_h = body["plan"], BUILDING.ocp.horizon_steps, BUILDING.ocp.ts_h
+    # the re-solved plan's first move is the move the cycle recorded and applied
+    assert body["first_move_max_abs_diff_kw"] < 1e-6
+    np.testing.assert_allclose(plan["q_heat_kw"][0], rec.q_heat_kw, atol=1e-6)
+    np.testing.assert_allclose(plan["theta_degc"][1], rec.x_hat_next_degc, atol=1e-6)
+    assert len(plan["p_bat_kw"]) == n and len(plan["theta_degc"]) == n + 1
+    assert len(body["x_time_s"]) == n + 1
+    np.testing.assert_allclose(plan["theta_degc"][0], rec.theta_degc)
+    # the battery equation by hand: E(n+1) = E(n) + P_bat(n)·T_s
+    e, p = np.array(plan["e_bat_kwh"]), np.array(plan["p_bat_kw"])
+    np.testing.assert_allclose(e[1:], e[:-1] + p * ts_h, atol=1e-6)
+    assert body["eps_tilde_k"] == rec.eps_tilde_horizon
+
+
+def test_plan_of_an_earlier_step_from_the_recorded_boundary(ui: httpx.Client,
+                                                            ui_stack: UiStack) -> None:
+    body = ui.get("/api/plan", params={"run_id": RUN_LIVE, "step": 30}).json()
+    assert body["forecast_source"].startswith("recorded boundary")
+    assert body["first_move_max_abs_diff_kw"] < 1e-6
+    cols = ui_stack.clients.datastore.read_columns(RUN_LIVE, ["p_pv_kw"], start_step=30,
+                                                   end_step=30 + BUILDING.ocp.horizon_steps)
+    assert body["boundary"]["p_pv_kw"] == cols["p_pv_kw"]
+
+
+def test_plan_refusals(ui: httpx.Client) -> None:
+    r = ui.get("/api/plan", params={"run_id": "no-such-run"})
+    assert r.status_code == 404 and r.headers["content-type"].startswith("application/problem")
+    assert ui.get("/api/plan", params={"run_id": RUN_LIVE, "step": 10**6}).status_code == 404
+    assert ui.get("/api/plan", params={"run_id": RUN_LIVE, "step": -1}).status_code == 422
+    assert ui.get("/api/plan", params={"run_id": "bad id!"}).status_code == 422
+
+
+def test_year_history_is_downsampled_keeping_extremes(ui: httpx.Client,
+                                                      ui_stack: UiStack) -> None:
+    body = ui.get("/api/history", params={"run_id": RUN_YEAR}).json()
+    assert body["n_steps"] == YEAR_STEPS
+    assert len(body["x_time_s"]) <= 1000 and body["bucket_steps"] == math.ceil(YEAR_STEPS / 500)
+    full = ui_stack.clients.datastore.read_columns(RUN_YEAR, ["theta_degc", "theta_air_degc"])
+    for name in ("theta_degc_1", "theta_degc_9", "theta_air_degc"):
+        assert max(body["series"][name]) == max(full[name])
+        assert min(body["series"][name]) == min(full[name])
+    small = ui.get("/api/history", params={"run_id": RUN_YEAR, "group": "residuals",
+                                           "points": 100}).json()
+    assert len(small["x_time_s"]) <= 100 and "residual_prev_9" in small["series"]
+
+
+def test_history_of_a_period(ui: httpx.Client, ui_stack: UiStack) -> None:
+    params = {"run_id": RUN_LIVE, "group": "inputs", "start_utc": "2023-01-31T12:00:00Z",
+              "end_utc": "2023-02-01T00:00:00Z"}
+    body = ui.get("/api/history", params=params).json()
+    assert body["n_steps"] == 24 and body["bucket_steps"] == 1
+    rows = ui_stack.clients.datastore.read_steps(RUN_LIVE)
+    window = [r for r in rows if "2023-01-31T12:00" <= r.time_utc.isoformat()[:16] < "2023-02-01T00:00"]
+    assert body["series"]["p_chp_kw"] == [r.p_chp_kw for r in window]
+    assert body["series"]["q_heat_kw_1"] == [r.q_heat_kw[0] for r in window]
+
+
+def test_history_refusals(ui: httpx.Client) -> None:
+    assert ui.get("/api/history", params={"run_id": RUN_LIVE, "group": "nope"}).status_code == 422
+    assert ui.get("/api/history", params={"run_id": RUN_LIVE, "start_utc": "2023-02-02T00:00:00Z",
+                                          "end_utc": "2023-02-01T00:00:00Z"}).status_code == 422
+    assert ui.get("/api/history", params={"run_id": RUN_LIVE, "points": 3}).status_code == 422
+    assert ui.get("/api/history", params={"run_id": RUN_LIVE,
+                                          "start_utc": "1675209600"}).status_code == 422
+    assert ui.get("/api/history", params={"run_id": "no-such-run"}).status_code == 404
+
+
+def test_models_and_which_version_decided(ui: httpx.Client, ui_stack: UiStack) -> None:
+    models = {m["name"]: m for m in ui.get("/api/models").json()}
+    m = models[RUN_LIVE]
+    assert m["aliases"] == {"active": 1} and [v["version"] for v in m["versions"]] == [1]
+    v1 = m["versions"][0]
+    lineage = ui_stack.clients.estimator.version(RUN_LIVE, 1)
+    assert v1["aliases"] == ["active"] and v1["n_rows"] == lineage.n_rows
+    assert v1["data_fingerprint_sha256"] == lineage.data_fingerprint_sha256
+    usage = ui.get("/api/model-usage", params={"run_id": RUN_LIVE}).json()["segments"]
+    assert [(s["model_version"], s["first_step"], s["last_step"]) for s in usage] == [
+        (None, 0, FEB_1_STEP - 1), (1, FEB_1_STEP, LIVE_STEPS - 1)]
+
+
+def test_studies(ui: httpx.Client, ui_stack: UiStack) -> None:
+    assert [s["study"] for s in ui.get("/api/studies").json()] == [STUDY]
+    body = ui.get(f"/api/studies/{STUDY}").json()
+    summary = next(t for t in body["tables"] if t["file"] == "summary.csv")
+    with (ui_stack.settings.data_dir / "reports" / STUDY / "summary.csv").open() as fh:
+        rows = list(csv.reader(fh))
+    assert [summary["header"], *summary["rows"]] == rows
+    assert set(body["figures"]) == {"monthly_metrics.png", "ware_boxen.png"}
+    png = ui.get(f"/api/studies/{STUDY}/files/ware_boxen.png")
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    assert png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert ui.get("/api/studies/nope").status_code == 404
+    assert ui.get(f"/api/studies/{STUDY}/files/..%2F..%2Fems-up.json").status_code in (404, 422)
+    assert ui.get(f"/api/studies/{STUDY}/files/nothing.png").status_code == 404
+    assert ui.get("/api/studies/bad%20name").status_code == 422
+
+
+def test_events_stream_the_runs(ui: httpx.Client, ui_stack: UiStack) -> None:
+    with ui.stream("GET", "/api/events", params={"limit": 1}) as r:
+        assert r.headers["content-type"].startswith("text/event-stream")
+        text = r.read().decode()
+    event, data = text.strip().split("\n")[:2]
+    assert event == "event: runs"
+    marks = json.loads(data.removeprefix("data: "))["runs"]
+    status = ui_stack.clients.datastore.run_status(RUN_LIVE)
+    assert marks[RUN_LIVE] == [RunStatus.running.value, status.last_step]

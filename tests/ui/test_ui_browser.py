@@ -1,0 +1,187 @@
+"""The operator's page in a real browser: headless Chromium driven by Playwright.
+
+Every view loads with no console error and plots data of the seeded run; a screenshot of each
+is saved — to ``$EMS_UI_SCREENSHOT_DIR`` when set (``docs/ui`` for the closing note), else to
+the test's tmp dir. The year's history view measures its time to first render.
+
+Needs the Debian package ``chromium`` (``/usr/bin/chromium``) and the ``playwright`` package
+(``pip install -e ".[ui-test]"``); skipped with the reason when either is missing. Playwright's
+own browser download (``playwright install``) is never used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from services.datastore.synthetic import synthetic_steps
+from shared.schemas.datastore import RunCreate
+
+from ui_stack import BUILDING, DATASET, RUN_LIVE, RUN_YEAR, YEAR_STEPS, UiStack  # isort: skip
+
+CHROMIUM = os.environ.get("EMS_UI_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+try:
+    from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright
+except ImportError:   # pragma: no cover - depends on the environment
+    sync_playwright = None
+
+pytestmark = [
+    pytest.mark.browser, pytest.mark.slow,
+    pytest.mark.skipif(sync_playwright is None,
+                       reason="the playwright package is not installed (pip install -e '.[ui-test]')"),
+    pytest.mark.skipif(not Path(CHROMIUM).is_file(),
+                       reason=f"no Chromium at {CHROMIUM} (apt-get install chromium)"),
+]
+
+VIEWS = ("now", "plan", "history", "models", "study")
+RENDER_TIMEOUT_MS = 60_000
+
+
+@pytest.fixture(scope="module")
+def shots(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = os.environ.get("EMS_UI_SCREENSHOT_DIR")
+    path = Path(out) if out else tmp_path_factory.mktemp("ui-screenshots")
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    assert sync_playwright is not None
+    with sync_playwright() as p:
+        # --no-sandbox: the tests may run as root (CI containers), where Chromium's sandbox
+        # cannot start; the page is our own.
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True,
+                              args=["--no-sandbox", "--disable-dev-shm-usage"])
+        yield b
+        b.close()
+
+
+class Watched:
+    """A page and every console error and uncaught exception it produced."""
+
+    def __init__(self, page: Page) -> None:
+        self.page = page
+        self.errors: list[str] = []
+        page.on("console", lambda m: self.errors.append(f"console: {m.text}")
+                if m.type == "error" else None)
+        page.on("pageerror", lambda e: self.errors.append(f"pageerror: {e}"))
+
+    def rendered(self, view: str) -> None:
+        self.page.wait_for_function(f"window.emsRender && window.emsRender.done[{view!r}]",
+                                    timeout=RENDER_TIMEOUT_MS)
+
+
+@pytest.fixture(scope="module")
+def context(browser: Browser, ui_stack: UiStack) -> Iterator[BrowserContext]:
+    """A logged-in browser context: the login form, posted with the token."""
+    ctx = browser.new_context(viewport={"width": 1400, "height": 900})
+    w = Watched(ctx.new_page())
+    w.page.goto(ui_stack.ui_url + "/")
+    w.page.wait_for_selector("#login:not([hidden])")
+    w.page.fill("#token", "not-the-token")
+    w.page.click("#login-form button")
+    w.page.wait_for_function("document.getElementById('login-error').textContent !== ''")
+    w.page.fill("#token", ui_stack.token)
+    w.page.click("#login-form button")
+    w.rendered("now")
+    assert w.page.is_hidden("#login")
+    # the refused login is the one error the browser may log (its 401)
+    assert all("401" in e for e in w.errors), w.errors
+    w.page.close()
+    yield ctx
+    ctx.close()
+
+
+def _charts(page: Page) -> list[dict[str, Any]]:
+    """Every uPlot chart on the page: its title, rows and finite values per series."""
+    return page.evaluate("""() => Object.values(state.charts).map((u) => ({
+        title: u.root.querySelector('.u-title')?.textContent || '',
+        rows: u.data[0].length,
+        values: u.data.slice(1).map((s) => (s || []).filter((v) => v !== null && Number.isFinite(v)).length),
+    }))""")
+
+
+@pytest.mark.parametrize("view", VIEWS)
+def test_every_view_renders_the_seeded_run(context: BrowserContext, ui_stack: UiStack,
+                                           shots: Path, view: str) -> None:
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#{view}")
+    w.rendered(view)
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    charts = _charts(w.page)
+    if view == "study":
+        sizes = w.page.evaluate("() => [...document.querySelectorAll('#study-body img')]"
+                                ".map((i) => i.naturalWidth)")
+        assert len(sizes) == 2 and all(s > 100 for s in sizes)
+        assert w.page.locator("#study-body table tr").count() > 10
+    else:
+        assert charts, f"{view}: no chart"
+        for c in charts:
+            assert c["rows"] > 0 and c["values"] and all(n > 0 for n in c["values"]), c
+    if view == "now":
+        assert w.page.text_content("#now-cycle .big") == f"step {ui_stack.clients.datastore.run_status(RUN_LIVE).last_step}"
+        assert w.page.locator("#now-zones tr").count() == 1 + BUILDING.n_zones
+    if view == "plan":
+        assert {c["rows"] for c in charts} == {BUILDING.ocp.horizon_steps,
+                                               BUILDING.ocp.horizon_steps + 1}
+    if view == "models":
+        assert "active → v1" in w.page.text_content("#models-list")
+    w.page.screenshot(path=str(shots / f"{view}.png"), full_page=True)
+    assert not w.errors, w.errors
+    w.page.close()
+
+
+def test_a_years_history_renders_downsampled(context: BrowserContext, ui_stack: UiStack,
+                                            shots: Path) -> None:
+    w = Watched(context.new_page())
+    t0 = time.perf_counter()
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_YEAR}#history")
+    w.rendered("history")
+    wall_s = time.perf_counter() - t0
+    info = w.page.evaluate("() => ({...window.emsRender.history, "
+                           "since_navigation_ms: window.emsRender.at.history})")
+    charts = _charts(w.page)
+    assert info["n_steps"] == YEAR_STEPS and 0 < info["rows"] <= 1000
+    assert all(c["rows"] == info["rows"] for c in charts) and len(charts) == 2
+    w.page.screenshot(path=str(shots / "history-year.png"), full_page=True)
+    assert not w.errors, w.errors
+    record = {"n_steps": info["n_steps"], "rows_drawn": info["rows"],
+              "bucket_steps": info["bucket_steps"],
+              "data_request_ms": round(info["data_ms"], 1),
+              "request_and_render_ms": round(info["total_ms"], 1),
+              "first_render_since_navigation_ms": round(info["since_navigation_ms"], 1),
+              "test_wall_s": round(wall_s, 3)}
+    (shots / "history-year-timing.json").write_text(json.dumps(record, indent=2) + "\n")
+    print("year history:", record)
+    assert info["since_navigation_ms"] < 15_000
+    w.page.close()
+
+
+def test_live_updates_without_reload(context: BrowserContext, ui_stack: UiStack) -> None:
+    """A step recorded while the page is open shows up without a reload (server-sent events)."""
+    run_id, first = "live-synthetic", 6
+    steps = synthetic_steps(first + 3, seed=11, horizon=None)
+    ds = ui_stack.clients.datastore
+    ds.create_run(RunCreate(run_id=run_id, scenario="S0", year=2023, dataset=DATASET,
+                            building_fingerprint=BUILDING.fingerprint(), code_version="synthetic"))
+    ds.write_steps(run_id, steps[:first])
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={run_id}#now")
+    w.rendered("now")
+    assert w.page.text_content("#now-cycle .big") == f"step {first - 1}"
+    w.page.wait_for_selector("#live.on")
+    ds.write_steps(run_id, steps[first:])
+    w.page.wait_for_function(
+        f"document.querySelector('#now-cycle .big').textContent === 'step {first + 2}'",
+        timeout=30_000)
+    assert w.page.evaluate("() => performance.getEntriesByType('navigation').length") == 1
+    assert not w.errors, w.errors
+    w.page.close()
