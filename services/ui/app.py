@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import hmac
+import importlib
 import json
 import logging
 import secrets
@@ -264,6 +265,8 @@ def create_app(settings: UiSettings | None = None, *, clients: UiClients | None 
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         owned = clients is None
         c = clients if clients is not None else _clients(settings)
+        # The history and "now" views read Parquet: import it now, not in the first request.
+        await run_in_threadpool(importlib.import_module, "pyarrow.parquet")
         app.state.backend = UiBackend(load_building(settings.building_file), c,
                                       settings.data_dir, settings.ui_history_points)
         try:

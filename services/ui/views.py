@@ -204,7 +204,7 @@ class UiBackend:
         """The 24-hour plan of a cycle (the last by default), re-solved by the controller.
 
         The controller keeps no plan beyond a cycle (its record holds the first move and ε̃ over
-        the horizon), and its OCP solve is deterministic (DESIGN §10 reproducibility): ``POST
+        the horizon), and its OCP solve is deterministic (issue 18, reproducible runs): ``POST
         /solve`` with the record's state, ε̃(n|k), month's peak and solver and the cycle's
         forecast gives the cycle's plan again. The forecast is the recorded boundary of steps
         k..k+N−1 when they are stored (the twin's forecast is perfect), else the live

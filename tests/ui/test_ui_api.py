@@ -234,3 +234,32 @@ def test_events_stream_the_runs(ui: httpx.Client, ui_stack: UiStack) -> None:
     marks = json.loads(data.removeprefix("data: "))["runs"]
     status = ui_stack.clients.datastore.run_status(RUN_LIVE)
     assert marks[RUN_LIVE] == [RunStatus.running.value, status.last_step]
+
+
+def test_plan_of_a_held_step_starts_from_the_predicted_state(ui: httpx.Client,
+                                                             ui_stack: UiStack) -> None:
+    """A held step acted on x̂(k|k−1), Ê(k|k−1) of the previous plan; a released one had none."""
+    from services.datastore.synthetic import synthetic_steps
+    from shared.schemas.datastore import RunCreate
+
+    run_id, held, released = "held-synthetic", 5, 7
+    steps = synthetic_steps(60, seed=5, horizon=BUILDING.ocp.horizon_steps)
+    steps[held] = steps[held].model_copy(update={
+        "cost_terms": {**steps[held].cost_terms, "state_not_good": 1.0, "held_since_step": 4.0},
+        "degraded": ["held_previous_plan: test"]})
+    steps[released] = steps[released].model_copy(update={
+        "solver_status": "released", "cost_terms": {"released": 1.0, "state_not_good": 1.0}})
+    ds = ui_stack.clients.datastore
+    ds.create_run(RunCreate(run_id=run_id, scenario="S0", year=2023, dataset="synthetic-seed42",
+                            building_fingerprint=BUILDING.fingerprint(), code_version="synthetic"))
+    ds.write_steps(run_id, steps)
+    body = ui.get("/api/plan", params={"run_id": run_id, "step": held}).json()
+    prev = steps[held - 1]
+    assert body["state_from"].startswith("held")
+    np.testing.assert_allclose(body["plan"]["theta_degc"][0], prev.x_hat_next_degc)
+    e_next = prev.e_bat_kwh + prev.p_bat_kw * BUILDING.ocp.ts_h   # the battery equation by hand
+    e_next = min(max(e_next, BUILDING.plant.e_bat_min_kwh), BUILDING.plant.e_bat_max_kwh)
+    assert body["plan"]["e_bat_kwh"][0] == pytest.approx(e_next)
+    assert body["recorded_degraded"] == ["held_previous_plan: test"]
+    r = ui.get("/api/plan", params={"run_id": run_id, "step": released})
+    assert r.status_code == 409 and "released" in r.json()["detail"]

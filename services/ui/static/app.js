@@ -74,7 +74,7 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
     title, width: chartWidth(container), height: opts.height || 260,
     scales: { x: { time: true } },
     axes: [{}, { label: yLabel, size: 60 }],
-    series: [{ label: "time (local)" }, ...series.map((s, i) => ({
+    series: [{ label: "time" }, ...series.map((s, i) => ({
       label: s.label, stroke: s.color || PALETTE[i % PALETTE.length], width: 1.2,
       dash: s.dash, paths: opts.stepped ? uPlot.paths.stepped({ align: 1 }) : undefined,
       spanGaps: false,
