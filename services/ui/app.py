@@ -24,17 +24,17 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import UTC, datetime
 from importlib import resources
-from pathlib import Path
-from typing import Annotated, Any
+from pathlib import Path as FilePath
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 
 from services.ui import UPLOT_VERSION
 from services.ui.settings import UiSettings
-from services.ui.views import HISTORY_GROUPS, UiBackend, UiClients
+from services.ui.views import HISTORY_GROUPS, STUDY_FILE, STUDY_NAME, UiBackend, UiClients
 from shared.building import load_building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
@@ -50,6 +50,12 @@ log = logging.getLogger("resems.ui")
 SESSION_COOKIE = "ems_ui_session"
 SESSION_CONTEXT = b"resems-ui-session|"
 RUN_ID = Annotated[str, Query(pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="run id")]
+StudyName = Annotated[str, Path(pattern=STUDY_NAME.pattern,
+                                description="a directory of <data dir>/reports")]
+StudyFile = Annotated[str, Path(pattern=STUDY_FILE.pattern,
+                                description="a figure, CSV, markdown or JSON file of it")]
+HistoryGroup = Literal["temperatures", "inputs", "residuals"]
+"""The history view's signal groups (``views.HISTORY_GROUPS``)."""
 SSE_HEARTBEAT_S = 15.0
 """A comment line this often keeps proxies from closing an idle event stream [s]."""
 
@@ -114,8 +120,8 @@ def _clients(settings: UiSettings) -> UiClients:
                      gateway=gateway)
 
 
-def _static_dir() -> Path:
-    return Path(str(resources.files("services.ui") / "static"))
+def _static_dir() -> FilePath:
+    return FilePath(str(resources.files("services.ui") / "static"))
 
 
 # --- routes ---------------------------------------------------------------------------------
@@ -175,7 +181,7 @@ def _api(settings: UiSettings) -> APIRouter:
            "buckets of consecutive steps and keeps each bucket's minimum and maximum: at "
            "most `points` rows (default EMS_UI_HISTORY_POINTS).")
     def history(ui: Backend, run_id: RUN_ID,
-                group: Annotated[str, Query(pattern=r"^[a-z]{1,32}$")] = "temperatures",
+                group: Annotated[HistoryGroup, Query()] = "temperatures",
                 start_utc: Annotated[AwareDatetime | None, Query()] = None,
                 end_utc: Annotated[AwareDatetime | None, Query()] = None,
                 points: Annotated[int | None, Query(ge=16, le=20_000)] = None
@@ -205,13 +211,13 @@ def _api(settings: UiSettings) -> APIRouter:
     @r.get("/studies/{study}", dependencies=[Reader], response_model=dict[str, Any],
            summary="one study's tables and figures",
            responses=problem_responses(401, 404))
-    def study(ui: Backend, study: str) -> dict[str, Any]:
+    def study(ui: Backend, study: StudyName) -> dict[str, Any]:
         return ui.study(study)
 
     @r.get("/studies/{study}/files/{name}", dependencies=[Reader],
            summary="a file of a study report (figure, CSV, markdown)",
            response_class=FileResponse, responses=problem_responses(401, 404))
-    def study_file(ui: Backend, study: str, name: str) -> FileResponse:
+    def study_file(ui: Backend, study: StudyName, name: StudyFile) -> FileResponse:
         return FileResponse(ui.study_file(study, name))
 
     @r.get("/events", dependencies=[Reader], summary="live updates (server-sent events)",
