@@ -158,7 +158,9 @@ def test_a_years_history_renders_downsampled(context: BrowserContext, ui_stack: 
               "data_request_ms": round(info["data_ms"], 1),
               "request_and_render_ms": round(info["total_ms"], 1),
               "first_render_since_navigation_ms": round(info["since_navigation_ms"], 1),
-              "test_wall_s": round(wall_s, 3)}
+              "test_wall_s": round(wall_s, 3),
+              # the machine's load when measured: timings scale with it on shared cores
+              "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
     (shots / "history-year-timing.json").write_text(json.dumps(record, indent=2) + "\n")
     print("year history:", record)
     assert info["since_navigation_ms"] < 15_000
