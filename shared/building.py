@@ -13,7 +13,7 @@ from enum import StrEnum
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Self
+from typing import Annotated, Any, Self
 
 import numpy as np
 import yaml
@@ -175,6 +175,10 @@ class Building(_Strict):
     ocp: OcpConfig
     twin: TwinConfig = TwinConfig()
     initial_state: InitialState
+    provenance: dict[str, Any] | None = None
+    """Where the parameters came from when they were identified from data (``ems identify``,
+    ``shared.identify``): source and hash of the data, periods, fit statistics, code version.
+    None for a hand-written description."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -259,7 +263,9 @@ class Building(_Strict):
 
     def fingerprint(self) -> str:
         """A short content hash: which description a run was made with."""
-        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
+        # A description without provenance hashes as it did before the field existed.
+        exclude = {"provenance"} if self.provenance is None else None
+        blob = json.dumps(self.model_dump(mode="json", exclude=exclude), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 

@@ -351,3 +351,6 @@ def register(app: typer.Typer) -> None:
     from services.orchestrator.run_cli import register as register_runs
 
     register_runs(app)
+    from services.orchestrator.identify_cli import register as register_identify
+
+    register_identify(app)
