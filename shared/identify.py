@@ -133,7 +133,7 @@ def series_from_frame(frame: pd.DataFrame, building: Building) -> Series:
     if frame.empty:
         raise InvalidInput("identification data has no rows")
     try:
-        times = pd.to_datetime(frame["time_utc"], utc=True)
+        times = pd.to_datetime(frame["time_utc"], utc=True, format="ISO8601")
     except (ValueError, TypeError) as exc:
         raise InvalidInput(f"time_utc: not ISO 8601 times ({exc})") from None
     if times.isna().any():

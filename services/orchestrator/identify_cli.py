@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from services.orchestrator.settings import OrchestratorSettings
@@ -38,8 +39,7 @@ BUILDINGS_DIR = "buildings"
 """Identified descriptions go to ``<data dir>/buildings/``."""
 MILLI = 1e3
 
-app = typer.Typer(help="Identify the gray-box model's parameters from data (issue 17).",
-                  invoke_without_command=True, no_args_is_help=False)
+app = typer.Typer(invoke_without_command=True)
 
 DataDir = Annotated[
     Path | None, typer.Option("--data-dir", help="data directory (default: EMS_DATA_DIR or ./var)")
@@ -109,9 +109,9 @@ def validation_table(result: Identification) -> Table:
     """Per zone: one-step and H-step validation RMSE, nominal against identified [mK]."""
     val = result.validation
     h = val.horizon
-    table = Table(title=f"validation RMSE [mK], {val.period.start_utc:%Y-%m-%d %H:%M} – "
-                        f"{val.period.end_utc:%Y-%m-%d %H:%M} UTC ({val.transitions} steps, "
-                        f"{val.windows} {h}-step windows)")
+    table = Table(title=escape(f"validation RMSE [mK], {val.period.start_utc:%Y-%m-%d %H:%M} – "
+                               f"{val.period.end_utc:%Y-%m-%d %H:%M} UTC ({val.transitions} "
+                               f"steps, {val.windows} {h}-step windows)"))
     table.add_column("zone")
     for col in ("1-step nominal", "1-step identified", f"{h}-step nominal",
                 f"{h}-step identified"):
@@ -139,7 +139,7 @@ def parameter_table(result: Identification) -> Table:
                       ("ratio", "right"), ("", "left")):
         table.add_column(col, justify=just)  # type: ignore[arg-type]
     for name, p in result.parameters_json().items():
-        table.add_row(name, f"{p['nominal']:g}", f"{p['identified']:g}", f"{p['ratio']:.3f}",
+        table.add_row(escape(name), f"{p['nominal']:g}", f"{p['identified']:g}", f"{p['ratio']:.3f}",
                       "at bound" if p["at_bound"] else "")
     return table
 
