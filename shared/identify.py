@@ -231,7 +231,7 @@ def _matrix(frame: pd.DataFrame, prefix: str, width: int) -> np.ndarray:
     cols = zone_columns(prefix, width)
     if not all(c in frame.columns for c in cols):
         return np.full((len(frame), width), np.nan)
-    return frame[cols].to_numpy(float)
+    return frame[cols].to_numpy(float, copy=True)   # Arrow-backed reads are read-only
 
 
 def _cost_flag(value: Any, key: str) -> bool:
@@ -248,6 +248,14 @@ def _has_flag(value: Any, flag: str) -> bool:
         return False
     items = value.split(";") if isinstance(value, str) else list(value)
     return any(str(item).split(":", 1)[0].strip() == flag for item in items)
+
+
+def write_csv(frame: pd.DataFrame, path: Any) -> None:
+    """An identification frame as CSV: ISO 8601 times, floats to full precision, empty where
+    missing (what :func:`read_csv` reads back to the same numbers)."""
+    out = frame.assign(time_utc=pd.to_datetime(frame["time_utc"], utc=True).map(
+        lambda t: t.isoformat()))
+    out.to_csv(path, index=False, float_format="%.17g")
 
 
 def read_csv(path: Any, building: Building) -> Series:

@@ -170,10 +170,12 @@ def identify(
     datastore_url: DatastoreUrl = None,
     data_dir: DataDir = None,
 ) -> None:
-    """Fit C, H_air, H_ground, β and the server heat of the gray-box model (DESIGN §2.2) on
-    training weeks; validate one-step and 48-step errors per zone on held-out weeks; write a new
-    building description with its provenance. `ems identify export-csv RUN` exports a run in
-    the CSV format."""
+    """Fit the gray-box model's parameters to a run's or a CSV's data.
+
+    Fits C, H_air, H_ground, β and the server heat (DESIGN §2.2) on training weeks, validates
+    one-step and 48-step errors per zone on held-out weeks, and writes a new building
+    description with its provenance. `ems identify export-csv RUN` exports a run in the CSV
+    format (docs/identification.md)."""
     if ctx.invoked_subcommand is not None:
         return
     from shared import identify as ident
@@ -235,6 +237,7 @@ def export_csv(
     """Write a run's data as an identification CSV (docs/identification.md): what
     `ems identify --csv` reads, and what a real building's export should look like."""
     from shared.building import load_building
+    from shared.identify import write_csv
 
     settings = _settings(data_dir)
     try:
@@ -245,8 +248,7 @@ def export_csv(
         raise _fail(exc) from None
     path = out or settings.data_dir / "identification" / f"{run}.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
-    frame = frame.assign(time_utc=frame["time_utc"].map(lambda t: t.isoformat()))
-    frame.to_csv(path, index=False)
+    write_csv(frame, path)
     Console().print(f"{len(frame)} rows of run {run}: {path}", highlight=False)
 
 
