@@ -38,7 +38,7 @@ import hashlib
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 from zoneinfo import ZoneInfo
@@ -480,7 +480,6 @@ class Identification:
     data_sha256: str
     horizon: int
     stride: int
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def parameters_json(self) -> dict[str, dict[str, Any]]:
         out = {}
@@ -515,7 +514,6 @@ class Identification:
                           for z in val.zones},
                 "weighted": val.weighted(self.nominal.metric_weights),
             },
-            **self.extra,
         }
 
 

@@ -36,7 +36,7 @@ from shared.identify import (
 from shared.schemas.datastore import RunCreate, StepRecord
 
 sys.path.insert(0, str(Path(__file__).parents[2] / "unit" / "identify"))
-from identify_synthetic import START_UTC, make_frame  # noqa: E402
+from identify_synthetic import START_UTC, make_frame
 
 N_STEPS = 12 * 48
 WARMUP_STEPS = 48

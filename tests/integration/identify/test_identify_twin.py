@@ -4,8 +4,6 @@ least as well as the nominal ones, one step and 48 steps ahead (issue 17)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 import pytest
