@@ -221,6 +221,12 @@ def identify(
     for st in result.stages:
         console.print(f"{st.name}: {st.nfev} evaluations, training RMSE {MILLI * st.rmse_k:.1f} "
                       f"mK, {st.message}", highlight=False)
+    at_bound = [n for n, p in result.parameters_json().items() if p["at_bound"]]
+    if at_bound:
+        console.print(f"[yellow]{len(at_bound)} of {len(result.params)} parameters at a bound[/]"
+                      ": the data do not pin them within the bounds, or they absorb what the "
+                      "model lacks (closed-loop data, unmodelled gains: docs/identification.md)",
+                      highlight=False)
     console.print(f"building description: {path}  (version {identified.version}; "
                   f"EMS_BUILDING_FILE={path} loads it)", highlight=False)
 
