@@ -5,7 +5,7 @@ is saved — to ``$EMS_UI_SCREENSHOT_DIR`` when set (``docs/ui`` for the closing
 the test's tmp dir. The year's history view measures its time to first render.
 
 Needs the Debian package ``chromium`` (``/usr/bin/chromium``) and the ``playwright`` package
-(``pip install -e ".[ui-test]"``); skipped with the reason when either is missing. Playwright's
+(in ``.[test]``); skipped with the reason when either is missing. Playwright's
 own browser download (``playwright install``) is never used.
 """
 
@@ -35,7 +35,7 @@ except ImportError:   # pragma: no cover - depends on the environment
 pytestmark = [
     pytest.mark.browser, pytest.mark.slow,
     pytest.mark.skipif(sync_playwright is None,
-                       reason="the playwright package is not installed (pip install -e '.[ui-test]')"),
+                       reason="the playwright package is not installed (pip install -e '.[test]')"),
     pytest.mark.skipif(not Path(CHROMIUM).is_file(),
                        reason=f"no Chromium at {CHROMIUM} (apt-get install chromium)"),
 ]
