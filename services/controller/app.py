@@ -8,14 +8,25 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
 from typing import Any
 
 from fastapi import APIRouter, FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
+from services.controller.adapters import EstimatorAdapter, GatewayAdapter, RecorderAdapter
+from services.controller.cycle import Controller
 from services.controller.ocp import SOLVER_OPTIONS, available_solvers
+from services.controller.ports import Estimator, Gateway, Recorder
+from services.controller.scheduler import CycleScheduler
 from services.controller.settings import ControllerSettings
-from shared.building import load_building
+from services.controller.solving import OcpPool, solve_request
+from shared.building import Building, load_building
+from shared.clients.base import ServiceClient
+from shared.clients.datastore import DatastoreClient
+from shared.clients.estimator import EstimatorClient
+from shared.clients.twin import TwinClient
+from shared.clock import ClockSettings
 from shared.schemas.controller import CycleRequest, CycleResult, SolveRequest, SolveResult
 from shared.service import create_service_app, problem_responses
 
@@ -29,44 +40,51 @@ DESCRIPTION = """Model predictive controller of resEMS.
 """
 
 
-def create_app(settings: ControllerSettings | None = None, *, ports: Any | None = None) -> FastAPI:
-    """The controller app. ``ports`` (tests): an object with ``gateway``, ``estimator`` and
-    ``recorder`` attributes used instead of the HTTP clients."""
+@dataclass
+class ControllerPorts:
+    """What the controller is wired with: its building and the three services it talks to.
+
+    :meth:`from_settings` builds the real ones (HTTP clients); tests build fakes.
+    ``clients`` are the ones the app owns: ``/ready`` probes them, shutdown closes them.
+    """
+
+    building: Building
+    gateway: Gateway
+    estimator: Estimator | None   # None: no estimator, ε̃ = 0 (flagged in every record)
+    recorder: Recorder
+    clients: list[ServiceClient] = field(default_factory=list)
+
+    @classmethod
+    def from_settings(cls, settings: ControllerSettings) -> ControllerPorts:
+        token, timeout = settings.api_token, settings.http_timeout_s
+        gateway = TwinClient(settings.gateway_url or settings.twin_url, token=token,
+                             timeout_s=timeout)
+        estimator = EstimatorClient(settings.estimator_url, token=token, timeout_s=timeout)
+        datastore = DatastoreClient(settings.datastore_url, token=token, timeout_s=timeout)
+        return cls(building=load_building(settings.building_file),
+                   gateway=GatewayAdapter(gateway), estimator=EstimatorAdapter(estimator),
+                   recorder=RecorderAdapter(datastore), clients=[gateway, estimator, datastore])
+
+
+def create_app(settings: ControllerSettings | None = None, *,
+               ports: ControllerPorts | None = None) -> FastAPI:
+    """The controller app: settings in, ports built (or given), app returned."""
     settings = settings or ControllerSettings()
+    ports = ports or ControllerPorts.from_settings(settings)
+    pool = OcpPool(ports.building)
+    controller = Controller(
+        ports.building, ports.gateway, ports.estimator, ports.recorder, pool=pool,
+        solver=settings.solver, time_limit_s=settings.solver_time_limit_s,
+        horizon_steps=settings.horizon_steps, hold_lease_cycles=settings.hold_lease_cycles,
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        from services.controller.adapters import build_adapters
-        from services.controller.cycle import Controller
-        from services.controller.solving import OcpPool
-
-        building = load_building(settings.building_file)
-        pool = OcpPool(building)
-        adapters = None
-        if ports is None:
-            adapters = build_adapters(settings)
-            gateway, estimator, recorder = adapters.gateway, adapters.estimator, adapters.recorder
-            app.state.missing_clients = adapters.missing
-        else:
-            gateway, estimator, recorder = ports.gateway, ports.estimator, ports.recorder
-            app.state.missing_clients = {}
-        controller = Controller(
-            building, gateway, estimator, recorder, pool=pool, solver=settings.solver,
-            time_limit_s=settings.solver_time_limit_s, horizon_steps=settings.horizon_steps,
-            hold_lease_cycles=settings.hold_lease_cycles,
-        )
         if settings.solver.upper() in available_solvers():
             pool.warm(controller.horizon, settings.solver.upper())
-        app.state.building = building
-        app.state.pool = pool
-        app.state.controller = controller
-        app.state.adapters = adapters
         scheduler = None
         if (settings.schedule_enabled and settings.gateway_url and settings.schedule_run_id
                 and settings.schedule_start_utc is not None):
-            from services.controller.scheduler import CycleScheduler
-            from shared.clock import ClockSettings
-
             scheduler = CycleScheduler(
                 controller, run_id=settings.schedule_run_id,
                 simulation_id=settings.schedule_simulation_id,
@@ -81,23 +99,21 @@ def create_app(settings: ControllerSettings | None = None, *, ports: Any | None 
         finally:
             if scheduler is not None:
                 scheduler.stop()
-            for client in adapters.clients if adapters else []:
+            for client in ports.clients:
                 client.close()
 
     async def ready_check(app: FastAPI) -> dict[str, bool]:
-        checks = {"ocp": hasattr(app.state, "pool"),
-                  "default_solver": settings.solver.upper() in available_solvers()}
-        for name in app.state.missing_clients if hasattr(app.state, "missing_clients") else {}:
-            checks[name] = False
-        adapters = getattr(app.state, "adapters", None)
-        if adapters is not None:
-            for client in adapters.clients:
-                checks[client.service] = await run_in_threadpool(client.is_ready)
+        checks = {"default_solver": settings.solver.upper() in available_solvers()}
+        for client in ports.clients:
+            checks[client.service] = await run_in_threadpool(client.is_ready)
         return checks
 
     app = create_service_app(service="controller", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready_check,
                              dependency_unavailable=True)
+    app.state.building = ports.building
+    app.state.pool = pool
+    app.state.controller = controller
     app.include_router(_router(settings))
     return app
 
@@ -115,8 +131,6 @@ def _router(settings: ControllerSettings) -> APIRouter:
         "battery energy outside its limits, unknown solver) answers 422.",
     )
     def solve(req: SolveRequest, request: Request) -> SolveResult:
-        from services.controller.solving import solve_request
-
         return solve_request(request.app.state.pool, req, default_solver=settings.solver,
                              time_limit_s=settings.solver_time_limit_s)
 

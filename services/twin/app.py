@@ -1,9 +1,9 @@
 """The twin service: the building gateway API (DESIGN §7) in front of a simulated building.
 
-``create_app(settings)`` wires the engine (the C twin FMU, a user FMU through a mapping file,
-or the fake twin) and the boundary source (the data-set store) into a
-:class:`~services.twin.simulations.SimulationManager`. Nothing is built at import time; the
-manager is built on first use and closed at shutdown.
+``create_app(settings, ports=None)`` wires its :class:`TwinPorts` — the engine (the C twin
+FMU, a user FMU through a mapping file, or the fake twin) and the boundary source (the
+data-set store) — into a :class:`~services.twin.simulations.SimulationManager`. Nothing is
+built at import time; the manager is built at start-up and closed at shutdown.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
@@ -19,6 +20,9 @@ from fastapi import Path as PathParam
 
 from services.twin.boundary import BoundarySource, StoreBoundarySource
 from services.twin.engine import EngineFactory
+from services.twin.fake import fake_engine_factory
+from services.twin.fmu_model import FmuEngineFactory
+from services.twin.mapped_fmu import MappedFmuFactory
 from services.twin.points import points as gateway_points
 from services.twin.settings import TwinSettings
 from services.twin.simulations import SimulationManager
@@ -51,43 +55,56 @@ time); simulations run on the `simulated` clock (see `shared/schemas/gateway.py`
 """
 
 
+@dataclass(frozen=True)
+class TwinPorts:
+    """What the twin is wired with: the building, the engine behind it and the boundary data.
+
+    :meth:`from_settings` builds them from the settings (``twin_engine``, ``twin_fmu_path``,
+    the data directory); a test replaces any of them there.
+    """
+
+    building: Building
+    engine_factory: EngineFactory
+    engine_kind: str   # "fmu", "mapped-fmu", "fake" or a test's own
+    boundary_source: BoundarySource
+
+    @classmethod
+    def from_settings(cls, settings: TwinSettings, *, building: Building | None = None,
+                      engine_factory: EngineFactory | None = None, engine_kind: str = "custom",
+                      boundary_source: BoundarySource | None = None) -> TwinPorts:
+        b = building or load_building(settings.building_file)
+        if engine_factory is None:
+            engine_factory, engine_kind = _engine_factory(settings, b)
+        return cls(building=b, engine_factory=engine_factory, engine_kind=engine_kind,
+                   boundary_source=boundary_source or StoreBoundarySource(
+                       Path(settings.data_dir).resolve(), b))
+
+
 def _engine_factory(settings: TwinSettings, building: Building) -> tuple[EngineFactory, str]:
     if settings.twin_engine == "fake":
-        from services.twin.fake import fake_engine_factory
-
         return fake_engine_factory, "fake"
     if settings.twin_fmu_path is not None:
-        from services.twin.mapped_fmu import MappedFmuFactory
-
         return MappedFmuFactory.from_files(settings.twin_fmu_path, settings.twin_fmu_mapping_file,
                                            building, settings.data_dir), "mapped-fmu"
-    from services.twin.fmu_model import FmuEngineFactory
-
     return FmuEngineFactory(settings.fmu_cache_dir), "fmu"
 
 
-def create_app(settings: TwinSettings | None = None, *, engine_factory: EngineFactory | None = None,
-               engine_kind: str | None = None, boundary_source: BoundarySource | None = None,
-               building: Building | None = None) -> FastAPI:
-    """The twin app. Tests may inject an engine factory, a boundary source and a building."""
+def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None = None) -> FastAPI:
+    """The twin app: settings in, ports built (or given), app returned."""
     settings = settings or TwinSettings()
     # absolute paths: fmpy briefly changes the working directory while it loads an FMU library,
     # and a relative data_dir read by another thread at that moment would point elsewhere
     settings = settings.model_copy(update={"data_dir": Path(settings.data_dir).resolve()})
+    wired = ports or TwinPorts.from_settings(settings)
     lock = threading.Lock()
     holder: dict[str, SimulationManager] = {}
 
     def manager() -> SimulationManager:
         with lock:
             if "m" not in holder:
-                b = building or load_building(settings.building_file)
-                if engine_factory is not None:
-                    factory, kind = engine_factory, engine_kind or "custom"
-                else:
-                    factory, kind = _engine_factory(settings, b)
-                source = boundary_source or StoreBoundarySource(settings.data_dir, b)
                 holder["m"] = SimulationManager(
-                    b, factory, source, engine_kind=kind,
+                    wired.building, wired.engine_factory, wired.boundary_source,
+                    engine_kind=wired.engine_kind,
                     chunk_steps=settings.twin_boundary_chunk_steps,
                     max_simulations=settings.twin_max_simulations,
                     max_horizon=settings.twin_max_horizon_steps)

@@ -29,7 +29,7 @@ import pytest
 import yaml
 from fastapi.testclient import TestClient
 
-from services.twin.app import create_app
+from services.twin.app import TwinPorts, create_app
 from services.twin.fmu_model import assemble_fmu
 from services.twin.settings import TwinSettings
 from services.twin.synthetic import SyntheticBoundarySource, synthetic_frame
@@ -147,7 +147,8 @@ def backend(request, building, tmp_path_factory) -> Iterator[Backend]:
                                 twin_fmu_mapping_file=mapping)
     else:
         settings = TwinSettings(data_dir=data_dir, twin_engine=request.param)
-    app = create_app(settings, boundary_source=SyntheticBoundarySource(building, seed=5))
+    app = create_app(settings, ports=TwinPorts.from_settings(
+        settings, boundary_source=SyntheticBoundarySource(building, seed=5)))
     with TestClient(app) as http:
         yield Backend(request.param, TwinClient(http=http))
 
@@ -366,8 +367,8 @@ def test_snapshot_restore_and_resume(client, building, simulation_only):
 def test_advancing_past_the_end_of_the_data_set_is_409(building, tmp_path):
     end = START + pd.Timedelta(hours=2)  # four steps of data
     source = SyntheticBoundarySource(building, seed=5, end_utc=end)
-    app = create_app(TwinSettings(data_dir=tmp_path, twin_engine="fake", twin_boundary_chunk_steps=2),
-                     boundary_source=source)
+    settings = TwinSettings(data_dir=tmp_path, twin_engine="fake", twin_boundary_chunk_steps=2)
+    app = create_app(settings, ports=TwinPorts.from_settings(settings, boundary_source=source))
     with TestClient(app) as http:
         client = TwinClient(http=http)
         sim = _create(client)
@@ -383,8 +384,9 @@ def test_advancing_past_the_end_of_the_data_set_is_409(building, tmp_path):
 
 
 def test_writes_need_the_token_when_one_is_set(building, tmp_path):
-    app = create_app(TwinSettings(data_dir=tmp_path, twin_engine="fake", api_token="s3cret"),
-                     boundary_source=SyntheticBoundarySource(building))
+    settings = TwinSettings(data_dir=tmp_path, twin_engine="fake", api_token="s3cret")
+    app = create_app(settings, ports=TwinPorts.from_settings(
+        settings, boundary_source=SyntheticBoundarySource(building)))
     with TestClient(app) as http:
         assert http.post("/simulations", json={}).status_code == 401
         client = TwinClient(http=http, token="s3cret")

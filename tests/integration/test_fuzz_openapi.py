@@ -19,7 +19,6 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -30,6 +29,7 @@ from schemathesis.engine import events, from_schema
 from schemathesis.python import asgi
 
 from services.controller.adapters import EstimatorAdapter, GatewayAdapter, RecorderAdapter
+from services.controller.app import ControllerPorts
 from services.controller.app import create_app as controller_app
 from services.controller.settings import ControllerSettings
 from services.datastore.app import create_app as datastore_app
@@ -38,6 +38,7 @@ from services.estimator.app import create_app as estimator_app
 from services.estimator.settings import EstimatorSettings
 from services.twin.app import create_app as twin_app
 from services.twin.settings import TwinSettings
+from shared.building import load_building
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
@@ -191,11 +192,12 @@ def _estimator(data_dir: Path, datastore: TestClient) -> FastAPI:
 
 
 @pytest.fixture(scope="module")
-def peers(data_dir: Path, datastore_client: TestClient) -> Iterator[SimpleNamespace]:
+def peers(data_dir: Path, datastore_client: TestClient) -> Iterator[ControllerPorts]:
     """The controller's real neighbours, in-process."""
     with TestClient(_twin(data_dir)) as twin, \
             TestClient(_estimator(data_dir, datastore_client)) as est:
-        yield SimpleNamespace(
+        yield ControllerPorts(
+            building=load_building(),
             gateway=GatewayAdapter(TwinClient(http=twin, token=TOKEN)),
             estimator=EstimatorAdapter(EstimatorClient(http=est, token=TOKEN)),
             recorder=RecorderAdapter(DatastoreClient(http=datastore_client, token=TOKEN)))
@@ -226,7 +228,7 @@ def test_fuzz_twin(data_dir: Path) -> None:
     _check(fuzz("twin", _twin(data_dir)))
 
 
-def test_fuzz_controller(data_dir: Path, peers: SimpleNamespace) -> None:
+def test_fuzz_controller(data_dir: Path, peers: ControllerPorts) -> None:
     app = controller_app(ControllerSettings(data_dir=data_dir / "ctl", api_token=TOKEN),
                          ports=peers)
     _check(fuzz("controller", app))

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 from itertools import pairwise
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from services.controller.adapters import GatewayAdapter, RecorderAdapter
-from services.controller.app import create_app
+from services.controller.app import ControllerPorts, create_app
 from services.controller.settings import ControllerSettings
 from services.datastore.app import create_app as create_datastore
 from services.datastore.settings import DatastoreSettings
@@ -40,8 +39,8 @@ def stack(tmp_path_factory):
         run = ds.create_run(RunCreate(run_id="ctl-it", scenario="S0", year=2023,
                                       dataset="synthetic-seed42", building_fingerprint="x",
                                       code_version="test"))
-        ports = SimpleNamespace(gateway=GatewayAdapter(twin), estimator=None,
-                                recorder=RecorderAdapter(ds))
+        ports = ControllerPorts(building=load_building(), gateway=GatewayAdapter(twin),
+                                estimator=None, recorder=RecorderAdapter(ds))
         with TestClient(create_app(ControllerSettings(horizon_steps=12), ports=ports)) as tc:
             yield twin, ds, ControllerClient(http=tc), sim.id, run.run_id
 

@@ -107,8 +107,6 @@ def test_no_binary_for_this_platform(tmp_path, building, twin_fmu):
 
 
 def test_service_refuses_a_bad_user_fmu_at_start(tmp_path, building, twin_fmu):
-    from fastapi.testclient import TestClient
-
     from services.twin.app import create_app
     from services.twin.settings import TwinSettings
 
@@ -116,7 +114,6 @@ def test_service_refuses_a_bad_user_fmu_at_start(tmp_path, building, twin_fmu):
     mapping["inputs"]["p_chp_kw"]["variable"] = "P_CHP"
     mp = tmp_path / "bad.yaml"
     mp.write_text(yaml.safe_dump(mapping))
-    app = create_app(TwinSettings(data_dir=tmp_path, twin_fmu_path=twin_fmu.fmu_path,
-                                  twin_fmu_mapping_file=mp))
-    with pytest.raises(InvalidInput, match="P_CHP"), TestClient(app):
-        pass
+    with pytest.raises(InvalidInput, match="P_CHP"):   # while the app is wired, before serving
+        create_app(TwinSettings(data_dir=tmp_path, twin_fmu_path=twin_fmu.fmu_path,
+                                twin_fmu_mapping_file=mp))

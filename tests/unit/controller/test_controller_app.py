@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from services.controller.app import create_app
+from services.controller.app import ControllerPorts, create_app
 from services.controller.fakes import FakeEstimator, FakeGateway, FakeRecorder
 from services.controller.settings import ControllerSettings
 from shared.building import load_building
@@ -22,8 +20,8 @@ N = 6
 @pytest.fixture(scope="module")
 def env():
     b = load_building()
-    ports = SimpleNamespace(gateway=FakeGateway(b), estimator=FakeEstimator(np.zeros(9)),
-                            recorder=FakeRecorder())
+    ports = ControllerPorts(building=b, gateway=FakeGateway(b),
+                            estimator=FakeEstimator(np.zeros(9)), recorder=FakeRecorder())
     ports.recorder.add_run("r1")
     app = create_app(ControllerSettings(horizon_steps=N), ports=ports)
     with TestClient(app) as tc:

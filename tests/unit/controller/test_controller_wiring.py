@@ -18,7 +18,7 @@ def test_unreachable_dependencies() -> None:
         ready = tc.get("/ready")
         assert ready.status_code == 503
         checks = ready.json()["checks"]
-        assert checks["ocp"] and checks["default_solver"]
+        assert checks["default_solver"]
         assert checks["datastore"] is False and checks["twin"] is False
         solved = tc.post("/solve", json={"theta_degc": [21.0] * 9, "e_bat_kwh": 50.0,
                                          "theta_air_degc": [3.0] * 4, "p_dem_kw": [-250.0] * 4,

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from fastapi.testclient import TestClient
 
-from services.twin.app import create_app
+from services.twin.app import TwinPorts, create_app
 from services.twin.settings import TwinSettings
 from services.twin.synthetic import SyntheticBoundarySource, synthetic_frame
 from shared.building import Building, load_building
@@ -34,7 +34,8 @@ def building() -> Building:
 
 def test_dataset_forecast_equals_the_twins(building, tmp_path):
     source = SyntheticBoundarySource(building, seed=7)
-    app = create_app(TwinSettings(data_dir=tmp_path, twin_engine="fake"), boundary_source=source)
+    settings = TwinSettings(data_dir=tmp_path, twin_engine="fake")
+    app = create_app(settings, ports=TwinPorts.from_settings(settings, boundary_source=source))
     provider = DatasetForecast(tmp_path, "synthetic", building, source=source)
     with TestClient(app) as http:
         twin = TwinClient(http=http)
