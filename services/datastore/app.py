@@ -12,6 +12,7 @@ import json
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -31,7 +32,7 @@ from services.datastore.db import Database
 from services.datastore.rules import RecordRules
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
-from shared.building import load_building
+from shared.building import Building, load_building
 from shared.errors import ErrorCode, InvalidInput
 from shared.schemas.base import AwareDatetime
 from shared.schemas.datastore import (
@@ -270,10 +271,24 @@ def store_settings(request: Request) -> DatastoreSettings:
     return request.app.state.settings
 
 
-def create_app(settings: DatastoreSettings | None = None) -> FastAPI:
-    settings = settings or DatastoreSettings()
+@dataclass(frozen=True)
+class DatastorePorts:
+    """What the datastore is wired with: the building whose records it keeps (their bounds,
+    the step and the time zone). The database itself is opened at start-up from the
+    settings' URL and closed at shutdown."""
 
-    building = load_building(settings.building_file)
+    building: Building
+
+    @classmethod
+    def from_settings(cls, settings: DatastoreSettings) -> DatastorePorts:
+        return cls(building=load_building(settings.building_file))
+
+
+def create_app(settings: DatastoreSettings | None = None, *,
+               ports: DatastorePorts | None = None) -> FastAPI:
+    """The datastore app: settings in, ports built (or given), app returned."""
+    settings = settings or DatastoreSettings()
+    building = (ports or DatastorePorts.from_settings(settings)).building
     rules = RecordRules.from_building(building)
 
     @asynccontextmanager

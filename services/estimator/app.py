@@ -13,15 +13,19 @@ import logging
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, Response, status
+from starlette.concurrency import run_in_threadpool
 
 from services.estimator.core import EstimatorService
 from services.estimator.registry import ArtifactStore, Registry, make_engine
 from services.estimator.settings import EstimatorSettings
 from services.estimator.sources import TrainingSource
-from shared.building import load_building
+from shared.building import Building, load_building
+from shared.clients.base import ServiceClient
+from shared.clients.datastore import DatastoreClient
 from shared.schemas.estimator import (
     ALIAS_PATTERN,
     MODEL_NAME_PATTERN,
@@ -134,34 +138,39 @@ async def predict(body: PredictRequest, svc: Svc) -> Response:
                     headers={"Server-Timing": f"predict;dur={took_ms:.3f}"})
 
 
-def _default_source(settings: EstimatorSettings) -> tuple[TrainingSource | None, object]:
-    """The datastore client, imported lazily (it lives in another area of the code)."""
-    try:
-        from shared.clients.datastore import DatastoreClient
-    except ImportError as exc:
-        log.warning("no datastore client available (%s); training answers 503", exc)
-        return None, None
-    client = DatastoreClient(settings.datastore_url, token=settings.api_token,
-                             timeout_s=settings.http_timeout_s)
-    return client, client
+@dataclass
+class EstimatorPorts:
+    """What the estimator is wired with: its building and where training data come from.
+
+    :meth:`from_settings` builds the datastore client (owned: ``/ready`` probes it and
+    shutdown closes it); tests give an in-memory or in-process source.
+    """
+
+    building: Building
+    training_source: TrainingSource
+    clients: list[ServiceClient] = field(default_factory=list)
+
+    @classmethod
+    def from_settings(cls, settings: EstimatorSettings) -> EstimatorPorts:
+        client = DatastoreClient(settings.datastore_url, token=settings.api_token,
+                                 timeout_s=settings.http_timeout_s)
+        return cls(building=load_building(settings.building_file), training_source=client,
+                   clients=[client])
 
 
 def create_app(settings: EstimatorSettings | None = None, *,
-               training_source: TrainingSource | None = None) -> FastAPI:
-    """The estimator app; ``training_source`` replaces the datastore client (tests)."""
+               ports: EstimatorPorts | None = None) -> FastAPI:
+    """The estimator app: settings in, ports built (or given), app returned."""
     settings = settings or EstimatorSettings()
+    wired = ports or EstimatorPorts.from_settings(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         engine = make_engine(settings.registry_url)
-        owned = None
-        source = training_source
-        if source is None:
-            source, owned = _default_source(settings)
         app.state.estimator = EstimatorService(
             registry=Registry(engine), artifacts=ArtifactStore(settings.artifact_dir),
-            source=source, building=load_building(settings.building_file),
+            source=wired.training_source, building=wired.building,
             nthread=settings.estimator_nthread, cache_size=settings.estimator_cache_size,
             max_predict_rows=settings.estimator_max_predict_rows,
             alias_ttl_s=settings.estimator_alias_ttl_s,
@@ -169,9 +178,8 @@ def create_app(settings: EstimatorSettings | None = None, *,
         try:
             yield
         finally:
-            close = getattr(owned, "close", None)
-            if close is not None:
-                close()
+            for client in wired.clients:
+                client.close()
             engine.dispose()
 
     async def ready(app: FastAPI) -> dict[str, bool]:
@@ -182,8 +190,8 @@ def create_app(settings: EstimatorSettings | None = None, *,
         except Exception:  # readiness reports, it does not raise
             log.exception("registry not reachable")
             checks["registry"] = False
-        is_ready = getattr(svc.source, "is_ready", None)
-        checks["training_source"] = svc.source is not None and (is_ready() if is_ready else True)
+        checks["training_source"] = all(
+            [await run_in_threadpool(client.is_ready) for client in wired.clients])
         return checks
 
     app = create_service_app(

@@ -34,6 +34,7 @@ from fastapi import Path as PathParam
 from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
+from services.gateway.audit import DatastoreAudit
 from services.gateway.drivers import Driver, make_driver
 from services.gateway.mapping import (
     GatewayMapping,
@@ -353,66 +354,77 @@ class BuildingGateway:
         return out
 
 
-def _load(settings: GatewaySettings, building: Building | None) -> tuple[GatewayMapping,
-                                                                           Building]:
-    b = building or load_building(settings.building_file)
-    if settings.gateway_mapping_file is None:
-        raise MappingError(["EMS_GATEWAY_MAPPING_FILE is not set: the gateway needs the "
-                            "point-mapping file of its site (examples: "
-                            "shared/data/gateway-points.modbus.yaml, …opcua.yaml)"], "gateway")
-    mapping = load_mapping(settings.gateway_mapping_file, b)
-    if settings.gateway_control_cycle_s is not None:
-        mapping = mapping.model_copy(update={"control_cycle_s": settings.gateway_control_cycle_s})
-    return mapping, b
+@dataclass(frozen=True)
+class GatewayPorts:
+    """What the gateway is wired with: the site's point mapping and building, its clock, the
+    forecast provider, one field driver per device, and audit sinks beside the in-memory one
+    (the datastore's is added at start-up when ``gateway_audit_to_datastore``).
+
+    :meth:`from_settings` builds them from the settings; a test replaces any of them there.
+    """
+
+    mapping: GatewayMapping
+    building: Building
+    clock: SiteClock
+    forecast: ForecastProvider
+    drivers: dict[str, Driver]
+    audit: tuple[AuditSink, ...] = ()
+
+    @classmethod
+    def from_settings(cls, settings: GatewaySettings, *, mapping: GatewayMapping | None = None,
+                      building: Building | None = None, clock: SiteClock | None = None,
+                      forecast: ForecastProvider | None = None,
+                      drivers: dict[str, Driver] | None = None,
+                      audit: AuditSink | None = None) -> GatewayPorts:
+        """Raises :class:`MappingError` for a missing or invalid mapping file."""
+        b = building or load_building(settings.building_file)
+        if mapping is None:
+            if settings.gateway_mapping_file is None:
+                raise MappingError(["EMS_GATEWAY_MAPPING_FILE is not set: the gateway needs "
+                                    "the point-mapping file of its site (examples: "
+                                    "shared/data/gateway-points.modbus.yaml, …opcua.yaml)"],
+                                   "gateway")
+            mapping = load_mapping(settings.gateway_mapping_file, b)
+        if settings.gateway_control_cycle_s is not None:
+            mapping = mapping.model_copy(
+                update={"control_cycle_s": settings.gateway_control_cycle_s})
+        return cls(
+            mapping=mapping, building=b, clock=clock or ClockSettings().clock(),
+            forecast=forecast or build_provider(ForecastSettings(data_dir=settings.data_dir), b),
+            drivers=drivers or {d.id: make_driver(d) for d in mapping.devices},
+            audit=() if audit is None else (audit,))
 
 
-def create_app(settings: GatewaySettings | None = None, *, mapping: GatewayMapping | None = None,
-               building: Building | None = None, clock: SiteClock | None = None,
-               forecast: ForecastProvider | None = None,
-               drivers: dict[str, Driver] | None = None,
-               audit: AuditSink | None = None) -> FastAPI:
-    """The gateway app. Tests may inject the mapping, building, clock, forecast provider,
-    drivers and an extra audit sink; everything else comes from ``settings``.
+def create_app(settings: GatewaySettings | None = None, *,
+               ports: GatewayPorts | None = None) -> FastAPI:
+    """The gateway app: settings in, ports built (or given), app returned.
 
     Raises :class:`GatewaySecurityError` or :class:`MappingError` (clear messages) when the
     gateway must not start.
     """
     settings = settings or GatewaySettings()
     check_startup(settings)
-    if mapping is None:
-        mapping, building = _load(settings, building)
-    else:
-        building = building or load_building(settings.building_file)
-        if settings.gateway_control_cycle_s is not None:
-            mapping = mapping.model_copy(
-                update={"control_cycle_s": settings.gateway_control_cycle_s})
-    site_clock = clock or ClockSettings().clock()
+    wired = ports or GatewayPorts.from_settings(settings)
+    mapping, building, site_clock = wired.mapping, wired.building, wired.clock
     holder: dict[str, BuildingGateway] = {}
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        assert building is not None and mapping is not None
         memory = MemoryAudit()
-        sinks: list[AuditSink] = [memory]
+        sinks: list[AuditSink] = [memory, *wired.audit]
         remote = None
-        if audit is not None:
-            sinks.append(audit)
         if settings.gateway_audit_to_datastore:
-            from services.gateway.audit import DatastoreAudit
-
             remote = DatastoreAudit(settings.datastore_url, settings.api_token,
                                     settings.gateway_audit_id or building.name)
             remote.start()
             sinks.append(remote)
-        provider = forecast or build_provider(
-            ForecastSettings(data_dir=settings.data_dir), building)
-        drv = drivers or {d.id: make_driver(d) for d in mapping.devices}
-        runtime = FieldRuntime(mapping, drv, audit=FanoutAudit(sinks), seed=settings.gateway_seed,
+        runtime = FieldRuntime(mapping, wired.drivers, audit=FanoutAudit(sinks), seed=settings.gateway_seed,
                                tick_s=settings.gateway_tick_s)
         if settings.gateway_read_only:
             runtime.write_setpoints = _refuse_writes  # type: ignore[method-assign]
             runtime.beat = _no_beat                   # type: ignore[method-assign]
-        holder["g"] = BuildingGateway(settings, mapping, building, runtime, site_clock, provider,
+        holder["g"] = BuildingGateway(settings, mapping, building, runtime, site_clock,
+                                      wired.forecast,
                                       memory, pending=(remote.pending if remote else lambda: 0))
         await runtime.start()
         try:

@@ -34,7 +34,7 @@ from fastapi.staticfiles import StaticFiles
 
 from services.ui import UPLOT_VERSION
 from services.ui.settings import UiSettings
-from services.ui.views import HISTORY_GROUPS, STUDY_FILE, STUDY_NAME, UiBackend, UiClients
+from services.ui.views import HISTORY_GROUPS, STUDY_FILE, STUDY_NAME, UiBackend, UiPorts
 from shared.building import load_building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
@@ -110,11 +110,11 @@ def _backend(request: Request) -> UiBackend:
 Backend = Annotated[UiBackend, Depends(_backend)]
 
 
-def _clients(settings: UiSettings) -> UiClients:
+def _ports(settings: UiSettings) -> UiPorts:
     kw: dict[str, Any] = {"token": settings.api_token, "timeout_s": settings.http_timeout_s}
     gateway: TwinClient = (GatewayClient(settings.gateway_url, **kw) if settings.gateway_url
                            else TwinClient(settings.twin_url, **kw))
-    return UiClients(datastore=DatastoreClient(settings.datastore_url, **kw),
+    return UiPorts(datastore=DatastoreClient(settings.datastore_url, **kw),
                      estimator=EstimatorClient(settings.estimator_url, **kw),
                      controller=ControllerClient(settings.controller_url, **kw),
                      gateway=gateway)
@@ -262,24 +262,24 @@ async def _event_stream(request: Request, ui: UiBackend, poll_s: float,
         quiet_s += poll_s
 
 
-def create_app(settings: UiSettings | None = None, *, clients: UiClients | None = None
-               ) -> FastAPI:
-    """The ui app. ``clients`` (tests): typed clients over in-process apps."""
+def create_app(settings: UiSettings | None = None, *, ports: UiPorts | None = None) -> FastAPI:
+    """The ui app: settings in, ports built (or given: a test's clients over in-process apps,
+    not closed by the app), app returned."""
     settings = settings or UiSettings()
+    owned = ports is None
+    wired = ports if ports is not None else _ports(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        owned = clients is None
-        c = clients if clients is not None else _clients(settings)
         # The history and "now" views read Parquet: import it now, not in the first request.
         await run_in_threadpool(importlib.import_module, "pyarrow.parquet")
-        app.state.backend = UiBackend(load_building(settings.building_file), c,
+        app.state.backend = UiBackend(load_building(settings.building_file), wired,
                                       settings.data_dir, settings.ui_history_points)
         try:
             yield
         finally:
             if owned:
-                c.close()
+                wired.close()
 
     async def ready(app: FastAPI) -> dict[str, bool]:
         backend = getattr(app.state, "backend", None)

@@ -55,8 +55,10 @@ REPORTS_DIR = "reports"
 
 
 @dataclass
-class UiClients:
-    """The services the page reads; ``gateway`` is the twin or a building gateway."""
+class UiPorts:
+    """What the ui is wired with: the services the page reads (``gateway`` is the twin or a
+    building gateway). ``services.ui.app.create_app`` builds them from the settings; tests
+    give clients over in-process apps."""
 
     datastore: DatastoreClient
     estimator: EstimatorClient
@@ -86,7 +88,7 @@ def _list(a: np.ndarray) -> list[float | None]:
 class UiBackend:
     """The page's views over the services (``clients``) and the study reports (``data_dir``)."""
 
-    def __init__(self, building: Building, clients: UiClients, data_dir: Path,
+    def __init__(self, building: Building, clients: UiPorts, data_dir: Path,
                  history_points: int) -> None:
         self.b = building
         self.c = clients

@@ -34,6 +34,7 @@ from services.controller.app import create_app as controller_app
 from services.controller.settings import ControllerSettings
 from services.datastore.app import create_app as datastore_app
 from services.datastore.settings import DatastoreSettings
+from services.estimator.app import EstimatorPorts
 from services.estimator.app import create_app as estimator_app
 from services.estimator.settings import EstimatorSettings
 from services.twin.app import create_app as twin_app
@@ -188,7 +189,8 @@ def _twin(data_dir: Path) -> FastAPI:
 
 def _estimator(data_dir: Path, datastore: TestClient) -> FastAPI:
     return estimator_app(EstimatorSettings(data_dir=data_dir / "est", api_token=TOKEN),
-                         training_source=DatastoreClient(http=datastore, token=TOKEN))
+                         ports=EstimatorPorts(building=load_building(), training_source=DatastoreClient(
+                             http=datastore, token=TOKEN)))
 
 
 @pytest.fixture(scope="module")

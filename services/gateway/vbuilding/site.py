@@ -62,7 +62,7 @@ def virtual_site(building: Building, protocol: Protocol, data_dir: Path, *,
     """The building and the gateway on an accelerated clock (boundary: the synthetic source)."""
     from fastapi.testclient import TestClient
 
-    from services.gateway.app import create_app
+    from services.gateway.app import GatewayPorts, create_app
     from services.gateway.examples import load_example
     from services.gateway.settings import GatewaySettings
     from services.orchestrator.processes import free_ports
@@ -95,8 +95,8 @@ def virtual_site(building: Building, protocol: Protocol, data_dir: Path, *,
         "gateway_tick_s": 0.02, "data_dir": Path(data_dir), **(settings or {})})
     forecast = DatasetForecast(Path(data_dir), "synthetic", building, source=source)
     with BuildingThread(make) as vb:
-        app = create_app(gw_settings, mapping=mapping, building=building, clock=clock,
-                         forecast=forecast)
+        app = create_app(gw_settings, ports=GatewayPorts.from_settings(
+            gw_settings, mapping=mapping, building=building, clock=clock, forecast=forecast))
         with TestClient(app) as http:
             client = GatewayClient(http=http, token=SITE_TOKEN)
             site = Site(client=client, http=http, building=vb, mapping=mapping, clock=clock,

@@ -13,6 +13,7 @@ pytest.importorskip("services.datastore.app")
 from services.datastore.app import create_app as create_datastore
 from services.datastore.settings import DatastoreSettings
 from services.datastore.synthetic import WARMUP_STEPS, synthetic_steps
+from services.estimator.app import EstimatorPorts
 from services.estimator.app import create_app as create_estimator
 from services.estimator.settings import EstimatorSettings
 from shared.building import load_building
@@ -37,7 +38,7 @@ def test_train_from_datastore_rows(tmp_path: Path) -> None:
         ds.write_steps("s0-2023", synthetic_steps(N_STEPS, seed=3, n_zones=B.n_zones,
                                                   n_server=len(B.server_idx), horizon=None))
         est_settings = EstimatorSettings(data_dir=tmp_path / "est")
-        with TestClient(create_estimator(est_settings, training_source=ds)) as est_tc:
+        with TestClient(create_estimator(est_settings, ports=_ports(ds))) as est_tc:
             est = EstimatorClient(http=est_tc)
             mv = est.train("run-s0", TrainRequest(
                 selections=[Selection(run_id="s0-2023")],
@@ -64,7 +65,7 @@ def test_selections_without_usable_rows_are_422_naming_the_selection(tmp_path: P
         ds.write_steps("warm", synthetic_steps(40, seed=1, horizon=None))
         ds.write_steps("few", synthetic_steps(3, seed=1, horizon=None, warmup_steps=0))
         est_settings = EstimatorSettings(data_dir=tmp_path / "est")
-        with TestClient(create_estimator(est_settings, training_source=ds)) as tc:
+        with TestClient(create_estimator(est_settings, ports=_ports(ds))) as tc:
             for run_id in ("no-such-run", "empty", "warm", "few"):
                 r = tc.post("/models/m/versions", json={"selections": [{"run_id": run_id}]})
                 assert r.status_code == 422, r.text
@@ -73,3 +74,7 @@ def test_selections_without_usable_rows_are_422_naming_the_selection(tmp_path: P
                 assert problem["code"] == "empty_selection"
                 assert problem["selection"]["run_id"] == run_id and run_id in problem["detail"]
             assert tc.get("/models").json() == []          # no version was created
+
+
+def _ports(source: DatastoreClient) -> EstimatorPorts:
+    return EstimatorPorts(building=load_building(), training_source=source)

@@ -17,7 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 from numpy.testing import assert_allclose
 
-from services.estimator.app import create_app
+from services.estimator.app import EstimatorPorts, create_app
 from services.estimator.settings import EstimatorSettings
 from services.estimator.sources import InMemoryTrainingSource
 from services.estimator.synthetic import synthetic_features, synthetic_run
@@ -69,7 +69,7 @@ def make_client(tmp_path: Path, source) -> Iterator:
     opened: list[TestClient] = []
 
     def make() -> tuple[EstimatorClient, TestClient]:
-        tc = TestClient(create_app(_settings(tmp_path), training_source=source))
+        tc = TestClient(create_app(_settings(tmp_path), ports=_ports(source)))
         tc.__enter__()
         opened.append(tc)
         return EstimatorClient(http=tc), tc
@@ -347,8 +347,8 @@ def test_ready_and_openapi(make_client) -> None:
 
 def test_alias_moved_by_another_process_is_seen_after_the_ttl(tmp_path: Path, source) -> None:
     settings = EstimatorSettings(data_dir=tmp_path, estimator_alias_ttl_s=0.0)
-    with TestClient(create_app(settings, training_source=source)) as ta, \
-            TestClient(create_app(settings, training_source=source)) as tb:
+    with TestClient(create_app(settings, ports=_ports(source))) as ta, \
+            TestClient(create_app(settings, ports=_ports(source))) as tb:
         a, b = EstimatorClient(http=ta), EstimatorClient(http=tb)
         a.train("m", _req(Selection(run_id="s0-2022")))
         a.train("m", _req(Selection(run_id="s2-2023")))
@@ -356,3 +356,7 @@ def test_alias_moved_by_another_process_is_seen_after_the_ttl(tmp_path: Path, so
         assert b.predict(PredictRequest(model="m", alias="active", features=_horizon())).version == 1
         a.set_alias("m", "active", 2)
         assert b.predict(PredictRequest(model="m", alias="active", features=_horizon())).version == 2
+
+
+def _ports(source: InMemoryTrainingSource) -> EstimatorPorts:
+    return EstimatorPorts(building=load_building(), training_source=source)

@@ -10,10 +10,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from gw_helpers import TOKEN, fast_mapping  # type: ignore[import-not-found]
 
-from services.gateway.app import create_app
+from services.gateway.app import GatewayPorts, create_app
 from services.gateway.drivers.fake import FakeDriver, FakeField
 from services.gateway.mapping import GatewayMapping, Protocol
 from services.gateway.security import GatewaySecurityError
@@ -63,9 +64,9 @@ def gateway() -> Iterator[tuple[TestClient, FakeField, GatewayMapping, SiteClock
     m = fast_mapping(Protocol.modbus_tcp, control_cycle_s=1.0)
     f = _field(m)
     clock = SiteClock.accelerated(1800.0, SIM_EPOCH + dt.timedelta(seconds=900))
-    app = create_app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
-                     drivers={DEV: CountingDriver(m.device(DEV), f)},
-                     forecast=PersistenceForecast(_building()))
+    app = _app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
+               drivers={DEV: CountingDriver(m.device(DEV), f)},
+               forecast=PersistenceForecast(_building()))
     with TestClient(app) as tc:
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:      # the first good reads
@@ -205,9 +206,9 @@ def test_advance_waits_for_the_next_step(gateway) -> None:
 def test_advance_too_far_away_says_when_to_retry() -> None:
     m = fast_mapping(Protocol.modbus_tcp)
     clock = SiteClock()                               # real time: 30-min steps
-    app = create_app(_settings(gateway_max_advance_wait_s=0.0), mapping=m, clock=clock,
-                     drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
-                     forecast=PersistenceForecast(_building()))
+    app = _app(_settings(gateway_max_advance_wait_s=0.0), mapping=m, clock=clock,
+               drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
+               forecast=PersistenceForecast(_building()))
     with TestClient(app) as tc:
         k = tc.get("/simulations/building", headers=AUTH).json()["step"]
         r = tc.post("/simulations/building/advance", json={"expected_step": k}, headers=AUTH)
@@ -239,29 +240,29 @@ def test_status_and_values(gateway) -> None:
 def test_a_writing_gateway_needs_a_token() -> None:
     m = fast_mapping(Protocol.modbus_tcp)
     with pytest.raises(GatewaySecurityError, match="refuses to start without an API token"):
-        create_app(_settings(api_token=None), mapping=m)
+        _app(_settings(api_token=None), mapping=m)
     with pytest.raises(GatewaySecurityError, match="needs at least 16"):
-        create_app(_settings(api_token="short"), mapping=m)
-    create_app(_settings(api_token=None, gateway_read_only=True), mapping=m)   # reads only
+        _app(_settings(api_token="short"), mapping=m)
+    _app(_settings(api_token=None, gateway_read_only=True), mapping=m)   # reads only
 
 
 def test_a_non_loopback_bind_needs_tls(tmp_path: Path) -> None:
     m = fast_mapping(Protocol.modbus_tcp)
     with pytest.raises(GatewaySecurityError, match=r"refuses to bind 0\.0\.0\.0 .* without TLS"):
-        create_app(_settings(gateway_host="0.0.0.0"), mapping=m)
-    create_app(_settings(gateway_host="::1"), mapping=m)                     # loopback
+        _app(_settings(gateway_host="0.0.0.0"), mapping=m)
+    _app(_settings(gateway_host="::1"), mapping=m)                     # loopback
     with pytest.raises(GatewaySecurityError, match="needs both"):
-        create_app(_settings(gateway_tls_cert_file=tmp_path / "c.pem"), mapping=m)
+        _app(_settings(gateway_tls_cert_file=tmp_path / "c.pem"), mapping=m)
     with pytest.raises(GatewaySecurityError, match="no such file"):
-        create_app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=tmp_path / "c.pem",
-                             gateway_tls_key_file=tmp_path / "k.pem"), mapping=m)
+        _app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=tmp_path / "c.pem",
+                       gateway_tls_key_file=tmp_path / "k.pem"), mapping=m)
     cert, key = _self_signed(tmp_path)
     (tmp_path / "bad.pem").write_text("not a key")
     with pytest.raises(GatewaySecurityError, match="do not load"):
-        create_app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=cert,
-                             gateway_tls_key_file=tmp_path / "bad.pem"), mapping=m)
-    create_app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=cert,
-                         gateway_tls_key_file=key), mapping=m)
+        _app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=cert,
+                       gateway_tls_key_file=tmp_path / "bad.pem"), mapping=m)
+    _app(_settings(gateway_host="10.1.2.3", gateway_tls_cert_file=cert,
+                   gateway_tls_key_file=key), mapping=m)
 
 
 def test_a_missing_mapping_file_is_named(tmp_path: Path) -> None:
@@ -299,17 +300,22 @@ def _self_signed(tmp_path: Path) -> tuple[Path, Path]:
 def test_a_start_in_the_future_counts_negative_steps() -> None:
     m = fast_mapping(Protocol.modbus_tcp)
     clock = SiteClock.accelerated(1800.0, SIM_EPOCH - dt.timedelta(seconds=3 * 1800 + 900))
-    app = create_app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
-                     drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
-                     forecast=PersistenceForecast(_building()))
+    app = _app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
+               drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
+               forecast=PersistenceForecast(_building()))
     with TestClient(app) as tc:
         sim = tc.get("/simulations/building", headers=AUTH).json()
         assert sim["step"] in (-4, -3, -2)           # 3.5 steps before step 0, one per second
         assert sim["time_utc"] == (SIM_EPOCH + dt.timedelta(seconds=1800 * sim["step"])) \
             .isoformat().replace("+00:00", "Z")
-    far = create_app(_settings(gateway_start_utc=dt.datetime(2999, 1, 1, tzinfo=dt.UTC)),
-                     mapping=m, clock=clock,
-                     drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
-                     forecast=PersistenceForecast(_building()))
+    far = _app(_settings(gateway_start_utc=dt.datetime(2999, 1, 1, tzinfo=dt.UTC)),
+               mapping=m, clock=clock,
+               drivers={DEV: CountingDriver(m.device(DEV), _field(m))},
+               forecast=PersistenceForecast(_building()))
     with pytest.raises(Exception, match="99 999 steps in the future"), TestClient(far):
         pass
+
+
+def _app(settings: GatewaySettings, **ports: Any) -> FastAPI:
+    """The gateway app with some of its ports replaced (mapping, clock, drivers, …)."""
+    return create_app(settings, ports=GatewayPorts.from_settings(settings, **ports))
