@@ -71,6 +71,9 @@ def create_app(settings: ControllerSettings | None = None, *,
     """The controller app: settings in, ports built (or given), app returned."""
     settings = settings or ControllerSettings()
     ports = ports or ControllerPorts.from_settings(settings)
+    if settings.schedule_offset_s >= ports.building.ocp.ts_s:
+        raise ValueError(f"EMS_SCHEDULE_OFFSET_S = {settings.schedule_offset_s} s must be less "
+                         f"than the building's step ({ports.building.ocp.ts_s} s)")
     pool = OcpPool(ports.building)
     controller = Controller(
         ports.building, ports.gateway, ports.estimator, ports.recorder, pool=pool,

@@ -34,9 +34,10 @@ class ControllerSettings(ServiceSettings, ClientUrls):
     schedule_retry_s: float = Field(default=60.0, gt=0,
                                     description="wait after a failed scheduled cycle [s]")
     schedule_offset_s: float = Field(
-        default=0.0, ge=0, lt=1800,
+        default=0.0, ge=0,
         description="a scheduled cycle runs this long after its step boundary [s, site clock]: "
-                    "time for the gateway to read the field after the boundary")
+                    "time for the gateway to read the field after the boundary; less than the "
+                    "building's step")
     hold_lease_cycles: float = Field(
         default=1.5, gt=0, le=48,
         description="a cycle whose state points (θ, E) are not good holds the plan of the "

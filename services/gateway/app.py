@@ -42,6 +42,7 @@ from services.gateway.mapping import (
     PointKind,
     load_mapping,
     measurement_names,
+    with_building_cycle,
 )
 from services.gateway.runtime import AuditEntry, AuditSink, FanoutAudit, FieldRuntime, MemoryAudit
 from services.gateway.security import GatewaySecurityError, ReadAuthMiddleware, check_startup
@@ -388,6 +389,7 @@ class GatewayPorts:
         if settings.gateway_control_cycle_s is not None:
             mapping = mapping.model_copy(
                 update={"control_cycle_s": settings.gateway_control_cycle_s})
+        mapping = with_building_cycle(mapping, b)
         return cls(
             mapping=mapping, building=b, clock=clock or ClockSettings().clock(),
             forecast=forecast or build_provider(ForecastSettings(data_dir=settings.data_dir), b),

@@ -336,8 +336,9 @@ class GatewayMapping(_Strict):
     version: Literal[1] = 1
     building: str | None = Field(default=None, description="the building description's name "
                                  "this file is made for (checked when given)")
-    control_cycle_s: float = Field(default=1800, gt=0, description="the controller's cycle [s]; "
-                                   "set-point leases default to 1.5 cycles")
+    control_cycle_s: float | None = Field(
+        default=None, gt=0, description="the controller's cycle [s]; set-point leases default "
+        "to 1.5 cycles. Default: the building description's step (`ocp.ts_s`)")
     heartbeat_period_s: float = Field(default=5.0, gt=0, le=60,
                                       description="how often the heartbeat counter is written [s]")
     devices: list[Device] = Field(min_length=1)
@@ -413,7 +414,12 @@ class GatewayMapping(_Strict):
 
     def lease_s(self, point: Point) -> float:
         """A set-point's lease [s]: its own, else 1.5 control cycles."""
-        return point.lease_s if point.lease_s is not None else 1.5 * self.control_cycle_s
+        if point.lease_s is not None:
+            return point.lease_s
+        if self.control_cycle_s is None:
+            raise MappingError(["control_cycle_s is not set and the mapping was not checked "
+                                "against a building (whose step is the default)"], "mapping")
+        return 1.5 * self.control_cycle_s
 
     def stale_after_s(self, point: Point) -> float:
         """When a point's value turns stale [s]: its own, else 3 scan periods of its device."""
@@ -546,7 +552,15 @@ def parse_mapping(data: Any, building: Building | None = None,
         problems = check_against_building(mapping, building)
         if problems:
             raise MappingError(problems, source)
+        mapping = with_building_cycle(mapping, building)
     return mapping
+
+
+def with_building_cycle(mapping: GatewayMapping, building: Building) -> GatewayMapping:
+    """The mapping with its control cycle defaulted to the building's step."""
+    if mapping.control_cycle_s is not None:
+        return mapping
+    return mapping.model_copy(update={"control_cycle_s": float(building.ocp.ts_s)})
 
 
 def load_mapping(path: str | Path, building: Building | None = None) -> GatewayMapping:

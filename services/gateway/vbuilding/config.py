@@ -66,6 +66,9 @@ def accelerated(mapping: GatewayMapping, *, port: int | None, speed: float,
         if "endpoint" in dev:
             dev["endpoint"] = dev["endpoint"].replace(old, f"{host}:{p}")
     if speed > 1.0:
+        if mapping.control_cycle_s is None:
+            raise ValueError("accelerate a mapping checked against its building "
+                             "(control_cycle_s set)")
         cycle = mapping.control_cycle_s / speed
         data["control_cycle_s"] = cycle
         data["heartbeat_period_s"] = min(mapping.heartbeat_period_s, cycle / 4)

@@ -36,13 +36,14 @@ class Site:
     clock: SiteClock
     start_utc: datetime
     token: str
+    ts_s: float                 # the building description's step [s, site clock]
 
     @property
     def auth(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"}
 
     def step_wall_s(self) -> float:
-        return self.clock.wall_s(1800.0)
+        return self.clock.wall_s(self.ts_s)
 
     def wait_good(self, timeout_s: float = 10.0) -> bool:
         """Until every point of the gateway's measurement is good."""
@@ -100,6 +101,6 @@ def virtual_site(building: Building, protocol: Protocol, data_dir: Path, *,
         with TestClient(app) as http:
             client = GatewayClient(http=http, token=SITE_TOKEN)
             site = Site(client=client, http=http, building=vb, mapping=mapping, clock=clock,
-                        start_utc=start_utc, token=SITE_TOKEN)
+                        start_utc=start_utc, token=SITE_TOKEN, ts_s=float(building.ocp.ts_s))
             site.wait_good()
             yield site
