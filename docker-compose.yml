@@ -5,7 +5,15 @@
 #   docker compose --profile study run orchestrator   # `ems study --quick` against them
 #
 # Settings reach the services through the same EMS_* variables `ems up` sets (shared/settings.py);
-# the ports are shared.settings.DEFAULT_PORTS, published on the host's loopback only.
+# inside the stack the ports are shared.settings.DEFAULT_PORTS. They are published on the
+# host's loopback only, on EMS_DATASTORE_PORT, EMS_ESTIMATOR_PORT, EMS_TWIN_PORT and
+# EMS_CONTROLLER_PORT (default: the same ports), so that stacks can run side by side.
+#
+# Without a registry (air-gapped sites): deploy/base-images.sh builds the base images from
+# Debian packages; EMS_IMAGE and EMS_POSTGRES_IMAGE name the images to run, e.g.
+#   EMS_POSTGRES_IMAGE=localhost/resems-postgres:15 podman-compose up -d
+# podman-compose 1.0 (Debian bookworm's) knows no profiles and does not wait for health:
+# deploy/compose-smoke.sh shows the podman way (README "Running with compose").
 
 x-ems-env: &ems-env
   EMS_API_TOKEN: ${EMS_API_TOKEN:?set EMS_API_TOKEN, e.g. python3 -c "import secrets; print(secrets.token_urlsafe(32))"}
@@ -16,12 +24,16 @@ x-ems-env: &ems-env
   EMS_CONTROLLER_URL: http://controller:8704
 
 x-ems-service: &ems-service
-  image: resems:latest
-  build: .
+  image: ${EMS_IMAGE:-resems:latest}
+  build:
+    context: .
+    args:
+      BASE_IMAGE: ${EMS_BASE_IMAGE:-python:3.11-slim}
   restart: unless-stopped
   volumes:
     - ems-data:/data
 
+# CMD-SHELL with one string: podman-compose 1.0 quotes a CMD list's arguments wrongly
 x-health: &health
   interval: 5s
   timeout: 3s
@@ -30,7 +42,7 @@ x-health: &health
 
 services:
   postgres:
-    image: postgres:16-alpine
+    image: ${EMS_POSTGRES_IMAGE:-postgres:16-alpine}
     restart: unless-stopped
     environment:
       POSTGRES_USER: ems
@@ -49,12 +61,12 @@ services:
       <<: *ems-env
       EMS_DATABASE_URL: postgresql+psycopg://ems:${POSTGRES_PASSWORD:-ems}@postgres:5432/resems
     ports:
-      - "127.0.0.1:8701:8701"
+      - "127.0.0.1:${EMS_DATASTORE_PORT:-8701}:8701"
     depends_on:
       postgres:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8701/health', timeout=3)"]
+      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8701/health', timeout=3)\""]
       <<: *health
 
   estimator:
@@ -63,12 +75,12 @@ services:
     environment:
       <<: *ems-env
     ports:
-      - "127.0.0.1:8702:8702"
+      - "127.0.0.1:${EMS_ESTIMATOR_PORT:-8702}:8702"
     depends_on:
       datastore:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8702/health', timeout=3)"]
+      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8702/health', timeout=3)\""]
       <<: *health
 
   twin:
@@ -77,12 +89,12 @@ services:
     environment:
       <<: *ems-env
     ports:
-      - "127.0.0.1:8703:8703"
+      - "127.0.0.1:${EMS_TWIN_PORT:-8703}:8703"
     depends_on:
       datastore:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8703/health', timeout=3)"]
+      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8703/health', timeout=3)\""]
       <<: *health
 
   controller:
@@ -91,7 +103,7 @@ services:
     environment:
       <<: *ems-env
     ports:
-      - "127.0.0.1:8704:8704"
+      - "127.0.0.1:${EMS_CONTROLLER_PORT:-8704}:8704"
     depends_on:
       datastore:
         condition: service_healthy
@@ -100,7 +112,7 @@ services:
       twin:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8704/health', timeout=3)"]
+      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8704/health', timeout=3)\""]
       <<: *health
 
   orchestrator:

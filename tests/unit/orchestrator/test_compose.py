@@ -76,8 +76,12 @@ def test_each_service_like_ems_up(compose: dict, name: str) -> None:
     assert container_ports == {port}
     assert all(str(p).startswith("127.0.0.1:") for p in svc["ports"])  # loopback, like ems up
     test = svc["healthcheck"]["test"]
-    assert test[:3] == ["CMD", "python", "-c"] and "urllib" in test[3]
-    assert f"http://127.0.0.1:{port}/health" in test[3]
+    # one shell string: podman-compose 1.0 mangles the arguments of a CMD list
+    assert test[0] == "CMD-SHELL" and len(test) == 2
+    assert shlex.split(test[1])[:2] == ["python", "-c"] and "urllib" in test[1]
+    assert f"http://127.0.0.1:{port}/health" in test[1]
+    # host ports: configurable, default the container's (docker-compose.yml's header)
+    assert svc["ports"] == [f"127.0.0.1:${{EMS_{name.upper()}_PORT:-{port}}}:{port}"]
 
     env = svc["environment"]
     expected = _topology_env(name)
@@ -147,11 +151,14 @@ def _dockerfile() -> list[tuple[str, str]]:
 
 def test_dockerfile_builds_the_one_image(compose: dict) -> None:
     ins = _dockerfile()
+    # the base image is a build argument, python:3.11-slim unless given (deploy/base-images.sh)
+    args = dict(a.split("=", 1) for i, a in ins if i == "ARG" and "=" in a)
+    assert args["BASE_IMAGE"] == "python:3.11-slim"
     froms = [a for i, a in ins if i == "FROM"]
-    assert froms and all(a.split()[0] == "python:3.11-slim" for a in froms)
+    assert froms and all(a.split()[0] == "${BASE_IMAGE}" for a in froms)
     runs = [a for i, a in ins if i == "RUN"]
     assert any("apt-get install" in r and re.search(r"\bgcc\b", r) for r in runs)
-    assert any(re.search(r"pip install (--\S+ )*\.(\s|$)", r) for r in runs)
+    assert any(re.search(r"pip install (--\S+ )*\.(\s|;|$)", r) for r in runs)
     assert json.loads(dict(ins)["ENTRYPOINT"]) == ["ems"]
     exposed = {int(p) for i, a in ins if i == "EXPOSE" for p in a.split()}
     assert exposed == {DEFAULT_PORTS[n] for n in proc.SERVICE_ORDER}
@@ -161,8 +168,20 @@ def test_dockerfile_builds_the_one_image(compose: dict) -> None:
     assert users and users[-1] not in ("root", "0")
     # every service in compose runs this image
     images = {compose["services"][n]["image"] for n in (*proc.SERVICE_ORDER, "orchestrator")}
-    assert len(images) == 1
-    assert all(compose["services"][n].get("build") == "." for n in proc.SERVICE_ORDER)
+    assert images == {"${EMS_IMAGE:-resems:latest}"}
+    for n in proc.SERVICE_ORDER:
+        build = compose["services"][n]["build"]
+        assert build["context"] == "."
+        assert build["args"]["BASE_IMAGE"] == "${EMS_BASE_IMAGE:-python:3.11-slim}"
+
+
+def _ignored(path: str, patterns: list[str]) -> bool:
+    """.dockerignore's rule: the last matching pattern wins, ``!pattern`` re-includes."""
+    out = False
+    for pat in patterns:
+        if fnmatch(path, pat.removeprefix("!")):
+            out = not pat.startswith("!")
+    return out
 
 
 def test_dockerfile_copies_exist_and_are_not_ignored() -> None:
@@ -174,7 +193,7 @@ def test_dockerfile_copies_exist_and_are_not_ignored() -> None:
         *sources, _dest = shlex.split(args)
         for src in sources:
             assert (ROOT / src).exists(), f"COPY {src}: no such file"
-            assert not any(fnmatch(src, pat) for pat in ignored), f"COPY {src} is ignored"
+            assert not _ignored(src, ignored), f"COPY {src} is ignored"
     # pip install . reads the README named in pyproject.toml
     copied = " ".join(a for i, a in _dockerfile() if i == "COPY")
     assert "README.md" in copied and "setup.py" in copied and "pyproject.toml" in copied
