@@ -48,7 +48,10 @@ RUN [ -n "$PIP_CERT" ] || unset PIP_CERT; \
     else \
       pip install --no-build-isolation .; \
     fi \
+    && pip uninstall --yes --quiet nvidia-nccl-cu12 cmake \
     && ems --help >/dev/null
+# ^ not needed at run time, 0.5 GB: xgboost's NCCL (multi-GPU training only; loaded on demand)
+#   and fmpy's cmake (compiles FMUs from their sources; the twin's is compiled by setup.py)
 
 FROM ${BASE_IMAGE} AS runtime
 

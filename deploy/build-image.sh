@@ -48,6 +48,8 @@ args=(build -f "$root/Dockerfile" -t "$tag" --build-arg "BASE_IMAGE=$base" --bui
 case "$base" in
   localhost/*) [ "$engine" = podman ] && args+=(--pull=never) ;;
 esac
+# offline: no network in the build at all, which shows nothing is fetched
+[ "$offline" -eq 1 ] && args+=(--network none)
 if [ "$engine" = podman ]; then
   # a local base image is never pulled; the CA bundle pip trusts here, for pip in the build
   ca="${PIP_CERT:-}"

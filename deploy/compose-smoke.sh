@@ -21,6 +21,8 @@
 #   --out DIR          where the study's report is copied (default /tmp/<project>-report)
 #   --reference DIR    the tables to equal (default docs/study-quick; "none": no comparison)
 #   --keep             leave the stack running (default: down -v at the end)
+#   -f FILE            a compose file merged over docker-compose.yml (repeatable), e.g. one
+#                      that sets the datastore's EMS_DATABASE_URL to "" (SQLite in /data)
 #
 # podman (with podman-compose) is used where present, else docker compose. Exit code 0 if
 # every check passed. The pytest wrapper: EMS_COMPOSE_TESTS=1 pytest -m compose tests/compose
@@ -32,6 +34,7 @@ export CONTAINERS_CONF="${CONTAINERS_CONF:-$here/containers.conf}"
 build=0; offline=0; install=0; keep=0
 base=""; pg_image=""; kill_service=twin; kill_at=300; port0=18701
 project=resems-smoke; out=""; reference="$root/docs/study-quick"
+files=(-f "$root/docker-compose.yml")
 while [ $# -gt 0 ]; do
   case "$1" in
     --build) build=1; shift ;;
@@ -46,7 +49,8 @@ while [ $# -gt 0 ]; do
     --out) out="$2"; shift 2 ;;
     --reference) reference="$2"; shift 2 ;;
     --keep) keep=1; shift ;;
-    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+    -f) files+=(-f "$(realpath "$2")"); shift 2 ;;
+    -h|--help) sed -n '2,30p' "$0"; exit 0 ;;
     *) echo "unknown argument: $1" >&2; exit 2 ;;
   esac
 done
@@ -69,10 +73,10 @@ fi
 if command -v podman >/dev/null; then
   engine=podman
   command -v podman-compose >/dev/null || { echo "podman-compose is missing: apt-get install -y podman-compose" >&2; exit 3; }
-  compose=(podman-compose --no-ansi -p "$project" -f "$root/docker-compose.yml")
+  compose=(podman-compose --no-ansi -p "$project" "${files[@]}")
 else
   engine=docker
-  compose=(docker compose -p "$project" -f "$root/docker-compose.yml")
+  compose=(docker compose -p "$project" "${files[@]}")
 fi
 if [ -z "$base" ]; then
   if [ "$build" -eq 1 ] || $engine image exists localhost/resems-python:3.11 2>/dev/null \
@@ -155,7 +159,7 @@ if [ "$engine" = podman ]; then
   # no profiles: name the services (not the orchestrator) and wait for their checks here
   "${compose[@]}" up -d --no-build "${SERVICES[@]}" >"$logs/up.log" 2>&1 || { cat "$logs/up.log"; fail "up"; }
 else
-  docker compose -p "$project" -f "$root/docker-compose.yml" up -d --wait "${SERVICES[@]}" \
+  "${compose[@]}" up -d --wait "${SERVICES[@]}" \
     >"$logs/up.log" 2>&1 || { cat "$logs/up.log"; fail "up"; }
 fi
 wait_healthy 300 "${SERVICES[@]}" || { "${compose[@]}" ps; fail "not all healthy within 300 s"; }
@@ -178,7 +182,7 @@ if [ "$engine" = podman ]; then
   "${compose[@]}" run --rm -T --no-deps --name "${project}_orchestrator_smoke" \
     orchestrator study --quick >"$logs/study.log" 2>&1 &
 else
-  docker compose -p "$project" -f "$root/docker-compose.yml" --profile study run --rm -T \
+  "${compose[@]}" --profile study run --rm -T \
     --no-deps --name "${project}_orchestrator_smoke" orchestrator study --quick \
     >"$logs/study.log" 2>&1 &
 fi
