@@ -28,7 +28,7 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --mirror) mirror="$2"; shift 2 ;;
     --force) force=1; shift ;;
-    -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
+    -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "unknown argument: $1" >&2; exit 2 ;;
   esac
 done

@@ -5,7 +5,8 @@
 #   deploy/build-image.sh                                        # FROM python:3.11-slim (a registry)
 #   deploy/build-image.sh --base localhost/resems-python:3.11    # FROM deploy/base-images.sh's image
 #   deploy/build-image.sh --base localhost/resems-python:3.11 --offline
-#                                    # no network at all: from deploy/wheelhouse/ (deploy/wheelhouse.sh)
+#                                    # no network at all: from deploy/wheelhouse/ (deploy/wheelhouse.sh),
+#                                    # built with --network none; the base must carry libgomp1
 #
 # Options: --tag NAME (default resems:latest), --no-cache. pip inside the build gets the CA
 # bundle pip uses here (PIP_CERT, else `pip config list`'s cert), mounted read-only (podman).
@@ -25,7 +26,7 @@ while [ $# -gt 0 ]; do
     --tag) tag="$2"; shift 2 ;;
     --offline) offline=1; shift ;;
     --no-cache) extra+=(--no-cache); shift ;;
-    -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+    -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "unknown argument: $1" >&2; exit 2 ;;
   esac
 done

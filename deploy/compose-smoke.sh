@@ -50,7 +50,7 @@ while [ $# -gt 0 ]; do
     --reference) reference="$2"; shift 2 ;;
     --keep) keep=1; shift ;;
     -f) files+=(-f "$(realpath "$2")"); shift 2 ;;
-    -h|--help) sed -n '2,30p' "$0"; exit 0 ;;
+    -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "unknown argument: $1" >&2; exit 2 ;;
   esac
 done
