@@ -47,7 +47,7 @@ from shared.clients.twin import TwinClient
 from shared.errors import NotFound, Unavailable
 from shared.schemas.controller import CycleRequest
 from shared.schemas.datastore import Run, RunCreate, RunStatus, RunUpdate
-from shared.schemas.estimator import TrainRequest
+from shared.schemas.estimator import ModelVersion, TrainRequest
 from shared.schemas.gateway import Simulation, SimulationCreate, Snapshot
 from shared.version import code_version
 
@@ -218,7 +218,7 @@ class RunDriver:
                                        own_has_data=k > period.warmup_steps)
             req = TrainRequest(selections=sels, as_of=as_of, seed=self.options.seed,
                                note=f"{spec.scenario} {spec.year} step {k}")
-            mv = self.c.estimator.train(run_id, req)
+            mv = self._trained_before(run_id, req) or self.c.estimator.train(run_id, req)
             self.c.estimator.set_alias(run_id, ACTIVE_ALIAS, mv.version)
             state.trained[str(k)] = mv.version
             state.save(state_path)   # a resume must not train this month again
@@ -235,6 +235,22 @@ class RunDriver:
         self.c.twin.advance(sim_id, expected_step=k)
 
     # --- helpers -------------------------------------------------------------------------
+    def _trained_before(self, run_id: str, req: TrainRequest) -> ModelVersion | None:
+        """The version an earlier attempt of this training made, if any.
+
+        A training whose answer was lost (a timeout on a loaded machine, a killed
+        orchestrator) is not repeated on resume: the version it registered — same note (run,
+        step), as-of time and seed — is taken, so a run's model versions are the same however
+        often it was interrupted (issue 18).
+        """
+        try:
+            versions = self.c.estimator.versions(run_id)
+        except NotFound:
+            return None
+        same = [v for v in versions if v.note == req.note and v.as_of == req.as_of
+                and v.seed == req.seed and v.selections == req.selections]
+        return same[0] if same else None
+
     def _recorded_code_version(self, run_id: str) -> str:
         """The code version a run records: the one it was created by, if it exists (a resume
         after a code change keeps its identity, and says so), else this code's."""

@@ -28,6 +28,8 @@ from services.orchestrator.runner import RunDriver, RunOptions, StackClients
 from services.orchestrator.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
 from shared.building import load_building
+from shared.errors import Unavailable
+from shared.schemas.estimator import ModelVersion, TrainRequest
 
 from e2e_stack import live_settings, stack_on_free_ports  # isort: skip
 
@@ -180,3 +182,28 @@ def test_killed_orchestrator_resumes(stack: ServiceHandles, clients: StackClient
     ref_cols = _cols(clients, ref.run_id)
     np.testing.assert_allclose(_zones(cols, "theta_degc"), _zones(ref_cols, "theta_degc"),
                                atol=1e-3)
+
+
+def test_a_training_whose_answer_was_lost_is_not_repeated(
+        stack: ServiceHandles, clients: StackClients, settings: OrchestratorSettings) -> None:
+    """The estimator trains, but its answer never reaches the orchestrator (a timeout): the
+    resumed step takes the version that training registered instead of training again."""
+    spec = RunSpec("S1", 2023, PERIOD, DATASET)
+    real_train = clients.estimator.train
+    trained: list[int] = []
+
+    def answer_lost_once(name: str, req: TrainRequest) -> ModelVersion:
+        mv = real_train(name, req)
+        trained.append(mv.version)
+        if len(trained) == 1:
+            raise Unavailable("estimator: read timed out (the test lost the answer)")
+        return mv
+
+    clients.estimator.train = answer_lost_once  # type: ignore[method-assign]
+    driver = _driver(clients, settings, "e2e-lost")
+    run = driver.run(spec, max_steps=FEB_1_STEP + 4)
+    assert trained == [1]
+    assert [v.version for v in clients.estimator.versions(run.run_id)] == [1]
+    cols = _cols(clients, run.run_id)
+    after = cols["step"].astype(int) >= FEB_1_STEP
+    assert {int(v) for v in cols["model_version"][after]} == {1}
