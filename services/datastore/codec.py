@@ -28,7 +28,7 @@ SCALAR_FIELDS = (
 )
 ARRAY_FIELDS = ("theta_degc", "p_server_kw", "q_heat_kw", "q_cool_kw", "x_hat_next_degc",
                 "eps_tilde_0", "residual_prev")
-JSON_FIELDS = ("delivered", "cost_terms", "degraded")
+JSON_FIELDS = ("delivered", "next_move", "cost_terms", "degraded")
 MATRIX_FIELDS = ("eps_tilde_horizon",)
 SPECIAL_FIELDS = ("step", "time_utc")
 

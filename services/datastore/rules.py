@@ -155,6 +155,16 @@ class RecordRules:
                     else {"type": "number"})
             _patch(prop, bound)
             delivered["properties"][key] = {"anyOf": [prop, {"type": "null"}]}
+        # next_move: a move, with the same keys and bounds as a delivered move (all required)
+        move: dict[str, Any] = {"type": "object", "additionalProperties": False,
+                                "required": list(self.delivered), "properties": {}}
+        for key, bound in self.delivered.items():
+            prop = ({"type": "array", "items": {"type": "number"}} if bound.width is not None
+                    else {"type": "number"})
+            _patch(prop, bound)
+            move["properties"][key] = prop
+        props["next_move"] = {"anyOf": [move, {"type": "null"}], "default": None,
+                              "description": props["next_move"].get("description", "")}
         schema["description"] = (
             (schema.get("description") or "") + "\n\nBounds come from the building "
             "description: temperatures within "
