@@ -34,8 +34,6 @@ from shared.schemas.gateway import (
     Quality,
 )
 
-STEP_S = 1800
-
 
 def synthetic_boundary(step: int) -> tuple[float, float, float]:
     """θ_air [°C], P_dem [kW] (≤ 0) and P_pv [kW] (≥ 0) of a simple daily cycle at a step."""
@@ -83,7 +81,7 @@ class FakeGateway:
             raise NotFound(f"no simulation {simulation_id!r}")
 
     def time_utc(self, step: int) -> datetime:
-        return self.start_utc + timedelta(seconds=STEP_S * step)
+        return self.start_utc + timedelta(seconds=self.b.ocp.ts_s * step)
 
     def measurements(self, simulation_id: str) -> Measurement:
         self._check(simulation_id)

@@ -45,7 +45,7 @@ SimId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="
 DESCRIPTION = """Building gateway API served by the resEMS digital twin (DESIGN.md §3, §7).
 
 A real building gateway serves the same API. Signs: supply positive, consumption negative.
-Steps are 1800 s; step k counts from a simulation's start. Per step: read
+Steps are the building's `ts_s` (1800 s for the shipped building); step k counts from a simulation's start. Per step: read
 `measurements` (step k), `PUT inputs` for step k, `POST advance` with `expected_step = k`.
 Advancing without inputs for k is a 409; a retried advance does not advance twice.
 `GET observation` returns the measurement and the forecast of step k together. Every
@@ -184,7 +184,7 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
         return manager().put_inputs(sim_id, body)
 
     @r.post("/simulations/{sim_id}/advance", response_model=Simulation,
-            summary="advance by one step (1800 s)",
+            summary="advance by one step (the building's ts_s)",
             description="Steps the building with the inputs written for k. expected_step must "
                         "be k; repeating a request whose advance already happened returns the "
                         "simulation unchanged; any other step, or no inputs for k: 409.")
