@@ -14,7 +14,7 @@ from services.controller.ocp import (
     available_solvers,
     plan_residuals_kw,
 )
-from shared.building import Building, Prices, load_building
+from shared.building import Building, Prices
 from shared.model import discrete_model, q_other_kw
 
 ZERO_PRICES = Prices(c_gas_eur_per_kwh=0, c_buy_eur_per_kwh=0, c_sell_eur_per_kwh=0,
@@ -22,11 +22,6 @@ ZERO_PRICES = Prices(c_gas_eur_per_kwh=0, c_buy_eur_per_kwh=0, c_sell_eur_per_kw
 REL_AGREEMENT = 1e-4
 OSQP_REL_AGREEMENT = 5e-4   # first-order: ~1e-5..1e-4 when polishing succeeds, not always
 BALANCE_TOL_KW = 1e-6
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
 
 
 @pytest.fixture(scope="module")

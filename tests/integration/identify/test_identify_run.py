@@ -9,19 +9,14 @@ data they were made from, and the fit recovers the parameters behind them.
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from fastapi.testclient import TestClient
 
-from services.datastore.app import create_app
-from services.datastore.settings import DatastoreSettings
 from services.orchestrator.identify_cli import read_run_frame
-from shared.building import Building, load_building
-from shared.clients.datastore import DatastoreClient
+from shared.building import Building
 from shared.errors import InvalidInput
 from shared.identify import (
     Period,
@@ -42,18 +37,6 @@ N_STEPS = 12 * 48
 WARMUP_STEPS = 48
 PLAN_OFFSET_KW = 3.0
 """The plan differs from what was delivered by this much, so the reader's choice shows."""
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
-
-
-@pytest.fixture
-def client(tmp_path: Path) -> Iterator[DatastoreClient]:
-    settings = DatastoreSettings(data_dir=tmp_path, database_url=None, api_token=None)
-    with TestClient(create_app(settings)) as tc:
-        yield DatastoreClient(http=tc)
 
 
 def _truth(building: Building) -> tuple[Building, np.ndarray]:
@@ -88,15 +71,15 @@ def _records(building: Building, frame: pd.DataFrame) -> list[StepRecord]:
     return recs
 
 
-def test_a_run_reads_back_as_its_data_and_identifies(client, building: Building,
+def test_a_run_reads_back_as_its_data_and_identifies(datastore, building: Building,
                                                      tmp_path: Path) -> None:
     truth, true_values = _truth(building)
     frame = make_frame(truth, N_STEPS, seed=21)
-    client.create_run(RunCreate(run_id="S0-2023-id", scenario="S0", year=2023,
+    datastore.create_run(RunCreate(run_id="S0-2023-id", scenario="S0", year=2023,
                                 dataset="synthetic", building_fingerprint=building.fingerprint(),
                                 code_version="test"))
-    client.write_steps("S0-2023-id", _records(building, frame))
-    read, source = read_run_frame(client, "S0-2023-id", building)
+    datastore.write_steps("S0-2023-id", _records(building, frame))
+    read, source = read_run_frame(datastore, "S0-2023-id", building)
     assert source["run_id"] == "S0-2023-id" and source["steps"] == N_STEPS
     expected = series_from_frame(frame.assign(warmup=np.arange(N_STEPS) < WARMUP_STEPS),
                                  building)
@@ -116,9 +99,9 @@ def test_a_run_reads_back_as_its_data_and_identifies(client, building: Building,
     np.testing.assert_allclose(result.values[is_c], true_values[is_c], rtol=0.03)
 
 
-def test_a_run_made_with_another_description_is_refused(client, building: Building) -> None:
-    client.create_run(RunCreate(run_id="S0-2022-x", scenario="S0", year=2022,
+def test_a_run_made_with_another_description_is_refused(datastore, building: Building) -> None:
+    datastore.create_run(RunCreate(run_id="S0-2022-x", scenario="S0", year=2022,
                                 dataset="synthetic", building_fingerprint="0123456789abcdef",
                                 code_version="test"))
     with pytest.raises(InvalidInput, match="--building"):
-        read_run_frame(client, "S0-2022-x", building)
+        read_run_frame(datastore, "S0-2022-x", building)

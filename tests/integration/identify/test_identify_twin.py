@@ -9,18 +9,13 @@ import pandas as pd
 import pytest
 from twin_run import START_UTC, twin_frame
 
-from shared.building import Building, load_building
+from shared.building import Building
 from shared.identify import Period, identify, series_from_frame
 
 pytestmark = pytest.mark.slow   # about 10 s: 4 weeks of the FMU, then both stages of the fit
 
 TRAIN_DAYS, VALIDATE_DAYS = 21, 7
 SEED = 1
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
 
 
 def test_identified_parameters_predict_held_out_twin_data_better(

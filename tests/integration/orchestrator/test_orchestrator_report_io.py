@@ -2,38 +2,21 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from fastapi.testclient import TestClient
 
-from services.datastore.app import create_app
-from services.datastore.settings import DatastoreSettings
 from services.orchestrator import metrics
 from services.orchestrator.datastore_io import read_run_frame, read_study_inputs
 from services.orchestrator.frames import zone_columns
 from services.orchestrator.report import write_study_report
-from shared.building import Building, load_building
-from shared.clients.datastore import DatastoreClient
+from shared.building import Building
 from shared.schemas.datastore import RunCreate, StepRecord
 
 N_STEPS = 420
 WARMUP = 336
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
-
-
-@pytest.fixture
-def client(tmp_path: Path) -> Iterator[DatastoreClient]:
-    settings = DatastoreSettings(data_dir=tmp_path, database_url=None, api_token=None)
-    with TestClient(create_app(settings)) as tc:
-        yield DatastoreClient(http=tc)
 
 
 def _records(building: Building, seed: int) -> tuple[list[StepRecord], pd.DataFrame]:
@@ -73,21 +56,21 @@ def _records(building: Building, seed: int) -> tuple[list[StepRecord], pd.DataFr
     return recs, flat
 
 
-def test_read_back_gives_the_same_numbers(client, building, tmp_path: Path) -> None:
+def test_read_back_gives_the_same_numbers(datastore, building, tmp_path: Path) -> None:
     recs, flat = _records(building, seed=5)
-    run = client.create_run(RunCreate(run_id="S1-2023", scenario="S1", year=2023,
+    run = datastore.create_run(RunCreate(run_id="S1-2023", scenario="S1", year=2023,
                                       dataset="synthetic-seed42",
                                       building_fingerprint=building.fingerprint(),
                                       code_version="0.1.0"))
-    client.write_steps(run.run_id, recs)
+    datastore.write_steps(run.run_id, recs)
 
-    frame = read_run_frame(client, run.run_id, building, delivered=False)
+    frame = read_run_frame(datastore, run.run_id, building, delivered=False)
     assert metrics.run_metrics(frame, building) == pytest.approx(
         metrics.run_metrics(flat, building), rel=1e-12)
     assert metrics.energy_kpis(frame, building) == pytest.approx(
         metrics.energy_kpis(flat, building), rel=1e-12)
 
-    with_delivered = read_run_frame(client, run.run_id, building, delivered=True)
+    with_delivered = read_run_frame(datastore, run.run_id, building, delivered=True)
     kpis = metrics.energy_kpis(with_delivered, building)
     evaluated = flat["warmup"].to_numpy() == 0
     # delivered grid power is 5 kW above the plan for every step but the last (no delivery)
@@ -99,7 +82,7 @@ def test_read_back_gives_the_same_numbers(client, building, tmp_path: Path) -> N
         + metrics.step_powers(flat, building)["q_rad_kw"].iloc[-1] / 0.92 * 0.5, rel=1e-12)
     assert kpis["n_planned_fallback"] == 1
 
-    runs, frames = read_study_inputs(client, [run.run_id], building, delivered=True)
+    runs, frames = read_study_inputs(datastore, [run.run_id], building, delivered=True)
     result = write_study_report(runs, frames, tmp_path / "report", building)
     versions = pd.read_csv(result.files["versions.csv"]).iloc[0]
     assert versions["models"] == "run-S1:3"

@@ -5,12 +5,7 @@ from pathlib import Path
 import pytest
 
 from services.twin.fmu_model import AssembledFmu, assemble_fmu
-from shared.building import Building, load_building
-
-
-@pytest.fixture(scope="session")
-def building() -> Building:
-    return load_building()
+from shared.building import Building
 
 
 @pytest.fixture(scope="session")

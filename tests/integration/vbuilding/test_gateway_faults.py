@@ -33,18 +33,13 @@ from services.gateway.vbuilding.site import DEFAULT_START, SITE_TOKEN, Site, vir
 from services.orchestrator.processes import free_ports
 from services.twin.fake import fake_engine_factory
 from services.twin.synthetic import SyntheticBoundarySource
-from shared.building import Building, load_building
+from shared.building import Building
 from shared.clients.gateway import GatewayClient
 from shared.clock import SiteClock
 from shared.schemas.controller import CycleRequest
 from shared.schemas.gateway import Inputs, Quality
 
 SPEED = 1800.0
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
 
 
 @pytest.fixture

@@ -33,16 +33,11 @@ from services.gateway.vbuilding.runner import BuildingThread, Fault, VirtualBuil
 from services.orchestrator.processes import free_ports
 from services.twin.fake import fake_engine_factory
 from services.twin.synthetic import SyntheticBoundarySource
-from shared.building import Building, load_building
+from shared.building import Building
 from shared.clock import SiteClock
 
 START = datetime(2023, 2, 1, tzinfo=UTC)
 SPEED = 3600.0     # one step per 0.5 s
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
 
 
 def _make(building: Building, mapping: GatewayMapping, watchdog_s: float = 1.0):
