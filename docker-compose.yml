@@ -1,13 +1,14 @@
 # resEMS with docker compose (DESIGN §8): the topology of `ems up`, with PostgreSQL.
 #
 #   export EMS_API_TOKEN=$(python3 -c "import secrets; print(secrets.token_urlsafe(32))")
-#   docker compose up -d --build                      # postgres + the four services
+#   docker compose up -d --build                      # postgres, the four services, the ui
 #   docker compose --profile study run orchestrator   # `ems study --quick` against them
 #
 # Settings reach the services through the same EMS_* variables `ems up` sets (shared/settings.py);
 # inside the stack the ports are shared.settings.DEFAULT_PORTS. They are published on the
-# host's loopback only, on EMS_DATASTORE_PORT, EMS_ESTIMATOR_PORT, EMS_TWIN_PORT and
-# EMS_CONTROLLER_PORT (default: the same ports), so that stacks can run side by side.
+# host's loopback only, on EMS_DATASTORE_PORT, EMS_ESTIMATOR_PORT, EMS_TWIN_PORT,
+# EMS_CONTROLLER_PORT and EMS_UI_PORT (default: the same ports), so that stacks can run side
+# by side.
 #
 # Without a registry (air-gapped sites): deploy/base-images.sh builds the base images from
 # Debian packages; EMS_IMAGE and EMS_POSTGRES_IMAGE name the images to run, e.g.
@@ -113,6 +114,28 @@ services:
         condition: service_healthy
     healthcheck:
       test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8704/health', timeout=3)\""]
+      <<: *health
+
+  # the operator's page (services/ui), read-only, behind the same token; the study reports
+  # it shows are read from the shared /data volume
+  ui:
+    <<: *ems-service
+    command: ["serve", "ui", "--host", "0.0.0.0", "--port", "8707"]
+    environment:
+      <<: *ems-env
+    ports:
+      - "127.0.0.1:${EMS_UI_PORT:-8707}:8707"
+    depends_on:
+      datastore:
+        condition: service_healthy
+      estimator:
+        condition: service_healthy
+      twin:
+        condition: service_healthy
+      controller:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8707/health', timeout=3)\""]
       <<: *health
 
   orchestrator:

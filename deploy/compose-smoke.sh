@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # End-to-end smoke run of the compose stack (issue 14): the stack comes up healthy, the quick
 # study runs in it against PostgreSQL, one service container is killed with SIGKILL mid-run and
-# brought back by its restart policy, the study completes with every step once, and its
-# tables equal the published reference report (docs/study-quick) to every printed digit.
+# brought back by its restart policy, the study completes with every step once, its tables
+# equal the published reference report (docs/study-quick) to every printed digit, and the
+# operator's page (the ui service) lists the study's report.
 #
 #   deploy/compose-smoke.sh [--build] [--offline] [--install]      (takes ~10-20 min)
 #
@@ -16,7 +17,7 @@
 #   --postgres IMAGE   (default localhost/resems-postgres:15 likewise, else postgres:16-alpine)
 #   --kill SERVICE     the service killed mid-run (default twin; "none": no fault)
 #   --kill-at STEP     kill once a run has stored this many steps (default 300)
-#   --ports N          host ports N..N+3 for datastore, estimator, twin, controller (default 18701)
+#   --ports N          host ports N..N+4 for datastore, estimator, twin, controller, ui (default 18701)
 #   --project NAME     compose project name (default resems-smoke)
 #   --out DIR          where the study's report is copied (default /tmp/<project>-report)
 #   --reference DIR    the tables to equal (default docs/study-quick; "none": no comparison)
@@ -55,7 +56,7 @@ while [ $# -gt 0 ]; do
   esac
 done
 out="${out:-/tmp/$project-report}"
-SERVICES=(postgres datastore estimator twin controller)
+SERVICES=(postgres datastore estimator twin controller ui)
 t_start=$(date +%s)
 say() { printf '[%4ds] %s\n' "$(( $(date +%s) - t_start ))" "$*"; }
 fail() { say "FAIL: $*"; exit 1; }
@@ -113,9 +114,9 @@ export EMS_API_TOKEN
 EMS_API_TOKEN=$(python3 -c "import secrets; print(secrets.token_urlsafe(32))")
 export EMS_IMAGE=resems:latest EMS_POSTGRES_IMAGE="$pg_image" EMS_BASE_IMAGE="$base"
 export EMS_DATASTORE_PORT=$port0 EMS_ESTIMATOR_PORT=$(( port0 + 1 ))
-export EMS_TWIN_PORT=$(( port0 + 2 )) EMS_CONTROLLER_PORT=$(( port0 + 3 ))
+export EMS_TWIN_PORT=$(( port0 + 2 )) EMS_CONTROLLER_PORT=$(( port0 + 3 )) EMS_UI_PORT=$(( port0 + 4 ))
 declare -A ports=([datastore]=$EMS_DATASTORE_PORT [estimator]=$EMS_ESTIMATOR_PORT
-                  [twin]=$EMS_TWIN_PORT [controller]=$EMS_CONTROLLER_PORT)
+                  [twin]=$EMS_TWIN_PORT [controller]=$EMS_CONTROLLER_PORT [ui]=$EMS_UI_PORT)
 logs="$out.logs"
 mkdir -p "$logs"
 
@@ -152,7 +153,7 @@ cleanup() {
 "${compose[@]}" down -v >"$logs/down-before.log" 2>&1 || true
 trap cleanup EXIT
 
-say "up: ${SERVICES[*]} on 127.0.0.1:$port0-$(( port0 + 3 ))"
+say "up: ${SERVICES[*]} on 127.0.0.1:$port0-$(( port0 + 4 ))"
 t_up=$(date +%s)
 if [ "$engine" = podman ]; then
   # podman-compose 1.0 starts in dependency order but does not wait for health and knows
@@ -165,7 +166,7 @@ fi
 wait_healthy 300 "${SERVICES[@]}" || { "${compose[@]}" ps; fail "not all healthy within 300 s"; }
 t_healthy=$(( $(date +%s) - t_up ))
 say "all healthy ${t_healthy} s after up (the compose health checks)"
-for s in datastore estimator twin controller; do
+for s in datastore estimator twin controller ui; do
   python3 - "${ports[$s]}" "$s" <<'PY' || fail "$s: /health on the host's port"
 import json, sys, urllib.request
 port, name = sys.argv[1:]
@@ -234,6 +235,19 @@ say "study finished in $t_study s"
 rm -rf "$out"; mkdir -p "$out"
 $engine cp "$(ctr datastore):/data/reports/study-quick/." "$out" || fail "copying the report out"
 say "report copied to $out"
+# the operator's page reads the same /data volume: the study's report is one of its studies
+python3 - "$EMS_UI_PORT" "$EMS_API_TOKEN" <<'PY' || fail "ui: the page or the study report"
+import json, sys, urllib.request
+port, token = sys.argv[1:]
+with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+    assert r.status == 200 and "text/html" in r.headers["content-type"], r.headers
+req = urllib.request.Request(f"http://127.0.0.1:{port}/api/studies",
+                             headers={"Authorization": f"Bearer {token}"})
+with urllib.request.urlopen(req, timeout=10) as r:
+    studies = [s["study"] for s in json.load(r)]
+assert "study-quick" in studies, studies
+print(f"  ui: the page and the studies {studies} at 127.0.0.1:{port}")
+PY
 if [ "$reference" != none ] && [ -f "$reference/wall_time.json" ]; then
   expected=$(python3 -c "import json,sys; print(json.dumps(json.load(open(sys.argv[1]))['steps']))" \
              "$reference/wall_time.json")

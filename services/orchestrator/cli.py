@@ -53,7 +53,7 @@ def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
 
 
 def serve(
-    service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}, gateway")],
+    service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}, {UI_SERVICE}, gateway")],
     host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
     port: Annotated[int | None, typer.Option(help="port (default: the service's)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",

@@ -64,10 +64,11 @@ def _topology_env(name: str) -> dict[str, str]:
 
 def test_the_same_services(compose: dict) -> None:
     assert set(proc.SERVICE_ORDER) <= set(DEFAULT_PORTS)
-    assert set(compose["services"]) == {*proc.SERVICE_ORDER, "postgres", "orchestrator"}
+    assert set(compose["services"]) == {*proc.SERVICE_ORDER, proc.UI_SERVICE, "postgres",
+                                        "orchestrator"}
 
 
-@pytest.mark.parametrize("name", proc.SERVICE_ORDER)
+@pytest.mark.parametrize("name", (*proc.SERVICE_ORDER, proc.UI_SERVICE))
 def test_each_service_like_ems_up(compose: dict, name: str) -> None:
     svc = compose["services"][name]
     port = DEFAULT_PORTS[name]
@@ -93,8 +94,9 @@ def test_each_service_like_ems_up(compose: dict, name: str) -> None:
     assert any(v.endswith(":" + CONTAINER_DATA_DIR) for v in svc["volumes"])
     for dep, cond in svc["depends_on"].items():
         assert cond == {"condition": "service_healthy"}
-        # dependencies start first in ems up too
-        assert dep == "postgres" or proc.SERVICE_ORDER.index(dep) < proc.SERVICE_ORDER.index(name)
+        # dependencies start first in ems up too (it starts the ui last)
+        order = (*proc.SERVICE_ORDER, proc.UI_SERVICE)
+        assert dep == "postgres" or order.index(dep) < order.index(name)
 
 
 def test_every_variable_is_a_setting_and_every_needed_one_is_given(compose: dict) -> None:
