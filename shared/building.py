@@ -78,6 +78,9 @@ class Plant(_Strict):
     p_chp_max_kw: NonNeg
     c_cur: Pos
     q_rad_max_kw: NonNeg
+    q_dump_max_kw: NonNeg | None = Field(
+        default=None, description="largest CHP heat the emergency cooler can reject [kW]; "
+        "None: all the CHP's heat (p_chp_max_kw / c_cur)")
     eer_cooling: Pos
     eta_boiler: Annotated[float, Field(gt=0, le=1)]
     eta_chp_el: Annotated[float, Field(gt=0, le=1)]
@@ -94,6 +97,14 @@ class Plant(_Strict):
     pv_azimuth_deg: Annotated[float, Field(ge=0, lt=360)] = 180.0
     mean_load_kw: Pos
     server_loads_mean_kw: list[NonNeg]
+
+    @property
+    def heat_dump_max_kw(self) -> float:
+        """The emergency cooler's capacity [kW] (``q_dump_max_kw``, by default the CHP's full
+        heat, so that the CHP can always run)."""
+        if self.q_dump_max_kw is None:
+            return self.p_chp_max_kw / self.c_cur
+        return self.q_dump_max_kw
 
     @model_validator(mode="after")
     def _ranges(self) -> Self:

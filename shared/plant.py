@@ -40,15 +40,27 @@ def chp_heat_kw(plant: Plant, p_chp: Any) -> Any:
     return p_chp / plant.c_cur
 
 
-def heat_supply_kw(plant: Plant, q_rad: Any, p_chp: Any) -> Any:
-    """Q_rad + Q_chp: the heat boilers and CHP put into the heating circuit [kW], which equals
-    Σ Q_heat,i (the heat coupling)."""
-    return q_rad + chp_heat_kw(plant, p_chp)
+def heat_supply_kw(plant: Plant, q_rad: Any, p_chp: Any, q_dump: Any = 0.0) -> Any:
+    """Q_rad + Q_chp − Q_dump: the heat boilers and CHP put into the heating circuit, less what
+    the emergency cooler rejects [kW]; it equals Σ Q_heat,i (the heat coupling).
+
+    Q_dump ≥ 0 is this project's departure from the published model (issue 17,
+    docs/design.md "CHP heat rejection"): without it the CHP's heat has to go into the zones,
+    and an MPC that runs the CHP for its electricity cools that heat away again.
+    """
+    return q_rad + chp_heat_kw(plant, p_chp) - q_dump
 
 
 def boiler_heat_kw(plant: Plant, q_heat_total: Any, p_chp: Any) -> Any:
-    """Q_rad = Σ Q_heat − Q_chp: the boilers' share of the heat the zones take [kW]."""
+    """Q_rad = Σ Q_heat − Q_chp: the boilers' share of the heat the zones take [kW] (negative:
+    CHP heat beyond the demand, which the emergency cooler rejects; see
+    :func:`dumped_heat_kw`)."""
     return q_heat_total - chp_heat_kw(plant, p_chp)
+
+
+def dumped_heat_kw(plant: Plant, q_heat_total: Any, p_chp: Any, q_rad: Any) -> Any:
+    """Q_dump = Q_rad + Q_chp − Σ Q_heat: the heat coupling solved for the rejected heat [kW]."""
+    return q_rad + chp_heat_kw(plant, p_chp) - q_heat_total
 
 
 def battery_energy_next_kwh(e_kwh: Any, p_bat_kw: Any, ts_h: float) -> Any:
@@ -111,7 +123,7 @@ def server_k(weights: Any, below_k: Any, above_k: Any) -> Any:
 
 __all__ = [
     "Plant", "Prices", "battery_energy_next_kwh", "boiler_gas_kwh", "boiler_heat_kw",
-    "chp_gas_kwh", "chp_heat_kw", "comfort_k2", "energy_cost_eur", "export_credit_eur",
+    "chp_gas_kwh", "chp_heat_kw", "comfort_k2", "dumped_heat_kw", "energy_cost_eur", "export_credit_eur",
     "gas_cost_eur", "grid_balance_kw", "grid_power_kw", "heat_supply_kw", "import_cost_eur",
     "peak_cost_eur", "server_k",
 ]

@@ -33,6 +33,7 @@ from shared.plant import (
     battery_energy_next_kwh,
     boiler_heat_kw,
     comfort_k2,
+    dumped_heat_kw,
     energy_cost_eur,
     grid_balance_kw,
     grid_power_kw,
@@ -76,6 +77,7 @@ class OcpPlan:
     p_bat_kw: np.ndarray     # (N,)
     p_chp_kw: np.ndarray     # (N,)
     q_rad_kw: np.ndarray     # (N,)
+    q_dump_kw: np.ndarray    # (N,) CHP heat the emergency cooler rejects
     p_import_kw: np.ndarray  # (N,)
     p_export_kw: np.ndarray  # (N,)
     theta_degc: np.ndarray   # (N+1, n_zones), row 0 = x(k)
@@ -87,7 +89,8 @@ class OcpPlan:
 
     @property
     def q_chp_kw(self) -> np.ndarray:
-        return self.q_heat_kw.sum(axis=1) - self.q_rad_kw
+        """CHP heat from the heat coupling: Σ Q_heat − Q_rad + Q_dump [kW]."""
+        return self.q_heat_kw.sum(axis=1) - self.q_rad_kw + self.q_dump_kw
 
 
 
@@ -158,6 +161,7 @@ class Formulation:
                                                            plant.p_bat_max_kw / ps])
         self.v_pchp = cp.Variable(N, name="p_chp", bounds=[0.0, plant.p_chp_max_kw / ps])
         self.v_qrad = cp.Variable(N, name="q_rad", bounds=[0.0, plant.q_rad_max_kw / ps])
+        self.v_qdump = cp.Variable(N, name="q_dump", bounds=[0.0, plant.heat_dump_max_kw / ps])
         self.v_imp = cp.Variable(N, name="p_import", bounds=[0.0, plant.p_grid_max_kw / ps])
         self.v_exp = cp.Variable(N, name="p_export", bounds=[0.0, -plant.p_grid_min_kw / ps])
         self.v_e = cp.Variable(N, name="e_bat", bounds=[plant.e_bat_min_kwh / es,
@@ -187,7 +191,8 @@ class Formulation:
         # the balance and the heat coupling, in POWER_SCALE units (they are homogeneous)
         balance = grid_balance_kw(plant, self.v_imp - self.v_exp, self.v_pbat, self.v_pchp,
                                   cp.sum(self.v_qc, axis=1), self.p_dem, self.p_pv) == 0
-        heat = cp.sum(self.v_qh, axis=1) == heat_supply_kw(plant, self.v_qrad, self.v_pchp)
+        heat = cp.sum(self.v_qh, axis=1) == heat_supply_kw(plant, self.v_qrad, self.v_pchp,
+                                                           self.v_qdump)
         lo, hi = ocp.server_band_degc
         dev_srv = self.v_dev_s
         server = [self.v_slo >= (lo - theta_set) - dev_srv, self.v_shi >= dev_srv - (hi - theta_set)]
@@ -206,8 +211,8 @@ class Formulation:
         self.e_peak = peak_cost_eur(prices, ps * self.v_peak)
         e_mon = self.e_energy + self.e_peak
         # A strictly convex term on every power decision: without it the optimum is not unique
-        # (heat the CHP makes can be cooled away in any zone at the same cost) and the plan
-        # returned would depend on solver round-off (issue 18).
+        # (e.g. where CHP heat goes when neither comfort nor cost cares) and the plan returned
+        # would depend on solver round-off (issue 18).
         self.e_reg = sum(cp.sum_squares(v) for v in self.power_variables())
         objective = (ocp.weight_comfort * self.e_comf + ocp.weight_server * self.e_server
                      + ocp.weight_monetary * e_mon + ocp.input_regularization * self.e_reg)
@@ -215,8 +220,8 @@ class Formulation:
 
     def power_variables(self) -> list[cp.Variable]:
         """The power decisions (in units of POWER_SCALE_KW) that the regularisation acts on."""
-        return [self.v_qh, self.v_qc, self.v_pbat, self.v_pchp, self.v_qrad, self.v_imp,
-                self.v_exp]
+        return [self.v_qh, self.v_qc, self.v_pbat, self.v_pchp, self.v_qrad, self.v_qdump,
+                self.v_imp, self.v_exp]
 
     # --- per cycle -------------------------------------------------------------------
     def parameter_values(self, inputs: OcpInputs) -> dict[cp.Parameter, np.ndarray | float]:
@@ -269,6 +274,7 @@ class Formulation:
             p_bat_kw=val(self.v_pbat) * ps,
             p_chp_kw=val(self.v_pchp) * ps,
             q_rad_kw=val(self.v_qrad) * ps,
+            q_dump_kw=val(self.v_qdump) * ps,
             p_import_kw=val(self.v_imp) * ps,
             p_export_kw=val(self.v_exp) * ps,
             theta_degc=theta,
@@ -278,7 +284,7 @@ class Formulation:
         change = max(
             float(np.max(np.abs(getattr(plan, f) - getattr(raw, f))))
             for f in ("q_heat_kw", "q_cool_kw", "p_bat_kw", "p_chp_kw", "q_rad_kw",
-                      "p_import_kw", "p_export_kw", "theta_degc", "e_bat_kwh")
+                      "q_dump_kw", "p_import_kw", "p_export_kw", "theta_degc", "e_bat_kwh")
         )
         return plan, change
 
@@ -287,8 +293,9 @@ def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarra
                     plan: OcpPlan, inputs: OcpInputs) -> OcpPlan:
     """Make a solver's plan satisfy the equations exactly, not only to the solver's tolerance.
 
-    Inputs are clipped to their bounds; the boiler heat closes the heat coupling (CHP reduced
-    if it would have to be negative); the battery energy, the grid power (split into import
+    Inputs are clipped to their bounds; the boiler heat or, for CHP heat beyond the demand,
+    the emergency cooler closes the heat coupling (the CHP reduced if the cooler could not
+    take its surplus); the battery energy, the grid power (split into import
     and export) and the zone temperatures follow from the model's equations. For the interior
     point solvers the changes are ~1e-9; for OSQP they are up to its tolerance.
     """
@@ -297,8 +304,10 @@ def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarra
     qh = np.clip(plan.q_heat_kw, 0.0, building.vector("q_heat_max_kw")[bi])
     qc = np.clip(plan.q_cool_kw, -building.vector("q_cool_max_kw"), 0.0)
     heat = qh.sum(axis=1)
-    p_chp = np.clip(plan.p_chp_kw, 0.0, np.minimum(plant.p_chp_max_kw, plant.c_cur * heat))
-    q_rad = boiler_heat_kw(plant, heat, p_chp)
+    p_chp = np.clip(plan.p_chp_kw, 0.0,
+                    np.minimum(plant.p_chp_max_kw, plant.c_cur * (heat + plant.heat_dump_max_kw)))
+    q_rad = np.maximum(boiler_heat_kw(plant, heat, p_chp), 0.0)
+    q_dump = np.maximum(dumped_heat_kw(plant, heat, p_chp, q_rad), 0.0)
     p_bat = np.clip(plan.p_bat_kw, -plant.p_bat_max_kw, plant.p_bat_max_kw)
     e = float(inputs.e_bat_kwh) + np.concatenate([[0.0], np.cumsum(p_bat * ts_h)])
     if np.any(e[1:] < plant.e_bat_min_kwh) or np.any(e[1:] > plant.e_bat_max_kwh):
@@ -314,7 +323,7 @@ def consistent_plan(building: Building, model: DiscreteModel, q_other: np.ndarra
            else np.asarray(inputs.eps_tilde_k))
     theta = predict_horizon(model, np.asarray(inputs.theta_degc, float), u, d, eps)
     return OcpPlan(q_heat_kw=qh, q_cool_kw=qc, p_bat_kw=p_bat, p_chp_kw=p_chp, q_rad_kw=q_rad,
-                   p_import_kw=np.maximum(p_grid, 0.0), p_export_kw=np.maximum(-p_grid, 0.0),
+                   q_dump_kw=q_dump, p_import_kw=np.maximum(p_grid, 0.0), p_export_kw=np.maximum(-p_grid, 0.0),
                    theta_degc=theta, e_bat_kwh=e)
 
 

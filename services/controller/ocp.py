@@ -243,7 +243,7 @@ def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: in
     monetary = gas_boiler + gas_chp + imp - exp + peak
     reg = float(sum(np.sum((np.asarray(x) / POWER_SCALE_KW) ** 2) for x in (
         plan.q_heat_kw, plan.q_cool_kw, plan.p_bat_kw, plan.p_chp_kw, plan.q_rad_kw,
-        plan.p_import_kw, plan.p_export_kw)))
+        plan.q_dump_kw, plan.p_import_kw, plan.p_export_kw)))
     terms = {
         "comfort_k2": comfort,
         "server_k": server,
@@ -276,7 +276,8 @@ def plan_residuals_kw(building: Building, plan: OcpPlan, inputs: OcpInputs) -> d
     balance = grid_balance_kw(plant, plan.p_grid_kw, plan.p_bat_kw, plan.p_chp_kw,
                               plan.q_cool_kw.sum(axis=1), np.asarray(inputs.p_dem_kw),
                               np.asarray(inputs.p_pv_kw))
-    heat = plan.q_heat_kw.sum(axis=1) - heat_supply_kw(plant, plan.q_rad_kw, plan.p_chp_kw)
+    heat = plan.q_heat_kw.sum(axis=1) - heat_supply_kw(plant, plan.q_rad_kw, plan.p_chp_kw,
+                                                        plan.q_dump_kw)
     battery = plan.e_bat_kwh[1:] - battery_energy_next_kwh(plan.e_bat_kwh[:-1], plan.p_bat_kw,
                                                            building.ocp.ts_h)
     return {"balance_kw": float(np.max(np.abs(balance))), "heat_kw": float(np.max(np.abs(heat))),

@@ -127,6 +127,7 @@ def plan_schema(plan: OcpPlan) -> Plan:
         q_heat_kw=plan.q_heat_kw.tolist(), q_cool_kw=plan.q_cool_kw.tolist(),
         p_bat_kw=plan.p_bat_kw.tolist(), p_chp_kw=plan.p_chp_kw.tolist(),
         q_chp_kw=plan.q_chp_kw.tolist(), q_rad_kw=plan.q_rad_kw.tolist(),
+        q_dump_kw=plan.q_dump_kw.tolist(),
         p_grid_kw=plan.p_grid_kw.tolist(), p_import_kw=plan.p_import_kw.tolist(),
         p_export_kw=plan.p_export_kw.tolist(), e_bat_kwh=plan.e_bat_kwh.tolist(),
         theta_degc=plan.theta_degc.tolist(),

@@ -31,6 +31,7 @@ from shared.plant import (
     boiler_gas_kwh,
     boiler_heat_kw,
     chp_gas_kwh,
+    dumped_heat_kw,
     energy_cost_eur,
     peak_cost_eur,
 )
@@ -242,9 +243,24 @@ def step_powers(frame: pd.DataFrame, building: Building) -> pd.DataFrame:
         all_delivered &= use
         out[name] = np.where(use, delivered, plan_values)
     out["delivered"] = all_delivered
+    out["q_heat_total_kw"] = _step_heat_kw(f, building, nxt_c, has_next)
     missing = [c for c in planned if out[c].isna().all() and len(out)]
     if missing:
         raise InvalidInput(f"no power data for {', '.join(missing)} (planned or delivered)")
+    return out
+
+
+def _step_heat_kw(f: pd.DataFrame, building: Building, nxt_c: np.ndarray,
+                  has_next: np.ndarray) -> np.ndarray:
+    """Σ Q_heat,i over each step k → k+1 [kW]: delivered where recorded, else planned, else NaN."""
+    n_b = len(building.building_idx)
+    out = np.full(len(f), np.nan)
+    if has_zone_columns(f, "q_heat_kw", n_b):
+        out = zone_matrix(f, "q_heat_kw", n_b).sum(axis=1)
+    if has_zone_columns(f, DELIVERED_PREFIX + "q_heat_kw", n_b):
+        delivered = zone_matrix(f, DELIVERED_PREFIX + "q_heat_kw", n_b).sum(axis=1)
+        delivered = np.where(has_next, delivered[nxt_c], np.nan)
+        out = np.where(np.isfinite(delivered), delivered, out)
     return out
 
 
@@ -258,6 +274,12 @@ def _energy_table(powers: pd.DataFrame, building: Building) -> pd.DataFrame:
     p_chp_kwh = powers["p_chp_kw"].to_numpy(dtype=float) * ts_h
     gas_boiler = boiler_gas_kwh(plant, q_rad_kwh)
     gas_chp = chp_gas_kwh(plant, p_chp_kwh)
+    # CHP heat the emergency cooler rejected (Σ Q_heat = Q_rad + Q_chp − Q_dump); 0 where the
+    # zones' heat is unknown
+    dumped_kw = dumped_heat_kw(plant, powers["q_heat_total_kw"].to_numpy(dtype=float),
+                               powers["p_chp_kw"].to_numpy(dtype=float),
+                               powers["q_rad_kw"].to_numpy(dtype=float))
+    dumped_kwh = np.nan_to_num(np.maximum(dumped_kw, 0.0)) * ts_h
     return pd.DataFrame(
         {
             MONTH: local_month(powers["time_utc"], building.site.timezone).to_numpy(),
@@ -267,6 +289,7 @@ def _energy_table(powers: pd.DataFrame, building: Building) -> pd.DataFrame:
             "gas_boiler_kwh": gas_boiler,
             "gas_chp_kwh": gas_chp,
             "chp_electricity_kwh": p_chp_kwh,
+            "chp_heat_dumped_kwh": dumped_kwh,
             # ℓ_mon of DESIGN §2.3 without the peak, as the OCP prices it (shared.plant)
             "energy_cost_eur": energy_cost_eur(prices, plant, import_kwh=import_kw * ts_h,
                                                export_kwh=export_kw * ts_h, q_rad_kwh=q_rad_kwh,
@@ -285,7 +308,7 @@ def monthly_energy(frame: pd.DataFrame, building: Building) -> pd.DataFrame:
     powers = step_powers(frame, building)
     table = _energy_table(powers.loc[~powers["warmup"].astype(bool)], building)
     sums = ["grid_import_kwh", "grid_export_kwh", "gas_boiler_kwh", "gas_chp_kwh",
-            "chp_electricity_kwh", "energy_cost_eur"]
+            "chp_electricity_kwh", "chp_heat_dumped_kwh", "energy_cost_eur"]
     out = table.groupby(MONTH).agg(
         **{c: (c, "sum") for c in sums},
         peak_import_kw=("import_kw", "max"),
@@ -304,7 +327,8 @@ def energy_kpis(frame: pd.DataFrame, building: Building) -> dict[str, float | in
     total = {
         c: float(monthly[c].sum())
         for c in ("grid_import_kwh", "grid_export_kwh", "gas_boiler_kwh", "gas_chp_kwh",
-                  "gas_total_kwh", "chp_electricity_kwh", "energy_cost_eur", "peak_cost_eur",
+                  "gas_total_kwh", "chp_electricity_kwh", "chp_heat_dumped_kwh",
+                  "energy_cost_eur", "peak_cost_eur",
                   "total_cost_eur")
     }
     total["peak_import_kw"] = float(monthly["peak_import_kw"].max()) if len(monthly) else 0.0

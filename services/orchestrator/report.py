@@ -304,7 +304,8 @@ def plot_ware_boxen(ware: pd.DataFrame, path: Path) -> Path:
 KPI_MD_COLUMNS = {
     "scenario": "scenario", "year": "year", "grid_import_kwh": "import [MWh]",
     "grid_export_kwh": "export [MWh]", "gas_boiler_kwh": "gas boilers [MWh]",
-    "gas_chp_kwh": "gas CHP [MWh]", "peak_import_kw": "peak import [kW]",
+    "gas_chp_kwh": "gas CHP [MWh]", "chp_heat_dumped_kwh": "CHP heat rejected [MWh]",
+    "peak_import_kw": "peak import [kW]",
     "energy_cost_eur": "energy cost [k€]", "peak_cost_eur": "peak cost [k€]",
     "total_cost_eur": "total cost [k€]",
 }
@@ -314,7 +315,8 @@ EUR_PER_KEUR = 1000.0
 
 def _kpi_markdown(kpis: pd.DataFrame) -> pd.DataFrame:
     out = kpis[list(KPI_MD_COLUMNS)].copy()
-    for c in ("grid_import_kwh", "grid_export_kwh", "gas_boiler_kwh", "gas_chp_kwh"):
+    for c in ("grid_import_kwh", "grid_export_kwh", "gas_boiler_kwh", "gas_chp_kwh",
+              "chp_heat_dumped_kwh"):
         out[c] = out[c] / KWH_PER_MWH
     for c in ("energy_cost_eur", "peak_cost_eur", "total_cost_eur"):
         out[c] = out[c] / EUR_PER_KEUR

@@ -196,6 +196,7 @@ def fmu_parameters(building: Building, options: EngineOptions) -> Parameters:
         "eer_cooling": pl.eer_cooling,
         "p_chp_max_kw": pl.p_chp_max_kw,
         "q_rad_max_kw": pl.q_rad_max_kw,
+        "q_dump_max_kw": pl.heat_dump_max_kw,
         "p_bat_max_kw": pl.p_bat_max_kw,
         "e_bat_min_kwh": pl.e_bat_min_kwh,
         "e_bat_max_kwh": pl.e_bat_max_kwh,
@@ -513,7 +514,7 @@ class FmuTwinEngine:
                 q_rad_kw=g["q_rad_kw"], p_grid_kw=g["p_grid_kw"],
             )
         gains = {k: g[k] for k in ("q_plug_total_kw", "q_occupants_total_kw", "q_sun_total_kw",
-                                   "q_ground_total_kw", "q_server_total_kw", "q_chp_kw",
+                                   "q_ground_total_kw", "q_server_total_kw", "q_chp_kw", "q_dump_kw",
                                    "q_heat_total_kw", "q_cool_total_kw")}
         return EngineOutputs(
             theta_degc=self._zone("theta_degc"), e_bat_kwh=g["e_bat_kwh"], delivered=delivered,

@@ -12,7 +12,7 @@ import numpy as np
 
 from services.twin.engine import Command, DeliveredValues
 from shared.building import Building
-from shared.plant import boiler_heat_kw, chp_heat_kw, grid_power_kw
+from shared.plant import boiler_heat_kw, chp_heat_kw, dumped_heat_kw, grid_power_kw
 
 
 @dataclass(frozen=True)
@@ -22,13 +22,15 @@ class Actuation:
     p_chp_kw: float
     q_chp_kw: float
     q_rad_kw: float
+    q_dump_kw: float = 0.0
 
 
 def actuate(building: Building, command: Command) -> Actuation:
     """Clip heating, cooling and CHP to their limits; boilers make up the rest of the heat.
 
     Q_rad = max(Σ Q_heat − Q_chp, 0), Q_chp = P_chp / c_cur. When Σ Q_heat exceeds what CHP and
-    boilers can give (Q_chp + Q_rad,max), heating is cut back in proportion.
+    boilers can give (Q_chp + Q_rad,max), heating is cut back in proportion. CHP heat beyond
+    Σ Q_heat goes to the emergency cooler (Q_dump); beyond its capacity the CHP is turned down.
     """
     p = building.plant
     heat_max = building.vector("q_heat_max_kw")[building.building_idx]
@@ -42,8 +44,12 @@ def actuate(building: Building, command: Command) -> Actuation:
     if total > available and total > 0:
         q_heat = q_heat * (available / total)
         total = available
+    if q_chp - total > p.heat_dump_max_kw:
+        q_chp = total + p.heat_dump_max_kw
+        p_chp = q_chp * p.c_cur
+    q_rad = max(boiler_heat_kw(p, total, p_chp), 0.0)
     return Actuation(q_heat_kw=q_heat, q_cool_kw=q_cool, p_chp_kw=p_chp, q_chp_kw=q_chp,
-                     q_rad_kw=max(boiler_heat_kw(p, total, p_chp), 0.0))
+                     q_rad_kw=q_rad, q_dump_kw=max(dumped_heat_kw(p, total, p_chp, q_rad), 0.0))
 
 
 def battery_step(building: Building, e_kwh: float, p_bat_kw: float, dt_h: float,

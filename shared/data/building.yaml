@@ -1,7 +1,7 @@
 # resEMS building description — DESIGN.md §2.1–2.3 (defaults) and §3 (twin-only physics).
 # Units are in the key names. Every service loads this file through shared.building.load_building().
 name: offenbach-industrial
-version: "1.0.0"
+version: "1.1.0"
 site:
   latitude_deg: 50.10
   longitude_deg: 8.77
@@ -35,6 +35,8 @@ plant:
   p_chp_max_kw: 199
   c_cur: 0.677                 # CHP power-to-heat ratio P_chp / Q_chp [-]
   q_rad_max_kw: 800
+  q_dump_max_kw: 300           # emergency cooler for CHP heat (> 199 / 0.677 = 294 kW): the CHP
+                               # can always run; Q_heat = Q_rad + Q_chp - Q_dump (docs/design.md)
   eer_cooling: 1.78            # epsilon_c, HVAC cooling energy-efficiency ratio [-]
   eta_boiler: 0.92
   eta_chp_el: 0.33

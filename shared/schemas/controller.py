@@ -82,6 +82,9 @@ class Plan(ApiModel):
     p_chp_kw: list[float] = Field(description="CHP electrical power [kW] ≥ 0")
     q_chp_kw: list[float] = Field(description="CHP heat [kW] ≥ 0")
     q_rad_kw: list[float] = Field(description="boiler heat [kW] ≥ 0")
+    q_dump_kw: list[float] = Field(
+        description="CHP heat the emergency cooler rejects [kW] ≥ 0 (Σ Q_heat = Q_rad + Q_chp − "
+        "Q_dump)")
     p_grid_kw: list[float] = Field(description="grid power [kW], > 0 imports")
     p_import_kw: list[float] = Field(description="grid import part [kW] ≥ 0")
     p_export_kw: list[float] = Field(description="grid export part [kW] ≥ 0")

@@ -133,7 +133,7 @@ typedef struct {
     double q_sun_air[MAXZ], q_sun_mass[MAXZ];    /* solar gain split [kW] */
     double h_vent[MAXZ];                         /* ventilation conductance [kW/K] */
     double q_ground_const[MAXZ];                 /* gray-box constant ground loss [kW] */
-    double q_chp, q_rad, p_chp;
+    double q_chp, q_rad, q_dump, p_chp;
 } Forcing;
 
 static void actuators(const TwinState *s, Forcing *f) {
@@ -148,14 +148,21 @@ static void actuators(const TwinState *s, Forcing *f) {
         q_heat_sum += f->q_heat[i];
     }
     /* The boilers make up what the CHP does not deliver; beyond their limit heating is cut
-     * back in proportion (surplus CHP heat is dumped). */
+     * back in proportion. */
     available = f->q_chp + s->gp[P_Q_RAD_MAX_KW];
     if (q_heat_sum > available && q_heat_sum > 0) {
         scale = available / q_heat_sum;
         for (i = 0; i < n; i++) f->q_heat[i] *= scale;
         q_heat_sum = available;
     }
+    /* CHP heat beyond the demand goes to the emergency cooler (Q_heat = Q_rad + Q_chp − Q_dump);
+     * beyond the cooler's capacity the CHP is turned down. */
+    if (f->q_chp - q_heat_sum > s->gp[P_Q_DUMP_MAX_KW]) {
+        f->q_chp = q_heat_sum + s->gp[P_Q_DUMP_MAX_KW];
+        f->p_chp = f->q_chp * s->gp[P_C_CUR];
+    }
     f->q_rad = q_heat_sum - f->q_chp > 0 ? q_heat_sum - f->q_chp : 0.0;
+    f->q_dump = f->q_chp - q_heat_sum > 0 ? f->q_chp - q_heat_sum : 0.0;
 }
 
 static void forcing(const TwinState *s, Forcing *f) {
@@ -299,6 +306,7 @@ static void write_outputs(TwinState *s, const Forcing *f, double p_bat) {
     s->go[O_P_CHP_KW] = f ? f->p_chp : 0.0;
     s->go[O_Q_CHP_KW] = f ? f->q_chp : 0.0;
     s->go[O_Q_RAD_KW] = f ? f->q_rad : 0.0;
+    s->go[O_Q_DUMP_KW] = f ? f->q_dump : 0.0;
     s->go[O_Q_HEAT_TOTAL_KW] = q_heat;
     s->go[O_Q_COOL_TOTAL_KW] = q_cool;
     s->go[O_Q_PLUG_TOTAL_KW] = q_plug;

@@ -14,7 +14,7 @@
 #define TWIN_VR_ZONE_BASE 1000
 #define TWIN_VR_ZONE_STRIDE 100
 #define TWIN_VR_BETA_BASE 10000
-#define TWIN_LAYOUT_VERSION 1
+#define TWIN_LAYOUT_VERSION 2
 
 /* Real parameters of the whole building (causality parameter, variability fixed). */
 #define TWIN_GLOBAL_PARAMS(X) \
@@ -39,7 +39,8 @@
     X(P_E_BAT_START_KWH, 19, "e_bat_start_kwh", "kWh", "battery energy at the start") \
     X(P_THETA_SET_DEGC, 20, "theta_set_degc", "degC", "set-point of the gray-box ground loss (ground_seasonal = false)") \
     X(P_THETA_GROUND_MEAN_DEGC, 21, "theta_ground_mean_degc", "degC", "annual mean ground temperature (ground_seasonal = false)") \
-    X(P_HVAC_SHARE_AIR, 22, "hvac_share_on_air_node", "1", "share of the delivered heating and cooling and of the server heat on the air node (rest on the mass node)")
+    X(P_HVAC_SHARE_AIR, 22, "hvac_share_on_air_node", "1", "share of the delivered heating and cooling and of the server heat on the air node (rest on the mass node)") \
+    X(P_Q_DUMP_MAX_KW, 23, "q_dump_max_kw", "kW", "largest CHP heat the emergency cooler rejects (beyond it the CHP is turned down)")
 
 /* Real inputs of the whole building (causality input, variability continuous). */
 #define TWIN_GLOBAL_INPUTS(X) \
@@ -66,7 +67,8 @@
     X(O_Q_OCCUPANTS_TOTAL_KW, 209, "q_occupants_total_kw", "kW", "occupant heat over the last step") \
     X(O_Q_SUN_TOTAL_KW, 210, "q_sun_total_kw", "kW", "solar gain over the last step") \
     X(O_Q_GROUND_TOTAL_KW, 211, "q_ground_total_kw", "kW", "heat from the ground into the zones at the end of the last step") \
-    X(O_Q_SERVER_TOTAL_KW, 212, "q_server_total_kw", "kW", "server heat over the last step")
+    X(O_Q_SERVER_TOTAL_KW, 212, "q_server_total_kw", "kW", "server heat over the last step") \
+    X(O_Q_DUMP_KW, 213, "q_dump_kw", "kW", "CHP heat rejected by the emergency cooler over the last step")
 
 /* Per-zone Real parameters (field offsets). */
 #define TWIN_ZONE_PARAMS(X) \

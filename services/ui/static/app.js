@@ -261,9 +261,10 @@ async function renderPlan() {
   lineChart("plan-eps", $("plan-eps"), "ε̃(n|k) per zone [K]", xu, cols(d.eps_tilde_k, b.zones), "K", { stepped: true });
   lineChart("plan-heat", $("plan-heat"), "Heating per zone [kW]", xu, cols(p.q_heat_kw, b.building_zones), "kW", { stepped: true });
   lineChart("plan-cool", $("plan-cool"), "Cooling per zone [kW]", xu, cols(p.q_cool_kw, b.zones), "kW", { stepped: true });
-  lineChart("plan-plant", $("plan-plant"), "CHP, boiler, battery, grid [kW]", xu, [
+  lineChart("plan-plant", $("plan-plant"), "CHP, boiler, heat rejected, battery, grid [kW]", xu, [
     { label: "P_chp", values: p.p_chp_kw }, { label: "Q_chp", values: p.q_chp_kw },
-    { label: "Q_boiler", values: p.q_rad_kw }, { label: "P_bat", values: p.p_bat_kw },
+    { label: "Q_boiler", values: p.q_rad_kw }, { label: "Q_dump", values: p.q_dump_kw },
+    { label: "P_bat", values: p.p_bat_kw },
     { label: "P_grid", values: p.p_grid_kw }], "kW", { stepped: true });
   lineChart("plan-battery", $("plan-battery"), "Battery energy E(n|k) [kWh]", xs,
     [{ label: "E_bat", values: p.e_bat_kwh }], "kWh");

@@ -109,7 +109,7 @@ def _dense_qp_reference(building: Building, inp: OcpInputs, n_steps: int) -> flo
     n, nb, ns = b.n_zones, len(b.building_idx), len(b.server_idx)
     N, ts = n_steps, ocp.ts_h
     sizes = {"theta": N * n, "qh": N * nb, "qc": N * n, "pbat": N, "pchp": N, "qrad": N,
-             "imp": N, "exp": N, "e": N, "slo": N * ns, "shi": N * ns, "peak": 1}
+             "qdump": N, "imp": N, "exp": N, "e": N, "slo": N * ns, "shi": N * ns, "peak": 1}
     offs, o = {}, 0
     for key, size in sizes.items():
         offs[key] = o
@@ -131,6 +131,7 @@ def _dense_qp_reference(building: Building, inp: OcpInputs, n_steps: int) -> flo
         bounds[idx("pbat", t)] = (-plant.p_bat_max_kw, plant.p_bat_max_kw)
         bounds[idx("pchp", t)] = (0, plant.p_chp_max_kw)
         bounds[idx("qrad", t)] = (0, plant.q_rad_max_kw)
+        bounds[idx("qdump", t)] = (0, plant.heat_dump_max_kw)
         bounds[idx("imp", t)] = (0, plant.p_grid_max_kw)
         bounds[idx("exp", t)] = (0, -plant.p_grid_min_kw)
         bounds[idx("e", t)] = (plant.e_bat_min_kwh, plant.e_bat_max_kwh)
@@ -170,9 +171,10 @@ def _dense_qp_reference(building: Building, inp: OcpInputs, n_steps: int) -> flo
             row[idx("qc", t, j, n)] = 1.0 / plant.eer_cooling
         eq_rows.append(row)
         eq_rhs.append(-inp.p_dem_kw[t] - inp.p_pv_kw[t])
-        row = np.zeros(nz)   # Σ Q_heat − Q_rad − P_chp/c_cur = 0
+        row = np.zeros(nz)   # Σ Q_heat − Q_rad − P_chp/c_cur + Q_dump = 0
         row[idx("qh", t, 0, nb):idx("qh", t, 0, nb) + nb] = 1.0
         row[idx("qrad", t)] = -1.0
+        row[idx("qdump", t)] = 1.0
         row[idx("pchp", t)] = -1.0 / plant.c_cur
         eq_rows.append(row)
         eq_rhs.append(0.0)
@@ -216,7 +218,7 @@ def _dense_qp_reference(building: Building, inp: OcpInputs, n_steps: int) -> flo
             quad[idx("theta", t, i, n)] = ocp.weight_comfort * b.comfort_weights[i]
             target[idx("theta", t, i, n)] = ocp.theta_set_degc
     # the uniqueness term: λ·Σ (P / 100 kW)² over every power decision
-    for key in ("qh", "qc", "pbat", "pchp", "qrad", "imp", "exp"):
+    for key in ("qh", "qc", "pbat", "pchp", "qrad", "qdump", "imp", "exp"):
         quad[sl(key)] = ocp.input_regularization / 100.0**2
 
     def f(z: np.ndarray) -> float:
@@ -348,3 +350,42 @@ def test_direct_piqp_maps_by_probing_match_the_tensors(building: Building) -> No
     for key in ("q", "b", "G"):
         np.testing.assert_allclose(vec0[key], direct.vec0[key], atol=1e-12)
         np.testing.assert_allclose(maps[key].toarray(), direct.maps[key].toarray(), atol=1e-12)
+
+
+def _summer_inputs(building: Building, n_steps: int) -> OcpInputs:
+    """A hot afternoon with every zone 2 K above its set-point and import dear enough that the
+    CHP pays for its electricity alone (c_buy 0.40 > c_gas/η_chp,el = 0.24 €/kWh)."""
+    prices = building.prices.model_copy(update={"c_buy_eur_per_kwh": 0.40})
+    return OcpInputs(
+        theta_degc=np.full(building.n_zones, 24.0), e_bat_kwh=50.0,
+        theta_air_degc=np.full(n_steps, 30.0), p_dem_kw=np.full(n_steps, -300.0),
+        p_pv_kw=np.zeros(n_steps), eps_tilde_k=np.full((n_steps, building.n_zones), 0.05),
+        prices=prices)
+
+
+def _heated_while_cooled_kw(plan: object) -> float:
+    qh = plan.q_heat_kw  # type: ignore[attr-defined]
+    qc = plan.q_cool_kw[:, : qh.shape[1]]  # type: ignore[attr-defined]
+    return float(np.max(np.minimum(qh, -qc)))
+
+
+def test_chp_heat_is_rejected_not_cooled_away(building: Building) -> None:
+    """Issue 17 item 1: with the emergency cooler the CHP runs for its electricity, its heat is
+    dumped and no zone is heated and cooled in the same step; without it (Q_dump ≤ 0, the
+    published model) the same problem heats the zones with CHP heat and cools it away."""
+    n_steps = 6
+    inp = _summer_inputs(building, n_steps)
+    res = OcpProblem(building, horizon_steps=n_steps).solve(inp, "CLARABEL")
+    assert res.ok
+    plant = building.plant
+    assert np.all(res.plan.p_chp_kw > 0.9 * plant.p_chp_max_kw)
+    assert _heated_while_cooled_kw(res.plan) < 1e-3
+    np.testing.assert_allclose(res.plan.q_dump_kw, res.plan.p_chp_kw / plant.c_cur, rtol=1e-6)
+    assert plan_residuals_kw(building, res.plan, inp)["heat_kw"] < BALANCE_TOL_KW
+
+    no_dump = building.model_copy(update={"plant": plant.model_copy(update={"q_dump_max_kw": 0})})
+    old = OcpProblem(no_dump, horizon_steps=n_steps).solve(inp, "CLARABEL")
+    assert old.ok
+    assert float(old.plan.p_chp_kw.max()) > 10.0
+    assert _heated_while_cooled_kw(old.plan) > 10.0   # the heat has nowhere else to go
+    assert np.all(old.plan.q_dump_kw == 0.0)

@@ -136,6 +136,8 @@ def test_energy_kpis_by_hand(building: Building) -> None:
     assert got["peak_cost_eur"] == pytest.approx(15 * 200, rel=1e-12)
     assert got["total_cost_eur"] == pytest.approx(energy + 3000, rel=1e-12)
     assert got["n_planned_fallback"] == 3
+    # step 3: 33 kW_el make 33/0.677 = 48.7 kW of heat, the zones take 10 kW, the rest is rejected
+    assert got["chp_heat_dumped_kwh"] == pytest.approx((33 / 0.677 - 10) * 0.5, rel=1e-12)
 
 
 def test_delivered_values_replace_the_plan(building: Building) -> None:
