@@ -358,3 +358,6 @@ def register(app: typer.Typer) -> None:
     from services.orchestrator.identify_cli import register as register_identify
 
     register_identify(app)
+    from services.orchestrator.building_cli import register as register_building
+
+    register_building(app)
