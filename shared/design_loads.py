@@ -101,8 +101,9 @@ class DesignResult:
     margin: float
     steps: int
     coincident_heat_load_kw: float
-    """The design percentile of the building's total heating load: zones peak together in
-    cold weather, but not exactly, so this is at most the sum of the zones' design loads."""
+    """The design percentile of the building's total heating load (what the CHP and the
+    boilers must supply together); zones peak together in cold weather, so it lies close to
+    the sum of the zones' design loads."""
     coincident_cool_load_kw: float
 
     def proposed(self, kind: str) -> dict[str, float]:

@@ -65,12 +65,12 @@ def load_boundary(dataset: str, years: list[int], data_dir: Path,
 
 
 def design_table(result: DesignResult, title: str) -> Table:
-    table = Table(title=title)
+    table = Table(title=title, caption="heating and cooling in kW; set-points in °C")
     table.add_column("zone")
-    table.add_column("set-point [°C]", justify="right")
-    for kind in ("heat", "cool"):
-        for col in ("current", "design load", "proposed"):
-            table.add_column(f"{kind} {col} [kW]", justify="right")
+    table.add_column("set-\npoint", justify="right")
+    for kind in ("heating", "cooling"):
+        for col in ("current", "design\nload", "proposed"):
+            table.add_column(f"{kind}\n{col}", justify="right")
     for z in result.zones:
         table.add_row(z.zone, f"{z.setpoint_degc:g}",
                       f"{z.heat_current_kw:g}", f"{z.heat_load_kw:.1f}", f"{z.heat_proposed_kw:g}",
@@ -162,11 +162,12 @@ def design_loads(
             prov = provenance_of(result, building, dataset, year_list, created, code_version())
             new = with_capacities(building, result, prov)
             comment = [f"Zone capacities dimensioned by `ems building design-loads` on "
-                       f"{created:%Y-%m-%d}: data set {dataset}, years "
-                       f"{', '.join(map(str, year_list))},",
-                       f"P{percentile:g} design loads of the twin's steady-state physics, "
-                       f"margin {margin:g}, rounded up to 5 kW; from {building.name} "
-                       f"{building.version}, see provenance at the end."]
+                       f"{created:%Y-%m-%d} from",
+                       f"data set {dataset}, years {', '.join(map(str, year_list))}: "
+                       f"P{percentile:g} design loads of the twin's steady-state",
+                       f"physics, margin {margin:g}, rounded up to 5 kW "
+                       "(docs/design-loads.md).",
+                       f"Base: {building.name} {building.version}; provenance at the end."]
             write.parent.mkdir(parents=True, exist_ok=True)
             write.write_text(design_building_yaml(_original_text(src), new, comment))
             out["written"] = {"path": str(write), "version": new.version}

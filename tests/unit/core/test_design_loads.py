@@ -38,7 +38,7 @@ def building() -> Building:
     return load_building()
 
 
-def boundary_rows(building: Building, n: int = 1, **values: float) -> pd.DataFrame:
+def boundary_rows(building: Building, n: int = 1, /, **values: float) -> pd.DataFrame:
     """``n`` rows of every data-set column; zeros unless given."""
     index = pd.date_range("2023-01-15", periods=n, freq="30min", tz="UTC", name="time_utc")
     frame = pd.DataFrame(0.0, index=index, columns=list(column_units(building)))
@@ -162,7 +162,7 @@ def test_plant_heat_holds_every_air_node_at_its_setpoint(building: Building, cas
     }[case]
     rng = np.random.default_rng(7)
     irr = {f"irr_facade_{z}_w_m2": float(rng.uniform(0, 600)) for z in building.zone_names}
-    frame = boundary_rows(building, **values, **irr)
+    frame = boundary_rows(building, 1, **values, **irr)
     q = steady_plant_heat_kw(building, frame["theta_air_degc"].to_numpy(),
                              frame["theta_ground_degc"].to_numpy(), gains_kw(building, frame))
     temps = twin_steady_state(building, frame.iloc[0], q[0])
@@ -213,7 +213,8 @@ def test_design_takes_the_percentile_of_each_zone(building: Building) -> None:
         np.testing.assert_allclose(z.heat_load_kw, series[1, i])   # 2nd coldest step
         assert z.heat_proposed_kw == capacity_kw(series[1, i], 0.15)
         assert z.heat_current_kw == building.zones[i].q_heat_max_kw
-    assert res.coincident_heat_load_kw <= sum(z.heat_load_kw for z in res.zones) + 1e-9
+    # every zone's load falls with θ_air alone, so the total's percentile is the zones' sum
+    np.testing.assert_allclose(res.coincident_heat_load_kw, sum(z.heat_load_kw for z in res.zones))
 
 
 def test_bad_boundary_is_refused(building: Building) -> None:
