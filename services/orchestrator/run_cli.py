@@ -29,6 +29,7 @@ from rich.progress import (
 )
 
 from services.orchestrator.settings import OrchestratorSettings
+from shared.boundary.options import OPTION_HELP
 
 if TYPE_CHECKING:
     from services.orchestrator.runner import (
@@ -48,6 +49,32 @@ err_console = Console(stderr=True)
 DataDir = Annotated[
     Path | None, typer.Option("--data-dir", help="data directory (default: EMS_DATA_DIR or ./var)")
 ]
+DatasetOptionFlags = Annotated[
+    list[str] | None,
+    typer.Option("--option", help="data-set option (as `ems data build`, off by default; "
+                                  "the run uses the data set its name gives): " + OPTION_HELP)]
+MAX_RUN_ID = 64   # the run-id pattern of the datastore and the controller
+
+
+def dataset_of(seed: int, option: list[str] | None, building: Building) -> str:
+    """The data-set name of SEED with the ``--option`` flags (a usage error if bad)."""
+    from shared.boundary.cli import parse_option_flags
+    from shared.boundary.store import dataset_name
+
+    try:
+        return dataset_name(seed, parse_option_flags(option, building))
+    except EmsError as exc:
+        raise typer.BadParameter(exc.detail, param_hint="--option") from None
+
+
+def check_run_ids(run_ids: list[str]) -> None:
+    """Run ids hold the data-set name; one too long for the stores is a usage error now,
+    not a failed request after the services started."""
+    for run_id in run_ids:
+        if len(run_id) > MAX_RUN_ID:
+            raise typer.BadParameter(f"run id {run_id!r} is {len(run_id)} characters, more than "
+                                     f"{MAX_RUN_ID}: use fewer or shorter data-set options",
+                                     param_hint="--option")
 
 
 @contextlib.contextmanager
@@ -166,6 +193,7 @@ def run(
     quick: Annotated[bool, typer.Option(help="the quick study's short period")] = False,
     resume: Annotated[str | None, typer.Option(help="continue this run id")] = None,
     seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    option: DatasetOptionFlags = None,
     data_dir: DataDir = None,
 ) -> None:
     """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN)."""
@@ -177,7 +205,6 @@ def run(
         year_period,
     )
     from services.orchestrator.scenarios import scenario as scenario_of
-    from shared.boundary.store import dataset_name
     from shared.building import load_building
 
     try:
@@ -187,6 +214,10 @@ def run(
         raise typer.BadParameter(str(exc)) from None
     settings = _settings(data_dir)
     building = load_building(settings.building_file)
+    if resume is not None and option:
+        raise typer.BadParameter("a resumed run keeps its data set: leave --option out",
+                                 param_hint="--option")
+    dataset = dataset_of(seed, option, building)
     with connected(settings) as live:
         clients = StackClients.from_settings(live)
         try:
@@ -207,8 +238,9 @@ def run(
                     period, tag = year_period(year, building), "full"
                 from services.orchestrator.runner import RunOptions
 
-                spec = RunSpec(scenario, year, period, dataset_name(seed))
+                spec = RunSpec(scenario, year, period, dataset)
                 options = RunOptions(seed=seed, tag=tag)
+                check_run_ids([options.run_id(spec)])
             with step_progress(building.site.timezone) as progress:
                 driver = RunDriver(clients, building, settings.data_dir, options=options,
                                    progress=progress)
@@ -253,21 +285,24 @@ def study(
         min=1, max=16, help="runs in parallel (a run's steps are sequential and keep about one "
                             "core busy; 5 kept two cores busy here)")] = 5,
     seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
-    out: Annotated[Path | None, typer.Option(help="report directory")] = None,
+    option: DatasetOptionFlags = None,
+    out: Annotated[Path | None, typer.Option(
+        help="report directory (default: reports/study[-quick][.<data-set options>])")] = None,
     data_dir: DataDir = None,
 ) -> None:
     """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
     from services.orchestrator.runner import RunDriver, RunOptions, StackClients
     from services.orchestrator.scenarios import study_runs
     from services.orchestrator.study import run_all, write_report
-    from shared.boundary.store import dataset_name
     from shared.building import load_building
 
     settings = _settings(data_dir)
     building = load_building(settings.building_file)
     options = RunOptions(seed=seed, tag="quick" if quick else "full")
-    specs = study_runs(building, quick=quick, dataset=dataset_name(seed))
-    out_dir = out or settings.data_dir / "reports" / ("study-quick" if quick else "study")
+    dataset = dataset_of(seed, option, building)
+    specs = study_runs(building, quick=quick, dataset=dataset)
+    check_run_ids([options.run_id(spec) for spec in specs])
+    out_dir = out or settings.data_dir / "reports" / study_dir_name(quick, dataset)
     with connected(settings) as live:
         made: list[StackClients] = []
         try:
@@ -283,7 +318,8 @@ def study(
             reader = StackClients.from_settings(live)
             made.append(reader)
             report = write_report(outcome, reader.datastore, building, out_dir,
-                                  title="resEMS study" + (" (quick)" if quick else ""),
+                                  title="resEMS study" + (" (quick)" if quick else "")
+                                  + (f", data set {dataset}" if "." in dataset else ""),
                                   notes=notes)
         except KeyboardInterrupt:
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
@@ -299,6 +335,13 @@ def study(
     (out_dir / "wall_time.json").write_text(json.dumps(
         {"wall_time_s": outcome.wall_time_s, "workers": workers,
          "runs": outcome.run_wall_time_s, "steps": outcome.run_steps}, indent=2))
+
+
+def study_dir_name(quick: bool, dataset: str) -> str:
+    """``study`` / ``study-quick``, with the data set's option tokens when it has options
+    (``study-quick.lg3``), so a study on changed years never overwrites the plain one."""
+    tokens = dataset.split(".")[1:]
+    return ".".join(["study-quick" if quick else "study", *tokens])
 
 
 def study_notes(outcome: StudyOutcome, workers: int) -> list[str]:

@@ -17,14 +17,18 @@ import numpy as np
 import pandas as pd
 
 from shared.boundary import latent, load, pv, weather
-from shared.boundary.calendar import calendar_features, holiday_dates, year_index
+from shared.boundary.calendar import STEP_H, calendar_features, holiday_dates, year_index
+from shared.boundary.options import DatasetOptions
 from shared.building import Building, ZoneKind
+from shared.errors import InvalidInput
 
 GENERATOR_VERSION = "1.0.0"
 DARK_ELEVATION_DEG = -6.0  # end of civil twilight [°]
 
-# random streams: one per signal, so adding a signal never changes the others
+# random streams: one per signal, so adding a signal never changes the others (the server
+# zones take 10, 11, ...; the data-set options 3 and 4)
 _STREAM_LOAD, _STREAM_OCCUPANCY, _STREAM_SERVER = 1, 2, 10
+_STREAM_SHIFT, _STREAM_RACK = 3, 4
 
 BASE_UNITS: dict[str, str] = {
     "theta_air_degc": "degC",
@@ -114,8 +118,65 @@ def solar_columns(index: pd.DatetimeIndex, df: pd.DataFrame, building: Building,
     return out
 
 
-def build_year(year: int, seed: int, building: Building) -> pd.DataFrame:
-    """The synthetic boundary table of local calendar ``year`` (DESIGN §4)."""
+def build_year(year: int, seed: int, building: Building,
+               options: DatasetOptions | None = None) -> pd.DataFrame:
+    """The synthetic boundary table of local calendar ``year`` (DESIGN §4), changed by the
+    data-set ``options`` (:mod:`shared.boundary.options`) if any."""
+    df = _base_year(year, seed, building)
+    if options is None or options.is_empty():
+        return df
+    return apply_options(df, options, year, seed, building)
+
+
+def _local_days_and_mid_tod(index: pd.DatetimeIndex, tz: str) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's local day (ordinal) and local time of day at the step's middle [h]."""
+    local_mid = (index + pd.Timedelta(minutes=15)).tz_convert(tz)
+    ordinal = np.array([d.toordinal() for d in index.tz_convert(tz).date])
+    tod_mid = (local_mid.hour + local_mid.minute / 60.0).to_numpy(float)
+    return ordinal, tod_mid
+
+
+def apply_options(df: pd.DataFrame, options: DatasetOptions, year: int, seed: int,
+                  building: Building) -> pd.DataFrame:
+    """The base table ``df`` of ``year`` with the data-set options (module docstring of
+    :mod:`shared.boundary.options`). Rows and columns an option does not touch keep their
+    values bit for bit: changes are added as differences that are exactly 0 there."""
+    tz = building.site.timezone
+    index = pd.DatetimeIndex(df.index)
+    out = df.copy()
+    servers = [c for c in column_units(building) if c.startswith("p_server_")]
+    servers_kw = -out[servers].to_numpy(float).sum(axis=1) if servers else 0.0
+    rest_kw = -out["p_dem_kw"].to_numpy(float) - servers_kw
+    new_rest_kw = rest_kw
+    if (s := options.shift_pattern) is not None:
+        ordinal, tod_mid = _local_days_and_mid_tod(index, tz)
+        active = out["is_workday"].to_numpy(bool) & (index >= s.start_utc(tz))
+        presence, peak = latent.second_shift_presence(ordinal, tod_mid, active, s.start_h,
+                                                      s.end_h, _rng(seed, year, _STREAM_SHIFT))
+        occ = out["occupancy"].to_numpy(float)
+        out["occupancy"] = np.where(presence > 0, np.clip(np.maximum(occ, peak * presence),
+                                                          0.0, 1.0), occ)
+        new_rest_kw = load.second_shift_load_kw(new_rest_kw, presence,
+                                                round(s.offset_h / STEP_H))
+    if (g := options.load_growth) is not None:
+        base = pd.Timestamp(f"{g.base_year}-01-01", tz=tz).tz_convert("UTC")
+        new_rest_kw = new_rest_kw * load.growth_factor(index, g.pct_per_year, base)
+    added_kw = new_rest_kw - rest_kw
+    if (r := options.server_rack) is not None:
+        if r.server > len(servers):
+            raise InvalidInput(f"option server_rack: server zone {r.server} does not exist; the "
+                               f"building has {len(servers)}", field="option")
+        rack_kw = np.where(index >= r.start_utc(tz),
+                           load.rack_load_kw(r.kw, year, seed, _STREAM_RACK), 0.0)
+        column = server_column(r.server - 1)
+        out[column] = out[column].to_numpy(float) - rack_kw
+        added_kw = added_kw + rack_kw
+    out["p_dem_kw"] = out["p_dem_kw"].to_numpy(float) - added_kw
+    return out
+
+
+def _base_year(year: int, seed: int, building: Building) -> pd.DataFrame:
+    """The table without options: what ``build_year`` has always made."""
     tz = building.site.timezone
     index = year_index(year, tz)
     df = weather.weather_30min(index, year, seed)
@@ -143,9 +204,7 @@ def build_year(year: int, seed: int, building: Building) -> pd.DataFrame:
     solar = solar_columns(index, df, building, geo)
     df["p_pv_kw"] = solar.pop("p_pv_kw")
 
-    local_mid = (index + pd.Timedelta(minutes=15)).tz_convert(tz)
-    ordinal = np.array([d.toordinal() for d in index.tz_convert(tz).date])
-    tod_mid = (local_mid.hour + local_mid.minute / 60.0).to_numpy(float)
+    ordinal, tod_mid = _local_days_and_mid_tod(index, tz)
     df["occupancy"] = latent.occupancy_fraction(ordinal, tod_mid, workday,
                                                 _rng(seed, year, _STREAM_OCCUPANCY))
     df["theta_ground_degc"], _ = ground_and_harmonic(index, df["theta_air_degc"].to_numpy(),

@@ -12,9 +12,11 @@ from rich.console import Console
 from rich.table import Table
 
 from shared.boundary import importer
-from shared.boundary.store import DatasetMeta, dataset_name, load_year
+from shared.boundary import options as options_mod
+from shared.boundary.options import OPTION_HELP, DatasetOptions
+from shared.boundary.store import DatasetMeta, dataset_name, load_year, server_zones
 from shared.boundary.weather import reference_monthly_means_degc
-from shared.building import load_building
+from shared.building import Building, load_building
 from shared.errors import EmsError
 from shared.settings import ServiceSettings
 
@@ -35,14 +37,39 @@ def _fail(exc: EmsError) -> None:
     raise typer.Exit(code=2)
 
 
+def parse_option_flags(texts: list[str] | None, building: Building) -> DatasetOptions:
+    """The ``--option`` flags of a command (``ems data build``, ``ems run``, ``ems study``);
+    a bad one is a usage error that names what is wrong."""
+    try:
+        return options_mod.parse_options(texts or [], server_zones(building))
+    except EmsError as exc:
+        raise typer.BadParameter(exc.detail, param_hint="--option") from None
+
+
+OptionFlags = typer.Option(None, "--option", help=OPTION_HELP)
+
+
 @app.command()
 def build(year: int = typer.Option(..., "--year", help="local calendar year"),
           seed: int = typer.Option(42, "--seed", help="random seed of the data set"),
+          option: list[str] | None = OptionFlags,
           data_dir: Path | None = DataDir) -> None:
-    """Build (or load, if present) the synthetic data set of SEED for YEAR and summarise it."""
+    """Build (or load, if present) the synthetic data set of SEED for YEAR and summarise it.
+
+    Data-set options (off by default) make the years differ like a real site's: load_growth
+    (the non-server load grows by pct_per_year from base_year on, continuously), shift_pattern
+    (a second shift start_h–end_h on workdays from a month on: occupancy and load) and
+    server_rack (kw more in a server zone from a month on: its load, its heat and p_dem_kw).
+    Each set of options has its own data-set name, e.g. synthetic-seed42.lg3.sr1x15-2022-09,
+    which is all the other services need (see the README's "Boundary data sets").
+    """
     root, building_file = _settings_dirs(data_dir)
     building = load_building(building_file)
-    name = dataset_name(seed)
+    opts = parse_option_flags(option, building)
+    try:
+        name = dataset_name(seed, opts)
+    except EmsError as exc:
+        _fail(exc)
     t0 = time.perf_counter()
     try:
         with console.status(f"building {name} {year} …"):
@@ -107,6 +134,8 @@ def _summary(df: pd.DataFrame, meta: DatasetMeta, pv_peak_kwp: float, tz: str) -
         f"load: mean {load.mean():.1f} kW, min {load.min():.1f}, max {load.max():.1f}, "
         f"p95 {np.percentile(load, 95):.1f}; servers: "
         + ", ".join(f"{c} mean {-df[c].mean():.1f} kW" for c in servers))
+    if meta.options is not None:
+        console.print(f"options: {meta.sources.get('options', meta.options)}")
     console.print(f"PV yield: {df['p_pv_kw'].sum() * STEP_H / pv_peak_kwp:.0f} kWh/kWp; "
                   f"θ_air mean {meta.theta_air_mean_degc:.2f} °C, amplitude "
                   f"{meta.theta_air_amplitude_k:.2f} K; θ_ground mean "

@@ -3,6 +3,8 @@
 * occupancy fraction [0, 1]: workdays have an arrival ramp, a lunch dip and a departure ramp,
   with the arrival and departure times and the peak level drawn per day from a seeded RNG;
   nights, weekends and Hessian holidays stay at a small background.
+* a second shift (data-set option ``shift_pattern``): the same ramps around an evening start
+  and end drawn per day; the occupancy is the larger of the two shifts'.
 * ground temperature at depth z: Kusuda & Achenbach (1965),
   θ(z, t) = m − A·exp(−z/D)·cos(ω(t − t_min) − z/D), D = √(2α/ω), ω = 2π/365.25 d⁻¹,
   from the annual mean m, amplitude A and phase of the air temperature's first harmonic.
@@ -45,6 +47,27 @@ def occupancy_fraction(local_date_ordinal: np.ndarray, tod_mid_h: np.ndarray,
     level = peak * present * np.where(lunch, 1.0 - LUNCH_DIP, 1.0)
     occ = np.where(is_workday, np.maximum(level, OCCUPANCY_BACKGROUND), OCCUPANCY_BACKGROUND)
     return np.clip(occ, 0.0, 1.0)
+
+
+def second_shift_presence(local_date_ordinal: np.ndarray, tod_mid_h: np.ndarray,
+                          active: np.ndarray, start_h: float, end_h: float,
+                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A second shift's presence P [0, 1] and its daily peak [-] per row (data-set option
+    ``shift_pattern``), with :func:`occupancy_fraction`'s ramps.
+
+    Start ~ N(start_h, ARRIVAL_SD_H) and end ~ N(end_h, DEPARTURE_SD_H) and the peak
+    ~ U(PEAK_LOW, PEAK_HIGH) are drawn for every local day of the table, in this order, so
+    the draws do not depend on which days are ``active`` (workdays from the option's month);
+    P is 0 elsewhere.
+    """
+    days, inverse = np.unique(local_date_ordinal, return_inverse=True)
+    n = days.size
+    start = rng.normal(start_h, ARRIVAL_SD_H, n)[inverse]
+    end = rng.normal(end_h, DEPARTURE_SD_H, n)[inverse]
+    peak = rng.uniform(PEAK_LOW, PEAK_HIGH, n)[inverse]
+    present = (_ramp((tod_mid_h - start) / RAMP_H + 0.5)
+               * _ramp((end - tod_mid_h) / RAMP_H + 0.5))
+    return np.where(active, present, 0.0), peak
 
 
 def kusuda_ground_degc(day_of_year: np.ndarray, mean_degc: float, amplitude_k: float,

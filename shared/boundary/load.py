@@ -33,6 +33,7 @@ WORK_START_H = 7.0
 WORK_END_H = 18.0
 DRIFT_EPOCH = pd.Timestamp("2000-01-01", tz="UTC")
 STEPS_PER_DAY = 48
+YEAR_DAYS = 365.25           # a year of load growth [d]
 
 
 def ar1_continuous(year: int, seed: int, stream: int, phi: float, sigma: float) -> np.ndarray:
@@ -100,3 +101,30 @@ def total_load_kw(index: pd.DatetimeIndex, mean_total_kw: float, servers_kw: np.
     rest = shape * noise
     rest = rest * rest_mean / rest.mean()
     return rest + servers_total
+
+
+def growth_factor(index: pd.DatetimeIndex, pct_per_year: float, base_utc: pd.Timestamp) -> np.ndarray:
+    """(1 + pct/100)^τ with τ = max(0, (t_mid − base) / 365.25 d) [-] (data-set option
+    ``load_growth``); t_mid is the middle of each step, whose mean power the table holds."""
+    mid = index + pd.Timedelta(minutes=15)
+    years = np.maximum(np.asarray((mid - base_utc) / pd.Timedelta(days=YEAR_DAYS), float), 0.0)
+    return (1.0 + pct_per_year / 100.0) ** years
+
+
+def rack_load_kw(kw: float, year: int, seed: int, stream: int) -> np.ndarray:
+    """An added server rack [kW, ≥ 0] over local ``year``: kw·max(1 + n, NOISE_FLOOR), n the
+    servers' AR(1) noise on its own ``stream``, one series across years (data-set option
+    ``server_rack``). A rack runs flat: no weekly pattern, no drift, no rescaling per year."""
+    noise = ar1_continuous(year, seed, stream, SERVER_NOISE_PHI, SERVER_NOISE_SIGMA)
+    return kw * np.clip(1.0 + noise, NOISE_FLOOR, None)
+
+
+def second_shift_load_kw(rest_kw: np.ndarray, presence: np.ndarray, offset_steps: int) -> np.ndarray:
+    """The non-server load with a second shift [kW] (data-set option ``shift_pattern``):
+    max(L(t), P(t)·L(t − offset)), the first shift's load moved by ``offset_steps`` half-hours
+    and weighed by the second shift's presence P [0, 1]."""
+    if offset_steps < 1:
+        raise ValueError("the second shift starts after the first")
+    moved = np.zeros_like(rest_kw)
+    moved[offset_steps:] = rest_kw[:-offset_steps]
+    return np.where(presence > 0, np.maximum(rest_kw, presence * moved), rest_kw)

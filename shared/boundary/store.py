@@ -33,13 +33,13 @@ from shared.boundary import pv as pv_mod
 from shared.boundary import weather
 from shared.boundary.build import GENERATOR_VERSION, build_year, column_units
 from shared.boundary.calendar import STEP, year_index
-from shared.building import Building, load_building
+from shared.boundary.options import DatasetOptions, describe, parse_synthetic_name, synthetic_name
+from shared.building import Building, ZoneKind, load_building
 from shared.errors import Conflict, CorruptArtifact, InvalidInput, NotFound
 
 DATASETS_DIR = "datasets"
 FILE_MODE = 0o644
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-_SYNTHETIC_RE = re.compile(r"^synthetic-seed(\d+)$")
 
 
 class DatasetMeta(BaseModel):
@@ -64,17 +64,22 @@ class DatasetMeta(BaseModel):
     theta_ground_mean_degc: float | None
     build_seconds: float | None = None
     created: dt.datetime
+    options: DatasetOptions | None = Field(
+        default=None, description="data-set options of a synthetic set (None: none)")
 
 
-def dataset_name(seed: int) -> str:
-    """Name of the synthetic data set of ``seed``."""
-    return f"synthetic-seed{seed}"
+def dataset_name(seed: int, options: DatasetOptions | None = None) -> str:
+    """Name of the synthetic data set of ``seed`` with data-set ``options``
+    (``synthetic-seed42``, ``synthetic-seed42.lg3``: :mod:`shared.boundary.options`)."""
+    name = synthetic_name(seed, options)
+    _check_name(name)
+    return name
 
 
 def _check_name(name: str) -> None:
     if not _NAME_RE.match(name):
-        raise InvalidInput(f"invalid data set name {name!r}: letters, digits, '_', '.', '-'",
-                           field="name")
+        raise InvalidInput(f"invalid data set name {name!r}: letters, digits, '_', '.', '-', "
+                           f"at most 64", field="name")
 
 
 def _paths(name: str, year: int, data_dir: Path) -> tuple[Path, Path]:
@@ -121,7 +126,7 @@ def _lock(path: Path) -> Iterator[None]:
 def _meta_for(df: pd.DataFrame, *, name: str, year: int, seed: int | None,
               kind: Literal["synthetic", "imported"], sources: dict[str, str],
               building: Building, sha: str, absent: list[str],
-              build_seconds: float | None) -> DatasetMeta:
+              build_seconds: float | None, options: DatasetOptions | None) -> DatasetMeta:
     doy = (df.index.tz_convert(building.site.timezone).day_of_year - 1).to_numpy(float)
     mean, amp, _ = weather.annual_harmonic(df["theta_air_degc"].to_numpy(float), doy)
     ground = (float(df["theta_ground_degc"].mean())
@@ -134,7 +139,8 @@ def _meta_for(df: pd.DataFrame, *, name: str, year: int, seed: int | None,
         sha256=sha, rows=len(df), theta_air_mean_degc=round(mean, 4),
         theta_air_amplitude_k=round(amp, 4),
         theta_ground_mean_degc=None if ground is None else round(ground, 4),
-        build_seconds=build_seconds, created=dt.datetime.now(dt.UTC))
+        build_seconds=build_seconds, created=dt.datetime.now(dt.UTC),
+        options=None if options is None or options.is_empty() else options)
 
 
 SYNTHETIC_SOURCES = {
@@ -148,22 +154,18 @@ SYNTHETIC_SOURCES = {
 def write_year(df: pd.DataFrame, name: str, year: int, data_dir: Path, *, building: Building,
                kind: Literal["synthetic", "imported"], seed: int | None,
                sources: dict[str, str], absent: list[str] | None = None,
-               build_seconds: float | None = None) -> DatasetMeta:
+               build_seconds: float | None = None,
+               options: DatasetOptions | None = None) -> DatasetMeta:
     """Write one year (parquet, then metadata) atomically; returns the metadata."""
     parquet_path, meta_path = _paths(name, year, data_dir)
     data = parquet_bytes(df)
     sha = hashlib.sha256(data).hexdigest()
     meta = _meta_for(df, name=name, year=year, seed=seed, kind=kind, sources=sources,
                      building=building, sha=sha, absent=absent or [],
-                     build_seconds=build_seconds)
+                     build_seconds=build_seconds, options=options)
     _atomic_write(parquet_path, data)
     _atomic_write(meta_path, meta.model_dump_json(indent=2).encode())
     return meta
-
-
-def _seed_of(name: str) -> int | None:
-    m = _SYNTHETIC_RE.match(name)
-    return int(m.group(1)) if m else None
 
 
 def _read(parquet_path: Path, meta_path: Path) -> tuple[pd.DataFrame, DatasetMeta]:
@@ -195,18 +197,23 @@ def load_year(name: str, year: int, data_dir: Path, *, building: Building | None
     """
     parquet_path, meta_path = _paths(name, year, data_dir)
     if not (parquet_path.exists() and meta_path.exists()):
-        seed = _seed_of(name)
-        if seed is None or not build_missing:
+        # (seed, options): a synthetic name says all it takes to build the set
+        synthetic = parse_synthetic_name(name) if build_missing else None
+        if synthetic is None:
             raise NotFound(f"data set {name!r} has no year {year} in {Path(data_dir)}",
                            name=name, year=year)
+        seed, options = synthetic
         b = building or load_building()
         with _lock(parquet_path):
             if not (parquet_path.exists() and meta_path.exists()):  # another process built it
                 t0 = time.perf_counter()
-                df = build_year(year, seed, b)
+                df = build_year(year, seed, b, options)
+                sources = dict(SYNTHETIC_SOURCES)
+                if not options.is_empty():
+                    sources["options"] = describe(options, server_zones(b))
                 write_year(df, name, year, data_dir, building=b, kind="synthetic", seed=seed,
-                           sources=SYNTHETIC_SOURCES,
-                           build_seconds=round(time.perf_counter() - t0, 3))
+                           sources=sources, build_seconds=round(time.perf_counter() - t0, 3),
+                           options=options)
     key = (str(Path(data_dir).resolve()), name, year)
     stamp = meta_path.stat().st_mtime_ns + parquet_path.stat().st_mtime_ns
     with _CACHE_LOCK:
@@ -217,6 +224,12 @@ def load_year(name: str, year: int, data_dir: Path, *, building: Building | None
             _CACHE[key] = (df, meta, stamp)
     else:
         df, meta = hit[0], hit[1]
+    if meta.kind == "synthetic":
+        named = parse_synthetic_name(name)
+        if named is not None and (meta.options or DatasetOptions()) != named[1]:
+            raise CorruptArtifact(f"data set {name!r} {year}: its metadata records the options "
+                                  f"{meta.options}, its name says {named[1]}",
+                                  path=str(meta_path))
     if building is not None:
         expected = list(column_units(building))
         if list(df.columns) != expected:
@@ -225,6 +238,11 @@ def load_year(name: str, year: int, data_dir: Path, *, building: Building | None
                            f"the ones this building needs; use another name or data directory",
                            name=name, year=year)
     return df.copy(), meta.model_copy()
+
+
+def server_zones(building: Building) -> list[str]:
+    """Names of the building's server zones in order (zone j+1 ↔ ``p_server_<j+1>_kw``)."""
+    return [z.name for z in building.zones if z.kind == ZoneKind.server]
 
 
 def clear_cache() -> None:
@@ -260,4 +278,4 @@ def load_span(name: str, start_utc: pd.Timestamp, end_utc: pd.Timestamp, data_di
 
 
 __all__ = ["DatasetMeta", "clear_cache", "dataset_name", "load_span", "load_year",
-           "parquet_bytes", "write_year", "year_index"]
+           "parquet_bytes", "server_zones", "write_year", "year_index"]
