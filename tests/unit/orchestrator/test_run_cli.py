@@ -11,7 +11,14 @@ from rich.console import Console
 from rich.progress import Progress
 from typer.testing import CliRunner
 
-from services.orchestrator.run_cli import LineProgress, RunProgress, register
+from services.orchestrator.run_cli import (
+    LineProgress,
+    RunProgress,
+    check_run_ids,
+    dataset_of,
+    register,
+    study_dir_name,
+)
 from services.orchestrator.runner import StepProgress
 
 
@@ -32,6 +39,35 @@ def test_bad_arguments_are_usage_errors(app: typer.Typer, tmp_path, args: list[s
     assert result.exit_code == 2
     assert message in result.output
     assert not (tmp_path / "ems-up.json").exists()   # no services were started
+
+
+@pytest.mark.parametrize("command", ["run", "study"])
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [("load_grow:pct_per_year=3", "unknown data-set option 'load_grow'"),
+     ("server_rack:zone=hall_a,kw=15,from=2022-09", "not a server zone")],
+)
+def test_bad_data_set_options_are_usage_errors(app: typer.Typer, tmp_path, command: str,
+                                               option: str, message: str) -> None:
+    result = CliRunner().invoke(app, [command, "--option", option, "--data-dir", str(tmp_path)])
+    assert result.exit_code == 2
+    assert message in " ".join(result.output.replace("│", " ").split())
+    assert not (tmp_path / "ems-up.json").exists()
+
+
+def test_data_set_options_name_the_data_set_and_the_report(app: typer.Typer) -> None:
+    from shared.building import load_building
+
+    building = load_building()
+    name = dataset_of(42, ["server_rack:zone=server_1,kw=15,from=2022-09",
+                           "load_growth:pct_per_year=3"], building)
+    assert name == "synthetic-seed42.lg3.sr1x15-2022-09"
+    assert dataset_of(42, None, building) == "synthetic-seed42"
+    assert study_dir_name(True, name) == "study-quick.lg3.sr1x15-2022-09"
+    assert study_dir_name(False, "synthetic-seed42") == "study"
+    check_run_ids(["S0-2023-quick-" + name])
+    with pytest.raises(typer.BadParameter, match="more than 64"):
+        check_run_ids(["S0-2023-0101-365d-synthetic-seed42.lg2p5b2022.sp2022-09h13-21.sr1x1"])
 
 
 class FakeClock:
