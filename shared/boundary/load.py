@@ -6,6 +6,9 @@ seeded AR(1) multiplicative noise; each server load S_j has a weekly pattern, a 
 AR(1) noise around its mean. Table signs (§2.2, consumption negative):
 ``p_dem_kw = −L`` and ``p_server_j_kw = −S_j``.
 
+The data-set options (``shared/boundary/options.py``) change L_rest and add a rack:
+:func:`growth_factor`, :func:`second_shift_load_kw`, :func:`rack_load_kw`.
+
 Note: demandlib's old ``ElecSlp`` fails with pandas ≥ 3.1; ``G25`` works.
 """
 
