@@ -1,7 +1,11 @@
+# Zone capacities dimensioned by `ems building design-loads` on 2026-12-17 from
+# data set synthetic-seed42, years 2021, 2022, 2023: P99 design loads of the twin's steady-state
+# physics, margin 0.15, rounded up to 5 kW (docs/design-loads.md).
+# Base: offenbach-industrial 1.1.0; provenance at the end.
 # resEMS building description — DESIGN.md §2.1–2.3 (defaults) and §3 (twin-only physics).
 # Units are in the key names. Every service loads this file through shared.building.load_building().
 name: offenbach-industrial
-version: "1.1.0"
+version: "1.2.0"
 site:
   latitude_deg: 50.10
   longitude_deg: 8.77
@@ -10,15 +14,15 @@ site:
   holiday_subdivision: HE   # Hesse, for the `holidays` package
 
 zones:
-  - {name: office_north,  kind: building, c_th_kwh_per_k: 30,  h_air_kw_per_k: 1.2,  h_ground_kw_per_k: 0.4, q_heat_max_kw: 120, q_cool_max_kw: 80,  floor_m2: 1500, windows_m2: 150, facade_azimuth_deg: 0,   air_fraction: 0.20, persons_per_m2: 0.0667}
-  - {name: office_south,  kind: building, c_th_kwh_per_k: 30,  h_air_kw_per_k: 1.2,  h_ground_kw_per_k: 0.4, q_heat_max_kw: 120, q_cool_max_kw: 100, floor_m2: 1500, windows_m2: 180, facade_azimuth_deg: 180, air_fraction: 0.20, persons_per_m2: 0.0667}
-  - {name: hall_a,        kind: building, c_th_kwh_per_k: 120, h_air_kw_per_k: 4.0,  h_ground_kw_per_k: 1.5, q_heat_max_kw: 250, q_cool_max_kw: 100, floor_m2: 3500, windows_m2: 300, facade_azimuth_deg: 90,  air_fraction: 0.15, persons_per_m2: 0.01}
-  - {name: hall_b,        kind: building, c_th_kwh_per_k: 100, h_air_kw_per_k: 3.5,  h_ground_kw_per_k: 1.3, q_heat_max_kw: 220, q_cool_max_kw: 80,  floor_m2: 3000, windows_m2: 260, facade_azimuth_deg: 270, air_fraction: 0.15, persons_per_m2: 0.01}
-  - {name: workshop,      kind: building, c_th_kwh_per_k: 40,  h_air_kw_per_k: 1.5,  h_ground_kw_per_k: 0.6, q_heat_max_kw: 120, q_cool_max_kw: 50,  floor_m2: 1300, windows_m2: 100, facade_azimuth_deg: 90,  air_fraction: 0.20, persons_per_m2: 0.01}
-  - {name: emissions_lab, kind: building, c_th_kwh_per_k: 25,  h_air_kw_per_k: 1.0,  h_ground_kw_per_k: 0.4, q_heat_max_kw: 100, q_cool_max_kw: 80,  floor_m2: 800,  windows_m2: 60,  facade_azimuth_deg: 270, air_fraction: 0.20, persons_per_m2: 0.01}
-  - {name: canteen,       kind: building, c_th_kwh_per_k: 20,  h_air_kw_per_k: 0.8,  h_ground_kw_per_k: 0.3, q_heat_max_kw: 80,  q_cool_max_kw: 60,  floor_m2: 900,  windows_m2: 120, facade_azimuth_deg: 180, air_fraction: 0.20, persons_per_m2: 0.0667}
-  - {name: server_1,      kind: server,   c_th_kwh_per_k: 4,   h_air_kw_per_k: 0.05, h_ground_kw_per_k: 0,   q_heat_max_kw: 0,   q_cool_max_kw: 60,  floor_m2: 60,   windows_m2: 0,   facade_azimuth_deg: 0,   air_fraction: 0.20, persons_per_m2: 0, server_mean_kw: 30}
-  - {name: server_2,      kind: server,   c_th_kwh_per_k: 3,   h_air_kw_per_k: 0.04, h_ground_kw_per_k: 0,   q_heat_max_kw: 0,   q_cool_max_kw: 50,  floor_m2: 40,   windows_m2: 0,   facade_azimuth_deg: 0,   air_fraction: 0.20, persons_per_m2: 0, server_mean_kw: 22}
+  - {name: office_north,  kind: building, c_th_kwh_per_k: 30,  h_air_kw_per_k: 1.2,  h_ground_kw_per_k: 0.4, q_heat_max_kw: 55, q_cool_max_kw: 60,  floor_m2: 1500, windows_m2: 150, facade_azimuth_deg: 0,   air_fraction: 0.20, persons_per_m2: 0.0667}
+  - {name: office_south,  kind: building, c_th_kwh_per_k: 30,  h_air_kw_per_k: 1.2,  h_ground_kw_per_k: 0.4, q_heat_max_kw: 55, q_cool_max_kw: 120, floor_m2: 1500, windows_m2: 180, facade_azimuth_deg: 180, air_fraction: 0.20, persons_per_m2: 0.0667}
+  - {name: hall_a,        kind: building, c_th_kwh_per_k: 120, h_air_kw_per_k: 4.0,  h_ground_kw_per_k: 1.5, q_heat_max_kw: 190, q_cool_max_kw: 165, floor_m2: 3500, windows_m2: 300, facade_azimuth_deg: 90,  air_fraction: 0.15, persons_per_m2: 0.01}
+  - {name: hall_b,        kind: building, c_th_kwh_per_k: 100, h_air_kw_per_k: 3.5,  h_ground_kw_per_k: 1.3, q_heat_max_kw: 165, q_cool_max_kw: 165,  floor_m2: 3000, windows_m2: 260, facade_azimuth_deg: 270, air_fraction: 0.15, persons_per_m2: 0.01}
+  - {name: workshop,      kind: building, c_th_kwh_per_k: 40,  h_air_kw_per_k: 1.5,  h_ground_kw_per_k: 0.6, q_heat_max_kw: 70, q_cool_max_kw: 60,  floor_m2: 1300, windows_m2: 100, facade_azimuth_deg: 90,  air_fraction: 0.20, persons_per_m2: 0.01}
+  - {name: emissions_lab, kind: building, c_th_kwh_per_k: 25,  h_air_kw_per_k: 1.0,  h_ground_kw_per_k: 0.4, q_heat_max_kw: 50, q_cool_max_kw: 40,  floor_m2: 800,  windows_m2: 60,  facade_azimuth_deg: 270, air_fraction: 0.20, persons_per_m2: 0.01}
+  - {name: canteen,       kind: building, c_th_kwh_per_k: 20,  h_air_kw_per_k: 0.8,  h_ground_kw_per_k: 0.3, q_heat_max_kw: 40,  q_cool_max_kw: 75,  floor_m2: 900,  windows_m2: 120, facade_azimuth_deg: 180, air_fraction: 0.20, persons_per_m2: 0.0667}
+  - {name: server_1,      kind: server,   c_th_kwh_per_k: 4,   h_air_kw_per_k: 0.05, h_ground_kw_per_k: 0,   q_heat_max_kw: 0,   q_cool_max_kw: 40,  floor_m2: 60,   windows_m2: 0,   facade_azimuth_deg: 0,   air_fraction: 0.20, persons_per_m2: 0, server_mean_kw: 30}
+  - {name: server_2,      kind: server,   c_th_kwh_per_k: 3,   h_air_kw_per_k: 0.04, h_ground_kw_per_k: 0,   q_heat_max_kw: 0,   q_cool_max_kw: 30,  floor_m2: 40,   windows_m2: 0,   facade_azimuth_deg: 0,   air_fraction: 0.20, persons_per_m2: 0, server_mean_kw: 22}
 
 couplings:   # beta_ij [kW/K], symmetric; a pair is listed once
   - {a: office_north,  b: office_south,  beta_kw_per_k: 1.5}
@@ -97,3 +101,51 @@ twin:
 initial_state:
   theta_degc: [21, 21, 21, 21, 21, 21, 21, 18, 18]
   e_bat_kwh: 49
+
+provenance:
+  method: 'ems building design-loads (shared.design_loads): steady-state twin physics per step, air node
+    at its set-point, neighbours at theirs; heating without sun, occupants and plug loads; capacity =
+    design load x (1 + margin), rounded up to 5 kW (docs/design-loads.md)'
+  created_utc: '2026-12-17T10:57:38.526111+00:00'
+  code_version: 0.1.0+g092cead5ca81
+  base_building:
+    name: offenbach-industrial
+    version: 1.1.0
+    fingerprint: 8c87c9d1c18d88d2
+  dataset: synthetic-seed42
+  years:
+  - 2021
+  - 2022
+  - 2023
+  steps: 52560
+  percentile: 99.0
+  percentile_method: inverted_cdf
+  margin: 0.15
+  design_loads_kw:
+    office_north:
+      heat: 47.4
+      cool: 51.03
+    office_south:
+      heat: 47.8
+      cool: 100.05
+    hall_a:
+      heat: 161.41
+      cool: 142.92
+    hall_b:
+      heat: 141.6
+      cool: 142.48
+    workshop:
+      heat: 60.55
+      cool: 48.23
+    emissions_lab:
+      heat: 41.0
+      cool: 33.46
+    canteen:
+      heat: 32.15
+      cool: 64.9
+    server_1:
+      heat: 0.0
+      cool: 34.14
+    server_2:
+      heat: 0.0
+      cool: 25.13
