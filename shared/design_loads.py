@@ -304,10 +304,31 @@ def _replace_number(line: str, key: str, value: float) -> tuple[str, int]:
     return re.subn(rf"(\b{key}:\s*)-?[0-9.eE+-]+", lambda m: f"{m[1]}{value:g}", line)
 
 
+def _without_previous_design(lines: list[str]) -> list[str]:
+    """The lines without what an earlier ``--write`` added: its header comment (the lines before
+    the description's own first line, ``# resEMS building description``) and its top-level
+    ``provenance:`` block."""
+    head = next((k for k, line in enumerate(lines)
+                 if line.startswith("# resEMS building description")), 0)
+    if not all(line.startswith("#") for line in lines[:head]):
+        head = 0
+    out = lines[head:]
+    start = next((k for k, line in enumerate(out) if line.startswith("provenance:")), None)
+    if start is None:
+        return out
+    end = next((k for k in range(start + 1, len(out))
+                if out[k].strip() and not out[k][0].isspace() and not out[k].startswith("#")),
+               len(out))
+    rest = out[:start] + out[end:]
+    while rest and not rest[-1].strip():   # the blank line the block was set off by
+        rest.pop()
+    return rest
+
+
 def _text_edit(text: str, new: Building, comment: str) -> str | None:
     """The original text with the capacities and version replaced (comments and layout kept);
     None when the layout is not one zone per line."""
-    lines = text.splitlines(keepends=True)
+    lines = _without_previous_design(text.splitlines(keepends=True))
     by_name = {z.name: z for z in new.zones}
     done: set[str] = set()
     version_done = False
@@ -324,7 +345,8 @@ def _text_edit(text: str, new: Building, comment: str) -> str | None:
         elif not version_done and re.match(r"version:\s", line):
             lines[k] = f'version: "{new.version}"\n'
             version_done = True
-    if done != set(by_name) or not version_done or re.search(r"(?m)^provenance:", text):
+    if done != set(by_name) or not version_done or any(
+            line.startswith("provenance:") for line in lines):
         return None
     prov = yaml.safe_dump({"provenance": new.provenance}, sort_keys=False, allow_unicode=True,
                           width=100)

@@ -100,9 +100,11 @@ def app_factory(name: str) -> str:
     return f"services.{name}.app:create_app"
 
 
-def default_specs(*, ui: bool = False) -> list[ServiceSpec]:
+def default_specs(*, ui: bool = False, port_offset: int = 0) -> list[ServiceSpec]:
+    """The stack's services on their default ports (8701–8704, the page 8707) plus
+    ``port_offset`` (``EMS_PORT_OFFSET``: a second stack beside the first)."""
     names = (*SERVICE_ORDER, UI_SERVICE) if ui else SERVICE_ORDER
-    return [ServiceSpec.default(name) for name in names]
+    return [ServiceSpec.default(name, DEFAULT_PORTS[name] + port_offset) for name in names]
 
 
 def _live(pid: int, create_time: float) -> psutil.Process | None:
@@ -417,7 +419,7 @@ def start_services(
     """
     settings = settings or OrchestratorSettings()
     specs = list(specs) if specs is not None else default_specs(
-        ui=write_state and not exit_with_parent)
+        ui=write_state and not exit_with_parent, port_offset=settings.port_offset)
     data_dir = settings.data_dir.resolve()
     log_dir = data_dir / LOG_DIR_NAME
     log_dir.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
 
     The ``*_url`` fields say where already running services are (docker-compose, another
     host). ``ems up`` ignores them: it starts the services itself on ``host`` and the
-    default ports, and hands each one the URLs of the others.
+    default ports (plus ``port_offset``), and hands each one the URLs of the others.
     """
 
     database_url: str | None = Field(
@@ -25,6 +25,11 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
         "in data_dir",
     )
     host: str = Field(default="127.0.0.1", description="interface `ems up` binds the services to")
+    port_offset: int = Field(
+        default=0, ge=0, le=50_000,
+        description="`ems up` (and a stack `ems run`/`ems study` start for themselves) listens "
+        "on the default ports (8701–8704, the page 8707) plus this: a second stack on one "
+        "machine")
     ready_timeout_s: float = Field(
         default=120.0, gt=0, description="how long `ems up` waits for every /ready"
     )

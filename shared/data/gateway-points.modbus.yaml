@@ -131,97 +131,97 @@ points:
   kind: measurement
   unit: kW
   address: {table: input, register: 20, type: float32}
-  valid_range: [0.0, 240.0]
+  valid_range: [0.0, 110.0]
 - id: delivered.q_heat_kw[office_south]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 22, type: float32}
-  valid_range: [0.0, 240.0]
+  valid_range: [0.0, 110.0]
 - id: delivered.q_heat_kw[hall_a]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 24, type: float32}
-  valid_range: [0.0, 500.0]
+  valid_range: [0.0, 380.0]
 - id: delivered.q_heat_kw[hall_b]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 26, type: float32}
-  valid_range: [0.0, 440.0]
+  valid_range: [0.0, 330.0]
 - id: delivered.q_heat_kw[workshop]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 28, type: float32}
-  valid_range: [0.0, 240.0]
+  valid_range: [0.0, 140.0]
 - id: delivered.q_heat_kw[emissions_lab]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 30, type: float32}
-  valid_range: [0.0, 200.0]
+  valid_range: [0.0, 100.0]
 - id: delivered.q_heat_kw[canteen]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 32, type: float32}
-  valid_range: [0.0, 160.0]
+  valid_range: [0.0, 80.0]
 - id: delivered.q_cool_kw[office_north]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 34, type: float32}
-  valid_range: [-160.0, 0.0]
+  valid_range: [-120.0, 0.0]
 - id: delivered.q_cool_kw[office_south]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 36, type: float32}
-  valid_range: [-200.0, 0.0]
+  valid_range: [-240.0, 0.0]
 - id: delivered.q_cool_kw[hall_a]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 38, type: float32}
-  valid_range: [-200.0, 0.0]
+  valid_range: [-330.0, 0.0]
 - id: delivered.q_cool_kw[hall_b]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 40, type: float32}
-  valid_range: [-160.0, 0.0]
+  valid_range: [-330.0, 0.0]
 - id: delivered.q_cool_kw[workshop]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 42, type: float32}
-  valid_range: [-100.0, 0.0]
+  valid_range: [-120.0, 0.0]
 - id: delivered.q_cool_kw[emissions_lab]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 44, type: float32}
-  valid_range: [-160.0, 0.0]
+  valid_range: [-80.0, 0.0]
 - id: delivered.q_cool_kw[canteen]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 46, type: float32}
-  valid_range: [-120.0, 0.0]
+  valid_range: [-150.0, 0.0]
 - id: delivered.q_cool_kw[server_1]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 48, type: float32}
-  valid_range: [-120.0, 0.0]
+  valid_range: [-80.0, 0.0]
 - id: delivered.q_cool_kw[server_2]
   device: plant_modbus
   kind: measurement
   unit: kW
   address: {table: input, register: 50, type: float32}
-  valid_range: [-100.0, 0.0]
+  valid_range: [-60.0, 0.0]
 - id: delivered.p_bat_kw
   device: plant_modbus
   kind: measurement
@@ -251,49 +251,49 @@ points:
   kind: setpoint
   unit: kW
   address: {table: holding, register: 1, type: float32}
-  limits: [0.0, 120.0]
+  limits: [0.0, 55.0]
   fallback: clear_enable
 - id: q_heat_kw[office_south]
   device: plant_modbus
   kind: setpoint
   unit: kW
   address: {table: holding, register: 3, type: float32}
-  limits: [0.0, 120.0]
+  limits: [0.0, 55.0]
   fallback: clear_enable
 - id: q_heat_kw[hall_a]
   device: plant_modbus
   kind: setpoint
   unit: kW
   address: {table: holding, register: 5, type: float32}
-  limits: [0.0, 250.0]
+  limits: [0.0, 190.0]
   fallback: clear_enable
 - id: q_heat_kw[hall_b]
   device: plant_modbus
   kind: setpoint
   unit: kW
   address: {table: holding, register: 7, type: float32}
-  limits: [0.0, 220.0]
+  limits: [0.0, 165.0]
   fallback: clear_enable
 - id: q_heat_kw[workshop]
   device: plant_modbus
   kind: setpoint
   unit: kW
   address: {table: holding, register: 9, type: float32}
-  limits: [0.0, 120.0]
+  limits: [0.0, 70.0]
   fallback: clear_enable
 - id: q_heat_kw[emissions_lab]
   device: plant_modbus
   kind: setpoint
   unit: kW
   address: {table: holding, register: 11, type: float32}
-  limits: [0.0, 100.0]
+  limits: [0.0, 50.0]
   fallback: clear_enable
 - id: q_heat_kw[canteen]
   device: plant_modbus
   kind: setpoint
   unit: kW
   address: {table: holding, register: 13, type: float32}
-  limits: [0.0, 80.0]
+  limits: [0.0, 40.0]
   fallback: clear_enable
 - id: q_cool_kw[office_north]
   device: plant_modbus
@@ -301,7 +301,7 @@ points:
   unit: kW
   address: {table: holding, register: 15, type: uint16}
   scale: -0.1
-  limits: [-80.0, 0.0]
+  limits: [-60.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[office_south]
   device: plant_modbus
@@ -309,7 +309,7 @@ points:
   unit: kW
   address: {table: holding, register: 16, type: uint16}
   scale: -0.1
-  limits: [-100.0, 0.0]
+  limits: [-120.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[hall_a]
   device: plant_modbus
@@ -317,7 +317,7 @@ points:
   unit: kW
   address: {table: holding, register: 17, type: uint16}
   scale: -0.1
-  limits: [-100.0, 0.0]
+  limits: [-165.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[hall_b]
   device: plant_modbus
@@ -325,7 +325,7 @@ points:
   unit: kW
   address: {table: holding, register: 18, type: uint16}
   scale: -0.1
-  limits: [-80.0, 0.0]
+  limits: [-165.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[workshop]
   device: plant_modbus
@@ -333,7 +333,7 @@ points:
   unit: kW
   address: {table: holding, register: 19, type: uint16}
   scale: -0.1
-  limits: [-50.0, 0.0]
+  limits: [-60.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[emissions_lab]
   device: plant_modbus
@@ -341,7 +341,7 @@ points:
   unit: kW
   address: {table: holding, register: 20, type: uint16}
   scale: -0.1
-  limits: [-80.0, 0.0]
+  limits: [-40.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[canteen]
   device: plant_modbus
@@ -349,7 +349,7 @@ points:
   unit: kW
   address: {table: holding, register: 21, type: uint16}
   scale: -0.1
-  limits: [-60.0, 0.0]
+  limits: [-75.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[server_1]
   device: plant_modbus
@@ -357,7 +357,7 @@ points:
   unit: kW
   address: {table: holding, register: 22, type: uint16}
   scale: -0.1
-  limits: [-60.0, 0.0]
+  limits: [-40.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[server_2]
   device: plant_modbus
@@ -365,7 +365,7 @@ points:
   unit: kW
   address: {table: holding, register: 23, type: uint16}
   scale: -0.1
-  limits: [-50.0, 0.0]
+  limits: [-30.0, 0.0]
   fallback: clear_enable
 - id: p_bat_kw
   device: plant_modbus

@@ -120,97 +120,97 @@ points:
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_heat_kw[office_north]', type: float64}
-  valid_range: [0.0, 240.0]
+  valid_range: [0.0, 110.0]
 - id: delivered.q_heat_kw[office_south]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_heat_kw[office_south]', type: float64}
-  valid_range: [0.0, 240.0]
+  valid_range: [0.0, 110.0]
 - id: delivered.q_heat_kw[hall_a]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_heat_kw[hall_a]', type: float64}
-  valid_range: [0.0, 500.0]
+  valid_range: [0.0, 380.0]
 - id: delivered.q_heat_kw[hall_b]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_heat_kw[hall_b]', type: float64}
-  valid_range: [0.0, 440.0]
+  valid_range: [0.0, 330.0]
 - id: delivered.q_heat_kw[workshop]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_heat_kw[workshop]', type: float64}
-  valid_range: [0.0, 240.0]
+  valid_range: [0.0, 140.0]
 - id: delivered.q_heat_kw[emissions_lab]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_heat_kw[emissions_lab]', type: float64}
-  valid_range: [0.0, 200.0]
+  valid_range: [0.0, 100.0]
 - id: delivered.q_heat_kw[canteen]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_heat_kw[canteen]', type: float64}
-  valid_range: [0.0, 160.0]
+  valid_range: [0.0, 80.0]
 - id: delivered.q_cool_kw[office_north]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[office_north]', type: float64}
-  valid_range: [-160.0, 0.0]
+  valid_range: [-120.0, 0.0]
 - id: delivered.q_cool_kw[office_south]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[office_south]', type: float64}
-  valid_range: [-200.0, 0.0]
+  valid_range: [-240.0, 0.0]
 - id: delivered.q_cool_kw[hall_a]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[hall_a]', type: float64}
-  valid_range: [-200.0, 0.0]
+  valid_range: [-330.0, 0.0]
 - id: delivered.q_cool_kw[hall_b]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[hall_b]', type: float64}
-  valid_range: [-160.0, 0.0]
+  valid_range: [-330.0, 0.0]
 - id: delivered.q_cool_kw[workshop]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[workshop]', type: float64}
-  valid_range: [-100.0, 0.0]
+  valid_range: [-120.0, 0.0]
 - id: delivered.q_cool_kw[emissions_lab]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[emissions_lab]', type: float64}
-  valid_range: [-160.0, 0.0]
+  valid_range: [-80.0, 0.0]
 - id: delivered.q_cool_kw[canteen]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[canteen]', type: float64}
-  valid_range: [-120.0, 0.0]
+  valid_range: [-150.0, 0.0]
 - id: delivered.q_cool_kw[server_1]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[server_1]', type: float64}
-  valid_range: [-120.0, 0.0]
+  valid_range: [-80.0, 0.0]
 - id: delivered.q_cool_kw[server_2]
   device: plant_opcua
   kind: measurement
   unit: kW
   address: {node_id: 'ns=2;s=delivered.q_cool_kw[server_2]', type: float64}
-  valid_range: [-100.0, 0.0]
+  valid_range: [-60.0, 0.0]
 - id: delivered.p_bat_kw
   device: plant_opcua
   kind: measurement
@@ -240,112 +240,112 @@ points:
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_heat_kw[office_north]', type: float64}
-  limits: [0.0, 120.0]
+  limits: [0.0, 55.0]
   fallback: clear_enable
 - id: q_heat_kw[office_south]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_heat_kw[office_south]', type: float64}
-  limits: [0.0, 120.0]
+  limits: [0.0, 55.0]
   fallback: clear_enable
 - id: q_heat_kw[hall_a]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_heat_kw[hall_a]', type: float64}
-  limits: [0.0, 250.0]
+  limits: [0.0, 190.0]
   fallback: clear_enable
 - id: q_heat_kw[hall_b]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_heat_kw[hall_b]', type: float64}
-  limits: [0.0, 220.0]
+  limits: [0.0, 165.0]
   fallback: clear_enable
 - id: q_heat_kw[workshop]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_heat_kw[workshop]', type: float64}
-  limits: [0.0, 120.0]
+  limits: [0.0, 70.0]
   fallback: clear_enable
 - id: q_heat_kw[emissions_lab]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_heat_kw[emissions_lab]', type: float64}
-  limits: [0.0, 100.0]
+  limits: [0.0, 50.0]
   fallback: clear_enable
 - id: q_heat_kw[canteen]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_heat_kw[canteen]', type: float64}
-  limits: [0.0, 80.0]
+  limits: [0.0, 40.0]
   fallback: clear_enable
 - id: q_cool_kw[office_north]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[office_north]', type: float64}
-  limits: [-80.0, 0.0]
+  limits: [-60.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[office_south]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[office_south]', type: float64}
-  limits: [-100.0, 0.0]
+  limits: [-120.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[hall_a]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[hall_a]', type: float64}
-  limits: [-100.0, 0.0]
+  limits: [-165.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[hall_b]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[hall_b]', type: float64}
-  limits: [-80.0, 0.0]
+  limits: [-165.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[workshop]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[workshop]', type: float64}
-  limits: [-50.0, 0.0]
+  limits: [-60.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[emissions_lab]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[emissions_lab]', type: float64}
-  limits: [-80.0, 0.0]
+  limits: [-40.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[canteen]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[canteen]', type: float64}
-  limits: [-60.0, 0.0]
+  limits: [-75.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[server_1]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[server_1]', type: float64}
-  limits: [-60.0, 0.0]
+  limits: [-40.0, 0.0]
   fallback: clear_enable
 - id: q_cool_kw[server_2]
   device: plant_opcua
   kind: setpoint
   unit: kW
   address: {node_id: 'ns=2;s=q_cool_kw[server_2]', type: float64}
-  limits: [-50.0, 0.0]
+  limits: [-30.0, 0.0]
   fallback: clear_enable
 - id: p_bat_kw
   device: plant_opcua

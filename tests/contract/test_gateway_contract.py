@@ -398,7 +398,8 @@ def test_simulations_side_by_side_are_independent(client, building, simulation_o
     a, b = _create(client), _create(client)
     assert {a, b} <= {s.id for s in client.list_simulations()}
     nb = len(building.building_idx)
-    client.put_inputs(a, _inputs(building, 0, q_heat_kw=[70.0] * nb))
+    heat_max = building.vector("q_heat_max_kw")[building.building_idx]
+    client.put_inputs(a, _inputs(building, 0, q_heat_kw=list(0.8 * heat_max)))
     client.advance(a, 0)
     assert client.get_simulation(b).step == 0
     client.put_inputs(b, _inputs(building, 0, q_heat_kw=[0.0] * nb))

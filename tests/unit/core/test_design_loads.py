@@ -17,6 +17,7 @@ from shared.building import Building, load_building
 from shared.design_loads import (
     DesignResult,
     ZoneDesign,
+    _without_previous_design,
     bump_minor,
     capacity_kw,
     cooling_load_series_kw,
@@ -258,7 +259,7 @@ def test_written_description_is_a_loadable_copy(building: Building, tmp_path: Pa
     path = tmp_path / "b.yaml"
     path.write_text(text)
     loaded = load_building(path)
-    assert loaded.version == "1.1.0"
+    assert loaded.version == bump_minor(building.version)
     assert [z.q_heat_max_kw for z in loaded.zones] == [z.heat_proposed_kw for z in res.zones]
     assert [z.q_cool_max_kw for z in loaded.zones] == [z.cool_proposed_kw for z in res.zones]
     assert loaded.provenance == prov
@@ -271,8 +272,13 @@ def test_written_description_is_a_loadable_copy(building: Building, tmp_path: Pa
             exclude={"q_heat_max_kw", "q_cool_max_kw"})
     assert text.startswith("# dimensioned from design loads\n# second\n")
     assert "holiday_subdivision: HE   # Hesse" in text
-    assert len(text.splitlines()) == len(original.splitlines()) + 2 + 1 + len(
+    base = _without_previous_design(original.splitlines(keepends=True))
+    assert len(text.splitlines()) == len(base) + 2 + 1 + len(
         yaml.safe_dump({"provenance": prov}, sort_keys=False).splitlines())
+    # written again over its own output: one header and one provenance block, not two
+    again = design_building_yaml(text, new, ["dimensioned from design loads", "second"])
+    assert again == text
+    assert again.count("provenance:") == 1
 
 
 def test_a_dumped_description_is_rewritten_whole(building: Building, tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ from services.orchestrator.building_cli import register
 from shared.boundary.build import column_units
 from shared.boundary.store import write_year
 from shared.building import Building, load_building
-from shared.design_loads import design
+from shared.design_loads import bump_minor, design
 
 DATASET = "tiny"
 
@@ -86,7 +86,7 @@ def test_table_and_write(invoke, tmp_path: Path) -> None:
     assert row.split("│")[5].strip() == "0"             # no heating proposed in a server room
     new = load_building(path)
     old = load_building()
-    assert new.version == "1.1.0"
+    assert new.version == bump_minor(old.version)
     prov = new.provenance
     assert prov is not None
     assert prov["dataset"] == DATASET and prov["years"] == [2021, 2022]
