@@ -9,7 +9,7 @@ built at import time; the manager is built at start-up and closed at shutdown.
 from __future__ import annotations
 
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +38,8 @@ from shared.schemas.gateway import (
     SimulationCreate,
     Snapshot,
 )
-from shared.service import create_service_app
+from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
+from shared.service import create_service_app, problem_responses
 
 SimId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="simulation id")]
 
@@ -221,7 +222,34 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
         return manager().restore(sim_id, body)
 
     app.include_router(r)
+    app.include_router(_twin_only_router(manager))
     return app
+
+
+TWIN_ONLY_TAG = "twin-only"
+"""OpenAPI tag of the endpoints a real building gateway does not serve."""
+
+
+def _twin_only_router(manager: Callable[[], SimulationManager]) -> APIRouter:
+    """What only a simulated building can answer (not part of the building gateway API)."""
+    r = APIRouter(tags=[TWIN_ONLY_TAG])
+
+    @r.post("/simulations/{sim_id}/residual-oracle", response_model=ResidualOracle,
+            summary="twin only: the true residual ε(n|k) along a plan",
+            description="**Twin only — not part of the building gateway API; a real building "
+                        "cannot answer it.** For the simulation at step k (`step` must be k, "
+                        "else 409) and a plan of zone heating/cooling for n = 0..N−1 (the "
+                        "controller's plan shapes, units and signs), steps a saved copy of the "
+                        "building's state N steps with the data set's boundary signals (no "
+                        "sensor noise) and returns ε(n|k) = x(n+1) − (A x(n) + B u(n) + S d(n)), "
+                        "formed as the recorded residual is (delivered inputs, θ_air of the data "
+                        "set, the gray-box Q_other). The simulation is left exactly as it was. "
+                        "Bad shapes, bounds or NaN: 422; a plan past the data set's end: 422.",
+            responses=problem_responses(409), openapi_extra={"x-twin-only": True})
+    def residual_oracle(sim_id: SimId, body: ResidualOracleRequest) -> ResidualOracle:
+        return manager().residual_oracle(sim_id, body)
+
+    return r
 
 
 def _manager(request: Request) -> SimulationManager:  # pragma: no cover - debugging aid

@@ -17,6 +17,7 @@ Decisions (documented in the API too):
 from __future__ import annotations
 
 import base64
+import functools
 import hashlib
 import json
 import threading
@@ -29,10 +30,12 @@ import pandas as pd
 
 from services.twin.boundary import BoundaryBlock, BoundarySource, check_frame
 from services.twin.engine import EngineFactory, EngineOptions, TwinEngine
+from services.twin.oracle import residuals_along
 from services.twin.points import points as gateway_points
 from services.twin.points import validate_inputs
 from shared.building import Building
 from shared.errors import Conflict, InvalidInput, NotFound
+from shared.model import DiscreteModel, discrete_model, q_other_kw
 from shared.schemas.gateway import (
     DELIVERED_PREFIX,
     Delivered,
@@ -46,6 +49,7 @@ from shared.schemas.gateway import (
     Snapshot,
     quality_names,
 )
+from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
 
 PAST_STEPS = 2  # θ_air at k−2, k−1 for the estimator's lagged features (DESIGN §5)
 
@@ -300,6 +304,56 @@ class SimulationManager:
             return sim.frame.cols["theta_air_degc"][self._rows(sim, first, k)].tolist()
         block, _ = self._load(sim.info, first, k)
         return block.cols["theta_air_degc"].tolist()
+
+    # --- the residual oracle (twin only) -----------------------------------------------
+
+    @functools.cached_property
+    def _gray_box(self) -> tuple[DiscreteModel, np.ndarray]:
+        """The controller's model and its constant Q_other (as the recorded residual uses)."""
+        b = self.building
+        return discrete_model(b), q_other_kw(b, b.ocp.theta_ground_mean_degc)
+
+    def residual_oracle(self, sim_id: str, request: ResidualOracleRequest) -> ResidualOracle:
+        """ε(n|k) along a plan from the current step k; the simulation is left as it was.
+
+        422 for a plan that does not fit the building or its bounds, or runs past the data
+        set; 409 when ``request.step`` is not the simulation's current step.
+        """
+        sim = self._get(sim_id)
+        b, n = self.building, request.horizon
+        if n > self.max_horizon:
+            raise InvalidInput(f"the plan has {n} steps, at most {self.max_horizon} are served",
+                               field="q_heat_kw")
+        commands = []
+        for i, (qh, qc) in enumerate(zip(request.q_heat_kw, request.q_cool_kw, strict=True)):
+            try:
+                commands.append(validate_inputs(b, Inputs(step=request.step, q_heat_kw=qh,
+                                                          q_cool_kw=qc, p_bat_kw=0.0,
+                                                          p_chp_kw=0.0)))
+            except InvalidInput as exc:
+                raise InvalidInput(f"plan row {i}: {exc.detail}", row=i) from exc
+        model, q_other = self._gray_box
+        with sim.lock:
+            k = sim.info.step
+            if request.step != k:
+                raise Conflict(f"the oracle was asked at step {request.step} but the simulation "
+                               f"is at step {k}", step=k)
+            # the boundary cache is put back too: the simulation is left exactly as it was
+            frame, frame_start = sim.frame, sim.frame_start_step
+            try:
+                rows = self._rows(sim, k, k + n)
+                if rows.stop - rows.start < n:
+                    raise InvalidInput(f"the data set ends before step {k + n - 1}: a plan of "
+                                       f"{n} steps from step {k} runs past it", field="q_heat_kw")
+                boundary = [sim.frame.row(i) for i in range(rows.start, rows.stop)]
+            finally:
+                sim.frame, sim.frame_start_step = frame, frame_start
+            trace = residuals_along(sim.engine, model, q_other, boundary, commands,
+                                    b.ocp.ts_s)
+        return ResidualOracle(step=k, eps_k=trace.eps_k.tolist(),
+                              theta_degc=trace.theta_degc.tolist(),
+                              q_heat_delivered_kw=trace.q_heat_delivered_kw.tolist(),
+                              q_cool_delivered_kw=trace.q_cool_delivered_kw.tolist())
 
     # --- snapshots ----------------------------------------------------------------------
 

@@ -16,6 +16,7 @@ from shared.schemas.gateway import (
     SimulationCreate,
     Snapshot,
 )
+from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
 
 _SIMULATIONS = TypeAdapter(list[Simulation])
 
@@ -67,3 +68,9 @@ class TwinClient(ServiceClient):
 
     def create_from_snapshot(self, snapshot: Snapshot) -> Simulation:
         return self.send_model("POST", "/simulations/from-snapshot", snapshot, Simulation)
+
+    def residual_oracle(self, sim_id: str, request: ResidualOracleRequest) -> ResidualOracle:
+        """Twin only: the true ε(n|k) along a plan; the simulation is left as it was (a real
+        building gateway has no such endpoint: NotFound)."""
+        return self.send_model("POST", f"/simulations/{sim_id}/residual-oracle", request,
+                               ResidualOracle, idempotent=True)   # changes nothing
