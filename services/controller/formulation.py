@@ -16,6 +16,7 @@ problem's matrices do not, so cvxpy reuses its cached parameter → data map.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -55,7 +56,8 @@ Solution = dict[int, np.ndarray]
 class OcpInputs:
     """One cycle's data for the OCP, physical units, horizon length N (DESIGN §2.3).
 
-    ``eps_tilde_k`` is ε̃(n|k) for n = 0..N−1 [K]; ``prices`` None means the building's.
+    ``eps_tilde_k`` is ε̃(n|k) for n = 0..N−1 [K]; ``prices`` None means the building's;
+    ``weight_monetary`` None means the building's weight of J_mon (0: comfort only).
     """
 
     theta_degc: np.ndarray           # (n_zones,) x(k) [°C]
@@ -66,6 +68,23 @@ class OcpInputs:
     eps_tilde_k: np.ndarray | None = None  # (N, n_zones) [K]
     month_peak_kw: float = 0.0       # highest import so far this calendar month [kW]
     prices: Prices | None = None
+    weight_monetary: float | None = None
+
+
+def monetary_scale(building: Building, weight_monetary: float | None) -> float:
+    """A run's weight of J_mon relative to the building's, by which the price parameters are
+    scaled: J_mon enters J as w_building · J_mon(prices · scale) = w_run · J_mon(prices), so one
+    compiled (DPP) problem serves every weight; the building's own weight gives exactly 1."""
+    if weight_monetary is None:
+        return 1.0
+    if not (math.isfinite(weight_monetary) and weight_monetary >= 0):
+        raise ValueError(f"weight_monetary must be a finite number ≥ 0, got {weight_monetary}")
+    w = building.ocp.weight_monetary
+    if w == 0:
+        if weight_monetary != 0:
+            raise ValueError("the building's J_mon weight is 0: no other weight can be set")
+        return 1.0
+    return float(weight_monetary) / w
 
 
 @dataclass
@@ -231,6 +250,7 @@ class Formulation:
         eps = (np.zeros((N, n)) if inputs.eps_tilde_k is None
                else _shape(inputs.eps_tilde_k, (N, n), "eps_tilde_k"))
         prices = inputs.prices or b.prices
+        scale = monetary_scale(b, inputs.weight_monetary)
         return {
             self.p_theta0: theta0 - b.ocp.theta_set_degc,
             self.p_e0: float(inputs.e_bat_kwh) / ENERGY_SCALE_KWH,
@@ -239,10 +259,10 @@ class Formulation:
             self.p_pv: _shape(inputs.p_pv_kw, (N,), "p_pv_kw") / POWER_SCALE_KW,
             self.p_eps: eps,
             self.p_peak: max(float(inputs.month_peak_kw), 0.0) / POWER_SCALE_KW,
-            self.p_c_gas: prices.c_gas_eur_per_kwh,
-            self.p_c_buy: prices.c_buy_eur_per_kwh,
-            self.p_c_sell: prices.c_sell_eur_per_kwh,
-            self.p_c_peak: prices.c_peak_eur_per_kw,
+            self.p_c_gas: prices.c_gas_eur_per_kwh * scale,
+            self.p_c_buy: prices.c_buy_eur_per_kwh * scale,
+            self.p_c_sell: prices.c_sell_eur_per_kwh * scale,
+            self.p_c_peak: prices.c_peak_eur_per_kw * scale,
         }
 
     def set_parameters(self, inputs: OcpInputs) -> None:

@@ -219,10 +219,13 @@ def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: in
     """Every term of J (DESIGN §2.3) from a plan, in € (monetary), K² (comfort), K (server).
 
     Keys ending in ``_weighted`` are the contributions to J_opt; they sum to ``objective``
-    (``regularization_weighted`` is the uniqueness term, not part of DESIGN's J).
+    (``regularization_weighted`` is the uniqueness term, not part of DESIGN's J). The
+    monetary terms are weighted with ``inputs.weight_monetary`` where given (a comfort-only
+    run: 0); their € values always use the real prices.
     """
     ocp, plant = building.ocp, building.plant
     prices = inputs.prices or building.prices
+    w_mon = ocp.weight_monetary if inputs.weight_monetary is None else inputs.weight_monetary
     ts_h = ocp.ts_h
     bi, si = building.building_idx, building.server_idx
     theta = plan.theta_degc[1:]
@@ -256,12 +259,12 @@ def cost_terms(building: Building, plan: OcpPlan, inputs: OcpInputs, horizon: in
         "monetary_eur": monetary,
         "comfort_weighted": ocp.weight_comfort * comfort,
         "server_weighted": ocp.weight_server * server,
-        "monetary_weighted": ocp.weight_monetary * monetary,
-        "gas_boiler_weighted": ocp.weight_monetary * gas_boiler,
-        "gas_chp_weighted": ocp.weight_monetary * gas_chp,
-        "import_weighted": ocp.weight_monetary * imp,
-        "export_credit_weighted": ocp.weight_monetary * exp,
-        "peak_weighted": ocp.weight_monetary * peak,
+        "monetary_weighted": w_mon * monetary,
+        "gas_boiler_weighted": w_mon * gas_boiler,
+        "gas_chp_weighted": w_mon * gas_chp,
+        "import_weighted": w_mon * imp,
+        "export_credit_weighted": w_mon * exp,
+        "peak_weighted": w_mon * peak,
         "regularization": reg,
         "regularization_weighted": ocp.input_regularization * reg,
     }

@@ -9,6 +9,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from services.controller.formulation import monetary_scale
 from services.controller.ocp import (
     DEFAULT_SOLVER,
     SOLVER_OPTIONS,
@@ -81,7 +82,17 @@ def inputs_from_request(building: Building, req: SolveRequest) -> OcpInputs:
         eps_tilde_k=None if req.eps_tilde_k is None else np.array(req.eps_tilde_k, float),
         month_peak_kw=req.month_peak_kw,
         prices=merge_prices(building, req.prices),
+        weight_monetary=check_weight_monetary(building, req.weight_monetary),
     )
+
+
+def check_weight_monetary(building: Building, weight: float | None) -> float | None:
+    """A run's weight of J_mon, 422 if the building's problem cannot take it."""
+    try:
+        monetary_scale(building, weight)
+    except ValueError as exc:
+        raise InvalidInput(str(exc), field="weight_monetary") from exc
+    return weight
 
 
 class OcpPool:

@@ -54,6 +54,9 @@ class SolveRequest(ApiModel):
         default=None, max_length=MAX_HORIZON_STEPS,
         description="ε̃(n|k) [K], N rows × one per zone; None: zeros (no compensation)")
     prices: PriceOverride | None = Field(default=None, description="None: the building's prices")
+    weight_monetary: float | None = Field(
+        default=None, ge=0, le=1000,
+        description="weight of J_mon in J; None: the building's (0.01); 0: comfort only")
     month_peak_kw: float = Field(
         default=0.0, ge=0, le=1e5, description="highest grid import so far this month [kW]")
     solver: str | None = Field(default=None, pattern=r"^[A-Za-z_]{1,16}$",
