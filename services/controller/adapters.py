@@ -4,6 +4,8 @@ them from settings."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
@@ -11,6 +13,7 @@ from shared.errors import NotFound
 from shared.schemas.datastore import Run, RunCreate, StepRecord
 from shared.schemas.estimator import Prediction, PredictRequest
 from shared.schemas.gateway import Forecast, Inputs, Measurement, Observation
+from shared.schemas.twin import ResidualOracleRequest
 
 
 class GatewayAdapter:
@@ -31,6 +34,20 @@ class GatewayAdapter:
 
     def put_inputs(self, simulation_id: str, inputs: Inputs) -> object:
         return self.client.put_inputs(simulation_id, inputs)
+
+
+class OracleAdapter:
+    """ResidualOracle port over the twin's twin-only endpoint (never wired to a building)."""
+
+    def __init__(self, client: TwinClient) -> None:
+        self.client = client
+
+    def residuals(self, simulation_id: str, step: int, q_heat_kw: np.ndarray,
+                  q_cool_kw: np.ndarray) -> np.ndarray:
+        answer = self.client.residual_oracle(simulation_id, ResidualOracleRequest(
+            step=step, q_heat_kw=np.asarray(q_heat_kw, float).tolist(),
+            q_cool_kw=np.asarray(q_cool_kw, float).tolist()))
+        return np.asarray(answer.eps_k, float)
 
 
 class EstimatorAdapter:

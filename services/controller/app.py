@@ -14,10 +14,15 @@ from typing import Any
 from fastapi import APIRouter, FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
-from services.controller.adapters import EstimatorAdapter, GatewayAdapter, RecorderAdapter
+from services.controller.adapters import (
+    EstimatorAdapter,
+    GatewayAdapter,
+    OracleAdapter,
+    RecorderAdapter,
+)
 from services.controller.cycle import Controller
 from services.controller.ocp import SOLVER_OPTIONS, available_solvers
-from services.controller.ports import Estimator, Gateway, Recorder
+from services.controller.ports import Estimator, Gateway, Recorder, ResidualOracle
 from services.controller.scheduler import CycleScheduler
 from services.controller.settings import ControllerSettings
 from services.controller.solving import OcpPool, solve_request
@@ -36,7 +41,9 @@ DESCRIPTION = """Model predictive controller of resEMS.
   peak: plan, predicted states, every cost term and the solver's diagnostics. Pure.
 * `POST /cycles` — one control cycle of a run at step k: measure, ask the estimator for ε̃,
   solve, write the first move to the gateway, record everything in the datastore. Degrades
-  (ε̃ = 0, fallback moves) instead of failing, and says so in the record.
+  (ε̃ = 0, fallback moves) instead of failing, and says so in the record. Against the twin,
+  `eps_source: oracle` takes ε̃ from the twin's residual oracle instead (a diagnostic; a
+  controller on a real building refuses it with 422).
 """
 
 
@@ -53,6 +60,7 @@ class ControllerPorts:
     estimator: Estimator | None   # None: no estimator, ε̃ = 0 (flagged in every record)
     recorder: Recorder
     clients: list[ServiceClient] = field(default_factory=list)
+    oracle: ResidualOracle | None = None   # twin only; None for a real building
 
     @classmethod
     def from_settings(cls, settings: ControllerSettings) -> ControllerPorts:
@@ -61,9 +69,12 @@ class ControllerPorts:
                              timeout_s=timeout)
         estimator = EstimatorClient(settings.estimator_url, token=token, timeout_s=timeout)
         datastore = DatastoreClient(settings.datastore_url, token=token, timeout_s=timeout)
+        # the residual oracle is the twin's alone: a controller on a building gateway has none
+        oracle = OracleAdapter(gateway) if settings.gateway_url is None else None
         return cls(building=load_building(settings.building_file),
                    gateway=GatewayAdapter(gateway), estimator=EstimatorAdapter(estimator),
-                   recorder=RecorderAdapter(datastore), clients=[gateway, estimator, datastore])
+                   recorder=RecorderAdapter(datastore), clients=[gateway, estimator, datastore],
+                   oracle=oracle)
 
 
 def create_app(settings: ControllerSettings | None = None, *,
@@ -79,6 +90,7 @@ def create_app(settings: ControllerSettings | None = None, *,
         ports.building, ports.gateway, ports.estimator, ports.recorder, pool=pool,
         solver=settings.solver, time_limit_s=settings.solver_time_limit_s,
         horizon_steps=settings.horizon_steps, hold_lease_cycles=settings.hold_lease_cycles,
+        oracle=ports.oracle,
     )
 
     @asynccontextmanager

@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import logging
 import threading
+from dataclasses import replace
 from datetime import datetime
 from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from services.controller.ocp import DEFAULT_SOLVER, OcpInputs
-from services.controller.ports import Estimator, Gateway, Recorder
+from services.controller.ocp import DEFAULT_SOLVER, OcpInputs, OcpResult
+from services.controller.ports import Estimator, Gateway, Recorder, ResidualOracle
 from services.controller.solving import (
     OcpPool,
     check_solver,
+    check_weight_monetary,
     plan_move,
     rebalanced_move,
     rule_based_move,
@@ -34,7 +36,13 @@ from shared.model import (
     stack_inputs,
 )
 from shared.plant import battery_energy_next_kwh, grid_power_kw
-from shared.schemas.controller import CycleRequest, CycleResult, Move
+from shared.schemas.controller import (
+    ORACLE_MODEL_NAME,
+    CycleRequest,
+    CycleResult,
+    EpsSource,
+    Move,
+)
 from shared.schemas.datastore import StepRecord
 from shared.schemas.estimator import PredictRequest
 from shared.schemas.gateway import DELIVERED_PREFIX, Forecast, Inputs, Measurement, Quality
@@ -56,6 +64,8 @@ RELEASED_KEY = "released"
 """cost_terms key (1.0): nothing was written at this step; the site's own control runs it."""
 DEFAULT_HOLD_LEASE_CYCLES = 1.5
 """A plan is held for (k − j) < this many cycles after its last good measurement at step j."""
+ORACLE_PASSES_KEY = "oracle_passes"
+"""cost_terms key: how many times ε̃ was asked of the oracle and the OCP solved."""
 
 
 class Controller:
@@ -73,11 +83,13 @@ class Controller:
         time_limit_s: float | None = 10.0,
         horizon_steps: int | None = None,
         hold_lease_cycles: float = DEFAULT_HOLD_LEASE_CYCLES,
+        oracle: ResidualOracle | None = None,
     ) -> None:
         self.building = building
         self.gateway = gateway
         self.estimator = estimator
         self.recorder = recorder
+        self.oracle = oracle   # twin only; None: a real building, eps_source 'oracle' refused
         self.pool = pool or OcpPool(building)
         self.solver = solver
         self.time_limit_s = time_limit_s
@@ -94,6 +106,10 @@ class Controller:
         # datastore need not be asked for it, nor whether step k exists (records are immutable;
         # a step k another process recorded meanwhile makes the write refused, see _fresh_cycle).
         self._last_records: dict[str, StepRecord] = {}
+        # The plan (heating, cooling) this process made last per run, for the oracle's first
+        # pass at the next step. Not stored with the run: a cycle that lacks it (a restart,
+        # another worker) starts from a plan solved with ε̃ = 0 instead, as a run's first does.
+        self._last_plans: dict[str, tuple[int, np.ndarray, np.ndarray]] = {}
         self._run_locks: dict[str, threading.Lock] = {}
         self._locks_lock = threading.Lock()
 
@@ -107,6 +123,11 @@ class Controller:
         if self.gateway is None or self.recorder is None:
             raise Unavailable("the controller has no gateway or datastore configured")
         solver = check_solver(req.solver, self.solver)
+        check_weight_monetary(self.building, req.weight_monetary)
+        if req.eps_source is EpsSource.oracle and self.oracle is None:
+            raise InvalidInput("eps_source 'oracle' needs the twin's residual oracle, and this "
+                               "controller has none (its gateway is a real building, which "
+                               "cannot know its own residual): use the estimator")
         lock = self._run_lock(req.run_id)
         if not lock.acquire(timeout=60.0):
             raise Conflict(f"a cycle of run {req.run_id} is still running")
@@ -158,7 +179,6 @@ class Controller:
         else:
             theta_k, e_bat_k = np.array(meas.theta_degc, float), float(meas.e_bat_kwh)
             eps_prev = self._residual_prev(prev, meas, degraded)
-        eps_tilde, model_version = self._eps_tilde(req, fc, degraded)
         month_peak = (req.month_peak_kw if req.month_peak_kw is not None
                       else self._month_peak(prev, meas))
 
@@ -168,9 +188,18 @@ class Controller:
         inputs = OcpInputs(
             theta_degc=theta_k, e_bat_kwh=e_bat,
             theta_air_degc=np.array(fc.theta_air_degc), p_dem_kw=np.array(fc.p_dem_kw),
-            p_pv_kw=np.array(fc.p_pv_kw), eps_tilde_k=eps_tilde, month_peak_kw=month_peak,
+            p_pv_kw=np.array(fc.p_pv_kw), month_peak_kw=month_peak,
+            weight_monetary=req.weight_monetary,
         )
-        result, _ = self.pool.solve(inputs, solver, self.time_limit_s)
+        model_name = req.model_name
+        if req.eps_source is EpsSource.oracle:
+            result, eps_tilde, passes = self._solve_with_oracle(req, inputs, solver, degraded)
+            model_name, model_version = ORACLE_MODEL_NAME, None
+            extra_terms[ORACLE_PASSES_KEY] = float(passes)
+        else:
+            eps_tilde, model_version = self._eps_tilde(req, fc, degraded)
+            result, _ = self.pool.solve(replace(inputs, eps_tilde_k=eps_tilde), solver,
+                                        self.time_limit_s)
         next_move: Move | None = None
         if result.ok and result.plan is not None:
             move = plan_move(result.plan, 0)
@@ -204,7 +233,7 @@ class Controller:
             next_move=next_move, x_hat_next_degc=np.asarray(x_hat_next).tolist(),
             eps_tilde_0=eps_tilde[0].tolist(), eps_tilde_horizon=eps_tilde.tolist(),
             residual_prev=None if eps_prev is None else eps_prev.tolist(),
-            model_name=req.model_name, model_version=model_version,
+            model_name=model_name, model_version=model_version,
             solver=result.solver, solver_status=result.status,
             solve_time_s=result.solve_time_s if result.solve_time_s is not None
             else result.wall_time_s,
@@ -350,6 +379,59 @@ class Controller:
             u = stack_inputs(np.array(prev.q_heat_kw), np.array(prev.q_cool_kw))
         d = stack_disturbances(prev.theta_air_degc, self.q_other)
         return residual(self.model, np.array(prev.theta_degc), np.array(meas.theta_degc), u, d)
+
+    def _solve_with_oracle(self, req: CycleRequest, inputs: OcpInputs, solver: str,
+                           degraded: list[str]) -> tuple[OcpResult, np.ndarray, int]:
+        """Solve with ε̃ = the twin's true residual along the plan (issue 17 item 4).
+
+        Pass 1 asks along the previous cycle's plan shifted by one step (its last move
+        repeated; without one, along a plan solved with ε̃ = 0); every further pass asks along
+        the plan the last solve made. Returns the last solve, its ε̃ and the passes done (0:
+        the oracle failed, ε̃ = 0, flagged).
+        """
+        assert self.oracle is not None
+        k, n, zeros = req.step, self.horizon, np.zeros((self.horizon, self.building.n_zones))
+        cached = self._last_plans.pop(req.run_id, None)
+        if cached is not None and cached[0] == k - 1:
+            q_heat = np.vstack([cached[1][1:], cached[1][-1:]])
+            q_cool = np.vstack([cached[2][1:], cached[2][-1:]])
+            result = None
+        else:
+            result, _ = self.pool.solve(replace(inputs, eps_tilde_k=zeros), solver,
+                                        self.time_limit_s)
+            if not result.ok or result.plan is None:
+                degraded.append("oracle_no_plan: the solve with ε̃ = 0 for the oracle's first "
+                                "pass failed; ε̃ = 0")
+                return result, zeros, 0
+            q_heat, q_cool = result.plan.q_heat_kw, result.plan.q_cool_kw
+        eps, passes = zeros, 0
+        for _ in range(req.oracle_passes):
+            try:
+                asked = np.asarray(self.oracle.residuals(req.simulation_id, k, q_heat, q_cool),
+                                   float)
+            except EmsError as exc:
+                degraded.append(f"oracle_unavailable: {exc.code.value}: {exc.detail}; "
+                                + ("ε̃ = 0" if passes == 0 else f"ε̃ of pass {passes}"))
+                break
+            if asked.shape != (n, self.building.n_zones) or not np.all(np.isfinite(asked)):
+                degraded.append(f"oracle_bad_shape: got {asked.shape}, need "
+                                f"{(n, self.building.n_zones)}; "
+                                + ("ε̃ = 0" if passes == 0 else f"ε̃ of pass {passes}"))
+                break
+            solved, _ = self.pool.solve(replace(inputs, eps_tilde_k=asked), solver,
+                                        self.time_limit_s)
+            result, eps, passes = solved, asked, passes + 1
+            if not solved.ok or solved.plan is None:
+                break
+            q_heat, q_cool = solved.plan.q_heat_kw, solved.plan.q_cool_kw
+        if passes == 0 or result is None:
+            if result is None:   # pass 1 along the shifted plan failed: solve with ε̃ = 0
+                result, _ = self.pool.solve(replace(inputs, eps_tilde_k=zeros), solver,
+                                            self.time_limit_s)
+            eps = zeros
+        if result.ok and result.plan is not None:
+            self._last_plans[req.run_id] = (k, result.plan.q_heat_kw, result.plan.q_cool_kw)
+        return result, eps, passes
 
     def _eps_tilde(self, req: CycleRequest, fc: Forecast,
                    degraded: list[str]) -> tuple[np.ndarray, int | None]:

@@ -142,6 +142,29 @@ class FakeGateway:
         self.step += 1
 
 
+class FakeOracle:
+    """The residual oracle of a :class:`FakeGateway`: its building is the gray-box model plus
+    ``extra_eps_k`` with nothing clipped, so the true ε(n|k) is ``extra_eps_k`` along any plan."""
+
+    def __init__(self, gateway: FakeGateway) -> None:
+        self.gateway = gateway
+        self.calls: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.down = False
+
+    def residuals(self, simulation_id: str, step: int, q_heat_kw: np.ndarray,
+                  q_cool_kw: np.ndarray) -> np.ndarray:
+        self.gateway._check(simulation_id)
+        if self.down:
+            raise Unavailable("oracle unreachable (fake)")
+        if step != self.gateway.step:
+            raise Conflict(f"oracle asked at step {step}, gateway at {self.gateway.step}")
+        qh, qc = np.asarray(q_heat_kw, float), np.asarray(q_cool_kw, float)
+        if qh.shape[1:] != (len(self.gateway.b.building_idx),) or qc.shape[0] != qh.shape[0]:
+            raise InvalidInput(f"plan shapes {qh.shape}, {qc.shape} do not fit the building")
+        self.calls.append((step, qh.copy(), qc.copy()))
+        return np.tile(self.gateway.extra_eps_k, (qh.shape[0], 1))
+
+
 class FakeObservingGateway(FakeGateway):
     """A fake gateway that also serves ``observation`` (one request per cycle)."""
 

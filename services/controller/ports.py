@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import numpy as np
+
 from shared.schemas.datastore import Run, StepRecord
 from shared.schemas.estimator import Prediction, PredictRequest
 from shared.schemas.gateway import Forecast, Inputs, Measurement
@@ -26,6 +28,16 @@ class Gateway(Protocol):
 
     def put_inputs(self, simulation_id: str, inputs: Inputs) -> object:
         """Write the set-points for step ``inputs.step``."""
+        ...
+
+
+class ResidualOracle(Protocol):
+    """Twin only: the true residual ε(n|k) along a plan (a real building has none)."""
+
+    def residuals(self, simulation_id: str, step: int, q_heat_kw: np.ndarray,
+                  q_cool_kw: np.ndarray) -> np.ndarray:
+        """ε(n|k) (N, zones) [K] for heating (N, building zones) and cooling (N, zones) [kW]
+        from step k (the simulation's current step); raises shared.errors on failure."""
         ...
 
 

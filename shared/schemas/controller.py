@@ -8,6 +8,7 @@ controller against its building description and answered with 422 problem detail
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Annotated, Self
 
 from pydantic import Field, model_validator
@@ -125,6 +126,18 @@ class SolveResult(ApiModel):
     diagnostics: SolveDiagnostics
 
 
+class EpsSource(StrEnum):
+    """Where a cycle's ε̃(n|k) comes from."""
+
+    estimator = "estimator"   # the run's residual model (none: ε̃ = 0)
+    oracle = "oracle"         # twin only: the true residual along the plan (issue 17 item 4)
+
+
+ORACLE_MODEL_NAME = "oracle"
+"""``StepRecord.model_name`` of a cycle whose ε̃ came from the twin's residual oracle."""
+MAX_ORACLE_PASSES = 5
+
+
 class CycleRequest(ApiModel):
     """One control cycle of a run at step k (DESIGN §1, §7)."""
 
@@ -142,9 +155,22 @@ class CycleRequest(ApiModel):
         description="this month's import peak before k [kW]; None: derived from the datastore")
     warmup: bool = Field(default=False, description="warm-up step (excluded from metrics)")
     solver: str | None = Field(default=None, pattern=r"^[A-Za-z_]{1,16}$")
+    eps_source: EpsSource = Field(
+        default=EpsSource.estimator,
+        description="estimator: ε̃ from the run's model (none: 0); oracle (twin only): the "
+                    "twin's true residual along the previous plan shifted by a step, then "
+                    "along each new plan, re-solved; a real building refuses it (422)")
+    oracle_passes: int = Field(
+        default=2, ge=1, le=MAX_ORACLE_PASSES,
+        description="oracle: how many times ε̃ is asked for along a plan and the OCP solved")
+    weight_monetary: float | None = Field(
+        default=None, ge=0, le=1000,
+        description="weight of J_mon in J for this run; None: the building's; 0: comfort only")
 
     @model_validator(mode="after")
     def _one_ref(self) -> Self:
+        if self.eps_source is EpsSource.oracle and self.model_name is not None:
+            raise ValueError("eps_source 'oracle' takes no model_name (ε̃ comes from the twin)")
         if self.model_alias is not None and self.model_version is not None:
             raise ValueError("give at most one of model_alias and model_version")
         if self.model_name is None and (self.model_alias or self.model_version):
