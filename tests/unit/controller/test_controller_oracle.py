@@ -3,6 +3,7 @@ asked along, how it is recorded, a building without one, degradation, the J_mon 
 
 from __future__ import annotations
 
+import itertools
 from datetime import UTC, datetime
 
 import numpy as np
@@ -45,7 +46,7 @@ def req(step: int, **kw) -> CycleRequest:
 
 
 def test_oracle_eps_is_recorded_and_predicts_the_next_state(building, pool) -> None:
-    gw, orc, rec, ctl, extra = make(building, pool)
+    gw, orc, _rec, ctl, extra = make(building, pool)
     records = []
     for k in range(4):
         out = ctl.run_cycle(req(k))
@@ -57,7 +58,7 @@ def test_oracle_eps_is_recorded_and_predicts_the_next_state(building, pool) -> N
         assert r.cost_terms[ORACLE_PASSES_KEY] == 2.0
         np.testing.assert_array_equal(r.eps_tilde_horizon, np.tile(extra, (HORIZON, 1)))
     # the plan was made knowing the building's true residual: x̂(1|k) is what came
-    for r, nxt in zip(records, records[1:], strict=False):
+    for r, nxt in itertools.pairwise(records):
         np.testing.assert_allclose(r.x_hat_next_degc, nxt.theta_degc, atol=1e-9)
         np.testing.assert_allclose(nxt.residual_prev, r.eps_tilde_0, atol=1e-9)
     assert len(orc.calls) == 2 * 4
@@ -112,11 +113,11 @@ def test_a_model_name_does_not_go_with_the_oracle() -> None:
 
 
 def test_the_runs_monetary_weight_reaches_the_ocp(building, pool) -> None:
-    gw, _, _, ctl, _ = make(building, pool)
+    _gw, _, _, ctl, _ = make(building, pool)
     comfort_only = ctl.run_cycle(req(0, weight_monetary=0.0)).record
     assert comfort_only.cost_terms["monetary_weighted"] == 0.0
     assert comfort_only.cost_terms["monetary_eur"] != 0.0
-    gw2, _, _, ctl2, _ = make(building, pool)
+    _gw2, _, _, ctl2, _ = make(building, pool)
     default = ctl2.run_cycle(req(0)).record
     assert default.cost_terms["monetary_weighted"] == pytest.approx(
         building.ocp.weight_monetary * default.cost_terms["monetary_eur"])
