@@ -45,6 +45,7 @@ import pandas as pd
 
 from shared.building import Building
 from shared.errors import InvalidInput
+from shared.schemas.controller import ORACLE_MODEL_NAME
 
 REQUIRED_BASE = ("step", "time_utc", "warmup")
 ZONE_PREFIXES_REQUIRED = ("theta_degc", "x_hat_next_degc")
@@ -170,13 +171,16 @@ def validate_step_frame(frame: pd.DataFrame, building: Building) -> None:
 
 
 def used_model_versions(frame: pd.DataFrame) -> list[str]:
-    """``name:version`` of every estimator version behind the run's ε̃, in first-use order."""
+    """``name:version`` of every estimator version behind the run's ε̃, in first-use order
+    (``oracle`` where it came from the twin's residual oracle)."""
     if "model_version" not in frame.columns:
         return []
     names: Iterable[Any] = frame["model_name"] if "model_name" in frame.columns else [None] * len(frame)
     seen: dict[str, None] = {}
     for name, version in zip(names, frame["model_version"], strict=True):
         if version is None or pd.isna(version):
+            if name == ORACLE_MODEL_NAME:   # ε̃ from the twin's residual oracle, no version
+                seen[ORACLE_MODEL_NAME] = None
             continue
         seen[f"{name or 'model'}:{int(version)}"] = None
     return list(seen)

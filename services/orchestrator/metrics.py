@@ -335,3 +335,50 @@ def energy_kpis(frame: pd.DataFrame, building: Building) -> dict[str, float | in
     total["n_steps"] = int(monthly["n_steps"].sum())
     total["n_planned_fallback"] = int(monthly["n_planned_fallback"].sum())
     return total
+
+
+ORACLE = "SO"
+"""The scenario whose ε̃ is the true residual (no estimation error)."""
+ORACLE_COMFORT = "SOc"
+"""The same with J_mon weighted 0 (no cost trade-off either: what the plant cannot do)."""
+FULL_PERIOD = "full"
+
+
+def tracking_decomposition(rmse: pd.DataFrame) -> pd.DataFrame:
+    """Where the tracking error comes from (issue 17 item 4), per year and period.
+
+    ``rmse`` has columns ``scenario``, ``year``, ``period`` (``full`` or a ``YYYY-MM`` month)
+    and ``rmse_mk``. For every (year, period) that has both SO and SOc:
+
+    * ``plant_limits_mk`` = RMSE(SOc): the error left with a perfect ε̃ and comfort only;
+    * ``cost_tradeoff_mk`` = RMSE(SO) − RMSE(SOc): what weighing euros against comfort adds;
+    * ``estimation_<X>_mk`` = RMSE(X) − RMSE(SO) for every other scenario X of that year:
+      what the estimation error of X's ε̃ adds.
+
+    Empty (no rows) when no year has both oracle scenarios.
+    """
+    cols = ["year", "period", "plant_limits_mk", "cost_tradeoff_mk"]
+    if rmse.empty:
+        return pd.DataFrame(columns=cols)
+    wide = rmse.pivot_table(index=["year", "period"], columns="scenario", values="rmse_mk",
+                            aggfunc="first")
+    if ORACLE not in wide.columns or ORACLE_COMFORT not in wide.columns:
+        return pd.DataFrame(columns=cols)
+    wide = wide.loc[wide[ORACLE].notna() & wide[ORACLE_COMFORT].notna()]
+    out = pd.DataFrame(index=wide.index)
+    out["plant_limits_mk"] = wide[ORACLE_COMFORT]
+    out["cost_tradeoff_mk"] = wide[ORACLE] - wide[ORACLE_COMFORT]
+    others = [c for c in wide.columns if c not in (ORACLE, ORACLE_COMFORT)]
+    for name in sorted(others, key=_scenario_order):
+        out[f"estimation_{name}_mk"] = wide[name] - wide[ORACLE]
+    out = out.reset_index()
+    out["_month"] = out["period"] != FULL_PERIOD   # the full period first, then the months
+    out = (out.sort_values(["year", "_month", "period"]).drop(columns="_month")
+           .reset_index(drop=True))
+    out.columns.name = None
+    return out
+
+
+def _scenario_order(name: str) -> tuple[int, str]:
+    digits = "".join(ch for ch in name if ch.isdigit())
+    return (int(digits) if digits else 10**6, name)

@@ -19,6 +19,7 @@ Output, in ``out_dir``:
 ``kpis.csv`` / ``.md``          energy, gas, peak and cost KPIs per run
 ``monthly_energy.csv``          the same per local month and run
 ``versions.csv`` / ``.md``      data set, code, building and estimator versions per run
+``decomposition.csv``           where the tracking error comes from (with SO and SOc only)
 ==============================  ============================================================
 """
 
@@ -64,6 +65,8 @@ class StudyTables:
     kpis: pd.DataFrame
     monthly_energy: pd.DataFrame
     versions: pd.DataFrame
+    decomposition: pd.DataFrame = field(default_factory=pd.DataFrame)
+    """Where the tracking error comes from (empty without the SO and SOc scenarios)."""
 
 
 @dataclass
@@ -171,7 +174,13 @@ def study_tables(
     def first(cols: Sequence[str], df: pd.DataFrame) -> pd.DataFrame:
         return df[[*cols, *[c for c in df.columns if c not in cols]]]
 
+    summary_df, monthly_df = pd.DataFrame(summary), pd.concat(monthly, ignore_index=True)
+    rmse = pd.concat([
+        summary_df[["scenario", "year", "rmse_mk"]].assign(period=metrics.FULL_PERIOD),
+        monthly_df[["scenario", "year", "month", "rmse_mk"]].rename(columns={"month": "period"}),
+    ], ignore_index=True)
     return StudyTables(
+        decomposition=metrics.tracking_decomposition(rmse),
         summary=pd.DataFrame(summary),
         monthly=first([*RUN_KEYS, "month"], pd.concat(monthly, ignore_index=True)),
         ware=pd.concat(ware, ignore_index=True),
@@ -359,6 +368,8 @@ def write_study_report(
     csv("monthly_energy.csv", t.monthly_energy)
     csv("versions.csv", t.versions)
     md("versions.md", markdown_table(t.versions))
+    if not t.decomposition.empty:
+        csv("decomposition.csv", t.decomposition)
     files["monthly_metrics.png"] = plot_monthly(t.monthly, out / "monthly_metrics.png")
     files["ware_boxen.png"] = plot_ware_boxen(t.ware, out / "ware_boxen.png")
 
@@ -377,6 +388,31 @@ def _power_source(kpis: pd.DataFrame) -> str:
         return "from the power the plant delivered"
     return (f"from the power the plant delivered ({planned} of {steps} steps, where no "
             "delivery was recorded, from the controller's plan)")
+
+
+def _decomposition_text(decomposition: pd.DataFrame) -> list[str]:
+    """The section on where the tracking error comes from; nothing without SO and SOc."""
+    if decomposition.empty:
+        return []
+    names = {"year": "year", "period": "period", "plant_limits_mk": "plant limits (SOc)",
+             "cost_tradeoff_mk": "cost trade-off (SO − SOc)"}
+    table = decomposition.rename(columns=lambda c: names.get(
+        c, f"estimation {c.removeprefix('estimation_').removesuffix('_mk')} (X − SO)"))
+    return [
+        "## Where the tracking error comes from",
+        "",
+        "The tracking RMSE split by its causes, with SO (ε̃ = the true residual, from the "
+        "twin's residual oracle: no estimation error) and SOc (the same, monetary weight 0: "
+        "no cost trade-off either): plant limits = RMSE(SOc), what the plant cannot track "
+        "even knowing its residual and ignoring cost; cost trade-off = RMSE(SO) − RMSE(SOc), "
+        "what the OCP gives up for euros; estimation error of X = RMSE(X) − RMSE(SO). Per "
+        "evaluation year, the full period first, then each local month. In 10⁻³ K.",
+        "",
+        markdown_table(table),
+        "",
+        "Data: [decomposition.csv](decomposition.csv).",
+        "",
+    ]
 
 
 def _report_text(title: str, t: StudyTables, pivot: pd.DataFrame, building: Building,
@@ -434,6 +470,7 @@ def _report_text(title: str, t: StudyTables, pivot: pd.DataFrame, building: Buil
         "Data: [ware_letter_values.csv](ware_letter_values.csv) (letter values per run), "
         "[ware_steps.csv.gz](ware_steps.csv.gz) (every step).",
         "",
+        *_decomposition_text(t.decomposition),
         "## Energy and cost",
         "",
         f"Per run over the evaluated steps, {_power_source(t.kpis)}: grid import and export, "

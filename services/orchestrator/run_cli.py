@@ -183,7 +183,8 @@ def _settings(data_dir: Path | None) -> OrchestratorSettings:
 
 
 def run(
-    scenario: Annotated[str, typer.Option(help="S0 … S5")] = "S0",
+    scenario: Annotated[str, typer.Option(
+        help="S0 … S5; SO, SOc: ε̃ from the twin's residual oracle (SOc: comfort only)")] = "S0",
     year: Annotated[int, typer.Option(help="evaluation year")] = 2023,
     days: Annotated[int | None, typer.Option(min=1, max=366,
                                              help="only N days (from --start)")] = None,
@@ -288,6 +289,9 @@ def study(
     option: DatasetOptionFlags = None,
     out: Annotated[Path | None, typer.Option(
         help="report directory (default: reports/study[-quick][.<data-set options>])")] = None,
+    oracle: Annotated[bool, typer.Option(
+        help="add SO and SOc (ε̃ from the twin's residual oracle; SOc comfort only) for each "
+             "evaluation year: the report then splits the tracking error by its causes")] = False,
     data_dir: DataDir = None,
 ) -> None:
     """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
@@ -300,7 +304,7 @@ def study(
     building = load_building(settings.building_file)
     options = RunOptions(seed=seed, tag="quick" if quick else "full")
     dataset = dataset_of(seed, option, building)
-    specs = study_runs(building, quick=quick, dataset=dataset)
+    specs = study_runs(building, quick=quick, dataset=dataset, oracle=oracle)
     check_run_ids([options.run_id(spec) for spec in specs])
     out_dir = out or settings.data_dir / "reports" / study_dir_name(quick, dataset)
     with connected(settings) as live:

@@ -45,7 +45,7 @@ from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
 from shared.errors import NotFound, Unavailable
-from shared.schemas.controller import CycleRequest
+from shared.schemas.controller import CycleRequest, EpsSource
 from shared.schemas.datastore import Run, RunCreate, RunStatus, RunUpdate
 from shared.schemas.estimator import ModelVersion, TrainRequest
 from shared.schemas.gateway import Simulation, SimulationCreate, Snapshot
@@ -228,6 +228,7 @@ class RunDriver:
             model_name=run_id if has_model else None,
             model_alias=ACTIVE_ALIAS if has_model else None,
             warmup=period.is_warmup(k),
+            eps_source=EpsSource(sc.eps_source), weight_monetary=sc.weight_monetary,
         ))
         if result.replayed:
             # The record exists from before an interruption; the restored twin needs its inputs.
@@ -277,8 +278,21 @@ class RunDriver:
                 "sensor_noise_sigma_k": self.options.sensor_noise_sigma_k,
                 "scenario": scenario(spec.scenario).description,
                 "prior_run_id": self._prior_run_id(spec),
+                **self._controller_config(spec),
             },
         )
+
+    @staticmethod
+    def _controller_config(spec: RunSpec) -> dict[str, Any]:
+        """How the scenario's cycles differ from the default ones (nothing for S0–S5, so their
+        run records stay as they were)."""
+        sc = scenario(spec.scenario)
+        out: dict[str, Any] = {}
+        if sc.eps_source != EpsSource.estimator.value:
+            out["eps_source"] = sc.eps_source
+        if sc.weight_monetary is not None:
+            out["weight_monetary"] = sc.weight_monetary
+        return out
 
     def _prior_run_id(self, spec: RunSpec) -> str | None:
         off = scenario(spec.scenario).prior_offset

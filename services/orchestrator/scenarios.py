@@ -33,6 +33,8 @@ class Scenario:
     own_data: bool = False            # this run's own (non-warm-up) data so far
     prior_source: str | None = None   # "S0 Y-1" or "S0 Y": a whole S0 run
     last_months: int | None = None    # rolling window relative to the training time
+    eps_source: str = "estimator"     # "oracle": ε̃ is the twin's true residual (twin only)
+    weight_monetary: float | None = None   # weight of J_mon; None: the building's, 0: comfort only
 
     @property
     def prior_offset(self) -> int | None:
@@ -54,8 +56,16 @@ SCENARIOS: dict[str, Scenario] = {
                  prior_source="S0 Y-1"),
         Scenario("S5", "the S0 run of Y itself (perfect information), trained once",
                  Retrain.once, prior_source="S0 Y"),
+        # Where the tracking error comes from (issue 17 item 4): no estimation error at all
+        Scenario("SO", "oracle: ε̃ = the true residual from the twin", Retrain.never,
+                 eps_source="oracle"),
+        Scenario("SOc", "oracle, comfort only: monetary weight 0", Retrain.never,
+                 eps_source="oracle", weight_monetary=0.0),
     )
 }
+
+ORACLE_SCENARIOS = ("SO", "SOc")
+"""Scenarios that need the twin's residual oracle and no prior run (not in the default study)."""
 
 
 def scenario(name: str) -> Scenario:
@@ -196,12 +206,16 @@ def study_runs(
     scenarios: tuple[str, ...] = ("S1", "S2", "S3", "S4", "S5"),
     quick: bool = False,
     dataset: str = "synthetic-seed42",
+    oracle: bool = False,
 ) -> list[RunSpec]:
-    """The protocol: S0 for every year, then S1–S5 for each evaluation year with their needs."""
+    """The protocol: S0 for every year, then S1–S5 for each evaluation year with their needs;
+    ``oracle`` adds SO and SOc for each evaluation year (issue 17 item 4)."""
     def period(year: int) -> Period:
         return quick_period(year, building) if quick else year_period(year, building)
 
     runs = [RunSpec("S0", y, period(y), dataset) for y in s0_years]
+    if oracle:
+        scenarios = (*scenarios, *(s for s in ORACLE_SCENARIOS if s not in scenarios))
     for y in eval_years:
         for name in scenarios:
             off = scenario(name).prior_offset
