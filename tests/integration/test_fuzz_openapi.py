@@ -69,8 +69,11 @@ SEMANTIC_RULES: dict[str, str] = {
     "PUT /simulations/{sim_id}/state": "a snapshot this twin wrote (building, engine, sha256)",
     "PUT /simulations/{sim_id}/inputs": "one set-point per zone, within GET /points' bounds",
     "GET /simulations/{sim_id}/forecast": "the horizon must end within the data set",
+    "POST /simulations/{sim_id}/residual-oracle": "as many heating as cooling rows, each one "
+                                                  "per zone within GET /points' bounds",
     "POST /solve": "one temperature per zone of the building, battery within its limits",
-    "POST /cycles": "model_alias or model_version, not both, and only with a model_name",
+    "POST /cycles": "model_alias or model_version, not both, and only with a model_name; "
+                    "no model_name with eps_source oracle",
 }
 POSITIVE_ACCEPTED = ["2xx", "3xx", "401", "403", "404", "409", "410", "429"]
 
