@@ -106,10 +106,6 @@ class Controller:
         # datastore need not be asked for it, nor whether step k exists (records are immutable;
         # a step k another process recorded meanwhile makes the write refused, see _fresh_cycle).
         self._last_records: dict[str, StepRecord] = {}
-        # The plan (heating, cooling) this process made last per run, for the oracle's first
-        # pass at the next step. Not stored with the run: a cycle that lacks it (a restart,
-        # another worker) starts from a plan solved with ε̃ = 0 instead, as a run's first does.
-        self._last_plans: dict[str, tuple[int, np.ndarray, np.ndarray]] = {}
         self._run_locks: dict[str, threading.Lock] = {}
         self._locks_lock = threading.Lock()
 
@@ -193,7 +189,8 @@ class Controller:
         )
         model_name = req.model_name
         if req.eps_source is EpsSource.oracle:
-            result, eps_tilde, passes = self._solve_with_oracle(req, inputs, solver, degraded)
+            result, eps_tilde, passes = self._solve_with_oracle(req, inputs, prev, solver,
+                                                                degraded)
             model_name, model_version = ORACLE_MODEL_NAME, None
             extra_terms[ORACLE_PASSES_KEY] = float(passes)
         else:
@@ -380,57 +377,49 @@ class Controller:
         d = stack_disturbances(prev.theta_air_degc, self.q_other)
         return residual(self.model, np.array(prev.theta_degc), np.array(meas.theta_degc), u, d)
 
-    def _solve_with_oracle(self, req: CycleRequest, inputs: OcpInputs, solver: str,
-                           degraded: list[str]) -> tuple[OcpResult, np.ndarray, int]:
+    def _solve_with_oracle(self, req: CycleRequest, inputs: OcpInputs, prev: StepRecord | None,
+                           solver: str, degraded: list[str]) -> tuple[OcpResult, np.ndarray, int]:
         """Solve with ε̃ = the twin's true residual along the plan (issue 17 item 4).
 
-        Pass 1 asks along the previous cycle's plan shifted by one step (its last move
-        repeated; without one, along a plan solved with ε̃ = 0); every further pass asks along
-        the plan the last solve made. Returns the last solve, its ε̃ and the passes done (0:
-        the oracle failed, ε̃ = 0, flagged).
+        The first plan is solved with step k−1's final ε̃ shifted by one step (its last row
+        repeated), read from that step's record — so the cycle is the same whichever process
+        serves it, or after a restart; at a run's first step (or after a step without an oracle
+        ε̃) with ε̃ = 0. Every pass then asks the oracle along the plan the last solve made and
+        solves again. Returns the last solve, its ε̃ and the passes done (0: the oracle failed,
+        the plan of the first solve is used with its ε̃ guess, flagged).
         """
         assert self.oracle is not None
         k, n, zeros = req.step, self.horizon, np.zeros((self.horizon, self.building.n_zones))
-        cached = self._last_plans.pop(req.run_id, None)
-        if cached is not None and cached[0] == k - 1:
-            q_heat = np.vstack([cached[1][1:], cached[1][-1:]])
-            q_cool = np.vstack([cached[2][1:], cached[2][-1:]])
-            result = None
-        else:
-            result, _ = self.pool.solve(replace(inputs, eps_tilde_k=zeros), solver,
-                                        self.time_limit_s)
-            if not result.ok or result.plan is None:
-                degraded.append("oracle_no_plan: the solve with ε̃ = 0 for the oracle's first "
-                                "pass failed; ε̃ = 0")
-                return result, zeros, 0
-            q_heat, q_cool = result.plan.q_heat_kw, result.plan.q_cool_kw
-        eps, passes = zeros, 0
+        guess = zeros
+        if (prev is not None and prev.step == k - 1 and prev.model_name == ORACLE_MODEL_NAME
+                and prev.eps_tilde_horizon is not None):
+            shifted = np.asarray(prev.eps_tilde_horizon, float)
+            if shifted.shape == zeros.shape:
+                guess = np.vstack([shifted[1:], shifted[-1:]])
+        result, _ = self.pool.solve(replace(inputs, eps_tilde_k=guess), solver,
+                                    self.time_limit_s)
+        eps, passes = guess, 0
         for _ in range(req.oracle_passes):
+            if not result.ok or result.plan is None:
+                degraded.append(f"oracle_no_plan: the solve before pass {passes + 1} failed")
+                break
             try:
-                asked = np.asarray(self.oracle.residuals(req.simulation_id, k, q_heat, q_cool),
-                                   float)
+                asked = np.asarray(self.oracle.residuals(
+                    req.simulation_id, k, result.plan.q_heat_kw, result.plan.q_cool_kw), float)
             except EmsError as exc:
                 degraded.append(f"oracle_unavailable: {exc.code.value}: {exc.detail}; "
-                                + ("ε̃ = 0" if passes == 0 else f"ε̃ of pass {passes}"))
+                                + ("ε̃ of the previous step, shifted" if passes == 0
+                                   else f"ε̃ of pass {passes}"))
                 break
             if asked.shape != (n, self.building.n_zones) or not np.all(np.isfinite(asked)):
                 degraded.append(f"oracle_bad_shape: got {asked.shape}, need "
                                 f"{(n, self.building.n_zones)}; "
-                                + ("ε̃ = 0" if passes == 0 else f"ε̃ of pass {passes}"))
+                                + ("ε̃ of the previous step, shifted" if passes == 0
+                                   else f"ε̃ of pass {passes}"))
                 break
-            solved, _ = self.pool.solve(replace(inputs, eps_tilde_k=asked), solver,
+            result, _ = self.pool.solve(replace(inputs, eps_tilde_k=asked), solver,
                                         self.time_limit_s)
-            result, eps, passes = solved, asked, passes + 1
-            if not solved.ok or solved.plan is None:
-                break
-            q_heat, q_cool = solved.plan.q_heat_kw, solved.plan.q_cool_kw
-        if passes == 0 or result is None:
-            if result is None:   # pass 1 along the shifted plan failed: solve with ε̃ = 0
-                result, _ = self.pool.solve(replace(inputs, eps_tilde_k=zeros), solver,
-                                            self.time_limit_s)
-            eps = zeros
-        if result.ok and result.plan is not None:
-            self._last_plans[req.run_id] = (k, result.plan.q_heat_kw, result.plan.q_cool_kw)
+            eps, passes = asked, passes + 1
         return result, eps, passes
 
     def _eps_tilde(self, req: CycleRequest, fc: Forecast,

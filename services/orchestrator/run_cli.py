@@ -306,7 +306,7 @@ def study(
     dataset = dataset_of(seed, option, building)
     specs = study_runs(building, quick=quick, dataset=dataset, oracle=oracle)
     check_run_ids([options.run_id(spec) for spec in specs])
-    out_dir = out or settings.data_dir / "reports" / study_dir_name(quick, dataset)
+    out_dir = out or settings.data_dir / "reports" / study_dir_name(quick, dataset, oracle)
     with connected(settings) as live:
         made: list[StackClients] = []
         try:
@@ -323,7 +323,8 @@ def study(
             made.append(reader)
             report = write_report(outcome, reader.datastore, building, out_dir,
                                   title="resEMS study" + (" (quick)" if quick else "")
-                                  + (f", data set {dataset}" if "." in dataset else ""),
+                                  + (f", data set {dataset}" if "." in dataset else "")
+                                  + (", with the oracle scenarios SO and SOc" if oracle else ""),
                                   notes=notes)
         except KeyboardInterrupt:
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
@@ -341,11 +342,12 @@ def study(
          "runs": outcome.run_wall_time_s, "steps": outcome.run_steps}, indent=2))
 
 
-def study_dir_name(quick: bool, dataset: str) -> str:
+def study_dir_name(quick: bool, dataset: str, oracle: bool = False) -> str:
     """``study`` / ``study-quick``, with the data set's option tokens when it has options
-    (``study-quick.lg3``), so a study on changed years never overwrites the plain one."""
+    (``study-quick.lg3``) and ``oracle`` with the oracle scenarios (``study-quick.oracle``), so
+    neither overwrites the plain report."""
     tokens = dataset.split(".")[1:]
-    return ".".join(["study-quick" if quick else "study", *tokens])
+    return ".".join(["study-quick" if quick else "study", *tokens, *(["oracle"] if oracle else [])])
 
 
 def study_notes(outcome: StudyOutcome, workers: int) -> list[str]:

@@ -143,7 +143,7 @@ def summarize(records: list[Any], building: Any, n_steps: int) -> dict[str, Any]
             key = flag.split(":", 1)[0]
             reasons[key] = reasons.get(key, 0) + 1
     good = [r for r in recs if not r.cost_terms.get(STATE_NOT_GOOD_KEY)]
-    theta = np.array([r.theta_degc for r in good]).reshape(len(good), -1)
+    theta = np.array([r.theta_degc for r in good], float).reshape(len(good), building.n_zones)
     rmse = (tracking_rmse(theta[:, building.building_idx], building.comfort_weights,
                           building.ocp.theta_set_degc) if len(good) else float("nan"))
     return {"cycles": len(recs), "degraded_cycles": sum(bool(r.degraded) for r in recs),

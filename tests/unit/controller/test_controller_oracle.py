@@ -15,6 +15,7 @@ from services.controller.fakes import FakeGateway, FakeOracle, FakeRecorder
 from services.controller.solving import OcpPool
 from shared.building import Building, load_building
 from shared.errors import InvalidInput
+from shared.records import result_digest
 from shared.schemas.controller import ORACLE_MODEL_NAME, CycleRequest, EpsSource
 
 HORIZON = 8
@@ -64,21 +65,37 @@ def test_oracle_eps_is_recorded_and_predicts_the_next_state(building, pool) -> N
     assert len(orc.calls) == 2 * 4
 
 
-def test_the_oracle_is_asked_along_the_shifted_previous_plan_then_the_new_one(
-        building, pool) -> None:
+def test_the_oracle_is_asked_along_plans_the_record_determines(building, pool) -> None:
+    """Pass 1 at step k asks along a plan solved with step k−1's recorded ε̃ shifted by one
+    step; pass 2 along the plan pass 1 made, which starts with the applied move."""
     gw, orc, _, ctl, _ = make(building, pool)
     first = ctl.run_cycle(req(0))
     gw.advance()
-    ctl.run_cycle(req(1))
-    (s0a, qh0a, _), (s0b, qh0b, _), (s1a, qh1a, qc1a), (s1b, _, _) = orc.calls
+    second = ctl.run_cycle(req(1))
+    (s0a, qh0a, _), (s0b, qh0b, _), (s1a, _, _), (s1b, qh1b, _) = orc.calls
     assert (s0a, s0b, s1a, s1b) == (0, 0, 1, 1)
-    # step 1, pass 1: step 0's final plan shifted by one step, its last move repeated
-    np.testing.assert_allclose(qh1a[0], first.record.next_move.q_heat_kw, atol=1e-12)
-    np.testing.assert_array_equal(qh1a[-1], qh1a[-2])
-    np.testing.assert_array_equal(qc1a[-1], qc1a[-2])
-    # step 0, pass 2 is along the plan pass 1 made, which starts with the applied move
     np.testing.assert_allclose(qh0b[0], first.record.q_heat_kw, atol=1e-12)
+    np.testing.assert_allclose(qh1b[0], second.record.q_heat_kw, atol=1e-12)
     assert qh0a.shape == (HORIZON, len(building.building_idx))
+
+
+def test_two_workers_alternating_give_the_records_of_one(building, pool) -> None:
+    """No plan is kept in the process: cycles served by two controllers in turn (two workers,
+    or a restart) record exactly what one controller records."""
+    gw, _, rec, ctl, _ = make(building, pool)
+    other = Controller(building, gw, None, rec, pool=OcpPool(building), horizon_steps=HORIZON,
+                       oracle=FakeOracle(gw))
+    alternating = []
+    for k in range(4):
+        alternating.append((ctl if k % 2 == 0 else other).run_cycle(req(k)).record)
+        gw.advance()
+    gw1, _, _, one, _ = make(building, pool)
+    single = []
+    for k in range(4):
+        single.append(one.run_cycle(req(k)).record)
+        gw1.advance()
+    for a, b in zip(alternating, single, strict=True):
+        assert result_digest(a) == result_digest(b)
 
 
 def test_the_number_of_passes_is_configurable(building, pool) -> None:
