@@ -169,10 +169,11 @@ def test_bad_values_from_the_field_over_the_wire(loop, site) -> None:
 def test_writes_over_the_wire_are_clamped_and_confirmed(loop, site) -> None:
     async def body(rt: FieldRuntime, server: FieldServer, m: GatewayMapping) -> None:
         res = {r.point: r for r in await rt.write_setpoints(
-            {"q_heat_kw[hall_a]": 300.0, "q_cool_kw[canteen]": -61.0, "p_bat_kw": -12.3})}
-        assert res["q_heat_kw[hall_a]"].clamped and server.get("q_heat_kw[hall_a]") == 250.0
-        assert res["q_cool_kw[canteen]"].written == -60.0
-        assert server.get("q_cool_kw[canteen]") == pytest.approx(-60.0)
+            {"q_heat_kw[hall_a]": 300.0, "q_cool_kw[canteen]": -76.0, "p_bat_kw": -12.3})}
+        # building 1.2.0: hall_a heats up to 190 kW, the canteen cools up to 75 kW
+        assert res["q_heat_kw[hall_a]"].clamped and server.get("q_heat_kw[hall_a]") == 190.0
+        assert res["q_cool_kw[canteen]"].written == -75.0
+        assert server.get("q_cool_kw[canteen]") == pytest.approx(-75.0)
         assert server.get("p_bat_kw") == pytest.approx(-12.3)
         assert all(r.confirmed for r in res.values())
         assert server.get("enable") == 1.0
