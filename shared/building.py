@@ -280,6 +280,37 @@ class Building(_Strict):
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
+THERMAL_ZONE_FIELDS = frozenset({"c_th_kwh_per_k", "h_air_kw_per_k", "h_ground_kw_per_k",
+                                 "server_mean_kw"})
+"""The zone parameters of the gray-box model that ``ems identify`` fits (with the couplings'
+``beta_kw_per_k``): what a controller's model description may change (issue 17)."""
+
+
+def model_differences(building: Building, model: Building) -> list[str]:
+    """Where ``model`` differs from ``building`` beyond the thermal parameters identify fits.
+
+    A controller runs ``model``'s dynamics against ``building``'s plant: the zones (names,
+    kinds, order, limits and every other zone field), the couplings' pairs, the site, plant,
+    prices and OCP settings must be the same; C, H_air, H_ground, the servers' mean heat and
+    the couplings' β may differ. Empty: it fits.
+    """
+    out: list[str] = []
+    if building.zone_names != model.zone_names:
+        out.append(f"zones {building.zone_names} vs {model.zone_names}")
+    else:
+        for a, b in zip(building.zones, model.zones, strict=True):
+            da = a.model_dump(exclude=set(THERMAL_ZONE_FIELDS))
+            db = b.model_dump(exclude=set(THERMAL_ZONE_FIELDS))
+            out.extend(f"zones[{a.name}].{f}" for f in da if da[f] != db[f])
+    pairs = [(c.a, c.b) for c in building.couplings]
+    if pairs != [(c.a, c.b) for c in model.couplings]:
+        out.append("couplings (which zones are coupled)")
+    for section in ("site", "plant", "prices", "ocp"):
+        da, db = getattr(building, section).model_dump(), getattr(model, section).model_dump()
+        out.extend(f"{section}.{f}" for f in da if da[f] != db[f])
+    return out
+
+
 DEFAULT_BUILDING_FILE = "building.yaml"
 
 

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import replace
+from collections import OrderedDict
+from dataclasses import dataclass, replace
 from datetime import datetime
 from zoneinfo import ZoneInfo
 
 import numpy as np
+from pydantic import ValidationError
 
 from services.controller.ocp import DEFAULT_SOLVER, OcpInputs, OcpResult
 from services.controller.ports import Estimator, Gateway, Recorder, ResidualOracle
@@ -24,10 +26,11 @@ from services.controller.solving import (
     rebalanced_move,
     rule_based_move,
 )
-from shared.building import Building
+from shared.building import Building, model_differences
 from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
 from shared.features import horizon_features
 from shared.model import (
+    DiscreteModel,
     discrete_model,
     predict_one_step,
     q_other_kw,
@@ -37,6 +40,7 @@ from shared.model import (
 )
 from shared.plant import battery_energy_next_kwh, grid_power_kw
 from shared.schemas.controller import (
+    MODEL_BUILDING_KEY,
     ORACLE_MODEL_NAME,
     CycleRequest,
     CycleResult,
@@ -66,6 +70,20 @@ DEFAULT_HOLD_LEASE_CYCLES = 1.5
 """A plan is held for (k − j) < this many cycles after its last good measurement at step j."""
 ORACLE_PASSES_KEY = "oracle_passes"
 """cost_terms key: how many times ε̃ was asked of the oracle and the OCP solved."""
+MAX_MODEL_BUNDLES = 4
+"""Model descriptions (runs with an identified model, issue 17) kept built per process."""
+
+
+@dataclass(frozen=True)
+class ModelBundle:
+    """Everything in a cycle that depends on the controller's model description: the gray-box
+    model, Q_other and the OCPs built with them. ``fingerprint`` None: the controller's own."""
+
+    fingerprint: str | None
+    building: Building
+    model: DiscreteModel
+    q_other: np.ndarray
+    pool: OcpPool
 
 
 class Controller:
@@ -108,6 +126,10 @@ class Controller:
         self._last_records: dict[str, StepRecord] = {}
         self._run_locks: dict[str, threading.Lock] = {}
         self._locks_lock = threading.Lock()
+        # Bundles of other model descriptions, by fingerprint: rebuilt from the run's config
+        # in the datastore on a miss, so any process (or one restarted) builds the same.
+        self._bundles: OrderedDict[str, ModelBundle] = OrderedDict()
+        self._bundles_lock = threading.Lock()
 
     def _run_lock(self, run_id: str) -> threading.Lock:
         with self._locks_lock:
@@ -124,6 +146,7 @@ class Controller:
             raise InvalidInput("eps_source 'oracle' needs the twin's residual oracle, and this "
                                "controller has none (its gateway is a real building, which "
                                "cannot know its own residual): use the estimator")
+        bundle = self._bundle(req)
         lock = self._run_lock(req.run_id)
         if not lock.acquire(timeout=60.0):
             raise Conflict(f"a cycle of run {req.run_id} is still running")
@@ -138,11 +161,59 @@ class Controller:
                 return CycleResult(run_id=req.run_id, step=req.step, replayed=True,
                                    inputs=_inputs_of(existing), record=existing,
                                    degraded=existing.degraded)
-            return self._fresh_cycle(req, solver)
+            return self._fresh_cycle(req, solver, bundle)
         finally:
             lock.release()
 
-    def _fresh_cycle(self, req: CycleRequest, solver: str) -> CycleResult:
+    def _bundle(self, req: CycleRequest) -> ModelBundle:
+        """The cycle's model: the controller's own, or the run's model description (its
+        config's ``model_building``, with the fingerprint the request names), which must fit
+        the controller's building (:func:`shared.building.model_differences`), else 422."""
+        fp = req.model_building_fingerprint
+        if fp is None:
+            return ModelBundle(None, self.building, self.model, self.q_other, self.pool)
+        with self._bundles_lock:
+            hit = self._bundles.get(fp)
+            if hit is not None:
+                self._bundles.move_to_end(fp)
+                return hit
+        assert self.recorder is not None
+        run = self.recorder.get_run(req.run_id)
+        if run is None:
+            raise NotFound(f"no run {req.run_id!r}")
+        body = (run.config or {}).get(MODEL_BUILDING_KEY)
+        if not isinstance(body, dict):
+            raise InvalidInput(f"the cycle names model description {fp}, but run {req.run_id} "
+                               f"has no config.{MODEL_BUILDING_KEY}",
+                               field="model_building_fingerprint")
+        try:
+            desc = Building.model_validate(body)
+        except ValidationError as exc:
+            raise InvalidInput(f"run {req.run_id}: config.{MODEL_BUILDING_KEY} is not a valid "
+                               f"building description: {exc.errors()[0]['msg']}") from None
+        if desc.fingerprint() != fp:
+            raise InvalidInput(f"run {req.run_id}'s model description has fingerprint "
+                               f"{desc.fingerprint()}, the cycle names {fp}",
+                               field="model_building_fingerprint")
+        diffs = model_differences(self.building, desc)
+        if diffs:
+            shown = ", ".join(diffs[:6]) + (f" and {len(diffs) - 6} more" if len(diffs) > 6
+                                            else "")
+            raise InvalidInput(f"run {req.run_id}'s model description {desc.name} "
+                               f"{desc.version} does not fit this controller's building "
+                               f"{self.building.name} {self.building.version}: {shown} "
+                               "differ; only the thermal parameters (C, H_air, H_ground, the "
+                               "servers' mean heat, β) may")
+        bundle = ModelBundle(fp, desc, discrete_model(desc),
+                             q_other_kw(desc, desc.ocp.theta_ground_mean_degc),
+                             OcpPool(self.building, model_building=desc))
+        with self._bundles_lock:
+            bundle = self._bundles.setdefault(fp, bundle)
+            while len(self._bundles) > MAX_MODEL_BUNDLES:
+                self._bundles.popitem(last=False)
+        return bundle
+
+    def _fresh_cycle(self, req: CycleRequest, solver: str, bundle: ModelBundle) -> CycleResult:
         assert self.gateway is not None and self.recorder is not None
         b, k = self.building, req.step
         degraded: list[str] = []
@@ -174,7 +245,7 @@ class Controller:
             eps_prev = None
         else:
             theta_k, e_bat_k = np.array(meas.theta_degc, float), float(meas.e_bat_kwh)
-            eps_prev = self._residual_prev(prev, meas, degraded)
+            eps_prev = self._residual_prev(prev, meas, degraded, bundle)
         month_peak = (req.month_peak_kw if req.month_peak_kw is not None
                       else self._month_peak(prev, meas))
 
@@ -195,8 +266,8 @@ class Controller:
             extra_terms[ORACLE_PASSES_KEY] = float(passes)
         else:
             eps_tilde, model_version = self._eps_tilde(req, fc, degraded)
-            result, _ = self.pool.solve(replace(inputs, eps_tilde_k=eps_tilde), solver,
-                                        self.time_limit_s)
+            result, _ = bundle.pool.solve(replace(inputs, eps_tilde_k=eps_tilde), solver,
+                                          self.time_limit_s)
         next_move: Move | None = None
         if result.ok and result.plan is not None:
             move = plan_move(result.plan, 0)
@@ -205,8 +276,8 @@ class Controller:
                 next_move = plan_move(result.plan, 1)
         else:
             move = self._fallback(prev, k, fc, result.status, result.error, degraded, theta_k,
-                                  e_bat)
-            x_hat_next = self._predict_next(meas, move, eps_tilde[0], theta_k)
+                                  e_bat, bundle.building)
+            x_hat_next = self._predict_next(meas, move, eps_tilde[0], theta_k, bundle)
 
         gw_inputs = Inputs(step=k, q_heat_kw=move.q_heat_kw, q_cool_kw=move.q_cool_kw,
                            p_bat_kw=move.p_bat_kw, p_chp_kw=move.p_chp_kw)
@@ -359,7 +430,7 @@ class Controller:
             raise InvalidInput("forecast signs: P_dem must be ≤ 0 and P_pv ≥ 0 (DESIGN §2.2)")
 
     def _residual_prev(self, prev: StepRecord | None, meas: Measurement,
-                       degraded: list[str]) -> np.ndarray | None:
+                       degraded: list[str], bundle: ModelBundle) -> np.ndarray | None:
         """ε(k−1) = x(k) − (A x(k−1) + B u(k−1) + S d(k−1)) with the delivered inputs (§5)."""
         if prev is None or prev.cost_terms.get(STATE_NOT_GOOD_KEY):
             return None   # no residual from a state that was not good
@@ -374,8 +445,8 @@ class Controller:
         else:
             degraded.append("residual_planned_inputs: the gateway reported no delivered inputs")
             u = stack_inputs(np.array(prev.q_heat_kw), np.array(prev.q_cool_kw))
-        d = stack_disturbances(prev.theta_air_degc, self.q_other)
-        return residual(self.model, np.array(prev.theta_degc), np.array(meas.theta_degc), u, d)
+        d = stack_disturbances(prev.theta_air_degc, bundle.q_other)
+        return residual(bundle.model, np.array(prev.theta_degc), np.array(meas.theta_degc), u, d)
 
     def _solve_with_oracle(self, req: CycleRequest, inputs: OcpInputs, prev: StepRecord | None,
                            solver: str, degraded: list[str]) -> tuple[OcpResult, np.ndarray, int]:
@@ -466,7 +537,7 @@ class Controller:
 
     def _fallback(self, prev: StepRecord | None, k: int, fc: Forecast, status: str,
                   error: str | None, degraded: list[str], theta_k: np.ndarray,
-                  e_bat_k: float) -> Move:
+                  e_bat_k: float, model_building: Building) -> Move:
         """The move of a cycle whose solve failed: the previous plan's move for k, kept in the
         record of k−1 (so any controller process, or one restarted, applies the same), else
         the rule-based move."""
@@ -476,13 +547,13 @@ class Controller:
             return rebalanced_move(self.building, prev.next_move, e_bat_k,
                                    fc.p_dem_kw[0], fc.p_pv_kw[0])
         degraded.append(reason + "; applied the rule-based fallback")
-        return rule_based_move(self.building, theta_k, fc.p_dem_kw[0], fc.p_pv_kw[0])
+        return rule_based_move(model_building, theta_k, fc.p_dem_kw[0], fc.p_pv_kw[0])
 
     def _predict_next(self, meas: Measurement, move: Move, eps0: np.ndarray,
-                      theta_k: np.ndarray) -> np.ndarray:
+                      theta_k: np.ndarray, bundle: ModelBundle) -> np.ndarray:
         u = stack_inputs(np.array(move.q_heat_kw), np.array(move.q_cool_kw))
-        d = stack_disturbances(meas.theta_air_degc, self.q_other)
-        return predict_one_step(self.model, theta_k, u, d, eps0)
+        d = stack_disturbances(meas.theta_air_degc, bundle.q_other)
+        return predict_one_step(bundle.model, theta_k, u, d, eps0)
 
 
 def _describe(bad: dict[str, Quality], most: int = 4) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
+from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -203,16 +204,19 @@ class FakeRecorder:
         self.runs: dict[str, Run] = {}
         self.steps: dict[str, dict[int, StepRecord]] = {}
         self.writes = 0
+        self.run_reads = 0
 
-    def add_run(self, run_id: str, *, scenario: str = "S0", year: int = 2023) -> Run:
+    def add_run(self, run_id: str, *, scenario: str = "S0", year: int = 2023,
+                config: dict[str, Any] | None = None) -> Run:
         run = Run(run_id=run_id, scenario=scenario, year=year, dataset="synthetic",
-                  building_fingerprint="x", code_version="test",
+                  building_fingerprint="x", code_version="test", config=config or {},
                   created_utc=datetime(2023, 1, 1, tzinfo=UTC))
         self.runs[run_id] = run
         self.steps.setdefault(run_id, {})
         return run
 
     def get_run(self, run_id: str) -> Run | None:
+        self.run_reads += 1
         return self.runs.get(run_id)
 
     def get_step(self, run_id: str, step: int) -> StepRecord | None:

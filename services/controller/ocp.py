@@ -117,13 +117,16 @@ class OcpProblem:
     """
 
     def __init__(self, building: Building, horizon_steps: int | None = None, *,
-                 direct_piqp: bool = True) -> None:
+                 direct_piqp: bool = True, model_building: Building | None = None) -> None:
         t0 = time.perf_counter()
         self.direct_piqp = direct_piqp
         self.building = building
-        self.model: DiscreteModel = discrete_model(building)
+        # The dynamics may come from another description (an identified one, issue 17): the
+        # plant, prices, limits and the comfort weights of J stay the building's.
+        mb = building if model_building is None else model_building
+        self.model: DiscreteModel = discrete_model(mb)
         self.N = int(horizon_steps or building.ocp.horizon_steps)
-        self.q_other_kw = q_other_kw(building, building.ocp.theta_ground_mean_degc)
+        self.q_other_kw = q_other_kw(mb, mb.ocp.theta_ground_mean_degc)
         self._forms: dict[str, Formulation] = {}
         self.direct: DirectPiqp | None = None   # PIQP on the default formulation's data
         self._current = DEFAULT_SOLVER

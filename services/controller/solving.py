@@ -96,10 +96,15 @@ def check_weight_monetary(building: Building, weight: float | None) -> float | N
 
 
 class OcpPool:
-    """One built OCP per horizon length for a building, used under a lock (cvxpy is stateful)."""
+    """One built OCP per horizon length for a building, used under a lock (cvxpy is stateful).
 
-    def __init__(self, building: Building) -> None:
+    ``model_building``: the description the OCP's dynamics (A, B, S, Q_other) come from, when
+    it is not ``building`` (a run's identified model); everything else is ``building``'s.
+    """
+
+    def __init__(self, building: Building, *, model_building: Building | None = None) -> None:
         self.building = building
+        self.model_building = model_building
         self._problems: OrderedDict[int, OcpProblem] = OrderedDict()
         self.lock = threading.Lock()
 
@@ -107,7 +112,8 @@ class OcpPool:
         with self.lock:
             prob = self._problems.get(horizon)
             if prob is None:
-                prob = OcpProblem(self.building, horizon_steps=horizon)
+                prob = OcpProblem(self.building, horizon_steps=horizon,
+                                  model_building=self.model_building)
                 self._problems[horizon] = prob
                 while len(self._problems) > MAX_CACHED_HORIZONS:
                     self._problems.popitem(last=False)

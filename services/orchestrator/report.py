@@ -20,6 +20,8 @@ Output, in ``out_dir``:
 ``monthly_energy.csv``          the same per local month and run
 ``versions.csv`` / ``.md``      data set, code, building and estimator versions per run
 ``decomposition.csv``           where the tracking error comes from (with SO and SOc only)
+``identified_model.csv``        the controller models identified for S0i/S1i: validation RMSE
+                                and parameters at a bound, from their provenance (with them only)
 ==============================  ============================================================
 """
 
@@ -44,6 +46,7 @@ from services.orchestrator.frames import (
 from services.orchestrator.metrics import ErrorSource
 from shared.building import Building
 from shared.errors import InvalidInput
+from shared.schemas.controller import MODEL_BUILDING_KEY
 
 MILLI_K_PER_K = 1000.0
 """The report shows errors in 10⁻³ K (mK), like DESIGN §6's table."""
@@ -67,6 +70,8 @@ class StudyTables:
     versions: pd.DataFrame
     decomposition: pd.DataFrame = field(default_factory=pd.DataFrame)
     """Where the tracking error comes from (empty without the SO and SOc scenarios)."""
+    identified: pd.DataFrame = field(default_factory=pd.DataFrame)
+    """The identified controller models of the runs that have one (empty without them)."""
 
 
 @dataclass
@@ -181,6 +186,7 @@ def study_tables(
     ], ignore_index=True)
     return StudyTables(
         decomposition=metrics.tracking_decomposition(rmse),
+        identified=identified_models(ordered),
         summary=pd.DataFrame(summary),
         monthly=first([*RUN_KEYS, "month"], pd.concat(monthly, ignore_index=True)),
         ware=pd.concat(ware, ignore_index=True),
@@ -189,6 +195,55 @@ def study_tables(
         monthly_energy=first([*RUN_KEYS, "month"], pd.concat(energy, ignore_index=True)),
         versions=pd.DataFrame(versions),
     )
+
+
+def identified_models(runs: pd.DataFrame) -> pd.DataFrame:
+    """One row per identified controller model of the runs (``config.model_building``), from
+    its provenance: the evaluation year, where it came from, the validation's C-weighted
+    one-step and H-step RMSE, nominal against identified [10⁻³ K], and the parameters that
+    ended at a bound. Empty when no run has one."""
+    rows: dict[tuple[int, str], dict[str, Any]] = {}
+    if "config" not in runs.columns:
+        return pd.DataFrame()
+    for row in runs.itertuples(index=False):
+        cfg = row.config if isinstance(row.config, dict) else {}
+        desc = cfg.get(MODEL_BUILDING_KEY)
+        if not isinstance(desc, dict):
+            continue
+        prov = desc.get("provenance") or {}
+        key = (int(row.year), str(desc.get("version")))
+        if key in rows:
+            rows[key]["runs"] += f" {row.scenario}"
+            continue
+        weighted = prov.get("validation_rmse_k", {}).get("weighted", {})
+        params = prov.get("parameters", {})
+
+        def mk(name: str, w: dict[str, Any] = weighted) -> float:
+            value = w.get(name)
+            return math.nan if value is None else float(value) * MILLI_K_PER_K
+
+        rows[key] = {
+            "year": int(row.year), "runs": str(row.scenario),
+            "identified_from": prov.get("source", {}).get("run_id"),
+            "model_version": desc.get("version"),
+            "train": _period_text(prov.get("train")),
+            "validate": _period_text(prov.get("validate")),
+            "horizon_steps": prov.get("horizon_steps"),
+            "one_step_nominal_mk": mk("one_step_nominal_k"),
+            "one_step_identified_mk": mk("one_step_identified_k"),
+            "horizon_nominal_mk": mk("horizon_nominal_k"),
+            "horizon_identified_mk": mk("horizon_identified_k"),
+            "n_parameters": len(params),
+            "n_at_bound": sum(bool(p.get("at_bound")) for p in params.values()),
+        }
+    return pd.DataFrame(list(rows.values()))
+
+
+def _period_text(period: Any) -> str:
+    if not isinstance(period, dict) or "start_utc" not in period:
+        return ""
+    start, end = (pd.Timestamp(period[k]) for k in ("start_utc", "end_utc"))
+    return f"{start:%Y-%m-%d %H:%M}–{end:%Y-%m-%d %H:%M} UTC"
 
 
 def _nonzero_share(frame: pd.DataFrame, building: Building) -> float:
@@ -370,6 +425,8 @@ def write_study_report(
     md("versions.md", markdown_table(t.versions))
     if not t.decomposition.empty:
         csv("decomposition.csv", t.decomposition)
+    if not t.identified.empty:
+        csv("identified_model.csv", t.identified)
     files["monthly_metrics.png"] = plot_monthly(t.monthly, out / "monthly_metrics.png")
     files["ware_boxen.png"] = plot_ware_boxen(t.ware, out / "ware_boxen.png")
 
@@ -411,6 +468,43 @@ def _decomposition_text(decomposition: pd.DataFrame) -> list[str]:
         markdown_table(table),
         "",
         "Data: [decomposition.csv](decomposition.csv).",
+        "",
+    ]
+
+
+def _identified_text(identified: pd.DataFrame) -> list[str]:
+    """The section on the identified controller models; nothing without S0i/S1i runs."""
+    if identified.empty:
+        return []
+    table = identified.assign(at_bound=[f"{a} of {n}" for a, n in zip(
+        identified["n_at_bound"], identified["n_parameters"], strict=True)])
+    table = table[["year", "runs", "identified_from", "horizon_steps", "one_step_nominal_mk",
+                   "one_step_identified_mk", "horizon_nominal_mk", "horizon_identified_mk",
+                   "at_bound"]]
+    names = {"identified_from": "identified from", "horizon_steps": "H",
+             "one_step_nominal_mk": "1-step nominal", "one_step_identified_mk":
+             "1-step identified", "horizon_nominal_mk": "H-step nominal",
+             "horizon_identified_mk": "H-step identified", "at_bound": "parameters at a bound"}
+    periods = "; ".join(f"{r.year}: trained {r.train}, validated {r.validate}"
+                        for r in identified.itertuples(index=False))
+    return [
+        "## Identified model",
+        "",
+        "The S0i and S1i runs (S0 and S1 of the table above) control the same twin with a "
+        "controller model whose gray-box parameters (C, H_air, H_ground, β, the servers' mean "
+        "heat) were identified from the S0 run of the year before (`shared.identify`: bounded "
+        "least squares on one-step residuals, refined on the H-step simulation error), trained "
+        "on the first 75 % of its evaluated period and validated on the last 25 %. Their "
+        "residuals, and so their estimators' targets, are the identified model's. Validation "
+        "RMSE, C-weighted over all zones (w_i = C_i / Σ C_j of the nominal description), "
+        "nominal against identified parameters, one step and H steps ahead (every lead time "
+        "1..H pooled), in 10⁻³ K; a parameter at a bound could not be pinned within 0.2–5 × "
+        f"its nominal value. Periods: {periods}.",
+        "",
+        markdown_table(table.rename(columns=names)),
+        "",
+        "Data: [identified_model.csv](identified_model.csv); the descriptions themselves are in "
+        "the runs' config (`model_building`) and `<data dir>/buildings/`.",
         "",
     ]
 
@@ -471,6 +565,7 @@ def _report_text(title: str, t: StudyTables, pivot: pd.DataFrame, building: Buil
         "[ware_steps.csv.gz](ware_steps.csv.gz) (every step).",
         "",
         *_decomposition_text(t.decomposition),
+        *_identified_text(t.identified),
         "## Energy and cost",
         "",
         f"Per run over the evaluated steps, {_power_source(t.kpis)}: grid import and export, "

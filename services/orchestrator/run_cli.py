@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from datetime import datetime, timedelta
+from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 from zoneinfo import ZoneInfo
@@ -54,6 +55,13 @@ DatasetOptionFlags = Annotated[
     typer.Option("--option", help="data-set option (as `ems data build`, off by default; "
                                   "the run uses the data set its name gives): " + OPTION_HELP)]
 MAX_RUN_ID = 64   # the run-id pattern of the datastore and the controller
+
+
+class ModelChoice(StrEnum):
+    """The controller's model in ``ems study --model``."""
+
+    nominal = "nominal"        # the building description's (the twin's) parameters
+    identified = "identified"  # also S0i, S1i: parameters identified from the S0 run of Y−1
 
 
 def dataset_of(seed: int, option: list[str] | None, building: Building) -> str:
@@ -184,7 +192,9 @@ def _settings(data_dir: Path | None) -> OrchestratorSettings:
 
 def run(
     scenario: Annotated[str, typer.Option(
-        help="S0 … S5; SO, SOc: ε̃ from the twin's residual oracle (SOc: comfort only)")] = "S0",
+        help="S0 … S5; SO, SOc: ε̃ from the twin's residual oracle (SOc: comfort only); "
+             "S0i, S1i: S0, S1 with the controller model identified from the S0 run of "
+             "year − 1 (which must exist, same period options)")] = "S0",
     year: Annotated[int, typer.Option(help="evaluation year")] = 2023,
     days: Annotated[int | None, typer.Option(min=1, max=366,
                                              help="only N days (from --start)")] = None,
@@ -292,6 +302,11 @@ def study(
     oracle: Annotated[bool, typer.Option(
         help="add SO and SOc (ε̃ from the twin's residual oracle; SOc comfort only) for each "
              "evaluation year: the report then splits the tracking error by its causes")] = False,
+    model: Annotated[ModelChoice, typer.Option(
+        "--model", help="identified: also S0i and S1i for each evaluation year, whose "
+                        "controller model is identified from the S0 run of the year before "
+                        "(the twin is unchanged); the report adds 'Identified model'")
+    ] = ModelChoice.nominal,
     data_dir: DataDir = None,
 ) -> None:
     """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
@@ -304,9 +319,12 @@ def study(
     building = load_building(settings.building_file)
     options = RunOptions(seed=seed, tag="quick" if quick else "full")
     dataset = dataset_of(seed, option, building)
-    specs = study_runs(building, quick=quick, dataset=dataset, oracle=oracle)
+    identified = model is ModelChoice.identified
+    specs = study_runs(building, quick=quick, dataset=dataset, oracle=oracle,
+                       identified=identified)
     check_run_ids([options.run_id(spec) for spec in specs])
-    out_dir = out or settings.data_dir / "reports" / study_dir_name(quick, dataset, oracle)
+    out_dir = out or settings.data_dir / "reports" / study_dir_name(quick, dataset, oracle,
+                                                                    identified)
     with connected(settings) as live:
         made: list[StackClients] = []
         try:
@@ -324,7 +342,9 @@ def study(
             report = write_report(outcome, reader.datastore, building, out_dir,
                                   title="resEMS study" + (" (quick)" if quick else "")
                                   + (f", data set {dataset}" if "." in dataset else "")
-                                  + (", with the oracle scenarios SO and SOc" if oracle else ""),
+                                  + (", with the oracle scenarios SO and SOc" if oracle else "")
+                                  + (", with the identified-model scenarios S0i and S1i"
+                                     if identified else ""),
                                   notes=notes)
         except KeyboardInterrupt:
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
@@ -342,12 +362,15 @@ def study(
          "runs": outcome.run_wall_time_s, "steps": outcome.run_steps}, indent=2))
 
 
-def study_dir_name(quick: bool, dataset: str, oracle: bool = False) -> str:
+def study_dir_name(quick: bool, dataset: str, oracle: bool = False,
+                   identified: bool = False) -> str:
     """``study`` / ``study-quick``, with the data set's option tokens when it has options
-    (``study-quick.lg3``) and ``oracle`` with the oracle scenarios (``study-quick.oracle``), so
-    neither overwrites the plain report."""
+    (``study-quick.lg3``), ``oracle`` with the oracle scenarios (``study-quick.oracle``) and
+    ``identified`` with S0i/S1i (``study-quick.identified``), so none overwrites the plain
+    report."""
     tokens = dataset.split(".")[1:]
-    return ".".join(["study-quick" if quick else "study", *tokens, *(["oracle"] if oracle else [])])
+    return ".".join(["study-quick" if quick else "study", *tokens,
+                     *(["oracle"] if oracle else []), *(["identified"] if identified else [])])
 
 
 def study_notes(outcome: StudyOutcome, workers: int) -> list[str]:

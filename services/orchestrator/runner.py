@@ -45,7 +45,7 @@ from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
 from shared.errors import NotFound, Unavailable
-from shared.schemas.controller import CycleRequest, EpsSource
+from shared.schemas.controller import MODEL_BUILDING_KEY, CycleRequest, EpsSource
 from shared.schemas.datastore import Run, RunCreate, RunStatus, RunUpdate
 from shared.schemas.estimator import ModelVersion, TrainRequest
 from shared.schemas.gateway import Simulation, SimulationCreate, Snapshot
@@ -55,6 +55,8 @@ log = logging.getLogger("resems.orchestrator")
 
 ACTIVE_ALIAS = "active"
 STATE_FILE = "state.json"
+MODEL_SOURCE_KEY = "model_source_run_id"
+"""``Run.config`` key: the run the controller model (``model_building``) was identified from."""
 T = TypeVar("T")
 
 
@@ -161,7 +163,8 @@ class RunDriver:
         """Run ``spec`` to its end (or ``max_steps`` more steps), resuming where it stopped."""
         run_id = self.options.run_id(spec)
         self.steps_run = 0
-        body = self._run_create(spec, run_id, self._recorded_code_version(run_id))
+        model = self._model_building(spec, run_id)
+        body = self._run_create(spec, run_id, self._recorded_code_version(run_id), model)
         run = self._retry(lambda: self.c.datastore.create_run(body))
         if run.status is RunStatus.finished:
             return run
@@ -169,6 +172,7 @@ class RunDriver:
         state_path = self.data_dir / "runs" / run_id / STATE_FILE
         state = RunState.load(state_path)
         prior = self._prior_run_id(spec)
+        model_fp = None if model is None else model.fingerprint()
         sim = self._simulation(spec, state)
         period = spec.period
         k = sim.step
@@ -178,7 +182,7 @@ class RunDriver:
         while k < stop:
             stopping = self.stop is not None and self.stop.is_set()
             try:
-                self._step(spec, run_id, period, sim.id, k, state, prior, state_path)
+                self._step(spec, run_id, period, sim.id, k, state, prior, state_path, model_fp)
                 if (k + 1) % self.snapshot_every == 0 or k + 1 == stop or stopping:
                     state.snapshot = self.c.twin.snapshot(sim.id).model_dump(mode="json")
                     state.save(state_path)
@@ -210,7 +214,8 @@ class RunDriver:
 
     # --- one step ------------------------------------------------------------------------
     def _step(self, spec: RunSpec, run_id: str, period: Period, sim_id: str, k: int,
-              state: RunState, prior: str | None, state_path: Path) -> None:
+              state: RunState, prior: str | None, state_path: Path,
+              model_fp: str | None = None) -> None:
         sc = scenario(spec.scenario)
         if retrain_due(sc, period, k) and str(k) not in state.trained:
             as_of = period.time_utc(k)
@@ -229,6 +234,7 @@ class RunDriver:
             model_alias=ACTIVE_ALIAS if has_model else None,
             warmup=period.is_warmup(k),
             eps_source=EpsSource(sc.eps_source), weight_monetary=sc.weight_monetary,
+            model_building_fingerprint=model_fp,
         ))
         if result.replayed:
             # The record exists from before an interruption; the restored twin needs its inputs.
@@ -265,7 +271,29 @@ class RunDriver:
                         recorded, mine)
         return recorded
 
-    def _run_create(self, spec: RunSpec, run_id: str, code: str) -> RunCreate:
+    def _model_building(self, spec: RunSpec, run_id: str) -> Building | None:
+        """The controller's model description of the run: None (the controller's own) unless
+        the scenario identifies one from an S0 run. A run that exists keeps the one it was
+        created with; a new one gets it identified now (``identified.identified_model``)."""
+        sc = scenario(spec.scenario)
+        if sc.model_offset is None:
+            return None
+        try:
+            existing = self._retry(lambda: self.c.datastore.get_run(run_id))
+        except NotFound:
+            existing = None
+        if existing is not None and MODEL_BUILDING_KEY in (existing.config or {}):
+            return Building.model_validate(existing.config[MODEL_BUILDING_KEY])
+        from services.orchestrator.identified import identified_model
+
+        source = self.options.run_id(RunSpec("S0", spec.year + sc.model_offset, spec.period,
+                                             spec.dataset))
+        return self._retry(lambda: identified_model(
+            self.c.datastore, source, self.building, self.data_dir,
+            needed_by=f"{spec.scenario} {spec.year}"))
+
+    def _run_create(self, spec: RunSpec, run_id: str, code: str,
+                    model: Building | None = None) -> RunCreate:
         p = spec.period
         return RunCreate(
             run_id=run_id, scenario=spec.scenario, year=spec.year, dataset=spec.dataset,
@@ -279,8 +307,17 @@ class RunDriver:
                 "scenario": scenario(spec.scenario).description,
                 "prior_run_id": self._prior_run_id(spec),
                 **self._controller_config(spec),
+                **self._model_config(spec, model),
             },
         )
+
+    def _model_config(self, spec: RunSpec, model: Building | None) -> dict[str, Any]:
+        """The controller's model description, when it is not the controller's own (nothing
+        for the other scenarios, so their run records stay as they were)."""
+        if model is None:
+            return {}
+        source = (model.provenance or {}).get("source", {}).get("run_id")
+        return {MODEL_SOURCE_KEY: source, MODEL_BUILDING_KEY: model.model_dump(mode="json")}
 
     @staticmethod
     def _controller_config(spec: RunSpec) -> dict[str, Any]:

@@ -35,11 +35,27 @@ class Scenario:
     last_months: int | None = None    # rolling window relative to the training time
     eps_source: str = "estimator"     # "oracle": ε̃ is the twin's true residual (twin only)
     weight_monetary: float | None = None   # weight of J_mon; None: the building's, 0: comfort only
+    model_source: str | None = None   # "S0 Y-1": the controller's model identified from that run
 
     @property
     def prior_offset(self) -> int | None:
         """Which year's S0 run the scenario borrows, relative to its own (−1, 0) or None."""
-        return {"S0 Y-1": -1, "S0 Y": 0}.get(self.prior_source or "")
+        return _OFFSETS.get(self.prior_source or "")
+
+    @property
+    def model_offset(self) -> int | None:
+        """Which year's S0 run the controller's model is identified from (−1) or None (the
+        building description's nominal model)."""
+        return _OFFSETS.get(self.model_source or "")
+
+    @property
+    def needs_offsets(self) -> tuple[int, ...]:
+        """The years (relative) whose S0 runs must finish first."""
+        offs = {o for o in (self.prior_offset, self.model_offset) if o is not None}
+        return tuple(sorted(offs))
+
+
+_OFFSETS = {"S0 Y-1": -1, "S0 Y": 0}
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -61,11 +77,21 @@ SCENARIOS: dict[str, Scenario] = {
                  eps_source="oracle"),
         Scenario("SOc", "oracle, comfort only: monetary weight 0", Retrain.never,
                  eps_source="oracle", weight_monetary=0.0),
+        # The study with an identified model (issue 17 item 3): the controller's gray-box
+        # parameters fitted to the S0 run of Y−1 (`ems identify`), the twin unchanged
+        Scenario("S0i", "no compensation, ε̃ = 0; controller model identified from the S0 "
+                 "run of Y−1", Retrain.never, model_source="S0 Y-1"),
+        Scenario("S1i", "like S1 (own data, monthly, January uncompensated) with the "
+                 "controller model identified from the S0 run of Y−1", Retrain.monthly,
+                 own_data=True, model_source="S0 Y-1"),
     )
 }
 
 ORACLE_SCENARIOS = ("SO", "SOc")
 """Scenarios that need the twin's residual oracle and no prior run (not in the default study)."""
+IDENTIFIED_SCENARIOS = ("S0i", "S1i")
+"""Scenarios whose controller model is identified from the S0 run of Y−1 (not in the default
+study; ``ems study --model identified``)."""
 
 
 def scenario(name: str) -> Scenario:
@@ -207,19 +233,22 @@ def study_runs(
     quick: bool = False,
     dataset: str = "synthetic-seed42",
     oracle: bool = False,
+    identified: bool = False,
 ) -> list[RunSpec]:
     """The protocol: S0 for every year, then S1–S5 for each evaluation year with their needs;
-    ``oracle`` adds SO and SOc for each evaluation year (issue 17 item 4)."""
+    ``oracle`` adds SO and SOc for each evaluation year (issue 17 item 4), ``identified`` S0i
+    and S1i (issue 17 item 3)."""
     def period(year: int) -> Period:
         return quick_period(year, building) if quick else year_period(year, building)
 
     runs = [RunSpec("S0", y, period(y), dataset) for y in s0_years]
     if oracle:
         scenarios = (*scenarios, *(s for s in ORACLE_SCENARIOS if s not in scenarios))
+    if identified:
+        scenarios = (*scenarios, *(s for s in IDENTIFIED_SCENARIOS if s not in scenarios))
     for y in eval_years:
         for name in scenarios:
-            off = scenario(name).prior_offset
-            needs = () if off is None else (("S0", y + off),)
+            needs = tuple(("S0", y + off) for off in scenario(name).needs_offsets)
             runs.append(RunSpec(name, y, period(y), dataset, needs))
     have = {r.key for r in runs}
     for r in runs:

@@ -133,6 +133,12 @@ class EpsSource(StrEnum):
     oracle = "oracle"         # twin only: the true residual along the plan (issue 17 item 4)
 
 
+MODEL_BUILDING_KEY = "model_building"
+"""``Run.config`` key of the building description the run's controller model is built from
+(the whole description as JSON), when it is not the controller's own."""
+FINGERPRINT_PATTERN = r"^[0-9a-f]{16}$"
+"""``shared.building.Building.fingerprint``: 16 hex digits."""
+
 ORACLE_MODEL_NAME = "oracle"
 """``StepRecord.model_name`` of a cycle whose ε̃ came from the twin's residual oracle."""
 MAX_ORACLE_PASSES = 5
@@ -166,11 +172,20 @@ class CycleRequest(ApiModel):
     weight_monetary: float | None = Field(
         default=None, ge=0, le=1000,
         description="weight of J_mon in J for this run; None: the building's; 0: comfort only")
+    model_building_fingerprint: str | None = Field(
+        default=None, pattern=FINGERPRINT_PATTERN,
+        description="the controller's model is the building description in the run's config "
+                    f"(`{MODEL_BUILDING_KEY}`) with this fingerprint (e.g. one `ems identify` "
+                    "fitted), not the controller's own; None: its own. It must fit the "
+                    "controller's building: only the thermal parameters may differ (else 422)")
 
     @model_validator(mode="after")
     def _one_ref(self) -> Self:
         if self.eps_source is EpsSource.oracle and self.model_name is not None:
             raise ValueError("eps_source 'oracle' takes no model_name (ε̃ comes from the twin)")
+        if self.eps_source is EpsSource.oracle and self.model_building_fingerprint is not None:
+            raise ValueError("eps_source 'oracle' gives the twin's residual against the nominal "
+                             "model: it takes no model_building_fingerprint")
         if self.model_alias is not None and self.model_version is not None:
             raise ValueError("give at most one of model_alias and model_version")
         if self.model_name is None and (self.model_alias or self.model_version):

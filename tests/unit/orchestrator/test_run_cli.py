@@ -66,6 +66,8 @@ def test_data_set_options_name_the_data_set_and_the_report(app: typer.Typer) -> 
     assert study_dir_name(True, name) == "study-quick.lg3.sr1x15-2022-09"
     assert study_dir_name(False, "synthetic-seed42") == "study"
     assert study_dir_name(True, "synthetic-seed42", oracle=True) == "study-quick.oracle"
+    assert study_dir_name(True, "synthetic-seed42", identified=True) == "study-quick.identified"
+    assert study_dir_name(False, "synthetic-seed42", True, True) == "study.oracle.identified"
     check_run_ids(["S0-2023-quick-" + name])
     with pytest.raises(typer.BadParameter, match="more than 64"):
         check_run_ids(["S0-2023-0101-365d-synthetic-seed42.lg2p5b2022.sp2022-09h13-21.sr1x1"])
