@@ -59,13 +59,13 @@ def study(building: Building, tmp_path_factory: pytest.TempPathFactory):
             driver = RunDriver(clients, building, tmp,
                                options=RunOptions(seed=42, sensor_noise_sigma_k=0.0,
                                                   tag="ident-it"))
-            with pytest.raises(InvalidInput, match="S0-2022-ident-it.*does not exist"):
+            with pytest.raises(InvalidInput, match=r"S0-2022-ident-it.*does not exist"):
                 driver.run(RunSpec("S0i", 2023, s0i, DATASET))
             s0_run = driver.run(RunSpec("S0", 2022, s0, DATASET))
             s0i_run = driver.run(RunSpec("S0i", 2023, s0i, DATASET))
             assert s0_run.status.value == s0i_run.status.value == "finished"
-            columns = ds.read_columns_frame(s0i_run.run_id, fields=list(RUN_FIELDS) + [
-                "x_hat_next_degc", "residual_prev"])
+            columns = ds.read_columns_frame(s0i_run.run_id, fields=[
+                *RUN_FIELDS, "x_hat_next_degc", "residual_prev"])
             again = identified_model(ds, s0_run.run_id, building, tmp)
             yield {"tmp": tmp, "s0": s0_run, "s0i": s0i_run, "columns": columns,
                    "again": again, "ds": ds}
@@ -77,6 +77,7 @@ def test_the_run_record_names_the_identified_model(study, building) -> None:
     assert run.config[MODEL_SOURCE_KEY] == s0.run_id
     assert run.building_fingerprint == building.fingerprint() != model.fingerprint()
     prov = model.provenance
+    assert prov is not None
     assert prov["source"]["run_id"] == s0.run_id and prov["horizon_steps"] == 18
     assert prov["base_building"]["fingerprint"] == building.fingerprint()
     # the file it came from, and the same data give the same description again

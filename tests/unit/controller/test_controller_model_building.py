@@ -18,7 +18,7 @@ from shared.building import Building, load_building, model_differences
 from shared.errors import InvalidInput, NotFound
 from shared.model import discrete_model, q_other_kw
 from shared.records import result_digest
-from shared.schemas.controller import MODEL_BUILDING_KEY, CycleRequest
+from shared.schemas.controller import MODEL_BUILDING_KEY, CycleRequest, EpsSource
 
 HORIZON = 8
 START = datetime(2023, 1, 10, tzinfo=UTC)
@@ -102,7 +102,7 @@ def test_the_fit_check_names_what_may_not_differ(building, identified) -> None:
 
 
 def test_x_hat_next_is_the_identified_models_prediction(building, pool, identified) -> None:
-    gw, _, ctl = setup(building, pool, identified)
+    _, _, ctl = setup(building, pool, identified)
     rec = ctl.run_cycle(req(0, identified)).record
     assert rec.degraded == [] and rec.solver_status == "optimal"
     args = (rec.theta_degc, rec.theta_air_degc, rec.q_heat_kw, rec.q_cool_kw)
@@ -136,11 +136,17 @@ def test_a_run_without_a_model_description_is_unchanged(building, pool, identifi
     assert rec.run_reads == 0
     same = building.model_copy(update={"provenance": {"method": "copy"}})
     assert same.fingerprint() != building.fingerprint()
-    gw2, _, ctl2 = setup(building, pool, same, extra=extra)
-    ctl2.run_cycle(CycleRequest(run_id="r1", simulation_id="sim-1", step=0,
-                                model_building_fingerprint=same.fingerprint()))
-    gw3, rec3, ctl3 = setup(building, pool, None, extra=extra)
-    again = run(ctl3, gw3, 3, None)
+    # a controller that served a run with another model first, then this nominal run
+    rec2 = FakeRecorder()
+    rec2.add_run("r2", config={MODEL_BUILDING_KEY: perturbed(building).model_dump(mode="json")})
+    rec2.add_run("r1")
+    ctl2 = Controller(building, FakeGateway(building, start_utc=START, simulation_id="sim-2"),
+                      None, rec2, pool=pool, horizon_steps=HORIZON)
+    ctl2.run_cycle(CycleRequest(run_id="r2", simulation_id="sim-2", step=0,
+                                model_building_fingerprint=perturbed(building).fingerprint()))
+    gw3 = FakeGateway(building, extra_eps_k=extra, start_utc=START)
+    ctl2.gateway = gw3
+    again = run(ctl2, gw3, 3, None)
     assert [result_digest(r) for r in plain] == [result_digest(r) for r in again]
     gw4, _, ctl4 = setup(building, pool, same, extra=extra)
     via_bundle = run(ctl4, gw4, 3, same)
@@ -194,7 +200,7 @@ def test_a_fingerprint_that_does_not_match_is_refused(building, pool, identified
 def test_two_controllers_serving_alternate_cycles_record_the_same(
         building, pool, identified) -> None:
     extra = np.linspace(-0.1, 0.1, building.n_zones)
-    gw, rec, ctl = setup(building, pool, identified, extra=extra)
+    gw, _, ctl = setup(building, pool, identified, extra=extra)
     one = run(ctl, gw, 4, identified)
     digests_one = [result_digest(r) for r in one]
     gw2 = FakeGateway(building, extra_eps_k=extra, start_utc=START)
@@ -217,5 +223,5 @@ def test_the_oracle_takes_no_model_description(identified) -> None:
     from pydantic import ValidationError
 
     with pytest.raises(ValidationError, match="oracle"):
-        CycleRequest(run_id="r1", simulation_id="sim-1", step=0, eps_source="oracle",
+        CycleRequest(run_id="r1", simulation_id="sim-1", step=0, eps_source=EpsSource.oracle,
                      model_building_fingerprint=identified.fingerprint())
