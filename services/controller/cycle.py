@@ -430,8 +430,12 @@ class Controller:
             raise InvalidInput("forecast signs: P_dem must be ≤ 0 and P_pv ≥ 0 (DESIGN §2.2)")
 
     def _residual_prev(self, prev: StepRecord | None, meas: Measurement,
-                       degraded: list[str], bundle: ModelBundle) -> np.ndarray | None:
-        """ε(k−1) = x(k) − (A x(k−1) + B u(k−1) + S d(k−1)) with the delivered inputs (§5)."""
+                       degraded: list[str], bundle: ModelBundle | None = None
+                       ) -> np.ndarray | None:
+        """ε(k−1) = x(k) − (A x(k−1) + B u(k−1) + S d(k−1)) with the delivered inputs (§5), with
+        the run's model (``bundle``; None: the controller's own)."""
+        if bundle is None:
+            bundle = ModelBundle(None, self.building, self.model, self.q_other, self.pool)
         if prev is None or prev.cost_terms.get(STATE_NOT_GOOD_KEY):
             return None   # no residual from a state that was not good
         bad_delivered = [n for n, q in meas.quality.items()
