@@ -222,3 +222,28 @@ def test_fmpy_simulate_fmu_uses_the_descriptions_start_values(building, twin_fmu
         np.testing.assert_allclose(last, eng.outputs().theta_air_node_degc, atol=1e-12)
     finally:
         eng.close()
+
+
+@pytest.mark.parametrize("q_dump_max_kw", [300.0, 100.0])
+def test_chp_heat_beyond_the_demand_goes_to_the_cooler_as_the_plant_rules_say(
+        building, tmp_path, q_dump_max_kw):
+    """Issue 17 item 1: the FMU rejects CHP heat the zones do not take, up to the emergency
+    cooler's capacity, and turns the CHP down beyond it — as services/twin/plant.py does."""
+    b = building.model_copy(update={"plant": building.plant.model_copy(
+        update={"q_dump_max_kw": q_dump_max_kw})})
+    eng = FmuTwinEngine(assemble_fmu(b, tmp_path), b, EngineOptions())
+    try:
+        nb = len(b.building_idx)
+        cmd = Command(np.full(nb, 5.0), np.zeros(b.n_zones), 0.0, 199.0)
+        eng.step(_constant_row(b), cmd, TS_S)
+        out = eng.outputs()
+        want = actuate(b, cmd)
+        q_chp = min(199.0 / 0.677, 5.0 * nb + q_dump_max_kw)   # by hand
+        assert out.gains_kw["q_chp_kw"] == pytest.approx(q_chp, rel=1e-12)
+        assert out.gains_kw["q_dump_kw"] == pytest.approx(q_chp - 5.0 * nb, rel=1e-12)
+        assert out.delivered.p_chp_kw == pytest.approx(q_chp * 0.677, rel=1e-12)
+        assert out.delivered.q_rad_kw == 0.0
+        assert out.delivered.p_chp_kw == pytest.approx(want.p_chp_kw, rel=1e-12)
+        assert out.gains_kw["q_dump_kw"] == pytest.approx(want.q_dump_kw, rel=1e-12)
+    finally:
+        eng.close()

@@ -38,16 +38,18 @@ def delivered_over(b: Building, s: int) -> dict:
     heat = np.zeros(len(b.building_idx))
     cool = np.full(b.n_zones, -5.0)
     i_on, i_ha, i_s1 = (b.zone_names.index(n) for n in ("office_north", "hall_a", "server_1"))
-    # DJF holds steps 0..9 (0, 1 warm-up): office_north at its 120 kW limit in 2..5, within
+    h_on = b.zones[i_on].q_heat_max_kw
+    c_ha, c_s1 = b.zones[i_ha].q_cool_max_kw, b.zones[i_s1].q_cool_max_kw
+    # DJF holds steps 0..9 (0, 1 warm-up): office_north at its heating limit in 2..5, within
     # 0.5 kW at 6, not at 7, off at 8, 9 → 5 of 8 evaluated steps; the warm-up steps at the
     # limit too, which must not count
-    heat[i_on] = {0: 120.0, 1: 120.0, 2: 120.0, 3: 120.0, 4: 120.0, 5: 120.0, 6: 119.6,
-                  7: 119.4}.get(s, 0.0)
-    # JJA holds steps 20..29: hall_a at its 100 kW cooling limit in 20..22 and within 0.5 kW at
-    # 23 → 4 of 10; step 19 (MAM, delivered in the first JJA record) at the limit → MAM 1 of 10
-    cool[i_ha] = {19: -100.0, 20: -100.0, 21: -100.0, 22: -100.0, 23: -99.6}.get(s, -50.0)
-    if s >= 30:          # SON: server_1 at its 60 kW limit throughout
-        cool[i_s1] = -60.0
+    heat[i_on] = {0: h_on, 1: h_on, 2: h_on, 3: h_on, 4: h_on, 5: h_on, 6: h_on - 0.4,
+                  7: h_on - 0.6}.get(s, 0.0)
+    # JJA holds steps 20..29: hall_a at its cooling limit in 20..22 and within 0.5 kW at 23
+    # → 4 of 10; step 19 (MAM, delivered in the first JJA record) at the limit → MAM 1 of 10
+    cool[i_ha] = {19: -c_ha, 20: -c_ha, 21: -c_ha, 22: -c_ha, 23: -c_ha + 0.4}.get(s, -c_ha / 2)
+    if s >= 30:          # SON: server_1 at its cooling limit throughout
+        cool[i_s1] = -c_s1
     return {"q_heat_kw": heat.tolist(), "q_cool_kw": cool.tolist(), "p_bat_kw": 0.0,
             "p_chp_kw": 0.0, "q_rad_kw": 0.0, "p_grid_kw": 0.0}
 
@@ -114,9 +116,9 @@ def test_limits_come_from_the_given_description(bench: ModuleType, db: Path, tmp
     data = b.model_dump(mode="json")
     for zone in data["zones"]:
         if zone["name"] == "hall_a":
-            zone["q_cool_max_kw"] = 150.0
+            zone["q_cool_max_kw"] += 50.0
         if zone["name"] == "office_north":
-            zone["q_heat_max_kw"] = 119.5        # 119.4 is now within 0.5 kW
+            zone["q_heat_max_kw"] -= 0.5         # step 7's limit − 0.6 kW is now within 0.5 kW
     path = tmp_path / "b.yaml"
     path.write_text(yaml.safe_dump(data))
     out = _run(bench, db, capsys, "--building", str(path))

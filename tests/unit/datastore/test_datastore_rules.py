@@ -17,13 +17,14 @@ RULES = RecordRules.from_building(load_building())
 
 def test_bounds_follow_the_building_description() -> None:
     # building.yaml: P_grid −750..1000 kW, P_bat ±49 kW, P_chp ≤ 199 kW, 750 kWp PV, battery
-    # 98 kWh, the largest zone heating 250 kW and cooling 100 kW; ×2 + 1 kW (rules' docstring)
+    # 98 kWh, the largest zone heating 190 kW and cooling 165 kW (building 1.2.0); ×2 + 1 kW
+    # (rules' docstring)
     b = RULES.bounds
     assert (b["p_grid_kw"].lo, b["p_grid_kw"].hi) == (-2001.0, 2001.0)
     assert b["p_bat_kw"].hi == 99.0 and b["p_chp_kw"].hi == 399.0 and b["p_pv_kw"].hi == 1501.0
     supply = 1000 + 199 + 49 + 750
     assert b["p_dem_kw"].hi == 2 * supply + 1 and b["p_server_kw"].hi == 2 * supply + 1
-    assert b["q_heat_kw"].hi == 501.0 and b["q_cool_kw"].lo == -201.0
+    assert b["q_heat_kw"].hi == 381.0 and b["q_cool_kw"].lo == -331.0
     assert b["e_bat_kwh"].lo == pytest.approx(-0.98) and b["e_bat_kwh"].hi == pytest.approx(98.98)
     assert RULES.delivered["q_rad_kw"].hi == 1601.0
     # 9 zones, 7 heated, 2 server zones; T_s 1800 s
@@ -71,7 +72,7 @@ def test_openapi_schema_carries_the_bounds() -> None:
     props = schema["properties"]
     assert props["theta_degc"]["minItems"] == props["theta_degc"]["maxItems"] == 9
     assert props["q_heat_kw"]["maxItems"] == 7 and props["p_server_kw"]["minItems"] == 2
-    assert props["q_heat_kw"]["items"] == {"type": "number", "minimum": -501.0, "maximum": 501.0}
+    assert props["q_heat_kw"]["items"] == {"type": "number", "minimum": -381.0, "maximum": 381.0}
     assert (props["p_grid_kw"]["minimum"], props["p_grid_kw"]["maximum"]) == (-2001.0, 2001.0)
     horizon = next(m for m in props["eps_tilde_horizon"]["anyOf"] if m.get("type") == "array")
     assert horizon["maxItems"] == 336 and horizon["items"]["minItems"] == 9

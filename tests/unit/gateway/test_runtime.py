@@ -168,7 +168,7 @@ def test_writes_are_clamped_read_back_and_audited() -> None:
         res = await rt.write_setpoints({"q_heat_kw[hall_a]": 300.0, "q_cool_kw[hall_a]": -55.56,
                                         "p_bat_kw": -12.0})
         by = {r.point: r for r in res}
-        assert by["q_heat_kw[hall_a]"].clamped and by["q_heat_kw[hall_a]"].written == 250.0
+        assert by["q_heat_kw[hall_a]"].clamped and by["q_heat_kw[hall_a]"].written == 190.0
         assert by["q_heat_kw[hall_a]"].confirmed
         # 0.1 kW raw steps: −55.56 kW is written as 556 × −0.1 and read back within one step
         assert f.values["q_cool_kw[hall_a]"] == 556 and by["q_cool_kw[hall_a]"].confirmed
@@ -176,7 +176,7 @@ def test_writes_are_clamped_read_back_and_audited() -> None:
         assert f.values["enable"] == 1.0                 # enabled before the first write
         audit = rt.audit.entries
         assert [e.action for e in audit] == ["enable", "write", "write", "write"]
-        assert audit[1].clamped and audit[1].requested == 300.0 and audit[1].written == 250.0
+        assert audit[1].clamped and audit[1].requested == 300.0 and audit[1].written == 190.0
         with pytest.raises(KeyError):
             await rt.write_setpoints({"theta_degc[hall_a]": 1.0})
     run(main())

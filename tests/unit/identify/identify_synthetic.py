@@ -47,6 +47,14 @@ def q_other_reference(building: Building) -> np.ndarray:
     return np.array(out)
 
 
+PUBLISHED_HEAT_MAX_KW = {"office_north": 120.0, "office_south": 120.0, "hall_a": 250.0,
+                        "hall_b": 220.0, "workshop": 120.0, "emissions_lab": 100.0,
+                        "canteen": 80.0, "server_1": 0.0, "server_2": 0.0}
+PUBLISHED_COOL_MAX_KW = {"office_north": 80.0, "office_south": 100.0, "hall_a": 100.0,
+                        "hall_b": 80.0, "workshop": 50.0, "emissions_lab": 80.0,
+                        "canteen": 60.0, "server_1": 60.0, "server_2": 50.0}
+
+
 def make_frame(truth: Building, n_steps: int, seed: int, *,
                noise_heat_kw: float = NOISE_HEAT_KW, feedback: bool = False) -> pd.DataFrame:
     """An identification frame (``shared.identify``) of ``n_steps`` steps simulated with the
@@ -58,8 +66,11 @@ def make_frame(truth: Building, n_steps: int, seed: int, *,
     b_idx = truth.building_idx
     ts_h = truth.ocp.ts_h
     q_other = q_other_reference(truth)
-    qh_max = truth.vector("q_heat_max_kw")[b_idx]
-    qc_max = truth.vector("q_cool_max_kw")
+    # the excitation's amplitudes are the published capacities (DESIGN §2.1), not the
+    # description's sizing (building 1.2.0 is dimensioned from design loads), so the data and
+    # the fit's tolerances do not move when the shipped capacities do
+    qh_max = np.array([PUBLISHED_HEAT_MAX_KW[z.name] for z in truth.zones])[b_idx]
+    qc_max = np.array([PUBLISHED_COOL_MAX_KW[z.name] for z in truth.zones])
     # server rooms are cooled about their mean heat (random ± 0.2 of their limit), so they stay
     # near their band; building zones get random cooling below 0.2 of their limit
     server = np.array([z.kind is ZoneKind.server for z in truth.zones])

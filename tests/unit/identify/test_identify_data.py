@@ -155,6 +155,7 @@ def test_the_written_description_loads_with_its_provenance(building: Building,
 
 def test_a_description_without_provenance_keeps_its_fingerprint(building: Building) -> None:
     """Runs record the fingerprint: the new optional field must not change it."""
+    building = building.model_copy(update={"provenance": None})
     data = building.model_dump(mode="json")
     assert data.pop("provenance") is None
     blob = json.dumps(data, sort_keys=True).encode()

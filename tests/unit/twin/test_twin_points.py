@@ -56,11 +56,25 @@ def test_validate_inputs_names_the_point():
 
 def test_boiler_and_chp_split_by_hand():
     nb = len(B.building_idx)
-    act = actuate(B, Command(np.full(nb, 50.0), np.zeros(B.n_zones), 0.0, 67.7))
+    act = actuate(B, Command(np.full(nb, 30.0), np.zeros(B.n_zones), 0.0, 67.7))
     assert act.q_chp_kw == pytest.approx(100.0)
-    assert act.q_rad_kw == pytest.approx(50.0 * nb - 100.0)
+    assert act.q_rad_kw == pytest.approx(30.0 * nb - 100.0)
+    assert act.q_dump_kw == 0.0
     # more CHP heat than demand: no boiler heat
     act = actuate(B, Command(np.full(nb, 1.0), np.zeros(B.n_zones), 0.0, 199.0))
+    assert act.q_rad_kw == 0.0
+    # ... the emergency cooler rejects the rest: 199 / 0.677 = 293.9 kW of heat, 7 kW taken
+    assert act.q_dump_kw == pytest.approx(199.0 / 0.677 - 1.0 * nb)
+    assert act.p_chp_kw == 199.0
+
+
+def test_beyond_the_coolers_capacity_the_chp_is_turned_down():
+    nb = len(B.building_idx)
+    small = B.model_copy(update={"plant": B.plant.model_copy(update={"q_dump_max_kw": 100.0})})
+    act = actuate(small, Command(np.full(nb, 1.0), np.zeros(B.n_zones), 0.0, 199.0))
+    # the zones take 7 kW, the cooler 100 kW: the CHP makes 107 kW of heat, 107 · 0.677 kW_el
+    assert act.q_chp_kw == pytest.approx(107.0) and act.q_dump_kw == pytest.approx(100.0)
+    assert act.p_chp_kw == pytest.approx(107.0 * 0.677)
     assert act.q_rad_kw == 0.0
 
 
