@@ -11,22 +11,12 @@ from services.controller.cycle import MONTH_PEAK_KEY, Controller
 from services.controller.fakes import FakeEstimator, FakeGateway, FakeRecorder
 from services.controller.ocp import OcpResult
 from services.controller.solving import OcpPool
-from shared.building import Building, load_building
+from shared.building import Building
 from shared.errors import Conflict
 from shared.model import discrete_model, q_other_kw
 from shared.schemas.controller import CycleRequest
 
 HORIZON = 8   # short horizons keep these tests fast; the OCP itself is tested in integration
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
-
-
-@pytest.fixture(scope="module")
-def pool(building: Building) -> OcpPool:
-    return OcpPool(building)
 
 
 def make(building: Building, pool: OcpPool, *, extra=None, eps=None,

@@ -14,7 +14,7 @@ import pytest
 from services.controller.cycle import Controller
 from services.controller.fakes import FakeGateway, FakeRecorder
 from services.controller.solving import OcpPool
-from shared.building import Building, load_building, model_differences
+from shared.building import Building, model_differences
 from shared.errors import InvalidInput, NotFound
 from shared.model import discrete_model, q_other_kw
 from shared.records import result_digest
@@ -22,16 +22,6 @@ from shared.schemas.controller import MODEL_BUILDING_KEY, CycleRequest, EpsSourc
 
 HORIZON = 8
 START = datetime(2023, 1, 10, tzinfo=UTC)
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
-
-
-@pytest.fixture(scope="module")
-def pool(building: Building) -> OcpPool:
-    return OcpPool(building)
 
 
 def perturbed(building: Building, *, c: float = 1.6, h_air: float = 0.7, beta: float = 1.3,

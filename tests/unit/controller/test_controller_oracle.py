@@ -13,22 +13,12 @@ from pydantic import ValidationError
 from services.controller.cycle import ORACLE_PASSES_KEY, Controller
 from services.controller.fakes import FakeGateway, FakeOracle, FakeRecorder
 from services.controller.solving import OcpPool
-from shared.building import Building, load_building
+from shared.building import Building
 from shared.errors import InvalidInput
 from shared.records import result_digest
 from shared.schemas.controller import ORACLE_MODEL_NAME, CycleRequest, EpsSource
 
 HORIZON = 8
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
-
-
-@pytest.fixture(scope="module")
-def pool(building: Building) -> OcpPool:
-    return OcpPool(building)
 
 
 def make(building: Building, pool: OcpPool, *, oracle: bool = True):

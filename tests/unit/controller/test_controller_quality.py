@@ -14,24 +14,13 @@ from services.controller.cycle import (
     Controller,
 )
 from services.controller.fakes import FakeGateway, FakeObservingGateway, FakeRecorder
-from services.controller.solving import OcpPool
-from shared.building import Building, load_building
+from shared.building import Building
 from shared.plant import battery_energy_next_kwh
 from shared.schemas.controller import CycleRequest
 from shared.schemas.gateway import Quality
 
 HORIZON = 8
 START = datetime(2023, 1, 10, tzinfo=UTC)
-
-
-@pytest.fixture(scope="module")
-def building() -> Building:
-    return load_building()
-
-
-@pytest.fixture(scope="module")
-def pool(building: Building) -> OcpPool:
-    return OcpPool(building)
 
 
 def make(building, pool, *, lease=1.5, gateway=FakeGateway):
