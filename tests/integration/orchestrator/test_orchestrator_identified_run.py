@@ -10,24 +10,12 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
+from inprocess_stack import DATASET, in_process_driver
 
-from services.controller.adapters import GatewayAdapter, RecorderAdapter
-from services.controller.app import ControllerPorts
-from services.controller.app import create_app as create_controller
-from services.controller.settings import ControllerSettings
-from services.datastore.app import create_app as create_datastore
-from services.datastore.settings import DatastoreSettings
 from services.orchestrator.identified import identified_model, identified_path
-from services.orchestrator.runner import MODEL_SOURCE_KEY, RunDriver, RunOptions, StackClients
+from services.orchestrator.runner import MODEL_SOURCE_KEY
 from services.orchestrator.scenarios import Period, RunSpec
-from services.twin.app import create_app as create_twin
-from services.twin.settings import TwinSettings
 from shared.building import Building, load_building
-from shared.clients.controller import ControllerClient
-from shared.clients.datastore import DatastoreClient
-from shared.clients.estimator import EstimatorClient
-from shared.clients.twin import TwinClient
 from shared.errors import InvalidInput
 from shared.identify import RUN_FIELDS, frame_from_run_columns, series_from_frame
 from shared.model import discrete_model, q_other_kw, residual, stack_disturbances
@@ -35,8 +23,6 @@ from shared.schemas.controller import MODEL_BUILDING_KEY
 
 pytestmark = pytest.mark.slow
 
-DATASET = "synthetic-seed42"
-NOWHERE = "http://127.0.0.1:9"   # S0 and S0i never train: the estimator is never asked
 
 
 @pytest.fixture(scope="module")
@@ -47,28 +33,17 @@ def study(building: Building, tmp_path_factory: pytest.TempPathFactory):
                 building.ocp.ts_s)   # 6 h warm-up, 3 days: trained on 2.25, validated on 0.75
     s0i = Period(datetime(2023, 1, 17, tzinfo=tz), datetime(2023, 1, 18, tzinfo=tz), 0.25,
                  building.ocp.ts_s)
-    with TestClient(create_twin(TwinSettings(data_dir=tmp, twin_engine="fmu"))) as twin_tc, \
-            TestClient(create_datastore(DatastoreSettings(data_dir=tmp, database_url=None,
-                                                          db_schema=None))) as ds_tc:
-        twin, ds = TwinClient(http=twin_tc), DatastoreClient(http=ds_tc)
-        ports = ControllerPorts(building=building, gateway=GatewayAdapter(twin), estimator=None,
-                                recorder=RecorderAdapter(ds))
-        with TestClient(create_controller(ControllerSettings(), ports=ports)) as ctl_tc:
-            clients = StackClients(twin=twin, controller=ControllerClient(http=ctl_tc),
-                                   estimator=EstimatorClient(NOWHERE), datastore=ds)
-            driver = RunDriver(clients, building, tmp,
-                               options=RunOptions(seed=42, sensor_noise_sigma_k=0.0,
-                                                  tag="ident-it"))
-            with pytest.raises(InvalidInput, match=r"S0-2022-ident-it.*does not exist"):
-                driver.run(RunSpec("S0i", 2023, s0i, DATASET))
-            s0_run = driver.run(RunSpec("S0", 2022, s0, DATASET))
-            s0i_run = driver.run(RunSpec("S0i", 2023, s0i, DATASET))
-            assert s0_run.status.value == s0i_run.status.value == "finished"
-            columns = ds.read_columns_frame(s0i_run.run_id, fields=[
-                *RUN_FIELDS, "x_hat_next_degc", "residual_prev"])
-            again = identified_model(ds, s0_run.run_id, building, tmp)
-            yield {"tmp": tmp, "s0": s0_run, "s0i": s0i_run, "columns": columns,
-                   "again": again, "ds": ds}
+    with in_process_driver(building, tmp, "ident-it") as (driver, ds):
+        with pytest.raises(InvalidInput, match=r"S0-2022-ident-it.*does not exist"):
+            driver.run(RunSpec("S0i", 2023, s0i, DATASET))
+        s0_run = driver.run(RunSpec("S0", 2022, s0, DATASET))
+        s0i_run = driver.run(RunSpec("S0i", 2023, s0i, DATASET))
+        assert s0_run.status.value == s0i_run.status.value == "finished"
+        columns = ds.read_columns_frame(s0i_run.run_id, fields=[
+            *RUN_FIELDS, "x_hat_next_degc", "residual_prev"])
+        again = identified_model(ds, s0_run.run_id, building, tmp)
+        yield {"tmp": tmp, "s0": s0_run, "s0i": s0i_run, "columns": columns,
+               "again": again, "ds": ds}
 
 
 def test_the_run_record_names_the_identified_model(study, building) -> None:

@@ -9,30 +9,14 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
+from inprocess_stack import DATASET, in_process_driver
 
-from services.controller.adapters import GatewayAdapter, OracleAdapter, RecorderAdapter
-from services.controller.app import ControllerPorts
-from services.controller.app import create_app as create_controller
-from services.controller.settings import ControllerSettings
-from services.datastore.app import create_app as create_datastore
-from services.datastore.settings import DatastoreSettings
 from services.orchestrator import metrics
 from services.orchestrator.datastore_io import read_run_frame
 from services.orchestrator.frames import used_model_versions
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
 from services.orchestrator.scenarios import Period, RunSpec
-from services.twin.app import create_app as create_twin
-from services.twin.settings import TwinSettings
 from shared.building import Building
-from shared.clients.controller import ControllerClient
-from shared.clients.datastore import DatastoreClient
-from shared.clients.estimator import EstimatorClient
-from shared.clients.twin import TwinClient
 from shared.schemas.controller import ORACLE_MODEL_NAME
-
-DATASET = "synthetic-seed42"
-NOWHERE = "http://127.0.0.1:9"   # S0 and SO never train: the estimator is never asked
 
 
 @pytest.fixture(scope="module")
@@ -42,24 +26,13 @@ def runs(building: Building, tmp_path_factory: pytest.TempPathFactory):
     # 6 h of warm-up, then one winter day (local)
     period = Period(datetime(2023, 1, 17, tzinfo=tz), datetime(2023, 1, 18, tzinfo=tz), 0.25,
                     building.ocp.ts_s)
-    with TestClient(create_twin(TwinSettings(data_dir=tmp, twin_engine="fmu"))) as twin_tc, \
-            TestClient(create_datastore(DatastoreSettings(data_dir=tmp, database_url=None,
-                                                          db_schema=None))) as ds_tc:
-        twin, ds = TwinClient(http=twin_tc), DatastoreClient(http=ds_tc)
-        ports = ControllerPorts(building=building, gateway=GatewayAdapter(twin), estimator=None,
-                                recorder=RecorderAdapter(ds), oracle=OracleAdapter(twin))
-        with TestClient(create_controller(ControllerSettings(), ports=ports)) as ctl_tc:
-            clients = StackClients(twin=twin, controller=ControllerClient(http=ctl_tc),
-                                   estimator=EstimatorClient(NOWHERE), datastore=ds)
-            driver = RunDriver(clients, building, tmp,
-                               options=RunOptions(seed=42, sensor_noise_sigma_k=0.0,
-                                                  tag="oracle-it"))
-            out = {}
-            for name in ("S0", "SO"):
-                run = driver.run(RunSpec(name, 2023, period, DATASET))
-                assert run.status.value == "finished"
-                out[name] = (run, read_run_frame(ds, run.run_id, building))
-            yield out
+    with in_process_driver(building, tmp, "oracle-it", oracle=True) as (driver, ds):
+        out = {}
+        for name in ("S0", "SO"):
+            run = driver.run(RunSpec(name, 2023, period, DATASET))
+            assert run.status.value == "finished"
+            out[name] = (run, read_run_frame(ds, run.run_id, building))
+        yield out
 
 
 def test_the_so_run_took_its_eps_tilde_from_the_oracle(runs) -> None:
