@@ -36,13 +36,8 @@ def occupancy_fraction(local_date_ordinal: np.ndarray, tod_mid_h: np.ndarray,
     ``local_date_ordinal`` identifies each row's local day (e.g. ``date.toordinal()``),
     ``tod_mid_h`` is the local time of day at the middle of the step [h].
     """
-    days, inverse = np.unique(local_date_ordinal, return_inverse=True)
-    n = days.size
-    arrive = rng.normal(ARRIVAL_MEAN_H, ARRIVAL_SD_H, n)[inverse]
-    depart = rng.normal(DEPARTURE_MEAN_H, DEPARTURE_SD_H, n)[inverse]
-    peak = rng.uniform(PEAK_LOW, PEAK_HIGH, n)[inverse]
-    present = (_ramp((tod_mid_h - arrive) / RAMP_H + 0.5)
-               * _ramp((depart - tod_mid_h) / RAMP_H + 0.5))
+    present, peak = _daily_presence(local_date_ordinal, tod_mid_h, ARRIVAL_MEAN_H,
+                                    DEPARTURE_MEAN_H, rng)
     lunch = (tod_mid_h >= LUNCH_START_H) & (tod_mid_h < LUNCH_END_H)
     level = peak * present * np.where(lunch, 1.0 - LUNCH_DIP, 1.0)
     occ = np.where(is_workday, np.maximum(level, OCCUPANCY_BACKGROUND), OCCUPANCY_BACKGROUND)
@@ -60,14 +55,23 @@ def second_shift_presence(local_date_ordinal: np.ndarray, tod_mid_h: np.ndarray,
     the draws do not depend on which days are ``active`` (workdays from the option's month);
     P is 0 elsewhere.
     """
+    present, peak = _daily_presence(local_date_ordinal, tod_mid_h, start_h, end_h, rng)
+    return np.where(active, present, 0.0), peak
+
+
+def _daily_presence(local_date_ordinal: np.ndarray, tod_mid_h: np.ndarray, start_mean_h: float,
+                    end_mean_h: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Presence [0, 1] with 1-h ramps around a start ~ N(start_mean_h, ARRIVAL_SD_H) and an end
+    ~ N(end_mean_h, DEPARTURE_SD_H), and a peak ~ U(PEAK_LOW, PEAK_HIGH), drawn per local day in
+    this order, per row."""
     days, inverse = np.unique(local_date_ordinal, return_inverse=True)
     n = days.size
-    start = rng.normal(start_h, ARRIVAL_SD_H, n)[inverse]
-    end = rng.normal(end_h, DEPARTURE_SD_H, n)[inverse]
+    start = rng.normal(start_mean_h, ARRIVAL_SD_H, n)[inverse]
+    end = rng.normal(end_mean_h, DEPARTURE_SD_H, n)[inverse]
     peak = rng.uniform(PEAK_LOW, PEAK_HIGH, n)[inverse]
     present = (_ramp((tod_mid_h - start) / RAMP_H + 0.5)
                * _ramp((end - tod_mid_h) / RAMP_H + 0.5))
-    return np.where(active, present, 0.0), peak
+    return present, peak
 
 
 def kusuda_ground_degc(day_of_year: np.ndarray, mean_degc: float, amplitude_k: float,
