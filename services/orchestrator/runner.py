@@ -147,6 +147,7 @@ class RunDriver:
         snapshot_every: int = 48,
         progress: ProgressFn | None = None,
         stop: threading.Event | None = None,
+        on_state: Callable[[str, RunState], None] | None = None,
     ) -> None:
         self.c = clients
         self.building = building
@@ -156,6 +157,7 @@ class RunDriver:
         self.snapshot_every = max(1, snapshot_every)
         self.progress = progress
         self.stop = stop   # set: finish the current step, snapshot, return (resumable)
+        self.on_state = on_state   # told of every state saved (the Ray executor keeps a copy)
         self.steps_run = 0   # steps the last run() drove (0: the run had finished before)
 
     # --- public --------------------------------------------------------------------------
@@ -172,6 +174,7 @@ class RunDriver:
         state_path = self.data_dir / "runs" / run_id / STATE_FILE
         state = RunState.load(state_path)
         prior = self._prior_run_id(spec)
+        self._restore_model(spec, run_id, state, prior, state_path)
         model_fp = None if model is None else model.fingerprint()
         sim = self._simulation(spec, state)
         period = spec.period
@@ -185,7 +188,7 @@ class RunDriver:
                 self._step(spec, run_id, period, sim.id, k, state, prior, state_path, model_fp)
                 if (k + 1) % self.snapshot_every == 0 or k + 1 == stop or stopping:
                     state.snapshot = self.c.twin.snapshot(sim.id).model_dump(mode="json")
-                    state.save(state_path)
+                    self._save_state(run_id, state, state_path)
             except (Unavailable, NotFound) as exc:
                 now = time.monotonic()
                 failing_since = failing_since or now
@@ -218,15 +221,11 @@ class RunDriver:
               model_fp: str | None = None) -> None:
         sc = scenario(spec.scenario)
         if retrain_due(sc, period, k) and str(k) not in state.trained:
-            as_of = period.time_utc(k)
-            sels = training_selections(sc, run_id=run_id, as_of_utc=as_of, prior_run_id=prior,
-                                       own_has_data=k > period.warmup_steps)
-            req = TrainRequest(selections=sels, as_of=as_of, seed=self.options.seed,
-                               note=f"{spec.scenario} {spec.year} step {k}")
+            req = self._train_request(spec, run_id, k, prior)
             mv = self._trained_before(run_id, req) or self.c.estimator.train(run_id, req)
             self.c.estimator.set_alias(run_id, ACTIVE_ALIAS, mv.version)
             state.trained[str(k)] = mv.version
-            state.save(state_path)   # a resume must not train this month again
+            self._save_state(run_id, state, state_path)   # a resume must not train it again
         has_model = bool(state.trained)
         result = self.c.controller.cycle(CycleRequest(
             run_id=run_id, simulation_id=sim_id, step=k,
@@ -242,6 +241,49 @@ class RunDriver:
         self.c.twin.advance(sim_id, expected_step=k)
 
     # --- helpers -------------------------------------------------------------------------
+    def _train_request(self, spec: RunSpec, run_id: str, k: int, prior: str | None
+                       ) -> TrainRequest:
+        """The training the scenario does before the cycle at step ``k``."""
+        period = spec.period
+        as_of = period.time_utc(k)
+        sels = training_selections(scenario(spec.scenario), run_id=run_id, as_of_utc=as_of,
+                                   prior_run_id=prior, own_has_data=k > period.warmup_steps)
+        return TrainRequest(selections=sels, as_of=as_of, seed=self.options.seed,
+                            note=f"{spec.scenario} {spec.year} step {k}")
+
+    def _restore_model(self, spec: RunSpec, run_id: str, state: RunState, prior: str | None,
+                       state_path: Path) -> None:
+        """Make the run's latest training the active model again.
+
+        Where the estimator kept it (a resume on the same stack), that version is found and
+        nothing changes. A run resumed on another machine (the Ray executor retrying it on
+        another node, with the run's state but a fresh estimator) trains it again: the same
+        data, as-of time and seed give the same model (training is deterministic, issue 18).
+
+        An estimator that is away is not waited for: the controller degrades to ε̃ = 0
+        until it is back with its registry, as it does mid-run.
+        """
+        if not state.trained:
+            return
+        last = max(state.trained, key=int)
+        req = self._train_request(spec, run_id, int(last), prior)
+        try:
+            mv = self._trained_before(run_id, req) or self.c.estimator.train(run_id, req)
+            self.c.estimator.set_alias(run_id, ACTIVE_ALIAS, mv.version)
+        except Unavailable as exc:
+            log.warning("run %s: its model cannot be checked now (%s); continuing", run_id, exc)
+            return
+        if mv.version != state.trained[last]:
+            log.info("run %s: the model of step %s trained again as version %d (was %d)",
+                     run_id, last, mv.version, state.trained[last])
+        state.trained[last] = mv.version
+        self._save_state(run_id, state, state_path)
+
+    def _save_state(self, run_id: str, state: RunState, path: Path) -> None:
+        state.save(path)
+        if self.on_state is not None:
+            self.on_state(run_id, state)
+
     def _trained_before(self, run_id: str, req: TrainRequest) -> ModelVersion | None:
         """The version an earlier attempt of this training made, if any.
 
