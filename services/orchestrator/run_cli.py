@@ -57,6 +57,13 @@ DatasetOptionFlags = Annotated[
 MAX_RUN_ID = 64   # the run-id pattern of the datastore and the controller
 
 
+class Executor(StrEnum):
+    """Where ``ems study`` runs its runs."""
+
+    local = "local"   # threads on this machine, one stack (the default)
+    ray = "ray"       # Ray tasks, one stack per run on its node, one shared database
+
+
 class ModelChoice(StrEnum):
     """The controller's model in ``ems study --model``."""
 
@@ -101,6 +108,28 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
                                           **stack.urls.model_dump()})
     finally:
         stack.close()
+
+
+@contextlib.contextmanager
+def shared_datastore(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
+    """Settings that point at a datastore of this process on the study's shared database
+    (the Ray executor's reader for the report; it also brings the database's schema up to
+    date before any node writes to it)."""
+    from services.orchestrator.processes import (
+        ServiceSpec,
+        free_ports,
+        start_services,
+        stop_services,
+    )
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    handles = start_services(settings, specs=[ServiceSpec.default("datastore", free_ports(1)[0])],
+                             write_state=False)
+    try:
+        yield settings.model_copy(update={"api_token": handles.api_token,
+                                          **handles.client_urls().model_dump()})
+    finally:
+        stop_services(handles)
 
 
 def _interrupt(signum: int, _frame: object) -> None:
@@ -296,9 +325,14 @@ def study(
         min=1, max=16, help="runs in parallel (a run's steps are sequential and keep about one "
                             "core busy; 5 kept two cores busy here)")] = 5,
     seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    seeds: Annotated[str | None, typer.Option(
+        help="repeat the study over these seeds (comma-separated, e.g. 42,43,44; replaces "
+             "--seed): one report per seed and one with the mean, 95 % confidence interval "
+             "and paired scenario differences over the seeds")] = None,
     option: DatasetOptionFlags = None,
     out: Annotated[Path | None, typer.Option(
-        help="report directory (default: reports/study[-quick][.<data-set options>])")] = None,
+        help="report directory (default: reports/study[-quick][.<data-set options>]"
+             "[.seeds<a>-<b>…])")] = None,
     oracle: Annotated[bool, typer.Option(
         help="add SO and SOc (ε̃ from the twin's residual oracle; SOc comfort only) for each "
              "evaluation year: the report then splits the tracking error by its causes")] = False,
@@ -307,45 +341,88 @@ def study(
                         "controller model is identified from the S0 run of the year before "
                         "(the twin is unchanged); the report adds 'Identified model'")
     ] = ModelChoice.nominal,
+    executor: Annotated[Executor, typer.Option(
+        help="local: the runs in threads against one stack on this machine; ray: each run a "
+             "Ray task with its own stack on its node, all writing to EMS_DATABASE_URL (a "
+             "PostgreSQL URL every node reaches); a run whose node dies is retried elsewhere "
+             "from its last snapshot")] = Executor.local,
+    address: Annotated[str | None, typer.Option(
+        help="(ray) the cluster: auto (a running one), ray://HOST:10001 (Ray Client), or "
+             "none: a Ray started on this machine for the study")] = None,
+    node_dir: Annotated[Path | None, typer.Option(
+        help="(ray) where each node keeps the data sets and run directories "
+             "(default: <tmp>/resems-ray)")] = None,
     data_dir: DataDir = None,
 ) -> None:
     """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
     from services.orchestrator.runner import RunDriver, RunOptions, StackClients
     from services.orchestrator.scenarios import study_runs
-    from services.orchestrator.study import run_all, write_report
+    from services.orchestrator.study import run_all, write_report, write_seed_reports
     from shared.building import load_building
 
     settings = _settings(data_dir)
     building = load_building(settings.building_file)
-    options = RunOptions(seed=seed, tag="quick" if quick else "full")
-    dataset = dataset_of(seed, option, building)
+    seed_list = parse_seeds(seeds) if seeds is not None else [seed]
+    datasets = {s: dataset_of(s, option, building) for s in seed_list}
+    dataset = datasets[seed_list[0]]
     identified = model is ModelChoice.identified
-    specs = study_runs(building, quick=quick, dataset=dataset, oracle=oracle,
-                       identified=identified)
-    check_run_ids([options.run_id(spec) for spec in specs])
-    out_dir = out or settings.data_dir / "reports" / study_dir_name(quick, dataset, oracle,
-                                                                    identified)
-    with connected(settings) as live:
+    tag = "quick" if quick else "full"
+    specs = [spec for s in seed_list
+             for spec in study_runs(building, quick=quick, dataset=datasets[s], oracle=oracle,
+                                    identified=identified)]
+    seed_of = {datasets[s]: s for s in seed_list}
+    check_run_ids([RunOptions(seed=seed_of[spec.dataset], tag=tag).run_id(spec)
+                   for spec in specs])
+    out_dir = out or settings.data_dir / "reports" / (
+        study_dir_name(quick, dataset, oracle, identified)
+        + (f".seeds{'-'.join(str(s) for s in seed_list)}" if seeds is not None else ""))
+    def options_of(spec: RunSpec) -> RunOptions:
+        return RunOptions(seed=seed_of[spec.dataset], tag=tag)
+
+    on_ray = executor is Executor.ray
+    if on_ray:
+        from services.orchestrator.ray_executor import check_shared_database, ray_module
+        try:
+            ray_module()
+            database_url = check_shared_database(settings.database_url)
+        except EmsError as exc:
+            raise typer.BadParameter(exc.detail, param_hint="--executor") from None
+    with (shared_datastore(settings) if on_ray else connected(settings)) as live:
         made: list[StackClients] = []
         try:
-            with step_progress(building.site.timezone) as progress:
-                def make_driver(stop: threading.Event) -> RunDriver:
-                    clients = StackClients.from_settings(live)
-                    made.append(clients)
-                    return RunDriver(clients, building, settings.data_dir, options=options,
-                                     progress=progress, stop=stop)
+            if on_ray:
+                from services.orchestrator.ray_executor import TaskConfig, run_all_ray
 
-                outcome = run_all(specs, make_driver, workers=workers)
-            notes = study_notes(outcome, workers)
+                cfg = TaskConfig(database_url=database_url,
+                                 building_file=str(settings.building_file.resolve())
+                                 if settings.building_file else None,
+                                 node_dir=str(node_dir) if node_dir else None)
+                outcome = run_all_ray(specs, options_of, cfg, address=address,
+                                      progress=console.print)
+            else:
+                with step_progress(building.site.timezone) as progress:
+                    def make_driver(stop: threading.Event, spec: RunSpec) -> RunDriver:
+                        clients = StackClients.from_settings(live)
+                        made.append(clients)
+                        return RunDriver(clients, building, settings.data_dir,
+                                         options=options_of(spec), progress=progress,
+                                         stop=stop)
+
+                    outcome = run_all(specs, make_driver, workers=workers)
+            notes = study_notes(outcome, workers, on_ray=on_ray)
             reader = StackClients.from_settings(live)
             made.append(reader)
-            report = write_report(outcome, reader.datastore, building, out_dir,
-                                  title="resEMS study" + (" (quick)" if quick else "")
-                                  + (f", data set {dataset}" if "." in dataset else "")
-                                  + (", with the oracle scenarios SO and SOc" if oracle else "")
-                                  + (", with the identified-model scenarios S0i and S1i"
-                                     if identified else ""),
-                                  notes=notes)
+            title = ("resEMS study" + (" (quick)" if quick else "")
+                     + (f", data set {dataset}" if "." in dataset else "")
+                     + (", with the oracle scenarios SO and SOc" if oracle else "")
+                     + (", with the identified-model scenarios S0i and S1i"
+                        if identified else ""))
+            if seeds is not None:
+                report_md = write_seed_reports(outcome, reader.datastore, building, out_dir,
+                                               datasets=datasets, title=title, notes=notes)
+            else:
+                report_md = write_report(outcome, reader.datastore, building, out_dir,
+                                         title=title, notes=notes).report_md
         except KeyboardInterrupt:
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
             raise typer.Exit(130) from None
@@ -355,11 +432,28 @@ def study(
         finally:
             for c in made:
                 c.close()
-    console.print((out_dir / "summary.md").read_text())
-    console.print(f"report: {report.report_md}  ({outcome.wall_time_s:.0f} s)")
+    if seeds is None:
+        console.print((out_dir / "summary.md").read_text())
+    console.print(f"report: {report_md}  ({outcome.wall_time_s:.0f} s)")
     (out_dir / "wall_time.json").write_text(json.dumps(
-        {"wall_time_s": outcome.wall_time_s, "workers": workers,
+        {"wall_time_s": outcome.wall_time_s, "executor": executor.value, "workers": workers,
          "runs": outcome.run_wall_time_s, "steps": outcome.run_steps}, indent=2))
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``42,43,44`` → [42, 43, 44]: distinct non-negative integers, in the order given."""
+    try:
+        seeds = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: give seeds as integers separated by commas, "
+                                 "e.g. 42,43,44", param_hint="--seeds") from None
+    if not seeds:
+        raise typer.BadParameter("give at least one seed", param_hint="--seeds")
+    if len(set(seeds)) != len(seeds):
+        raise typer.BadParameter(f"{text!r} names a seed twice", param_hint="--seeds")
+    if any(s < 0 or s > 2**32 - 1 for s in seeds):
+        raise typer.BadParameter("seeds are integers from 0 to 2³² − 1", param_hint="--seeds")
+    return seeds
 
 
 def study_dir_name(quick: bool, dataset: str, oracle: bool = False,
@@ -373,11 +467,12 @@ def study_dir_name(quick: bool, dataset: str, oracle: bool = False,
                      *(["oracle"] if oracle else []), *(["identified"] if identified else [])])
 
 
-def study_notes(outcome: StudyOutcome, workers: int) -> list[str]:
+def study_notes(outcome: StudyOutcome, workers: int, *, on_ray: bool = False) -> list[str]:
     """The report's lines on how long the study took: in all, per run, runs reused."""
     steps = sum(outcome.run_steps.values())
     rate = steps / outcome.wall_time_s if outcome.wall_time_s > 0 else 0.0
-    notes = [f"wall time of the runs: {outcome.wall_time_s:.0f} s with {workers} workers, "
+    how = "as Ray tasks" if on_ray else f"with {workers} workers"
+    notes = [f"wall time of the runs: {outcome.wall_time_s:.0f} s {how}, "
              f"{steps} steps driven ({rate:.1f} steps/s)"]
     for run_id, seconds in outcome.run_wall_time_s.items():
         n = outcome.run_steps.get(run_id, 0)

@@ -223,6 +223,17 @@ class RunSpec:
     def key(self) -> tuple[str, int]:
         return (self.scenario, self.year)
 
+    @property
+    def uid(self) -> tuple[str, str, int]:
+        """The run's identity across data sets (a study over several seeds holds one run per
+        scenario, year and data set)."""
+        return (self.dataset, self.scenario, self.year)
+
+    @property
+    def need_uids(self) -> tuple[tuple[str, str, int], ...]:
+        """The runs this one waits for: its ``needs`` in its own data set."""
+        return tuple((self.dataset, name, year) for name, year in self.needs)
+
 
 def study_runs(
     building: Building,

@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +25,7 @@ log = logging.getLogger("resems.orchestrator")
 
 @dataclass
 class StudyOutcome:
-    runs: dict[tuple[str, int], Run]
+    runs: dict[tuple[str, str, int], Run]   # by RunSpec.uid: (data set, scenario, year)
     wall_time_s: float
     run_wall_time_s: dict[str, float]
     run_steps: dict[str, int]   # steps driven by this study per run; 0: finished before, reused
@@ -41,26 +41,27 @@ class _Driven:
 
 def run_all(
     specs: Sequence[RunSpec],
-    make_driver: Callable[[threading.Event], RunDriver],
+    make_driver: Callable[[threading.Event, RunSpec], RunDriver],
     *,
     workers: int = 2,
 ) -> StudyOutcome:
     """Run every spec once its ``needs`` have finished; at most ``workers`` at a time.
 
-    ``make_driver(stop)`` builds a driver that returns (resumably) once ``stop`` is set; an
+    ``make_driver(stop, spec)`` builds the driver of ``spec``'s run (its options, e.g. the
+    seed, may depend on the run); it returns (resumably) once ``stop`` is set; an
     interrupt (Ctrl-C, SIGTERM) sets it, waits for the runs to reach their snapshot, and
     re-raises.
     """
     stop = threading.Event()
     t0 = time.monotonic()
-    done: dict[tuple[str, int], Run] = {}
+    done: dict[tuple[str, str, int], Run] = {}
     driven: dict[str, _Driven] = {}
     pending = list(specs)
     running: dict[Future[_Driven], RunSpec] = {}
 
     def job(spec: RunSpec) -> _Driven:
         start = time.monotonic()
-        driver = make_driver(stop)
+        driver = make_driver(stop, spec)
         run = driver.run(spec)
         return _Driven(run, time.monotonic() - start, driver.steps_run)
 
@@ -76,12 +77,12 @@ def run_all(
 
 
 def _schedule(pending: list[RunSpec], running: dict[Future[_Driven], RunSpec],
-              done: dict[tuple[str, int], Run], driven: dict[str, _Driven],
+              done: dict[tuple[str, str, int], Run], driven: dict[str, _Driven],
               pool: ThreadPoolExecutor, job: Callable[[RunSpec], _Driven],
               workers: int) -> None:
     """Submit runs as their needs finish, until every one has finished."""
     while pending or running:
-        ready = [s for s in pending if all(n in done for n in s.needs)]
+        ready = [s for s in pending if all(n in done for n in s.need_uids)]
         for spec in ready[: max(0, workers - len(running))]:
             pending.remove(spec)
             running[pool.submit(job, spec)] = spec
@@ -95,7 +96,7 @@ def _schedule(pending: list[RunSpec], running: dict[Future[_Driven], RunSpec],
             run = result.run
             if run.status is not RunStatus.finished:
                 raise RuntimeError(f"run {run.run_id} stopped at step {run.last_step}")
-            done[spec.key] = run
+            done[spec.uid] = run
             driven[run.run_id] = result
 
 
@@ -116,3 +117,31 @@ def write_report(
 
 def quick_options(seed: int = 42) -> RunOptions:
     return RunOptions(seed=seed, tag="quick")
+
+
+def write_seed_reports(
+    outcome: StudyOutcome,
+    datastore: DatastoreClient,
+    building: Building,
+    out_dir: Path,
+    *,
+    datasets: Mapping[int, str],
+    title: str,
+    notes: Sequence[str] = (),
+) -> Path:
+    """A study over several seeds: each seed's own report in ``out_dir/seed-<seed>/``, and
+    in ``out_dir`` the means, confidence intervals and paired differences over the seeds
+    (:mod:`services.orchestrator.seeds`). ``datasets[seed]`` is that seed's data set."""
+    from services.orchestrator.seeds import seed_tables, study_day_sums, write_seeds_report
+
+    sums, reports = {}, {}
+    for seed, dataset in sorted(datasets.items()):
+        run_ids = [run.run_id for uid, run in outcome.runs.items() if uid[0] == dataset]
+        runs, frames = read_study_inputs(datastore, run_ids, building, delivered=True)
+        report = write_study_report(runs, frames, out_dir / f"seed-{seed}", building,
+                                    title=f"{title}, seed {seed}")
+        reports[seed] = report.out_dir
+        sums[seed] = study_day_sums(runs, frames, building)
+        del frames
+    return write_seeds_report(seed_tables(sums, building), out_dir, title=title,
+                              seeds=sorted(datasets), seed_reports=reports, notes=notes)

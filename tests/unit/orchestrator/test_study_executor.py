@@ -53,8 +53,8 @@ def test_needs_finish_first_and_workers_limit_parallelism() -> None:
              RunSpec("S9", 2023, p)]
     log: list[tuple[str, str]] = []
     lock, active = threading.Lock(), [0, 0]
-    out = run_all(specs, lambda stop: FakeDriver(log, lock, active, stop), workers=2)
-    assert set(out.runs) == {s.key for s in specs}
+    out = run_all(specs, lambda stop, _spec: FakeDriver(log, lock, active, stop), workers=2)
+    assert set(out.runs) == {s.uid for s in specs}
     assert active[1] == 2
     assert log.index(("end", "S0")) < log.index(("start", "S4"))
     assert out.run_steps == {"S0-2022": 48, "S1-2023": 48, "S4-2023": 48, "S9-2023": 0}
@@ -71,7 +71,7 @@ def test_interrupt_stops_the_runs_and_reraises() -> None:
     lock, active = threading.Lock(), [0, 0]
     seen: list[threading.Event] = []
 
-    def make(stop: threading.Event) -> FakeDriver:
+    def make(stop: threading.Event, _spec: RunSpec) -> FakeDriver:
         seen.append(stop)
         return FakeDriver(log, lock, active, stop, block=True)
 
