@@ -6,9 +6,9 @@ The same ``EMS_`` variable names as every service: ``EMS_API_TOKEN``, ``EMS_DATA
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from shared.settings import ClientUrls, ServiceSettings
+from shared.settings import DEFAULT_PORTS, ClientUrls, ServiceSettings
 
 
 class OrchestratorSettings(ServiceSettings, ClientUrls):
@@ -56,3 +56,16 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
         default=30.0, gt=0,
         description="uptime after which a service's backoff starts again from the first [s]",
     )
+
+    @model_validator(mode="after")
+    def _urls_follow_the_offset(self) -> OrchestratorSettings:
+        """With a port offset, a service URL not set explicitly is the offset default one: a
+        second stack's client never probes (and uses) the first stack's services."""
+        if self.port_offset:
+            for name in ClientUrls.model_fields:
+                service = name.removesuffix("_url")
+                if name not in self.model_fields_set and service in DEFAULT_PORTS:
+                    self.__dict__[name] = (f"http://127.0.0.1:"
+                                           f"{DEFAULT_PORTS[service] + self.port_offset}")
+        return self
+
