@@ -91,6 +91,7 @@ class TaskResult:
     steps: int
     node_id: str
     attempt_resumed_from: int | None      # the snapshot step a retried task started from
+    startup_s: float = 0.0                # bringing the run's stack up on its node
 
 
 class SnapshotKeeper:
@@ -157,6 +158,7 @@ def run_on_node(spec: RunSpec, options: RunOptions, cfg: TaskConfig, keeper: Any
             if attempt == START_ATTEMPTS - 1:
                 raise
     assert handles is not None
+    startup_s = time.monotonic() - t0
     try:
         live = settings.model_copy(update={"api_token": handles.api_token,
                                            **handles.client_urls().model_dump()})
@@ -176,7 +178,8 @@ def run_on_node(spec: RunSpec, options: RunOptions, cfg: TaskConfig, keeper: Any
     finally:
         stop_services(handles)
     return TaskResult(run=run.model_dump(mode="json"), seconds=time.monotonic() - t0,
-                      steps=driver.steps_run, node_id=node_id, attempt_resumed_from=resumed)
+                      steps=driver.steps_run, node_id=node_id, attempt_resumed_from=resumed,
+                      startup_s=startup_s)
 
 
 def _adopt_kept_state(keeper: Any, run_id: str, path: Path) -> int | None:
@@ -252,7 +255,8 @@ def run_all_ray(
                 results[run.run_id] = result
                 if progress is not None:
                     progress(f"{run.run_id}: finished on node {result.node_id[:8]} in "
-                             f"{result.seconds:.0f} s, {result.steps} steps"
+                             f"{result.seconds:.0f} s ({result.startup_s:.1f} s to start its "
+                             f"stack), {result.steps} steps"
                              + (f" (resumed from step {result.attempt_resumed_from})"
                                 if result.attempt_resumed_from is not None else ""))
     except BaseException:

@@ -121,3 +121,23 @@ def test_bar_progress_redraws_at_most_every_interval() -> None:
     # drawn at steps 1, 4 (0.3 s later), 7 and the last one
     assert seen == [1, 1, 1, 4, 4, 4, 7, 7, 7, 10]
     assert bar.tasks[0].fields["sim"] == "2023-01-01 06:00"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [(["--seeds", "42,x"], "integers separated by commas"),
+     (["--seeds", "42,42"], "names a seed twice"),
+     (["--executor", "ray"], "EMS_DATABASE_URL"),
+     (["--executor", "spark"], "'spark' is not one of")],
+)
+def test_bad_study_arguments_are_usage_errors(app: typer.Typer, tmp_path, args: list[str],
+                                              message: str,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """Refused before any service starts: no stack, no data directory contents."""
+    if "ray" in args:
+        pytest.importorskip("ray")
+    monkeypatch.delenv("EMS_DATABASE_URL", raising=False)
+    result = CliRunner().invoke(app, ["study", "--quick", *args, "--data-dir", str(tmp_path)])
+    assert result.exit_code == 2, result.output
+    assert message in " ".join(result.output.replace("│", " ").split())
+    assert not (tmp_path / "logs").exists()
