@@ -7,6 +7,14 @@ port and block any restart. Each worker therefore asks the kernel to kill it whe
 factory runs in the master itself, and nothing is set: the master is the supervisor's child,
 and the supervisor cleans its whole process group after it exits.
 
+A stack started for one command (``ems run`` without ``ems up``, a Ray task's stack) must
+not outlive its supervisor either, even when the supervisor is killed with SIGKILL (a Ray
+node going down kills every process of its workers): its supervisor starts each service
+through ``python -m services.orchestrator.supervised_app SUPERVISOR_PID uvicorn-args…``,
+which asks for SIGTERM at the supervisor's death and then runs uvicorn. (``ems up``'s
+services keep running when their supervisor dies, as the building's EMS should; ``ems down``
+finds and stops them by their stack id.)
+
 Settings (pydantic-settings, ``EMS_`` prefix), both set by the supervisor only:
 
 * ``EMS_SUPERVISED_APP`` — the service's factory, ``module:function``;
@@ -60,3 +68,20 @@ def create_app() -> Any:
         die_with_parent(parent.pid)
     factory = import_from_string(settings.supervised_app)
     return factory()
+
+
+def main(argv: list[str]) -> None:
+    """``SUPERVISOR_PID UVICORN_ARG…``: uvicorn, sent SIGTERM when the supervisor dies."""
+    import sys
+
+    from uvicorn.main import main as uvicorn_main
+
+    die_with_parent(int(argv[0]), signal.SIGTERM)
+    sys.argv = ["uvicorn", *argv[1:]]
+    uvicorn_main()
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])

@@ -247,6 +247,11 @@ class Supervisor:
         spec = proc.ServiceSpec(c.name, FACTORY, c.port)
         cmd = proc.uvicorn_command(spec, self.host, log_level=self.log_level,
                                    access_log=self.access_log, workers=c.workers)
+        if self.plan.get("exit_with_parent"):
+            # a one-command stack: the service dies with this supervisor (supervised_app.main)
+            assert cmd[1:3] == ["-m", "uvicorn"]
+            cmd = [cmd[0], "-m", "services.orchestrator.supervised_app", str(os.getpid()),
+                   *cmd[3:]]
         env = {**c.env, ENV_SUPERVISED_APP: c.app, ENV_STACK_ID: self.stack_id}
         with open(c.log_file, "ab") as fh:
             fh.write(f"\n--- {_now_iso()} {c.app} :{c.port} ({c.workers} worker(s))\n".encode())

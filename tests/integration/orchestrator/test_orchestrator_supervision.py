@@ -230,6 +230,25 @@ def test_a_stack_started_for_one_command_dies_with_it(tmp_path: Path) -> None:
     assert not proc.state_file_path(data.resolve()).exists()
 
 
+def test_a_one_command_stack_dies_with_its_killed_supervisor(tmp_path: Path) -> None:
+    """A SIGKILL of the supervisor itself (a Ray node going down kills its workers' processes)
+    leaves no service of a one-command stack running (issue 15: the killed node's run stack
+    had kept serving as orphans)."""
+    settings = OrchestratorSettings(data_dir=tmp_path, ready_timeout_s=30, stop_timeout_s=5)
+    handles = proc.start_services(settings, specs=_specs(), extra_env=ENV, write_state=False)
+    try:
+        assert handles.supervisor is not None
+        services = [p for p in proc.stack_orphans(tmp_path, handles.state_file)
+                    if p.pid != handles.supervisor.pid]
+        assert len(services) >= 5                 # 4 masters, the controller's 2 workers
+        os.kill(handles.supervisor.pid, signal.SIGKILL)
+        _wait(lambda: not any(p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+                              for p in services), timeout_s=30, what="the services to exit")
+        assert all(proc._port_free("127.0.0.1", s.port) for s in handles.services.values())
+    finally:
+        proc.stop_services(handles, timeout_s=5)
+
+
 def test_a_private_stack_beside_the_data_dirs_own(stack: proc.ServiceHandles) -> None:
     """`ems compare`'s kind: a datastore for one read beside `ems up`'s, neither touching the
     other's state, processes or `ems status`."""
