@@ -376,6 +376,7 @@ def study(
     out_dir = out or settings.data_dir / "reports" / (
         study_dir_name(quick, dataset, oracle, identified)
         + (f".seeds{'-'.join(str(s) for s in seed_list)}" if seeds is not None else ""))
+
     def options_of(spec: RunSpec) -> RunOptions:
         return RunOptions(seed=seed_of[spec.dataset], tag=tag)
 
