@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import logging
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -205,15 +204,15 @@ def run_all_ray(
     *,
     address: str | None = None,
     max_retries: int = DEFAULT_MAX_RETRIES,
-    max_in_flight: int | None = None,
     progress: Callable[[str], None] | None = None,
-    stop: threading.Event | None = None,
 ) -> StudyOutcome:
     """Run every spec as a Ray task once its needs have finished (``study.run_all``'s order).
 
     ``address``: ``auto`` (a running cluster), ``ray://HOST:PORT`` (Ray Client) or None (a
-    local Ray started for this study). ``max_in_flight`` caps the runs submitted at once
-    (default: as many as are ready; Ray's CPU accounting places them).
+    local Ray started for this study). Every ready run is submitted; Ray's CPU accounting
+    (one CPU a run) decides how many run at once on each node. An interrupt cancels the
+    runs in flight; ``ems study`` again continues (finished runs are reused, the others
+    resume from their node's snapshot or replay their recorded steps).
     """
     ray = ray_module()
     started_here = not ray.is_initialized()
@@ -234,11 +233,8 @@ def run_all_ray(
         results: dict[str, TaskResult] = {}
         pending = list(specs)
         while pending or running:
-            if stop is not None and stop.is_set():
-                raise KeyboardInterrupt("study stopped")
             ready = [s for s in pending if all(n in done for n in s.need_uids)]
-            room = len(ready) if max_in_flight is None else max(0, max_in_flight - len(running))
-            for spec in ready[:room]:
+            for spec in ready:
                 pending.remove(spec)
                 running[task.remote(spec, options_of(spec), cfg, keeper)] = spec
             if not running:
