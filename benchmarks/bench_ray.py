@@ -152,6 +152,8 @@ def main() -> None:
     ap.add_argument("--seeds", default="42")
     ap.add_argument("--days", type=int, default=2)
     ap.add_argument("--database-url", default=None)
+    ap.add_argument("--work-dir", type=Path, default=None,
+                    help="keep the data directories (and the reports) here")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     name = None
@@ -163,7 +165,8 @@ def main() -> None:
         url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
     result: dict[str, Any] = {"cpus": os.cpu_count(), "ray": ray.__version__}
     try:
-        with tempfile.TemporaryDirectory() as tmp:
+        with tempfile.TemporaryDirectory() as tmp_dir:
+            tmp = str(args.work_dir) if args.work_dir else tmp_dir
             if args.quick:
                 ray_cli = str(Path(sys.executable).parent / "ray")
                 head = subprocess.run([ray_cli, "start", "--head", "--port", "6390",
