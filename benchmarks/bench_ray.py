@@ -152,6 +152,9 @@ def main() -> None:
     ap.add_argument("--seeds", default="42")
     ap.add_argument("--days", type=int, default=2)
     ap.add_argument("--database-url", default=None)
+    ap.add_argument("--ray-cpus", type=int, default=5,
+                    help="(--quick) logical CPUs of the Ray head: runs at once, like the local "
+                         "executor's 5 workers")
     ap.add_argument("--work-dir", type=Path, default=None,
                     help="keep the data directories (and the reports) here")
     args = ap.parse_args()
@@ -170,7 +173,7 @@ def main() -> None:
             if args.quick:
                 ray_cli = str(Path(sys.executable).parent / "ray")
                 head = subprocess.run([ray_cli, "start", "--head", "--port", "6390",
-                                       "--num-cpus", str(os.cpu_count() or 2),
+                                       "--num-cpus", str(args.ray_cpus),
                                        "--include-dashboard", "false"],
                                       check=False, capture_output=True)
                 if head.returncode:
