@@ -44,6 +44,9 @@ from services.orchestrator.study import run_all
 from shared.building import load_building
 
 PG_ADMIN = "postgresql://postgres@127.0.0.1:5432/test"
+LOOPBACK_RAY_ENV = {"RAY_AUTH_MODE": "disabled"}
+"""A cluster of this machine's loopback only: without Ray's token authentication, which
+``ray start`` and a client in another process would otherwise have to share."""
 
 
 def _noop() -> int:
@@ -126,11 +129,12 @@ def short_study(seeds: list[int], days: int, database_url: str, work: Path) -> d
                       "note": "one stack started before timing, 2 workers"}}
 
 
-def quick_study(seeds: str, database_url: str, work: Path, address: str) -> dict[str, Any]:
+def quick_study(seeds: str, database_url: str, work: Path, address: str,
+                executors: tuple[str, ...] = ("local", "ray")) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for executor in ("local", "ray"):
+    for executor in executors:
         data_dir = work / executor
-        env = {**os.environ, "EMS_PORT_OFFSET": "700"}
+        env = {**os.environ, "EMS_PORT_OFFSET": "700", **LOOPBACK_RAY_ENV}
         cmd = [sys.executable, "-m", "services.cli", "study", "--quick", "--seeds", seeds,
                "--data-dir", str(data_dir)]
         if executor == "ray":
@@ -152,6 +156,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="42")
     ap.add_argument("--days", type=int, default=2)
     ap.add_argument("--database-url", default=None)
+    ap.add_argument("--executors", default="local,ray", help="(--quick) which to time")
     ap.add_argument("--ray-cpus", type=int, default=5,
                     help="(--quick) logical CPUs of the Ray head: runs at once, like the local "
                          "executor's 5 workers")
@@ -175,13 +180,16 @@ def main() -> None:
                 head = subprocess.run([ray_cli, "start", "--head", "--port", "6390",
                                        "--num-cpus", str(args.ray_cpus),
                                        "--include-dashboard", "false"],
-                                      check=False, capture_output=True)
+                                      check=False, capture_output=True,
+                                      env={**os.environ, **LOOPBACK_RAY_ENV})
                 if head.returncode:
                     raise SystemExit(f"ray start failed: {head.stderr.decode()[-2000:]}")
                 try:
-                    result["quick"] = quick_study(args.seeds, url, Path(tmp), "127.0.0.1:6390")
+                    result["quick"] = quick_study(args.seeds, url, Path(tmp), "127.0.0.1:6390",
+                                                  tuple(args.executors.split(",")))
                 finally:
-                    subprocess.run([ray_cli, "stop", "--force"], capture_output=True)
+                    subprocess.run([ray_cli, "stop", "--force"], capture_output=True,
+                                   env={**os.environ, **LOOPBACK_RAY_ENV})
             else:
                 ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
                 try:
