@@ -369,7 +369,7 @@ def tracking_decomposition(rmse: pd.DataFrame) -> pd.DataFrame:
     out["plant_limits_mk"] = wide[ORACLE_COMFORT]
     out["cost_tradeoff_mk"] = wide[ORACLE] - wide[ORACLE_COMFORT]
     others = [c for c in wide.columns if c not in (ORACLE, ORACLE_COMFORT)]
-    for name in sorted(others, key=_scenario_order):
+    for name in sorted(others, key=scenario_order):
         out[f"estimation_{name}_mk"] = wide[name] - wide[ORACLE]
     out = out.reset_index()
     out["_month"] = out["period"] != FULL_PERIOD   # the full period first, then the months
@@ -379,6 +379,7 @@ def tracking_decomposition(rmse: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def _scenario_order(name: str) -> tuple[int, str]:
+def scenario_order(name: str) -> tuple[int, str]:
+    """S0, S0i, S1, … SO, SOc: by the scenario's number, then its name (no number: last)."""
     digits = "".join(ch for ch in name if ch.isdigit())
     return (int(digits) if digits else 10**6, name)

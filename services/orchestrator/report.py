@@ -91,9 +91,7 @@ def runs_table(runs: Iterable[Any]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _scenario_key(name: str) -> tuple[int, str]:
-    digits = "".join(ch for ch in name if ch.isdigit())
-    return (int(digits) if digits else 10**6, name)
+_scenario_key = metrics.scenario_order
 
 
 def _ordered_runs(runs: pd.DataFrame) -> pd.DataFrame:

@@ -280,7 +280,7 @@ def _bootstrap(parts: Sequence[tuple[pd.DataFrame, pd.DataFrame]], weights: np.n
 def _ordered(df: pd.DataFrame) -> pd.DataFrame:
     if df.empty:
         return df
-    key = df["scenario"].map(lambda s: (int("".join(c for c in s if c.isdigit()) or 10**6), s))
+    key = df["scenario"].map(metrics.scenario_order)
     full_first = df["period"] != FULL_PERIOD
     return (df.assign(_k=key, _m=full_first)
             .sort_values(["_k", "year", "_m", "period", "metric"], kind="stable")
