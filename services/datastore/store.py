@@ -112,6 +112,27 @@ def _step_range(q: sa.Select, start_step: int | None, end_step: int | None,
     return q
 
 
+# The write path's statements, built once: building a SQLAlchemy expression per call cost more
+# CPU than executing a cached one (issue 13). Bind names are prefixed: an UPDATE reserves its
+# columns' names.
+_RUN_FOR_WRITE = (sa.select(runs.c.last_step, runs.c.status)
+                  .where(runs.c.run_id == sa.bindparam("b_run_id")).with_for_update())
+_STORED_FROM = (sa.select(steps.c.step, steps.c.content_hash)
+                .where(steps.c.run_id == sa.bindparam("b_run_id"),
+                       steps.c.step >= sa.bindparam("lo"))
+                .order_by(steps.c.step))
+_STORED_IN = _STORED_FROM.where(steps.c.step <= sa.bindparam("hi"))
+_FIRST_STEP = (sa.select(steps.c.step, steps.c.time_utc_us)
+               .where(steps.c.run_id == sa.bindparam("b_run_id"))
+               .order_by(steps.c.step).limit(1))
+_ALL_STEPS = (sa.select(steps.c.step).where(steps.c.run_id == sa.bindparam("b_run_id"))
+              .order_by(steps.c.step))
+_STEPS_AFTER = _ALL_STEPS.where(steps.c.step > sa.bindparam("after"))
+_SET_LAST_STEP = (runs.update().where(runs.c.run_id == sa.bindparam("b_run_id"))
+                  .values(last_step=sa.bindparam("b_last_step"),
+                          updated_utc_us=sa.bindparam("b_now_us")))
+
+
 def contiguous_end(stored_steps: Sequence[int], after: int | None) -> int | None:
     """The last step of the run of consecutive integers continuing ``after`` (sorted input).
 
@@ -132,6 +153,7 @@ class Store:
         self.default_timezone = default_timezone
         self.rules = rules
         self.step_us = rules.ts_s * codec.US_PER_S
+        self._run_start_us: dict[str, int] = {}   # see _time_axis
 
     # ---- runs -------------------------------------------------------------------------
 
@@ -245,18 +267,22 @@ class Store:
 
     def _write_rows(self, run_id: str, rows: list[dict[str, Any]],
                     digests: dict[int, str]) -> StepBatchResult:
+        start_us: int | None = None
         with self.db.write() as conn:
-            run = conn.execute(sa.select(runs.c.last_step, runs.c.status)
-                               .where(runs.c.run_id == run_id).with_for_update()).first()
+            run = conn.execute(_RUN_FOR_WRITE, {"b_run_id": run_id}).first()
             if run is None:
                 raise NotFound(f"no run {run_id!r}", run_id=run_id)
             last_step = run.last_step
             if not rows:
                 return StepBatchResult(written=0, unchanged=0, last_step=last_step)
             lo, hi = min(digests), max(digests)
-            stored = dict(conn.execute(
-                sa.select(steps.c.step, steps.c.content_hash)
-                .where(steps.c.run_id == run_id, steps.c.step >= lo, steps.c.step <= hi)).all())
+            # Appending after the run's contiguous end (a cycle's record, the common case):
+            # the steps stored from lo on are read once, and they are both the batch's
+            # duplicates and every step the new last step may continue into.
+            appending = last_step is not None and lo > last_step
+            later = conn.execute(_STORED_FROM if appending else _STORED_IN,
+                                 {"b_run_id": run_id, "lo": lo, "hi": hi}).all()
+            stored = {st: d for st, d in later if st <= hi}
             conflicts = sorted(s for s, d in digests.items() if s in stored and stored[s] != d)
             if conflicts:
                 shown = ", ".join(map(str, conflicts[:CONFLICT_STEPS_SHOWN]))
@@ -269,11 +295,9 @@ class Store:
                 raise Conflict(f"run {run_id!r} is finished; no step is written into it "
                                f"(steps {new_rows[0]['step']}…); nothing was written",
                                field="status", run_id=run_id, status_now=run.status)
-            self._check_time_axis(conn, run_id, new_rows)
-            # The run's first step matters only if this batch may reach below it; when
-            # appending (the common case) last_step already bounds it.
-            first = last_step if last_step is not None and lo > last_step else conn.execute(
-                sa.select(sa.func.min(steps.c.step)).where(steps.c.run_id == run_id)).scalar()
+            if not new_rows:
+                return StepBatchResult(written=0, unchanged=len(rows), last_step=last_step)
+            start_us, first = self._time_axis(conn, run_id, new_rows, need_first=not appending)
             horizons = [{"run_id": run_id, "step": r["step"],
                          "eps_tilde_horizon": r["eps_tilde_horizon"],
                          "eps_tilde_horizon_rows": r["eps_tilde_horizon_rows"]}
@@ -283,31 +307,41 @@ class Store:
                 conn.execute(steps.insert(), step_rows[i:i + INSERT_CHUNK_ROWS])
             for i in range(0, len(horizons), INSERT_CHUNK_ROWS):
                 conn.execute(step_horizons.insert(), horizons[i:i + INSERT_CHUNK_ROWS])
-            if new_rows:
+            if appending:
+                after: list[int] = sorted({st for st, _ in later} | {r["step"] for r in new_rows})
+            else:
                 if first is not None and lo < first:
                     last_step = None  # steps before the first one: recount from the start
-                after = last_step
-                q = sa.select(steps.c.step).where(steps.c.run_id == run_id).order_by(steps.c.step)
-                if after is not None:
-                    q = q.where(steps.c.step > after)
-                last_step = contiguous_end(conn.execute(q).scalars().all(), after)
-                conn.execute(runs.update().where(runs.c.run_id == run_id)
-                             .values(last_step=last_step, updated_utc_us=_now_us()))
+                after = list(conn.execute(
+                    _STEPS_AFTER if last_step is not None else _ALL_STEPS,
+                    {"b_run_id": run_id, "after": last_step}).scalars())
+            last_step = contiguous_end(after, last_step)
+            conn.execute(_SET_LAST_STEP, {"b_run_id": run_id, "b_last_step": last_step,
+                                          "b_now_us": _now_us()})
+        self._run_start_us[run_id] = start_us   # committed: the run's time axis is fixed
         return StepBatchResult(written=len(new_rows), unchanged=len(rows) - len(new_rows),
                                last_step=last_step)
 
-    def _check_time_axis(self, conn: Connection, run_id: str,
-                         new_rows: list[dict[str, Any]]) -> None:
-        """Every step k lies at the run's start + k·T_s; the first stored step fixes the start
-        (for a run without steps, the batch's first record). Else 409 naming ``time_utc``."""
-        if not new_rows:
-            return
-        anchor = conn.execute(sa.select(steps.c.step, steps.c.time_utc_us)
-                              .where(steps.c.run_id == run_id)
-                              .order_by(steps.c.step).limit(1)).first()
-        a_step, a_us = ((anchor.step, anchor.time_utc_us) if anchor is not None
-                        else (new_rows[0]["step"], new_rows[0]["time_utc_us"]))
-        start_us = a_us - a_step * self.step_us
+    def _time_axis(self, conn: Connection, run_id: str, new_rows: list[dict[str, Any]], *,
+                   need_first: bool) -> tuple[int, int | None]:
+        """Check that every step k lies at the run's start + k·T_s; the first stored step
+        fixes the start (for a run without steps, the batch's first record). Else 409 naming
+        ``time_utc``. Returns the start [µs] and, if asked for or read anyway, the run's first
+        stored step.
+
+        Every stored step of a run lies on its axis, so once a run has steps its start never
+        changes: it is kept per run after a committed write (runs are never deleted), and an
+        append with a known start reads nothing.
+        """
+        start_us = None if need_first else self._run_start_us.get(run_id)
+        first = None
+        if start_us is None:
+            anchor = conn.execute(_FIRST_STEP, {"b_run_id": run_id}).first()
+            if anchor is not None:
+                first = anchor.step
+            a_step, a_us = ((anchor.step, anchor.time_utc_us) if anchor is not None
+                            else (new_rows[0]["step"], new_rows[0]["time_utc_us"]))
+            start_us = a_us - a_step * self.step_us
         for r in new_rows:
             expected = start_us + r["step"] * self.step_us
             if r["time_utc_us"] != expected:
@@ -318,6 +352,7 @@ class Store:
                     f"{_time_text(expected)}; nothing was written",
                     field="time_utc", step=r["step"], run_id=run_id,
                     expected_time_utc=_time_text(expected))
+        return start_us, first
 
     # ---- steps: reads -----------------------------------------------------------------
 

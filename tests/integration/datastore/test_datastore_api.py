@@ -264,3 +264,46 @@ def test_ready_and_openapi(http):
     for p in ["/runs", "/runs/{run_id}", "/runs/{run_id}/steps", "/runs/{run_id}/steps/{step}",
               "/runs/{run_id}/columns", "/runs/{run_id}/status", "/training-data"]:
         assert p in paths
+
+
+def _reference_last_step(stored: set[int]) -> int | None:
+    """The end of the consecutive steps from the run's first stored step (a plain model)."""
+    if not stored:
+        return None
+    last = min(stored)
+    while last + 1 in stored:
+        last += 1
+    return last
+
+
+def test_batches_in_any_order_keep_last_step_and_time_axis(client, make_run):
+    """Random batches — appends, gaps, steps before the first, repeats, records off the time
+    axis — against a reference of the stored set: the write path's shortcuts for appending
+    (one read of the steps from the batch on, the run's start kept per run) change nothing."""
+    recs = synthetic_steps(40, seed=11)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        run, stored = make_run(), set()
+        for _ in range(25):
+            if rng.random() < 0.5 and stored:   # mostly appends just after the stored end
+                lo = (_reference_last_step(stored) or 0) + 1 + int(rng.integers(0, 3))
+                steps = list(range(lo, min(lo + int(rng.integers(1, 4)), 40)))
+            else:
+                steps = sorted(set(rng.integers(0, 40, int(rng.integers(1, 6))).tolist()))
+            if not steps:
+                continue
+            batch = [recs[k] for k in steps]
+            if rng.random() < 0.15 and (stored or len(batch) > 1):
+                # one record off the run's time axis: nothing of the batch is written
+                bad = batch[-1].model_copy(update={"time_utc": batch[-1].time_utc
+                                                   + timedelta(seconds=60)})
+                with pytest.raises(Conflict):
+                    client.write_steps(run, [*batch[:-1], bad])
+                assert client.run_status(run).n_steps == len(stored)
+                continue
+            res = client.write_steps(run, batch)
+            assert res.written == len(set(steps) - stored)
+            stored |= set(steps)
+            assert res.last_step == _reference_last_step(stored)
+            st = client.run_status(run)
+            assert (st.last_step, st.n_steps) == (_reference_last_step(stored), len(stored))
