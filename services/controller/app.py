@@ -9,9 +9,9 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import APIRouter, FastAPI, Query, Request
 from starlette.concurrency import run_in_threadpool
 
 from services.controller.adapters import (
@@ -163,8 +163,12 @@ def _router(settings: ControllerSettings) -> APIRouter:
         "gateway or datastore 503.",
         responses=problem_responses(404, 409),
     )
-    def cycles(req: CycleRequest, request: Request) -> CycleResult:
-        return request.app.state.controller.run_cycle(req)
+    def cycles(req: CycleRequest, request: Request,
+               record: Annotated[bool, Query(
+                   description="include the step's record in the answer (false: `record` is "
+                               "null, the answer a tenth of the size)")] = True) -> CycleResult:
+        result: CycleResult = request.app.state.controller.run_cycle(req)
+        return result if record else result.model_copy(update={"record": None})
 
     @router.get("/solvers", summary="OCP solvers", response_model=dict[str, Any],
                 description="The solvers this controller can use and the default.")

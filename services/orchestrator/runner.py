@@ -234,7 +234,7 @@ class RunDriver:
             warmup=period.is_warmup(k),
             eps_source=EpsSource(sc.eps_source), weight_monetary=sc.weight_monetary,
             model_building_fingerprint=model_fp,
-        ))
+        ), record=False)   # the record is in the datastore; the step needs replayed and inputs
         if result.replayed:
             # The record exists from before an interruption; the restored twin needs its inputs.
             self.c.twin.put_inputs(sim_id, result.inputs)

@@ -3,7 +3,9 @@
 A client built from a URL talks through a urllib3 connection pool
 (:class:`~shared.clients.transport.PooledSession`, half httpx's CPU per request); tests pass a
 ``fastapi.testclient.TestClient`` (an ``httpx.Client``) to talk to an app in-process. Either
-answers ``httpx.Response`` objects and raises httpx's exceptions.
+answers objects with ``status_code``, ``headers``, ``content``, ``text`` and ``json()``
+(:class:`HttpAnswer`) and raises httpx's exceptions. Answers are validated by pydantic-core
+straight from their bytes (one pass instead of ``json.loads`` and a validation of the result).
 """
 
 from __future__ import annotations
@@ -25,13 +27,32 @@ IDEMPOTENT_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "PUT"})
 _BROKEN_CONNECTION = (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
 
 
+class HttpAnswer(Protocol):
+    """What a client reads of an answer: ``httpx.Response`` or the pooled session's
+    :class:`~shared.clients.transport.Answer`."""
+
+    @property
+    def status_code(self) -> int: ...
+
+    @property
+    def headers(self) -> Any: ...
+
+    @property
+    def content(self) -> bytes: ...
+
+    @property
+    def text(self) -> str: ...
+
+    def json(self) -> Any: ...
+
+
 class HttpSession(Protocol):
     """What a client needs of its HTTP session: ``httpx.Client`` or :class:`PooledSession`."""
 
     def request(self, method: str, url: str, *, headers: Any = None, params: Any = None,
-                content: Any = None) -> httpx.Response: ...
+                content: Any = None) -> HttpAnswer: ...
 
-    def get(self, url: str) -> httpx.Response: ...
+    def get(self, url: str) -> HttpAnswer: ...
 
     def close(self) -> None: ...
 
@@ -71,7 +92,7 @@ class ServiceClient:
         return {"Authorization": f"Bearer {self._token}"} if self._token else {}
 
     def request(self, method: str, path: str, *, idempotent: bool | None = None,
-                **kwargs: Any) -> httpx.Response:
+                **kwargs: Any) -> HttpAnswer:
         """Send a request; a problem-details answer is raised as the matching typed error.
 
         An idempotent request (by its method, or ``idempotent=True``) whose connection broke
@@ -94,7 +115,7 @@ class ServiceClient:
         return resp
 
     def get_model(self, path: str, model: type[M], **kwargs: Any) -> M:
-        return model.model_validate(self.request("GET", path, **kwargs).json())
+        return model.model_validate_json(self.request("GET", path, **kwargs).content)
 
     def send_model(
         self, method: str, path: str, body: BaseModel | None, model: type[M], **kwargs: Any
@@ -103,7 +124,7 @@ class ServiceClient:
         if body is not None:
             kwargs["content"] = body.model_dump_json()
             kwargs.setdefault("headers", {})["Content-Type"] = "application/json"
-        return model.model_validate(self.request(method, path, **kwargs).json())
+        return model.model_validate_json(self.request(method, path, **kwargs).content)
 
     def health(self) -> dict[str, Any]:
         return dict(self.request("GET", "/health").json())
@@ -115,7 +136,7 @@ class ServiceClient:
             return False
 
 
-def _error_from_response(service: str, resp: httpx.Response) -> EmsError:
+def _error_from_response(service: str, resp: HttpAnswer) -> EmsError:
     try:
         body = resp.json()
     except ValueError:

@@ -15,9 +15,13 @@ class ControllerClient(ServiceClient):
         """``POST /solve``: the OCP for the given data (pure)."""
         return self.send_model("POST", "/solve", request, SolveResult, idempotent=True)
 
-    def cycle(self, request: CycleRequest) -> CycleResult:
-        """``POST /cycles``: one control cycle of a run at step k (idempotent per step)."""
+    def cycle(self, request: CycleRequest, *, record: bool = True) -> CycleResult:
+        """``POST /cycles``: one control cycle of a run at step k (idempotent per step).
+
+        ``record=False``: the answer carries no record (``record`` None), for a caller that
+        needs only ``replayed`` and ``inputs``."""
         return self.send_model("POST", "/cycles", request, CycleResult,
+                               params=None if record else {"record": False},
                                idempotent=True)   # a recorded step is replayed
 
     def solvers(self) -> dict[str, Any]:

@@ -97,9 +97,9 @@ class DatastoreClient(ServiceClient):
         def flush() -> None:
             nonlocal written, unchanged, last_step, chunk, size
             body = '{"steps":[' + ",".join(chunk) + "]}"
-            res = StepBatchResult.model_validate(self.request(
+            res = StepBatchResult.model_validate_json(self.request(
                 "POST", f"/runs/{run_id}/steps", content=body, idempotent=True,
-                headers={"Content-Type": "application/json"}).json())
+                headers={"Content-Type": "application/json"}).content)
             written += res.written
             unchanged += res.unchanged
             last_step = res.last_step

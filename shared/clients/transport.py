@@ -4,14 +4,17 @@ The services call each other several times per control step, and the client side
 costs CPU as much as the server side: httpx took about 0.85 ms of CPU per request here, urllib3
 0.4 ms (issue 13, ``benchmarks/bench_sil.py``). :class:`PooledSession` offers the part of
 ``httpx.Client`` that :class:`~shared.clients.base.ServiceClient` uses (``request``, ``get``,
-``close``) over a urllib3 pool with kept-alive connections, answers ``httpx.Response`` objects,
-and raises httpx's exception types, so the client's error handling (a broken kept-alive
-connection retried once, a timeout or a refused connection → ``Unavailable``) is the same for
-both. Tests still hand a client an ``httpx.Client`` (``fastapi.testclient.TestClient``).
+``close``) over a urllib3 pool with kept-alive connections, answers :class:`Answer` objects
+(the part of ``httpx.Response`` the clients read: building an ``httpx.Response`` and its
+``httpx.Request`` for every answer cost ~0.13 ms of CPU a request here), and raises httpx's
+exception types, so the client's error handling (a broken kept-alive connection retried once,
+a timeout or a refused connection → ``Unavailable``) is the same for both. Tests still hand a
+client an ``httpx.Client`` (``fastapi.testclient.TestClient``).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from typing import Any
 from urllib.parse import urlencode, urlsplit
@@ -28,6 +31,25 @@ from urllib3.exceptions import (
 
 POOL_CONNECTIONS = 8
 """Kept-alive connections per client (threads sharing one client beyond this open more)."""
+
+
+class Answer:
+    """An HTTP answer: status, headers (case-insensitive), body; ``text`` and ``json()`` as
+    ``httpx.Response`` has them."""
+
+    __slots__ = ("content", "headers", "status_code")
+
+    def __init__(self, status_code: int, headers: Mapping[str, str], content: bytes) -> None:
+        self.status_code = status_code
+        self.headers = headers
+        self.content = content
+
+    @property
+    def text(self) -> str:
+        return self.content.decode("utf-8", errors="replace")
+
+    def json(self) -> Any:
+        return json.loads(self.content)
 
 
 class PooledSession:
@@ -49,7 +71,7 @@ class PooledSession:
 
     def request(self, method: str, path: str, *, headers: Mapping[str, str] | None = None,
                 params: Mapping[str, Any] | None = None, content: str | bytes | None = None,
-                timeout: float | None = None) -> httpx.Response:
+                timeout: float | None = None) -> Answer:
         url = self._prefix + path
         if params:
             url += "?" + urlencode({k: _param(v) for k, v in params.items()}, doseq=True)
@@ -57,23 +79,25 @@ class PooledSession:
         kwargs: dict[str, Any] = {}
         if timeout is not None:
             kwargs["timeout"] = urllib3.Timeout(connect=timeout, read=timeout)
-        request = httpx.Request(method, self.base_url + url)
         try:
             resp = self._pool.urlopen(method, url, body=body, headers=dict(headers or {}),
                                       redirect=False, preload_content=True, **kwargs)
         except (ConnectTimeoutError, ReadTimeoutError) as exc:
-            raise httpx.TimeoutException(str(exc), request=request) from exc
+            raise httpx.TimeoutException(str(exc), request=self._failed(method, url)) from exc
         except NewConnectionError as exc:
-            raise httpx.ConnectError(str(exc), request=request) from exc
+            raise httpx.ConnectError(str(exc), request=self._failed(method, url)) from exc
         except ProtocolError as exc:
             # a kept-alive connection the server closed, reset or dropped mid-answer
-            raise httpx.RemoteProtocolError(str(exc), request=request) from exc
+            raise httpx.RemoteProtocolError(str(exc), request=self._failed(method, url)) from exc
         except HTTPError as exc:
-            raise httpx.TransportError(str(exc), request=request) from exc
-        return httpx.Response(resp.status, headers=list(resp.headers.items()),
-                              content=resp.data, request=request)
+            raise httpx.TransportError(str(exc), request=self._failed(method, url)) from exc
+        return Answer(resp.status, resp.headers, resp.data)
 
-    def get(self, path: str) -> httpx.Response:
+    def _failed(self, method: str, url: str) -> httpx.Request:
+        """The request an httpx exception names (built only when one is raised)."""
+        return httpx.Request(method, self.base_url + url)
+
+    def get(self, path: str) -> Answer:
         return self.request("GET", path)
 
     def close(self) -> None:

@@ -200,5 +200,7 @@ class CycleResult(ApiModel):
     step: StepIndex
     replayed: bool = Field(description="step already recorded: the stored record, no new solve")
     inputs: Inputs = Field(description="what was written to the gateway for step k")
-    record: StepRecord
+    record: StepRecord | None = Field(
+        description="the step's record as stored; null when the cycle was asked with "
+                    "`record=false` (a caller that reads records from the datastore)")
     degraded: list[str] = Field(default=[], description="degradation flags with reasons")

@@ -97,6 +97,23 @@ def test_cycles_over_http_and_idempotent(env) -> None:
     assert ports.recorder.writes == 1
 
 
+def test_a_cycle_answers_without_its_record_when_asked(env) -> None:
+    """``record=false`` (what the orchestrator asks): the same cycle, the record only stored."""
+    _, ports, tc, client = env
+    ports.recorder.add_run("r-lean")
+    writes = ports.recorder.writes
+    req = CycleRequest(run_id="r-lean", simulation_id="sim-1", step=0)
+    out = client.cycle(req, record=False)
+    assert not out.replayed and out.record is None
+    stored = ports.recorder.get_step("r-lean", 0)
+    assert stored is not None and out.inputs.q_cool_kw == stored.q_cool_kw
+    again = client.cycle(req, record=False)
+    assert again.replayed and again.record is None and again.inputs == out.inputs
+    assert ports.recorder.writes == writes + 1
+    params = tc.get("/openapi.json").json()["paths"]["/cycles"]["post"]["parameters"]
+    assert [(q["name"], q["in"]) for q in params] == [("record", "query")]
+
+
 def test_cycle_errors_change_nothing(env) -> None:
     _, ports, tc, client = env
     before = (ports.recorder.writes, ports.gateway.put_calls)
