@@ -17,7 +17,8 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -79,6 +80,18 @@ def problem_response(
     ).model_dump(exclude_none=True)
     return JSONResponse(_finite(jsonable_encoder(body)), status_code=status, media_type=PROBLEM_JSON,
                         headers=dict(headers) if headers else None)
+
+
+def json_response(model: BaseModel, status_code: int = 200) -> Response:
+    """A model as a JSON answer, serialized once by pydantic-core.
+
+    For the per-step endpoints (issue 13): FastAPI would validate the returned model against
+    the route's ``response_model`` again and then serialize it; the route keeps its
+    ``response_model`` for the OpenAPI schema. The API models have no aliases, so the body is
+    the one FastAPI would send.
+    """
+    return Response(model.model_dump_json(), status_code=status_code,
+                    media_type="application/json")
 
 
 def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:

@@ -11,7 +11,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
-from fastapi import APIRouter, FastAPI, Query, Request
+from fastapi import APIRouter, FastAPI, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from services.controller.adapters import (
@@ -33,7 +33,7 @@ from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
 from shared.clock import ClockSettings
 from shared.schemas.controller import CycleRequest, CycleResult, SolveRequest, SolveResult
-from shared.service import create_service_app, problem_responses
+from shared.service import create_service_app, json_response, problem_responses
 
 DESCRIPTION = """Model predictive controller of resEMS.
 
@@ -166,9 +166,9 @@ def _router(settings: ControllerSettings) -> APIRouter:
     def cycles(req: CycleRequest, request: Request,
                record: Annotated[bool, Query(
                    description="include the step's record in the answer (false: `record` is "
-                               "null, the answer a tenth of the size)")] = True) -> CycleResult:
+                               "null, the answer a tenth of the size)")] = True) -> Response:
         result: CycleResult = request.app.state.controller.run_cycle(req)
-        return result if record else result.model_copy(update={"record": None})
+        return json_response(result if record else result.model_copy(update={"record": None}))
 
     @router.get("/solvers", summary="OCP solvers", response_model=dict[str, Any],
                 description="The solvers this controller can use and the default.")

@@ -48,7 +48,7 @@ from shared.schemas.datastore import (
     TrainingData,
     TrainingQuery,
 )
-from shared.service import create_service_app, problem_response, problem_responses
+from shared.service import create_service_app, json_response, problem_response, problem_responses
 
 log = logging.getLogger("resems.datastore")
 
@@ -191,7 +191,7 @@ def _router(rules: RecordRules) -> APIRouter:
             responses=problem_responses(409),
             openapi_extra={"requestBody": {"required": True, "content": {
                 "application/json": {"schema": _step_batch_schema(rules)}}}})
-    async def write_steps(run_id: RUN_ID, request: Request) -> StepBatchResult:
+    async def write_steps(run_id: RUN_ID, request: Request) -> Response:
         # Parsed by pydantic-core straight from the bytes: a year of records with their
         # horizons is tens of MB, and json.loads first would double the parse time.
         raw = await request.body()
@@ -204,7 +204,8 @@ def _router(rules: RecordRules) -> APIRouter:
             raise RequestValidationError(
                 [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
             ) from exc
-        return await run_in_threadpool(_store(request).write_steps, run_id, batch.steps)
+        return json_response(
+            await run_in_threadpool(_store(request).write_steps, run_id, batch.steps))
 
     @r.get("/runs/{run_id}/steps", response_model=list[StepRecord],
            summary="read step records by step or time range",

@@ -39,7 +39,7 @@ from shared.schemas.gateway import (
     Snapshot,
 )
 from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
-from shared.service import create_service_app, problem_responses
+from shared.service import create_service_app, json_response, problem_responses
 
 SimId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="simulation id")]
 
@@ -134,7 +134,8 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
     # The per-step endpoints (measurements, forecast, observation, inputs, advance) are
     # ``async def``: they run on the event loop, because their work (an FMU step, slicing the
     # data set) takes well under a millisecond and a hop to the thread pool cost more CPU
-    # than that (issue 13). The rest stay in the pool (data-set loading, snapshots).
+    # than that (issue 13); their answers are serialized once (``json_response``). The rest
+    # stay in the pool (data-set loading, snapshots).
 
     @r.get("/points", response_model=Points, summary="every measurement and input",
            description="Name, kind, unit, bounds and description of every point; the zone order "
@@ -173,32 +174,32 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
            summary="the measurement at the current step k",
            description="Zone temperatures and battery energy at k, boundary values at time k, "
                        "and what the plant delivered over k−1 → k (None at step 0).")
-    async def get_measurements(sim_id: SimId) -> Measurement:
-        return manager().measurements(sim_id)
+    async def get_measurements(sim_id: SimId) -> Response:
+        return json_response(manager().measurements(sim_id))
 
     @r.put("/simulations/{sim_id}/inputs", response_model=Simulation,
            summary="write the set-points for step k",
            description="Validated against the bounds of GET /points (422 naming the point; "
                        "nothing changes). Inputs for another step: 409. The same inputs twice: "
                        "no-op; different inputs for the same step: 409.")
-    async def put_inputs(sim_id: SimId, body: Inputs) -> Simulation:
-        return manager().put_inputs(sim_id, body)
+    async def put_inputs(sim_id: SimId, body: Inputs) -> Response:
+        return json_response(manager().put_inputs(sim_id, body))
 
     @r.post("/simulations/{sim_id}/advance", response_model=Simulation,
             summary="advance by one step (the building's ts_s)",
             description="Steps the building with the inputs written for k. expected_step must "
                         "be k; repeating a request whose advance already happened returns the "
                         "simulation unchanged; any other step, or no inputs for k: 409.")
-    async def advance(sim_id: SimId, body: AdvanceRequest) -> Simulation:
-        return manager().advance(sim_id, body.expected_step)
+    async def advance(sim_id: SimId, body: AdvanceRequest) -> Response:
+        return json_response(manager().advance(sim_id, body.expected_step))
 
     @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
            summary="boundary signals for k..k+N−1",
            description="Perfect forecasts from the data set, plus θ_air at k−2 and k−1; "
                        "a horizon past the data set's end → 422.")
     async def forecast(sim_id: SimId,
-                 horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)) -> Forecast:
-        return manager().forecast(sim_id, horizon)
+                 horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)) -> Response:
+        return json_response(manager().forecast(sim_id, horizon))
 
     @r.get("/simulations/{sim_id}/observation", response_model=Observation,
            summary="measurement and forecast at step k in one answer",
@@ -207,8 +208,8 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
                        "per cycle instead of two, and both certainly of the same step.")
     async def observation(sim_id: SimId,
                     horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)
-                    ) -> Observation:
-        return manager().observation(sim_id, horizon)
+                    ) -> Response:
+        return json_response(manager().observation(sim_id, horizon))
 
     @r.get("/simulations/{sim_id}/state", response_model=Snapshot, summary="snapshot",
            description="Serialized engine (FMU) state, step, boundary position and the inputs "
