@@ -10,6 +10,11 @@ CPU figures of such a run are slightly high).
 
     python benchmarks/bench_sil.py --days 30          # the issue's 30-day run
     python benchmarks/bench_sil.py --days 3 --warmup-days 1 --count-requests
+
+CPU and memory per step are counted from step ``--steady-from`` (48: the first day) to the
+run's end, so that creating the run (the twin loading its data set, the datastore its run)
+does not weigh on a short run's per-step figures; ``cpu_ms_per_step_with_setup`` keeps the
+figure over the whole run.
 """
 
 from __future__ import annotations
@@ -65,19 +70,21 @@ def _rss_mb(handles: Any) -> dict[str, float]:
     return out
 
 
-def _cpu_s(handles: Any) -> dict[str, float]:
-    """CPU seconds (user + system) of every service's process tree and of this process."""
+def _cpu_s(handles: Any, *, system_only: bool = False) -> dict[str, float]:
+    """CPU seconds (user + system, or system only) of every service's process tree and of
+    this process."""
+    def seconds(t: Any) -> float:
+        return float(t.system if system_only else t.user + t.system)
+
     out = {}
     for name, proc in handles.services.items():
         p = proc.process()
         total = 0.0
         for q in [] if p is None else [p, *p.children(recursive=True)]:
             with contextlib.suppress(psutil.NoSuchProcess):
-                t = q.cpu_times()
-                total += t.user + t.system
+                total += seconds(q.cpu_times())
         out[name] = total
-    me = psutil.Process().cpu_times()
-    out["orchestrator"] = me.user + me.system
+    out["orchestrator"] = seconds(psutil.Process().cpu_times())
     return out
 
 
@@ -116,6 +123,8 @@ def main() -> None:
     ap.add_argument("--year", type=int, default=2023)
     ap.add_argument("--workers", type=int, default=2, help="for the study extrapolation")
     ap.add_argument("--data-dir", type=Path, default=None)
+    ap.add_argument("--steady-from", type=int, default=48,
+                    help="count CPU and memory per step from this step on (run set-up excluded)")
     ap.add_argument("--count-requests", action="store_true",
                     help="access logs on: count the requests per service and route per step")
     args = ap.parse_args()
@@ -145,10 +154,15 @@ def main() -> None:
         step_times: list[float] = []
         last = [time.perf_counter()]
 
+        steady: dict[str, Any] = {}
+
         def progress(_p: Any) -> None:
             now = time.perf_counter()
             step_times.append(now - last[0])
             last[0] = now
+            if len(step_times) == args.steady_from:
+                steady.update(cpu=_cpu_s(handles), sys=_cpu_s(handles, system_only=True),
+                              mem=_rss_mb(handles), steps=len(step_times))
 
         mem_start = _rss_mb(handles)
         cpu_start = _cpu_s(handles)
@@ -159,6 +173,7 @@ def main() -> None:
         run = driver.run(RunSpec(args.scenario, args.year, period, name))
         wall = time.perf_counter() - t0
         cpu_end = _cpu_s(handles)
+        sys_end = _cpu_s(handles, system_only=True)
         mem_end = _rss_mb(handles)
         solve = clients.datastore.read_columns(run.run_id, ["solve_time_s"])["solve_time_s"]
         clients.close()
@@ -167,8 +182,13 @@ def main() -> None:
 
     n = len(step_times)
     per_step = statistics.fmean(step_times)
-    cpu_ms = {k: round(1000 * (cpu_end[k] - cpu_start[k]) / n, 2) for k in cpu_start}
+    cpu_with_setup = {k: round(1000 * (cpu_end[k] - cpu_start[k]) / n, 2) for k in cpu_start}
+    if not steady:
+        raise SystemExit(f"the run has {n} steps, fewer than --steady-from {args.steady_from}")
+    n_steady = n - steady["steps"]
+    cpu_ms = {k: round(1000 * (cpu_end[k] - steady["cpu"][k]) / n_steady, 2) for k in cpu_start}
     cpu_total = sum(cpu_ms.values())
+    sys_ms = {k: round(1000 * (sys_end[k] - steady["sys"][k]) / n_steady, 2) for k in cpu_start}
     requests = _requests(data_dir / "logs") if args.count_requests else None
     out = {
         "run_id": run.run_id,
@@ -180,12 +200,15 @@ def main() -> None:
         "controller_solver": _stats([s for s in solve if s is not None]),
         "cpu_ms_per_step": cpu_ms,
         "cpu_ms_per_step_total": round(cpu_total, 2),
+        "cpu_ms_per_step_of_which_system": sys_ms,
+        "cpu_counted_from_step": steady["steps"],
+        "cpu_ms_per_step_with_setup": cpu_with_setup,
         "steps_per_s_the_cores_allow": round(1000 * (psutil.cpu_count() or 1) / cpu_total, 1),
         "requests_per_step": None if requests is None else {
             svc: {"total": round(sum(c.values()) / n, 2),
                   **{r: round(v / n, 3) for r, v in c.items()}}
             for svc, c in requests.items()},
-        "memory_rss_mb": {"start": mem_start, "end": mem_end},
+        "memory_rss_mb": {"start": mem_start, "steady_from": steady["mem"], "end": mem_end},
         "cpu_count": psutil.cpu_count(),
         "extrapolated": {
             "year_run_min": round(per_step * STEPS_PER_YEAR / 60, 1),
