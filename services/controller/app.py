@@ -164,9 +164,9 @@ def _router(settings: ControllerSettings) -> APIRouter:
         responses=problem_responses(404, 409),
     )
     def cycles(req: CycleRequest, request: Request,
-               record: Annotated[bool, Query(
-                   description="include the step's record in the answer (false: `record` is "
-                               "null, the answer a tenth of the size)")] = True) -> Response:
+               record: Annotated[bool, Query(description=(
+                   "include the step's record in the answer (false: `record` is null: an S0 "
+                   "step's answer 0.5 kB instead of 5.6)"))] = True) -> Response:
         result: CycleResult = request.app.state.controller.run_cycle(req)
         return json_response(result if record else result.model_copy(update={"record": None}))
 
