@@ -242,3 +242,43 @@ def test_every_operation_declares_its_error_answers_as_problem_details(service: 
                 assert response["content"] == {"application/problem+json": {
                     "schema": {"$ref": "#/components/schemas/ProblemDetails"}}}, (path, code)
     assert "405" in schema["info"]["description"]
+
+
+def test_services_are_served_on_uvloop_and_httptools() -> None:
+    """``uvicorn_command`` leaves loop and HTTP parser on ``auto``: with uvicorn[standard]
+    installed that is uvloop and httptools (issue 13), not asyncio and h11."""
+    import uvicorn.config
+    from uvicorn.protocols.http.auto import AutoHTTPProtocol
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    from services.orchestrator.processes import default_specs, uvicorn_command
+
+    cmd = uvicorn_command(default_specs()[0], "127.0.0.1")
+    assert "--loop" not in cmd and "--http" not in cmd
+    factory = uvicorn.config.Config(app=None).get_loop_factory()
+    assert factory is not None and factory.__module__.startswith("uvloop")
+    assert AutoHTTPProtocol is HttpToolsProtocol
+
+
+def test_a_model_answer_is_the_body_fastapi_would_send() -> None:
+    """``json_response`` (the per-step endpoints) sends what the route's response model would."""
+    from shared.schemas.gateway import Inputs
+    from shared.service import json_response
+
+    app = create_service_app(service="t", settings=ServiceSettings(), description="t")
+    inputs = Inputs(step=3, q_heat_kw=[1.5, 0.0], q_cool_kw=[-2.25, 0.0, 0.0], p_bat_kw=1e-7,
+                    p_chp_kw=0.0)
+
+    @app.get("/framework", response_model=Inputs)
+    def framework() -> Inputs:
+        return inputs
+
+    @app.get("/once", response_model=Inputs)
+    def once() -> object:
+        return json_response(inputs)
+
+    with TestClient(app) as tc:
+        a, b = tc.get("/framework"), tc.get("/once")
+    assert a.status_code == b.status_code == 200
+    assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
+    assert a.content == b.content
