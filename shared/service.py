@@ -82,7 +82,8 @@ def problem_response(
                         headers=dict(headers) if headers else None)
 
 
-def json_response(model: BaseModel, status_code: int = 200) -> Response:
+def json_response(model: BaseModel, status_code: int = 200, *,
+                  headers: Mapping[str, str] | None = None) -> Response:
     """A model as a JSON answer, serialized once by pydantic-core.
 
     For the per-step endpoints (issue 13): FastAPI would validate the returned model against
@@ -91,7 +92,7 @@ def json_response(model: BaseModel, status_code: int = 200) -> Response:
     the one FastAPI would send.
     """
     return Response(model.model_dump_json(), status_code=status_code,
-                    media_type="application/json")
+                    media_type="application/json", headers=headers)
 
 
 def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:

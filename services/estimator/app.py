@@ -37,7 +37,7 @@ from shared.schemas.estimator import (
     PredictRequest,
     TrainRequest,
 )
-from shared.service import create_service_app, problem_responses
+from shared.service import create_service_app, json_response, problem_responses
 
 log = logging.getLogger("resems.estimator")
 
@@ -132,10 +132,9 @@ async def predict(body: PredictRequest, svc: Svc) -> Response:
     # on cached models (and one indexed read for an alias), and the thread hand-off would
     # cost as much again. Serialised once, here, instead of re-validated by FastAPI.
     t0 = time.perf_counter()
-    out = svc.predict(body).model_dump_json()
+    out = svc.predict(body)
     took_ms = (time.perf_counter() - t0) * 1e3
-    return Response(out, media_type="application/json",
-                    headers={"Server-Timing": f"predict;dur={took_ms:.3f}"})
+    return json_response(out, headers={"Server-Timing": f"predict;dur={took_ms:.3f}"})
 
 
 @dataclass
