@@ -17,7 +17,9 @@ from typing import Annotated, Any, Self
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.errors import InvalidInput, validation_summary
 
 NonNeg = Annotated[float, Field(ge=0)]
 Pos = Annotated[float, Field(gt=0)]
@@ -312,12 +314,47 @@ def model_differences(building: Building, model: Building) -> list[str]:
 
 
 DEFAULT_BUILDING_FILE = "building.yaml"
+_YAML_KINDS = {str: "string", int: "number", float: "number", bool: "boolean", list: "list"}
 
 
 def load_building(path: str | Path | None = None) -> Building:
-    """Load and validate a building description (the shipped default when ``path`` is None)."""
+    """Load and validate a building description (the shipped default when ``path`` is None).
+
+    A file that is missing, unreadable, not YAML, not a mapping or not a valid description
+    raises :class:`InvalidInput` (``field="building_file"``) with one line naming the file and
+    the first problem (for pydantic: the first bad field and the count of others), so a
+    command or a service log says what to fix instead of dumping a traceback.
+    """
     if path is None:
+        where = "the shipped building description"
         text = resources.files("shared.data").joinpath(DEFAULT_BUILDING_FILE).read_text()
     else:
-        text = Path(path).read_text()
-    return Building.model_validate(yaml.safe_load(text))
+        where = f"building file {path}"
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise InvalidInput(f"{where}: no such file", field="building_file") from None
+        except IsADirectoryError:
+            raise InvalidInput(f"{where}: is a directory", field="building_file") from None
+        except UnicodeDecodeError:
+            raise InvalidInput(f"{where}: not UTF-8 text", field="building_file") from None
+        except OSError as exc:
+            raise InvalidInput(f"{where}: {exc.strerror or exc}", field="building_file") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or type(exc).__name__
+        raise InvalidInput(f"{where}: not valid YAML ({problem}{at})",
+                           field="building_file") from None
+    if not isinstance(raw, dict):
+        what = ("is empty" if raw is None
+                else f"holds a {_YAML_KINDS.get(type(raw), type(raw).__name__)}")
+        raise InvalidInput(f"{where}: {what}, not a building description (a mapping with "
+                           "site, zones, plant, …)", field="building_file")
+    try:
+        return Building.model_validate(raw)
+    except ValidationError as exc:
+        raise InvalidInput(f"{where}: {validation_summary(exc.errors())}",
+                           field="building_file") from None

@@ -6,6 +6,7 @@ RFC 9457 problem details; ``shared.clients.base`` turns problem details back int
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from enum import StrEnum
 from typing import Any
 
@@ -107,3 +108,18 @@ def error_from_code(code: str, detail: str, **extra: Any) -> EmsError:
         ec = ErrorCode.INTERNAL
     cls = _BY_CODE.get(ec, EmsError)
     return cls(detail, code=ec, **extra)
+
+
+def validation_summary(errors: Sequence[Mapping[str, Any]]) -> str:
+    """One line for a pydantic ``ValidationError.errors()`` list: the first bad field and its
+    message, and how many others there are (``zones[2].c_th_kwh_per_k: Input should be
+    greater than 0 (and 2 more errors)``). For a command's stderr and a service's log, where a
+    multi-line dump of every error hides the first one."""
+    if not errors:
+        return "invalid input"
+    first = errors[0]
+    loc = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in first.get("loc", ()))
+    msg = " ".join(str(first.get("msg", "invalid")).removeprefix("Value error, ").split())
+    line = f"{loc.removeprefix('.')}: {msg}" if loc else msg
+    more = len(errors) - 1
+    return line + (f" (and {more} more error{'s' if more > 1 else ''})" if more else "")
