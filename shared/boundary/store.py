@@ -40,6 +40,7 @@ from shared.errors import Conflict, CorruptArtifact, InvalidInput, NotFound
 DATASETS_DIR = "datasets"
 FILE_MODE = 0o644
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+DATASET_YEARS = weather.DATASET_YEARS   # the years a synthetic data set can be built for
 
 
 class DatasetMeta(BaseModel):
@@ -251,6 +252,15 @@ def clear_cache() -> None:
         _CACHE.clear()
 
 
+def span_years(start_utc: pd.Timestamp | dt.datetime, end_utc: pd.Timestamp | dt.datetime,
+               tz: str) -> range:
+    """The local calendar years (in ``tz``, the building's zone) whose data the span
+    [start_utc, end_utc) reads: what :func:`load_span` loads, and what a command checks
+    against :data:`DATASET_YEARS` before it starts a run."""
+    start, end = pd.Timestamp(start_utc), pd.Timestamp(end_utc)
+    return range(start.tz_convert(tz).year, (end - STEP).tz_convert(tz).year + 1)
+
+
 def load_span(name: str, start_utc: pd.Timestamp, end_utc: pd.Timestamp, data_dir: Path, *,
               building: Building | None = None) -> pd.DataFrame:
     """Rows of data set ``name`` in [start_utc, end_utc), across as many years as needed.
@@ -264,9 +274,8 @@ def load_span(name: str, start_utc: pd.Timestamp, end_utc: pd.Timestamp, data_di
     if not start < end:
         raise InvalidInput(f"empty span: {start} ≥ {end}", field="end_utc")
     tz = building.site.timezone if building else "Europe/Berlin"
-    first = start.tz_convert(tz).year
-    last = (end - STEP).tz_convert(tz).year
-    parts = [load_year(name, y, data_dir, building=building)[0] for y in range(first, last + 1)]
+    parts = [load_year(name, y, data_dir, building=building)[0]
+             for y in span_years(start, end, tz)]
     df = pd.concat(parts) if len(parts) > 1 else parts[0]
     df = df.loc[(df.index >= start) & (df.index < end)]
     expected = pd.date_range(start, end, freq=STEP, inclusive="left")
@@ -277,5 +286,6 @@ def load_span(name: str, start_utc: pd.Timestamp, end_utc: pd.Timestamp, data_di
     return df
 
 
-__all__ = ["DatasetMeta", "clear_cache", "dataset_name", "load_span", "load_year",
-           "parquet_bytes", "server_zones", "write_year", "year_index"]
+__all__ = ["DATASET_YEARS", "DatasetMeta", "clear_cache", "dataset_name", "load_span",
+           "load_year", "parquet_bytes", "server_zones", "span_years", "write_year",
+           "year_index"]

@@ -38,6 +38,9 @@ WINDOW_HALF_DAYS = 10
 K_NEIGHBOURS = round(math.sqrt(2 * WINDOW_HALF_DAYS + 1))  # R&L: k ≈ √n
 CHAIN_EPOCH_YEAR = 2000
 MAX_YEAR = 2100
+DATASET_YEARS = range(CHAIN_EPOCH_YEAR + 1, MAX_YEAR)
+"""The years a synthetic data set has: the chain needs the day before 1 January and the day
+after 31 December (:func:`day_chain`)."""
 STEER_DAYS = 7         # length of the running anomaly [days]
 STEER_GAIN = 2.0       # how strongly the query leans against it [-]
 MEZ_OFFSET = pd.Timedelta(hours=1)  # MEZ = UTC+1
@@ -147,8 +150,8 @@ def _chain_until(seed: int, last_year: int) -> tuple[tuple[int, ...], ...]:
 
 def day_chain(year: int, seed: int) -> np.ndarray:
     """Reference days for 31 Dec of ``year``−1, every date of ``year``, and 1 Jan of ``year``+1."""
-    if not CHAIN_EPOCH_YEAR < year < MAX_YEAR:
-        raise InvalidInput(f"year must be in {CHAIN_EPOCH_YEAR + 1}..{MAX_YEAR - 1}, got {year}",
+    if year not in DATASET_YEARS:
+        raise InvalidInput(f"year must be in {DATASET_YEARS[0]}..{DATASET_YEARS[-1]}, got {year}",
                            field="year")
     if seed < 0:
         raise InvalidInput(f"seed must be ≥ 0, got {seed}", field="seed")
