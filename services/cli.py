@@ -6,11 +6,19 @@ import sys
 
 import typer
 
-app = typer.Typer(help="resEMS: residual-augmented MPC for buildings, as REST services.",
-                  no_args_is_help=True)
+from shared.cli_input import OneLineErrors
 
 
-def _register() -> None:
+def make_app() -> typer.Typer:
+    """The ``ems`` app with every area's commands; a usage error anywhere in it is one line
+    on stderr and exit code 2 (:class:`shared.cli_input.OneLineErrors`)."""
+    app = typer.Typer(cls=OneLineErrors, no_args_is_help=True,
+                      help="resEMS: residual-augmented MPC for buildings, as REST services.")
+    _register(app)
+    return app
+
+
+def _register(app: typer.Typer) -> None:
     # Imported lazily so `ems --help` stays fast; a broken area is reported on stderr and
     # does not hide the others.
     try:
@@ -33,8 +41,7 @@ def _register() -> None:
 
 
 def main() -> None:
-    _register()
-    app()
+    make_app()()
 
 
 if __name__ == "__main__":
