@@ -12,7 +12,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
-from datetime import datetime, timedelta
+from datetime import date, datetime, timedelta
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -42,6 +42,19 @@ if TYPE_CHECKING:
     from services.orchestrator.scenarios import RunSpec
     from services.orchestrator.study import StudyOutcome
 from shared.building import Building
+from shared.cli_input import (
+    EXIT_USAGE,
+    MAX_RUN_ID,
+    SEED_MAX,
+    building_checked,
+    data_dir_checked,
+    data_dir_of,
+    day_of,
+    error_line,
+    run_id_checked,
+    settings_or_usage_error,
+    usage_error,
+)
 from shared.errors import EmsError
 
 console = Console()
@@ -54,7 +67,6 @@ DatasetOptionFlags = Annotated[
     list[str] | None,
     typer.Option("--option", help="data-set option (as `ems data build`, off by default; "
                                   "the run uses the data set its name gives): " + OPTION_HELP)]
-MAX_RUN_ID = 64   # the run-id pattern of the datastore and the controller
 
 
 class Executor(StrEnum):
@@ -100,7 +112,11 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
     # SIGTERM (`kill`, a supervisor) unwinds like Ctrl-C, so a stack started here is stopped
     # and the run can be resumed; the default handler would leave the services orphaned.
     signal.signal(signal.SIGTERM, _interrupt)
-    stack = connect_or_start(settings)
+    try:
+        stack = connect_or_start(settings)
+    except EmsError as exc:   # a stack that is not all there, a port taken, a service dead
+        error_line(exc.detail)
+        raise typer.Exit(EXIT_USAGE) from None
     if stack.started:
         console.print("started the services for this command (`ems up` keeps them running)")
     try:
@@ -214,9 +230,56 @@ def step_progress(tz: str) -> Iterator[ProgressFn]:
         yield RunProgress(bar, tz=tz)
 
 
-def _settings(data_dir: Path | None) -> OrchestratorSettings:
-    s = OrchestratorSettings()
-    return s.model_copy(update={"data_dir": data_dir}) if data_dir is not None else s
+def _settings(data_dir: Path | None, *, write: bool = True,
+              hint: str = "--data-dir") -> OrchestratorSettings:
+    """The ``EMS_*`` settings with ``--data-dir``, checked: a bad variable, or a data directory
+    that is a file or cannot be written, is a usage error before any service starts."""
+    s = settings_or_usage_error(OrchestratorSettings)
+    checked = data_dir_of(data_dir, s, write=write, hint=hint)
+    return s.model_copy(update={"data_dir": checked}) if data_dir is not None else s
+
+
+def new_run(scenario: str, year: int, building: Building, dataset: str, *, seed: int,
+            quick: bool = False, days: int | None = None, start: date | None = None,
+            warmup_days: float = 7.0) -> tuple[RunSpec, RunOptions]:
+    """The spec and options of a new ``ems run``, or a usage error: a first day outside the
+    run's year, or a period whose data (warm-up and forecast horizon included) lie outside
+    the years a data set has.
+
+    The run id's tag says the period: ``full`` (the year), ``quick`` (the quick study's), or
+    the first day with its year and the days (``20230601-30d``), so two runs of one year from
+    different days, or of different years from the same day, never share an id.
+    """
+    from services.orchestrator.runner import RunOptions
+    from services.orchestrator.scenarios import Period, RunSpec, quick_period, year_period
+    from shared.boundary.store import DATASET_YEARS, span_years
+
+    tz = ZoneInfo(building.site.timezone)
+    if quick and (days is not None or start is not None):
+        raise usage_error("--quick is the quick study's period: leave --start and --days out",
+                          "--quick")
+    if start is not None and start.year != year:
+        raise usage_error(f"{start} is not in {year}: a run's first evaluated day lies in its "
+                          "year (--year)", "--start")
+    if quick:
+        period, tag = quick_period(year, building), "quick"
+    elif days is not None or start is not None:
+        first = datetime.combine(start or date(year, 1, 1), datetime.min.time(), tzinfo=tz)
+        n_days = days if days is not None else 365
+        period = Period(first, first + timedelta(days=n_days), warmup_days, building.ocp.ts_s)
+        tag = f"{first:%Y%m%d}-{n_days}d"
+    else:
+        period, tag = year_period(year, building), "full"   # the study's: 7 days of warm-up
+    horizon = timedelta(seconds=building.ocp.horizon_steps * building.ocp.ts_s)
+    needed = span_years(period.sim_start_utc, period.end_local + horizon, building.site.timezone)
+    if needed[0] not in DATASET_YEARS or needed[-1] not in DATASET_YEARS:
+        raise usage_error(f"a run in {year} reads the data sets of {needed[0]}–{needed[-1]} "
+                          "(its warm-up and forecast horizon included); they exist for "
+                          f"{DATASET_YEARS[0]}–{DATASET_YEARS[-1]}", "--year")
+    spec = RunSpec(scenario, year, period, dataset)
+    options = RunOptions(seed=seed, tag=tag)
+    check_run_ids([options.run_id(spec)])
+    return spec, options
 
 
 def run(
@@ -224,63 +287,49 @@ def run(
         help="S0 … S5; SO, SOc: ε̃ from the twin's residual oracle (SOc: comfort only); "
              "S0i, S1i: S0, S1 with the controller model identified from the S0 run of "
              "year − 1 (which must exist, same period options)")] = "S0",
-    year: Annotated[int, typer.Option(help="evaluation year")] = 2023,
+    year: Annotated[int, typer.Option(help="evaluation year (the data sets' years less one "
+                                           "at each end: 2002–2098)")] = 2023,
     days: Annotated[int | None, typer.Option(min=1, max=366,
                                              help="only N days (from --start)")] = None,
-    start: Annotated[str | None, typer.Option(help="first evaluated day, YYYY-MM-DD (local); "
-                                                   "default 1 January")] = None,
+    start: Annotated[str | None, typer.Option(help="first evaluated day, YYYY-MM-DD (local), "
+                                                   "in --year; default 1 January")] = None,
     warmup_days: Annotated[float, typer.Option(min=0, max=30, help="warm-up days")] = 7.0,
     quick: Annotated[bool, typer.Option(help="the quick study's short period")] = False,
     resume: Annotated[str | None, typer.Option(help="continue this run id")] = None,
-    seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX,
+                                      help="seed of the data set, noise and training")] = 42,
     option: DatasetOptionFlags = None,
     data_dir: DataDir = None,
 ) -> None:
-    """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN)."""
+    """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN).
+
+    A run over part of a year has an id with its first day, e.g.
+    S0-2023-20230601-30d-synthetic-seed42; every bad argument is refused before a service
+    starts.
+    """
     from services.orchestrator.runner import RunDriver, StackClients
-    from services.orchestrator.scenarios import (
-        Period,
-        RunSpec,
-        quick_period,
-        year_period,
-    )
     from services.orchestrator.scenarios import scenario as scenario_of
-    from shared.building import load_building
 
     try:
         scenario_of(scenario)
-        first_day = datetime.fromisoformat(start) if start else None
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+        raise usage_error(str(exc), "--scenario") from None
+    first_day = day_of(start, "--start") if start is not None else None
+    if resume is not None:
+        if option:
+            raise usage_error("a resumed run keeps its data set: leave --option out", "--option")
+        run_id_checked(resume, "--resume")
     settings = _settings(data_dir)
-    building = load_building(settings.building_file)
-    if resume is not None and option:
-        raise typer.BadParameter("a resumed run keeps its data set: leave --option out",
-                                 param_hint="--option")
+    building = building_checked(settings.building_file)
     dataset = dataset_of(seed, option, building)
+    if resume is None:
+        spec, options = new_run(scenario, year, building, dataset, seed=seed, quick=quick,
+                                days=days, start=first_day, warmup_days=warmup_days)
     with connected(settings) as live:
         clients = StackClients.from_settings(live)
         try:
             if resume is not None:
                 spec, options = _spec_of_run(clients, resume, building)
-            else:
-                tz = ZoneInfo(building.site.timezone)
-                if quick:
-                    period, tag = quick_period(year, building), "quick"
-                elif days is not None or start is not None:
-                    first = (first_day.replace(tzinfo=tz) if first_day
-                             else datetime(year, 1, 1, tzinfo=tz))
-                    n_days = days if days is not None else 365
-                    period = Period(first, first + timedelta(days=n_days), warmup_days,
-                                    building.ocp.ts_s)
-                    tag = f"{first:%m%d}-{n_days}d"
-                else:
-                    period, tag = year_period(year, building), "full"
-                from services.orchestrator.runner import RunOptions
-
-                spec = RunSpec(scenario, year, period, dataset)
-                options = RunOptions(seed=seed, tag=tag)
-                check_run_ids([options.run_id(spec)])
             with step_progress(building.site.timezone) as progress:
                 driver = RunDriver(clients, building, settings.data_dir, options=options,
                                    progress=progress)
@@ -292,8 +341,8 @@ def run(
             err_console.print("interrupted: continue with `ems run --resume RUN`")
             raise typer.Exit(130) from None
         except EmsError as exc:
-            err_console.print(f"[red]error:[/red] {exc.detail}")
-            raise typer.Exit(2) from None
+            error_line(exc.detail)
+            raise typer.Exit(EXIT_USAGE) from None
         finally:
             clients.close()
 
@@ -324,7 +373,8 @@ def study(
     workers: Annotated[int, typer.Option(
         min=1, max=16, help="runs in parallel (a run's steps are sequential and keep about one "
                             "core busy; 5 kept two cores busy here)")] = 5,
-    seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX,
+                                      help="seed of the data set, noise and training")] = 42,
     seeds: Annotated[str | None, typer.Option(
         help="repeat the study over these seeds (comma-separated, e.g. 42,43,44; replaces "
              "--seed): one report per seed and one with the mean, 95 % confidence interval "
@@ -358,10 +408,11 @@ def study(
     from services.orchestrator.runner import RunDriver, RunOptions, StackClients
     from services.orchestrator.scenarios import study_runs
     from services.orchestrator.study import run_all, write_report, write_seed_reports
-    from shared.building import load_building
 
     settings = _settings(data_dir)
-    building = load_building(settings.building_file)
+    if out is not None:
+        data_dir_checked(out, "--out")
+    building = building_checked(settings.building_file)
     seed_list = parse_seeds(seeds) if seeds is not None else [seed]
     datasets = {s: dataset_of(s, option, building) for s in seed_list}
     dataset = datasets[seed_list[0]]
@@ -428,8 +479,8 @@ def study(
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
             raise typer.Exit(130) from None
         except EmsError as exc:
-            err_console.print(f"[red]error:[/red] {exc.detail}")
-            raise typer.Exit(2) from None
+            error_line(exc.detail)
+            raise typer.Exit(EXIT_USAGE) from None
         finally:
             for c in made:
                 c.close()
@@ -500,13 +551,14 @@ def compare(
 
     if run_b is None and data_dir_b is None:
         raise typer.BadParameter("give a second run id or --data-dir-b")
-    settings_a = _settings(data_dir)
-    settings_b = _settings(data_dir_b) if data_dir_b is not None else settings_a
+    settings_a = _settings(data_dir, write=False)
+    settings_b = (_settings(data_dir_b, write=False, hint="--data-dir-b")
+                  if data_dir_b is not None else settings_a)
     try:
         result = compare_stored_runs(run_a, run_b or run_a, settings_a, settings_b)
     except EmsError as exc:
-        err_console.print(f"[red]error:[/red] {exc.detail}")
-        raise typer.Exit(2) from None
+        error_line(exc.detail)
+        raise typer.Exit(EXIT_USAGE) from None
     if as_json:
         typer.echo(json.dumps(result.to_json(), indent=2, default=str))
         raise typer.Exit(0 if result.identical else 1)

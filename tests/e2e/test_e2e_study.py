@@ -151,7 +151,7 @@ def test_killed_orchestrator_resumes(stack: ServiceHandles, clients: StackClient
            "--start", "2023-01-31", "--days", "2", "--warmup-days", "0.5",
            "--data-dir", str(settings.data_dir)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    run_id = "S0-2023-0131-2d-" + DATASET
+    run_id = "S0-2023-20230131-2d-" + DATASET   # a partial run: its first day in the id
     deadline = time.monotonic() + 180
     last = None
     while time.monotonic() < deadline:
