@@ -20,6 +20,13 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from shared.cli_input import (
+    data_dir_checked,
+    data_dir_of,
+    dataset_year_checked,
+    error_line,
+    settings_or_usage_error,
+)
 from shared.errors import EmsError, InvalidInput
 
 if TYPE_CHECKING:
@@ -34,7 +41,7 @@ app = typer.Typer(help="Tools on the building description.", no_args_is_help=Tru
 
 
 def _fail(exc: EmsError) -> typer.Exit:
-    Console(stderr=True).print(f"[red]error:[/red] {exc.detail}", highlight=False)
+    error_line(exc.detail)
     return typer.Exit(EXIT_ERROR)
 
 
@@ -144,11 +151,15 @@ def design_loads(
     from shared.settings import ServiceSettings
     from shared.version import code_version
 
-    settings = ServiceSettings()
-    root = data_dir or settings.data_dir
+    settings = settings_or_usage_error(ServiceSettings)
+    root = data_dir_of(data_dir, settings)
     src = building_file or settings.building_file
+    if write is not None:
+        data_dir_checked(write.parent, "--write")
     try:
         year_list = parse_years(years, list(ctx.args))
+        for year in year_list:
+            dataset_year_checked(year, "--years")
         building = load_building(src)
         status = Console(stderr=True).status(f"loading {dataset} {year_list} …")
         with status:

@@ -16,6 +16,15 @@ from rich.table import Table
 
 from services.orchestrator.processes import SERVICE_ORDER, UI_SERVICE
 from services.orchestrator.settings import OrchestratorSettings
+from shared.cli_input import (
+    building_checked,
+    data_dir_checked,
+    data_dir_of,
+    error_line,
+    run_id_checked,
+    settings_or_usage_error,
+    usage_error,
+)
 from shared.errors import EmsError
 from shared.settings import DEFAULT_PORTS
 
@@ -26,7 +35,7 @@ def _out() -> Console:
 
 
 def _err() -> Console:
-    return Console(stderr=True)
+    return Console(stderr=True, soft_wrap=True)
 
 
 EXIT_NOT_READY = 1
@@ -39,39 +48,89 @@ DataDir = Annotated[
 ]
 
 
-def _settings(data_dir: Path | None = None, **overrides: object) -> OrchestratorSettings:
-    base = OrchestratorSettings()
+# the options of these commands that set a settings field: a bad value names the option
+_OPTION_OF = {"database_url": "--database-url", "host": "--host",
+              "ready_timeout_s": "--timeout", "stop_timeout_s": "--timeout"}
+
+
+def _settings(data_dir: Path | None = None, *, write: bool = False,
+              **overrides: object) -> OrchestratorSettings:
+    """The ``EMS_*`` settings with the command's options, checked before anything starts: a
+    bad variable or option, or a data directory that is a file (or, ``write``, cannot be
+    written), is a one-line usage error."""
     changes = {k: v for k, v in overrides.items() if v is not None}
-    if data_dir is not None:
-        changes["data_dir"] = data_dir
-    return base.model_copy(update=changes) if changes else base
+    base = settings_or_usage_error(OrchestratorSettings, _OPTION_OF, **changes)
+    checked = data_dir_of(data_dir, base, write=write)
+    return base.model_copy(update={"data_dir": checked}) if data_dir is not None else base
 
 
 def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
-    _err().print(f"[red]error:[/red] {exc.detail}", highlight=False)
+    error_line(exc.detail)
     return typer.Exit(code)
+
+
+def _database_url_checked(url: str | None) -> None:
+    """A URL SQLAlchemy can open (a known dialect and driver), or a usage error; the URL is
+    not repeated in the message (it may hold a password)."""
+    if url is None:
+        return
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise usage_error("not an SQLAlchemy URL (e.g. postgresql+psycopg://user@host/db, "
+                          "sqlite:///path)", "--database-url / EMS_DATABASE_URL") from None
+    try:
+        parsed.get_dialect()
+    except NoSuchModuleError:
+        raise usage_error(f"no SQLAlchemy dialect {parsed.drivername!r}",
+                          "--database-url / EMS_DATABASE_URL") from None
+
+
+_SERVICE_SETTINGS = {
+    "datastore": "services.datastore.settings:DatastoreSettings",
+    "estimator": "services.estimator.settings:EstimatorSettings",
+    "twin": "services.twin.settings:TwinSettings",
+    "controller": "services.controller.settings:ControllerSettings",
+    UI_SERVICE: "services.ui.settings:UiSettings",
+    "gateway": "services.gateway.settings:GatewaySettings",
+}
+"""What ``ems serve`` runs: each service's settings class (``EMS_*`` of its own)."""
 
 
 def serve(
     service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}, {UI_SERVICE}, gateway")],
     host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
-    port: Annotated[int | None, typer.Option(help="port (default: the service's)")] = None,
+    port: Annotated[int | None, typer.Option(min=1, max=65_535,
+                                             help="port (default: the service's)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
     access_log: Annotated[bool, typer.Option(help="log every request")] = False,
 ) -> None:
     """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``)."""
+    import importlib
+
     import uvicorn
+    from uvicorn.config import LOG_LEVELS
 
     from services.orchestrator.processes import ServiceSpec
 
+    if log_level not in LOG_LEVELS:
+        raise usage_error(f"{log_level!r} is not one of {', '.join(LOG_LEVELS)}", "--log-level")
+    if service not in _SERVICE_SETTINGS:
+        raise usage_error(f"unknown service {service!r}; known: {', '.join(_SERVICE_SETTINGS)}",
+                          "SERVICE")
+    # the service's settings, data directory and building description are checked here: a
+    # bad one is one line now, not a traceback from the app factory inside uvicorn
+    module, name = _SERVICE_SETTINGS[service].split(":")
+    settings = settings_or_usage_error(getattr(importlib.import_module(module), name))
+    data_dir_checked(settings.data_dir, "EMS_DATA_DIR")
+    building_checked(settings.building_file)
     if service == "gateway":    # not part of `ems up`: it runs at a site, beside a building
         from services.gateway.serve import serve_gateway
 
-        raise typer.Exit(serve_gateway(host, port, log_level, access_log))
-    if service not in (*SERVICE_ORDER, UI_SERVICE):
-        _err().print(f"[red]error:[/red] unknown service {service!r}; "
-                          f"known: {', '.join((*SERVICE_ORDER, UI_SERVICE))}")
-        raise typer.Exit(EXIT_ERROR)
+        raise typer.Exit(serve_gateway(host, port, log_level, access_log, settings=settings))
     spec = ServiceSpec.default(service, port)
     uvicorn.run(spec.app, factory=True, host=host, port=spec.port, log_level=log_level,
                 access_log=access_log)
@@ -88,8 +147,10 @@ def up(
     """Start every service on loopback under a supervisor that keeps them running."""
     from services.orchestrator.processes import start_services
 
-    settings = _settings(data_dir, database_url=database_url, host=host,
+    settings = _settings(data_dir, write=True, database_url=database_url, host=host,
                          ready_timeout_s=timeout)
+    _database_url_checked(settings.database_url)
+    building_checked(settings.building_file)   # every service loads it: refused here, once
     with _out().status("starting " + ", ".join(SERVICE_ORDER) + " …"):
         try:
             handles = start_services(settings)
@@ -216,7 +277,10 @@ def env(data_dir: DataDir = None) -> None:
     from services.orchestrator.processes import load_handles
 
     settings = _settings(data_dir)
-    handles = load_handles(settings.data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+    except EmsError as exc:
+        raise _fail(exc) from None
     if handles is None:
         _err().print(f"no services started from {settings.data_dir.resolve()}")
         raise typer.Exit(EXIT_NOT_RUNNING)
@@ -244,22 +308,27 @@ def report(
     from services.orchestrator.datastore_io import read_study_inputs
     from services.orchestrator.processes import load_handles
     from services.orchestrator.report import write_study_report
-    from shared.building import load_building
     from shared.clients.datastore import DatastoreClient
 
     if source not in ("prediction", "residual"):
-        _err().print("[red]error:[/red] --source is prediction or residual")
-        raise typer.Exit(EXIT_ERROR)
-    settings = _settings(data_dir)
+        raise usage_error(f"{source!r} is not prediction or residual", "--source")
+    for run_id in runs:
+        run_id_checked(run_id, "RUNS")
+    settings = _settings(data_dir, write=out is None)
+    if out is not None:
+        data_dir_checked(out, "--out")
+    building = building_checked(settings.building_file)
     token = settings.api_token
     url = datastore_url
     if url is None:
-        handles = load_handles(settings.data_dir)
+        try:
+            handles = load_handles(settings.data_dir)
+        except EmsError as exc:
+            raise _fail(exc) from None
         if handles is not None and "datastore" in handles.services:
             url, token = handles.url("datastore"), token or handles.api_token
         else:
             url = settings.datastore_url
-    building = load_building(settings.building_file)
     out_dir = out or settings.data_dir / "reports" / "-".join(runs)[:120]
     client = DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s)
     try:
@@ -301,6 +370,7 @@ def backup(
     from services.orchestrator.processes import load_handles
 
     settings = _settings(data_dir)
+    data_dir_checked(dest, "DEST")
     try:
         handles = load_handles(settings.data_dir)
         locs = StoreLocations.of(settings.data_dir, datastore_url=(
@@ -322,12 +392,14 @@ def restore(
     from services.orchestrator.backup import restore as do_restore
     from services.orchestrator.processes import load_handles
 
-    settings = _settings(data_dir)
+    if not src.is_dir():
+        raise usage_error(f"{src} is not a directory `ems backup` wrote", "SRC")
+    settings = _settings(data_dir, write=True)
     try:
         handles = load_handles(settings.data_dir)
         if handles is not None and any(p.alive() for p in handles.services.values()):
-            _err().print(f"[red]error:[/red] services are running on {settings.data_dir.resolve()}"
-                         ": `ems down` first", highlight=False)
+            error_line(f"services are running on {settings.data_dir.resolve()}: "
+                       "`ems down` first")
             raise typer.Exit(EXIT_ERROR)
         locs = StoreLocations.of(settings.data_dir, datastore_url=settings.database_url)
         with _out().status(f"restoring from {src} …"):

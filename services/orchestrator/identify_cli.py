@@ -25,6 +25,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from services.orchestrator.settings import OrchestratorSettings
+from shared.cli_input import data_dir_of, error_line, run_id_checked, settings_or_usage_error
 from shared.errors import EmsError, InvalidInput
 
 if TYPE_CHECKING:
@@ -53,12 +54,14 @@ BuildingFile = Annotated[Path | None, typer.Option(
 
 
 def _settings(data_dir: Path | None) -> OrchestratorSettings:
-    s = OrchestratorSettings()
-    return s.model_copy(update={"data_dir": data_dir}) if data_dir is not None else s
+    """The ``EMS_*`` settings and the data directory, checked (one-line usage errors)."""
+    s = settings_or_usage_error(OrchestratorSettings)
+    checked = data_dir_of(data_dir, s)
+    return s.model_copy(update={"data_dir": checked}) if data_dir is not None else s
 
 
 def _fail(exc: EmsError) -> typer.Exit:
-    Console(stderr=True).print(f"[red]error:[/red] {exc.detail}", highlight=False)
+    error_line(exc.detail)
     return typer.Exit(EXIT_ERROR)
 
 
@@ -186,6 +189,8 @@ def identify(
         raise typer.BadParameter("give one of --run RUN or --csv FILE")
     if train is None or validate is None:
         raise typer.BadParameter("give --train START..END and --validate START..END")
+    if run is not None:
+        run_id_checked(run, "--run")
     settings = _settings(data_dir)
     try:
         building = load_building(building_file or settings.building_file)
@@ -245,6 +250,7 @@ def export_csv(
     from shared.building import load_building
     from shared.identify import write_csv
 
+    run_id_checked(run, "RUN")
     settings = _settings(data_dir)
     try:
         building = load_building(building_file or settings.building_file)

@@ -14,9 +14,24 @@ from rich.table import Table
 from shared.boundary import importer
 from shared.boundary import options as options_mod
 from shared.boundary.options import OPTION_HELP, DatasetOptions
-from shared.boundary.store import DatasetMeta, dataset_name, load_year, server_zones
+from shared.boundary.store import (
+    DATASET_YEARS,
+    DatasetMeta,
+    dataset_name,
+    load_year,
+    server_zones,
+)
 from shared.boundary.weather import reference_monthly_means_degc
-from shared.building import Building, load_building
+from shared.building import Building
+from shared.cli_input import (
+    EXIT_USAGE,
+    SEED_MAX,
+    building_checked,
+    data_dir_of,
+    dataset_year_checked,
+    error_line,
+    settings_or_usage_error,
+)
 from shared.errors import EmsError
 from shared.settings import ServiceSettings
 
@@ -27,14 +42,18 @@ DataDir = typer.Option(None, "--data-dir", help="default: EMS_DATA_DIR (ServiceS
 STEP_H = 0.5
 
 
-def _settings_dirs(data_dir: Path | None) -> tuple[Path, Path | None]:
-    settings = ServiceSettings()
-    return (data_dir or settings.data_dir), settings.building_file
+def _root_and_building(data_dir: Path | None, *, write: bool) -> tuple[Path, Building]:
+    """The data directory and the building description, checked before any work: a bad
+    ``EMS_*`` variable, a data directory that is a file (or, ``write``, cannot be written) or
+    a bad building file is a one-line usage error."""
+    settings = settings_or_usage_error(ServiceSettings)
+    root = data_dir_of(data_dir, settings, write=write)
+    return root, building_checked(settings.building_file)
 
 
 def _fail(exc: EmsError) -> None:
-    console.print(f"[red]error ({exc.code}):[/red] {exc.detail}")
-    raise typer.Exit(code=2)
+    error_line(f"({exc.code}) {exc.detail}")
+    raise typer.Exit(code=EXIT_USAGE)
 
 
 def parse_option_flags(texts: list[str] | None, building: Building) -> DatasetOptions:
@@ -50,8 +69,10 @@ OptionFlags = typer.Option(None, "--option", help=OPTION_HELP)
 
 
 @app.command()
-def build(year: int = typer.Option(..., "--year", help="local calendar year"),
-          seed: int = typer.Option(42, "--seed", help="random seed of the data set"),
+def build(year: int = typer.Option(..., "--year", help="local calendar year "
+                                     f"({DATASET_YEARS[0]}–{DATASET_YEARS[-1]})"),
+          seed: int = typer.Option(42, "--seed", min=0, max=SEED_MAX,
+                                   help="random seed of the data set"),
           option: list[str] | None = OptionFlags,
           data_dir: Path | None = DataDir) -> None:
     """Build (or load, if present) the synthetic data set of SEED for YEAR and summarise it.
@@ -63,8 +84,8 @@ def build(year: int = typer.Option(..., "--year", help="local calendar year"),
     Each set of options has its own data-set name, e.g. synthetic-seed42.lg3.sr1x15-2022-09,
     which is all the other services need (see the README's "Boundary data sets").
     """
-    root, building_file = _settings_dirs(data_dir)
-    building = load_building(building_file)
+    dataset_year_checked(year, "--year")
+    root, building = _root_and_building(data_dir, write=True)
     opts = parse_option_flags(option, building)
     try:
         name = dataset_name(seed, opts)
@@ -87,8 +108,7 @@ def import_(file: Path = typer.Argument(..., exists=True, dir_okay=False,  # noq
             name: str = typer.Option(..., "--name"), year: int = typer.Option(..., "--year"),
             data_dir: Path | None = DataDir) -> None:
     """Import measurements as year YEAR of data set NAME."""
-    root, building_file = _settings_dirs(data_dir)
-    building = load_building(building_file)
+    root, building = _root_and_building(data_dir, write=True)
     try:
         meta = importer.import_csv(file, name, year, root, building)
     except EmsError as exc:
@@ -106,8 +126,7 @@ import_.__doc__ = (import_.__doc__ or "") + "\n\n" + (importer.__doc__ or "").re
 def show(name: str = typer.Argument(...), year: int = typer.Argument(...),
          data_dir: Path | None = DataDir) -> None:
     """Summarise year YEAR of data set NAME (monthly means, load, PV yield)."""
-    root, building_file = _settings_dirs(data_dir)
-    building = load_building(building_file)
+    root, building = _root_and_building(data_dir, write=False)
     try:
         df, meta = load_year(name, year, root, building=building, build_missing=False)
     except EmsError as exc:

@@ -13,6 +13,16 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from services.gateway.vbuilding.config import DEFAULT_SPEED, VBuildingSettings
+from shared.cli_input import (
+    EXIT_USAGE,
+    building_checked,
+    data_dir_of,
+    dataset_year_checked,
+    error_line,
+    settings_or_usage_error,
+    usage_error,
+)
+from shared.errors import EmsError
 
 if TYPE_CHECKING:
     from services.twin.engine import EngineFactory
@@ -98,6 +108,12 @@ async def serve(vb: object, control_port: int | None, host: str = "127.0.0.1") -
             await web_task
 
 
+_OPTION_OF = {"vbuilding_port": "--port", "vbuilding_control_port": "--control-port",
+              "vbuilding_mapping_file": "--mapping", "vbuilding_dataset": "--dataset",
+              "vbuilding_year": "--year", "vbuilding_engine": "--engine",
+              "vbuilding_start_utc": "--start"}
+
+
 def vbuilding(
     protocol: Annotated[str, typer.Option(help="modbus | opcua")] = "modbus",
     speed: Annotated[float, typer.Option(
@@ -125,28 +141,31 @@ def vbuilding(
     from services.gateway.vbuilding.runner import VirtualBuilding
 
     if protocol not in ("modbus", "opcua"):
-        typer.echo(f"error: --protocol is modbus or opcua, not {protocol!r}", err=True)
-        raise typer.Exit(2)
+        raise usage_error(f"{protocol!r} is not modbus or opcua", "--protocol")
+    if not speed > 0:
+        raise usage_error(f"{speed:g} is not a speed: simulated seconds per wall second > 0",
+                          "--speed")
     updates: dict[str, object] = {"vbuilding_protocol": protocol}
     for key, value in (("vbuilding_port", port), ("vbuilding_control_port", control_port),
                        ("vbuilding_mapping_file", mapping), ("vbuilding_dataset", dataset),
-                       ("vbuilding_year", year), ("vbuilding_engine", engine),
-                       ("data_dir", data_dir)):
+                       ("vbuilding_year", year), ("vbuilding_engine", engine)):
         if value is not None:
             updates[key] = value
     if start is not None:
         try:
             updates["vbuilding_start_utc"] = datetime.fromisoformat(start.replace("Z", "+00:00"))
         except ValueError:
-            typer.echo(f"error: --start {start!r} is not ISO 8601", err=True)
-            raise typer.Exit(2) from None
+            raise usage_error(f"{start!r} is not ISO 8601", "--start") from None
+    # settings, data directory, year and building are checked before the plant loads
+    settings = settings_or_usage_error(VBuildingSettings, _OPTION_OF, **updates)
+    settings = settings.model_copy(update={"data_dir": data_dir_of(data_dir, settings)})
+    dataset_year_checked(settings.vbuilding_year, "--year")
+    building_checked(settings.building_file)
     try:
-        settings = VBuildingSettings().model_copy(update=updates)
-        settings = VBuildingSettings.model_validate(settings.model_dump())
         vb = build(settings, speed=speed, mapping_out=mapping_out)
-    except (ValueError, OSError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    except (ValueError, OSError, EmsError) as exc:
+        error_line(str(exc))
+        raise typer.Exit(EXIT_USAGE) from None
     assert isinstance(vb, VirtualBuilding)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
 

@@ -36,6 +36,18 @@ from zoneinfo import ZoneInfo
 
 import typer
 
+from shared.cli_input import (
+    EXIT_USAGE,
+    building_checked,
+    data_dir_of,
+    dataset_year_checked,
+    day_of,
+    error_line,
+    settings_or_usage_error,
+    usage_error,
+)
+from shared.errors import EmsError
+
 LEAD_S = 30.0           # wall seconds between starting the processes and step 0
 OFFSET_FRACTION = 0.3   # a cycle runs this far into its step (the field is read meanwhile)
 
@@ -168,16 +180,34 @@ def building_demo(
 ) -> None:
     """Run a building on an accelerated clock: the virtual building (twin FMU behind Modbus TCP
     or OPC UA), the gateway and the controller's wall-clock scheduler; print a summary."""
-    if protocol not in ("modbus", "opcua"):
-        typer.echo(f"error: --protocol is modbus or opcua, not {protocol!r}", err=True)
-        raise typer.Exit(2)
+    _check_demo_input(protocol, speed, start, hours, data_dir)
     try:
         summary = run_demo(protocol=protocol, hours=hours, speed=speed, day=start,
                            dataset=dataset, compare=compare, data_dir=data_dir, lead_s=lead)
-    except RuntimeError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    except (RuntimeError, EmsError) as exc:
+        error_line(str(exc))
+        raise typer.Exit(EXIT_USAGE) from None
     typer.echo(json.dumps(asdict(summary), indent=2))
+
+
+def _check_demo_input(protocol: str, speed: float, day: str, hours: float,
+                      data_dir: Path | None) -> None:
+    """What ``ems building-demo`` refuses before it starts a process: one-line usage
+    errors for the protocol, the speed, the first day and its years, the data directory,
+    the ``EMS_*`` settings and the building description."""
+    from shared.settings import ServiceSettings
+
+    if protocol not in ("modbus", "opcua"):
+        raise usage_error(f"{protocol!r} is not modbus or opcua", "--protocol")
+    if not speed > 0:
+        raise usage_error(f"{speed:g} is not a speed: simulated seconds per wall second > 0",
+                          "--speed")
+    first = day_of(day, "--start")
+    dataset_year_checked(first.year, "--start")
+    dataset_year_checked((first + timedelta(hours=hours)).year, "--hours")
+    settings = settings_or_usage_error(ServiceSettings)
+    data_dir_of(data_dir, settings)
+    building_checked(settings.building_file)
 
 
 def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: str,
