@@ -341,7 +341,9 @@ def load_building(path: str | Path | None = None) -> Building:
         except OSError as exc:
             raise InvalidInput(f"{where}: {exc.strerror or exc}", field="building_file") from None
     try:
-        raw = yaml.safe_load(text)
+        # libyaml's safe loader where PyYAML has it: the same objects, a tenth of the time
+        # (the pure-Python parse was most of a command's time before it refuses its input)
+        raw = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
