@@ -8,9 +8,14 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import re
 import secrets
+import sys
+import tempfile
 from collections.abc import Awaitable, Callable, Mapping
 from contextlib import AbstractAsyncContextManager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -108,6 +113,50 @@ def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
     return out
 
 
+def server_path_labels(settings: ServiceSettings) -> list[tuple[str, str]]:
+    """Directories of this server an error message may name, each with the label an answer
+    shows instead, most specific first: the data directory, the installed code, Python's,
+    the home, temporary and working directories."""
+    try:
+        cwd = os.getcwd()
+    except OSError:         # the working directory was removed
+        cwd = "/"
+    roots = [(os.path.abspath(settings.data_dir), "<data dir>"),
+             (str(Path(__file__).resolve().parents[1]), "<install dir>"),
+             (sys.prefix, "<python>"), (sys.base_prefix, "<python>"),
+             (os.path.expanduser("~"), "~"), (tempfile.gettempdir(), "<tmp>"),
+             (cwd, "<cwd>")]
+    seen: dict[str, str] = {}
+    for root, label in roots:
+        if not os.path.isabs(root):
+            continue    # "~" when there is no home directory
+        for form in {os.path.normpath(root), os.path.realpath(root)}:
+            if form != "/" and form not in seen:
+                seen[form] = label
+    return sorted(seen.items(), key=lambda kv: len(kv[0]), reverse=True)
+
+
+def redact_paths(obj: Any, labels: list[tuple[str, str]]) -> Any:
+    """Replace this server's directories in an error's texts (``detail`` and the members it
+    carries) by labels: an answer tells a client what went wrong, not where files live.
+    Domain errors keep their paths for the CLI and the logs; the HTTP answer does not."""
+    if isinstance(obj, str):
+        for root, label in labels:
+            if root in obj:
+                # not inside a longer name: /srv/data is not /srv/data-old
+                obj = re.sub(re.escape(root) + r"(?![\w.-])", lambda _m, lb=label: lb, obj)
+        return obj
+    if isinstance(obj, dict):
+        return {k: redact_paths(v, labels) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [redact_paths(v, labels) for v in obj]
+    return obj
+
+
+def _redacted(request: Request, obj: Any) -> Any:
+    return redact_paths(obj, server_path_labels(request.app.state.settings))
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Every error leaves the app as RFC 9457 problem details; no traceback ever does."""
 
@@ -116,15 +165,16 @@ def install_problem_handlers(app: FastAPI) -> None:
         return problem_response(
             exc.status,
             exc.code.value.replace("_", " "),
-            exc.detail,
+            _redacted(request, exc.detail),
             code=exc.code.value,
             instance=str(request.url.path),
-            **exc.extra,
+            **_redacted(request, exc.extra),
         )
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = _validation_errors(exc)
+        errors = _redacted(request, errors)
         first = errors[0] if errors else {"loc": [], "msg": "invalid request"}
         detail = f"{'.'.join(first['loc'])}: {first['msg']}"
         return problem_response(
@@ -142,7 +192,8 @@ def install_problem_handlers(app: FastAPI) -> None:
         if exc.status_code == 400:
             # FastAPI's "error parsing the body" (e.g. a body that is not UTF-8): bad input
             return problem_response(
-                422, "invalid input", f"the request body cannot be read: {exc.detail}",
+                422, "invalid input",
+                _redacted(request, f"the request body cannot be read: {exc.detail}"),
                 code=ErrorCode.INVALID_INPUT.value, instance=str(request.url.path))
         code = _HTTP_CODES.get(exc.status_code)
         headers = dict(exc.headers or {})
@@ -150,8 +201,9 @@ def install_problem_handlers(app: FastAPI) -> None:
             # Starlette names the methods of the first route on the path; a path served by
             # several routes (GET and POST /runs) has all of theirs.
             headers["Allow"] = ", ".join(_allowed_methods(request))
+        detail = _redacted(request, str(exc.detail))
         return problem_response(
-            exc.status_code, str(exc.detail), str(exc.detail), code=code,
+            exc.status_code, detail, detail, code=code,
             instance=str(request.url.path), headers=headers,
         )
 
@@ -181,12 +233,16 @@ class GuardMiddleware:
     """Pure ASGI middleware: bearer-token auth on state-changing requests and a body size cap.
 
     Oversized bodies are refused with 413 before any handler runs, so nothing changes.
+    ``open_writes``: paths whose state-changing requests the app authenticates itself (the
+    ui's logout, which carries a session cookie, not the token).
     """
 
-    def __init__(self, app: ASGIApp, *, api_token: str | None, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, *, api_token: str | None, max_body_bytes: int,
+                 open_writes: frozenset[str] = frozenset()) -> None:
         self.app = app
         self.api_token = api_token
         self.max_body_bytes = max_body_bytes
+        self.open_writes = open_writes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -194,7 +250,8 @@ class GuardMiddleware:
             return
         headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
         path = scope.get("path", "")
-        if self.api_token and scope["method"] not in SAFE_METHODS:
+        if (self.api_token and scope["method"] not in SAFE_METHODS
+                and path not in self.open_writes):
             given = headers.get("authorization", "")
             expected = f"Bearer {self.api_token}"
             if not secrets.compare_digest(given.encode(), expected.encode()):
@@ -299,7 +356,8 @@ def _is_problem_response(response: dict[str, Any]) -> bool:
 
 
 def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
-                              dependency_unavailable: bool) -> dict[str, Any]:
+                              dependency_unavailable: bool,
+                              open_writes: frozenset[str] = frozenset()) -> dict[str, Any]:
     """Make an OpenAPI document say what the app answers (DESIGN §7, §10).
 
     Every operation declares, as ``application/problem+json`` with the ``ProblemDetails``
@@ -307,7 +365,8 @@ def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
     security scheme), 404 when the path names a resource, 413 and 415 when it takes a body,
     422 when it takes parameters or a body, 503 when the service depends on something that
     may be unreachable — and what its route declares itself (409, 410, …). Error answers the
-    route declared with FastAPI's default schema are rewritten to problem details.
+    route declared with FastAPI's default schema are rewritten to problem details. The
+    ``open_writes`` paths check their own credential: no bearer scheme, no 401 from it.
     """
     components = schema.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
@@ -328,7 +387,7 @@ def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
             responses: dict[str, Any] = op.setdefault("responses", {})
             codes: set[int] = set()
             writes = method.upper() not in SAFE_METHODS
-            if auth and writes:
+            if auth and writes and path not in open_writes:
                 codes.add(401)
                 op["security"] = [{BEARER_SCHEME: []}]
             if "{" in path:
@@ -374,22 +433,30 @@ def create_service_app(
     ready_check: ReadyCheck | None = None,
     version: str = CODE_VERSION,
     dependency_unavailable: bool = False,
+    open_writes: frozenset[str] = frozenset(),
+    interactive_docs: bool = True,
 ) -> FastAPI:
     """A FastAPI app with problem details, ``/health``, ``/ready``, auth and a body limit.
 
     ``dependency_unavailable``: the service needs a database or another service, so every
     operation but ``/health`` may answer 503 (declared in the OpenAPI document).
+    ``open_writes``: state-changing paths the bearer guard leaves to the app's own check.
+    ``interactive_docs``: serve ``/docs`` and ``/redoc`` (they load their scripts from a
+    CDN and run inline ones; the ui, with its strict CSP, does without them).
     """
+    docs = {} if interactive_docs else {"docs_url": None, "redoc_url": None}
     app = FastAPI(
         title=f"resEMS {service}",
         description=description + PROTOCOL_NOTE,
         version=version,
         lifespan=lifespan,
+        **docs,
     )
     app.state.settings = settings
     install_problem_handlers(app)
     app.add_middleware(
-        GuardMiddleware, api_token=settings.api_token, max_body_bytes=settings.max_body_bytes
+        GuardMiddleware, api_token=settings.api_token, max_body_bytes=settings.max_body_bytes,
+        open_writes=open_writes,
     )
 
     def openapi() -> dict[str, Any]:
@@ -400,7 +467,7 @@ def create_service_app(
                                  description=app.description, routes=app.routes)
             app.openapi_schema = declare_problem_responses(
                 schema, auth=bool(settings.api_token),
-                dependency_unavailable=dependency_unavailable)
+                dependency_unavailable=dependency_unavailable, open_writes=open_writes)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

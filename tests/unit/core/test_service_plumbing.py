@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import httpx
 import pytest
 from fastapi.testclient import TestClient
@@ -282,3 +285,56 @@ def test_a_model_answer_is_the_body_fastapi_would_send() -> None:
     assert a.status_code == b.status_code == 200
     assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
     assert a.content == b.content
+
+
+def test_problem_details_name_no_server_directory(tmp_path: Path) -> None:
+    """A domain error may name a file (the CLI shows it); the HTTP answer says which kind of
+    directory instead of where it is: the data dir, the installed code, Python's, the home
+    and temporary directories (issue 28)."""
+    data_dir = tmp_path / "data"
+    code = Path(__file__).resolve().parents[3]
+    app = create_service_app(service="demo", description="test app",
+                             settings=ServiceSettings(data_dir=data_dir))
+
+    @app.get("/dataset")
+    def dataset() -> None:
+        raise NotFound(f"data set 'x' has no year 2023 in {data_dir}",
+                       file=str(data_dir / "datasets" / "x.parquet"),
+                       tried=[f"{code}/shared/data/building.yaml", f"{sys.prefix}/lib"])
+
+    @app.get("/near")
+    def near() -> None:
+        raise InvalidInput(f"{data_dir}-old/x and {data_dir}x are other directories")
+
+    c = TestClient(app)
+    body = c.get("/dataset").json()
+    assert body["detail"] == "data set 'x' has no year 2023 in <data dir>"
+    assert body["file"] == "<data dir>/datasets/x.parquet"
+    assert body["tried"] == ["<install dir>/shared/data/building.yaml", "<python>/lib"]
+    text = c.get("/dataset").text
+    assert str(tmp_path) not in text and str(code) not in text
+    # a longer name that merely starts like the data directory is not it
+    detail = c.get("/near").json()["detail"]
+    assert "<data dir>" not in detail and f"{data_dir.name}-old/x and " in detail
+    assert detail.endswith(f"{data_dir.name}x are other directories")
+
+
+def test_an_open_write_path_is_left_to_the_app() -> None:
+    app = create_service_app(service="demo", description="test app",
+                             settings=ServiceSettings(api_token="s3cret"),
+                             open_writes=frozenset({"/logout"}))
+
+    @app.post("/logout", status_code=204)
+    def logout() -> None:
+        return None
+
+    @app.post("/other", status_code=204)
+    def other() -> None:
+        return None
+
+    c = TestClient(app)
+    assert c.post("/logout").status_code == 204
+    assert c.post("/other").status_code == 401
+    doc = c.get("/openapi.json").json()
+    assert "security" not in doc["paths"]["/logout"]["post"]
+    assert "security" in doc["paths"]["/other"]["post"]
