@@ -2,25 +2,27 @@
 
 ``create_app(settings)`` wires the typed clients of the other services in its lifespan;
 nothing is built at import time. Run it with ``ems serve ui`` (port 8707) or as part of
-``ems up``. Read-only: the page never writes to a service. The one state-changing request,
-``POST /api/session`` (the login), is checked by the shared bearer-token guard.
+``ems up``. Read-only towards the services: the page never writes to one. Its own state is
+the login sessions (``auth.py``): ``POST /api/session`` (the login, checked by the shared
+bearer-token guard) and ``POST /api/logout`` (by the session cookie it ends).
 
 Auth (``EMS_API_TOKEN`` set): the page and its static files load without it; every
-``/api/…`` read needs the session cookie the login sets (an HMAC of the token and the
-cookie's expiry, never the token itself) or the bearer token as an ``Authorization`` header.
+``/api/…`` read needs the session cookie the login sets (bound to the token, never holding
+it; see ``auth.py``) or the bearer token as an ``Authorization`` header. Every answer carries
+the security headers of ``headers.py``; report files are served only by the listing of
+``reports.py``.
 """
 
 from __future__ import annotations
 
 import asyncio
-import hashlib
-import hmac
 import importlib
 import json
 import logging
+import mimetypes
 import secrets
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from datetime import UTC, datetime
 from importlib import resources
@@ -31,10 +33,22 @@ from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.background import BackgroundTask
 
 from services.ui import UPLOT_VERSION
+from services.ui.auth import (
+    SESSION_COOKIE,
+    Session,
+    SessionStore,
+    accepted_tokens,
+    new_session,
+    parse_session,
+    session_value,
+)
+from services.ui.headers import REPORT_FILE_CSP, install_security_headers
+from services.ui.reports import REPORT_FILE, REPORT_NAME
 from services.ui.settings import UiSettings
-from services.ui.views import HISTORY_GROUPS, STUDY_FILE, STUDY_NAME, UiBackend, UiPorts
+from services.ui.views import HISTORY_GROUPS, UiBackend, UiPorts
 from shared.building import load_building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
@@ -47,13 +61,18 @@ from shared.service import create_service_app, problem_responses
 
 log = logging.getLogger("resems.ui")
 
-SESSION_COOKIE = "ems_ui_session"
-SESSION_CONTEXT = b"resems-ui-session|"
+__all__ = ["SESSION_COOKIE", "create_app"]
+
+LOGOUT_PATH = "/api/logout"
 RUN_ID = Annotated[str, Query(pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="run id")]
-StudyName = Annotated[str, Path(pattern=STUDY_NAME.pattern,
-                                description="a directory of <data dir>/reports")]
-StudyFile = Annotated[str, Path(pattern=STUDY_FILE.pattern,
-                                description="a figure, CSV, markdown or JSON file of it")]
+StudyName = Annotated[str, Path(
+    pattern=REPORT_NAME.pattern, description="a study report listed by `GET /api/studies` "
+    "(a folder of <data dir>/reports holding report.md; any other name is 404)")]
+StudyFile = Annotated[str, Path(
+    pattern=REPORT_FILE.pattern, description="a file the study lists in `files` (a figure, "
+    "CSV, markdown or JSON file directly in its folder; any other name is 404)")]
+REPORT_MEDIA_TYPES = ("image/png", "image/svg+xml", "text/csv", "text/markdown",
+                      "application/json")
 HistoryGroup = Literal["temperatures", "inputs", "residuals"]
 """The history view's signal groups (``views.HISTORY_GROUPS``)."""
 SSE_HEARTBEAT_S = 15.0
@@ -66,41 +85,55 @@ the data directory). Read-only.
 * `/` — the page; `/static/…` its scripts, styles and the vendored uPlot (MIT).
 * `/api/…` — what the page reads (JSON); `/api/events` — server-sent events when a run
   records a new step.
-* `POST /api/session` with the bearer token — a session cookie for the page's reads.
+* `POST /api/session` with the bearer token — a session cookie for the page's reads;
+  `POST /api/logout` — ends that session (in every ui worker) and clears the cookie.
+
+Every answer carries a strict Content-Security-Policy, `X-Frame-Options: DENY`,
+`X-Content-Type-Options: nosniff` and `Referrer-Policy: no-referrer`.
 """
 
 
 # --- auth ---------------------------------------------------------------------------------
 
-def session_value(token: str, expires_s: int) -> str:
-    """``<expiry>.<HMAC-SHA256(token, context|expiry)>``: proves the token without holding it."""
-    mac = hmac.new(token.encode(), SESSION_CONTEXT + str(expires_s).encode(), hashlib.sha256)
-    return f"{expires_s}.{mac.hexdigest()}"
+def _cookie_session(request: Request) -> Session | None:
+    """The request's session: its cookie proves a token accepted now, and it is logged in."""
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if not cookie:
+        return None
+    session = parse_session(cookie, accepted_tokens(request.app.state.settings), time.time())
+    if session is None or not request.app.state.sessions.is_active(session):
+        return None
+    return session
 
 
-def session_valid(token: str, value: str, now_s: float) -> bool:
-    expiry, _, _mac = value.partition(".")
-    if not expiry.isdigit() or int(expiry) < now_s:
-        return False
-    return secrets.compare_digest(value.encode(), session_value(token, int(expiry)).encode())
+def _bearer_token(request: Request) -> str | None:
+    """The accepted token the request presents as a bearer header, if any."""
+    given = request.headers.get("authorization", "").encode()
+    for token in accepted_tokens(request.app.state.settings):
+        if secrets.compare_digest(given, f"Bearer {token}".encode()):
+            return token
+    return None
+
+
+def _authorized(request: Request) -> bool:
+    """A read of ``/api/…``: the bearer token or a live session, when a token is set."""
+    if not accepted_tokens(request.app.state.settings):
+        return True
+    return _bearer_token(request) is not None or _cookie_session(request) is not None
 
 
 def _require_reader(request: Request) -> None:
-    """A read of ``/api/…``: the session cookie or the bearer token, when a token is set."""
-    token = request.app.state.settings.api_token
-    if not token:
-        return
-    given = request.headers.get("authorization", "")
-    if secrets.compare_digest(given.encode(), f"Bearer {token}".encode()):
-        return
-    cookie = request.cookies.get(SESSION_COOKIE)
-    if cookie and session_valid(token, cookie, time.time()):
-        return
-    raise EmsError("this page's data needs a login (POST /api/session with the API "
-                   "bearer token) or the bearer token", code=ErrorCode.UNAUTHORIZED)
+    if not _authorized(request):
+        raise EmsError("this page's data needs a login (POST /api/session with the API "
+                       "bearer token) or the bearer token", code=ErrorCode.UNAUTHORIZED)
 
 
 Reader = Depends(_require_reader)
+
+
+def _cookie_secure(settings: UiSettings, request: Request) -> bool:
+    """``Secure`` when the ui is reached over TLS, or told so (behind a TLS proxy)."""
+    return settings.ui_cookie_secure or request.url.scheme == "https"
 
 
 def _backend(request: Request) -> UiBackend:
@@ -132,23 +165,47 @@ def _api(settings: UiSettings) -> APIRouter:
     @r.get("/session", summary="is a login needed, and is there one",
            response_model=dict[str, Any])
     def get_session(request: Request) -> dict[str, Any]:
-        token = settings.api_token
-        cookie = request.cookies.get(SESSION_COOKIE)
-        return {"auth_required": bool(token),
-                "authenticated": not token or bool(cookie and session_valid(
-                    token, cookie, time.time()))}
+        required = bool(accepted_tokens(settings))
+        return {"auth_required": required,
+                "authenticated": not required or _cookie_session(request) is not None}
 
     @r.post("/session", status_code=204, summary="log in: a session cookie for the page",
             description="Needs the API token as a bearer header (the shared guard checks it; "
-            "a wrong one is 401). Sets an HttpOnly, SameSite=Strict cookie valid for "
-            "EMS_UI_SESSION_HOURS. Body: none or `{}`.")
-    def login(response: Response) -> Response:
+            "a wrong one is 401). Sets an HttpOnly, SameSite=Strict cookie (Secure over TLS "
+            "or with EMS_UI_COOKIE_SECURE) valid for EMS_UI_SESSION_HOURS, as long as the "
+            "token it was made with is accepted, until `POST /api/logout`. A session the "
+            "request already had is ended. Body: none or `{}`.")
+    def login(request: Request) -> Response:
         response = Response(status_code=204)
-        if settings.api_token:
-            max_age = int(settings.ui_session_hours * 3600)
-            value = session_value(settings.api_token, int(time.time()) + max_age)
-            response.set_cookie(SESSION_COOKIE, value, max_age=max_age, httponly=True,
-                                samesite="strict", secure=settings.ui_cookie_secure, path="/")
+        token = _bearer_token(request)
+        if token is None:          # no token configured: the page is open, no session
+            return response
+        sessions: SessionStore = request.app.state.sessions
+        before = _cookie_session(request)
+        if before is not None:
+            sessions.revoke(before)
+        now_s = time.time()
+        max_age = int(settings.ui_session_hours * 3600)
+        session = new_session(int(now_s) + max_age)
+        sessions.add(session, now_s)
+        response.set_cookie(SESSION_COOKIE, session_value(token, session), max_age=max_age,
+                            httponly=True, samesite="strict",
+                            secure=_cookie_secure(settings, request), path="/")
+        return response
+
+    @r.post("/logout", status_code=204, summary="log out: end this session everywhere",
+            description="Ends the session of the request's cookie in every ui worker (the "
+            "session store in the data directory) and clears the cookie. Needs no bearer "
+            "token: the cookie is the credential, and SameSite=Strict keeps other sites "
+            "from sending it. Without a live session it only clears the cookie. Body: none "
+            "or `{}`.")
+    def logout(request: Request) -> Response:
+        session = _cookie_session(request)
+        if session is not None:
+            request.app.state.sessions.revoke(session)
+        response = Response(status_code=204)
+        response.delete_cookie(SESSION_COOKIE, path="/", httponly=True, samesite="strict",
+                               secure=_cookie_secure(settings, request))
         return response
 
     @r.get("/overview", dependencies=[Reader], response_model=dict[str, Any],
@@ -216,20 +273,30 @@ def _api(settings: UiSettings) -> APIRouter:
 
     @r.get("/studies/{study}/files/{name}", dependencies=[Reader],
            summary="a file of a study report (figure, CSV, markdown)",
-           response_class=FileResponse, responses=problem_responses(401, 404))
-    def study_file(ui: Backend, study: StudyName, name: StudyFile) -> FileResponse:
-        return FileResponse(ui.study_file(study, name))
+           response_class=StreamingResponse,
+           responses={200: {"description": "the file, with a sandboxing CSP of its own",
+                            "content": {t: {} for t in REPORT_MEDIA_TYPES}},
+                      **problem_responses(401, 404)})
+    def study_file(ui: Backend, study: StudyName, name: StudyFile) -> StreamingResponse:
+        listed, opened = ui.study_file(study, name)
+        media = mimetypes.guess_type(listed)[0] or "application/octet-stream"
+        return StreamingResponse(
+            opened.chunks(), media_type=media, background=BackgroundTask(opened.close),
+            headers={"Content-Length": str(opened.size_bytes),
+                     "Content-Security-Policy": REPORT_FILE_CSP})
 
     @r.get("/events", dependencies=[Reader], summary="live updates (server-sent events)",
            response_class=StreamingResponse, responses=problem_responses(401),
            description="`text/event-stream`: an event `runs` with every run's `[status, "
            "last_step]` at once and whenever one changes (the datastore is asked every "
            "EMS_UI_POLL_S); a comment line as heartbeat. `limit`: close after that many "
-           "events.")
+           "events. When the session ends (logout, the token no longer accepted) the stream "
+           "sends an event `logout` and closes.")
     async def events(request: Request, ui: Backend,
                      limit: Annotated[int | None, Query(ge=1, le=1_000_000)] = None
                      ) -> StreamingResponse:
-        return StreamingResponse(_event_stream(request, ui, settings.ui_poll_s, limit),
+        return StreamingResponse(_event_stream(request, ui, settings.ui_poll_s, limit,
+                                               lambda: _authorized(request)),
                                  media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store"})
 
@@ -237,10 +304,15 @@ def _api(settings: UiSettings) -> APIRouter:
 
 
 async def _event_stream(request: Request, ui: UiBackend, poll_s: float,
-                        limit: int | None) -> AsyncIterator[str]:
+                        limit: int | None, authorized: Callable[[], bool]
+                        ) -> AsyncIterator[str]:
     sent, last, quiet_s = 0, None, 0.0
     while limit is None or sent < limit:
         if await request.is_disconnected():
+            return
+        # a stream outlives its first check: a logout or a rotated token ends it too
+        if not await run_in_threadpool(authorized):
+            yield "event: logout\ndata: {}\n\n"
             return
         try:
             marks: dict[str, Any] | None = await run_in_threadpool(ui.run_marks)
@@ -287,8 +359,14 @@ def create_app(settings: UiSettings | None = None, *, ports: UiPorts | None = No
                 and await run_in_threadpool(backend.c.datastore.is_ready)}
 
     app = create_service_app(service="ui", settings=settings, description=DESCRIPTION,
-                             lifespan=lifespan, ready_check=ready, dependency_unavailable=True)
+                             lifespan=lifespan, ready_check=ready, dependency_unavailable=True,
+                             open_writes=frozenset({LOGOUT_PATH}), interactive_docs=False)
+    app.state.sessions = SessionStore.in_data_dir(settings.data_dir)
+    # "/api/studies/..%2F" would be redirected to ".../..", which a browser then resolves
+    # against the API; the page never needs a slash fixed, so a wrong path is just 404.
+    app.router.redirect_slashes = False
     app.include_router(_api(settings))
+    install_security_headers(app)
     static = _static_dir()
     app.mount("/static", StaticFiles(directory=static), name="static")
 

@@ -8,16 +8,25 @@ returns plain JSON-ready data for one view of the page.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import re
 from dataclasses import dataclass
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from services.ui.downsample import minmax_buckets
+from services.ui.reports import (
+    OpenedFile,
+    find_report,
+    listed_file,
+    open_for_answer,
+    open_report_file,
+    report_index,
+)
 from shared.building import Building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
@@ -46,8 +55,6 @@ HISTORY_GROUPS: dict[str, tuple[str, ...]] = {
 }
 """The history view's signal groups → datastore columnar fields."""
 
-STUDY_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-STUDY_FILE = re.compile(r"^[A-Za-z0-9_.-]{1,128}\.(png|svg|csv|md|json)$")
 STUDY_TABLES = (("summary.csv", "Tracking error per scenario and year [10⁻³ K]"),
                 ("kpis.csv", "Energy and cost KPIs per run"),
                 ("versions.csv", "Versions per run"))
@@ -369,50 +376,33 @@ class UiBackend:
         return {"run_id": run_id, "segments": segments}
 
     # --- studies ----------------------------------------------------------------------
+    # Every name a request gives is looked up in the listing of the reports directory;
+    # only names from that listing are opened (services/ui/reports.py).
     def _reports(self) -> Path:
         return self.data_dir / REPORTS_DIR
 
     def studies(self) -> list[dict[str, Any]]:
-        root = self._reports()
-        if not root.is_dir():
-            return []
-        return [{"study": d.name,
-                 "modified_utc": datetime.fromtimestamp(
-                     (d / "report.md").stat().st_mtime, UTC).isoformat()}
-                for d in sorted(root.iterdir())
-                if d.is_dir() and STUDY_NAME.match(d.name) and (d / "report.md").is_file()]
-
-    def _study_dir(self, study: str) -> Path:
-        if not STUDY_NAME.match(study):
-            raise InvalidInput(f"invalid study name {study!r}", field="study")
-        d = self._reports() / study
-        if not (d / "report.md").is_file():
-            raise NotFound(f"no study report {study!r} in {self._reports()}", study=study)
-        return d
+        return [{"study": r.name, "modified_utc": r.modified_utc.isoformat()}
+                for _, r in sorted(report_index(self._reports()).items())]
 
     def study(self, study: str) -> dict[str, Any]:
-        d = self._study_dir(study)
+        report = find_report(self._reports(), study)
         tables = []
         for name, title in STUDY_TABLES:
-            path = d / name
-            if path.is_file():
-                with path.open(newline="") as fh:
-                    rows = list(csv.reader(fh))
-                tables.append({"file": name, "title": title, "header": rows[0] if rows else [],
-                               "rows": rows[1:]})
-        figures = sorted(p.name for p in d.iterdir()
-                         if p.suffix in (".png", ".svg") and STUDY_FILE.match(p.name))
-        return {"study": study, "tables": tables, "figures": figures,
-                "files": sorted(p.name for p in d.iterdir() if STUDY_FILE.match(p.name))}
+            if name not in report.files:
+                continue
+            with open_report_file(self._reports(), report, name) as fh:
+                rows = list(csv.reader(io.TextIOWrapper(fh, encoding="utf-8", newline="")))
+            tables.append({"file": name, "title": title, "header": rows[0] if rows else [],
+                           "rows": rows[1:]})
+        return {"study": report.name, "tables": tables, "figures": report.figures,
+                "files": sorted(report.files)}
 
-    def study_file(self, study: str, name: str) -> Path:
-        d = self._study_dir(study)
-        if not STUDY_FILE.match(name):
-            raise InvalidInput(f"invalid file name {name!r}", field="name")
-        path = d / name
-        if not path.is_file():
-            raise NotFound(f"study {study} has no file {name}", study=study, file=name)
-        return path
+    def study_file(self, study: str, name: str) -> tuple[str, OpenedFile]:
+        """A listed file of a listed report, opened: its listed name and its bytes."""
+        report = find_report(self._reports(), study)
+        listed = listed_file(report, name)
+        return listed, open_for_answer(self._reports(), report, listed)
 
     # --- live updates -----------------------------------------------------------------
     def run_marks(self) -> dict[str, list[Any]]:

@@ -10,7 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from services.ui.app import session_valid, session_value
 from services.ui.downsample import minmax_buckets
 
 
@@ -85,15 +84,3 @@ def test_matches_the_reference(y: np.ndarray, max_points: int) -> None:
     if finite.size:   # the envelope of the whole series is drawn
         assert np.nanmax(out.series["y"]) == finite.max()
         assert np.nanmin(out.series["y"]) == finite.min()
-
-
-def test_session_cookie_proves_the_token_without_holding_it() -> None:
-    token = "a-token-of-sixteen-chars"
-    value = session_value(token, 2_000_000_000)
-    assert token not in value
-    assert session_valid(token, value, now_s=1_999_999_999)
-    assert not session_valid(token, value, now_s=2_000_000_001)            # expired
-    assert not session_valid("another-token-xxxxxxx", value, now_s=0)      # other token
-    forged = value.replace("2000000000", "2100000000")                     # longer life
-    assert not session_valid(token, forged, now_s=0)
-    assert not session_valid(token, "garbage", now_s=0)

@@ -32,10 +32,14 @@ async function api(path, params) {
   return body;
 }
 
+// attrs.style is an object of CSS properties, set through the CSSOM: the page's CSP allows
+// no inline style attributes.
 function el(tag, attrs, ...children) {
   const e = document.createElement(tag);
   for (const [k, v] of Object.entries(attrs || {})) {
-    if (k === "class") e.className = v; else e.setAttribute(k, v);
+    if (k === "class") e.className = v;
+    else if (k === "style") Object.assign(e.style, v);
+    else e.setAttribute(k, v);
   }
   for (const c of children) {
     if (c === null || c === undefined) continue;
@@ -106,6 +110,14 @@ async function login(evt) {
   }
 }
 
+// Logging out ends the session on the server (in every ui worker) and clears the cookie;
+// the reload then shows the login form over an empty page, not over the last data.
+async function logout() {
+  if (state.events) { state.events.close(); state.events = null; }
+  await fetch("/api/logout", { method: "POST", credentials: "same-origin" });
+  location.reload();
+}
+
 async function start() {
   const session = await api("/api/session");
   if (session.auth_required && !session.authenticated) {
@@ -113,6 +125,7 @@ async function start() {
     $("token").focus();
     return;
   }
+  $("logout").hidden = !session.auth_required;
   state.overview = await api("/api/overview");
   renderServices(state.overview.services);
   fillRuns(state.overview.runs);
@@ -142,6 +155,8 @@ function openEvents() {
   state.events = es;
   es.addEventListener("open", () => $("live").classList.add("on"));
   es.addEventListener("error", () => $("live").classList.remove("on"));
+  // the session ended elsewhere (another tab logged out, the token was rotated)
+  es.addEventListener("logout", () => { es.close(); state.events = null; location.reload(); });
   es.addEventListener("runs", (e) => {
     $("live").classList.add("on");
     const body = JSON.parse(e.data);
@@ -209,13 +224,13 @@ async function renderNow() {
   $("now-battery").replaceChildren(
     el("h4", {}, "Battery"),
     el("div", { class: "big" }, `${fmt(b.e_bat_kwh)} kWh`),
-    el("div", { class: "bar" }, el("div", { style: `width:${Math.max(0, Math.min(1, frac)) * 100}%` })),
+    el("div", { class: "bar" }, el("div", { style: { width: `${Math.max(0, Math.min(1, frac)) * 100}%` } })),
     el("div", {}, `limits ${fmt(b.min_kwh, 0)}–${fmt(b.max_kwh, 0)} kWh, P_bat ${fmt(b.p_bat_kw)} kW`));
   const g = d.grid;
   $("now-grid").replaceChildren(
     el("h4", {}, "Grid"),
     el("div", { class: "big" }, `${fmt(g.p_grid_kw)} kW`),
-    el("div", { class: "bar" }, el("div", { style: `width:${g.month_peak_kw > 0 ? Math.max(0, Math.min(1, g.p_grid_kw / g.month_peak_kw)) * 100 : 0}%` })),
+    el("div", { class: "bar" }, el("div", { style: { width: `${g.month_peak_kw > 0 ? Math.max(0, Math.min(1, g.p_grid_kw / g.month_peak_kw)) * 100 : 0}%` } })),
     el("div", {}, `this month's peak ${fmt(g.month_peak_kw)} kW (before this step ${fmt(g.month_peak_before_kw)} kW)`),
     el("div", {}, `CHP ${fmt(g.p_chp_kw)} kW · PV ${fmt(g.p_pv_kw)} kW · load ${fmt(g.p_dem_kw)} kW`));
   const zones = state.overview.building.zones;
@@ -387,6 +402,7 @@ window.addEventListener("hashchange", route);
 $("run").addEventListener("change", (e) => { state.run = e.target.value; render(state.view); });
 $("history-form").addEventListener("submit", (e) => { e.preventDefault(); render("history"); });
 $("study").addEventListener("change", () => render("study"));
+$("logout").addEventListener("click", () => { logout().catch((err) => message(`logout: ${err.message}`)); });
 $("login-form").addEventListener("submit", (e) => { login(e).catch((err) => { $("login-error").textContent = err.message; }); });
 window.addEventListener("resize", () => {
   for (const u of Object.values(state.charts)) u.setSize({ width: chartWidth(u.root.parentElement), height: u.height });
