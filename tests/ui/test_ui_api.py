@@ -80,7 +80,8 @@ def test_login_sets_a_session_cookie(ui_stack: UiStack) -> None:
 def test_openapi_declares_401_on_every_read(ui: httpx.Client) -> None:
     doc = ui.get("/openapi.json").json()
     for path, item in doc["paths"].items():
-        if path.startswith("/api/") and path != "/api/session":
+        # /api/logout (issue 28) has no read; it needs no token
+        if path.startswith("/api/") and path not in ("/api/session", "/api/logout"):
             assert "401" in item["get"]["responses"], path
 
 
@@ -263,3 +264,27 @@ def test_plan_of_a_held_step_starts_from_the_predicted_state(ui: httpx.Client,
     assert body["recorded_degraded"] == ["held_previous_plan: test"]
     r = ui.get("/api/plan", params={"run_id": run_id, "step": released})
     assert r.status_code == 409 and "released" in r.json()["detail"]
+
+
+def test_the_page_session_cannot_read_the_state_file(ui_stack: UiStack) -> None:
+    """Issue 28: with a report.md at the data directory's root, ``%2E%2E`` was a study and
+    its ``ems-up.json`` (the token) a file of it, for the page's session cookie alone."""
+    data_dir = ui_stack.settings.data_dir
+    planted = data_dir / "report.md"
+    planted.write_text("planted by the test")
+    try:
+        with httpx.Client(base_url=ui_stack.ui_url, timeout=60) as c:
+            assert c.post("/api/session", json={}, headers={
+                "Authorization": f"Bearer {ui_stack.token}"}).status_code == 204
+            for path in ("/api/studies/%2E%2E/files/ems-up.json", "/api/studies/%2E%2E",
+                         "/api/studies/%2E%2E/files/report.md"):
+                r = c.get(path)
+                assert b"%2E%2E" in r.request.url.raw_path     # sent as the finding did
+                assert r.status_code in (404, 422), (path, r.status_code)
+                assert r.headers["content-type"].startswith("application/problem+json")
+                assert ui_stack.token not in r.text and "planted" not in r.text
+                assert str(data_dir.resolve()) not in r.text
+            assert c.post("/api/logout").status_code == 204
+            assert c.get(f"/api/studies/{STUDY}").status_code == 401
+    finally:
+        planted.unlink()

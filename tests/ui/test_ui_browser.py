@@ -1,7 +1,7 @@
 """The operator's page in a real browser: headless Chromium driven by Playwright.
 
-Every view loads with no console error and plots data of the seeded run; a screenshot of each
-is saved — to ``$EMS_UI_SCREENSHOT_DIR`` when set (``docs/ui`` for the closing note), else to
+Every view loads with no console error and no Content-Security-Policy violation and plots
+data of the seeded run; logging out ends the session (issue 28); a screenshot of each is saved — to ``$EMS_UI_SCREENSHOT_DIR`` when set (``docs/ui`` for the closing note), else to
 the test's tmp dir. The year's history view measures its time to first render.
 
 Needs the Debian package ``chromium`` (``/usr/bin/chromium``) and the ``playwright`` package
@@ -28,7 +28,7 @@ from ui_stack import BUILDING, DATASET, RUN_LIVE, RUN_YEAR, YEAR_STEPS, UiStack 
 
 CHROMIUM = os.environ.get("EMS_UI_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 try:
-    from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright
+    from playwright.sync_api import Browser, BrowserContext, Page, expect, sync_playwright
 except ImportError:   # pragma: no cover - depends on the environment
     sync_playwright = None
 
@@ -42,6 +42,11 @@ pytestmark = [
 
 VIEWS = ("now", "plan", "history", "models", "study")
 RENDER_TIMEOUT_MS = 60_000
+CSP_WATCH = """document.addEventListener("securitypolicyviolation", (e) => {
+  (window.emsCspViolations = window.emsCspViolations || []).push(
+    `${e.effectiveDirective} ${e.blockedURI} ${e.sourceFile}:${e.lineNumber}`);
+});"""
+"""Runs before the page's scripts (Playwright's init script): every CSP violation it sees."""
 
 
 @pytest.fixture(scope="module")
@@ -75,26 +80,46 @@ class Watched:
         page.on("pageerror", lambda e: self.errors.append(f"pageerror: {e}"))
 
     def rendered(self, view: str) -> None:
-        self.page.wait_for_function(f"window.emsRender && window.emsRender.done[{view!r}]",
+        # a selector, not wait_for_function: that evaluates its string as script, which the
+        # page's CSP (no 'unsafe-eval') refuses
+        self.page.wait_for_selector(f"body[data-rendered-{view}]", state="attached",
                                     timeout=RENDER_TIMEOUT_MS)
+
+    def csp_violations(self) -> list[str]:
+        return self.page.evaluate("() => window.emsCspViolations || []")
+
+
+def _new_context(browser: Browser) -> BrowserContext:
+    ctx = browser.new_context(viewport={"width": 1400, "height": 900})
+    ctx.add_init_script(CSP_WATCH)
+    return ctx
+
+
+def _log_in(w: Watched, ui_stack: UiStack) -> None:
+    w.page.goto(ui_stack.ui_url + "/")
+    w.page.wait_for_selector("#login:not([hidden])")
+    w.page.fill("#token", ui_stack.token)
+    w.page.click("#login-form button")
+    w.rendered("now")
 
 
 @pytest.fixture(scope="module")
 def context(browser: Browser, ui_stack: UiStack) -> Iterator[BrowserContext]:
     """A logged-in browser context: the login form, posted with the token."""
-    ctx = browser.new_context(viewport={"width": 1400, "height": 900})
+    ctx = _new_context(browser)
     w = Watched(ctx.new_page())
     w.page.goto(ui_stack.ui_url + "/")
     w.page.wait_for_selector("#login:not([hidden])")
     w.page.fill("#token", "not-the-token")
     w.page.click("#login-form button")
-    w.page.wait_for_function("document.getElementById('login-error').textContent !== ''")
+    w.page.wait_for_selector("#login-error:not(:empty)")
     w.page.fill("#token", ui_stack.token)
     w.page.click("#login-form button")
     w.rendered("now")
     assert w.page.is_hidden("#login")
     # the refused login is the one error the browser may log (its 401)
     assert all("401" in e for e in w.errors), w.errors
+    assert w.csp_violations() == []
     w.page.close()
     yield ctx
     ctx.close()
@@ -136,6 +161,7 @@ def test_every_view_renders_the_seeded_run(context: BrowserContext, ui_stack: Ui
         assert "active → v1" in w.page.text_content("#models-list")
     w.page.screenshot(path=str(shots / f"{view}.png"), full_page=True)
     assert not w.errors, w.errors
+    assert w.csp_violations() == []
     w.page.close()
 
 
@@ -181,9 +207,52 @@ def test_live_updates_without_reload(context: BrowserContext, ui_stack: UiStack)
     assert w.page.text_content("#now-cycle .big") == f"step {first - 1}"
     w.page.wait_for_selector("#live.on")
     ds.write_steps(run_id, steps[first:])
-    w.page.wait_for_function(
-        f"document.querySelector('#now-cycle .big').textContent === 'step {first + 2}'",
-        timeout=30_000)
+    expect(w.page.locator("#now-cycle .big")).to_have_text(f"step {first + 2}",
+                                                           timeout=30_000)
     assert w.page.evaluate("() => performance.getEntriesByType('navigation').length") == 1
     assert not w.errors, w.errors
     w.page.close()
+
+
+def test_the_page_runs_under_its_csp(context: BrowserContext, ui_stack: UiStack) -> None:
+    """The policy is in force (an inline style is refused and reported) and the page needs
+    nothing it forbids (no violation while every view renders, above)."""
+    w = Watched(context.new_page())
+    response = w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#now")
+    assert response is not None
+    csp = response.headers["content-security-policy"]
+    assert "script-src 'self'" in csp and "'unsafe-inline'" not in csp
+    assert response.headers["x-frame-options"] == "DENY"
+    w.rendered("now")
+    width = w.page.evaluate("() => document.querySelector('#now-battery .bar > div').style.width")
+    assert width.endswith("%")          # the battery bar's width, set through the CSSOM
+    w.page.evaluate("""() => new Promise((resolve) => {
+        document.addEventListener("securitypolicyviolation", () => resolve(), {once: true});
+        const probe = document.createElement("div");
+        probe.setAttribute("style", "color: red");
+        document.body.append(probe);
+    })""")
+    assert any(v.startswith("style-src") for v in w.csp_violations()), w.csp_violations()
+    w.page.close()
+
+
+def test_logout_ends_the_session(browser: Browser, ui_stack: UiStack) -> None:
+    ctx = _new_context(browser)
+    try:
+        w = Watched(ctx.new_page())
+        _log_in(w, ui_stack)
+        cookie = next(c for c in ctx.cookies() if c["name"] == "ems_ui_session")
+        assert cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+        assert w.page.is_visible("#logout")
+        w.page.click("#logout")
+        w.page.wait_for_selector("#login:not([hidden])")
+        assert not [c for c in ctx.cookies() if c["name"] == "ems_ui_session"]
+        assert ctx.request.get(ui_stack.ui_url + "/api/overview").status == 401
+        # the cookie's value, kept by someone, is refused: the session ended on the server
+        ctx.add_cookies([{k: cookie[k] for k in ("name", "value", "domain", "path")}])
+        assert ctx.request.get(ui_stack.ui_url + "/api/overview").status == 401
+        assert not w.errors, w.errors
+        assert w.csp_violations() == []
+        w.page.close()
+    finally:
+        ctx.close()

@@ -8,8 +8,14 @@ const REFRESH_DEBOUNCE_MS = 500;
 
 const state = { overview: null, run: null, view: "now", charts: {}, marks: {}, events: null,
   refreshTimer: null };
-// What the browser test reads: the last render time of each view [ms] and the views rendered.
+// What the browser test reads: the last render time of each view [ms] and the views rendered
+// (also as attributes data-rendered-<view> of <body>: a test can wait for a selector, which
+// needs no string evaluated as script — the page's CSP allows no eval).
 window.emsRender = { done: {}, ms: {}, at: {} };
+function rendered(view) {
+  window.emsRender.done[view] = true;
+  document.body.setAttribute(`data-rendered-${view}`, "");
+}
 
 const $ = (id) => document.getElementById(id);
 
@@ -192,7 +198,7 @@ async function render(view) {
   try {
     if (view !== "study" && !state.run) {
       message("No runs in the datastore yet: `ems run` or `ems study` records some.");
-      window.emsRender.done[view] = true;
+      rendered(view);
       return;
     }
     await RENDER[view]();
@@ -203,7 +209,7 @@ async function render(view) {
     if (err instanceof ApiError && err.status === 401) { $("login").hidden = false; return; }
     message(`${view}: ${err.message}`);
   }
-  window.emsRender.done[view] = true;
+  rendered(view);
 }
 
 // --- now -------------------------------------------------------------------------------------
