@@ -177,9 +177,11 @@ def _api(settings: UiSettings) -> APIRouter:
             "request already had is ended. Body: none or `{}`.")
     def login(request: Request) -> Response:
         response = Response(status_code=204)
-        token = _bearer_token(request)
-        if token is None:          # no token configured: the page is open, no session
+        if not accepted_tokens(settings):   # no token configured: the page is open
             return response
+        token = _bearer_token(request)
+        if token is None:   # the guard let it through, but it is not a token accepted now
+            raise EmsError("a login needs the API bearer token", code=ErrorCode.UNAUTHORIZED)
         sessions: SessionStore = request.app.state.sessions
         before = _cookie_session(request)
         if before is not None:
