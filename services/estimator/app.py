@@ -16,7 +16,17 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, Response, status
+from fastapi import (
+    APIRouter,
+    Depends,
+    FastAPI,
+    Header,
+    Path,
+    Query,
+    Request,
+    Response,
+    status,
+)
 from starlette.concurrency import run_in_threadpool
 
 from services.estimator.core import EstimatorService
@@ -28,6 +38,8 @@ from shared.clients.base import ServiceClient
 from shared.clients.datastore import DatastoreClient
 from shared.schemas.estimator import (
     ALIAS_PATTERN,
+    IDEMPOTENCY_KEY_HEADER,
+    IDEMPOTENCY_KEY_PATTERN,
     MODEL_NAME_PATTERN,
     Alias,
     AliasUpdate,
@@ -63,10 +75,35 @@ router = APIRouter(tags=["estimator"])
              "version with its lineage. A selection without usable rows (a run without "
              "stored steps or unknown to the datastore, a window before its start, only "
              "warm-up steps) → 422 `empty_selection` naming the selection (`selection`); "
-             "no version is created.",
-             responses=problem_responses(409))
-def train(name: ModelName, body: TrainRequest, svc: Svc) -> ModelVersion:
-    return svc.train(name, body)
+             "no version is created.\n\n"
+             "**Idempotent with an `Idempotency-Key` header** (a client's retry after a "
+             "time-out never makes a second version): the first request with a key trains "
+             "and answers 201; a repeat with the same key and the same body answers the "
+             "version that training registered with 200 and `Idempotent-Replayed: true` — "
+             "after it finished, also after an estimator restart (the key is kept in the "
+             "registry), or, while it is still running, once it finishes (the repeat waits "
+             "up to `EMS_ESTIMATOR_TRAINING_WAIT_S`, then 503: send it again). A training "
+             "that failed leaves no trace of its key; one whose process died is trained "
+             "again by the next repeat once its claim is older than "
+             "`EMS_ESTIMATOR_TRAINING_LEASE_S`. The same key with another body → 422 naming "
+             "`Idempotency-Key`, nothing is trained.",
+             responses={200: {"model": ModelVersion,
+                              "description": "a repeat: the version its key registered"},
+                        **problem_responses(409)})
+def train(name: ModelName, body: TrainRequest, svc: Svc, response: Response,
+          idempotency_key: Annotated[str | None, Header(
+              alias=IDEMPOTENCY_KEY_HEADER, pattern=IDEMPOTENCY_KEY_PATTERN,
+              description="names this training: a repeat with the same key answers the "
+              "version the first registered instead of training again (a client derives it "
+              "from what it trains, e.g. the run, the as-of time, the selections, the seed)",
+          )] = None) -> ModelVersion:
+    if idempotency_key is None:
+        return svc.train(name, body)
+    mv, replayed = svc.train_idempotent(name, body, idempotency_key)
+    if replayed:
+        response.status_code = status.HTTP_200_OK
+        response.headers["Idempotent-Replayed"] = "true"
+    return mv
 
 
 @router.get("/models", response_model=list[ModelSummary], summary="list models",
@@ -173,6 +210,8 @@ def create_app(settings: EstimatorSettings | None = None, *,
             nthread=settings.estimator_nthread, cache_size=settings.estimator_cache_size,
             max_predict_rows=settings.estimator_max_predict_rows,
             alias_ttl_s=settings.estimator_alias_ttl_s,
+            training_lease_s=settings.estimator_training_lease_s,
+            training_wait_s=settings.estimator_training_wait_s,
         )
         try:
             yield

@@ -6,10 +6,16 @@ artifact store and the training source are injected.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import logging
+import os
+import socket
 import threading
 import time
+import uuid
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
@@ -51,6 +57,16 @@ log = logging.getLogger("resems.estimator")
 
 TOD_MAX_H = 24.0
 DOW_MAX = 6
+HEARTBEATS_PER_LEASE = 6
+"""A training's claim is renewed this many times per lease: a slow beat never loses it."""
+KEY_POLL_S = 0.25
+"""How often a request waiting for another process's training looks at the registry [s]."""
+
+
+def request_sha256(req: TrainRequest) -> str:
+    """sha256 of the request's canonical JSON (defaults filled in, fields in schema order): two
+    bodies that mean the same training hash the same."""
+    return hashlib.sha256(req.model_dump_json().encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -100,7 +116,8 @@ class EstimatorService:
     def __init__(self, *, registry: Registry, artifacts: ArtifactStore,
                  source: TrainingSource | None, building: Building, nthread: int = 1,
                  cache_size: int = 32, max_predict_rows: int = 10_000,
-                 alias_ttl_s: float = 1.0) -> None:
+                 alias_ttl_s: float = 1.0, training_lease_s: float = 60.0,
+                 training_wait_s: float = 600.0) -> None:
         self.registry = registry
         self.artifacts = artifacts
         self.source = source
@@ -114,11 +131,81 @@ class EstimatorService:
         # once; another process's moves are seen after at most ``alias_ttl_s``.
         self.alias_ttl_s = alias_ttl_s
         self._aliases: dict[tuple[str, str], tuple[int, float]] = {}
+        self.training_lease_s = training_lease_s
+        self.training_wait_s = training_wait_s
+        # Woken when a keyed training of this process ends, so a request waiting for it in
+        # this process answers at once; one waiting for another process polls the registry.
+        self._trainings_changed = threading.Condition()
 
     # ------------------------------------------------------------------------------ train
 
+    def train_idempotent(self, name: str, req: TrainRequest, key: str
+                         ) -> tuple[ModelVersion, bool]:
+        """Train once per ``key``: the version the key's first training registered, and
+        whether it was registered before this request (True) or by it (False).
+
+        A repeat while that training runs (here or in another process on the registry) waits
+        for it, up to ``training_wait_s``, then 503; a training whose process died (no
+        heartbeat for ``training_lease_s``) is trained again by the next repeat.
+        """
+        sha = request_sha256(req)
+        owner = f"{socket.gethostname()[:64]}:{os.getpid()}:{uuid.uuid4().hex[:16]}"
+        deadline = time.monotonic() + self.training_wait_s
+        while True:
+            claim = self.registry.claim_training(name, key, sha, owner,
+                                                 stale_after_s=self.training_lease_s)
+            if claim.version is not None:
+                return self.registry.get_version(name, claim.version), True
+            if claim.mine:
+                break
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise Unavailable(
+                    f"the training with Idempotency-Key {key!r} of model {name!r} is still "
+                    f"running ({claim.owner}); send the same request again for its version",
+                    retry_after_s=KEY_POLL_S * 8)
+            with self._trainings_changed:
+                self._trainings_changed.wait(min(KEY_POLL_S, left))
+        try:
+            with self._heartbeat(name, key, owner):
+                return self._train(name, req, idempotency_key=key)
+        except BaseException:
+            self.registry.release_training(name, key, owner)
+            raise
+        finally:
+            with self._trainings_changed:
+                self._trainings_changed.notify_all()
+
+    @contextlib.contextmanager
+    def _heartbeat(self, name: str, key: str, owner: str) -> Iterator[None]:
+        """Renew the claim of ``key`` while the training runs, from a thread of its own."""
+        stop = threading.Event()
+        every_s = self.training_lease_s / HEARTBEATS_PER_LEASE
+
+        def beat() -> None:
+            while not stop.wait(every_s):
+                try:
+                    if not self.registry.heartbeat_training(name, key, owner):
+                        return
+                except Exception:  # a failed beat is logged; the next one may succeed
+                    log.exception("heartbeat of training %s/%s failed", name, key)
+
+        thread = threading.Thread(target=beat, name=f"heartbeat-{name}", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+
     def train(self, name: str, req: TrainRequest) -> ModelVersion:
         """Train both regressors from the selections → a new immutable version."""
+        return self._train(name, req)[0]
+
+    def _train(self, name: str, req: TrainRequest, *,
+               idempotency_key: str | None = None) -> tuple[ModelVersion, bool]:
+        """The training; with a claimed ``idempotency_key``, the version the key registered
+        (this one, or one another attempt registered first) and whether it was before."""
         if self.source is None:
             raise Unavailable("no training source (datastore client) is configured")
         b = self.building
@@ -172,11 +259,16 @@ class EstimatorService:
             source_fingerprint=getattr(data, "fingerprint", None) or None,
             groups=lineage, note=req.note,
         )
-        mv = self.registry.create_version(draft)
+        mv, created = self.registry.register(draft, idempotency_key=idempotency_key)
+        if not created:
+            log.warning("model %s: the training with Idempotency-Key %s had been registered "
+                        "as version %d by another attempt; this one is dropped", name,
+                        idempotency_key, mv.version)
+            return mv, True
         self._remember(LoadedModel(mv, loaded, all_features))
         log.info("model %s version %d: %d rows, fingerprint %s", name, mv.version, mv.n_rows,
                  mv.data_fingerprint_sha256[:12])
-        return mv
+        return mv, False
 
     # ----------------------------------------------------------------------------- models
 

@@ -8,7 +8,10 @@ content-addressed by their sha256. Rules:
 * aliases point at versions; promoting or rolling back moves an alias, and every move is
   kept as an event;
 * deletes are soft (a version is marked deleted, its row and artifacts stay);
-* an artifact is only trusted when its bytes hash to the sha256 recorded in the lineage.
+* an artifact is only trusted when its bytes hash to the sha256 recorded in the lineage;
+* a training with an idempotency key makes at most one version: the key's row
+  (``estimator_trainings``) is first the claim of the attempt that trains it, then the version
+  it registered, written in the same transaction as the version.
 
 The schema is under Alembic (``services/estimator/migrations``, version table
 ``estimator_alembic_version``): :func:`upgrade` runs at start, one migrator at a time, and
@@ -24,7 +27,8 @@ import os
 import tempfile
 import threading
 from collections.abc import Iterator
-from datetime import UTC, datetime
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -44,12 +48,13 @@ from sqlalchemy import (
     inspect,
     select,
     text,
+    update,
 )
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-from shared.errors import Conflict, CorruptArtifact, NotFound
+from shared.errors import Conflict, CorruptArtifact, InvalidInput, NotFound
 from shared.schemas.estimator import Alias, ArtifactRef, ModelSummary, ModelVersion
 
 _VERSION_RETRIES = 20  # concurrent trainers racing for the next number
@@ -101,6 +106,30 @@ class AliasEventRow(Base):
     from_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     to_version: Mapped[int] = mapped_column(Integer)
     at_utc: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class TrainingRow(Base):
+    """A training's idempotency key: the attempt that claims it, then the version it made."""
+
+    __tablename__ = "estimator_trainings"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    idempotency_key: Mapped[str] = mapped_column(String(255), primary_key=True)
+    request_sha256: Mapped[str] = mapped_column(String(64))
+    version: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    owner: Mapped[str] = mapped_column(String(128))
+    created_utc: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    heartbeat_utc: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+@dataclass(frozen=True)
+class TrainingClaim:
+    """What :meth:`Registry.claim_training` found: the key is this attempt's to train
+    (``mine``), or it made ``version`` already, or another attempt (``owner``) trains it."""
+
+    mine: bool
+    version: int | None
+    owner: str
 
 
 def _utc(t: datetime) -> datetime:
@@ -252,9 +281,20 @@ class Registry:
     # ---------------------------------------------------------------------------- versions
 
     def create_version(self, draft: ModelVersion) -> ModelVersion:
+        """Store ``draft`` under the next version number of its name (see :meth:`register`)."""
+        return self.register(draft)[0]
+
+    def register(self, draft: ModelVersion, *,
+                 idempotency_key: str | None = None) -> tuple[ModelVersion, bool]:
         """Store ``draft`` under the next version number of its name (its ``version`` is
         replaced). Safe against concurrent trainers: the (name, version) unique constraint
-        decides, a loser retries with the next number."""
+        decides, a loser retries with the next number.
+
+        With ``idempotency_key`` (claimed before, :meth:`claim_training`) the key's row takes
+        the version in the same transaction, and only if no attempt registered one for it
+        yet; else nothing is stored and the version registered first is answered. Returns the
+        version and whether this call stored it.
+        """
         now = datetime.now(UTC)
         with self._lock:
             for _ in range(_VERSION_RETRIES):
@@ -267,13 +307,96 @@ class Registry:
                                           .where(VersionRow.name == draft.name))
                         mv = draft.model_copy(update={"version": (latest or 0) + 1,
                                                       "created_utc": now})
+                        if idempotency_key is not None and not self._take_version(
+                                s, draft.name, idempotency_key, mv.version):
+                            s.rollback()
+                            return self._keyed_version(draft.name, idempotency_key), False
                         s.add(VersionRow(name=mv.name, version=mv.version, created_utc=now,
                                          lineage_json=mv.model_dump_json()))
                         s.commit()
-                        return mv
+                        return mv, True
                     except IntegrityError:
                         s.rollback()
             raise Conflict(f"could not allocate a version for model {draft.name!r}; retry")
+
+    @staticmethod
+    def _take_version(s: Session, name: str, key: str, version: int) -> bool:
+        """Write ``version`` into the key's row unless it holds one (a conditional UPDATE: two
+        attempts that both trained serialize on the row, the second finds it taken)."""
+        done = s.execute(update(TrainingRow).where(
+            TrainingRow.name == name, TrainingRow.idempotency_key == key,
+            TrainingRow.version.is_(None)).values(version=version))
+        return done.rowcount == 1  # type: ignore[attr-defined]
+
+    def _keyed_version(self, name: str, key: str) -> ModelVersion:
+        with self._session() as s:
+            row = s.get(TrainingRow, (name, key))
+            if row is None or row.version is None:
+                raise Conflict(f"the training with Idempotency-Key {key!r} of model {name!r} "
+                               "lost its claim before it registered; retry")
+            return self._to_model(self._row(s, name, row.version))
+
+    # ------------------------------------------------------------------- idempotency keys
+
+    def claim_training(self, name: str, key: str, request_sha256: str, owner: str, *,
+                       stale_after_s: float) -> TrainingClaim:
+        """Claim ``key`` of model ``name`` for the training attempt ``owner``.
+
+        A new key is claimed (``mine``). A key seen before with another request body is the
+        caller's mistake (422). A key whose training registered a version answers it; one
+        still being trained answers its owner — unless that owner's heartbeat is older than
+        ``stale_after_s`` (its process died), then the claim passes to ``owner``.
+        """
+        for _ in range(_VERSION_RETRIES):
+            now = datetime.now(UTC)
+            with self._session() as s:
+                row = s.get(TrainingRow, (name, key))
+                if row is None:
+                    s.add(TrainingRow(name=name, idempotency_key=key,
+                                      request_sha256=request_sha256, version=None, owner=owner,
+                                      created_utc=now, heartbeat_utc=now))
+                    try:
+                        s.commit()
+                    except IntegrityError:  # another attempt claimed it meanwhile
+                        s.rollback()
+                        continue
+                    return TrainingClaim(True, None, owner)
+                if row.request_sha256 != request_sha256:
+                    raise InvalidInput(
+                        f"Idempotency-Key {key!r} of model {name!r} was sent before with "
+                        "another request body: a key names one training; use a new key for "
+                        "another", field="Idempotency-Key")
+                if row.version is not None:
+                    return TrainingClaim(False, row.version, row.owner)
+                if now - _utc(row.heartbeat_utc) <= timedelta(seconds=stale_after_s):
+                    return TrainingClaim(False, None, row.owner)
+                taken = s.execute(update(TrainingRow).where(
+                    TrainingRow.name == name, TrainingRow.idempotency_key == key,
+                    TrainingRow.owner == row.owner, TrainingRow.version.is_(None),
+                    TrainingRow.heartbeat_utc == row.heartbeat_utc,
+                ).values(owner=owner, heartbeat_utc=now))
+                s.commit()
+                if taken.rowcount == 1:  # type: ignore[attr-defined]
+                    return TrainingClaim(True, None, owner)
+        raise Conflict(f"could not claim Idempotency-Key {key!r} of model {name!r}; retry")
+
+    def heartbeat_training(self, name: str, key: str, owner: str) -> bool:
+        """Keep ``owner``'s claim alive; False: the claim is no longer its own."""
+        with self._session() as s:
+            done = s.execute(update(TrainingRow).where(
+                TrainingRow.name == name, TrainingRow.idempotency_key == key,
+                TrainingRow.owner == owner, TrainingRow.version.is_(None),
+            ).values(heartbeat_utc=datetime.now(UTC)))
+            s.commit()
+            return done.rowcount == 1  # type: ignore[attr-defined]
+
+    def release_training(self, name: str, key: str, owner: str) -> None:
+        """Drop ``owner``'s claim of a training that failed, so a repeat trains again."""
+        with self._session() as s:
+            row = s.get(TrainingRow, (name, key))
+            if row is not None and row.owner == owner and row.version is None:
+                s.delete(row)
+                s.commit()
 
     def _row(self, s: Session, name: str, version: int) -> VersionRow:
         row = s.scalar(select(VersionRow).where(VersionRow.name == name,

@@ -30,6 +30,14 @@ class EstimatorSettings(ServiceSettings):
         "moves made through this process apply at once")
     estimator_max_predict_rows: int = Field(default=10_000, ge=1, le=1_000_000,
                                             description="largest horizon of one prediction")
+    estimator_training_lease_s: float = Field(
+        default=60.0, ge=1, le=3600,
+        description="a training with an Idempotency-Key whose process gave no sign of life "
+        "for this long (it died) is trained again by the next request with the key [s]")
+    estimator_training_wait_s: float = Field(
+        default=600.0, ge=0, le=86_400,
+        description="how long a request waits for the training its Idempotency-Key names, "
+        "running in another request, before it answers 503 (retry) [s]")
 
     @property
     def registry_url(self) -> str:

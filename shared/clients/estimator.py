@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Any
 from urllib.parse import quote
 
 from pydantic import TypeAdapter
 
 from shared.clients.base import ServiceClient
 from shared.schemas.estimator import (
+    IDEMPOTENCY_KEY_HEADER,
     Alias,
     AliasUpdate,
     ModelSummary,
@@ -28,9 +30,22 @@ def _seg(s: str) -> str:
 class EstimatorClient(ServiceClient):
     service = "estimator"
 
-    def train(self, name: str, request: TrainRequest) -> ModelVersion:
-        """Train a new version of ``name`` from datastore selections."""
-        return self.send_model("POST", f"/models/{_seg(name)}/versions", request, ModelVersion)
+    def train(self, name: str, request: TrainRequest, *, idempotency_key: str | None = None,
+              timeout_s: float | None = None) -> ModelVersion:
+        """Train a new version of ``name`` from datastore selections.
+
+        With ``idempotency_key`` the request is safe to repeat (a broken connection is sent
+        once more here, a caller may retry after a time-out): every repeat answers the
+        version the key's first training registered. ``timeout_s``: this request's read
+        timeout instead of the client's (a training may take minutes on a loaded machine).
+        """
+        kwargs: dict[str, Any] = {}
+        if idempotency_key is not None:
+            kwargs["headers"] = {IDEMPOTENCY_KEY_HEADER: idempotency_key}
+        if timeout_s is not None:
+            kwargs["timeout"] = timeout_s
+        return self.send_model("POST", f"/models/{_seg(name)}/versions", request, ModelVersion,
+                               idempotent=idempotency_key is not None, **kwargs)
 
     def list_models(self) -> list[ModelSummary]:
         return _SUMMARIES.validate_python(self.request("GET", "/models").json())

@@ -78,6 +78,10 @@ class Selection(ApiModel):
 
 MODEL_NAME_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 ALIAS_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+IDEMPOTENCY_KEY_HEADER = "Idempotency-Key"
+"""Request header naming a training (``POST /models/{name}/versions``): a repeat with the same
+key answers the version the first registered (IETF draft-ietf-httpapi-idempotency-key-header)."""
+IDEMPOTENCY_KEY_PATTERN = r"^[A-Za-z0-9._:~+/=-]{1,255}$"
 
 
 class RegressorKind(StrEnum):

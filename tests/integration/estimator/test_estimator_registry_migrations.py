@@ -99,7 +99,7 @@ def _schema_diff(engine: Engine) -> list:
 
 def test_a_new_registry_is_at_head_and_matches_the_orm(engine: Engine) -> None:
     reg.Registry(engine)
-    assert reg.current_revision(engine) == HEAD == "0002"
+    assert reg.current_revision(engine) == HEAD == "0003"
     assert _schema_diff(engine) == []
     reg.Registry(engine)  # a second start migrates nothing and fails nothing
     assert reg.current_revision(engine) == HEAD
