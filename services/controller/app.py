@@ -160,7 +160,9 @@ def _router(settings: ControllerSettings) -> APIRouter:
         "applies `inputs` to a restored plant. "
         "Estimator or solver trouble degrades the cycle (flags in `degraded`); an unknown "
         "run or simulation answers 404, a gateway at another step 409, an unreachable "
-        "gateway or datastore 503.",
+        "gateway or datastore 503. A `strict` cycle (a study's) does not degrade for want "
+        "of ε̃: an estimator (or oracle) that cannot serve it answers 503 with `service` "
+        "naming it, and nothing is recorded or written.",
         responses=problem_responses(404, 409),
     )
     def cycles(req: CycleRequest, request: Request,

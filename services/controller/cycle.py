@@ -1,7 +1,11 @@
 """One control cycle (DESIGN §1, §5, §7): measure, estimate ε̃, solve, act, record.
 
 Works on the ports of :mod:`services.controller.ports`; degrades instead of stopping and records
-every degradation with its reason in ``StepRecord.degraded``.
+every degradation with its reason in ``StepRecord.degraded``. A *strict* cycle (a study's,
+``CycleRequest.strict``) does not degrade for want of ε̃: a service that cannot give it makes
+the cycle fail with :class:`~shared.errors.Unavailable` naming the service, before anything is
+recorded or written, so the study retries the same step and its result does not depend on when
+a service was away.
 """
 
 from __future__ import annotations
@@ -482,11 +486,14 @@ class Controller:
                 asked = np.asarray(self.oracle.residuals(
                     req.simulation_id, k, result.plan.q_heat_kw, result.plan.q_cool_kw), float)
             except EmsError as exc:
+                _strict_unavailable(req, "twin", "the twin's residual oracle", exc)
                 degraded.append(f"oracle_unavailable: {exc.code.value}: {exc.detail}; "
                                 + ("ε̃ of the previous step, shifted" if passes == 0
                                    else f"ε̃ of pass {passes}"))
                 break
             if asked.shape != (n, self.building.n_zones) or not np.all(np.isfinite(asked)):
+                _strict_unavailable(req, "twin", "the twin's residual oracle", None,
+                                    f"answered a shape {asked.shape} or non-finite values")
                 degraded.append(f"oracle_bad_shape: got {asked.shape}, need "
                                 f"{(n, self.building.n_zones)}; "
                                 + ("ε̃ of the previous step, shifted" if passes == 0
@@ -503,6 +510,8 @@ class Controller:
         if req.model_name is None:
             return zeros, None
         if self.estimator is None:
+            _strict_unavailable(req, "estimator", "the estimator", None,
+                                "is not configured at this controller")
             degraded.append("estimator_unavailable: no estimator configured; ε̃ = 0")
             return zeros, None
         alias = req.model_alias if req.model_version is None else None
@@ -513,10 +522,14 @@ class Controller:
                 model=req.model_name, version=req.model_version, alias=alias,
                 features=horizon_features(fc)))
         except EmsError as exc:
+            _strict_unavailable(req, "estimator", "the estimator", exc)
             degraded.append(f"estimator_unavailable: {exc.code.value}: {exc.detail}; ε̃ = 0")
             return zeros, None
         eps = np.asarray(pred.eps_k, float)
         if eps.shape != zeros.shape or not np.all(np.isfinite(eps)):
+            _strict_unavailable(req, "estimator", "the estimator", None,
+                                f"answered ε̃ of shape {eps.shape} or non-finite values, "
+                                f"need {zeros.shape}")
             degraded.append(f"estimator_bad_shape: got {eps.shape}, need {zeros.shape}; ε̃ = 0")
             return zeros, None
         return eps, pred.version
@@ -558,6 +571,18 @@ class Controller:
         u = stack_inputs(np.array(move.q_heat_kw), np.array(move.q_cool_kw))
         d = stack_disturbances(meas.theta_air_degc, bundle.q_other)
         return predict_one_step(bundle.model, theta_k, u, d, eps0)
+
+
+def _strict_unavailable(req: CycleRequest, service: str, what: str, exc: EmsError | None,
+                        why: str | None = None) -> None:
+    """In a strict cycle, the degradation about to be recorded is a 503 naming ``service``
+    instead (nothing has been recorded or written yet); in any other cycle, nothing."""
+    if not req.strict:
+        return
+    cause = why if exc is None else f"answered {exc.code.value}: {exc.detail}"
+    extra = {"service": service} | ({} if exc is None else {"cause_code": exc.code.value})
+    raise Unavailable(f"{what} {cause}; strict cycle of run {req.run_id} step {req.step}: "
+                      "nothing recorded, send the step again", **extra)
 
 
 def _describe(bad: dict[str, Quality], most: int = 4) -> str:

@@ -178,6 +178,16 @@ class CycleRequest(ApiModel):
                     f"(`{MODEL_BUILDING_KEY}`) with this fingerprint (e.g. one `ems identify` "
                     "fitted), not the controller's own; None: its own. It must fit the "
                     "controller's building: only the thermal parameters may differ (else 422)")
+    strict: bool = Field(
+        default=False,
+        description="study mode (issue 26): a service the cycle needs for ε̃ that cannot "
+                    "serve it — the estimator (unreachable, an error, a wrong shape) or, with "
+                    "eps_source 'oracle', the twin's oracle — answers 503 with the service in "
+                    "`service` and records nothing, so the caller can send the same step "
+                    "again, instead of recording a step degraded to ε̃ = 0 (false, the default: "
+                    "a building's cycle degrades and flags it in `degraded`). Other "
+                    "degradations (a failed solve, measurements not good) are still recorded "
+                    "and flagged")
 
     @model_validator(mode="after")
     def _one_ref(self) -> Self:

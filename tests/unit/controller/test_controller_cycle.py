@@ -12,7 +12,7 @@ from services.controller.fakes import FakeEstimator, FakeGateway, FakeRecorder
 from services.controller.ocp import OcpResult
 from services.controller.solving import OcpPool
 from shared.building import Building
-from shared.errors import Conflict
+from shared.errors import Conflict, Unavailable
 from shared.model import discrete_model, q_other_kw
 from shared.schemas.controller import CycleRequest
 
@@ -83,6 +83,43 @@ def test_estimator_down_degrades_to_zero_eps(building: Building, pool: OcpPool) 
     assert any(flag.startswith("estimator_unavailable") for flag in out.record.degraded)
     assert out.record.model_version is None
     assert out.record.solver_status == "optimal"
+
+
+def test_a_strict_cycle_answers_503_naming_the_estimator_and_records_nothing(
+        building: Building, pool: OcpPool) -> None:
+    """A study's cycle (``strict``) does not degrade for want of ε̃; the same step sent again
+    once the estimator is back gives the record the undisturbed cycle gives."""
+    eps = np.full(building.n_zones, 0.3)
+    gw, est, rec, ctl = make(building, pool, eps=eps)
+    est.down = True
+    with pytest.raises(Unavailable, match="estimator") as err:
+        ctl.run_cycle(req(0, model_name="m", strict=True))
+    assert err.value.extra == {"service": "estimator", "cause_code": "unavailable"}
+    assert rec.steps["r1"] == {} and gw.inputs == {} and rec.writes == 0
+    est.down = False
+    again = ctl.run_cycle(req(0, model_name="m", strict=True))
+    assert again.degraded == [] and not again.replayed
+    np.testing.assert_allclose(again.record.eps_tilde_0, eps)
+    _, _, _, undisturbed = make(building, pool, eps=eps)
+    alone = undisturbed.run_cycle(req(0, model_name="m", strict=True)).record
+    assert again.record.model_dump(exclude={"solve_time_s", "cost_terms"}) == \
+        alone.model_dump(exclude={"solve_time_s", "cost_terms"})
+
+
+def test_a_strict_cycle_without_an_estimator_or_with_a_bad_answer_is_503(
+        building: Building, pool: OcpPool) -> None:
+    gw, est, rec, _ = make(building, pool)
+    no_estimator = Controller(building, gw, None, rec, pool=pool, horizon_steps=HORIZON)
+    with pytest.raises(Unavailable, match="not configured"):
+        no_estimator.run_cycle(req(0, model_name="m", strict=True))
+    est.eps_k = np.zeros(building.n_zones + 1)   # one column too many
+    shaped = Controller(building, gw, est, rec, pool=pool, horizon_steps=HORIZON)
+    with pytest.raises(Unavailable, match="shape"):
+        shaped.run_cycle(req(0, model_name="m", strict=True))
+    assert rec.steps["r1"] == {}
+    # without strict the same cycle degrades, as a building's does
+    assert any(f.startswith("estimator_bad_shape")
+               for f in shaped.run_cycle(req(0, model_name="m")).degraded)
 
 
 def _failing(pool: OcpPool):

@@ -14,7 +14,7 @@ from services.controller.cycle import ORACLE_PASSES_KEY, Controller
 from services.controller.fakes import FakeGateway, FakeOracle, FakeRecorder
 from services.controller.solving import OcpPool
 from shared.building import Building
-from shared.errors import InvalidInput
+from shared.errors import InvalidInput, Unavailable
 from shared.records import result_digest
 from shared.schemas.controller import ORACLE_MODEL_NAME, CycleRequest, EpsSource
 
@@ -112,6 +112,16 @@ def test_an_unreachable_oracle_degrades_to_zero_eps(building, pool) -> None:
     assert out.record.cost_terms[ORACLE_PASSES_KEY] == 0.0
     assert np.all(np.array(out.record.eps_tilde_horizon) == 0.0)
     assert out.record.solver_status == "optimal" and gw.put_calls == 1
+
+
+def test_a_strict_cycle_with_an_unreachable_oracle_is_503_naming_the_twin(building,
+                                                                         pool) -> None:
+    gw, orc, rec, ctl, _ = make(building, pool)
+    orc.down = True
+    with pytest.raises(Unavailable, match="oracle") as err:
+        ctl.run_cycle(req(0, strict=True))
+    assert err.value.extra["service"] == "twin"
+    assert rec.steps["r1"] == {} and gw.put_calls == 0
 
 
 def test_a_model_name_does_not_go_with_the_oracle() -> None:
