@@ -14,6 +14,7 @@ import pandas as pd
 
 from services.orchestrator.frames import REPORT_FIELDS, normalize_step_frame
 from services.orchestrator.report import runs_table
+from services.orchestrator.runner import DegradedStep
 from shared.building import Building
 from shared.clients.datastore import DatastoreClient
 
@@ -47,3 +48,15 @@ def read_study_inputs(
             progress(run.run_id)
         frames[run.run_id] = read_run_frame(client, run.run_id, building, delivered=delivered)
     return runs_table(runs), frames
+
+
+def degraded_steps(client: DatastoreClient, run_ids: Sequence[str]) -> list[DegradedStep]:
+    """Every recorded step of the runs with a degradation flag, warm-up included, by run and
+    step (what ``ems run``/``ems study`` print; the report lists the same)."""
+    out = []
+    for run_id in run_ids:
+        cols = client.read_columns(run_id, ["degraded"])
+        for step, flags in zip(cols["step"], cols["degraded"], strict=True):
+            if flags:
+                out.append(DegradedStep(run_id, int(step), tuple(flags)))
+    return out

@@ -80,6 +80,7 @@ class TaskConfig:
     snapshot_every: int = 48
     retry_timeout_s: float = 120.0
     ready_timeout_s: float = 180.0
+    allow_degraded: bool = False          # a study's runs: strict cycles, no degraded step
     controller_workers: int = 1
 
 
@@ -169,7 +170,8 @@ def run_on_node(spec: RunSpec, options: RunOptions, cfg: TaskConfig, keeper: Any
 
         driver = RunDriver(clients, building, run_dir, options=options,
                            snapshot_every=cfg.snapshot_every,
-                           retry_timeout_s=cfg.retry_timeout_s, on_state=keep)
+                           retry_timeout_s=cfg.retry_timeout_s, on_state=keep,
+                           allow_degraded=cfg.allow_degraded)
         try:
             run = driver.run(spec)
         finally:

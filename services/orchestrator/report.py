@@ -57,6 +57,9 @@ LETTER_VALUE_DEPTH = 6  # median, fourths, eighths … down to 1/64: enough for 
 FIGURE_DPI = 120
 
 
+DEGRADED_COLUMNS = ("run_id", "scenario", "year", "step", "warmup", "reason")
+
+
 @dataclass
 class StudyTables:
     """Every number of the report, as tables (kelvin converted to 10⁻³ K)."""
@@ -72,6 +75,9 @@ class StudyTables:
     """Where the tracking error comes from (empty without the SO and SOc scenarios)."""
     identified: pd.DataFrame = field(default_factory=pd.DataFrame)
     """The identified controller models of the runs that have one (empty without them)."""
+    degraded: pd.DataFrame = field(
+        default_factory=lambda: pd.DataFrame(columns=list(DEGRADED_COLUMNS)))
+    """Every degraded step of the runs, warm-up included: run, step, its flags (issue 26)."""
 
 
 @dataclass
@@ -137,6 +143,7 @@ def study_tables(
     """Compute every table of the report; ``frames[run_id]`` is that run's step frame."""
     ordered = _ordered_runs(runs)
     summary, monthly, ware, letters, kpis, energy, versions = [], [], [], [], [], [], []
+    degraded: list[dict[str, Any]] = []
     for row in ordered.itertuples(index=False):
         run_id = str(row.run_id)
         if run_id not in frames:
@@ -161,6 +168,10 @@ def study_tables(
         kpis.append({**keys, **metrics.energy_kpis(frame, building)})
         energy.append(metrics.monthly_energy(frame, building).reset_index().assign(**keys))
         evaluated = frame.loc[~frame["warmup"]]
+        if "degraded" in frame.columns:
+            hit = frame.loc[frame["degraded"] != ""]
+            degraded.extend({**keys, "step": int(r.step), "warmup": bool(r.warmup),
+                             "reason": str(r.degraded)} for r in hit.itertuples(index=False))
         versions.append({
             **keys,
             **{c: getattr(row, c) for c in VERSION_COLUMNS if c in ordered.columns},
@@ -192,6 +203,7 @@ def study_tables(
         kpis=pd.DataFrame(kpis),
         monthly_energy=first([*RUN_KEYS, "month"], pd.concat(energy, ignore_index=True)),
         versions=pd.DataFrame(versions),
+        degraded=pd.DataFrame(degraded, columns=list(DEGRADED_COLUMNS)),
     )
 
 
@@ -421,6 +433,7 @@ def write_study_report(
     csv("monthly_energy.csv", t.monthly_energy)
     csv("versions.csv", t.versions)
     md("versions.md", markdown_table(t.versions))
+    csv("degraded_steps.csv", t.degraded)
     if not t.decomposition.empty:
         csv("decomposition.csv", t.decomposition)
     if not t.identified.empty:
@@ -432,6 +445,21 @@ def write_study_report(
     report.write_text(_report_text(title, t, pivot, building, source, notes))
     files["report.md"] = report
     return StudyReport(out_dir=out, report_md=report, files=files, tables=t)
+
+
+def degraded_steps_text(degraded: pd.DataFrame) -> list[str]:
+    """The report's section listing every degraded step (a study's runs have none unless
+    they were driven with ``--allow-degraded``)."""
+    head = ["## Degraded steps", ""]
+    if degraded.empty:
+        return [*head, "No degraded steps: every step of every run was controlled as "
+                "specified (a study stops at a degraded step unless `--allow-degraded`)."]
+    runs = degraded["run_id"].nunique()
+    return [*head, f"{len(degraded)} degraded steps in {runs} run(s) (driven with "
+            "`--allow-degraded`): these runs differ from undisturbed ones from their first "
+            "degraded step on. Flags as the controller recorded them.", "",
+            markdown_table(degraded[["run_id", "step", "warmup", "reason"]]), "",
+            "Data: [degraded_steps.csv](degraded_steps.csv)."]
 
 
 def _power_source(kpis: pd.DataFrame) -> str:
@@ -583,6 +611,8 @@ def _report_text(title: str, t: StudyTables, pivot: pd.DataFrame, building: Buil
         markdown_table(t.versions, floatfmt=".3f"),
         "",
         "Data: [versions.csv](versions.csv).",
+        "",
+        *degraded_steps_text(t.degraded),
         "",
     ]
     return "\n".join(parts)

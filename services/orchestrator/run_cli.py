@@ -34,6 +34,7 @@ from shared.boundary.options import OPTION_HELP
 
 if TYPE_CHECKING:
     from services.orchestrator.runner import (
+        DegradedStep,
         ProgressFn,
         RunOptions,
         StackClients,
@@ -55,6 +56,12 @@ DatasetOptionFlags = Annotated[
     typer.Option("--option", help="data-set option (as `ems data build`, off by default; "
                                   "the run uses the data set its name gives): " + OPTION_HELP)]
 MAX_RUN_ID = 64   # the run-id pattern of the datastore and the controller
+AllowDegraded = Annotated[bool, typer.Option(
+    "--allow-degraded",
+    help="accept degraded steps: the controller's cycles degrade as a building's do (ε̃ = 0 "
+         "while the estimator is away, …) and every degraded step is listed. Without it a "
+         "step waits for a service it needs (up to EMS_SERVICE_WAIT_S) and a degraded step "
+         "is an error, so the result never depends on an outage")]
 
 
 class Executor(StrEnum):
@@ -170,6 +177,9 @@ class RunProgress:
     def __call__(self, p: StepProgress) -> None:
         if p.run_id not in self.tasks:
             self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
+        if p.note is not None:   # a wait is shown at once, and until the step goes through
+            self.progress.update(self.tasks[p.run_id], sim=f"step {p.step}: {p.note}")
+            return
         if self.throttle.due(p):
             self.progress.update(self.tasks[p.run_id], completed=p.step,
                                  sim=f"{p.time_utc.astimezone(self.tz):%Y-%m-%d %H:%M}",
@@ -187,8 +197,14 @@ class LineProgress:
         self.out = out
         self.tz = ZoneInfo(tz)
         self.throttle = _Throttle(every_s, clock)
+        self.notes = _Throttle(min(every_s, 10.0), clock)
 
     def __call__(self, p: StepProgress) -> None:
+        if p.note is not None:
+            if self.notes.due(p):
+                self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps}: {p.note}",
+                               highlight=False, soft_wrap=True)
+            return
         if self.throttle.due(p):
             self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps} "
                            f"({100 * p.step / max(p.n_steps, 1):.1f} %), "
@@ -214,6 +230,19 @@ def step_progress(tz: str) -> Iterator[ProgressFn]:
         yield RunProgress(bar, tz=tz)
 
 
+def print_degraded(steps: list[DegradedStep]) -> None:
+    """Every degraded step as a table (run, step, reason), or that there was none."""
+    from rich.table import Table
+
+    if not steps:
+        console.print("no degraded steps")
+        return
+    table = Table("run", "step", "reason", title=f"{len(steps)} degraded steps")
+    for d in steps:
+        table.add_row(d.run_id, str(d.step), "; ".join(d.reasons))
+    console.print(table)
+
+
 def _settings(data_dir: Path | None) -> OrchestratorSettings:
     s = OrchestratorSettings()
     return s.model_copy(update={"data_dir": data_dir}) if data_dir is not None else s
@@ -234,6 +263,7 @@ def run(
     resume: Annotated[str | None, typer.Option(help="continue this run id")] = None,
     seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
     option: DatasetOptionFlags = None,
+    allow_degraded: AllowDegraded = False,
     data_dir: DataDir = None,
 ) -> None:
     """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN)."""
@@ -283,11 +313,15 @@ def run(
                 check_run_ids([options.run_id(spec)])
             with step_progress(building.site.timezone) as progress:
                 driver = RunDriver(clients, building, settings.data_dir, options=options,
-                                   progress=progress)
+                                   progress=progress, retry_timeout_s=live.service_wait_s,
+                                   allow_degraded=allow_degraded)
                 t0 = time.monotonic()
                 result = driver.run(spec)
             console.print(f"run {result.run_id}: {result.status.value}, last step "
                           f"{result.last_step}, {time.monotonic() - t0:.1f} s")
+            from services.orchestrator.datastore_io import degraded_steps
+
+            print_degraded(degraded_steps(clients.datastore, [result.run_id]))
         except KeyboardInterrupt:
             err_console.print("interrupted: continue with `ems run --resume RUN`")
             raise typer.Exit(130) from None
@@ -352,6 +386,7 @@ def study(
     node_dir: Annotated[Path | None, typer.Option(
         help="(ray) where each node keeps the data sets and run directories "
              "(default: <tmp>/resems-ray)")] = None,
+    allow_degraded: AllowDegraded = False,
     data_dir: DataDir = None,
 ) -> None:
     """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
@@ -397,7 +432,9 @@ def study(
                 cfg = TaskConfig(database_url=database_url,
                                  building_file=str(settings.building_file.resolve())
                                  if settings.building_file else None,
-                                 node_dir=str(node_dir) if node_dir else None)
+                                 node_dir=str(node_dir) if node_dir else None,
+                                 retry_timeout_s=settings.service_wait_s,
+                                 allow_degraded=allow_degraded)
                 outcome = run_all_ray(specs, options_of, cfg, address=address,
                                       progress=console.print)
             else:
@@ -407,7 +444,8 @@ def study(
                         made.append(clients)
                         return RunDriver(clients, building, settings.data_dir,
                                          options=options_of(spec), progress=progress,
-                                         stop=stop)
+                                         stop=stop, retry_timeout_s=live.service_wait_s,
+                                         allow_degraded=allow_degraded)
 
                     outcome = run_all(specs, make_driver, workers=workers)
             notes = study_notes(outcome, workers, on_ray=on_ray)
@@ -424,6 +462,10 @@ def study(
             else:
                 report_md = write_report(outcome, reader.datastore, building, out_dir,
                                          title=title, notes=notes).report_md
+            from services.orchestrator.datastore_io import degraded_steps
+
+            degraded = degraded_steps(reader.datastore,
+                                      [r.run_id for r in outcome.runs.values()])
         except KeyboardInterrupt:
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
             raise typer.Exit(130) from None
@@ -435,6 +477,7 @@ def study(
                 c.close()
     if seeds is None:
         console.print((out_dir / "summary.md").read_text())
+    print_degraded(degraded)
     console.print(f"report: {report_md}  ({outcome.wall_time_s:.0f} s)")
     (out_dir / "wall_time.json").write_text(json.dumps(
         {"wall_time_s": outcome.wall_time_s, "executor": executor.value, "workers": workers,

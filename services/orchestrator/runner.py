@@ -16,10 +16,21 @@ already recorded step from its record (``replayed``) and the runner writes those
 restored twin again, so steps s..L are replayed exactly, none is lost or recorded twice. A service that goes away mid-run is
 waited for (up to ``retry_timeout_s``); a twin that lost the simulation gets it back from the
 snapshot.
+
+A study never degrades silently (issue 26): its cycles are *strict*, so an estimator (or
+oracle) that cannot give ε̃ makes the controller answer 503 instead of recording a step with
+ε̃ = 0; the runner waits and sends the same step again (bounded by ``retry_timeout_s``, with a
+progress note), so the run's records do not depend on the outage. Any step still recorded
+degraded (a failed solve, a measurement not good) stops the run with
+:class:`DegradedStepError`, unless ``allow_degraded`` (``--allow-degraded``): then cycles
+degrade as a building's do, and every degraded step is listed. Each training carries an
+idempotency key derived from the run and the request (:func:`training_key`), so a training
+whose answer was lost is answered, not repeated, when the step is retried.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -29,7 +40,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 from services.orchestrator.scenarios import (
     Period,
@@ -44,8 +55,8 @@ from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
-from shared.errors import NotFound, Unavailable
-from shared.schemas.controller import MODEL_BUILDING_KEY, CycleRequest, EpsSource
+from shared.errors import EmsError, NotFound, Unavailable
+from shared.schemas.controller import MODEL_BUILDING_KEY, CycleRequest, CycleResult, EpsSource
 from shared.schemas.datastore import Run, RunCreate, RunStatus, RunUpdate
 from shared.schemas.estimator import ModelVersion, TrainRequest
 from shared.schemas.gateway import Simulation, SimulationCreate, Snapshot
@@ -58,6 +69,44 @@ STATE_FILE = "state.json"
 MODEL_SOURCE_KEY = "model_source_run_id"
 """``Run.config`` key: the run the controller model (``model_building``) was identified from."""
 T = TypeVar("T")
+WAIT_LOG_EVERY_S = 10.0
+"""While a step waits for a service, a log line at the start and then at most this often [s]."""
+
+
+class DegradedStep(NamedTuple):
+    """A step recorded degraded: the run, the step k and the flags of its record."""
+
+    run_id: str
+    step: int
+    reasons: tuple[str, ...]
+
+
+class DegradedStepError(EmsError):
+    """A study's run recorded a degraded step and degraded steps were not allowed."""
+
+    def __init__(self, degraded: DegradedStep) -> None:
+        super().__init__(
+            f"run {degraded.run_id} step {degraded.step} was recorded degraded "
+            f"({'; '.join(degraded.reasons)}): a study does not take degraded steps, its "
+            "result would differ from an undisturbed run's. Resume with --allow-degraded to "
+            "accept it (the report then lists every degraded step)")
+        self.degraded = degraded
+
+    def __reduce__(self) -> tuple[Any, ...]:   # picklable (a Ray task's error)
+        return DegradedStepError, (self.degraded,)
+
+
+class GaveUpWaiting(Unavailable):
+    """A step waited ``retry_timeout_s`` for a service in vain (not retried further)."""
+
+
+def training_key(run_id: str, request: TrainRequest) -> str:
+    """The ``Idempotency-Key`` of a run's training: a hash of the run and the whole request —
+    its selections, as-of time, seed, regressors and note (the step) — so every retry of the
+    same training sends the same key, and any other training another."""
+    body = json.dumps({"run_id": run_id, "request": request.model_dump(mode="json")},
+                      sort_keys=True, separators=(",", ":"))
+    return "resems-train-" + hashlib.sha256(body.encode()).hexdigest()
 
 
 @dataclass
@@ -68,6 +117,7 @@ class StackClients:
     controller: ControllerClient
     estimator: EstimatorClient
     datastore: DatastoreClient
+    train_timeout_s: float | None = None   # a training's read timeout (None: the client's)
 
     @classmethod
     def from_settings(cls, settings: OrchestratorSettings) -> StackClients:
@@ -81,6 +131,7 @@ class StackClients:
             controller=ControllerClient(settings.controller_url, connections=1, **kw),
             estimator=EstimatorClient(settings.estimator_url, **kw),
             datastore=DatastoreClient(settings.datastore_url, **kw),
+            train_timeout_s=settings.train_timeout_s,
         )
 
     def close(self) -> None:
@@ -128,6 +179,7 @@ class StepProgress:
     n_steps: int
     time_utc: datetime
     steps_per_s: float
+    note: str | None = None   # e.g. what the step waits for; None: the step was done
 
 
 ProgressFn = Callable[[StepProgress], None]
@@ -148,6 +200,7 @@ class RunDriver:
         progress: ProgressFn | None = None,
         stop: threading.Event | None = None,
         on_state: Callable[[str, RunState], None] | None = None,
+        allow_degraded: bool = False,
     ) -> None:
         self.c = clients
         self.building = building
@@ -159,6 +212,10 @@ class RunDriver:
         self.stop = stop   # set: finish the current step, snapshot, return (resumable)
         self.on_state = on_state   # told of every state saved (the Ray executor keeps a copy)
         self.steps_run = 0   # steps the last run() drove (0: the run had finished before)
+        # False (a study): strict cycles, and a degraded step stops the run; True: cycles
+        # degrade as a building's, and each degraded step is kept here (by run and step).
+        self.allow_degraded = allow_degraded
+        self.degraded: dict[tuple[str, int], DegradedStep] = {}
 
     # --- public --------------------------------------------------------------------------
     def run(self, spec: RunSpec, *, max_steps: int | None = None) -> Run:
@@ -189,6 +246,8 @@ class RunDriver:
                 if (k + 1) % self.snapshot_every == 0 or k + 1 == stop or stopping:
                     state.snapshot = self.c.twin.snapshot(sim.id).model_dump(mode="json")
                     self._save_state(run_id, state, state_path)
+            except GaveUpWaiting:
+                raise
             except (Unavailable, NotFound) as exc:
                 now = time.monotonic()
                 failing_since = failing_since or now
@@ -222,23 +281,81 @@ class RunDriver:
         sc = scenario(spec.scenario)
         if retrain_due(sc, period, k) and str(k) not in state.trained:
             req = self._train_request(spec, run_id, k, prior)
-            mv = self._trained_before(run_id, req) or self.c.estimator.train(run_id, req)
+            mv = self._trained_before(run_id, req) or self._train(run_id, req)
             self.c.estimator.set_alias(run_id, ACTIVE_ALIAS, mv.version)
             state.trained[str(k)] = mv.version
             self._save_state(run_id, state, state_path)   # a resume must not train it again
         has_model = bool(state.trained)
-        result = self.c.controller.cycle(CycleRequest(
+        result = self._cycle(period, CycleRequest(
             run_id=run_id, simulation_id=sim_id, step=k,
             model_name=run_id if has_model else None,
             model_alias=ACTIVE_ALIAS if has_model else None,
             warmup=period.is_warmup(k),
             eps_source=EpsSource(sc.eps_source), weight_monetary=sc.weight_monetary,
-            model_building_fingerprint=model_fp,
-        ), record=False)   # the record is in the datastore; the step needs replayed and inputs
+            model_building_fingerprint=model_fp, strict=not self.allow_degraded,
+        ))
+        if result.degraded:
+            self._degraded_step(DegradedStep(run_id, k, tuple(result.degraded)))
         if result.replayed:
             # The record exists from before an interruption; the restored twin needs its inputs.
             self.c.twin.put_inputs(sim_id, result.inputs)
         self.c.twin.advance(sim_id, expected_step=k)
+
+    def _cycle(self, period: Period, req: CycleRequest) -> CycleResult:
+        """The controller's cycle at step k; while a service it needs is unavailable (a
+        strict cycle's 503, or the controller itself away), the same step is sent again,
+        for up to ``retry_timeout_s``, and the wait is shown (log, progress note). Nothing of
+        the step was recorded or applied by a cycle that failed so, and a cycle that did
+        record before its answer was lost is answered from its record (``replayed``)."""
+        since: float | None = None
+        logged = -WAIT_LOG_EVERY_S
+        delay = 0.2
+        while True:
+            try:
+                # the record is in the datastore; the step needs only replayed and inputs
+                result = self.c.controller.cycle(req, record=False)
+            except Unavailable as exc:
+                now = time.monotonic()
+                since = now if since is None else since
+                waited = now - since
+                service = str(exc.extra.get("service") or "controller")
+                if waited > self.retry_timeout_s:
+                    raise GaveUpWaiting(
+                        f"run {req.run_id} step {req.step}: the {service} was unavailable for "
+                        f"{waited:.0f} s, longer than the wait allowed ({self.retry_timeout_s:g}"
+                        f" s, EMS_SERVICE_WAIT_S): {exc.detail}", service=service) from exc
+                if waited - logged >= WAIT_LOG_EVERY_S:
+                    logged = waited
+                    log.warning("run %s step %d: waiting for the %s (%.0f of %g s): %s",
+                                req.run_id, req.step, service, waited, self.retry_timeout_s,
+                                exc.detail)
+                if self.progress is not None:
+                    self.progress(StepProgress(
+                        req.run_id, req.step, period.n_steps, period.time_utc(req.step), 0.0,
+                        note=f"waiting for the {service} ({waited:.0f} of "
+                             f"{self.retry_timeout_s:g} s)"))
+                time.sleep(delay)
+                delay = min(delay * 2, 2.0)
+                continue
+            if since is not None:
+                log.warning("run %s step %d: the step went through after %.1f s of waiting",
+                            req.run_id, req.step, time.monotonic() - since)
+            return result
+
+    def _degraded_step(self, degraded: DegradedStep) -> None:
+        """A study stops at a degraded step (unless they are allowed); else it is kept."""
+        if not self.allow_degraded:
+            raise DegradedStepError(degraded)
+        if (degraded.run_id, degraded.step) not in self.degraded:
+            log.warning("run %s step %d degraded: %s", degraded.run_id, degraded.step,
+                        "; ".join(degraded.reasons))
+        self.degraded[(degraded.run_id, degraded.step)] = degraded
+
+    def _train(self, run_id: str, req: TrainRequest) -> ModelVersion:
+        """Train with the request's idempotency key: an attempt whose answer was lost (a
+        time-out while the estimator went on training) and its retry make one version."""
+        return self.c.estimator.train(run_id, req, idempotency_key=training_key(run_id, req),
+                                      timeout_s=self.c.train_timeout_s)
 
     # --- helpers -------------------------------------------------------------------------
     def _train_request(self, spec: RunSpec, run_id: str, k: int, prior: str | None
@@ -260,17 +377,25 @@ class RunDriver:
         another node, with the run's state but a fresh estimator) trains it again: the same
         data, as-of time and seed give the same model (training is deterministic, issue 18).
 
-        An estimator that is away is not waited for: the controller degrades to ε̃ = 0
-        until it is back with its registry, as it does mid-run.
+        A study waits for an estimator that is away (up to ``retry_timeout_s``); with
+        ``allow_degraded`` it is not waited for: the controller degrades to ε̃ = 0 until it is
+        back with its registry, as it does mid-run.
         """
         if not state.trained:
             return
         last = max(state.trained, key=int)
         req = self._train_request(spec, run_id, int(last), prior)
-        try:
-            mv = self._trained_before(run_id, req) or self.c.estimator.train(run_id, req)
+
+        def restore() -> ModelVersion:
+            mv = self._trained_before(run_id, req) or self._train(run_id, req)
             self.c.estimator.set_alias(run_id, ACTIVE_ALIAS, mv.version)
+            return mv
+
+        try:
+            mv = restore() if self.allow_degraded else self._retry(restore)
         except Unavailable as exc:
+            if not self.allow_degraded:
+                raise
             log.warning("run %s: its model cannot be checked now (%s); continuing", run_id, exc)
             return
         if mv.version != state.trained[last]:

@@ -52,6 +52,16 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
     restart_backoff_max_s: float = Field(
         default=30.0, gt=0, le=3600, description="longest wait before a restart [s]"
     )
+    service_wait_s: float = Field(
+        default=300.0, gt=0, le=86_400,
+        description="how long a step of `ems run`/`ems study` waits for a service it needs "
+        "(EMS_SERVICE_WAIT_S): it sends the same step again meanwhile, with a note in the "
+        "progress; past it the run stops, resumable [s]")
+    train_timeout_s: float = Field(
+        default=600.0, gt=0, le=86_400,
+        description="read timeout of a training request (EMS_TRAIN_TIMEOUT_S): a training "
+        "takes longer than other requests on a loaded machine; a retry after a time-out "
+        "sends the same Idempotency-Key and gets the same version [s]")
     restart_stable_s: float = Field(
         default=30.0, gt=0,
         description="uptime after which a service's backoff starts again from the first [s]",

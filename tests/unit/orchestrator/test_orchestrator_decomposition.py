@@ -72,7 +72,8 @@ def _study(building: Building, plan) -> tuple[pd.DataFrame, dict[str, pd.DataFra
 
 
 EXPECTED_HEADINGS = ["## Prediction error and tracking", "### Full period", "### Monthly",
-                     "### WARE distribution", "## Energy and cost", "## Versions"]
+                     "### WARE distribution", "## Energy and cost", "## Versions",
+                     "## Degraded steps"]   # issue 26: every report lists its degraded steps
 
 
 def _headings(text: str) -> list[str]:

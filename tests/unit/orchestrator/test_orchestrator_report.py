@@ -121,3 +121,33 @@ def test_letter_values_of_a_known_sample() -> None:
     assert lv["q0.25"] == pytest.approx(np.quantile(v, 0.25))
     assert lv["q0.875"] == pytest.approx(np.quantile(v, 0.875))
     assert lv["n"] == 128
+
+
+def test_a_report_without_degraded_steps_says_so(written: report.StudyReport) -> None:
+    text = written.report_md.read_text()
+    assert "## Degraded steps\n\nNo degraded steps" in text
+    listed = pd.read_csv(written.out_dir / "degraded_steps.csv")
+    assert list(listed.columns) == list(report.DEGRADED_COLUMNS) and listed.empty
+
+
+def test_every_degraded_step_is_listed(study, building, tmp_path: Path) -> None:
+    """Steps flagged degraded — one in the warm-up, two with two flags — are each listed with
+    their run, step and flags, in the table and in report.md."""
+    runs, frames = study
+    frames = dict(frames)
+    frame = frames["S1-2023"].copy()
+    flags: list[list[str]] = [[] for _ in range(len(frame))]
+    flags[3] = ["estimator_unavailable: unavailable: gone; ε̃ = 0"]            # warm-up
+    flags[900] = ["estimator_unavailable: unavailable: gone; ε̃ = 0",
+                  "solver_failed: time_limit; applied the rule-based fallback"]
+    flags[901] = ["e_bat_clipped: measured 1e3 kWh outside the limits"]
+    frame["degraded"] = flags
+    frames["S1-2023"] = frame
+    out = report.write_study_report(runs, frames, tmp_path, building)
+    listed = pd.read_csv(tmp_path / "degraded_steps.csv")
+    assert listed[["run_id", "step", "warmup"]].values.tolist() == [
+        ["S1-2023", 3, True], ["S1-2023", 900, False], ["S1-2023", 901, False]]
+    assert listed["reason"].tolist() == [";".join(f) for f in (flags[3], flags[900], flags[901])]
+    text = out.report_md.read_text()
+    assert "3 degraded steps in 1 run(s)" in text and "No degraded steps" not in text
+    assert "| S1-2023 | 901 | False | e_bat_clipped: measured 1e3 kWh outside the limits |" in text
