@@ -67,9 +67,10 @@ def clients(settings: OrchestratorSettings, stack: ServiceHandles) -> Iterator[S
     c.close()
 
 
-def _driver(clients: StackClients, settings: OrchestratorSettings, tag: str) -> RunDriver:
+def _driver(clients: StackClients, settings: OrchestratorSettings, tag: str,
+            **kw: object) -> RunDriver:
     return RunDriver(clients, BUILDING, settings.data_dir, options=RunOptions(seed=42, tag=tag),
-                     retry_timeout_s=60)
+                     retry_timeout_s=60, **kw)  # type: ignore[arg-type]
 
 
 def _cols(clients: StackClients, run_id: str) -> dict:
@@ -121,7 +122,9 @@ def test_month_boundary_retraining_compensates(stack: ServiceHandles, clients: S
 def test_killed_estimator_degrades_and_recovers(stack: ServiceHandles, clients: StackClients,
                                                 settings: OrchestratorSettings) -> None:
     spec = RunSpec("S1", 2023, PERIOD, DATASET)
-    driver = _driver(clients, settings, "e2e-fault")
+    # a building's degradation, which a study accepts only with --allow-degraded (issue 26;
+    # a strict run waits for the estimator instead: test_orchestrator_strict_run.py)
+    driver = _driver(clients, settings, "e2e-fault", allow_degraded=True)
     driver.run(spec, max_steps=FEB_1_STEP + 4)
     kill_service(stack, "estimator")
     outage = range(FEB_1_STEP + 4, FEB_1_STEP + 10)
@@ -192,8 +195,8 @@ def test_a_training_whose_answer_was_lost_is_not_repeated(
     real_train = clients.estimator.train
     trained: list[int] = []
 
-    def answer_lost_once(name: str, req: TrainRequest) -> ModelVersion:
-        mv = real_train(name, req)
+    def answer_lost_once(name: str, req: TrainRequest, **kw: object) -> ModelVersion:
+        mv = real_train(name, req, **kw)  # type: ignore[arg-type]
         trained.append(mv.version)
         if len(trained) == 1:
             raise Unavailable("estimator: read timed out (the test lost the answer)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -121,6 +122,44 @@ def test_bar_progress_redraws_at_most_every_interval() -> None:
     # drawn at steps 1, 4 (0.3 s later), 7 and the last one
     assert seen == [1, 1, 1, 4, 4, 4, 7, 7, 7, 10]
     assert bar.tasks[0].fields["sim"] == "2023-01-01 06:00"
+
+
+def test_a_wait_is_shown_at_once_in_the_bar_and_every_10_s_in_lines() -> None:
+    clock = FakeClock()
+    bar = Progress(console=Console(file=io.StringIO()), auto_refresh=False)
+    progress = RunProgress(bar, every_s=0.25, clock=clock)
+    step, wait = _steps("S2-2023", 3)[1], "waiting for the estimator (3 of 300 s)"
+    progress(step)
+    progress(replace(step, note=wait))
+    assert bar.tasks[0].fields["sim"] == f"step 2: {wait}"
+    out = Console(file=io.StringIO(), width=200)
+    lines = LineProgress(out, every_s=60.0, clock=clock)
+    for _ in range(25):   # a note every second for 25 s: printed at 0, 10 and 20 s
+        lines(replace(step, note=wait))
+        clock.t += 1.0
+    assert out.file.getvalue().splitlines() == [f"S2-2023: step 2/3: {wait}"] * 3
+
+
+def test_degraded_steps_are_printed_as_a_table_or_none(monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.orchestrator import run_cli
+    from services.orchestrator.runner import DegradedStep
+
+    out = Console(file=io.StringIO(), width=200)
+    monkeypatch.setattr(run_cli, "console", out)
+    run_cli.print_degraded([])
+    run_cli.print_degraded([DegradedStep("S2-2023-quick", 1872, ("estimator_unavailable: x",
+                                                                "solver_failed: y"))])
+    text = out.file.getvalue()
+    assert text.startswith("no degraded steps\n") and "1 degraded steps" in text
+    assert "S2-2023-quick" in text and "1872" in text
+    assert "estimator_unavailable: x; solver_failed: y" in text
+
+
+def test_run_and_study_take_allow_degraded(app: typer.Typer) -> None:
+    runner = CliRunner()
+    for command in ("run", "study"):
+        shown = runner.invoke(app, [command, "--help"], env={"COLUMNS": "200"}).output
+        assert "--allow-degraded" in shown, shown
 
 
 @pytest.mark.parametrize(
