@@ -197,7 +197,7 @@ def test_round_trip(targets: tuple[Target, Target], tmp_path: Path) -> None:
     assert manifest["parts"]["datastore"]["rows"] == {"runs": 2, "steps": 120}
     assert manifest["parts"]["registry"]["rows"] == {"models": 1, "versions": 2,
                                                      "alias_events": 2}
-    assert manifest["parts"]["registry"]["revision"] == "0002"
+    assert manifest["parts"]["registry"]["revision"] == "0003"   # + estimator_trainings
     with pytest.raises(Conflict, match="not empty"):
         bk.backup(source.locs, tmp_path / "backup")
     if source.locs.datastore_url.startswith("postgresql"):
