@@ -34,6 +34,7 @@ from shared.boundary.options import OPTION_HELP
 
 if TYPE_CHECKING:
     from services.orchestrator.runner import (
+        DegradedStep,
         ProgressFn,
         RunOptions,
         StackClients,
@@ -67,6 +68,12 @@ DatasetOptionFlags = Annotated[
     list[str] | None,
     typer.Option("--option", help="data-set option (as `ems data build`, off by default; "
                                   "the run uses the data set its name gives): " + OPTION_HELP)]
+AllowDegraded = Annotated[bool, typer.Option(
+    "--allow-degraded",
+    help="accept degraded steps: the controller's cycles degrade as a building's do (ε̃ = 0 "
+         "while the estimator is away, …) and every degraded step is listed. Without it a "
+         "step waits for a service it needs (up to EMS_SERVICE_WAIT_S) and a degraded step "
+         "is an error, so the result never depends on an outage")]
 
 
 class Executor(StrEnum):
@@ -186,6 +193,9 @@ class RunProgress:
     def __call__(self, p: StepProgress) -> None:
         if p.run_id not in self.tasks:
             self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
+        if p.note is not None:   # a wait is shown at once, and until the step goes through
+            self.progress.update(self.tasks[p.run_id], sim=f"step {p.step}: {p.note}")
+            return
         if self.throttle.due(p):
             self.progress.update(self.tasks[p.run_id], completed=p.step,
                                  sim=f"{p.time_utc.astimezone(self.tz):%Y-%m-%d %H:%M}",
@@ -203,8 +213,14 @@ class LineProgress:
         self.out = out
         self.tz = ZoneInfo(tz)
         self.throttle = _Throttle(every_s, clock)
+        self.notes = _Throttle(min(every_s, 10.0), clock)
 
     def __call__(self, p: StepProgress) -> None:
+        if p.note is not None:
+            if self.notes.due(p):
+                self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps}: {p.note}",
+                               highlight=False, soft_wrap=True)
+            return
         if self.throttle.due(p):
             self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps} "
                            f"({100 * p.step / max(p.n_steps, 1):.1f} %), "
@@ -282,6 +298,19 @@ def new_run(scenario: str, year: int, building: Building, dataset: str, *, seed:
     return spec, options
 
 
+def print_degraded(steps: list[DegradedStep]) -> None:
+    """Every degraded step as a table (run, step, reason), or that there was none."""
+    from rich.table import Table
+
+    if not steps:
+        console.print("no degraded steps")
+        return
+    table = Table("run", "step", "reason", title=f"{len(steps)} degraded steps")
+    for d in steps:
+        table.add_row(d.run_id, str(d.step), "; ".join(d.reasons))
+    console.print(table)
+
+
 def run(
     scenario: Annotated[str, typer.Option(
         help="S0 … S5; SO, SOc: ε̃ from the twin's residual oracle (SOc: comfort only); "
@@ -299,6 +328,7 @@ def run(
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX,
                                       help="seed of the data set, noise and training")] = 42,
     option: DatasetOptionFlags = None,
+    allow_degraded: AllowDegraded = False,
     data_dir: DataDir = None,
 ) -> None:
     """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN).
@@ -332,11 +362,15 @@ def run(
                 spec, options = _spec_of_run(clients, resume, building)
             with step_progress(building.site.timezone) as progress:
                 driver = RunDriver(clients, building, settings.data_dir, options=options,
-                                   progress=progress)
+                                   progress=progress, retry_timeout_s=live.service_wait_s,
+                                   allow_degraded=allow_degraded)
                 t0 = time.monotonic()
                 result = driver.run(spec)
             console.print(f"run {result.run_id}: {result.status.value}, last step "
                           f"{result.last_step}, {time.monotonic() - t0:.1f} s")
+            from services.orchestrator.datastore_io import degraded_steps
+
+            print_degraded(degraded_steps(clients.datastore, [result.run_id]))
         except KeyboardInterrupt:
             err_console.print("interrupted: continue with `ems run --resume RUN`")
             raise typer.Exit(130) from None
@@ -402,6 +436,7 @@ def study(
     node_dir: Annotated[Path | None, typer.Option(
         help="(ray) where each node keeps the data sets and run directories "
              "(default: <tmp>/resems-ray)")] = None,
+    allow_degraded: AllowDegraded = False,
     data_dir: DataDir = None,
 ) -> None:
     """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
@@ -448,7 +483,9 @@ def study(
                 cfg = TaskConfig(database_url=database_url,
                                  building_file=str(settings.building_file.resolve())
                                  if settings.building_file else None,
-                                 node_dir=str(node_dir) if node_dir else None)
+                                 node_dir=str(node_dir) if node_dir else None,
+                                 retry_timeout_s=settings.service_wait_s,
+                                 allow_degraded=allow_degraded)
                 outcome = run_all_ray(specs, options_of, cfg, address=address,
                                       progress=console.print)
             else:
@@ -458,7 +495,8 @@ def study(
                         made.append(clients)
                         return RunDriver(clients, building, settings.data_dir,
                                          options=options_of(spec), progress=progress,
-                                         stop=stop)
+                                         stop=stop, retry_timeout_s=live.service_wait_s,
+                                         allow_degraded=allow_degraded)
 
                     outcome = run_all(specs, make_driver, workers=workers)
             notes = study_notes(outcome, workers, on_ray=on_ray)
@@ -475,6 +513,10 @@ def study(
             else:
                 report_md = write_report(outcome, reader.datastore, building, out_dir,
                                          title=title, notes=notes).report_md
+            from services.orchestrator.datastore_io import degraded_steps
+
+            degraded = degraded_steps(reader.datastore,
+                                      [r.run_id for r in outcome.runs.values()])
         except KeyboardInterrupt:
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
             raise typer.Exit(130) from None
@@ -486,6 +528,7 @@ def study(
                 c.close()
     if seeds is None:
         console.print((out_dir / "summary.md").read_text())
+    print_degraded(degraded)
     console.print(f"report: {report_md}  ({outcome.wall_time_s:.0f} s)")
     (out_dir / "wall_time.json").write_text(json.dumps(
         {"wall_time_s": outcome.wall_time_s, "executor": executor.value, "workers": workers,
