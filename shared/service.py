@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import secrets
 from collections.abc import Awaitable, Callable, Mapping
 from contextlib import AbstractAsyncContextManager
 from typing import Any
@@ -26,6 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from shared.errors import EmsError, ErrorCode
 from shared.schemas.base import Health, Problem, Readiness
 from shared.settings import ServiceSettings
+from shared.tokens import TokenSource, accepts_bearer
 from shared.version import package_version
 
 log = logging.getLogger("resems")
@@ -183,9 +183,9 @@ class GuardMiddleware:
     Oversized bodies are refused with 413 before any handler runs, so nothing changes.
     """
 
-    def __init__(self, app: ASGIApp, *, api_token: str | None, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, *, tokens: TokenSource, max_body_bytes: int) -> None:
         self.app = app
-        self.api_token = api_token
+        self.tokens = tokens
         self.max_body_bytes = max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -194,16 +194,14 @@ class GuardMiddleware:
             return
         headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
         path = scope.get("path", "")
-        if self.api_token and scope["method"] not in SAFE_METHODS:
-            given = headers.get("authorization", "")
-            expected = f"Bearer {self.api_token}"
-            if not secrets.compare_digest(given.encode(), expected.encode()):
-                resp = problem_response(
-                    401, "unauthorized", "this request needs the API bearer token",
-                    code=ErrorCode.UNAUTHORIZED.value, instance=path,
-                )
-                await resp(scope, receive, send)
-                return
+        if self.tokens.enabled and scope["method"] not in SAFE_METHODS and \
+                not accepts_bearer(self.tokens, headers.get("authorization", "")):
+            resp = problem_response(
+                401, "unauthorized", "this request needs the API bearer token",
+                code=ErrorCode.UNAUTHORIZED.value, instance=path,
+            )
+            await resp(scope, receive, send)
+            return
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > self.max_body_bytes:
             await self._too_large(scope, receive, send, path)
@@ -387,10 +385,10 @@ def create_service_app(
         lifespan=lifespan,
     )
     app.state.settings = settings
+    # the one token source of the app: the guard checks with it, the ui's login signs with it
+    tokens = app.state.tokens = settings.api_tokens()
     install_problem_handlers(app)
-    app.add_middleware(
-        GuardMiddleware, api_token=settings.api_token, max_body_bytes=settings.max_body_bytes
-    )
+    app.add_middleware(GuardMiddleware, tokens=tokens, max_body_bytes=settings.max_body_bytes)
 
     def openapi() -> dict[str, Any]:
         # Built on first use, after the service has added its routes.
@@ -399,7 +397,7 @@ def create_service_app(
                                  openapi_version=app.openapi_version,
                                  description=app.description, routes=app.routes)
             app.openapi_schema = declare_problem_responses(
-                schema, auth=bool(settings.api_token),
+                schema, auth=tokens.enabled,
                 dependency_unavailable=dependency_unavailable)
         return app.openapi_schema
 

@@ -4,6 +4,8 @@ Each service subclasses :class:`ServiceSettings` with its own fields. The same v
 names are used by ``ems up`` and docker-compose:
 
 * ``EMS_API_TOKEN`` — bearer token for state-changing requests (unset: no auth)
+* ``EMS_API_TOKEN_FILE`` — a token file instead (``shared.tokens``: what ``ems up`` gives its
+  services, so a rotation reaches them while they run)
 * ``EMS_TWIN_URL``, ``EMS_CONTROLLER_URL``, ``EMS_ESTIMATOR_URL``, ``EMS_DATASTORE_URL``
 * ``EMS_DATABASE_URL`` — the datastore's SQLAlchemy URL
 * ``EMS_DATA_DIR`` — where data sets, artifacts and caches live
@@ -16,6 +18,8 @@ from pathlib import Path
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared.tokens import TokenSource, token_source
 
 DEFAULT_PORTS = {
     "datastore": 8701,
@@ -38,10 +42,18 @@ class ServiceSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EMS_", extra="ignore")
 
     api_token: str | None = Field(default=None, description="bearer token for writes")
+    api_token_file: Path | None = Field(
+        default=None,
+        description="a token file (shared.tokens: the current token and rotated-out ones "
+        "within their grace period), read again when it changes; wins over api_token")
     data_dir: Path = Field(default=Path("var"), description="data sets, artifacts, caches")
     building_file: Path | None = Field(default=None, description="building description YAML")
     max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0, description="largest request body")
     http_timeout_s: float = Field(default=30.0, gt=0)
+
+    def api_tokens(self) -> TokenSource:
+        """The tokens this process accepts and sends (the token file's, else ``api_token``)."""
+        return token_source(api_token=self.api_token, api_token_file=self.api_token_file)
 
 
 class ClientUrls(BaseSettings):

@@ -44,6 +44,7 @@ from shared.clients.twin import TwinClient
 from shared.errors import EmsError, ErrorCode, InvalidInput
 from shared.schemas.base import AwareDatetime
 from shared.service import create_service_app, problem_responses
+from shared.tokens import TokenSource, accepts_bearer
 
 log = logging.getLogger("resems.ui")
 
@@ -85,16 +86,21 @@ def session_valid(token: str, value: str, now_s: float) -> bool:
     return secrets.compare_digest(value.encode(), session_value(token, int(expiry)).encode())
 
 
+def _session_ok(tokens: TokenSource, value: str | None) -> bool:
+    """A cookie signed with a token accepted now (after a rotation: also the old one, during
+    its grace period; then the page asks for a new login)."""
+    now_s = time.time()
+    return bool(value) and any(session_valid(t, value or "", now_s) for t in tokens.accepted())
+
+
 def _require_reader(request: Request) -> None:
     """A read of ``/api/…``: the session cookie or the bearer token, when a token is set."""
-    token = request.app.state.settings.api_token
-    if not token:
+    tokens: TokenSource = request.app.state.tokens
+    if not tokens.enabled:
         return
-    given = request.headers.get("authorization", "")
-    if secrets.compare_digest(given.encode(), f"Bearer {token}".encode()):
+    if accepts_bearer(tokens, request.headers.get("authorization", "")):
         return
-    cookie = request.cookies.get(SESSION_COOKIE)
-    if cookie and session_valid(token, cookie, time.time()):
+    if _session_ok(tokens, request.cookies.get(SESSION_COOKIE)):
         return
     raise EmsError("this page's data needs a login (POST /api/session with the API "
                    "bearer token) or the bearer token", code=ErrorCode.UNAUTHORIZED)
@@ -111,7 +117,7 @@ Backend = Annotated[UiBackend, Depends(_backend)]
 
 
 def _ports(settings: UiSettings) -> UiPorts:
-    kw: dict[str, Any] = {"token": settings.api_token, "timeout_s": settings.http_timeout_s}
+    kw: dict[str, Any] = {"token": settings.api_tokens(), "timeout_s": settings.http_timeout_s}
     gateway: TwinClient = (GatewayClient(settings.gateway_url, **kw) if settings.gateway_url
                            else TwinClient(settings.twin_url, **kw))
     return UiPorts(datastore=DatastoreClient(settings.datastore_url, **kw),
@@ -132,21 +138,22 @@ def _api(settings: UiSettings) -> APIRouter:
     @r.get("/session", summary="is a login needed, and is there one",
            response_model=dict[str, Any])
     def get_session(request: Request) -> dict[str, Any]:
-        token = settings.api_token
-        cookie = request.cookies.get(SESSION_COOKIE)
-        return {"auth_required": bool(token),
-                "authenticated": not token or bool(cookie and session_valid(
-                    token, cookie, time.time()))}
+        tokens: TokenSource = request.app.state.tokens
+        return {"auth_required": tokens.enabled,
+                "authenticated": not tokens.enabled or _session_ok(
+                    tokens, request.cookies.get(SESSION_COOKIE))}
 
     @r.post("/session", status_code=204, summary="log in: a session cookie for the page",
             description="Needs the API token as a bearer header (the shared guard checks it; "
             "a wrong one is 401). Sets an HttpOnly, SameSite=Strict cookie valid for "
             "EMS_UI_SESSION_HOURS. Body: none or `{}`.")
-    def login(response: Response) -> Response:
+    def login(request: Request) -> Response:
         response = Response(status_code=204)
-        if settings.api_token:
+        tokens: TokenSource = request.app.state.tokens
+        current = tokens.current()
+        if current:
             max_age = int(settings.ui_session_hours * 3600)
-            value = session_value(settings.api_token, int(time.time()) + max_age)
+            value = session_value(current, int(time.time()) + max_age)
             response.set_cookie(SESSION_COOKIE, value, max_age=max_age, httponly=True,
                                 samesite="strict", secure=settings.ui_cookie_secure, path="/")
         return response

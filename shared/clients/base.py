@@ -17,6 +17,7 @@ from pydantic import BaseModel
 
 from shared.clients.transport import POOL_CONNECTIONS, PooledSession
 from shared.errors import EmsError, ErrorCode, Unavailable, error_from_code
+from shared.tokens import TokenSource
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -66,12 +67,14 @@ class ServiceClient:
         self,
         base_url: str | None = None,
         *,
-        token: str | None = None,
+        token: str | TokenSource | None = None,
         timeout_s: float = 30.0,
         http: HttpSession | None = None,
         connections: int = POOL_CONNECTIONS,
     ) -> None:
-        """``connections``: kept-alive connections of a client built from ``base_url``."""
+        """``connections``: kept-alive connections of a client built from ``base_url``.
+        ``token``: a fixed one, or a source asked before each request (a token file, so a
+        rotation reaches a running client too)."""
         if http is None:
             if base_url is None:
                 raise ValueError("give a base_url or an httpx.Client")
@@ -89,7 +92,9 @@ class ServiceClient:
         self.close()
 
     def _headers(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self._token}"} if self._token else {}
+        token = self._token if self._token is None or isinstance(self._token, str) \
+            else self._token.current()
+        return {"Authorization": f"Bearer {token}"} if token else {}
 
     def request(self, method: str, path: str, *, idempotent: bool | None = None,
                 **kwargs: Any) -> HttpAnswer:
