@@ -29,6 +29,7 @@ import secrets
 import stat
 import tempfile
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -124,6 +125,12 @@ def write_token_file(path: Path, body: TokenFileBody) -> None:
             fh.write(body.model_dump_json(indent=2))
             fh.flush()
             os.fsync(fh.fileno())
+        # Readers notice a change by (inode, size, mtime); a freed inode may come back and the
+        # file clock is coarse (a few ms), so the mtime is made to move on every write.
+        with contextlib.suppress(FileNotFoundError):
+            before_ns = os.stat(path).st_mtime_ns
+            now_ns = max(time.time_ns(), before_ns + 1)
+            os.utime(tmp, ns=(now_ns, now_ns))
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
