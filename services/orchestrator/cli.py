@@ -84,12 +84,32 @@ def up(
     ] = None,
     host: Annotated[str | None, typer.Option(help="interface to bind (default 127.0.0.1)")] = None,
     timeout: Annotated[float | None, typer.Option(help="seconds to wait for /ready")] = None,
+    foreground: Annotated[bool, typer.Option(
+        help="be the supervisor, in this process, for an init system that restarts it (no "
+             "keeper); what still runs is adopted")] = False,
+    systemd_unit: Annotated[str | None, typer.Option(
+        help="with --foreground: the systemd unit this runs as (`ems down` stops it there)")]
+        = None,
+    systemd_user: Annotated[bool, typer.Option(
+        help="with --systemd-unit: a unit of the user's manager (systemctl --user)")] = False,
 ) -> None:
-    """Start every service on loopback under a supervisor that keeps them running."""
+    """Start every service on loopback under a supervisor that keeps them running.
+
+    A keeper process restarts the supervisor if it dies; a stack whose supervisor and keeper
+    both died is taken over (its running services adopted). `ems install-service` writes a
+    systemd unit that runs `ems up --foreground` instead.
+    """
     from services.orchestrator.processes import start_services
 
     settings = _settings(data_dir, database_url=database_url, host=host,
                          ready_timeout_s=timeout)
+    if foreground:
+        init = ({"kind": "systemd", "unit": systemd_unit, "user": systemd_user}
+                if systemd_unit else {"kind": "foreground"})
+        try:
+            start_services(settings, foreground=init)   # exec: returns only by an error
+        except EmsError as exc:
+            raise _fail(exc) from None
     with _out().status("starting " + ", ".join(SERVICE_ORDER) + " …"):
         try:
             handles = start_services(settings)
@@ -105,10 +125,13 @@ def up(
     if handles.supervisor is not None:
         _out().print(f"supervisor: pid {handles.supervisor.pid}, log "
                      f"{handles.supervisor.log_file} (restarts a service that dies)")
-    _out().print(f"state (with the API token): {handles.state_file}")
+    if handles.adopted:
+        _out().print(f"took the stack over: {', '.join(handles.adopted)} kept running")
+    _out().print(f"state: {handles.state_file}; API token: {handles.token_file} "
+                 "(`ems token show` prints it)")
     if UI_SERVICE in handles.services:
         _out().print(f"operator's page: {handles.services[UI_SERVICE].url}/ (log in with the "
-                     "API token: `api_token` in the state file)")
+                     "API token)")
     _out().print("`ems status` checks them, `ems restart SERVICE` restarts one, "
                  "`ems down` stops them.")
 
@@ -145,13 +168,23 @@ def status(data_dir: DataDir = None) -> None:
                       describe_exit(s.last_exit), "" if s.ready else detail)
     _out().print(table)
     sup = handles.supervisor
-    sup_alive = sup is not None and sup.alive()
+    sup_alive = handles.supervisor_running()
     if sup is not None and sup_alive:
         _out().print(f"supervisor: pid {sup.pid} [green]running[/green] (log {sup.log_file})",
                      highlight=False)
     else:
         _out().print("supervisor: [red]not running[/red] — nothing restarts a service that "
-                     "dies; `ems down` then `ems up` starts a supervised stack", highlight=False)
+                     "dies; `ems up` takes the stack over", highlight=False)
+    init = handles.init or {}
+    if init.get("kind") == "systemd":
+        _out().print(f"init: systemd unit {init.get('unit')}"
+                     f"{' (user)' if init.get('user') else ''} restarts the supervisor")
+    elif handles.keeper is not None:
+        k = handles.keeper
+        _out().print(f"keeper: pid {k.pid} "
+                     + ("[green]running[/green]" if k.alive() else "[red]not running[/red]")
+                     + f" (restarts a dead supervisor; log {k.log_file})", highlight=False)
+
     if not all(s.ready for s in rows) or not sup_alive:
         raise typer.Exit(EXIT_NOT_READY)
 
@@ -352,6 +385,9 @@ def register(app: typer.Typer) -> None:
     app.command()(report)
     app.command()(backup)
     app.command()(restore)
+    from services.orchestrator.stack_cli import register as register_stack
+
+    register_stack(app)
     from services.orchestrator.run_cli import register as register_runs
 
     register_runs(app)

@@ -160,6 +160,7 @@ def run_on_node(spec: RunSpec, options: RunOptions, cfg: TaskConfig, keeper: Any
     startup_s = time.monotonic() - t0
     try:
         live = settings.model_copy(update={"api_token": handles.api_token,
+                                           "api_token_file": handles.token_file,
                                            **handles.client_urls().model_dump()})
         clients = StackClients.from_settings(live)
         building = load_building(settings.building_file)

@@ -105,6 +105,7 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
         console.print("started the services for this command (`ems up` keeps them running)")
     try:
         yield settings.model_copy(update={"api_token": stack.api_token,
+                                          "api_token_file": stack.api_token_file,
                                           **stack.urls.model_dump()})
     finally:
         stack.close()
@@ -127,6 +128,7 @@ def shared_datastore(settings: OrchestratorSettings) -> Iterator[OrchestratorSet
                              write_state=False)
     try:
         yield settings.model_copy(update={"api_token": handles.api_token,
+                                          "api_token_file": handles.token_file,
                                           **handles.client_urls().model_dump()})
     finally:
         stop_services(handles)

@@ -56,6 +56,11 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
         default=30.0, gt=0,
         description="uptime after which a service's backoff starts again from the first [s]",
     )
+    token_grace_s: float = Field(
+        default=600.0, ge=0, le=7 * 86400,
+        description="after `ems token rotate` (or a new EMS_API_TOKEN), how long every service "
+        "still accepts the old token [s]",
+    )
 
     @model_validator(mode="after")
     def _urls_follow_the_offset(self) -> OrchestratorSettings:

@@ -15,15 +15,31 @@ supervisor then
 * answers requests on a Unix socket (the abstract address in the state file; every request
   carries the stack's API token): ``status``, ``restart`` one service, ``kill`` one (fault
   injection, optionally held down), ``stop`` one, and ``shutdown`` of the whole stack;
-* on SIGTERM or a ``shutdown`` request stops the services (SIGTERM to each group, SIGKILL
-  after ``stop_timeout_s``), removes the state file and exits. Started for one command
-  (``ems run`` without ``ems up``) it also gets SIGTERM when that command dies.
+* on SIGTERM or a ``shutdown`` request stops the keeper and the services (SIGTERM to each
+  group, SIGKILL after ``stop_timeout_s``), removes the state file and exits. Started for one
+  command (``ems run`` without ``ems up``) it also gets SIGTERM when that command dies.
+
+A stack of ``ems up`` survives the supervisor's death (issue 26). The supervisor holds the
+stack's supervisor lock (``locks``) while it lives; beside it runs a keeper
+(``services.orchestrator.keeper``) that starts a new supervisor when that lock falls free, and
+the supervisor starts a new keeper when the keeper's lock does: they watch each other. A
+supervisor started on a stack whose services still run (by the keeper, by ``ems up`` after
+both died, by systemd after a restart) **adopts** them instead of starting duplicates: it finds
+each service's master by its environment (``EMS_STACK_ID`` the stack, ``EMS_STACK_ROLE``
+``service:<name>``; the master leads its process group), checks that it runs the command the
+plan would start, keeps the restart counts of the state file, starts whatever is missing, and
+from then on restarts an adopted service that dies like one it started itself (not being its
+parent, it sees the death by the pid, without the exit code). Under systemd (``ems up
+--foreground`` in a unit) there is no keeper: systemd restarts the supervisor, which reports
+``READY=1`` and watchdog pings on ``$NOTIFY_SOCKET``.
+
+Requests on the socket are checked against the stack's token file (``shared.tokens``): after
+``ems token rotate`` the old token is accepted for its grace period, as by every service.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hmac
 import json
 import logging
 import os
@@ -41,9 +57,12 @@ from typing import Any
 
 import psutil
 
+from services.orchestrator import locks
 from services.orchestrator import processes as proc
 from services.orchestrator.supervised_app import FACTORY, die_with_parent
+from services.orchestrator.systemd import SystemdNotifier
 from shared.errors import EmsError, ErrorCode, NotFound, Unavailable, error_from_code
+from shared.tokens import TokenFile
 
 log = logging.getLogger("resems.supervisor")
 
@@ -54,13 +73,34 @@ READY_PROBE_S = 0.5
 PORT_WAIT_S = 0.2
 """Retry interval while a dead service's port is still held [s]."""
 REQUEST_MAX_BYTES = 64 * 1024
+LOCK_WAIT_S = 5.0
+"""How long a new supervisor or keeper waits for its role's lock before it gives up [s]:
+longer than another's probe of the lock holds it, short of queueing behind a live holder."""
+EXIT_SUPERSEDED = 3
+"""A supervisor's exit code when another one holds the stack's supervisor lock."""
+KEEPER_MODULE = "services.orchestrator.keeper"
+SUPERVISOR_MODULE = "services.orchestrator.supervisor"
+KEEPER_LOG_NAME = "keeper.log"
 
 ENV_SUPERVISED_APP = "EMS_SUPERVISED_APP"
 ENV_STACK_ID = "EMS_STACK_ID"
+ENV_STACK_ROLE = "EMS_STACK_ROLE"
+ROLE_SUPERVISOR = "supervisor"
+ROLE_KEEPER = "keeper"
+SERVICE_ROLE_PREFIX = "service:"
+"""``EMS_STACK_ROLE`` of a service's processes: ``service:twin``."""
 
 
 def _now_iso() -> str:
     return datetime.now(UTC).isoformat()
+
+
+def describe_code(returncode: int | None) -> str:
+    """``SIGKILL``, ``exit code 1``, or ``unseen`` (an adopted master: no exit code to read)."""
+    if returncode is None:
+        return "exit unseen: not this supervisor's child"
+    return signal_name(returncode) or f"exit code {returncode}"
+
 
 
 def signal_name(returncode: int | None) -> str | None:
@@ -76,11 +116,16 @@ def signal_name(returncode: int | None) -> str | None:
 # --- process groups --------------------------------------------------------------------------
 
 
-def _marked(p: psutil.Process, stack_id: str) -> bool:
+def _environ(p: psutil.Process) -> dict[str, str]:
     try:
-        return p.environ().get(ENV_STACK_ID) == stack_id
+        return p.environ()
     except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess, OSError):
-        return False
+        return {}
+
+
+def _marked(p: psutil.Process, stack_id: str, role: str | None = None) -> bool:
+    env = _environ(p)
+    return env.get(ENV_STACK_ID) == stack_id and (role is None or env.get(ENV_STACK_ROLE) == role)
 
 
 def group_members(pgid: int, stack_id: str) -> list[psutil.Process]:
@@ -102,15 +147,34 @@ def group_members(pgid: int, stack_id: str) -> list[psutil.Process]:
     return out
 
 
-def stack_processes(stack_id: str) -> list[psutil.Process]:
-    """Every live process whose environment marks it as part of the stack ``stack_id``."""
+def stack_processes(stack_id: str, role: str | None = None) -> list[psutil.Process]:
+    """Every live process whose environment marks it as part of the stack ``stack_id`` (in
+    ``role`` only, when given: ``keeper``, ``supervisor``, ``service:twin``)."""
     out = []
     for p in psutil.process_iter(["status"]):
         if p.pid == os.getpid() or p.info["status"] == psutil.STATUS_ZOMBIE:
             continue
-        if _marked(p, stack_id):
+        if _marked(p, stack_id, role):
             out.append(p)
     return out
+
+
+def service_masters(stack_id: str) -> dict[str, list[psutil.Process]]:
+    """The live masters of the stack's services by name: the processes marked
+    ``service:<name>`` that lead their process group (a worker is in its master's group)."""
+    out: dict[str, list[psutil.Process]] = {}
+    for p in stack_processes(stack_id):
+        role = _environ(p).get(ENV_STACK_ROLE, "")
+        if not role.startswith(SERVICE_ROLE_PREFIX):
+            continue
+        try:
+            if os.getpgid(p.pid) != p.pid:
+                continue
+        except (ProcessLookupError, PermissionError):
+            continue
+        out.setdefault(role[len(SERVICE_ROLE_PREFIX):], []).append(p)
+    return out
+
 
 
 def _signal(procs: list[psutil.Process], sig: int) -> None:
@@ -190,7 +254,8 @@ class Supervisor:
         self.stack_dir = str(self.data_dir)
         self.state_file = Path(plan["state_file"])
         self.stack_id = str(self.state_file)
-        self.token: str = plan["api_token"]
+        self.token_file = Path(plan["token_file"])
+        self.tokens = TokenFile(self.token_file)
         self.host: str = plan["host"]
         s = plan["settings"]
         self.ready_timeout_s = float(s["ready_timeout_s"])
@@ -216,6 +281,18 @@ class Supervisor:
         self.started_utc: str = plan["started_utc"]
         self.socket_address = socket_address(self.state_file)
         self.server: socketserver.BaseServer | None = None
+        self.lock = locks.RoleLock(locks.role_lock_path(self.state_file, ROLE_SUPERVISOR))
+        self.keeper_lock_path = locks.role_lock_path(self.state_file, ROLE_KEEPER)
+        self.keeper_enabled = bool(plan.get("keeper"))
+        # the keeper that started this supervisor (not its child), else the one it starts
+        self.keeper_info: dict[str, Any] | None = plan.get("keeper_process")
+        self.keeper_popen: subprocess.Popen[bytes] | None = None
+        self.keeper_backoff_s = self.backoff_s
+        self.keeper_next_start = 0.0
+        self.keeper_up_since: float | None = None
+        self.keeper_restarts = 0
+        self.adopted: list[str] = []
+        self.notifier = SystemdNotifier.from_environment()
 
     # ---------------------------------------------------------------- state file
 
@@ -224,11 +301,14 @@ class Supervisor:
         return {
             "version": proc.STATE_VERSION, "started_utc": self.started_utc, "host": self.host,
             "data_dir": self.stack_dir, "database_url": self.plan["database_url"],
-            "api_token": self.token, "phase": self.phase, "error": self.error,
+            "token_file": str(self.token_file), "private": bool(self.plan.get("private")),
+            "init": self.plan.get("init"), "phase": self.phase, "error": self.error,
             "supervisor": {"pid": me.pid, "create_time": me.create_time(),
                            "socket": "@" + self.socket_address[1:],
                            "log_file": str(self.data_dir / proc.LOG_DIR_NAME /
-                                           proc.SUPERVISOR_LOG_NAME)},
+                                           proc.SUPERVISOR_LOG_NAME),
+                           "adopted": self.adopted},
+            "keeper": self.keeper_info if self.keeper_enabled else None,
             "services": {n: c.to_json() for n, c in self.children.items()},
         }
 
@@ -244,15 +324,9 @@ class Supervisor:
     # ---------------------------------------------------------------- one service
 
     def _spawn(self, c: Child) -> None:
-        spec = proc.ServiceSpec(c.name, FACTORY, c.port)
-        cmd = proc.uvicorn_command(spec, self.host, log_level=self.log_level,
-                                   access_log=self.access_log, workers=c.workers)
-        if self.plan.get("exit_with_parent"):
-            # a one-command stack: the service dies with this supervisor (supervised_app.main)
-            assert cmd[1:3] == ["-m", "uvicorn"]
-            cmd = [cmd[0], "-m", "services.orchestrator.supervised_app", str(os.getpid()),
-                   *cmd[3:]]
-        env = {**c.env, ENV_SUPERVISED_APP: c.app, ENV_STACK_ID: self.stack_id}
+        cmd = self._command(c)
+        env = {**c.env, ENV_SUPERVISED_APP: c.app, ENV_STACK_ID: self.stack_id,
+               ENV_STACK_ROLE: SERVICE_ROLE_PREFIX + c.name}
         with open(c.log_file, "ab") as fh:
             fh.write(f"\n--- {_now_iso()} {c.app} :{c.port} ({c.workers} worker(s))\n".encode())
             fh.flush()
@@ -269,11 +343,36 @@ class Supervisor:
         c.next_probe = 0.0
         log.info("%s: started pid %d on :%d", c.name, c.pid, c.port)
 
+    def _command(self, c: Child) -> list[str]:
+        """The command line that serves ``c`` (what :meth:`_spawn` runs)."""
+        spec = proc.ServiceSpec(c.name, FACTORY, c.port)
+        cmd = proc.uvicorn_command(spec, self.host, log_level=self.log_level,
+                                   access_log=self.access_log, workers=c.workers)
+        if self.plan.get("exit_with_parent"):
+            # a one-command stack: the service dies with this supervisor (supervised_app.main)
+            assert cmd[1:3] == ["-m", "uvicorn"]
+            cmd = [cmd[0], "-m", "services.orchestrator.supervised_app", str(os.getpid()),
+                   *cmd[3:]]
+        return cmd
+
     def _members(self, c: Child) -> list[psutil.Process]:
         return group_members(c.pid, self.stack_id) if c.pid else []
 
     def _reap(self, c: Child) -> int | None:
         return c.popen.poll() if c.popen is not None else None
+
+    def _exit_status(self, c: Child) -> tuple[bool, int | None]:
+        """(has the master exited?, its exit code when known). A master this supervisor
+        started is its child (``waitpid``); an adopted one is not, and is gone when its pid
+        no longer names a live process started at its start time."""
+        if c.popen is not None:
+            code = c.popen.poll()
+            return code is not None, code
+        return bool(c.pid) and proc._live(c.pid, c.create_time) is None, None
+
+    def _alive(self, c: Child) -> bool:
+        exited, _ = self._exit_status(c)
+        return bool(c.pid) and not exited
 
     def _record_exit(self, c: Child, returncode: int | None) -> None:
         c.last_exit = {"code": returncode, "signal": signal_name(returncode),
@@ -290,13 +389,14 @@ class Supervisor:
 
     def _stop_child(self, c: Child, timeout_s: float) -> str:
         """Stop a service's group: ``not running``, ``terminated`` or ``killed``."""
-        master_alive = c.popen is not None and c.popen.poll() is None
+        master_alive = self._alive(c)
         outcome = stop_processes(lambda: self._members(c), timeout_s, reap=lambda: self._reap(c))
+        code = None
         if c.popen is not None:
             with contextlib.suppress(subprocess.TimeoutExpired):
-                c.popen.wait(timeout=timeout_s)
-            if master_alive:
-                self._record_exit(c, c.popen.returncode)
+                code = c.popen.wait(timeout=timeout_s)
+        if master_alive:
+            self._record_exit(c, code)
         return outcome
 
     def _wait_port(self, c: Child, timeout_s: float) -> bool:
@@ -352,6 +452,135 @@ class Supervisor:
             time.sleep(proc.READY_POLL_S)
         return True
 
+    # ---------------------------------------------------------------- adopt
+
+    def _old_state(self) -> dict[str, Any]:
+        """The state file the dead supervisor left (restart counts, exits, holds), or {}."""
+        try:
+            body = json.loads(self.state_file.read_text())
+        except (OSError, ValueError):
+            return {}
+        return body if isinstance(body, dict) else {}
+
+    def _runs_the_plan(self, c: Child, p: psutil.Process) -> bool:
+        """Whether the running master ``p`` serves what the plan asks for ``c``."""
+        try:
+            cmdline = p.cmdline()
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            return False
+        return cmdline[1:] == self._command(c)[1:] and \
+            _environ(p).get(ENV_SUPERVISED_APP) == c.app
+
+    def adopt(self) -> bool:
+        """Take over the stack's services still running; False when none runs (then the
+        stack starts afresh and fails fast). What is missing is started by the watcher as
+        after a crash; a master that serves something else than the plan is stopped. In a
+        ``recovery`` (a keeper's restart of the supervisor) nothing is a fresh start, even when
+        no service runs, and a service held down stays held: no one asked for it to start.
+        """
+        masters = service_masters(self.stack_id)
+        if not masters and not self.plan.get("recovery"):
+            return False
+        old = self._old_state()
+        old_services = old.get("services") if isinstance(old.get("services"), dict) else {}
+        self.started_utc = str(old.get("started_utc") or self.started_utc)
+        self.keeper_restarts = int((old.get("keeper") or {}).get("restarts", 0))
+        if self.keeper_info is not None:
+            self.keeper_info["restarts"] = self.keeper_restarts
+        now = time.monotonic()
+        for name, found in masters.items():
+            if name not in self.children:
+                for p in found:
+                    log.warning("%s: pid %d is no service of this plan: stopping it", name, p.pid)
+                    self._stop_group(p.pid)
+        for name, c in self.children.items():
+            before = old_services.get(name) or {}
+            c.restarts = int(before.get("restarts", 0))
+            c.last_exit, c.started_utc = before.get("last_exit"), before.get("started_utc")
+            found = masters.get(name, [])
+            # the one the state file names first, should there ever be two
+            found.sort(key=lambda p: p.pid != before.get("pid"))
+            for extra in found[1:]:
+                log.warning("%s: a second master, pid %d: stopping it", name, extra.pid)
+                self._stop_group(extra.pid)
+            if found and self._runs_the_plan(c, found[0]):
+                p = found[0]
+                c.pid, c.create_time, c.popen = p.pid, p.create_time(), None
+                c.state, c.next_probe, c.up_since = "starting", 0.0, None
+                self.adopted.append(name)
+                log.info("%s: adopted pid %d on :%d", name, c.pid, c.port)
+                continue
+            if found:
+                log.warning("%s: pid %d runs another command than the plan's: replacing it",
+                            name, found[0].pid)
+                self._stop_group(found[0].pid)
+            if self.plan.get("recovery") and before.get("state") == "held":
+                c.state = "held"
+                log.info("%s: held down before, stays held", name)
+                continue
+            c.last_exit = {"code": None, "signal": None, "at_utc": _now_iso(),
+                           "detail": "not running when a supervisor took the stack over"}
+            c.state, c.next_start = "backoff", now
+            log.warning("%s: not running; starting it", name)
+        return True
+
+    def _stop_group(self, pgid: int) -> None:
+        stop_processes(lambda: group_members(pgid, self.stack_id), self.stop_timeout_s)
+
+    # ---------------------------------------------------------------- the keeper
+
+    def _watch_keeper(self, now: float) -> bool:
+        """Start a keeper when none runs; True when the state changed."""
+        if not self.keeper_enabled or self.stopping.is_set():
+            return False
+        if self.keeper_popen is not None:
+            code = self.keeper_popen.poll()
+            if code is None:
+                if self.keeper_up_since is not None and now - self.keeper_up_since >= \
+                        self.stable_s:
+                    self.keeper_backoff_s = self.backoff_s
+                return False
+            self.keeper_popen, self.keeper_up_since = None, None
+            self.keeper_next_start = now + self.keeper_backoff_s
+            log.warning("keeper: exited (%s); a new one in %.2f s", describe_code(code),
+                        self.keeper_backoff_s)
+            self.keeper_backoff_s = min(self.keeper_backoff_s * 2, self.backoff_max_s)
+            return False
+        if locks.held(self.keeper_lock_path):
+            return False  # a keeper of its own (the one that started this supervisor)
+        if now < self.keeper_next_start:
+            return False
+        if self.keeper_info is not None:
+            log.warning("keeper: pid %s is gone; starting a new one", self.keeper_info["pid"])
+        self._spawn_keeper()
+        return True
+
+    def keeper_plan(self) -> dict[str, Any]:
+        """The plan a keeper starts a supervisor with: this one's, adopting what runs."""
+        return {**self.plan, "adopt": True, "recovery": True, "keeper_process": None}
+
+    def _spawn_keeper(self) -> None:
+        log_file = self.data_dir / proc.LOG_DIR_NAME / KEEPER_LOG_NAME
+        env = {**os.environ, ENV_STACK_ID: self.stack_id, ENV_STACK_ROLE: ROLE_KEEPER}
+        with open(log_file, "ab") as fh:
+            popen = subprocess.Popen(
+                [sys.executable, "-m", KEEPER_MODULE], env=env, stdin=subprocess.PIPE,
+                stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, close_fds=True)
+        send_plan(popen, self.keeper_plan())
+        self.keeper_popen, self.keeper_up_since = popen, time.monotonic()
+        self.keeper_restarts += self.keeper_info is not None
+        self.keeper_info = {"pid": popen.pid, "create_time": _create_time(popen.pid),
+                            "log_file": str(log_file), "restarts": self.keeper_restarts}
+        log.info("keeper: started pid %d", popen.pid)
+
+    def _stop_keeper(self) -> None:
+        """Stop every keeper of the stack first, so none starts a supervisor again."""
+        reap = (lambda: self.keeper_popen.poll()) if self.keeper_popen is not None else None
+        outcome = stop_processes(lambda: stack_processes(self.stack_id, ROLE_KEEPER),
+                                 self.stop_timeout_s, reap=reap)
+        if outcome != "not running":
+            log.info("keeper: %s", outcome)
+
     # ---------------------------------------------------------------- watch
 
     def watch_once(self) -> None:
@@ -372,18 +601,18 @@ class Supervisor:
 
     def _watch_child(self, c: Child, now: float) -> bool:
         if c.state in ("starting", "running"):
-            code = self._reap(c)
-            if code is not None:
+            exited, code = self._exit_status(c)
+            if exited:
                 self._record_exit(c, code)
                 self._clear_group(c)
                 if not self.auto_restart:
                     c.state = "stopped"
                     log.warning("%s: exited (%s); auto-restart is off", c.name,
-                                signal_name(code) or f"exit code {code}")
+                                describe_code(code))
                     return True
                 c.state, c.next_start = "backoff", now + c.backoff_s
                 log.warning("%s: exited (%s) after %s; restart #%d in %.2f s", c.name,
-                            signal_name(code) or f"exit code {code}",
+                            describe_code(code),
                             "start" if c.up_since is None else f"{now - c.up_since:.0f} s up",
                             c.restarts + 1, c.backoff_s)
                 c.backoff_s = min(max(c.backoff_s, self.backoff_s) * 2, self.backoff_max_s)
@@ -466,8 +695,11 @@ class Supervisor:
             if c.popen is not None:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     code = c.popen.wait(timeout=5.0)
+            elif members:
+                code = -signal.SIGKILL   # not its child, but it knows how it died: it killed it
             if members:
                 self._record_exit(c, code)
+
             if hold:
                 c.state = "held"
                 log.warning("%s: killed on request, held down until a restart", name)
@@ -492,12 +724,16 @@ class Supervisor:
             self.write_state()
 
     def shutdown(self) -> dict[str, str]:
-        """Stop every service (reverse start order), once; the main loop then exits."""
+        """Stop the keeper, then every service (reverse start order), once; the main loop
+        then exits."""
         self.stopping.set()
         with self.shutdown_lock:
             if self.outcome is not None:
                 return self.outcome
             self.phase = "stopping"
+            self.notifier.notify("STOPPING=1")
+            self.write_state()   # a keeper reads it too: the stack is going, start nothing
+            self._stop_keeper()
             outcome: dict[str, str] = {}
             for c in reversed(list(self.children.values())):
                 with c.lock:
@@ -517,13 +753,14 @@ class Supervisor:
             raise NotFound(f"service {name!r} is not part of this stack") from None
 
     def handle(self, req: dict[str, Any]) -> dict[str, Any]:
-        if not hmac.compare_digest(str(req.get("token", "")), self.token):
+        if not self.tokens.accepts(str(req.get("token", ""))):
             return {"ok": False, "code": ErrorCode.UNAUTHORIZED.value,
                     "detail": "wrong or missing token"}
         op = req.get("op")
         try:
             if op == "status":
-                body: Any = {k: v for k, v in self.state().items() if k != "api_token"}
+                body: Any = self.state()
+
             elif op == "restart":
                 body = self.restart(str(req.get("service")))
             elif op == "kill":
@@ -577,20 +814,32 @@ class Supervisor:
         parent = self.plan.get("exit_with_parent")
         if parent:
             die_with_parent(int(parent), signal.SIGTERM)
+        if self.plan.get("lock", True) and not self.lock.acquire(LOCK_WAIT_S):
+            log.info("another supervisor holds %s: the stack is its", self.lock.path)
+            return EXIT_SUPERSEDED
         self.serve_requests()
+        if self.plan.get("adopt") and self.adopt():
+            # the watcher probes the adopted ones and starts the missing ones from here on
+            self.phase = "running"
+            log.info("took the stack over: adopted %s", ", ".join(self.adopted) or "none")
+        else:
+            self.write_state()
+            if not self.start_all():
+                log.error("start failed: %s", (self.error or {}).get("detail"))
+                self.shutdown()
+                self.phase = "failed"
+                self.write_state()  # the starter reads the error, then removes the file
+                self._close_server()
+                return 1
+            self.phase = "running"
+            log.info("all services ready: %s", {n: c.pid for n, c in self.children.items()})
         self.write_state()
-        if not self.start_all():
-            log.error("start failed: %s", (self.error or {}).get("detail"))
-            self.shutdown()
-            self.phase = "failed"
-            self.write_state()  # the starter reads the error, then removes the file
-            self._close_server()
-            return 1
-        self.phase = "running"
-        self.write_state()
-        log.info("all services ready: %s", {n: c.pid for n, c in self.children.items()})
+        self.notifier.notify(f"READY=1\nSTATUS=supervising {len(self.children)} services")
         while not self.stopping.wait(POLL_S):
             self.watch_once()
+            if self._watch_keeper(time.monotonic()):
+                self.write_state()
+            self.notifier.watchdog()
         self.shutdown()  # waits for one a request started
         self.state_file.unlink(missing_ok=True)
         self._close_server()
@@ -636,14 +885,47 @@ def request(address: str, body: dict[str, Any], timeout_s: float) -> dict[str, A
     return result
 
 
-def main() -> int:
-    plan = json.load(sys.stdin)
-    data_dir = Path(plan["data_dir"])
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+def _create_time(pid: int) -> float:
+    try:
+        return psutil.Process(pid).create_time()
+    except psutil.NoSuchProcess:
+        return time.time()
+
+
+def send_plan(popen: subprocess.Popen[bytes], plan: dict[str, Any]) -> None:
+    """Hand a plan to a starting supervisor or keeper on its stdin, from a thread: a plan
+    larger than the pipe's buffer must not stall the caller's watch loop."""
+    data = json.dumps(plan).encode()
+    stdin = popen.stdin
+    assert stdin is not None
+
+    def write() -> None:
+        try:
+            stdin.write(data)
+            stdin.close()
+        except OSError as exc:  # it died before reading: its exit is seen like any other
+            log.warning("pid %d did not take its plan: %s", popen.pid, exc)
+
+    threading.Thread(target=write, name=f"plan-{popen.pid}", daemon=True).start()
+
+
+def configure_logging(plan: dict[str, Any]) -> None:
+    """Log lines to stderr (the log file a detached process was started with, or the
+    journal), and to ``plan["log_file"]`` too when set (``ems up --foreground``)."""
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if plan.get("log_file"):
+        handlers.append(logging.FileHandler(plan["log_file"]))
+    logging.basicConfig(level=logging.INFO, handlers=handlers,
                         format="%(asctime)s %(levelname)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # not one line per /ready probe
-    log.info("supervisor %d for %s", os.getpid(), data_dir)
+
+
+def main() -> int:
+    plan = json.load(sys.stdin)
+    configure_logging(plan)
+    log.info("supervisor %d for %s", os.getpid(), plan["data_dir"])
     return Supervisor(plan).run()
+
 
 
 if __name__ == "__main__":

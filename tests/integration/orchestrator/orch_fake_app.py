@@ -25,6 +25,7 @@ def _app(name: str, *, ready: bool = True) -> FastAPI:
     @app.get("/settings")
     async def seen() -> dict[str, object]:
         return {"api_token": settings.api_token, "data_dir": str(settings.data_dir),
+                "api_token_file": str(settings.api_token_file or "") or None,
                 "database_url": settings.database_url, **urls.model_dump()}
 
     @app.post("/write")

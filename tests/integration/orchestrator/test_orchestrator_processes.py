@@ -34,13 +34,19 @@ def test_start_status_stop(tmp_path: Path) -> None:
     handles = proc.start_services(_settings(tmp_path), specs=specs, extra_env=ENV)
     try:
         state = json.loads(handles.state_file.read_text())
-        assert stat.S_IMODE(handles.state_file.stat().st_mode) == 0o600  # it holds the token
+        # the state may hold a database password; the token is in the token file, not in it
+        assert stat.S_IMODE(handles.state_file.stat().st_mode) == 0o600
+        assert handles.api_token not in handles.state_file.read_text()
+        assert handles.token_file == (tmp_path / "var" / proc.TOKEN_FILE_NAME).resolve()
+        assert stat.S_IMODE(handles.token_file.stat().st_mode) == 0o600
         assert set(state["services"]) == set(proc.SERVICE_ORDER)
         assert len(handles.api_token) >= 32
-        # every service got the stack's settings through EMS_* only
+        # every service got the stack's settings through EMS_* only: the token file's path,
+        # not the token (issue 26: a rotation reaches it; it survives any restart)
         for spec in specs:
             seen = httpx.get(f"{handles.url(spec.name)}/settings").json()
-            assert seen["api_token"] == handles.api_token
+            assert seen["api_token"] is None
+            assert seen["api_token_file"] == str(handles.token_file)
             assert Path(seen["data_dir"]) == (tmp_path / "var").resolve()
             for other in specs:
                 assert seen[f"{other.name}_url"] == f"http://127.0.0.1:{other.port}"
@@ -81,7 +87,7 @@ def test_stale_state_file_is_replaced(tmp_path: Path) -> None:
     assert first.state_file.exists()
     second = proc.start_services(_settings(tmp_path), specs=specs, extra_env=ENV)
     try:
-        assert second.api_token != first.api_token
+        assert second.api_token == first.api_token  # issue 26: the token survives a new start
         assert second.services["datastore"].pid != first.services["datastore"].pid
     finally:
         proc.stop_services(second)

@@ -175,10 +175,24 @@ def test_ems_restart_one_service(stack: proc.ServiceHandles) -> None:
     assert res.exit_code == 2 and "nope" in res.output
 
 
+def _kill_supervisor_and_keeper(handles: proc.ServiceHandles) -> None:
+    """Both at once (each would restart the other): stopped first, then killed."""
+    _wait(lambda: handles.refresh().keeper is not None and handles.keeper.alive(),
+          what="the keeper")
+    assert handles.supervisor is not None and handles.keeper is not None
+    both = [psutil.Process(handles.supervisor.pid), psutil.Process(handles.keeper.pid)]
+    for p in both:
+        p.suspend()
+    for p in both:
+        p.kill()
+    psutil.wait_procs(both, timeout=10)
+
+
 def test_down_stops_orphans_of_a_killed_supervisor(tmp_path: Path) -> None:
     handles = proc.start_services(_settings(tmp_path), specs=_specs(), extra_env=ENV)
     assert handles.supervisor is not None
-    os.kill(handles.supervisor.pid, signal.SIGKILL)
+    # issue 26: a killed supervisor alone is restarted by its keeper; this is both gone
+    _kill_supervisor_and_keeper(handles)
     # a stray process of the stack that no group record knows, holding a port
     port = proc.free_ports(1)[0]
     stray = subprocess.Popen(

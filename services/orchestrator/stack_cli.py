@@ -1,0 +1,170 @@
+"""``ems install-service`` and ``ems token show/rotate`` (issue 26).
+
+Registered on the ``ems`` app by :func:`register` (from ``services.orchestrator.cli``).
+"""
+
+from __future__ import annotations
+
+import getpass
+import os
+import sys
+import tempfile
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.orchestrator.cli import EXIT_ERROR, DataDir, _err, _fail, _out, _settings
+from services.orchestrator.processes import SERVICE_ORDER, TOKEN_FILE_NAME, load_handles
+from services.orchestrator.settings import OrchestratorSettings
+from shared.errors import EmsError
+
+token_app = typer.Typer(help="The stack's API token (the token file in the data directory): "
+                             "show it, rotate it.", no_args_is_help=True)
+
+
+def _token_path(settings: OrchestratorSettings) -> Path:
+    """The token file a stack of the data directory uses (the state names it when one runs)."""
+    handles = load_handles(settings.data_dir)
+    if handles is not None and handles.token_file is not None:
+        return handles.token_file
+    return settings.api_token_file or settings.data_dir.resolve() / TOKEN_FILE_NAME
+
+
+@token_app.command("show")
+def token_show(data_dir: DataDir = None) -> None:
+    """Print the current API token (for a client, or the operator's page's login)."""
+    from shared.tokens import read_token_file
+
+    settings = _settings(data_dir)
+    try:
+        body = read_token_file(_token_path(settings))
+    except EmsError as exc:
+        raise _fail(exc) from None
+    typer.echo(body.current)
+
+
+@token_app.command("rotate")
+def token_rotate(
+    data_dir: DataDir = None,
+    grace_s: Annotated[float | None, typer.Option(
+        min=0, max=7 * 86400,
+        help="how long the old token stays accepted [s] (default EMS_TOKEN_GRACE_S, 600)")]
+        = None,
+) -> None:
+    """A new API token; the old one stays accepted by every service for the grace period.
+
+    The running services read the token file again at their next request: no restart.
+    """
+    from shared.tokens import rotate_token_file
+
+    settings = _settings(data_dir)
+    grace = settings.token_grace_s if grace_s is None else grace_s
+    path = _token_path(settings)
+    try:
+        body = rotate_token_file(path, grace_s=grace)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    until = max((p.valid_until_utc for p in body.previous), default=None)
+    old = (f"the old one is accepted until {until.astimezone(UTC):%Y-%m-%d %H:%M:%S} UTC "
+           f"({grace:.0f} s)" if until is not None and grace > 0 else
+           "the old one is refused from now on")
+    _out().print(f"rotated the API token in {path}: {old}; `ems token show` prints the new one",
+                 highlight=False)
+    if os.environ.get("EMS_API_TOKEN"):
+        _err().print("[yellow]note:[/yellow] EMS_API_TOKEN is set in this shell; unset it (a "
+                     "client of the stack reads the token file) — `ems up` refuses a retired "
+                     "one", highlight=False)
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically, mode 0600 from the start (it holds settings)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def install_service(
+    data_dir: DataDir = None,
+    user: Annotated[bool, typer.Option(
+        "--user/--system", help="a unit of your own systemd manager (systemctl --user), or "
+        "of the system's (as root, with User=)")] = True,
+    print_only: Annotated[bool, typer.Option(
+        "--print", help="print the unit and write nothing")] = False,
+    unit_dir: Annotated[Path | None, typer.Option(
+        help="where to write the unit (default: ~/.config/systemd/user, or "
+             "/etc/systemd/system with --system)")] = None,
+    name: Annotated[str | None, typer.Option(
+        help="the unit's name (default resems-<hash of the data directory>.service)")] = None,
+    run_as: Annotated[str | None, typer.Option(
+        help="--system: the user the services run as (default: you)")] = None,
+    force: Annotated[bool, typer.Option(help="replace a unit file that exists")] = False,
+) -> None:
+    """Write a systemd unit that runs `ems up` for the data directory and restarts it always.
+
+    The unit runs `ems up --foreground` (Type=notify, Restart=always, a watchdog); the
+    services survive a supervisor restart, which adopts them. The EMS_* settings of this
+    shell go into <data dir>/ems-service.env (mode 0600), the API token stays in the token
+    file. Prints how to enable it.
+    """
+    from services.orchestrator.systemd import (
+        ENV_FILE_NAME,
+        UnitSpec,
+        default_unit_name,
+        enable_hint,
+        environment_file,
+        render_unit,
+        unit_directory,
+    )
+    from shared.tokens import ensure_token_file
+
+    settings = _settings(data_dir)
+    data = settings.data_dir.resolve()
+    unit = name or default_unit_name(data)
+    env_file = data / ENV_FILE_NAME
+    try:
+        spec = UnitSpec(unit=unit, data_dir=data, python=sys.executable,
+                        working_dir=Path.cwd().resolve(), env_file=env_file, user=user,
+                        run_as=None if user else (run_as or getpass.getuser()),
+                        ready_timeout_s=settings.ready_timeout_s,
+                        stop_timeout_s=settings.stop_timeout_s,
+                        n_services=len(SERVICE_ORDER) + 1)
+        text = render_unit(spec)
+        env_text = environment_file(os.environ)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    if print_only:
+        typer.echo(text, nl=False)
+        names = [ln.split("=", 1)[0] for ln in env_text.splitlines()
+                 if ln and not ln.startswith("#")]
+        _err().print(f"# {env_file} (mode 0600) would hold: {', '.join(names) or 'nothing'}",
+                     highlight=False)
+        return
+    target = (unit_dir or unit_directory(user)) / unit
+    if target.exists() and not force:
+        _err().print(f"[red]error:[/red] {target} exists (--force replaces it)", highlight=False)
+        raise typer.Exit(EXIT_ERROR)
+    try:
+        data.mkdir(parents=True, exist_ok=True)
+        # the token now (a given EMS_API_TOKEN too), so `ems token show` works before a start
+        ensure_token_file(settings.api_token_file or data / TOKEN_FILE_NAME, settings.api_token,
+                          grace_s=settings.token_grace_s)
+        _write_private(env_file, env_text)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(text)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    except OSError as exc:
+        _err().print(f"[red]error:[/red] cannot write {target}: {exc}", highlight=False)
+        raise typer.Exit(EXIT_ERROR) from None
+    _out().print(f"wrote {target} and {env_file} ({datetime.now(UTC):%Y-%m-%d %H:%M} UTC); "
+                 "enable and start it with:", highlight=False)
+    for line in enable_hint(unit, user, target):
+        typer.echo(f"  {line}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("install-service")(install_service)
+    app.add_typer(token_app, name="token")
