@@ -360,7 +360,9 @@ PROTOCOL_NOTE = """
 `ProblemDetails`) with a resEMS `code`; every operation lists the statuses it can answer.
 A method a path does not have is answered 405 with an `Allow` header; a body that is not
 JSON, 415; a body over the size limit, 413. When the service has an API token, every
-state-changing request needs it as a bearer token (else 401)."""
+state-changing request needs it as a bearer token (else 401); under `ems up` the token is the
+data directory's token file's, and after `ems token rotate` the old one is still accepted for
+its grace period (`EMS_TOKEN_GRACE_S`)."""
 
 
 def create_service_app(

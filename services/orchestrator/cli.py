@@ -103,6 +103,10 @@ def up(
 
     settings = _settings(data_dir, database_url=database_url, host=host,
                          ready_timeout_s=timeout)
+    if (systemd_unit or systemd_user) and not foreground:
+        _err().print("[red]error:[/red] --systemd-unit and --systemd-user go with --foreground "
+                     "(what the unit of `ems install-service` runs)", highlight=False)
+        raise typer.Exit(EXIT_ERROR)
     if foreground:
         init = ({"kind": "systemd", "unit": systemd_unit, "user": systemd_user}
                 if systemd_unit else {"kind": "foreground"})

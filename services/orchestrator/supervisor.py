@@ -482,7 +482,8 @@ class Supervisor:
         if not masters and not self.plan.get("recovery"):
             return False
         old = self._old_state()
-        old_services = old.get("services") if isinstance(old.get("services"), dict) else {}
+        old_services: dict[str, Any] = old["services"] if isinstance(
+            old.get("services"), dict) else {}
         self.started_utc = str(old.get("started_utc") or self.started_utc)
         self.keeper_restarts = int((old.get("keeper") or {}).get("restarts", 0))
         if self.keeper_info is not None:
@@ -575,7 +576,8 @@ class Supervisor:
 
     def _stop_keeper(self) -> None:
         """Stop every keeper of the stack first, so none starts a supervisor again."""
-        reap = (lambda: self.keeper_popen.poll()) if self.keeper_popen is not None else None
+        popen = self.keeper_popen
+        reap = popen.poll if popen is not None else None
         outcome = stop_processes(lambda: stack_processes(self.stack_id, ROLE_KEEPER),
                                  self.stop_timeout_s, reap=reap)
         if outcome != "not running":
@@ -611,10 +613,10 @@ class Supervisor:
                                 describe_code(code))
                     return True
                 c.state, c.next_start = "backoff", now + c.backoff_s
+                up = "start" if c.up_since is None else f"{now - c.up_since:.0f} s up" + (
+                    " since it was adopted" if c.popen is None else "")
                 log.warning("%s: exited (%s) after %s; restart #%d in %.2f s", c.name,
-                            describe_code(code),
-                            "start" if c.up_since is None else f"{now - c.up_since:.0f} s up",
-                            c.restarts + 1, c.backoff_s)
+                            describe_code(code), up, c.restarts + 1, c.backoff_s)
                 c.backoff_s = min(max(c.backoff_s, self.backoff_s) * 2, self.backoff_max_s)
                 return True
             if c.state == "starting" and now >= c.next_probe:
@@ -842,6 +844,8 @@ class Supervisor:
             self.notifier.watchdog()
         self.shutdown()  # waits for one a request started
         self.state_file.unlink(missing_ok=True)
+        if self.plan.get("private"):   # a private stack's token goes with it; a data dir's stays
+            self.token_file.unlink(missing_ok=True)
         self._close_server()
         return 0
 

@@ -146,7 +146,9 @@ def _api(settings: UiSettings) -> APIRouter:
     @r.post("/session", status_code=204, summary="log in: a session cookie for the page",
             description="Needs the API token as a bearer header (the shared guard checks it; "
             "a wrong one is 401). Sets an HttpOnly, SameSite=Strict cookie valid for "
-            "EMS_UI_SESSION_HOURS. Body: none or `{}`.")
+            "EMS_UI_SESSION_HOURS, signed with the current token: after `ems token rotate` a "
+            "cookie of the old one is accepted for the token's grace period, then the page "
+            "asks for a new login. Body: none or `{}`.")
     def login(request: Request) -> Response:
         response = Response(status_code=204)
         tokens: TokenSource = request.app.state.tokens

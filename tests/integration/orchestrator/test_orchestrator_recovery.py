@@ -349,10 +349,12 @@ def test_foreground_under_systemd_notifies_adopts_after_a_crash_and_stops_on_sig
         bin_dir = tmp_path / "bin"
         bin_dir.mkdir()
         fake = bin_dir / "systemctl"
-        # systemctl stop returns once the main process is gone; it removes the state last
+        # systemctl stop returns once the main process has exited (here: a zombie of pytest)
+        proc_dir = f"/proc/{second.pid}"
         fake.write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path / 'systemctl.args'}\n"
                         f"kill -TERM {second.pid}\n"
-                        f"while [ -e {again.state_file} ]; do sleep 0.1; done\n")
+                        f"while [ -e {proc_dir} ] && ! grep -q '^State:.Z' {proc_dir}/status;"
+                        " do sleep 0.1; done\n")
         fake.chmod(0o755)
         runner, app = _cli()
         res = runner.invoke(app, ["down", "--data-dir", str(data)],

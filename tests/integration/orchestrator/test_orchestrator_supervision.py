@@ -278,9 +278,12 @@ def test_a_private_stack_beside_the_data_dirs_own(stack: proc.ServiceHandles) ->
         mine = {p.pid for p in proc.stack_orphans(stack.data_dir, private.state_file)}
         theirs = {p.pid for p in proc.stack_orphans(stack.data_dir)}
         assert mine and theirs and not mine & theirs
+        # its own token, in its own file: the data directory's is not touched
+        assert private.token_file != stack.token_file and private.api_token != stack.api_token
     finally:
         proc.stop_services(private, timeout_s=5)
     assert not private.state_file.exists()
+    assert private.token_file is not None and not private.token_file.exists()
     assert proc.stack_orphans(stack.data_dir, private.state_file) == []
     assert all(p.alive() for p in stack.refresh().services.values())
     assert json.loads(stack.state_file.read_text())["services"].keys() == \
