@@ -10,7 +10,6 @@ import logging
 import math
 import os
 import re
-import secrets
 import sys
 import tempfile
 from collections.abc import Awaitable, Callable, Mapping
@@ -31,6 +30,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from shared.errors import EmsError, ErrorCode
 from shared.schemas.base import Health, Problem, Readiness
 from shared.settings import ServiceSettings
+from shared.tokens import TokenSource, accepts_bearer
 from shared.version import package_version
 
 log = logging.getLogger("resems")
@@ -237,10 +237,10 @@ class GuardMiddleware:
     ui's logout, which carries a session cookie, not the token).
     """
 
-    def __init__(self, app: ASGIApp, *, api_token: str | None, max_body_bytes: int,
+    def __init__(self, app: ASGIApp, *, tokens: TokenSource, max_body_bytes: int,
                  open_writes: frozenset[str] = frozenset()) -> None:
         self.app = app
-        self.api_token = api_token
+        self.tokens = tokens
         self.max_body_bytes = max_body_bytes
         self.open_writes = open_writes
 
@@ -250,17 +250,15 @@ class GuardMiddleware:
             return
         headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
         path = scope.get("path", "")
-        if (self.api_token and scope["method"] not in SAFE_METHODS
-                and path not in self.open_writes):
-            given = headers.get("authorization", "")
-            expected = f"Bearer {self.api_token}"
-            if not secrets.compare_digest(given.encode(), expected.encode()):
-                resp = problem_response(
-                    401, "unauthorized", "this request needs the API bearer token",
-                    code=ErrorCode.UNAUTHORIZED.value, instance=path,
-                )
-                await resp(scope, receive, send)
-                return
+        if (self.tokens.enabled and scope["method"] not in SAFE_METHODS
+                and path not in self.open_writes
+                and not accepts_bearer(self.tokens, headers.get("authorization", ""))):
+            resp = problem_response(
+                401, "unauthorized", "this request needs the API bearer token",
+                code=ErrorCode.UNAUTHORIZED.value, instance=path,
+            )
+            await resp(scope, receive, send)
+            return
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > self.max_body_bytes:
             await self._too_large(scope, receive, send, path)
@@ -421,7 +419,9 @@ PROTOCOL_NOTE = """
 `ProblemDetails`) with a resEMS `code`; every operation lists the statuses it can answer.
 A method a path does not have is answered 405 with an `Allow` header; a body that is not
 JSON, 415; a body over the size limit, 413. When the service has an API token, every
-state-changing request needs it as a bearer token (else 401)."""
+state-changing request needs it as a bearer token (else 401); under `ems up` the token is the
+data directory's token file's, and after `ems token rotate` the old one is still accepted for
+its grace period (`EMS_TOKEN_GRACE_S`)."""
 
 
 def create_service_app(
@@ -453,11 +453,11 @@ def create_service_app(
         **docs,
     )
     app.state.settings = settings
+    # the one token source of the app: the guard checks with it, the ui's login signs with it
+    tokens = app.state.tokens = settings.api_tokens()
     install_problem_handlers(app)
-    app.add_middleware(
-        GuardMiddleware, api_token=settings.api_token, max_body_bytes=settings.max_body_bytes,
-        open_writes=open_writes,
-    )
+    app.add_middleware(GuardMiddleware, tokens=tokens, max_body_bytes=settings.max_body_bytes,
+                       open_writes=open_writes)
 
     def openapi() -> dict[str, Any]:
         # Built on first use, after the service has added its routes.
@@ -466,7 +466,7 @@ def create_service_app(
                                  openapi_version=app.openapi_version,
                                  description=app.description, routes=app.routes)
             app.openapi_schema = declare_problem_responses(
-                schema, auth=bool(settings.api_token),
+                schema, auth=tokens.enabled,
                 dependency_unavailable=dependency_unavailable, open_writes=open_writes)
         return app.openapi_schema
 

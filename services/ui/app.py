@@ -100,7 +100,7 @@ def _cookie_session(request: Request) -> Session | None:
     cookie = request.cookies.get(SESSION_COOKIE)
     if not cookie:
         return None
-    session = parse_session(cookie, accepted_tokens(request.app.state.settings), time.time())
+    session = parse_session(cookie, accepted_tokens(request.app.state.tokens), time.time())
     if session is None or not request.app.state.sessions.is_active(session):
         return None
     return session
@@ -109,7 +109,7 @@ def _cookie_session(request: Request) -> Session | None:
 def _bearer_token(request: Request) -> str | None:
     """The accepted token the request presents as a bearer header, if any."""
     given = request.headers.get("authorization", "").encode()
-    for token in accepted_tokens(request.app.state.settings):
+    for token in accepted_tokens(request.app.state.tokens):
         if secrets.compare_digest(given, f"Bearer {token}".encode()):
             return token
     return None
@@ -117,7 +117,7 @@ def _bearer_token(request: Request) -> str | None:
 
 def _authorized(request: Request) -> bool:
     """A read of ``/api/…``: the bearer token or a live session, when a token is set."""
-    if not accepted_tokens(request.app.state.settings):
+    if not accepted_tokens(request.app.state.tokens):
         return True
     return _bearer_token(request) is not None or _cookie_session(request) is not None
 
@@ -144,7 +144,7 @@ Backend = Annotated[UiBackend, Depends(_backend)]
 
 
 def _ports(settings: UiSettings) -> UiPorts:
-    kw: dict[str, Any] = {"token": settings.api_token, "timeout_s": settings.http_timeout_s}
+    kw: dict[str, Any] = {"token": settings.api_tokens(), "timeout_s": settings.http_timeout_s}
     gateway: TwinClient = (GatewayClient(settings.gateway_url, **kw) if settings.gateway_url
                            else TwinClient(settings.twin_url, **kw))
     return UiPorts(datastore=DatastoreClient(settings.datastore_url, **kw),
@@ -165,7 +165,7 @@ def _api(settings: UiSettings) -> APIRouter:
     @r.get("/session", summary="is a login needed, and is there one",
            response_model=dict[str, Any])
     def get_session(request: Request) -> dict[str, Any]:
-        required = bool(accepted_tokens(settings))
+        required = bool(accepted_tokens(request.app.state.tokens))
         return {"auth_required": required,
                 "authenticated": not required or _cookie_session(request) is not None}
 
@@ -177,7 +177,7 @@ def _api(settings: UiSettings) -> APIRouter:
             "request already had is ended. Body: none or `{}`.")
     def login(request: Request) -> Response:
         response = Response(status_code=204)
-        if not accepted_tokens(settings):   # no token configured: the page is open
+        if not accepted_tokens(request.app.state.tokens):   # no token configured: the page is open
             return response
         token = _bearer_token(request)
         if token is None:   # the guard let it through, but it is not a token accepted now

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shared.errors import Unavailable
-from shared.settings import ServiceSettings
+from shared.tokens import TokenSource
 
 SESSION_COOKIE = "ems_ui_session"
 SESSION_VERSION = "v1"
@@ -42,12 +42,11 @@ STORE_BUSY_TIMEOUT_S = 10.0
 """How long a worker waits for another's write to the store [s] (writes take microseconds)."""
 
 
-def accepted_tokens(settings: ServiceSettings) -> tuple[str, ...]:
-    """The API token(s) the ui accepts now: what a session's MAC is checked against.
-
-    One token today (``EMS_API_TOKEN``); the shared bearer guard accepts the same.
-    """
-    return (settings.api_token,) if settings.api_token else ()
+def accepted_tokens(tokens: TokenSource) -> tuple[str, ...]:
+    """The API token(s) the ui accepts now: what a session's MAC is checked against — the
+    app's token source, which the shared bearer guard checks with too (after `ems token
+    rotate`, the old token as well during its grace period)."""
+    return tuple(tokens.accepted()) if tokens.enabled else ()
 
 
 @dataclass(frozen=True)
