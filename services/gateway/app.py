@@ -31,7 +31,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Query
 from fastapi import Path as PathParam
-from pydantic import Field
+from pydantic import Field, StrictFloat, StrictInt
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.audit import DatastoreAudit
@@ -91,19 +91,19 @@ class DeviceStatus(ApiModel):
     protocol: str
     connected: bool
     last_error: str | None = None
-    reconnect_attempts: int = 0
-    next_retry_s: float | None = None
-    reads: int = 0
-    requests: int = 0
-    failures: int = 0
+    reconnect_attempts: StrictInt = 0
+    next_retry_s: StrictFloat | None = None
+    reads: StrictInt = 0
+    requests: StrictInt = 0
+    failures: StrictInt = 0
 
 
 class SetpointStatus(ApiModel):
     id: str
-    target: float | None = Field(default=None, description="the clamped value asked for")
-    written: float | None = Field(default=None, description="the last value written")
+    target: StrictFloat | None = Field(default=None, description="the clamped value asked for")
+    written: StrictFloat | None = Field(default=None, description="the last value written")
     confirmed: bool = Field(default=False, description="its read-back matched")
-    lease_remaining_s: float | None = Field(default=None, description="wall seconds until "
+    lease_remaining_s: StrictFloat | None = Field(default=None, description="wall seconds until "
                                             "the fallback runs; None: no lease")
     fallback_done: bool = True
     fallback: str
@@ -111,26 +111,26 @@ class SetpointStatus(ApiModel):
 
 class GatewayStatus(ApiModel):
     building: str
-    step: int
+    step: StrictInt
     time_utc: AwareDatetime
     devices: list[DeviceStatus]
     setpoints: list[SetpointStatus]
     enabled: dict[str, bool | None] = Field(description="the enable points as last known")
-    writes: int
-    confirmed_writes: int
-    failed_writes: int
-    fallbacks: int
-    heartbeats: int
-    heartbeat_value: int
-    audit_entries: int
-    audit_pending: int = Field(default=0, description="audit entries not yet in the datastore")
+    writes: StrictInt
+    confirmed_writes: StrictInt
+    failed_writes: StrictInt
+    fallbacks: StrictInt
+    heartbeats: StrictInt
+    heartbeat_value: StrictInt
+    audit_entries: StrictInt
+    audit_pending: StrictInt = Field(default=0, description="audit entries not yet in the datastore")
 
 
 class PointValue(ApiModel):
     id: str
     kind: str
     device: str
-    value: float
+    value: StrictFloat
     unit: str
     quality: PointQuality
 
@@ -140,9 +140,9 @@ class AuditItem(ApiModel):
     device: str
     point: str
     action: str
-    requested: float | None = None
-    written: float | None = None
-    readback: float | None = None
+    requested: StrictFloat | None = None
+    written: StrictFloat | None = None
+    readback: StrictFloat | None = None
     confirmed: bool | None = None
     clamped: bool = False
     rate_limited: bool = False

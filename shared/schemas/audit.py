@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from pydantic import Field, Strict, StrictBool
+from pydantic import Field, StrictBool, StrictFloat, StrictInt
 
 from shared.schemas.base import ApiModel, AwareDatetime
 
 MAX_AUDIT_BATCH = 1000
-Value = Annotated[float, Strict()]
+Value = StrictFloat
 """A number, never a flag or a text read as one."""
 
 
@@ -41,5 +39,5 @@ class AuditBatch(ApiModel):
 
 
 class AuditWriteResult(ApiModel):
-    written: int = Field(description="records stored now")
-    duplicates: int = Field(description="records stored before (same entry_id), skipped")
+    written: StrictInt = Field(description="records stored now")
+    duplicates: StrictInt = Field(description="records stored before (same entry_id), skipped")

@@ -11,7 +11,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Self
 
-from pydantic import Field, model_validator
+from pydantic import Field, StrictFloat, StrictInt, model_validator
 
 from shared.schemas.base import ApiModel, StepIndex
 from shared.schemas.datastore import Move, StepRecord
@@ -20,11 +20,11 @@ from shared.schemas.gateway import Inputs
 MAX_HORIZON_STEPS = 336
 """Longest horizon a request may carry (one week of 30-minute steps)."""
 
-TemperatureDegc = Annotated[float, Field(ge=-50, le=80)]
+TemperatureDegc = Annotated[StrictFloat, Field(ge=-50, le=80)]
 """A physically possible temperature [°C]."""
-ResidualK = Annotated[float, Field(ge=-50, le=50)]
+ResidualK = Annotated[StrictFloat, Field(ge=-50, le=50)]
 """A residual-estimate step change [K]."""
-PowerKw = Annotated[float, Field(ge=-1e5, le=1e5)]
+PowerKw = Annotated[StrictFloat, Field(ge=-1e5, le=1e5)]
 
 RUN_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 
@@ -32,10 +32,10 @@ RUN_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 class PriceOverride(ApiModel):
     """Prices for this solve; a field left out keeps the building description's value."""
 
-    c_gas_eur_per_kwh: float | None = Field(default=None, ge=0, le=10)
-    c_buy_eur_per_kwh: float | None = Field(default=None, ge=0, le=10)
-    c_sell_eur_per_kwh: float | None = Field(default=None, ge=0, le=10)
-    c_peak_eur_per_kw: float | None = Field(default=None, ge=0, le=1000)
+    c_gas_eur_per_kwh: StrictFloat | None = Field(default=None, ge=0, le=10)
+    c_buy_eur_per_kwh: StrictFloat | None = Field(default=None, ge=0, le=10)
+    c_sell_eur_per_kwh: StrictFloat | None = Field(default=None, ge=0, le=10)
+    c_peak_eur_per_kw: StrictFloat | None = Field(default=None, ge=0, le=1000)
 
 
 class SolveRequest(ApiModel):
@@ -43,22 +43,22 @@ class SolveRequest(ApiModel):
 
     theta_degc: list[TemperatureDegc] = Field(
         max_length=64, description="measured zone temperatures x(k) [°C], one per zone")
-    e_bat_kwh: float = Field(ge=0, le=1e5, description="battery energy E(k) [kWh]")
+    e_bat_kwh: StrictFloat = Field(ge=0, le=1e5, description="battery energy E(k) [kWh]")
     theta_air_degc: list[TemperatureDegc] = Field(
         min_length=1, max_length=MAX_HORIZON_STEPS, description="ambient forecast [°C], N values")
-    p_dem_kw: list[Annotated[float, Field(ge=-1e5, le=0)]] = Field(
+    p_dem_kw: list[Annotated[StrictFloat, Field(ge=-1e5, le=0)]] = Field(
         min_length=1, max_length=MAX_HORIZON_STEPS,
         description="electrical load forecast [kW], ≤ 0, N values")
-    p_pv_kw: list[Annotated[float, Field(ge=0, le=1e5)]] = Field(
+    p_pv_kw: list[Annotated[StrictFloat, Field(ge=0, le=1e5)]] = Field(
         min_length=1, max_length=MAX_HORIZON_STEPS, description="PV forecast [kW], ≥ 0, N values")
     eps_tilde_k: list[list[ResidualK]] | None = Field(
         default=None, max_length=MAX_HORIZON_STEPS,
         description="ε̃(n|k) [K], N rows × one per zone; None: zeros (no compensation)")
     prices: PriceOverride | None = Field(default=None, description="None: the building's prices")
-    weight_monetary: float | None = Field(
+    weight_monetary: StrictFloat | None = Field(
         default=None, ge=0, le=1000,
         description="weight of J_mon in J; None: the building's (0.01); 0: comfort only")
-    month_peak_kw: float = Field(
+    month_peak_kw: StrictFloat = Field(
         default=0.0, ge=0, le=1e5, description="highest grid import so far this month [kW]")
     solver: str | None = Field(default=None, pattern=r"^[A-Za-z_]{1,16}$",
                                description="PIQP, CLARABEL, OSQP, HIGHS, GUROBI; None: default")
@@ -80,20 +80,20 @@ class SolveRequest(ApiModel):
 class Plan(ApiModel):
     """The optimal plan for n = 0..N−1 and the predicted states for n = 0..N."""
 
-    q_heat_kw: list[list[float]] = Field(description="heating [kW] ≥ 0, N × building zones")
-    q_cool_kw: list[list[float]] = Field(description="cooling [kW] ≤ 0, N × zones")
-    p_bat_kw: list[float] = Field(description="battery [kW], > 0 charges")
-    p_chp_kw: list[float] = Field(description="CHP electrical power [kW] ≥ 0")
-    q_chp_kw: list[float] = Field(description="CHP heat [kW] ≥ 0")
-    q_rad_kw: list[float] = Field(description="boiler heat [kW] ≥ 0")
-    q_dump_kw: list[float] = Field(
+    q_heat_kw: list[list[StrictFloat]] = Field(description="heating [kW] ≥ 0, N × building zones")
+    q_cool_kw: list[list[StrictFloat]] = Field(description="cooling [kW] ≤ 0, N × zones")
+    p_bat_kw: list[StrictFloat] = Field(description="battery [kW], > 0 charges")
+    p_chp_kw: list[StrictFloat] = Field(description="CHP electrical power [kW] ≥ 0")
+    q_chp_kw: list[StrictFloat] = Field(description="CHP heat [kW] ≥ 0")
+    q_rad_kw: list[StrictFloat] = Field(description="boiler heat [kW] ≥ 0")
+    q_dump_kw: list[StrictFloat] = Field(
         description="CHP heat the emergency cooler rejects [kW] ≥ 0 (Σ Q_heat = Q_rad + Q_chp − "
         "Q_dump)")
-    p_grid_kw: list[float] = Field(description="grid power [kW], > 0 imports")
-    p_import_kw: list[float] = Field(description="grid import part [kW] ≥ 0")
-    p_export_kw: list[float] = Field(description="grid export part [kW] ≥ 0")
-    e_bat_kwh: list[float] = Field(description="battery energy E(n|k) [kWh], N+1 values")
-    theta_degc: list[list[float]] = Field(
+    p_grid_kw: list[StrictFloat] = Field(description="grid power [kW], > 0 imports")
+    p_import_kw: list[StrictFloat] = Field(description="grid import part [kW] ≥ 0")
+    p_export_kw: list[StrictFloat] = Field(description="grid export part [kW] ≥ 0")
+    e_bat_kwh: list[StrictFloat] = Field(description="battery energy E(n|k) [kWh], N+1 values")
+    theta_degc: list[list[StrictFloat]] = Field(
         description="predicted zone temperatures θ(n|k) [°C], N+1 rows, row 0 = x(k)")
 
 
@@ -101,27 +101,27 @@ class SolveDiagnostics(ApiModel):
     solver: str
     status: str = Field(description="cvxpy status (optimal, optimal_inaccurate, …)")
     ok: bool
-    iterations: int | None = None
-    solve_time_s: float | None = Field(default=None, description="the solver's own time [s]")
-    overhead_time_s: float | None = Field(
+    iterations: StrictInt | None = None
+    solve_time_s: StrictFloat | None = Field(default=None, description="the solver's own time [s]")
+    overhead_time_s: StrictFloat | None = Field(
         default=None, description="cvxpy parameter handling, interface and unpacking [s]")
-    wall_time_s: float
-    build_time_s: float = Field(description="time the OCP took to build (once per building) [s]")
+    wall_time_s: StrictFloat
+    build_time_s: StrictFloat = Field(description="time the OCP took to build (once per building) [s]")
     error: str | None = None
-    max_balance_error_kw: float | None = None
-    max_coupling_error_kw: float | None = None
+    max_balance_error_kw: StrictFloat | None = None
+    max_coupling_error_kw: StrictFloat | None = None
 
 
 class SolveResult(ApiModel):
     """Plan, predicted states, every cost term and the solver's diagnostics."""
 
     ok: bool
-    objective: float | None = None
-    cost_terms: dict[str, float] = Field(
+    objective: StrictFloat | None = None
+    cost_terms: dict[str, StrictFloat] = Field(
         default={}, description="comfort [K²], server [K], monetary terms [€], *_weighted in J")
     plan: Plan | None = None
     first_move: Move | None = None
-    x_hat_next_degc: list[float] | None = Field(
+    x_hat_next_degc: list[StrictFloat] | None = Field(
         default=None, description="x̂(1|k) including ε̃(0|k) [°C]")
     diagnostics: SolveDiagnostics
 
@@ -155,8 +155,8 @@ class CycleRequest(ApiModel):
         default=None, max_length=128, description="residual model; None: ε̃ = 0 (scenario S0)")
     model_alias: str | None = Field(default=None, max_length=64,
                                     description="alias such as 'active' (default when a model)")
-    model_version: int | None = Field(default=None, ge=1, le=2**31 - 1)
-    month_peak_kw: float | None = Field(
+    model_version: StrictInt | None = Field(default=None, ge=1, le=2**31 - 1)
+    month_peak_kw: StrictFloat | None = Field(
         default=None, ge=0, le=1e5,
         description="this month's import peak before k [kW]; None: derived from the datastore")
     warmup: bool = Field(default=False, description="warm-up step (excluded from metrics)")
@@ -166,10 +166,10 @@ class CycleRequest(ApiModel):
         description="estimator: ε̃ from the run's model (none: 0); oracle (twin only): the "
                     "twin's true residual along the previous plan shifted by a step, then "
                     "along each new plan, re-solved; a real building refuses it (422)")
-    oracle_passes: int = Field(
+    oracle_passes: StrictInt = Field(
         default=2, ge=1, le=MAX_ORACLE_PASSES,
         description="oracle: how many times ε̃ is asked for along a plan and the OCP solved")
-    weight_monetary: float | None = Field(
+    weight_monetary: StrictFloat | None = Field(
         default=None, ge=0, le=1000,
         description="weight of J_mon in J for this run; None: the building's; 0: comfort only")
     model_building_fingerprint: str | None = Field(

@@ -5,7 +5,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, StrictFloat, StrictInt, model_validator
 
 from shared.schemas.base import ApiModel, AwareDatetime
 
@@ -21,7 +21,7 @@ class FeatureFrame(ApiModel):
     are ``p_server_<j>_kw`` for the j-th server zone (1-based).
     """
 
-    columns: dict[str, list[float]] = Field(description="feature name → values, equal lengths")
+    columns: dict[str, list[StrictFloat]] = Field(description="feature name → values, equal lengths")
 
     @model_validator(mode="after")
     def _rectangular(self) -> FeatureFrame:
@@ -43,7 +43,7 @@ VERSION_MAX = 2**31 - 1
 
 class PredictRequest(ApiModel):
     model: str = Field(description="model name, e.g. run-<id>")
-    version: int | None = Field(default=None, ge=1, le=VERSION_MAX,
+    version: StrictInt | None = Field(default=None, ge=1, le=VERSION_MAX,
                                 description="a version, or give an alias")
     alias: str | None = Field(default=None, description="an alias such as 'active'")
     features: FeatureFrame
@@ -57,8 +57,8 @@ class PredictRequest(ApiModel):
 
 class Prediction(ApiModel):
     model: str
-    version: int
-    eps_k: list[list[float]] = Field(description="ε̃(n|k) [K], one row per step, one per zone")
+    version: StrictInt
+    eps_k: list[list[StrictFloat]] = Field(description="ε̃(n|k) [K], one row per step, one per zone")
     alias: str | None = Field(default=None, description="the alias the request named, if any")
     zone_names: list[str] = Field(default=[], description="the zone of each column of eps_k")
     degraded: list[str] = Field(default=[], description="why a fallback version answered")
@@ -70,7 +70,7 @@ class Selection(ApiModel):
     run_id: str
     start_utc: AwareDatetime | None = None
     end_utc: AwareDatetime | None = None
-    last_months: int | None = Field(default=None, ge=1, le=120,
+    last_months: StrictInt | None = Field(default=None, ge=1, le=120,
                                     description="rolling window: the last N calendar months")
 
 
@@ -92,14 +92,14 @@ class XGBoostSpec(ApiModel):
     zone in ``benchmarks/compare_regressors.py`` and half the prediction time."""
 
     kind: Literal["xgboost"] = "xgboost"
-    n_estimators: int = Field(default=150, ge=1, le=5000, description="boosting rounds")
-    max_depth: int = Field(default=6, ge=1, le=16)
-    learning_rate: float = Field(default=0.1, gt=0, le=1)
-    subsample: float = Field(default=1.0, gt=0, le=1)
-    colsample_bytree: float = Field(default=1.0, gt=0, le=1)
-    min_child_weight: float = Field(default=1.0, ge=0, le=1e4)
-    reg_lambda: float = Field(default=1.0, ge=0, le=1e4)
-    max_bin: int = Field(default=256, ge=2, le=4096)
+    n_estimators: StrictInt = Field(default=150, ge=1, le=5000, description="boosting rounds")
+    max_depth: StrictInt = Field(default=6, ge=1, le=16)
+    learning_rate: StrictFloat = Field(default=0.1, gt=0, le=1)
+    subsample: StrictFloat = Field(default=1.0, gt=0, le=1)
+    colsample_bytree: StrictFloat = Field(default=1.0, gt=0, le=1)
+    min_child_weight: StrictFloat = Field(default=1.0, ge=0, le=1e4)
+    reg_lambda: StrictFloat = Field(default=1.0, ge=0, le=1e4)
+    max_bin: StrictInt = Field(default=256, ge=2, le=4096)
     multi_strategy: Literal["one_output_per_tree", "multi_output_tree"] = "multi_output_tree"
 
 
@@ -107,12 +107,12 @@ class MlpSpec(ApiModel):
     """scikit-learn MLP on standardised inputs (and standardised targets)."""
 
     kind: Literal["mlp"] = "mlp"
-    hidden_layer_sizes: list[int] = Field(default=[32, 32], min_length=1, max_length=8)
+    hidden_layer_sizes: list[StrictInt] = Field(default=[32, 32], min_length=1, max_length=8)
     activation: Literal["relu", "tanh", "logistic", "identity"] = "relu"
-    alpha: float = Field(default=1e-4, ge=0, le=10, description="L2 penalty")
-    learning_rate_init: float = Field(default=1e-3, gt=0, le=1)
-    max_iter: int = Field(default=60, ge=1, le=5000, description="epochs (adam)")
-    batch_size: int = Field(default=512, ge=1, le=100_000)
+    alpha: StrictFloat = Field(default=1e-4, ge=0, le=10, description="L2 penalty")
+    learning_rate_init: StrictFloat = Field(default=1e-3, gt=0, le=1)
+    max_iter: StrictInt = Field(default=60, ge=1, le=5000, description="epochs (adam)")
+    batch_size: StrictInt = Field(default=512, ge=1, le=100_000)
     early_stopping: bool = True
 
     @model_validator(mode="after")
@@ -126,7 +126,7 @@ class LinearSpec(ApiModel):
     """Multiple linear regression (ordinary least squares; ridge when ``alpha`` > 0)."""
 
     kind: Literal["linear"] = "linear"
-    alpha: float = Field(default=0.0, ge=0, le=1e6, description="ridge penalty; 0: OLS")
+    alpha: StrictFloat = Field(default=0.0, ge=0, le=1e6, description="ridge penalty; 0: OLS")
     fit_intercept: bool = True
 
 
@@ -149,11 +149,11 @@ class TrainRequest(ApiModel):
     server: RegressorSpec = Field(default_factory=LinearSpec,
                                   description="regressor for the server zones")
     as_of: AwareDatetime | None = Field(default=None, description="training time (UTC inside)")
-    holdout_fraction: float = Field(default=0.2, ge=0, le=0.5,
+    holdout_fraction: StrictFloat = Field(default=0.2, ge=0, le=0.5,
                                     description="chronological tail of the rows held out [-]")
     refit_full: bool = Field(default=True, description="after scoring the hold-out, refit the "
                              "served model on all rows")
-    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="seed of every random draw")
+    seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1, description="seed of every random draw")
     note: str | None = Field(default=None, max_length=500)
 
     @model_validator(mode="after")
@@ -170,7 +170,7 @@ class ArtifactRef(ApiModel):
     file: str = Field(description="artifact file name under the registry's artifact directory")
     format: str = Field(description="xgboost-json or npz (never pickle)")
     sha256: str
-    size_bytes: int
+    size_bytes: StrictInt
 
 
 class GroupLineage(ApiModel):
@@ -180,10 +180,10 @@ class GroupLineage(ApiModel):
     spec: RegressorSpec
     features: list[str]
     zones: list[str] = Field(description="target zones, in the description's order")
-    zone_idx: list[int] = Field(description="0-based zone indices of the targets")
-    train_mae_k: list[float] = Field(description="MAE per target zone on the fitted rows [K]")
-    holdout_mae_k: list[float] | None = Field(default=None, description="hold-out MAE per zone [K]")
-    fit_time_s: float
+    zone_idx: list[StrictInt] = Field(description="0-based zone indices of the targets")
+    train_mae_k: list[StrictFloat] = Field(description="MAE per target zone on the fitted rows [K]")
+    holdout_mae_k: list[StrictFloat] | None = Field(default=None, description="hold-out MAE per zone [K]")
+    fit_time_s: StrictFloat
     artifact: ArtifactRef
 
 
@@ -191,7 +191,7 @@ class ModelVersion(ApiModel):
     """An immutable trained version with its lineage (DESIGN §5 model registry)."""
 
     name: str
-    version: int
+    version: StrictInt
     created_utc: AwareDatetime
     code_version: str
     building_fingerprint: str
@@ -199,13 +199,13 @@ class ModelVersion(ApiModel):
     selections: list[Selection] = Field(description="as requested")
     resolved_selections: list[Selection] = Field(description="absolute windows actually read")
     as_of: AwareDatetime | None = None
-    holdout_fraction: float
+    holdout_fraction: StrictFloat
     refit_full: bool
-    seed: int
-    n_rows: int
-    n_train: int
-    n_holdout: int
-    rows_per_run: dict[str, int]
+    seed: StrictInt
+    n_rows: StrictInt
+    n_train: StrictInt
+    n_holdout: StrictInt
+    rows_per_run: dict[str, StrictInt]
     data_start_utc: AwareDatetime
     data_end_utc: AwareDatetime
     data_fingerprint_sha256: str = Field(description="sha256 of the rows trained on "
@@ -219,18 +219,18 @@ class ModelVersion(ApiModel):
 
 class ModelSummary(ApiModel):
     name: str
-    latest_version: int | None
-    n_versions: int
-    aliases: dict[str, int]
+    latest_version: StrictInt | None
+    n_versions: StrictInt
+    aliases: dict[str, StrictInt]
 
 
 class AliasUpdate(ApiModel):
-    version: int = Field(ge=1, le=VERSION_MAX)
+    version: StrictInt = Field(ge=1, le=VERSION_MAX)
 
 
 class Alias(ApiModel):
     name: str
     alias: str
-    version: int
+    version: StrictInt
     updated_utc: AwareDatetime
-    previous_version: int | None = Field(default=None, description="the version it pointed at before")
+    previous_version: StrictInt | None = Field(default=None, description="the version it pointed at before")

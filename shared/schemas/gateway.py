@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-from pydantic import Field
+from pydantic import Field, StrictFloat, StrictInt
 
 from shared.schemas.base import ApiModel, AwareDatetime, StepIndex
 
@@ -70,8 +70,8 @@ class Point(ApiModel):
     name: str = Field(description="point name, e.g. theta_degc[office_north]")
     kind: PointKind
     unit: str
-    lower: float | None = None
-    upper: float | None = None
+    lower: StrictFloat | None = None
+    upper: StrictFloat | None = None
     description: str
 
 
@@ -79,7 +79,7 @@ class Points(ApiModel):
     zones: list[str] = Field(description="zone names; the order of every per-zone list")
     building_zones: list[str] = Field(description="the zones with heating, order of q_heat_kw")
     server_zones: list[str]
-    ts_s: int = Field(description="step length [s]")
+    ts_s: StrictInt = Field(description="step length [s]")
     points: list[Point]
 
 
@@ -103,10 +103,10 @@ def quality_names(points: Points) -> list[str]:
 
 class SimulationCreate(ApiModel):
     dataset: str = Field(description="data set name, e.g. synthetic-seed42")
-    year: int = Field(ge=1990, le=2100, description="calendar year of the data set")
+    year: StrictInt = Field(ge=1990, le=2100, description="calendar year of the data set")
     start_utc: AwareDatetime = Field(description="simulated time of step 0")
-    seed: int = Field(default=0, ge=0, description="sensor-noise seed")
-    sensor_noise_sigma_k: float | None = Field(
+    seed: StrictInt = Field(default=0, ge=0, description="sensor-noise seed")
+    sensor_noise_sigma_k: StrictFloat | None = Field(
         default=None, ge=0, le=5, description="temperature sensor noise σ [K]; None: description's"
     )
 
@@ -114,26 +114,26 @@ class SimulationCreate(ApiModel):
 class Simulation(ApiModel):
     id: str
     dataset: str
-    year: int
+    year: StrictInt
     start_utc: AwareDatetime
     step: StepIndex = Field(description="current step k: the measurement available now")
     time_utc: AwareDatetime = Field(description="simulated time of step k")
-    seed: int = Field(default=0, ge=0, description="sensor-noise seed")
-    sensor_noise_sigma_k: float = Field(default=0.0, ge=0, description="sensor noise σ [K]")
+    seed: StrictInt = Field(default=0, ge=0, description="sensor-noise seed")
+    sensor_noise_sigma_k: StrictFloat = Field(default=0.0, ge=0, description="sensor noise σ [K]")
     engine: str = Field(default="fmu", description="what simulates the building: fmu, mapped-fmu, "
                                                   "fake; a gateway: gateway")
     inputs_set: bool = Field(default=False, description="inputs for step k have been written")
     clock: ClockMode = Field(default=ClockMode.simulated,
                              description="simulated: advance moves time; real_time: the "
                                          "gateway's clock does (see the module docs)")
-    speed: float = Field(default=1.0, gt=0, le=1e6,
+    speed: StrictFloat = Field(default=1.0, gt=0, le=1e6,
                          description="real_time: simulated seconds per wall-clock second (1 for "
                                      "a real site, e.g. 1800 for a virtual building stepping "
                                      "30 min per second); simulated: 1, meaningless")
     next_step_utc: AwareDatetime | None = Field(
         default=None, description="real_time: when step k+1 begins on the gateway's clock "
                                   "(simulated time); simulated: None")
-    max_advance_wait_s: float | None = Field(
+    max_advance_wait_s: StrictFloat | None = Field(
         default=None, ge=0, description="real_time: longest wall-clock wait of one "
                                         "POST advance [s]; simulated: None")
 
@@ -141,12 +141,12 @@ class Simulation(ApiModel):
 class Delivered(ApiModel):
     """What the plant really delivered over step k−1 → k (clipped to its limits)."""
 
-    q_heat_kw: list[float] = Field(description="heating per building zone [kW], ≥ 0")
-    q_cool_kw: list[float] = Field(description="cooling per zone [kW], ≤ 0")
-    p_bat_kw: float = Field(description="battery power [kW], > 0 charges")
-    p_chp_kw: float = Field(description="CHP electrical power [kW], ≥ 0")
-    q_rad_kw: float = Field(description="boiler heat [kW], ≥ 0")
-    p_grid_kw: float = Field(description="grid power [kW], > 0 imports")
+    q_heat_kw: list[StrictFloat] = Field(description="heating per building zone [kW], ≥ 0")
+    q_cool_kw: list[StrictFloat] = Field(description="cooling per zone [kW], ≤ 0")
+    p_bat_kw: StrictFloat = Field(description="battery power [kW], > 0 charges")
+    p_chp_kw: StrictFloat = Field(description="CHP electrical power [kW], ≥ 0")
+    q_rad_kw: StrictFloat = Field(description="boiler heat [kW], ≥ 0")
+    p_grid_kw: StrictFloat = Field(description="grid power [kW], > 0 imports")
 
 
 class Measurement(ApiModel):
@@ -154,12 +154,12 @@ class Measurement(ApiModel):
 
     step: StepIndex
     time_utc: AwareDatetime
-    theta_degc: list[float] = Field(description="measured zone air temperatures [°C]")
-    e_bat_kwh: float = Field(description="battery energy [kWh]")
-    theta_air_degc: float = Field(description="ambient air temperature [°C]")
-    p_dem_kw: float = Field(description="building electrical load [kW], ≤ 0, servers included")
-    p_server_kw: list[float] = Field(description="metered server loads [kW], ≤ 0, per server zone")
-    p_pv_kw: float = Field(description="PV power [kW], ≥ 0")
+    theta_degc: list[StrictFloat] = Field(description="measured zone air temperatures [°C]")
+    e_bat_kwh: StrictFloat = Field(description="battery energy [kWh]")
+    theta_air_degc: StrictFloat = Field(description="ambient air temperature [°C]")
+    p_dem_kw: StrictFloat = Field(description="building electrical load [kW], ≤ 0, servers included")
+    p_server_kw: list[StrictFloat] = Field(description="metered server loads [kW], ≤ 0, per server zone")
+    p_pv_kw: StrictFloat = Field(description="PV power [kW], ≥ 0")
     delivered: Delivered | None = Field(
         default=None, description="inputs delivered over step k−1 (None at the first step)"
     )
@@ -183,10 +183,10 @@ class Inputs(ApiModel):
     """The set-points for step k (validated against the plant's bounds)."""
 
     step: StepIndex = Field(description="the step these inputs are for")
-    q_heat_kw: list[float] = Field(description="heating per building zone [kW], ≥ 0")
-    q_cool_kw: list[float] = Field(description="cooling per zone [kW], ≤ 0")
-    p_bat_kw: float = Field(description="battery power [kW], > 0 charges")
-    p_chp_kw: float = Field(description="CHP electrical power [kW], ≥ 0")
+    q_heat_kw: list[StrictFloat] = Field(description="heating per building zone [kW], ≥ 0")
+    q_cool_kw: list[StrictFloat] = Field(description="cooling per zone [kW], ≤ 0")
+    p_bat_kw: StrictFloat = Field(description="battery power [kW], > 0 charges")
+    p_chp_kw: StrictFloat = Field(description="CHP electrical power [kW], ≥ 0")
 
 
 class AdvanceRequest(ApiModel):
@@ -198,13 +198,13 @@ class Forecast(ApiModel):
 
     start_step: StepIndex
     time_utc: list[AwareDatetime]
-    theta_air_degc: list[float]
-    p_dem_kw: list[float] = Field(description="≤ 0")
-    p_server_kw: list[list[float]] = Field(description="per step, per server zone [kW], ≤ 0")
-    p_pv_kw: list[float] = Field(description="≥ 0")
-    tod_h: list[float] = Field(description="local time of day [h], 0–24")
-    dow: list[int] = Field(description="local day of week, Monday = 0")
-    theta_air_past_degc: list[float] = Field(
+    theta_air_degc: list[StrictFloat]
+    p_dem_kw: list[StrictFloat] = Field(description="≤ 0")
+    p_server_kw: list[list[StrictFloat]] = Field(description="per step, per server zone [kW], ≤ 0")
+    p_pv_kw: list[StrictFloat] = Field(description="≥ 0")
+    tod_h: list[StrictFloat] = Field(description="local time of day [h], 0–24")
+    dow: list[StrictInt] = Field(description="local day of week, Monday = 0")
+    theta_air_past_degc: list[StrictFloat] = Field(
         description="θ_air at k−2 and k−1 [°C] (the estimator's lagged features)"
     )
 
@@ -226,4 +226,4 @@ class Snapshot(ApiModel):
 
     simulation: Simulation
     fmu_state_b64: str = Field(description="serialized FMU state, base64")
-    extra: dict[str, float | int | str | list[float]] = Field(default_factory=dict)
+    extra: dict[str, StrictInt | StrictFloat | str | list[StrictFloat]] = Field(default_factory=dict)

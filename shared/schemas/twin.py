@@ -8,14 +8,14 @@ from __future__ import annotations
 
 from typing import Annotated, Self
 
-from pydantic import Field, model_validator
+from pydantic import Field, StrictFloat, model_validator
 
 from shared.schemas.base import ApiModel, StepIndex
 
 MAX_ORACLE_HORIZON_STEPS = 336
 """Longest plan an oracle request may carry (one week of 30-minute steps)."""
 
-PlanPowerKw = Annotated[float, Field(ge=-1e5, le=1e5)]
+PlanPowerKw = Annotated[StrictFloat, Field(ge=-1e5, le=1e5)]
 
 
 class ResidualOracleRequest(ApiModel):
@@ -55,10 +55,10 @@ class ResidualOracle(ApiModel):
     """
 
     step: StepIndex = Field(description="the step k the residuals start at")
-    eps_k: list[list[float]] = Field(description="ε(n|k) [K], N rows × zones")
-    theta_degc: list[list[float]] = Field(
+    eps_k: list[list[StrictFloat]] = Field(description="ε(n|k) [K], N rows × zones")
+    theta_degc: list[list[StrictFloat]] = Field(
         description="true zone temperatures x(n) [°C] along the plan, N+1 rows, row 0 = x(k)")
-    q_heat_delivered_kw: list[list[float]] = Field(
+    q_heat_delivered_kw: list[list[StrictFloat]] = Field(
         description="heating the plant delivered [kW], N rows × building zones")
-    q_cool_delivered_kw: list[list[float]] = Field(
+    q_cool_delivered_kw: list[list[StrictFloat]] = Field(
         description="cooling the plant delivered [kW], N rows × zones")

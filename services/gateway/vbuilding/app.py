@@ -14,7 +14,7 @@ from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import FastAPI, Query
-from pydantic import Field
+from pydantic import Field, StrictFloat, StrictInt
 
 from services.gateway.vbuilding.plant import Mode
 from services.gateway.vbuilding.runner import Fault, VirtualBuilding
@@ -26,30 +26,30 @@ class FaultRequest(ApiModel):
 
 
 class StateOut(ApiModel):
-    step: int
+    step: StrictInt
     time_utc: datetime
     mode: Mode
     reason: str
     fault: Fault
     enable: bool
-    heartbeat: int | None
-    heartbeat_age_s: float | None = Field(description="wall seconds since the heartbeat changed")
-    alive_counter: int
-    steps_ems: int
-    steps_local: int
-    port: int
+    heartbeat: StrictInt | None
+    heartbeat_age_s: StrictFloat | None = Field(description="wall seconds since the heartbeat changed")
+    alive_counter: StrictInt
+    steps_ems: StrictInt
+    steps_local: StrictInt
+    port: StrictInt
     protocol: str
-    speed: float
-    theta_degc: list[float]
+    speed: StrictFloat
+    theta_degc: list[StrictFloat]
 
 
 class StepOut(ApiModel):
-    step: int
+    step: StrictInt
     time_utc: datetime
     mode: Mode
     reason: str
-    applied: dict[str, float] = Field(description="set-points held over the step [kW]")
-    theta_degc: list[float] = Field(description="measured at the step's start [°C]")
+    applied: dict[str, StrictFloat] = Field(description="set-points held over the step [kW]")
+    theta_degc: list[StrictFloat] = Field(description="measured at the step's start [°C]")
 
 
 def create_control_app(vb: VirtualBuilding, stop: asyncio.Event | None = None) -> FastAPI:
