@@ -17,7 +17,8 @@ from typing import Annotated, Any, Self
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, \
+    model_serializer, model_validator
 
 NonNeg = Annotated[float, Field(ge=0)]
 Pos = Annotated[float, Field(gt=0)]
@@ -175,6 +176,25 @@ class InitialState(_Strict):
     e_bat_kwh: NonNeg
 
 
+class Plausible(_Strict):
+    """What a reading can be at the site (DESIGN §7): beyond it a number is not a measurement
+    or a prediction of this building. The datastore refuses a record outside, the controller
+    a gateway's measurement. Not physics: neither the twin nor the OCP reads it."""
+
+    theta_zone_degc: tuple[float, float] = (-40.0, 70.0)
+    """Any zone's air temperature, measured or predicted [°C]."""
+    theta_air_degc: tuple[float, float] = (-40.0, 50.0)
+    """The ambient air temperature [°C]."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        for name in ("theta_zone_degc", "theta_air_degc"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"plausible.{name} must be (low, high) with low < high")
+        return self
+
+
 class Building(_Strict):
     name: str
     version: str
@@ -186,6 +206,7 @@ class Building(_Strict):
     ocp: OcpConfig
     twin: TwinConfig = TwinConfig()
     initial_state: InitialState
+    plausible: Plausible = Plausible()
     provenance: dict[str, Any] | None = None
     """Where the parameters came from when they were identified from data (``ems identify``,
     ``shared.identify``): source and hash of the data, periods, fit statistics, code version.
@@ -221,6 +242,16 @@ class Building(_Strict):
         if not self.plant.e_bat_min_kwh <= self.initial_state.e_bat_kwh <= self.plant.e_bat_max_kwh:
             raise ValueError("initial_state.e_bat_kwh lies outside the battery limits")
         return self
+
+    @model_serializer(mode="wrap")
+    def _default_ranges_left_out(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # A description whose plausible ranges are the defaults dumps (and so hashes, and is
+        # stored in a run's config) as it did before the section existed: the runs recorded
+        # before keep their building fingerprint, and resume with the same run record.
+        data = handler(self)
+        if self.plausible == Plausible():
+            data.pop("plausible", None)
+        return data
 
     # --- index helpers -------------------------------------------------------------
     @property

@@ -416,8 +416,15 @@ class Controller:
         if len(meas.theta_degc) != b.n_zones:
             raise InvalidInput(f"gateway measurement has {len(meas.theta_degc)} zone "
                                f"temperatures, the building {b.n_zones}")
-        if not all(-50 <= t <= 80 for t in meas.theta_degc):
-            raise InvalidInput("gateway measurement holds temperatures outside −50..80 °C")
+        # the building's plausible ranges: what the datastore would refuse to record
+        lo, hi = b.plausible.theta_zone_degc
+        if not all(lo <= t <= hi for t in meas.theta_degc):
+            raise InvalidInput(f"gateway measurement holds zone temperatures outside "
+                               f"{lo:g}..{hi:g} °C")
+        lo, hi = b.plausible.theta_air_degc
+        if not lo <= meas.theta_air_degc <= hi:
+            raise InvalidInput(f"gateway measurement holds an ambient temperature outside "
+                               f"{lo:g}..{hi:g} °C")
 
     def _check_forecast(self, fc: Forecast, k: int) -> None:
         n = self.horizon

@@ -9,7 +9,7 @@ Required columns:
 
 =================  ======  ==========================================================
 time_utc           —       ISO 8601; an offset or ``Z`` is honoured, naive means UTC
-theta_air_degc     °C      outdoor air temperature, −40 … 50
+theta_air_degc     °C      outdoor air temperature, in the building's plausible range
 p_dem_kw           kW      total electrical demand, ≤ 0 (consumption negative), servers
                            included: |p_dem_kw| ≥ Σ |p_server_j_kw|
 p_server_<j>_kw    kW      one per server zone of the building description (j = 1, 2, …), ≤ 0
@@ -59,7 +59,6 @@ IRRADIANCE_MAX_W_M2 = 1500.0
 PV_OVERLOAD = 1.2
 TOLERANCE_KW = 1e-6
 RANGES: dict[str, tuple[float, float]] = {
-    "theta_air_degc": (-40.0, 50.0),
     "dir_hor_w_m2": (0.0, IRRADIANCE_MAX_W_M2),
     "dif_hor_w_m2": (0.0, IRRADIANCE_MAX_W_M2),
     "ghi_w_m2": (0.0, IRRADIANCE_MAX_W_M2),
@@ -129,6 +128,7 @@ def _check_values(df: pd.DataFrame, building: Building) -> None:
             raise _bad(col, "missing or non-numeric value", df, bad)
         df[col] = values
     ranges = dict(RANGES)
+    ranges["theta_air_degc"] = building.plausible.theta_air_degc
     ranges["p_pv_kw"] = (0.0, PV_OVERLOAD * building.plant.pv_peak_kwp)
     for col in df.columns:
         if col.startswith("p_server_"):

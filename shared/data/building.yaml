@@ -102,6 +102,16 @@ initial_state:
   theta_degc: [21, 21, 21, 21, 21, 21, 21, 18, 18]
   e_bat_kwh: 49
 
+# What a reading can be at this site [°C]: beyond it a number is not a measurement or a
+# prediction of this building, and the datastore refuses the record (DESIGN §7). Not physics:
+# the twin and the OCP do not read it.
+plausible:
+  # an unheated zone follows the coldest ambient; above 70 °C a server room whose cooling
+  # failed has shut its servers down long before
+  theta_zone_degc: [-40, 70]
+  # the ambient at the site: beyond DWD's German station records (−37.8 °C, 41.2 °C)
+  theta_air_degc: [-40, 50]
+
 provenance:
   method: 'ems building design-loads (shared.design_loads): steady-state twin physics per step, air node
     at its set-point, neighbours at theirs; heating without sun, occupants and plug loads; capacity =

@@ -8,7 +8,7 @@ Two files — or one holding both column groups; a header row, comma-separated, 
 =================  ======  ==========================================================
 time_utc           —       ISO 8601 step start; an offset or ``Z`` is honoured, naive is UTC;
                            on the 30-minute grid, strictly increasing, no duplicates
-theta_air_degc     °C      outdoor air temperature, −40 … 50
+theta_air_degc     °C      outdoor air temperature, in the building's plausible range
 p_pv_kw            kW      PV feed-in forecast, 0 … 1.2 × the building's PV peak power
 =================  ======  ==========================================================
 
@@ -51,7 +51,6 @@ log = logging.getLogger("resems.forecast")
 
 MAX_SHOWN = 3
 PV_OVERLOAD = 1.2
-THETA_AIR_RANGE_DEGC = (-40.0, 50.0)
 TOLERANCE_KW = 1e-6
 TIME_COLUMN = "time_utc"
 
@@ -123,7 +122,7 @@ def _check_ranges(df: pd.DataFrame, building: Building, where: str) -> None:
                                file=where, column=column)
 
     if "theta_air_degc" in df:
-        lo, hi = THETA_AIR_RANGE_DEGC
+        lo, hi = building.plausible.theta_air_degc
         v = df["theta_air_degc"].to_numpy()
         bad("theta_air_degc", (v < lo) | (v > hi), f"outside {lo:g} … {hi:g} °C")
     if "p_pv_kw" in df:
