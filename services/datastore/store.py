@@ -10,7 +10,9 @@ import json
 import uuid
 from collections.abc import Sequence
 from datetime import UTC, datetime
+from functools import cache
 from typing import Any
+from zoneinfo import available_timezones
 
 import numpy as np
 import sqlalchemy as sa
@@ -22,9 +24,13 @@ from services.datastore.rules import RecordRules
 from services.datastore.tables import runs, step_horizons, steps
 from services.datastore.training import StepArrays, months_before, training_rows
 from shared.errors import Conflict, InvalidInput, NotFound
+from shared.schemas.base import TIME_MIN_UTC
 from shared.schemas.datastore import (
+    N_STEPS_KEY,
+    SIM_START_KEY,
     Run,
     RunCreate,
+    RunPeriod,
     RunStatus,
     RunStatusInfo,
     RunUpdate,
@@ -32,6 +38,9 @@ from shared.schemas.datastore import (
     StepRecord,
     TrainingData,
     TrainingQuery,
+    period_keys,
+    run_period,
+    year_window_utc,
 )
 from shared.schemas.estimator import BUILDING_FEATURES
 
@@ -72,6 +81,26 @@ def _time_text(us: int) -> str:
         return codec.iso_utc(us)
     except (OverflowError, ValueError):
         return f"{us} µs after 1970-01-01T00:00:00Z"
+
+
+def period_keys_or_invalid(config: dict[str, Any]) -> dict[str, Any]:
+    """:func:`~shared.schemas.datastore.period_keys`, a bad key as a 422 naming it."""
+    try:
+        return period_keys(config)
+    except ValueError as exc:
+        key = str(exc).split(":", 1)[0]
+        raise InvalidInput(str(exc), field=key) from None
+
+
+def _checked_period(config: dict[str, Any]) -> RunPeriod | None:
+    period_keys_or_invalid(config)
+    return run_period(config)
+
+
+@cache
+def _known_timezones() -> frozenset[str]:
+    """The IANA zones of the system's (or tzdata's) database, read once."""
+    return frozenset(available_timezones())
 
 
 def _create_hash(body: RunCreate) -> str:
@@ -117,6 +146,7 @@ def _step_range(q: sa.Select, start_step: int | None, end_step: int | None,
 # columns' names.
 _RUN_FOR_WRITE = (sa.select(runs.c.last_step, runs.c.status)
                   .where(runs.c.run_id == sa.bindparam("b_run_id")).with_for_update())
+_RUN_AXIS = sa.select(runs.c.year, runs.c.config).where(runs.c.run_id == sa.bindparam("b_run_id"))
 _STORED_FROM = (sa.select(steps.c.step, steps.c.content_hash)
                 .where(steps.c.run_id == sa.bindparam("b_run_id"),
                        steps.c.step >= sa.bindparam("lo"))
@@ -154,12 +184,20 @@ class Store:
         self.rules = rules
         self.step_us = rules.ts_s * codec.US_PER_S
         self._run_start_us: dict[str, int] = {}   # see _time_axis
+        self._run_axis: dict[str, tuple[int, RunPeriod | None]] = {}   # see _axis_of
 
     # ---- runs -------------------------------------------------------------------------
 
     def create_run(self, body: RunCreate) -> tuple[Run, bool]:
         """Create a run; (run, created). The same id with other content is a 409."""
         run_id = body.run_id or f"{body.scenario}-{body.year}-{uuid.uuid4().hex[:12]}"
+        period = _checked_period(body.config)
+        if period is not None:
+            lo, hi = year_window_utc(body.year)
+            if not lo <= period.start_utc < hi:
+                raise InvalidInput(f"config.{SIM_START_KEY} {period.start_utc.isoformat()} lies "
+                                   f"outside the run's year {body.year} ± 1",
+                                   field=f"config.{SIM_START_KEY}")
         digest = _create_hash(body)
         now = _now_us()
         for _ in range(WRITE_RETRIES):
@@ -217,16 +255,38 @@ class Store:
             if body.status is not None:
                 check_status_move(run_id, current, body.status)
                 if body.status is not current:
+                    if body.status is RunStatus.finished:
+                        self._check_complete(conn, run_id, row.config)
                     values["status"] = body.status.value
             if body.config is not None and body.config != row.config:
                 if current is RunStatus.finished:
                     raise Conflict(f"run {run_id!r} is finished; its config is final",
                                    field="config", run_id=run_id, status_now=current.value)
+                period_keys_or_invalid(body.config)
+                for key in (SIM_START_KEY, N_STEPS_KEY):
+                    if body.config.get(key) != (row.config or {}).get(key):
+                        raise Conflict(f"run {run_id!r}: config.{key} is fixed when the run is "
+                                       f"created (its period); nothing changed",
+                                       field=f"config.{key}", run_id=run_id)
                 values["config"] = body.config
             if values:
                 values["updated_utc_us"] = _now_us()
                 conn.execute(runs.update().where(runs.c.run_id == run_id).values(**values))
         return self.get_run(run_id)
+
+    def _check_complete(self, conn: Connection, run_id: str, config: dict[str, Any] | None
+                        ) -> None:
+        """A run is finished only with its steps: every one of a simulated run's ``n_steps``
+        (its steps 0..n−1; no other is stored), else at least one (409 naming ``status``)."""
+        n = conn.execute(sa.select(sa.func.count()).select_from(steps)
+                         .where(steps.c.run_id == run_id)).scalar_one()
+        period = run_period(config)
+        need = 1 if period is None else period.n_steps
+        if n < need:
+            what = (f"{n} of its {need} steps ({N_STEPS_KEY} in its config)" if period
+                    else "no step")
+            raise Conflict(f"run {run_id!r} has {what}; it cannot be finished",
+                           field="status", run_id=run_id, n_steps=n, needed_steps=need)
 
     def run_status(self, run_id: str) -> RunStatusInfo:
         with self.db.read() as conn:
@@ -297,7 +357,8 @@ class Store:
                                field="status", run_id=run_id, status_now=run.status)
             if not new_rows:
                 return StepBatchResult(written=0, unchanged=len(rows), last_step=last_step)
-            start_us, first = self._time_axis(conn, run_id, new_rows, need_first=not appending)
+            start_us, first = self._time_axis(conn, run_id, new_rows, need_first=not appending,
+                                              axis=self._axis_of(conn, run_id))
             horizons = [{"run_id": run_id, "step": r["step"],
                          "eps_tilde_horizon": r["eps_tilde_horizon"],
                          "eps_tilde_horizon_rows": r["eps_tilde_horizon_rows"]}
@@ -322,26 +383,54 @@ class Store:
         return StepBatchResult(written=len(new_rows), unchanged=len(rows) - len(new_rows),
                                last_step=last_step)
 
+    def _axis_of(self, conn: Connection, run_id: str) -> tuple[int, RunPeriod | None]:
+        """The run's year and the period its config states (fixed at creation: kept per run)."""
+        axis = self._run_axis.get(run_id)
+        if axis is None:
+            row = conn.execute(_RUN_AXIS, {"b_run_id": run_id}).one()
+            axis = self._run_axis[run_id] = (row.year, run_period(row.config))
+        return axis
+
     def _time_axis(self, conn: Connection, run_id: str, new_rows: list[dict[str, Any]], *,
-                   need_first: bool) -> tuple[int, int | None]:
-        """Check that every step k lies at the run's start + k·T_s; the first stored step
-        fixes the start (for a run without steps, the batch's first record). Else 409 naming
-        ``time_utc``. Returns the start [µs] and, if asked for or read anyway, the run's first
+                   need_first: bool, axis: tuple[int, RunPeriod | None]
+                   ) -> tuple[int, int | None]:
+        """Check that every step k lies at the run's start + k·T_s, else 409 naming
+        ``time_utc``: the start is the period's (a simulated run's config), whose steps are
+        0..n_steps−1 (else 409 naming ``step``); without one the first stored step fixes it
+        (for a run without steps, the batch's first record), and it must lie within the run's
+        year ± 1. Returns the start [µs] and, if asked for or read anyway, the run's first
         stored step.
 
         Every stored step of a run lies on its axis, so once a run has steps its start never
         changes: it is kept per run after a committed write (runs are never deleted), and an
         append with a known start reads nothing.
         """
+        year, period = axis
         start_us = None if need_first else self._run_start_us.get(run_id)
         first = None
         if start_us is None:
             anchor = conn.execute(_FIRST_STEP, {"b_run_id": run_id}).first()
             if anchor is not None:
                 first = anchor.step
-            a_step, a_us = ((anchor.step, anchor.time_utc_us) if anchor is not None
-                            else (new_rows[0]["step"], new_rows[0]["time_utc_us"]))
-            start_us = a_us - a_step * self.step_us
+            if period is not None:
+                start_us = codec.to_us(period.start_utc)
+            else:
+                a_step, a_us = ((anchor.step, anchor.time_utc_us) if anchor is not None
+                                else (new_rows[0]["step"], new_rows[0]["time_utc_us"]))
+                start_us = a_us - a_step * self.step_us
+                lo, hi = (codec.to_us(t) for t in year_window_utc(year))
+                if anchor is None and not lo <= start_us < hi:
+                    raise Conflict(
+                        f"run {run_id!r}: step {a_step} at {_time_text(a_us)} puts the run's "
+                        f"step 0 at {_time_text(start_us)}, outside its year {year} ± 1; "
+                        "nothing was written", field="time_utc", step=a_step, run_id=run_id)
+        if period is not None:
+            beyond = [r["step"] for r in new_rows if r["step"] >= period.n_steps]
+            if beyond:
+                raise Conflict(f"run {run_id!r} has {period.n_steps} steps ({N_STEPS_KEY} in "
+                               f"its config), 0..{period.n_steps - 1}; step {beyond[0]} lies "
+                               "beyond; nothing was written", field="step", step=beyond[0],
+                               run_id=run_id)
         for r in new_rows:
             expected = start_us + r["step"] * self.step_us
             if r["time_utc_us"] != expected:
@@ -463,6 +552,9 @@ class Store:
     def training_data(self, query: TrainingQuery) -> TrainingData:
         """Features and targets ε(j) for several selections (see ``training`` module)."""
         timezone = query.timezone or self.default_timezone
+        if timezone not in _known_timezones():   # never a path from a request: a known key
+            raise InvalidInput(f"unknown timezone {timezone!r}: an IANA time zone, e.g. "
+                               f"{self.default_timezone}", field="timezone")
         seen: set[tuple[str, int]] = set()
         parts: list[dict[str, list[Any]]] = []
         counts: list[int] = []
@@ -474,10 +566,13 @@ class Store:
                 if as_of is None:
                     raise InvalidInput("a selection with last_months needs as_of_utc in the "
                                        "query or an end_utc", run_id=sel.run_id)
-                try:
-                    window_start = months_before(as_of, sel.last_months, timezone)
-                except (KeyError, ValueError) as exc:
-                    raise InvalidInput(f"unknown timezone {timezone!r}") from exc
+                window_start = months_before(as_of, sel.last_months, timezone)
+                if window_start < TIME_MIN_UTC:
+                    raise InvalidInput(
+                        f"selection of run {sel.run_id!r}: {sel.last_months} months before "
+                        f"{as_of.isoformat()} is {window_start.isoformat()}, before the "
+                        f"earliest time the API takes ({TIME_MIN_UTC.isoformat()})",
+                        field="selections.last_months", run_id=sel.run_id)
                 start = window_start if start is None else max(start, window_start)
                 end = as_of if end is None else min(end, as_of)
             start_us = None if start is None else codec.to_us(start)

@@ -55,7 +55,8 @@ def synthetic_steps(
             model_name="run-x", model_version=1, solver="clarabel", solver_status="optimal",
             solve_time_s=float(rng.uniform(0.005, 0.02)), solver_iterations=int(rng.integers(5, 30)),
             objective=float(rng.normal(100, 10)),
-            cost_terms={"energy_eur": float(rng.uniform(0, 5)), "comfort": float(rng.uniform(0, 1))},
-            degraded=[] if k % 100 else ["estimator_unreachable: test"],
+            cost_terms={"import_eur": float(rng.uniform(0, 5)),
+                        "comfort_k2": float(rng.uniform(0, 1))},
+            degraded=[] if k % 100 else ["estimator_unavailable: test"],
         ))
     return out

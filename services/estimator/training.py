@@ -22,6 +22,7 @@ from services.estimator.regressors import FittedRegressor, fit_regressor
 from shared.building import Building
 from shared.errors import EmptySelection, InvalidInput
 from shared.features import server_feature_name
+from shared.schemas.base import TIME_MIN_UTC
 from shared.schemas.datastore import TrainingData
 from shared.schemas.estimator import (
     BUILDING_FEATURES,
@@ -84,6 +85,12 @@ def resolve_selections(selections: list[Selection], as_of: datetime | None,
                 raise InvalidInput("a selection with last_months needs as_of")
             local = pd.Timestamp(as_of).tz_convert(tz)
             ws = (local - pd.DateOffset(months=sel.last_months)).tz_convert("UTC").to_pydatetime()
+            if ws < TIME_MIN_UTC:   # the window would hold times no API takes
+                raise InvalidInput(
+                    f"selection of run {sel.run_id!r}: {sel.last_months} months before as_of "
+                    f"{as_of.isoformat()} is {ws.isoformat()}, before the earliest time the API "
+                    f"takes ({TIME_MIN_UTC.isoformat()})", field="selections.last_months",
+                    run_id=sel.run_id)
             start = ws if start is None else max(start, ws)
             end = as_of if end is None else min(end, as_of)
         out.append(Selection(run_id=sel.run_id, start_utc=start, end_utc=end))

@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from datetime import UTC, datetime
 from enum import StrEnum
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, Field, Strict, WithJsonSchema, model_validator
+from pydantic import (
+    AfterValidator,
+    Field,
+    Strict,
+    StrictInt,
+    TypeAdapter,
+    ValidationError,
+    WithJsonSchema,
+)
 
-from shared.schemas.base import ApiModel, AwareDatetime
+from shared.schemas.base import TIMESTAMP_PATTERN, ApiModel, AwareDatetime
 from shared.schemas.estimator import Selection
 
 
@@ -35,7 +45,9 @@ diagnostics (objective, cost terms): far beyond any kW, kWh, € or K a building
 small enough that every such number converts to a float64 exactly enough to store and sum."""
 
 MODEL_VERSION_MAX = 2**31 - 1
-SOLVER_ITERATIONS_MAX = 2**31 - 1
+SOLVER_ITERATIONS_MAX = 1_000_000
+"""Most iterations a solve may report: 50 times the largest cap the controller gives a solver
+(OSQP's 20 000; PIQP 250, Clarabel 200), room for a simplex solver's count on a week's horizon."""
 SOLVE_TIME_MAX_S = 86_400.0
 """A day: no solve of a 30-minute control cycle takes longer [s]."""
 
@@ -82,11 +94,123 @@ DeliveredJson = Annotated[
 
 Number = Annotated[float, Strict()]
 """A float field of a record: JSON numbers only (integers too; not a flag or a text)."""
-_INTEGER_FIELDS = ("step", "dow", "model_version", "solver_iterations")
 
 DiagnosticNumber = Annotated[float, Strict(),
                              Field(ge=-JSON_NUMBER_ABS_MAX, le=JSON_NUMBER_ABS_MAX)]
 """A solver diagnostic or cost term: a number (a flag is not read as 0 or 1)."""
+
+
+COST_TERMS: dict[str, str] = {
+    # the OCP's terms of J for the plan (services/controller/ocp.py, DESIGN §2.3)
+    "comfort_k2": "comfort term [K²]",
+    "server_k": "server band term [K]",
+    "gas_boiler_eur": "boiler gas [€]",
+    "gas_chp_eur": "CHP gas [€]",
+    "import_eur": "grid import [€]",
+    "export_credit_eur": "grid export credit [€]",
+    "peak_eur": "peak charge [€]",
+    "peak_excess_kw": "import above the month's peak [kW]",
+    "monetary_eur": "the monetary terms together [€]",
+    "comfort_weighted": "weighted comfort term in J",
+    "server_weighted": "weighted server term in J",
+    "monetary_weighted": "weighted monetary term in J",
+    "gas_boiler_weighted": "weighted boiler gas in J",
+    "gas_chp_weighted": "weighted CHP gas in J",
+    "import_weighted": "weighted import in J",
+    "export_credit_weighted": "weighted export credit in J",
+    "peak_weighted": "weighted peak charge in J",
+    "regularization": "Σ (P / 100 kW)² over the plan's powers [-]",
+    "regularization_weighted": "λ · regularization in J",
+    "objective": "J of the plan",
+    # what the control cycle adds (services/controller/cycle.py)
+    "month_peak_kw": "the month's import peak before the step [kW]",
+    "q_rad_kw": "boiler heat of the applied move [kW]",
+    "solver_overhead_s": "cvxpy's time around the solver [s]",
+    "state_not_good": "1: the measured state was not good",
+    "held_since_step": "a held step's last step with a good state",
+    "released": "1: nothing was written, the site's own control ran the step",
+    "oracle_passes": "times ε̃ was asked of the twin's oracle",
+}
+"""``StepRecord.cost_terms``: the keys a record may hold (the datastore refuses others)."""
+
+DEGRADED_FLAGS: dict[str, str] = {
+    "boundary_not_good": "a boundary measurement was not good",
+    "held_previous_plan": "the state was not good: the previous plan's move was applied",
+    "released_to_local_control": "nothing was written: the site's own control runs the step",
+    "e_bat_clipped": "the measured battery energy lay outside its limits",
+    "residual_planned_inputs": "the residual was formed with planned, not delivered, inputs",
+    "estimator_unavailable": "no ε̃ from the estimator: ε̃ = 0",
+    "estimator_bad_shape": "the estimator's ε̃ had the wrong shape: ε̃ = 0",
+    "oracle_no_plan": "no plan to ask the oracle along",
+    "oracle_unavailable": "the twin's oracle did not answer",
+    "oracle_bad_shape": "the oracle's ε̃ had the wrong shape",
+    "solver_failed": "the solve failed: the previous plan's next move or the rule-based move",
+}
+"""``StepRecord.degraded``: the flags a record's entries start with (the controller's)."""
+DEGRADED_PATTERN = ("^(?:" + "|".join(DEGRADED_FLAGS) + r")(?:: [\s\S]*)?$")
+"""A ``degraded`` entry: a flag, alone or followed by ``: `` and its reason."""
+
+SIM_START_KEY = "sim_start_utc"
+N_STEPS_KEY = "n_steps"
+RUN_CONFIG_DESCRIPTION = (
+    "free-form, finite JSON. A simulated run (`ems run`, `ems study`) states its period, "
+    f"which the datastore holds it to: `{SIM_START_KEY}`, the time of step 0, within the run's "
+    f"year ± 1, and `{N_STEPS_KEY}`: its steps are 0..n_steps−1 at `{SIM_START_KEY}` + k·T_s, "
+    "and it is finished only with all of them stored. Both keys are read together, and are "
+    "fixed once the run is created. A run without them (a site's schedule, a building "
+    "demo): its first stored step fixes its time axis, whose step 0 must lie within the "
+    "run's year ± 1, and it is finished with at least one step stored.")
+
+_PERIOD_START = TypeAdapter(AwareDatetime)
+_PERIOD_STEPS = TypeAdapter(Annotated[StrictInt, Field(ge=1, le=STEP_MAX)])
+
+
+@dataclass(frozen=True)
+class RunPeriod:
+    """A simulated run's period (:data:`RUN_CONFIG_DESCRIPTION`): step 0's time, its steps."""
+
+    start_utc: datetime
+    n_steps: int
+
+
+def period_keys(config: dict[str, Any]) -> dict[str, Any]:
+    """The period keys a config holds, validated; raises ValueError naming a bad one."""
+    out: dict[str, Any] = {}
+    for key, adapter in ((SIM_START_KEY, _PERIOD_START), (N_STEPS_KEY, _PERIOD_STEPS)):
+        if key in config:
+            try:
+                out[key] = adapter.validate_python(config[key])
+            except ValidationError as exc:
+                msg = exc.errors()[0]["msg"].removeprefix("Value error, ")
+                raise ValueError(f"config.{key}: {msg}") from None
+    return out
+
+
+def run_period(config: dict[str, Any] | None) -> RunPeriod | None:
+    """The period a run's config states, or None (no period, or one this code cannot read:
+    a run stored before the datastore checked it)."""
+    try:
+        keys = period_keys(config or {})
+    except ValueError:
+        return None
+    if SIM_START_KEY in keys and N_STEPS_KEY in keys:
+        return RunPeriod(keys[SIM_START_KEY], keys[N_STEPS_KEY])
+    return None
+
+
+def year_window_utc(year: int) -> tuple[datetime, datetime]:
+    """Where a run's step 0 may lie [UTC, half-open): its year, or the year before (a warm-up
+    before 1 January, a schedule's first day) or after."""
+    return datetime(year - 1, 1, 1, tzinfo=UTC), datetime(year + 2, 1, 1, tzinfo=UTC)
+
+
+RunConfig = Annotated[
+    dict[str, Any], AfterValidator(_finite_json),
+    WithJsonSchema({"type": "object", "additionalProperties": True, "properties": {
+        SIM_START_KEY: {"type": "string", "format": "date-time", "pattern": TIMESTAMP_PATTERN},
+        N_STEPS_KEY: {"type": "integer", "minimum": 1, "maximum": STEP_MAX}}}),
+]
+"""``Run.config``: free-form JSON; the datastore checks its period keys (422, 409)."""
 
 
 class RunStatus(StrEnum):
@@ -100,17 +224,17 @@ class RunCreate(ApiModel):
     run_id: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$",
                                description="chosen id; generated when absent")
     scenario: str = Field(pattern=r"^[A-Za-z0-9_-]{1,16}$", description="S0..S5 or custom")
-    year: int = Field(ge=1990, le=2100)
+    year: StrictInt = Field(ge=1990, le=2100)
     dataset: str
     building_fingerprint: str
     code_version: str
-    config: FreeJson = Field(default_factory=dict)
+    config: RunConfig = Field(default_factory=dict, description=RUN_CONFIG_DESCRIPTION)
 
 
 class Run(RunCreate):
     run_id: str
     status: RunStatus = RunStatus.created
-    last_step: int | None = Field(
+    last_step: StrictInt | None = Field(
         default=None,
         description="last completed step: every step from the run's first stored step up to it "
         "is stored; None if none (the orchestrator resumes at last_step + 1)",
@@ -124,13 +248,17 @@ class RunStatusInfo(ApiModel):
 
     run_id: str
     status: RunStatus
-    last_step: int | None = Field(default=None, description="last completed step, None if none")
-    n_steps: int = Field(ge=0, description="number of stored steps")
+    last_step: StrictInt | None = Field(default=None,
+                                        description="last completed step, None if none")
+    n_steps: StrictInt = Field(ge=0, description="number of stored steps")
 
 
 class RunUpdate(ApiModel):
-    status: RunStatus | None = None
-    config: FreeJson | None = None
+    status: RunStatus | None = Field(
+        default=None, description="moves only forward; `finished` needs the run's steps "
+        "(all `n_steps` of a simulated run, else at least one)")
+    config: RunConfig | None = Field(default=None, description="the new config; its period "
+                                     "keys cannot change (409)")
 
 
 class Move(ApiModel):
@@ -151,9 +279,10 @@ class StepRecord(ApiModel):
     Per-zone lists follow the building description's zone order.
     """
 
-    step: int = Field(ge=0, le=STEP_MAX, description="step k from the run's start, ≥ 0")
-    time_utc: AwareDatetime = Field(description="the run's start + k·T_s (the first stored "
-                                    "step fixes the start)")
+    step: StrictInt = Field(ge=0, le=STEP_MAX, description="step k from the run's start, ≥ 0")
+    time_utc: AwareDatetime = Field(description="the run's start + k·T_s: the time of step 0 "
+                                    "in the run's config, else the first stored step's time "
+                                    "fixes the start")
     warmup: Annotated[bool, Strict()] = Field(
         description="warm-up step: excluded from metrics and training")
     # measured at k
@@ -164,7 +293,7 @@ class StepRecord(ApiModel):
     p_server_kw: list[Number]
     p_pv_kw: Number
     tod_h: Number = Field(ge=0, lt=24, description="local time of day [h]")
-    dow: int = Field(ge=0, le=6, description="local day of week, Monday = 0")
+    dow: StrictInt = Field(ge=0, le=6, description="local day of week, Monday = 0")
     # decided at k (the plan's first move, written to the gateway)
     q_heat_kw: list[Number]
     q_cool_kw: list[Number]
@@ -184,25 +313,19 @@ class StepRecord(ApiModel):
         default=None, description="ε(k−1) from x(k−1), x(k), delivered u(k−1), measured d(k−1) [K]"
     )
     model_name: str | None = None
-    model_version: int | None = Field(default=None, ge=1, le=MODEL_VERSION_MAX)
+    model_version: StrictInt | None = Field(default=None, ge=1, le=MODEL_VERSION_MAX)
     # solver
     solver: str | None = None
     solver_status: str | None = None
     solve_time_s: Annotated[Number, Field(ge=0, le=SOLVE_TIME_MAX_S)] | None = None
-    solver_iterations: int | None = Field(default=None, ge=0, le=SOLVER_ITERATIONS_MAX)
+    solver_iterations: StrictInt | None = Field(default=None, ge=0, le=SOLVER_ITERATIONS_MAX)
     objective: DiagnosticNumber | None = None
-    cost_terms: dict[str, DiagnosticNumber] = Field(default_factory=dict)
-    degraded: list[str] = Field(default=[], description="degradation flags with reasons")
-
-    @model_validator(mode="before")
-    @classmethod
-    def _integers_are_numbers(cls, data: Any) -> Any:
-        # pydantic's lax mode reads true as 1 and "3" as 3; a record's integers are numbers
-        if isinstance(data, dict):
-            for name in _INTEGER_FIELDS:
-                if isinstance(data.get(name), bool | str | bytes):
-                    raise ValueError(f"{name}: an integer is required")
-        return data
+    cost_terms: dict[str, DiagnosticNumber] = Field(
+        default_factory=dict, description="the cycle's cost terms and markers; keys: "
+        + ", ".join(f"`{k}` ({v})" for k, v in COST_TERMS.items()))
+    degraded: list[str] = Field(
+        default=[], description="degradation flags, each `<flag>` or `<flag>: <reason>`; "
+        "flags: " + ", ".join(f"`{k}` ({v})" for k, v in DEGRADED_FLAGS.items()))
 
 
 class StepBatch(ApiModel):
@@ -212,9 +335,11 @@ class StepBatch(ApiModel):
 
 
 class StepBatchResult(ApiModel):
-    written: int = Field(description="steps newly stored")
-    unchanged: int = Field(description="steps already stored with the same content (no-ops)")
-    last_step: int | None = Field(description="the run's last completed step after the write")
+    written: StrictInt = Field(description="steps newly stored")
+    unchanged: StrictInt = Field(description="steps already stored with the same content "
+                                 "(no-ops)")
+    last_step: StrictInt | None = Field(description="the run's last completed step after the "
+                                        "write")
 
 
 class StepColumns(ApiModel):
@@ -227,7 +352,7 @@ class StepColumns(ApiModel):
     """
 
     run_id: str
-    n_rows: int
+    n_rows: StrictInt
     columns: dict[str, list[Any]]
 
 
@@ -259,7 +384,7 @@ class TrainingData(ApiModel):
     appears once.
     """
 
-    n_rows: int
+    n_rows: StrictInt
     columns: dict[str, list[Any]]
-    selection_rows: list[int] = Field(default=[], description="rows contributed per selection")
+    selection_rows: list[StrictInt] = Field(default=[], description="rows contributed per selection")
     fingerprint: str = Field(default="", description="sha256 of the rows' stored content hashes")

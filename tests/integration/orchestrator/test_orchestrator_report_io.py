@@ -29,7 +29,9 @@ def _records(building: Building, seed: int) -> tuple[list[StepRecord], pd.DataFr
     x_hat = np.vstack([theta[1:], theta[-1:]]) - r
     p_grid = rng.uniform(-100, 500, N_STEPS)
     p_chp = rng.uniform(0, 199, N_STEPS)
-    q_heat = rng.uniform(0, 60, (N_STEPS, n_b))
+    # within each zone's heating capacity: the datastore refuses more (building.yaml)
+    q_heat = rng.uniform(0, 1, (N_STEPS, n_b)) * building.vector("q_heat_max_kw")[
+        building.building_idx]
     recs = []
     for k in range(N_STEPS):
         t = start + pd.Timedelta(minutes=30 * k)
@@ -45,7 +47,7 @@ def _records(building: Building, seed: int) -> tuple[list[StepRecord], pd.DataFr
             p_chp_kw=float(p_chp[k]), p_grid_kw=float(p_grid[k]), delivered=delivered,
             x_hat_next_degc=x_hat[k].tolist(), eps_tilde_0=[0.0] * n,
             model_name=None if k < 380 else "run-S1", model_version=None if k < 380 else 3,
-            degraded=["estimator_unreachable: down"] if k == 400 else [],
+            degraded=["estimator_unavailable: down"] if k == 400 else [],
         ))
     flat = pd.DataFrame({"step": range(N_STEPS), "time_utc": start + pd.to_timedelta(
         np.arange(N_STEPS) * 30, unit="min"), "warmup": np.arange(N_STEPS) < WARMUP,
@@ -86,6 +88,6 @@ def test_read_back_gives_the_same_numbers(datastore, building, tmp_path: Path) -
     result = write_study_report(runs, frames, tmp_path / "report", building)
     versions = pd.read_csv(result.files["versions.csv"]).iloc[0]
     assert versions["models"] == "run-S1:3"
-    assert versions["degraded"] == "estimator_unreachable: 1"
+    assert versions["degraded"] == "estimator_unavailable: 1"
     assert versions["dataset"] == "synthetic-seed42"
     assert versions["building_fingerprint"] == building.fingerprint()
