@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from datetime import UTC, datetime
 
 import httpx
 import pytest
@@ -270,6 +271,7 @@ def test_a_step_off_the_runs_time_axis_is_409_naming_time_utc(client, http, make
 ])
 def test_status_only_moves_forward(client, http, make_run, path, refused):
     run = make_run()
+    client.write_steps(run, synthetic_steps(1, seed=36, horizon=None))  # finished needs a step
     for status in path:
         assert client.update_run(run, RunUpdate(status=RunStatus(status))).status.value == status
     before = client.get_run(run)
@@ -283,6 +285,7 @@ def test_status_only_moves_forward(client, http, make_run, path, refused):
 
 def test_a_failed_run_resumes_and_a_finished_runs_config_is_final(client, http, make_run):
     run = make_run(config={"seed": 1})
+    client.write_steps(run, synthetic_steps(1, seed=37, horizon=None))  # finished needs a step
     for status in ("running", "failed", "running", "running", "finished"):
         assert client.update_run(run, RunUpdate(status=RunStatus(status))).status.value == status
     problem = _problem(http.patch(f"/runs/{run}", json={"config": {"seed": 2}}), 409)
@@ -304,3 +307,92 @@ def test_columns_of_rows_stored_before_the_rules_read_as_null(client, http, make
     cols = http.get(f"/runs/{run}/columns", params={"fields": "delivered"}).json()["columns"]
     assert cols["delivered_q_aux_kw_1"] == [None] and cols["delivered_q_aux_kw_2"] == [2.0]
     assert cols["delivered_big"] == [None]
+
+
+# ---- issue #26: a run's period and its steps -------------------------------------------------
+
+
+def _period_run(make_run, n_steps: int, start: str = "2022-12-24T23:00:00+00:00") -> str:
+    """A run whose config states its period, as `ems run` / `ems study` create one."""
+    return make_run(year=2023, config={"sim_start_utc": start, "n_steps": n_steps, "seed": 1})
+
+
+def test_a_simulated_runs_steps_lie_in_its_period(client, http, make_run):
+    run = _period_run(make_run, 4)
+    recs = synthetic_steps(5, seed=40, horizon=None)       # start 2022-12-24T23:00Z, as the run
+    problem = _problem(_post_steps(http, run, [_as_dict(recs[4])]), 409)
+    assert problem["field"] == "step" and problem["step"] == 4      # n_steps 4: steps 0..3
+    # the config's start fixes the axis, even for a first write that is not step 0
+    shifted = synthetic_steps(1, seed=41, first_step=2, horizon=None,
+                              start_utc=datetime(2022, 12, 25, tzinfo=UTC))[0]
+    problem = _problem(_post_steps(http, run, [_as_dict(shifted)]), 409)
+    assert problem["field"] == "time_utc"
+    assert problem["expected_time_utc"] == "2022-12-25T00:00:00Z"
+    assert client.run_status(run).n_steps == 0
+    assert client.write_steps(run, recs[:4]).written == 4
+
+
+def test_a_run_is_finished_only_with_its_steps(client, http, make_run):
+    run = _period_run(make_run, 3)
+    client.update_run(run, RunUpdate(status=RunStatus.running))
+    client.write_steps(run, synthetic_steps(2, seed=42, horizon=None))
+    problem = _problem(http.patch(f"/runs/{run}", json={"status": "finished"}), 409)
+    assert problem["field"] == "status" and (problem["n_steps"], problem["needed_steps"]) == (2, 3)
+    assert client.get_run(run).status is RunStatus.running
+    client.write_steps(run, synthetic_steps(1, seed=43, first_step=2, horizon=None))
+    assert client.update_run(run, RunUpdate(status=RunStatus.finished)).status.value == "finished"
+    empty = make_run()                                   # no period: at least one step
+    client.update_run(empty, RunUpdate(status=RunStatus.running))
+    problem = _problem(http.patch(f"/runs/{empty}", json={"status": "finished"}), 409)
+    assert problem["field"] == "status" and problem["needed_steps"] == 1
+
+
+def test_a_runs_period_is_checked_and_fixed(client, http, make_run, tag):
+    body = {"run_id": f"{tag}-p", "scenario": tag, "year": 1990, "dataset": "d",
+            "building_fingerprint": "f", "code_version": "v"}
+    for config, field in [({"sim_start_utc": "2023-01-01T00:00:00Z", "n_steps": 4},
+                           "config.sim_start_utc"),                 # outside 1990 ± 1
+                          ({"sim_start_utc": "0635-01-01T00:00:00Z"}, "config.sim_start_utc"),
+                          ({"n_steps": True}, "config.n_steps"), ({"n_steps": 0}, "config.n_steps")]:
+        problem = _problem(http.post("/runs", json={**body, "config": config}), 422)
+        assert problem["field"] == field, problem
+    assert http.get(f"/runs/{tag}-p").status_code == 404
+    run = _period_run(make_run, 4)
+    for change in ({"n_steps": 5}, {"sim_start_utc": "2022-12-25T00:00:00+00:00"}, {}):
+        config = {"sim_start_utc": "2022-12-24T23:00:00+00:00", "n_steps": 4, "seed": 1, **change}
+        if not change:
+            config.pop("n_steps")
+        problem = _problem(http.patch(f"/runs/{run}", json={"config": config}), 409)
+        assert problem["field"].startswith("config."), problem
+    assert client.update_run(run, RunUpdate(config={"sim_start_utc": "2022-12-24T23:00:00+00:00",
+                                                    "n_steps": 4, "seed": 2})).config["seed"] == 2
+
+
+def test_step_0_of_a_run_without_a_period_lies_in_its_year(client, http, make_run):
+    """The fuzzer stored a step of a 1990 run dated year 0635 (now outside the API's years)."""
+    run = make_run(year=1990)
+    rec = synthetic_steps(1, seed=44, horizon=None)[0]      # 2022-12-24: not 1990 ± 1
+    problem = _problem(_post_steps(http, run, [_as_dict(rec)]), 409)
+    assert problem["field"] == "time_utc" and "1990" in problem["detail"]
+    problem = _problem(_post_steps(http, run, [_as_dict(rec, time_utc="0635-01-01T00:00:00Z")]),
+                       422)
+    assert "time_utc" in problem["detail"]
+    assert client.run_status(run).n_steps == 0
+    late = make_run(year=2021)                                # step 0 in 2022: within 2021 ± 1
+    assert client.write_steps(late, [rec]).written == 1
+
+
+def test_training_data_names_the_as_of_and_the_time_zone(client, http, make_run):
+    run = make_run()
+    client.write_steps(run, synthetic_steps(4, seed=45, horizon=None))
+    sel = {"run_id": run, "last_months": 41}
+    problem = _problem(http.post("/training-data", json={
+        "selections": [sel], "as_of_utc": "0001-01-02T00:00:00Z"}), 422)
+    assert "as_of_utc" in problem["detail"] and "timezone" not in problem["detail"]
+    problem = _problem(http.post("/training-data", json={
+        "selections": [sel], "as_of_utc": "1903-01-01T00:00:00Z"}), 422)
+    assert problem["field"] == "selections.last_months"            # 1899-08: before 1900
+    for zone in ("Europe", "Mars/Olympus", "../etc/passwd", "x" * 300):
+        problem = _problem(http.post("/training-data", json={
+            "selections": [sel], "as_of_utc": "2023-01-01T00:00:00Z", "timezone": zone}), 422)
+        assert problem["field"] == "timezone"
