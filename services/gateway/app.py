@@ -31,7 +31,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Query
 from fastapi import Path as PathParam
-from pydantic import Field, StrictFloat, StrictInt
+from pydantic import Field, StrictFloat
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.audit import DatastoreAudit
@@ -53,7 +53,7 @@ from shared.building import Building, load_building
 from shared.clock import ClockSettings, SiteClock
 from shared.errors import Conflict, InvalidInput, NotFound
 from shared.forecast import ForecastProvider, ForecastSettings, build_provider
-from shared.schemas.base import ApiModel, AwareDatetime
+from shared.schemas.base import ApiModel, AwareDatetime, Integer
 from shared.schemas.gateway import (
     AdvanceRequest,
     ClockMode,
@@ -91,11 +91,11 @@ class DeviceStatus(ApiModel):
     protocol: str
     connected: bool
     last_error: str | None = None
-    reconnect_attempts: StrictInt = 0
+    reconnect_attempts: Integer = 0
     next_retry_s: StrictFloat | None = None
-    reads: StrictInt = 0
-    requests: StrictInt = 0
-    failures: StrictInt = 0
+    reads: Integer = 0
+    requests: Integer = 0
+    failures: Integer = 0
 
 
 class SetpointStatus(ApiModel):
@@ -111,19 +111,19 @@ class SetpointStatus(ApiModel):
 
 class GatewayStatus(ApiModel):
     building: str
-    step: StrictInt
+    step: Integer
     time_utc: AwareDatetime
     devices: list[DeviceStatus]
     setpoints: list[SetpointStatus]
     enabled: dict[str, bool | None] = Field(description="the enable points as last known")
-    writes: StrictInt
-    confirmed_writes: StrictInt
-    failed_writes: StrictInt
-    fallbacks: StrictInt
-    heartbeats: StrictInt
-    heartbeat_value: StrictInt
-    audit_entries: StrictInt
-    audit_pending: StrictInt = Field(default=0, description="audit entries not yet in the datastore")
+    writes: Integer
+    confirmed_writes: Integer
+    failed_writes: Integer
+    fallbacks: Integer
+    heartbeats: Integer
+    heartbeat_value: Integer
+    audit_entries: Integer
+    audit_pending: Integer = Field(default=0, description="audit entries not yet in the datastore")
 
 
 class PointValue(ApiModel):

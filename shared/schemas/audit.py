@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from pydantic import Field, StrictBool, StrictFloat, StrictInt
+from pydantic import Field, StrictBool, StrictFloat
 
-from shared.schemas.base import ApiModel, AwareDatetime
+from shared.schemas.base import ApiModel, AwareDatetime, Integer
 
 MAX_AUDIT_BATCH = 1000
 Value = StrictFloat
@@ -39,5 +39,5 @@ class AuditBatch(ApiModel):
 
 
 class AuditWriteResult(ApiModel):
-    written: StrictInt = Field(description="records stored now")
-    duplicates: StrictInt = Field(description="records stored before (same entry_id), skipped")
+    written: Integer = Field(description="records stored now")
+    duplicates: Integer = Field(description="records stored before (same entry_id), skipped")

@@ -6,7 +6,7 @@ import re
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StrictInt
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
 
 class ApiModel(BaseModel):
@@ -67,11 +67,21 @@ AwareDatetime = Annotated[datetime, BeforeValidator(_iso_text), AfterValidator(_
 """A timezone-aware timestamp in the years 1900–2199, normalised to UTC (DESIGN §7: aware at
 the API, UTC inside). Outside, or without an offset: 422 naming the field."""
 
-StepIndex = Annotated[StrictInt, Field(ge=-100_000, le=10_000_000,
-                                       description="step k from the run's start")]
-"""A step index in a body: a JSON integer (``true`` is not step 1, nor ``"3"`` step 3)."""
-Count = Annotated[StrictInt, Field(ge=0)]
-"""A count in a body [-]: a JSON integer ≥ 0."""
+def _not_a_flag(value: Any) -> Any:
+    # pydantic's lax int reads true as 1 and "3" as 3; strict mode would refuse 3.0, which
+    # JSON Schema (and so the OpenAPI document) counts as an integer
+    if isinstance(value, bool | str | bytes):
+        raise ValueError("an integer is required (not a flag or a text)")
+    return value
+
+
+Integer = Annotated[int, BeforeValidator(_not_a_flag)]
+"""An integer of the API: a JSON integer, or a number with no fraction (``3.0``); never a
+flag (``true`` is not 1) nor a text (``"3"``)."""
+
+StepIndex = Annotated[Integer, Field(ge=-100_000, le=10_000_000,
+                                     description="step k from the run's start")]
+"""A step index in a body (``true`` is not step 1)."""
 
 
 class Problem(ApiModel):
@@ -81,7 +91,7 @@ class Problem(ApiModel):
 
     type: str = "about:blank"
     title: str
-    status: StrictInt
+    status: Integer
     detail: str | None = None
     instance: str | None = None
     code: str | None = None

@@ -11,9 +11,9 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Self
 
-from pydantic import Field, StrictFloat, StrictInt, model_validator
+from pydantic import Field, StrictFloat, model_validator
 
-from shared.schemas.base import ApiModel, StepIndex
+from shared.schemas.base import ApiModel, Integer, StepIndex
 from shared.schemas.datastore import Move, StepRecord
 from shared.schemas.gateway import Inputs
 
@@ -101,7 +101,7 @@ class SolveDiagnostics(ApiModel):
     solver: str
     status: str = Field(description="cvxpy status (optimal, optimal_inaccurate, …)")
     ok: bool
-    iterations: StrictInt | None = None
+    iterations: Integer | None = None
     solve_time_s: StrictFloat | None = Field(default=None, description="the solver's own time [s]")
     overhead_time_s: StrictFloat | None = Field(
         default=None, description="cvxpy parameter handling, interface and unpacking [s]")
@@ -155,7 +155,7 @@ class CycleRequest(ApiModel):
         default=None, max_length=128, description="residual model; None: ε̃ = 0 (scenario S0)")
     model_alias: str | None = Field(default=None, max_length=64,
                                     description="alias such as 'active' (default when a model)")
-    model_version: StrictInt | None = Field(default=None, ge=1, le=2**31 - 1)
+    model_version: Integer | None = Field(default=None, ge=1, le=2**31 - 1)
     month_peak_kw: StrictFloat | None = Field(
         default=None, ge=0, le=1e5,
         description="this month's import peak before k [kW]; None: derived from the datastore")
@@ -166,7 +166,7 @@ class CycleRequest(ApiModel):
         description="estimator: ε̃ from the run's model (none: 0); oracle (twin only): the "
                     "twin's true residual along the previous plan shifted by a step, then "
                     "along each new plan, re-solved; a real building refuses it (422)")
-    oracle_passes: StrictInt = Field(
+    oracle_passes: Integer = Field(
         default=2, ge=1, le=MAX_ORACLE_PASSES,
         description="oracle: how many times ε̃ is asked for along a plan and the OCP solved")
     weight_monetary: StrictFloat | None = Field(

@@ -12,13 +12,12 @@ from pydantic import (
     AfterValidator,
     Field,
     Strict,
-    StrictInt,
     TypeAdapter,
     ValidationError,
     WithJsonSchema,
 )
 
-from shared.schemas.base import TIMESTAMP_PATTERN, ApiModel, AwareDatetime
+from shared.schemas.base import TIMESTAMP_PATTERN, ApiModel, AwareDatetime, Integer
 from shared.schemas.estimator import Selection
 
 
@@ -162,7 +161,7 @@ RUN_CONFIG_DESCRIPTION = (
     "run's year ± 1, and it is finished with at least one step stored.")
 
 _PERIOD_START = TypeAdapter(AwareDatetime)
-_PERIOD_STEPS = TypeAdapter(Annotated[StrictInt, Field(ge=1, le=STEP_MAX)])
+_PERIOD_STEPS = TypeAdapter(Annotated[Integer, Field(ge=1, le=STEP_MAX)])
 
 
 @dataclass(frozen=True)
@@ -224,7 +223,7 @@ class RunCreate(ApiModel):
     run_id: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$",
                                description="chosen id; generated when absent")
     scenario: str = Field(pattern=r"^[A-Za-z0-9_-]{1,16}$", description="S0..S5 or custom")
-    year: StrictInt = Field(ge=1990, le=2100)
+    year: Integer = Field(ge=1990, le=2100)
     dataset: str
     building_fingerprint: str
     code_version: str
@@ -234,7 +233,7 @@ class RunCreate(ApiModel):
 class Run(RunCreate):
     run_id: str
     status: RunStatus = RunStatus.created
-    last_step: StrictInt | None = Field(
+    last_step: Integer | None = Field(
         default=None,
         description="last completed step: every step from the run's first stored step up to it "
         "is stored; None if none (the orchestrator resumes at last_step + 1)",
@@ -248,9 +247,9 @@ class RunStatusInfo(ApiModel):
 
     run_id: str
     status: RunStatus
-    last_step: StrictInt | None = Field(default=None,
+    last_step: Integer | None = Field(default=None,
                                         description="last completed step, None if none")
-    n_steps: StrictInt = Field(ge=0, description="number of stored steps")
+    n_steps: Integer = Field(ge=0, description="number of stored steps")
 
 
 class RunUpdate(ApiModel):
@@ -279,7 +278,7 @@ class StepRecord(ApiModel):
     Per-zone lists follow the building description's zone order.
     """
 
-    step: StrictInt = Field(ge=0, le=STEP_MAX, description="step k from the run's start, ≥ 0")
+    step: Integer = Field(ge=0, le=STEP_MAX, description="step k from the run's start, ≥ 0")
     time_utc: AwareDatetime = Field(description="the run's start + k·T_s: the time of step 0 "
                                     "in the run's config, else the first stored step's time "
                                     "fixes the start")
@@ -293,7 +292,7 @@ class StepRecord(ApiModel):
     p_server_kw: list[Number]
     p_pv_kw: Number
     tod_h: Number = Field(ge=0, lt=24, description="local time of day [h]")
-    dow: StrictInt = Field(ge=0, le=6, description="local day of week, Monday = 0")
+    dow: Integer = Field(ge=0, le=6, description="local day of week, Monday = 0")
     # decided at k (the plan's first move, written to the gateway)
     q_heat_kw: list[Number]
     q_cool_kw: list[Number]
@@ -313,12 +312,12 @@ class StepRecord(ApiModel):
         default=None, description="ε(k−1) from x(k−1), x(k), delivered u(k−1), measured d(k−1) [K]"
     )
     model_name: str | None = None
-    model_version: StrictInt | None = Field(default=None, ge=1, le=MODEL_VERSION_MAX)
+    model_version: Integer | None = Field(default=None, ge=1, le=MODEL_VERSION_MAX)
     # solver
     solver: str | None = None
     solver_status: str | None = None
     solve_time_s: Annotated[Number, Field(ge=0, le=SOLVE_TIME_MAX_S)] | None = None
-    solver_iterations: StrictInt | None = Field(default=None, ge=0, le=SOLVER_ITERATIONS_MAX)
+    solver_iterations: Integer | None = Field(default=None, ge=0, le=SOLVER_ITERATIONS_MAX)
     objective: DiagnosticNumber | None = None
     cost_terms: dict[str, DiagnosticNumber] = Field(
         default_factory=dict, description="the cycle's cost terms and markers; keys: "
@@ -335,10 +334,10 @@ class StepBatch(ApiModel):
 
 
 class StepBatchResult(ApiModel):
-    written: StrictInt = Field(description="steps newly stored")
-    unchanged: StrictInt = Field(description="steps already stored with the same content "
+    written: Integer = Field(description="steps newly stored")
+    unchanged: Integer = Field(description="steps already stored with the same content "
                                  "(no-ops)")
-    last_step: StrictInt | None = Field(description="the run's last completed step after the "
+    last_step: Integer | None = Field(description="the run's last completed step after the "
                                         "write")
 
 
@@ -352,7 +351,7 @@ class StepColumns(ApiModel):
     """
 
     run_id: str
-    n_rows: StrictInt
+    n_rows: Integer
     columns: dict[str, list[Any]]
 
 
@@ -384,7 +383,7 @@ class TrainingData(ApiModel):
     appears once.
     """
 
-    n_rows: StrictInt
+    n_rows: Integer
     columns: dict[str, list[Any]]
-    selection_rows: list[StrictInt] = Field(default=[], description="rows contributed per selection")
+    selection_rows: list[Integer] = Field(default=[], description="rows contributed per selection")
     fingerprint: str = Field(default="", description="sha256 of the rows' stored content hashes")

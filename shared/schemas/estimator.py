@@ -5,9 +5,9 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Literal
 
-from pydantic import Field, StrictFloat, StrictInt, model_validator
+from pydantic import Field, StrictFloat, model_validator
 
-from shared.schemas.base import ApiModel, AwareDatetime
+from shared.schemas.base import ApiModel, AwareDatetime, Integer
 
 BUILDING_FEATURES = ("p_dem_kw", "theta_air_degc", "theta_air_lag1_degc", "theta_air_lag2_degc",
                      "tod_h", "dow")
@@ -43,7 +43,7 @@ VERSION_MAX = 2**31 - 1
 
 class PredictRequest(ApiModel):
     model: str = Field(description="model name, e.g. run-<id>")
-    version: StrictInt | None = Field(default=None, ge=1, le=VERSION_MAX,
+    version: Integer | None = Field(default=None, ge=1, le=VERSION_MAX,
                                 description="a version, or give an alias")
     alias: str | None = Field(default=None, description="an alias such as 'active'")
     features: FeatureFrame
@@ -57,7 +57,7 @@ class PredictRequest(ApiModel):
 
 class Prediction(ApiModel):
     model: str
-    version: StrictInt
+    version: Integer
     eps_k: list[list[StrictFloat]] = Field(description="ε̃(n|k) [K], one row per step, one per zone")
     alias: str | None = Field(default=None, description="the alias the request named, if any")
     zone_names: list[str] = Field(default=[], description="the zone of each column of eps_k")
@@ -70,7 +70,7 @@ class Selection(ApiModel):
     run_id: str
     start_utc: AwareDatetime | None = None
     end_utc: AwareDatetime | None = None
-    last_months: StrictInt | None = Field(default=None, ge=1, le=120,
+    last_months: Integer | None = Field(default=None, ge=1, le=120,
                                     description="rolling window: the last N calendar months")
 
 
@@ -92,14 +92,14 @@ class XGBoostSpec(ApiModel):
     zone in ``benchmarks/compare_regressors.py`` and half the prediction time."""
 
     kind: Literal["xgboost"] = "xgboost"
-    n_estimators: StrictInt = Field(default=150, ge=1, le=5000, description="boosting rounds")
-    max_depth: StrictInt = Field(default=6, ge=1, le=16)
+    n_estimators: Integer = Field(default=150, ge=1, le=5000, description="boosting rounds")
+    max_depth: Integer = Field(default=6, ge=1, le=16)
     learning_rate: StrictFloat = Field(default=0.1, gt=0, le=1)
     subsample: StrictFloat = Field(default=1.0, gt=0, le=1)
     colsample_bytree: StrictFloat = Field(default=1.0, gt=0, le=1)
     min_child_weight: StrictFloat = Field(default=1.0, ge=0, le=1e4)
     reg_lambda: StrictFloat = Field(default=1.0, ge=0, le=1e4)
-    max_bin: StrictInt = Field(default=256, ge=2, le=4096)
+    max_bin: Integer = Field(default=256, ge=2, le=4096)
     multi_strategy: Literal["one_output_per_tree", "multi_output_tree"] = "multi_output_tree"
 
 
@@ -107,12 +107,12 @@ class MlpSpec(ApiModel):
     """scikit-learn MLP on standardised inputs (and standardised targets)."""
 
     kind: Literal["mlp"] = "mlp"
-    hidden_layer_sizes: list[StrictInt] = Field(default=[32, 32], min_length=1, max_length=8)
+    hidden_layer_sizes: list[Integer] = Field(default=[32, 32], min_length=1, max_length=8)
     activation: Literal["relu", "tanh", "logistic", "identity"] = "relu"
     alpha: StrictFloat = Field(default=1e-4, ge=0, le=10, description="L2 penalty")
     learning_rate_init: StrictFloat = Field(default=1e-3, gt=0, le=1)
-    max_iter: StrictInt = Field(default=60, ge=1, le=5000, description="epochs (adam)")
-    batch_size: StrictInt = Field(default=512, ge=1, le=100_000)
+    max_iter: Integer = Field(default=60, ge=1, le=5000, description="epochs (adam)")
+    batch_size: Integer = Field(default=512, ge=1, le=100_000)
     early_stopping: bool = True
 
     @model_validator(mode="after")
@@ -153,7 +153,7 @@ class TrainRequest(ApiModel):
                                     description="chronological tail of the rows held out [-]")
     refit_full: bool = Field(default=True, description="after scoring the hold-out, refit the "
                              "served model on all rows")
-    seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1, description="seed of every random draw")
+    seed: Integer = Field(default=0, ge=0, le=2**31 - 1, description="seed of every random draw")
     note: str | None = Field(default=None, max_length=500)
 
     @model_validator(mode="after")
@@ -170,7 +170,7 @@ class ArtifactRef(ApiModel):
     file: str = Field(description="artifact file name under the registry's artifact directory")
     format: str = Field(description="xgboost-json or npz (never pickle)")
     sha256: str
-    size_bytes: StrictInt
+    size_bytes: Integer
 
 
 class GroupLineage(ApiModel):
@@ -180,7 +180,7 @@ class GroupLineage(ApiModel):
     spec: RegressorSpec
     features: list[str]
     zones: list[str] = Field(description="target zones, in the description's order")
-    zone_idx: list[StrictInt] = Field(description="0-based zone indices of the targets")
+    zone_idx: list[Integer] = Field(description="0-based zone indices of the targets")
     train_mae_k: list[StrictFloat] = Field(description="MAE per target zone on the fitted rows [K]")
     holdout_mae_k: list[StrictFloat] | None = Field(default=None, description="hold-out MAE per zone [K]")
     fit_time_s: StrictFloat
@@ -191,7 +191,7 @@ class ModelVersion(ApiModel):
     """An immutable trained version with its lineage (DESIGN §5 model registry)."""
 
     name: str
-    version: StrictInt
+    version: Integer
     created_utc: AwareDatetime
     code_version: str
     building_fingerprint: str
@@ -201,11 +201,11 @@ class ModelVersion(ApiModel):
     as_of: AwareDatetime | None = None
     holdout_fraction: StrictFloat
     refit_full: bool
-    seed: StrictInt
-    n_rows: StrictInt
-    n_train: StrictInt
-    n_holdout: StrictInt
-    rows_per_run: dict[str, StrictInt]
+    seed: Integer
+    n_rows: Integer
+    n_train: Integer
+    n_holdout: Integer
+    rows_per_run: dict[str, Integer]
     data_start_utc: AwareDatetime
     data_end_utc: AwareDatetime
     data_fingerprint_sha256: str = Field(description="sha256 of the rows trained on "
@@ -219,18 +219,18 @@ class ModelVersion(ApiModel):
 
 class ModelSummary(ApiModel):
     name: str
-    latest_version: StrictInt | None
-    n_versions: StrictInt
-    aliases: dict[str, StrictInt]
+    latest_version: Integer | None
+    n_versions: Integer
+    aliases: dict[str, Integer]
 
 
 class AliasUpdate(ApiModel):
-    version: StrictInt = Field(ge=1, le=VERSION_MAX)
+    version: Integer = Field(ge=1, le=VERSION_MAX)
 
 
 class Alias(ApiModel):
     name: str
     alias: str
-    version: StrictInt
+    version: Integer
     updated_utc: AwareDatetime
-    previous_version: StrictInt | None = Field(default=None, description="the version it pointed at before")
+    previous_version: Integer | None = Field(default=None, description="the version it pointed at before")

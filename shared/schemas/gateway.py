@@ -29,9 +29,9 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-from pydantic import Field, StrictFloat, StrictInt
+from pydantic import Field, StrictFloat
 
-from shared.schemas.base import ApiModel, AwareDatetime, StepIndex
+from shared.schemas.base import ApiModel, AwareDatetime, Integer, StepIndex
 
 
 class Quality(StrEnum):
@@ -79,7 +79,7 @@ class Points(ApiModel):
     zones: list[str] = Field(description="zone names; the order of every per-zone list")
     building_zones: list[str] = Field(description="the zones with heating, order of q_heat_kw")
     server_zones: list[str]
-    ts_s: StrictInt = Field(description="step length [s]")
+    ts_s: Integer = Field(description="step length [s]")
     points: list[Point]
 
 
@@ -103,9 +103,9 @@ def quality_names(points: Points) -> list[str]:
 
 class SimulationCreate(ApiModel):
     dataset: str = Field(description="data set name, e.g. synthetic-seed42")
-    year: StrictInt = Field(ge=1990, le=2100, description="calendar year of the data set")
+    year: Integer = Field(ge=1990, le=2100, description="calendar year of the data set")
     start_utc: AwareDatetime = Field(description="simulated time of step 0")
-    seed: StrictInt = Field(default=0, ge=0, description="sensor-noise seed")
+    seed: Integer = Field(default=0, ge=0, description="sensor-noise seed")
     sensor_noise_sigma_k: StrictFloat | None = Field(
         default=None, ge=0, le=5, description="temperature sensor noise σ [K]; None: description's"
     )
@@ -114,11 +114,11 @@ class SimulationCreate(ApiModel):
 class Simulation(ApiModel):
     id: str
     dataset: str
-    year: StrictInt
+    year: Integer
     start_utc: AwareDatetime
     step: StepIndex = Field(description="current step k: the measurement available now")
     time_utc: AwareDatetime = Field(description="simulated time of step k")
-    seed: StrictInt = Field(default=0, ge=0, description="sensor-noise seed")
+    seed: Integer = Field(default=0, ge=0, description="sensor-noise seed")
     sensor_noise_sigma_k: StrictFloat = Field(default=0.0, ge=0, description="sensor noise σ [K]")
     engine: str = Field(default="fmu", description="what simulates the building: fmu, mapped-fmu, "
                                                   "fake; a gateway: gateway")
@@ -203,7 +203,7 @@ class Forecast(ApiModel):
     p_server_kw: list[list[StrictFloat]] = Field(description="per step, per server zone [kW], ≤ 0")
     p_pv_kw: list[StrictFloat] = Field(description="≥ 0")
     tod_h: list[StrictFloat] = Field(description="local time of day [h], 0–24")
-    dow: list[StrictInt] = Field(description="local day of week, Monday = 0")
+    dow: list[Integer] = Field(description="local day of week, Monday = 0")
     theta_air_past_degc: list[StrictFloat] = Field(
         description="θ_air at k−2 and k−1 [°C] (the estimator's lagged features)"
     )
@@ -226,4 +226,4 @@ class Snapshot(ApiModel):
 
     simulation: Simulation
     fmu_state_b64: str = Field(description="serialized FMU state, base64")
-    extra: dict[str, StrictInt | StrictFloat | str | list[StrictFloat]] = Field(default_factory=dict)
+    extra: dict[str, Integer | StrictFloat | str | list[StrictFloat]] = Field(default_factory=dict)

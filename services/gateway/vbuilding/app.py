@@ -14,11 +14,11 @@ from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import FastAPI, Query
-from pydantic import Field, StrictFloat, StrictInt
+from pydantic import Field, StrictFloat
 
 from services.gateway.vbuilding.plant import Mode
 from services.gateway.vbuilding.runner import Fault, VirtualBuilding
-from shared.schemas.base import ApiModel
+from shared.schemas.base import ApiModel, Integer
 
 
 class FaultRequest(ApiModel):
@@ -26,25 +26,25 @@ class FaultRequest(ApiModel):
 
 
 class StateOut(ApiModel):
-    step: StrictInt
+    step: Integer
     time_utc: datetime
     mode: Mode
     reason: str
     fault: Fault
     enable: bool
-    heartbeat: StrictInt | None
+    heartbeat: Integer | None
     heartbeat_age_s: StrictFloat | None = Field(description="wall seconds since the heartbeat changed")
-    alive_counter: StrictInt
-    steps_ems: StrictInt
-    steps_local: StrictInt
-    port: StrictInt
+    alive_counter: Integer
+    steps_ems: Integer
+    steps_local: Integer
+    port: Integer
     protocol: str
     speed: StrictFloat
     theta_degc: list[StrictFloat]
 
 
 class StepOut(ApiModel):
-    step: StrictInt
+    step: Integer
     time_utc: datetime
     mode: Mode
     reason: str

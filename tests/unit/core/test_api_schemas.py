@@ -5,7 +5,8 @@ numbers.
   offset, which overflowed the conversion to UTC, is a validation error, and its OpenAPI
   pattern says the same as the validator for every case here.
 * No field of any API model reads a flag as a number: every field whose schema is an integer
-  or a number (alone, in a list, in a map) refuses ``true``, found by walking every model.
+  or a number (alone, in a list, in a map) refuses ``true``, found by walking every model; an
+  integer takes ``3.0`` (JSON Schema's integer) but not ``"3"``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from shared.schemas.base import (
     TIMESTAMP_PATTERN,
     ApiModel,
     AwareDatetime,
+    StepIndex,
 )
 
 STAMP = TypeAdapter(AwareDatetime)
@@ -65,6 +67,16 @@ def test_the_openapi_pattern_is_the_written_range() -> None:
         assert pattern.match(f"{year:04d}-06-01T00:00:00Z")
     schema = STAMP.json_schema()
     assert schema["format"] == "date-time" and schema["pattern"] == TIMESTAMP_PATTERN
+
+
+def test_an_integer_is_what_json_schema_calls_one() -> None:
+    """3.0 is an integer to JSON Schema (and so to the OpenAPI document); a flag, a text or a
+    fraction is not."""
+    step = TypeAdapter(StepIndex)
+    assert step.validate_json("3.0") == 3 and step.validate_python(3) == 3
+    for text in ("true", "false", '"3"', "3.5"):
+        with pytest.raises(ValidationError):
+            step.validate_json(text)
 
 
 def _api_models() -> Iterator[type[ApiModel]]:
