@@ -75,12 +75,16 @@ def _not_a_flag(value: Any) -> Any:
     return value
 
 
-Integer = Annotated[int, BeforeValidator(_not_a_flag)]
+NotAFlag = BeforeValidator(_not_a_flag)
+"""Last in an ``Annotated[int, Field(ge=…), NotAFlag]``: bounds before it reach the JSON
+schema as ``minimum``/``maximum`` (after it, pydantic writes them as ``ge``/``le``, which no
+validator reads)."""
+Integer = Annotated[int, NotAFlag]
 """An integer of the API: a JSON integer, or a number with no fraction (``3.0``); never a
 flag (``true`` is not 1) nor a text (``"3"``)."""
 
-StepIndex = Annotated[Integer, Field(ge=-100_000, le=10_000_000,
-                                     description="step k from the run's start")]
+StepIndex = Annotated[int, Field(ge=-100_000, le=10_000_000,
+                                 description="step k from the run's start"), NotAFlag]
 """A step index in a body (``true`` is not step 1)."""
 
 

@@ -13,7 +13,7 @@ from typing import Annotated, Self
 
 from pydantic import Field, StrictFloat, model_validator
 
-from shared.schemas.base import ApiModel, Integer, StepIndex
+from shared.schemas.base import ApiModel, Integer, NotAFlag, StepIndex
 from shared.schemas.datastore import Move, StepRecord
 from shared.schemas.gateway import Inputs
 
@@ -155,7 +155,7 @@ class CycleRequest(ApiModel):
         default=None, max_length=128, description="residual model; None: ε̃ = 0 (scenario S0)")
     model_alias: str | None = Field(default=None, max_length=64,
                                     description="alias such as 'active' (default when a model)")
-    model_version: Integer | None = Field(default=None, ge=1, le=2**31 - 1)
+    model_version: Annotated[int, Field(ge=1, le=2**31 - 1), NotAFlag] | None = None
     month_peak_kw: StrictFloat | None = Field(
         default=None, ge=0, le=1e5,
         description="this month's import peak before k [kW]; None: derived from the datastore")

@@ -17,7 +17,7 @@ from pydantic import (
     WithJsonSchema,
 )
 
-from shared.schemas.base import TIMESTAMP_PATTERN, ApiModel, AwareDatetime, Integer
+from shared.schemas.base import TIMESTAMP_PATTERN, ApiModel, AwareDatetime, Integer, NotAFlag
 from shared.schemas.estimator import Selection
 
 
@@ -161,7 +161,7 @@ RUN_CONFIG_DESCRIPTION = (
     "run's year ± 1, and it is finished with at least one step stored.")
 
 _PERIOD_START = TypeAdapter(AwareDatetime)
-_PERIOD_STEPS = TypeAdapter(Annotated[Integer, Field(ge=1, le=STEP_MAX)])
+_PERIOD_STEPS = TypeAdapter(Annotated[int, Field(ge=1, le=STEP_MAX), NotAFlag])
 
 
 @dataclass(frozen=True)
@@ -312,12 +312,12 @@ class StepRecord(ApiModel):
         default=None, description="ε(k−1) from x(k−1), x(k), delivered u(k−1), measured d(k−1) [K]"
     )
     model_name: str | None = None
-    model_version: Integer | None = Field(default=None, ge=1, le=MODEL_VERSION_MAX)
+    model_version: Annotated[int, Field(ge=1, le=MODEL_VERSION_MAX), NotAFlag] | None = None
     # solver
     solver: str | None = None
     solver_status: str | None = None
     solve_time_s: Annotated[Number, Field(ge=0, le=SOLVE_TIME_MAX_S)] | None = None
-    solver_iterations: Integer | None = Field(default=None, ge=0, le=SOLVER_ITERATIONS_MAX)
+    solver_iterations: Annotated[int, Field(ge=0, le=SOLVER_ITERATIONS_MAX), NotAFlag] | None = None
     objective: DiagnosticNumber | None = None
     cost_terms: dict[str, DiagnosticNumber] = Field(
         default_factory=dict, description="the cycle's cost terms and markers; keys: "

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, StrictFloat, model_validator
 
-from shared.schemas.base import ApiModel, AwareDatetime, Integer
+from shared.schemas.base import ApiModel, AwareDatetime, Integer, NotAFlag
 
 BUILDING_FEATURES = ("p_dem_kw", "theta_air_degc", "theta_air_lag1_degc", "theta_air_lag2_degc",
                      "tod_h", "dow")
@@ -43,8 +43,8 @@ VERSION_MAX = 2**31 - 1
 
 class PredictRequest(ApiModel):
     model: str = Field(description="model name, e.g. run-<id>")
-    version: Integer | None = Field(default=None, ge=1, le=VERSION_MAX,
-                                description="a version, or give an alias")
+    version: Annotated[int, Field(ge=1, le=VERSION_MAX), NotAFlag] | None = Field(
+        default=None, description="a version, or give an alias")
     alias: str | None = Field(default=None, description="an alias such as 'active'")
     features: FeatureFrame
 
@@ -70,8 +70,8 @@ class Selection(ApiModel):
     run_id: str
     start_utc: AwareDatetime | None = None
     end_utc: AwareDatetime | None = None
-    last_months: Integer | None = Field(default=None, ge=1, le=120,
-                                    description="rolling window: the last N calendar months")
+    last_months: Annotated[int, Field(ge=1, le=120), NotAFlag] | None = Field(
+        default=None, description="rolling window: the last N calendar months")
 
 
 # --------------------------------------------------------------------------- registry & training

@@ -122,6 +122,25 @@ def _numeric_fields() -> list[tuple[type[ApiModel], str, Any]]:
 NUMERIC = _numeric_fields()
 
 
+def _keys(schema: Any) -> Iterator[str]:
+    if isinstance(schema, dict):
+        for key, value in schema.items():
+            yield key
+            yield from _keys(value)
+    elif isinstance(schema, list):
+        for value in schema:
+            yield from _keys(value)
+
+
+@pytest.mark.parametrize("model", list(_api_models()), ids=lambda m: m.__name__)
+def test_bounds_reach_the_json_schema_as_json_schema(model: type[ApiModel]) -> None:
+    """pydantic writes a bound it cannot attach to a type as ``ge``/``le``, which no JSON
+    Schema validator (nor a fuzzer) reads: every bound is a ``minimum``/``maximum``."""
+    for mode in ("validation", "serialization"):
+        keys = set(_keys(model.model_json_schema(mode=mode)))
+        assert not keys & {"ge", "le", "gt", "lt"}, (mode, model.model_json_schema(mode=mode))
+
+
 def test_the_walk_finds_the_fields_of_the_issue() -> None:
     found = {(m.__name__, f) for m, f, _ in NUMERIC}
     assert {("AdvanceRequest", "expected_step"), ("Inputs", "step"), ("CycleRequest", "step"),
