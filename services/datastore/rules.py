@@ -220,9 +220,8 @@ class RecordRules:
         terms = {"type": "number", "minimum": -JSON_NUMBER_ABS_MAX,
                  "maximum": JSON_NUMBER_ABS_MAX}
         props["cost_terms"] = {**props["cost_terms"], "type": "object",
-                               "additionalProperties": False,
-                               "properties": {k: {**terms, "description": v}
-                                              for k, v in COST_TERMS.items()}}
+                               "propertyNames": {"enum": list(COST_TERMS)},
+                               "additionalProperties": terms}
         props["degraded"] = {**props["degraded"], "type": "array",
                              "items": {"type": "string", "pattern": DEGRADED_PATTERN}}
         schema["description"] = (

@@ -66,7 +66,7 @@ from shared.schemas.gateway import (
     Points,
     Simulation,
 )
-from shared.service import create_service_app
+from shared.service import create_service_app, problem_responses
 
 log = logging.getLogger("resems.gateway")
 
@@ -465,12 +465,13 @@ def create_app(settings: GatewaySettings | None = None, *,
         return gateway_points(gw().building)
 
     @r.post("/simulations", response_model=Simulation, status_code=201,
-            summary="not served: the building exists already (409)")
+            summary="not served: the building exists already (409)",
+            responses=problem_responses(409))
     async def create_simulation(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("creating a simulation")
 
     @r.post("/simulations/from-snapshot", response_model=Simulation, status_code=201,
-            summary="not served (409)")
+            summary="not served (409)", responses=problem_responses(409))
     async def create_from_snapshot(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("restoring a snapshot")
 
@@ -494,7 +495,8 @@ def create_app(settings: GatewaySettings | None = None, *,
            description="Validated against the bounds of GET /points (422 naming the point; "
                        "nothing is written). Another step than the clock's: 409. Written "
                        "clamped to the mapping's limits, rate-limited, read back; the same "
-                       "inputs again re-write the unconfirmed ones; different ones: 409.")
+                       "inputs again re-write the unconfirmed ones; different ones: 409.",
+           responses=problem_responses(409))
     async def put_inputs(sim_id: SimId, body: Inputs) -> Simulation:
         _check_id(sim_id)
         return await gw().put_inputs(body)
@@ -503,20 +505,25 @@ def create_app(settings: GatewaySettings | None = None, *,
             summary="wait for the next step boundary",
             description="expected_step = k: returns once step k+1 has begun (409 with "
                         "retry_after_s when that is further away than max_advance_wait_s); "
-                        "< k: at once; > k: 409. Inputs are not required.")
+                        "< k: at once; > k: 409. Inputs are not required.",
+            responses=problem_responses(409))
     async def advance(sim_id: SimId, body: AdvanceRequest) -> Simulation:
         _check_id(sim_id)
         return await gw().advance(body.expected_step)
 
     @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
-           summary="boundary signals for k..k+N−1 from the forecast provider")
+           summary="boundary signals for k..k+N−1 from the forecast provider",
+           description="503 while the provider has nothing to forecast from (a persistence "
+                       "forecast before its first good observation).",
+           responses=problem_responses(503))
     async def get_forecast(sim_id: SimId,
                            horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Forecast:
         _check_id(sim_id)
         return await gw().forecast(horizon)
 
     @r.get("/simulations/{sim_id}/observation", response_model=Observation,
-           summary="measurement and forecast at step k in one answer")
+           summary="measurement and forecast at step k in one answer",
+           responses=problem_responses(503))
     async def get_observation(sim_id: SimId,
                               horizon: Annotated[int, Query(ge=1, le=17520)] = 48
                               ) -> Observation:
@@ -529,17 +536,20 @@ def create_app(settings: GatewaySettings | None = None, *,
             f = await g.forecast(horizon)
         return Observation(measurement=m, forecast=f)
 
-    @r.get("/simulations/{sim_id}/state", summary="not served (409)")
+    @r.get("/simulations/{sim_id}/state", summary="not served (409)",
+           responses=problem_responses(409))
     async def get_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("a snapshot")
 
-    @r.put("/simulations/{sim_id}/state", summary="not served (409)")
+    @r.put("/simulations/{sim_id}/state", summary="not served (409)",
+           responses=problem_responses(409))
     async def put_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("restoring a snapshot")
 
-    @r.delete("/simulations/{sim_id}", summary="not served (409)")
+    @r.delete("/simulations/{sim_id}", summary="not served (409)",
+              responses=problem_responses(409))
     async def delete_simulation(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("deleting a simulation")

@@ -172,8 +172,7 @@ def test_openapi_schema_carries_the_bounds() -> None:
     delivered = next(m for m in props["delivered"]["anyOf"] if m.get("type") == "object")
     assert set(delivered["properties"]) == {"q_heat_kw", "q_cool_kw", "p_bat_kw", "p_chp_kw",
                                             "q_rad_kw", "p_grid_kw"}
-    assert props["cost_terms"]["additionalProperties"] is False
-    assert set(props["cost_terms"]["properties"]) == set(COST_TERMS)
+    assert props["cost_terms"]["propertyNames"] == {"enum": list(COST_TERMS)}
     assert props["degraded"]["items"]["pattern"].startswith("^(?:boundary_not_good|")
     assert props["step"]["minimum"] == 0
 
