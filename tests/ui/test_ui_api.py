@@ -1,5 +1,8 @@
 """Every endpoint the operator's page reads, against a seeded stack of real services.
 
+(The page's API is fuzzed in-process, over the same real apps, by
+tests/integration/test_fuzz_openapi.py.)
+
 The numbers are checked against what the datastore, the estimator and the report files hold,
 read here independently of the ui (the datastore's own columns, the CSV files).
 """
@@ -9,12 +12,15 @@ from __future__ import annotations
 import csv
 import json
 import math
+import typing
 
 import httpx
 import numpy as np
 import pytest
 
+from services.ui import app as ui_app
 from services.ui.app import SESSION_COOKIE
+from services.ui.views import HISTORY_GROUPS
 from shared.schemas.datastore import RunStatus
 
 from ui_stack import (  # isort: skip
@@ -28,6 +34,10 @@ READS = [("/api/overview", {}), ("/api/now", {"run_id": RUN_LIVE}),
          ("/api/studies", {}), (f"/api/studies/{STUDY}", {}),
          (f"/api/studies/{STUDY}/files/summary.csv", {}), ("/api/events", {"limit": 1})]
 """Every read the page makes (one of each)."""
+
+
+def test_history_groups_are_the_schema_enum() -> None:
+    assert set(typing.get_args(ui_app.HistoryGroup)) == set(HISTORY_GROUPS)
 
 
 @pytest.fixture(scope="module")
