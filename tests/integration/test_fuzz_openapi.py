@@ -40,9 +40,11 @@ from shared.schemas.datastore import RunCreate
 
 TOKEN = fuzz_apps.TOKEN
 SEED = 20261215
-MAX_EXAMPLES = 12
-"""Hypothesis examples per operation in the fuzzing and stateful phases (the coverage phase
-makes every case the schema defines): the six services in about a minute of CPU here."""
+MAX_EXAMPLES = 6
+"""Hypothesis examples per operation in the fuzzing and stateful phases; the coverage phase,
+~90 % of the cases, makes every case the schema defines whatever this is. 6 keeps the six
+services within the time the four took with 20 (issue 26: ~3 min wall, 71 s CPU against
+3 min, 64 s, at a load average of 7 on two cores)."""
 UI_RUN = "ui-seeded"
 """A run the ui's run_id parameters name most of the time: its reads reach real records."""
 REPO = Path(__file__).resolve().parents[2]
