@@ -27,6 +27,7 @@ from services.gateway.drivers.base import (
     release_raw,
 )
 from services.gateway.mapping import DataType, Device, OpcuaAddress, OpcuaSecurityMode, Point
+from shared.schemas.base import TIME_YEAR_MAX, TIME_YEAR_MIN
 
 VARIANT_TYPES: dict[DataType, ua.VariantType] = {
     DataType.bool: ua.VariantType.Boolean,
@@ -58,7 +59,9 @@ def _addr(point: Point) -> OpcuaAddress:
 
 
 def _utc(ts: datetime | None) -> datetime | None:
-    if ts is None:
+    """A value's source timestamp as aware UTC; None (the read's time is used) where the
+    server has none or one outside the API's years — OPC UA's null DateTime is 1601-01-01."""
+    if ts is None or not TIME_YEAR_MIN <= ts.year <= TIME_YEAR_MAX:
         return None
     return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)
 
