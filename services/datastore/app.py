@@ -225,8 +225,8 @@ def _router(rules: RecordRules) -> APIRouter:
     @r.get("/runs/{run_id}/steps/{step}", response_model=StepRecord, summary="one step record",
            description="404 for an unknown run or a step not stored.")
     def get_step(run_id: RUN_ID, step: Annotated[int, Path(ge=-100_000, le=10_000_000)],
-                 request: Request) -> StepRecord:
-        return _store(request).get_step(run_id, step)
+                 request: Request) -> Response:
+        return _json(_store(request).get_step(run_id, step))
 
     @r.get("/runs/{run_id}/columns", response_model=StepColumns,
            summary="read steps as columns (JSON or Parquet)",

@@ -462,14 +462,16 @@ class Store:
             self._require_run(conn, run_id)
             return [codec.row_to_dict(r) for r in conn.execute(q)]
 
-    def get_step(self, run_id: str, step: int) -> StepRecord:
+    def get_step(self, run_id: str, step: int) -> dict[str, Any]:
+        """One record as a JSON-able dict, as stored (like :meth:`read_step_dicts`: a record
+        stored before a rule that it breaks is read, not a 500)."""
         with self.db.read() as conn:
             self._require_run(conn, run_id)
             row = conn.execute(_full_steps().where(steps.c.run_id == run_id,
                                                    steps.c.step == step)).first()
         if row is None:
             raise NotFound(f"run {run_id!r} has no step {step}", run_id=run_id, step=step)
-        return codec.row_to_record(row)
+        return codec.row_to_dict(row)
 
     def read_raw_columns(self, run_id: str, fields: Sequence[str], *,
                          start_step: int | None = None, end_step: int | None = None,

@@ -23,6 +23,7 @@ import pytest
 from services.datastore import codec
 from services.datastore.settings import DatastoreSettings
 from services.datastore.synthetic import synthetic_steps
+from services.datastore.tables import steps
 from services.orchestrator.processes import free_ports
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable
@@ -396,3 +397,19 @@ def test_training_data_names_the_as_of_and_the_time_zone(client, http, make_run)
         problem = _problem(http.post("/training-data", json={
             "selections": [sel], "as_of_utc": "2023-01-01T00:00:00Z", "timezone": zone}), 422)
         assert problem["field"] == "timezone"
+
+
+def test_a_record_stored_before_the_rules_reads_back(client, http, make_run):
+    """What a fuzzer stored before the bounds meant something (year 0635, −82.6 °C) is read
+    as stored, one step or many: never a 500."""
+    run = make_run(year=1990)
+    rec = synthetic_steps(1, seed=46, horizon=None)[0]
+    junk = StepRecord.model_construct(**{**dict(rec), "time_utc": datetime(635, 1, 1, tzinfo=UTC),
+                                         "theta_degc": [-82.6] * 9})
+    row = codec.record_to_row(run, junk)
+    with http.app.state.store.db.write() as conn:   # as an older datastore wrote it
+        conn.execute(steps.insert(), {k: v for k, v in row.items()
+                                      if not k.startswith("eps_tilde_horizon")})
+    one = http.get(f"/runs/{run}/steps/0")
+    assert one.status_code == 200 and one.json()["time_utc"].startswith("0635-01-01")
+    assert http.get(f"/runs/{run}/steps").json()[0]["theta_degc"][0] == -82.6
