@@ -31,7 +31,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Query
 from fastapi import Path as PathParam
-from pydantic import Field
+from pydantic import Field, StrictFloat
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.audit import DatastoreAudit
@@ -53,7 +53,7 @@ from shared.building import Building, load_building
 from shared.clock import ClockSettings, SiteClock
 from shared.errors import Conflict, InvalidInput, NotFound
 from shared.forecast import ForecastProvider, ForecastSettings, build_provider
-from shared.schemas.base import ApiModel, AwareDatetime
+from shared.schemas.base import ApiModel, AwareDatetime, Integer
 from shared.schemas.gateway import (
     AdvanceRequest,
     ClockMode,
@@ -66,7 +66,7 @@ from shared.schemas.gateway import (
     Points,
     Simulation,
 )
-from shared.service import create_service_app
+from shared.service import create_service_app, problem_responses
 
 log = logging.getLogger("resems.gateway")
 
@@ -91,19 +91,19 @@ class DeviceStatus(ApiModel):
     protocol: str
     connected: bool
     last_error: str | None = None
-    reconnect_attempts: int = 0
-    next_retry_s: float | None = None
-    reads: int = 0
-    requests: int = 0
-    failures: int = 0
+    reconnect_attempts: Integer = 0
+    next_retry_s: StrictFloat | None = None
+    reads: Integer = 0
+    requests: Integer = 0
+    failures: Integer = 0
 
 
 class SetpointStatus(ApiModel):
     id: str
-    target: float | None = Field(default=None, description="the clamped value asked for")
-    written: float | None = Field(default=None, description="the last value written")
+    target: StrictFloat | None = Field(default=None, description="the clamped value asked for")
+    written: StrictFloat | None = Field(default=None, description="the last value written")
     confirmed: bool = Field(default=False, description="its read-back matched")
-    lease_remaining_s: float | None = Field(default=None, description="wall seconds until "
+    lease_remaining_s: StrictFloat | None = Field(default=None, description="wall seconds until "
                                             "the fallback runs; None: no lease")
     fallback_done: bool = True
     fallback: str
@@ -111,26 +111,26 @@ class SetpointStatus(ApiModel):
 
 class GatewayStatus(ApiModel):
     building: str
-    step: int
+    step: Integer
     time_utc: AwareDatetime
     devices: list[DeviceStatus]
     setpoints: list[SetpointStatus]
     enabled: dict[str, bool | None] = Field(description="the enable points as last known")
-    writes: int
-    confirmed_writes: int
-    failed_writes: int
-    fallbacks: int
-    heartbeats: int
-    heartbeat_value: int
-    audit_entries: int
-    audit_pending: int = Field(default=0, description="audit entries not yet in the datastore")
+    writes: Integer
+    confirmed_writes: Integer
+    failed_writes: Integer
+    fallbacks: Integer
+    heartbeats: Integer
+    heartbeat_value: Integer
+    audit_entries: Integer
+    audit_pending: Integer = Field(default=0, description="audit entries not yet in the datastore")
 
 
 class PointValue(ApiModel):
     id: str
     kind: str
     device: str
-    value: float
+    value: StrictFloat
     unit: str
     quality: PointQuality
 
@@ -140,9 +140,9 @@ class AuditItem(ApiModel):
     device: str
     point: str
     action: str
-    requested: float | None = None
-    written: float | None = None
-    readback: float | None = None
+    requested: StrictFloat | None = None
+    written: StrictFloat | None = None
+    readback: StrictFloat | None = None
     confirmed: bool | None = None
     clamped: bool = False
     rate_limited: bool = False
@@ -465,12 +465,13 @@ def create_app(settings: GatewaySettings | None = None, *,
         return gateway_points(gw().building)
 
     @r.post("/simulations", response_model=Simulation, status_code=201,
-            summary="not served: the building exists already (409)")
+            summary="not served: the building exists already (409)",
+            responses=problem_responses(409))
     async def create_simulation(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("creating a simulation")
 
     @r.post("/simulations/from-snapshot", response_model=Simulation, status_code=201,
-            summary="not served (409)")
+            summary="not served (409)", responses=problem_responses(409))
     async def create_from_snapshot(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("restoring a snapshot")
 
@@ -494,7 +495,8 @@ def create_app(settings: GatewaySettings | None = None, *,
            description="Validated against the bounds of GET /points (422 naming the point; "
                        "nothing is written). Another step than the clock's: 409. Written "
                        "clamped to the mapping's limits, rate-limited, read back; the same "
-                       "inputs again re-write the unconfirmed ones; different ones: 409.")
+                       "inputs again re-write the unconfirmed ones; different ones: 409.",
+           responses=problem_responses(409))
     async def put_inputs(sim_id: SimId, body: Inputs) -> Simulation:
         _check_id(sim_id)
         return await gw().put_inputs(body)
@@ -503,20 +505,25 @@ def create_app(settings: GatewaySettings | None = None, *,
             summary="wait for the next step boundary",
             description="expected_step = k: returns once step k+1 has begun (409 with "
                         "retry_after_s when that is further away than max_advance_wait_s); "
-                        "< k: at once; > k: 409. Inputs are not required.")
+                        "< k: at once; > k: 409. Inputs are not required.",
+            responses=problem_responses(409))
     async def advance(sim_id: SimId, body: AdvanceRequest) -> Simulation:
         _check_id(sim_id)
         return await gw().advance(body.expected_step)
 
     @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
-           summary="boundary signals for k..k+N−1 from the forecast provider")
+           summary="boundary signals for k..k+N−1 from the forecast provider",
+           description="503 while the provider has nothing to forecast from (a persistence "
+                       "forecast before its first good observation).",
+           responses=problem_responses(503))
     async def get_forecast(sim_id: SimId,
                            horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Forecast:
         _check_id(sim_id)
         return await gw().forecast(horizon)
 
     @r.get("/simulations/{sim_id}/observation", response_model=Observation,
-           summary="measurement and forecast at step k in one answer")
+           summary="measurement and forecast at step k in one answer",
+           responses=problem_responses(503))
     async def get_observation(sim_id: SimId,
                               horizon: Annotated[int, Query(ge=1, le=17520)] = 48
                               ) -> Observation:
@@ -529,17 +536,20 @@ def create_app(settings: GatewaySettings | None = None, *,
             f = await g.forecast(horizon)
         return Observation(measurement=m, forecast=f)
 
-    @r.get("/simulations/{sim_id}/state", summary="not served (409)")
+    @r.get("/simulations/{sim_id}/state", summary="not served (409)",
+           responses=problem_responses(409))
     async def get_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("a snapshot")
 
-    @r.put("/simulations/{sim_id}/state", summary="not served (409)")
+    @r.put("/simulations/{sim_id}/state", summary="not served (409)",
+           responses=problem_responses(409))
     async def put_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("restoring a snapshot")
 
-    @r.delete("/simulations/{sim_id}", summary="not served (409)")
+    @r.delete("/simulations/{sim_id}", summary="not served (409)",
+              responses=problem_responses(409))
     async def delete_simulation(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("deleting a simulation")
