@@ -1,8 +1,18 @@
 # resEMS with docker compose (DESIGN §8): the topology of `ems up`, with PostgreSQL.
 #
-#   export EMS_API_TOKEN=$(python3 -c "import secrets; print(secrets.token_urlsafe(32))")
+#   mkdir -m 700 -p secrets
+#   python3 -c "import secrets; print(secrets.token_urlsafe(32))" > secrets/api_token
+#   python3 -c "import secrets; print(secrets.token_urlsafe(24))" > secrets/db_password
+#   chmod 644 secrets/*     # the containers' uid 10001 reads them; the folder keeps others out
 #   docker compose up -d --build                      # postgres, the four services, the ui
 #   docker compose --profile study run orchestrator   # `ems study --quick` against them
+#
+# Secrets are files (compose `secrets:`, mounted at /run/secrets/), never environment values:
+# the API token and PostgreSQL's password, from EMS_SECRETS_DIR (default ./secrets). TLS: docker-compose.tls.yml
+# on top of this file, with the certificates of `ems certs init` (README "Running with
+# compose"). Without it the services speak plain HTTP on the stack's private network, which
+# binding 0.0.0.0 in a container needs to be allowed explicitly: EMS_ALLOW_PLAINTEXT=true;
+# their ports are published on the host's loopback only.
 #
 # Settings reach the services through the same EMS_* variables `ems up` sets (shared/settings.py);
 # inside the stack the ports are shared.settings.DEFAULT_PORTS. They are published on the
@@ -17,7 +27,10 @@
 # deploy/compose-smoke.sh shows the podman way (README "Running with compose").
 
 x-ems-env: &ems-env
-  EMS_API_TOKEN: ${EMS_API_TOKEN:?set EMS_API_TOKEN, e.g. python3 -c "import secrets; print(secrets.token_urlsafe(32))"}
+  EMS_API_TOKEN_FILE: /run/secrets/ems_api_token
+  # plain HTTP on 0.0.0.0 inside the container: a private network (docker-compose.tls.yml
+  # turns TLS on and this off)
+  EMS_ALLOW_PLAINTEXT: "true"
   EMS_DATA_DIR: /data
   EMS_DATASTORE_URL: http://datastore:8701
   EMS_ESTIMATOR_URL: http://estimator:8702
@@ -33,6 +46,8 @@ x-ems-service: &ems-service
   restart: unless-stopped
   volumes:
     - ems-data:/data
+  secrets:
+    - ems_api_token
 
 # CMD-SHELL with one string: podman-compose 1.0 quotes a CMD list's arguments wrongly
 x-health: &health
@@ -47,8 +62,10 @@ services:
     restart: unless-stopped
     environment:
       POSTGRES_USER: ems
-      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-ems}
+      POSTGRES_PASSWORD_FILE: /run/secrets/ems_db_password
       POSTGRES_DB: resems
+    secrets:
+      - ems_db_password
     volumes:
       - pg-data:/var/lib/postgresql/data
     healthcheck:
@@ -60,7 +77,12 @@ services:
     command: ["serve", "datastore", "--host", "0.0.0.0", "--port", "8701"]
     environment:
       <<: *ems-env
-      EMS_DATABASE_URL: postgresql+psycopg://ems:${POSTGRES_PASSWORD:-ems}@postgres:5432/resems
+      # the password comes from the same secret file PostgreSQL was initialized with
+      EMS_DATABASE_URL: postgresql+psycopg://ems@postgres:5432/resems
+      EMS_DATABASE_PASSWORD_FILE: /run/secrets/ems_db_password
+    secrets:
+      - ems_api_token
+      - ems_db_password
     ports:
       - "127.0.0.1:${EMS_DATASTORE_PORT:-8701}:8701"
     depends_on:
@@ -158,3 +180,9 @@ services:
 volumes:
   ems-data:
   pg-data:
+
+secrets:
+  ems_api_token:
+    file: ${EMS_SECRETS_DIR:-./secrets}/api_token
+  ems_db_password:
+    file: ${EMS_SECRETS_DIR:-./secrets}/db_password

@@ -3,24 +3,25 @@
     podman exec -i <project>_datastore_1 python - EXPECTED_JSON < deploy/check_steps.py
 
 EXPECTED_JSON maps run ids to their number of steps (the reference report's wall_time.json
-"steps"). Reads each run's steps from the datastore (EMS_DATASTORE_URL, EMS_API_TOKEN of the
-container) and checks: the run is finished, its steps are 0 .. n-1, each once, n as expected.
+"steps"). Reads each run's steps from the datastore (the container's settings: EMS_DATASTORE_URL,
+the token from EMS_API_TOKEN_FILE, EMS_TLS_CA_FILE) and checks: the run is finished, its steps are 0 .. n-1, each once, n as expected.
 Prints one JSON line per run; exit code 1 if any run fails.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import sys
 
 from shared.clients.datastore import DatastoreClient
+from shared.settings import ClientUrls, ServiceSettings
 
 
 def main() -> int:
     expected: dict[str, int] = json.loads(sys.argv[1])
-    client = DatastoreClient(os.environ["EMS_DATASTORE_URL"],
-                             token=os.environ.get("EMS_API_TOKEN"), timeout_s=60.0)
+    settings = ServiceSettings()
+    client = DatastoreClient(ClientUrls().datastore_url, token=settings.api_token,
+                             timeout_s=60.0, tls=settings.client_tls())
     bad = 0
     try:
         runs = {r.run_id: r for r in client.list_runs()}

@@ -110,8 +110,14 @@ say "images: resems:latest $(( $($engine image inspect resems:latest --format '{
     "$pg_image $(( $($engine image inspect "$pg_image" --format '{{.Size}}') / 1000000 )) MB; $engine"
 
 # --- the stack --------------------------------------------------------------------------
-export EMS_API_TOKEN
 EMS_API_TOKEN=$(python3 -c "import secrets; print(secrets.token_urlsafe(32))")
+# the stack's secrets are files (compose `secrets:`): readable by the containers' uid 10001,
+# in a directory only this user can enter
+EMS_SECRETS_DIR=$(mktemp -d "/tmp/$project-secrets.XXXXXX")
+export EMS_SECRETS_DIR
+printf '%s\n' "$EMS_API_TOKEN" >"$EMS_SECRETS_DIR/api_token"
+python3 -c "import secrets; print(secrets.token_urlsafe(24))" >"$EMS_SECRETS_DIR/db_password"
+chmod 0644 "$EMS_SECRETS_DIR/api_token" "$EMS_SECRETS_DIR/db_password"
 export EMS_IMAGE=resems:latest EMS_POSTGRES_IMAGE="$pg_image" EMS_BASE_IMAGE="$base"
 export EMS_DATASTORE_PORT=$port0 EMS_ESTIMATOR_PORT=$(( port0 + 1 ))
 export EMS_TWIN_PORT=$(( port0 + 2 )) EMS_CONTROLLER_PORT=$(( port0 + 3 )) EMS_UI_PORT=$(( port0 + 4 ))
@@ -148,6 +154,7 @@ cleanup() {
   if [ "$keep" -eq 0 ]; then
     "${compose[@]}" down -v >"$logs/down.log" 2>&1 || true
     $engine rm -f "${project}_orchestrator_smoke" >/dev/null 2>&1 || true
+    rm -rf "$EMS_SECRETS_DIR"
   fi
 }
 "${compose[@]}" down -v >"$logs/down-before.log" 2>&1 || true

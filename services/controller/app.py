@@ -64,11 +64,13 @@ class ControllerPorts:
 
     @classmethod
     def from_settings(cls, settings: ControllerSettings) -> ControllerPorts:
-        token, timeout = settings.api_token, settings.http_timeout_s
+        token, timeout, tls = settings.api_token, settings.http_timeout_s, settings.client_tls()
         gateway = TwinClient(settings.gateway_url or settings.twin_url, token=token,
-                             timeout_s=timeout)
-        estimator = EstimatorClient(settings.estimator_url, token=token, timeout_s=timeout)
-        datastore = DatastoreClient(settings.datastore_url, token=token, timeout_s=timeout)
+                             timeout_s=timeout, tls=tls)
+        estimator = EstimatorClient(settings.estimator_url, token=token, timeout_s=timeout,
+                                    tls=tls)
+        datastore = DatastoreClient(settings.datastore_url, token=token, timeout_s=timeout,
+                                    tls=tls)
         # the residual oracle is the twin's alone: a controller on a building gateway has none
         oracle = OracleAdapter(gateway) if settings.gateway_url is None else None
         return cls(building=load_building(settings.building_file),

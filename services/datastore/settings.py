@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
 
-from shared.settings import ServiceSettings
+from shared.settings import SECRET, ServiceSettings
 
 DB_FILE_NAME = "resems.db"
 
@@ -14,10 +16,16 @@ DB_FILE_NAME = "resems.db"
 class DatastoreSettings(ServiceSettings):
     """``EMS_DATABASE_URL`` (default ``sqlite:///<data_dir>/resems.db``), ``EMS_DB_SCHEMA``, …"""
 
-    database_url: str | None = Field(
+    database_url: Annotated[str | None, SECRET] = Field(
         default=None,
         description="SQLAlchemy URL, e.g. postgresql+psycopg://user@host:5432/db; "
-        "default: an SQLite file in data_dir",
+        "default: an SQLite file in data_dir (or from the file EMS_DATABASE_URL_FILE)",
+    )
+    database_password: Annotated[str | None, SECRET] = Field(
+        default=None,
+        description="the password of EMS_DATABASE_URL's user when the URL carries none "
+        "(EMS_DATABASE_PASSWORD_FILE: a Docker secret shared with PostgreSQL's "
+        "POSTGRES_PASSWORD_FILE)",
     )
     db_schema: str | None = Field(
         default=None,
@@ -37,7 +45,26 @@ class DatastoreSettings(ServiceSettings):
         default=5_000, ge=1, le=20_000, description="most step records one GET returns"
     )
 
+    @model_validator(mode="after")
+    def _one_password(self) -> DatastoreSettings:
+        if self.database_password is None:
+            return self
+        if not self.database_url:
+            raise ValueError("EMS_DATABASE_PASSWORD needs EMS_DATABASE_URL (a server database)")
+        try:
+            url = make_url(self.database_url)
+        except ArgumentError:
+            raise ValueError("EMS_DATABASE_URL is not an SQLAlchemy URL") from None
+        if url.password is not None:
+            raise ValueError("EMS_DATABASE_URL carries a password and EMS_DATABASE_PASSWORD "
+                             "is set too: give one of them")
+        return self
+
     def resolved_database_url(self) -> str:
+        """The SQLAlchemy URL to connect to, with ``database_password`` put in."""
+        if self.database_url and self.database_password is not None:
+            return make_url(self.database_url).set(
+                password=self.database_password).render_as_string(hide_password=False)
         if self.database_url:
             return self.database_url
         return f"sqlite:///{(self.data_dir / DB_FILE_NAME).resolve()}"

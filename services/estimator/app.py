@@ -152,7 +152,7 @@ class EstimatorPorts:
     @classmethod
     def from_settings(cls, settings: EstimatorSettings) -> EstimatorPorts:
         client = DatastoreClient(settings.datastore_url, token=settings.api_token,
-                                 timeout_s=settings.http_timeout_s)
+                                 timeout_s=settings.http_timeout_s, tls=settings.client_tls())
         return cls(building=load_building(settings.building_file), training_source=client,
                    clients=[client])
 

@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field
 
-from shared.settings import DEFAULT_PORTS, ServiceSettings
+from shared.settings import DEFAULT_PORTS, SECRET, ServiceSettings
 
 REGISTRY_DB_FILE = "estimator-registry.sqlite"
 ARTIFACT_DIR = Path("estimator") / "artifacts"
 
 
 class EstimatorSettings(ServiceSettings):
-    estimator_database_url: str | None = Field(
+    estimator_database_url: Annotated[str | None, SECRET] = Field(
         default=None,
-        description="SQLAlchemy URL of the registry metadata (EMS_ESTIMATOR_DATABASE_URL); "
-        f"default: an SQLite file {REGISTRY_DB_FILE} in data_dir",
+        description="SQLAlchemy URL of the registry metadata (EMS_ESTIMATOR_DATABASE_URL, or "
+        f"from the file EMS_ESTIMATOR_DATABASE_URL_FILE); default: an SQLite file "
+        f"{REGISTRY_DB_FILE} in data_dir",
     )
     datastore_url: str = Field(default=f"http://127.0.0.1:{DEFAULT_PORTS['datastore']}",
                                description="where training data are read (EMS_DATASTORE_URL)")

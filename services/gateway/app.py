@@ -417,7 +417,8 @@ def create_app(settings: GatewaySettings | None = None, *,
         remote = None
         if settings.gateway_audit_to_datastore:
             remote = DatastoreAudit(settings.datastore_url, settings.api_token,
-                                    settings.gateway_audit_id or building.name)
+                                    settings.gateway_audit_id or building.name,
+                                    tls=settings.client_tls())
             remote.start()
             sinks.append(remote)
         runtime = FieldRuntime(mapping, wired.drivers, audit=FanoutAudit(sinks), seed=settings.gateway_seed,

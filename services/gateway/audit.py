@@ -18,6 +18,7 @@ from services.gateway.runtime import AuditEntry
 from shared.clients.datastore import DatastoreClient
 from shared.errors import EmsError
 from shared.schemas.audit import MAX_AUDIT_BATCH, AuditRecord
+from shared.tls import ClientTls
 
 log = logging.getLogger("resems.gateway.audit")
 
@@ -37,10 +38,10 @@ class DatastoreAudit:
     def __init__(self, datastore_url: str | None, token: str | None, gateway: str, *,
                  client_factory: Callable[[], DatastoreClient] | None = None,
                  max_queue: int = 100_000, flush_s: float = 0.5,
-                 max_backoff_s: float = 30.0) -> None:
+                 max_backoff_s: float = 30.0, tls: ClientTls | None = None) -> None:
         self.gateway = gateway
         self._factory = client_factory or (lambda: DatastoreClient(datastore_url, token=token,
-                                                                   timeout_s=10.0))
+                                                                   timeout_s=10.0, tls=tls))
         self._queue: deque[AuditRecord] = deque()
         self._max_queue = max_queue
         self._flush_s = flush_s

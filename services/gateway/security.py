@@ -3,35 +3,28 @@
 * A gateway that writes into a building refuses to start without an API token (or with one
   shorter than ``gateway_min_token_chars``); with a token every request but ``/health`` and
   ``/ready`` needs it — reads too (:class:`ReadAuthMiddleware`).
-* A bind to anything but loopback needs TLS: certificate and key files that exist.
+* A bind to anything but loopback needs TLS (``shared.tls.check_bind``, the rule of every
+  service): ``EMS_TLS_CERT_FILE`` and ``EMS_TLS_KEY_FILE``, or their older gateway names
+  ``EMS_GATEWAY_TLS_CERT_FILE`` / ``EMS_GATEWAY_TLS_KEY_FILE`` (which win when both are set),
+  files that exist and load.
 """
 
 from __future__ import annotations
 
-import ipaddress
 import secrets
-import ssl
-from pathlib import Path
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.gateway.settings import GatewaySettings
 from shared.errors import ErrorCode
+from shared.tls import ServerTls, TlsConfigError, check_bind
+from shared.tls import is_loopback as is_loopback
 
 OPEN_PATHS = frozenset({"/health", "/ready"})
 
 
 class GatewaySecurityError(RuntimeError):
     """The gateway refuses to start: the message says why and what to set."""
-
-
-def is_loopback(host: str) -> bool:
-    if host in ("localhost", "localhost.localdomain"):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 def check_startup(settings: GatewaySettings, host: str | None = None) -> None:
@@ -48,30 +41,29 @@ def check_startup(settings: GatewaySettings, host: str | None = None) -> None:
                 f"EMS_API_TOKEN has {len(settings.api_token)} characters; a gateway that writes "
                 f"into a building needs at least {settings.gateway_min_token_chars} "
                 f"(e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')")
-    tls = tls_files(settings)
-    if not is_loopback(host) and tls is None:
-        raise GatewaySecurityError(
-            f"the gateway refuses to bind {host} (not loopback) without TLS: set "
-            f"EMS_GATEWAY_TLS_CERT_FILE and EMS_GATEWAY_TLS_KEY_FILE (PEM), or bind 127.0.0.1")
-
-
-def tls_files(settings: GatewaySettings) -> tuple[Path, Path] | None:
-    """The TLS certificate and key, checked to load; None when neither is set."""
-    cert, key = settings.gateway_tls_cert_file, settings.gateway_tls_key_file
-    if cert is None and key is None:
-        return None
-    if cert is None or key is None:
-        raise GatewaySecurityError("TLS needs both EMS_GATEWAY_TLS_CERT_FILE and "
-                                   "EMS_GATEWAY_TLS_KEY_FILE")
-    for name, path in (("EMS_GATEWAY_TLS_CERT_FILE", cert), ("EMS_GATEWAY_TLS_KEY_FILE", key)):
-        if not path.is_file():
-            raise GatewaySecurityError(f"{name}={path}: no such file")
+    tls = server_tls(settings)
     try:
-        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(str(cert), str(key))
-    except (ssl.SSLError, OSError) as exc:
-        raise GatewaySecurityError(f"the TLS certificate {cert} and key {key} do not load: "
-                                   f"{exc}") from None
-    return cert, key
+        check_bind("the gateway", host, tls, allow_plaintext=settings.allow_plaintext)
+    except TlsConfigError as exc:
+        raise GatewaySecurityError(str(exc)) from None
+
+
+def server_tls(settings: GatewaySettings) -> ServerTls | None:
+    """The gateway's TLS, checked to load; None when no certificate is set. The gateway's own
+    names (``EMS_GATEWAY_TLS_*``, kept from before every service spoke TLS) win over
+    ``EMS_TLS_*``."""
+    gateway_names = (settings.gateway_tls_cert_file is not None
+                     or settings.gateway_tls_key_file is not None)
+    try:
+        if gateway_names:
+            return ServerTls.of(settings.gateway_tls_cert_file, settings.gateway_tls_key_file,
+                                ca=settings.tls_ca_file,
+                                require_client_cert=settings.tls_require_client_cert,
+                                cert_var="EMS_GATEWAY_TLS_CERT_FILE",
+                                key_var="EMS_GATEWAY_TLS_KEY_FILE")
+        return settings.server_tls()
+    except TlsConfigError as exc:
+        raise GatewaySecurityError(str(exc)) from None
 
 
 class ReadAuthMiddleware:

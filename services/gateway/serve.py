@@ -9,32 +9,35 @@ from __future__ import annotations
 import sys
 
 from services.gateway.mapping import MappingError
-from services.gateway.security import GatewaySecurityError, tls_files
+from services.gateway.security import GatewaySecurityError, server_tls
 from services.gateway.settings import GatewaySettings
 from shared.errors import EmsError
 
 EXIT_REFUSED = 2
 
 
-def serve_gateway(host: str, port: int | None = None, log_level: str = "info",
+def serve_gateway(host: str | None = None, port: int | None = None, log_level: str = "info",
                   access_log: bool = False, settings: GatewaySettings | None = None) -> int:
-    """Run the gateway bound to ``host:port`` until stopped; the exit status."""
+    """Run the gateway bound to ``host:port`` (default ``EMS_GATEWAY_HOST``,
+    ``EMS_GATEWAY_PORT``) until stopped; the exit status."""
     import uvicorn
 
     from services.gateway.app import create_app
 
     settings = settings or GatewaySettings()
-    update: dict[str, object] = {"gateway_host": host}
+    update: dict[str, object] = {}
+    if host is not None:
+        update["gateway_host"] = host
     if port is not None:
         update["gateway_port"] = port
     settings = settings.model_copy(update=update)
     try:
         app = create_app(settings)
-        tls = tls_files(settings)
+        tls = server_tls(settings)
     except (GatewaySecurityError, MappingError, EmsError) as exc:
         print(f"error: the gateway does not start: {exc}", file=sys.stderr)
         return EXIT_REFUSED
-    uvicorn.run(app, host=host, port=settings.gateway_port, log_level=log_level,
-                access_log=access_log, ssl_certfile=None if tls is None else str(tls[0]),
-                ssl_keyfile=None if tls is None else str(tls[1]))
+    uvicorn.run(app, host=settings.gateway_host, port=settings.gateway_port,
+                log_level=log_level, access_log=access_log,
+                **({} if tls is None else tls.uvicorn_kwargs()))
     return 0

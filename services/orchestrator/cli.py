@@ -17,7 +17,7 @@ from rich.table import Table
 from services.orchestrator.processes import SERVICE_ORDER, UI_SERVICE
 from services.orchestrator.settings import OrchestratorSettings
 from shared.errors import EmsError
-from shared.settings import DEFAULT_PORTS
+from shared.settings import DEFAULT_PORTS, ServiceSettings
 
 
 def _out() -> Console:
@@ -48,21 +48,29 @@ def _settings(data_dir: Path | None = None, **overrides: object) -> Orchestrator
 
 
 def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
-    _err().print(f"[red]error:[/red] {exc.detail}", highlight=False)
+    # soft_wrap: a one-line message stays one line whatever the terminal's width
+    _err().print(f"[red]error:[/red] {exc.detail}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
 def serve(
     service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}, {UI_SERVICE}, gateway")],
-    host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
+    host: Annotated[str | None, typer.Option(
+        help="interface to bind (default: EMS_<SERVICE>_HOST, else 127.0.0.1); beyond "
+             "loopback only with TLS (EMS_TLS_CERT_FILE, EMS_TLS_KEY_FILE)")] = None,
     port: Annotated[int | None, typer.Option(help="port (default: the service's)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
     access_log: Annotated[bool, typer.Option(help="log every request")] = False,
 ) -> None:
-    """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``)."""
+    """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``),
+    over HTTPS when ``EMS_TLS_CERT_FILE`` and ``EMS_TLS_KEY_FILE`` are set."""
+    import sys
+
     import uvicorn
 
     from services.orchestrator.processes import ServiceSpec
+    from shared.settings import ServiceHosts
+    from shared.tls import check_bind
 
     if service == "gateway":    # not part of `ems up`: it runs at a site, beside a building
         from services.gateway.serve import serve_gateway
@@ -73,8 +81,40 @@ def serve(
                           f"known: {', '.join((*SERVICE_ORDER, UI_SERVICE))}")
         raise typer.Exit(EXIT_ERROR)
     spec = ServiceSpec.default(service, port)
+    try:
+        # The service's own settings, read here once so that a bad setting (a secret given
+        # twice, a TLS file missing) is one line and exit 2, not a traceback from uvicorn.
+        settings = service_settings_class(service)()
+        host = host or ServiceHosts().host_of(service) or "127.0.0.1"
+        tls = settings.server_tls()
+        warning = check_bind(service, host, tls, allow_plaintext=settings.allow_plaintext)
+    except ValueError as exc:   # SecretFileError, TlsConfigError, pydantic's ValidationError
+        print(f"error: {service} does not start: {one_line(exc)}", file=sys.stderr)
+        raise typer.Exit(EXIT_ERROR) from None
+    if warning:
+        print(warning, file=sys.stderr)
     uvicorn.run(spec.app, factory=True, host=host, port=spec.port, log_level=log_level,
-                access_log=access_log)
+                access_log=access_log, **({} if tls is None else tls.uvicorn_kwargs()))
+
+
+def service_settings_class(service: str) -> type[ServiceSettings]:
+    """The settings class of a service of ``ems serve`` (``services.<name>.settings``)."""
+    import importlib
+
+    classes = {"datastore": "DatastoreSettings", "estimator": "EstimatorSettings",
+               "twin": "TwinSettings", "controller": "ControllerSettings", "ui": "UiSettings"}
+    module = importlib.import_module(f"services.{service}.settings")
+    return getattr(module, classes[service])  # type: ignore[no-any-return]
+
+
+def one_line(exc: ValueError) -> str:
+    """A settings error as one line: pydantic's errors as ``EMS_NAME: why; …``."""
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        return "; ".join((f"EMS_{'.'.join(map(str, e['loc'])).upper()}: " if e["loc"] else "")
+                         + e["msg"] for e in exc.errors())
+    return " ".join(str(exc).split())
 
 
 def up(
@@ -101,7 +141,7 @@ def up(
     for name, proc in handles.services.items():
         table.add_row(name, proc.url, str(proc.pid), str(proc.log_file))
     _out().print(table)
-    _out().print(f"store: {handles.database_url}")
+    _out().print(f"store: {_without_password(handles.database_url)}")
     if handles.supervisor is not None:
         _out().print(f"supervisor: pid {handles.supervisor.pid}, log "
                      f"{handles.supervisor.log_file} (restarts a service that dies)")
@@ -111,6 +151,17 @@ def up(
                      "API token: `api_token` in the state file)")
     _out().print("`ems status` checks them, `ems restart SERVICE` restarts one, "
                  "`ems down` stops them.")
+
+
+def _without_password(url: str) -> str:
+    """A database URL fit for a terminal or a log: its password masked."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        return "(not an SQLAlchemy URL)"
 
 
 def status(data_dir: DataDir = None) -> None:
@@ -261,7 +312,8 @@ def report(
             url = settings.datastore_url
     building = load_building(settings.building_file)
     out_dir = out or settings.data_dir / "reports" / "-".join(runs)[:120]
-    client = DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s)
+    client = DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s,
+                             tls=settings.client_tls())
     try:
         with _out().status("reading runs …") as st:
             table, frames = read_study_inputs(
@@ -338,6 +390,24 @@ def restore(
     _out().print(f"into {settings.data_dir.resolve()}; `ems up` serves it")
 
 
+def certs_init(
+    directory: Annotated[Path, typer.Option("--dir", help="where the files go")] = Path("certs"),
+    hosts: Annotated[list[str] | None, typer.Option(
+        "--hosts", help="more names or addresses for every server certificate (repeatable, "
+                        "or comma-separated), e.g. the site's host name")] = None,
+    force: Annotated[bool, typer.Option(help="replace an existing CA in --dir")] = False,
+) -> None:
+    """Make a local CA, one server certificate per service and a client certificate."""
+    from services.orchestrator.certs import init_certs, next_steps
+
+    names = [h for arg in hosts or [] for h in arg.split(",") if h.strip()]
+    try:
+        files = init_certs(directory, hosts=names, force=force)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    typer.echo(next_steps(files))
+
+
 def register(app: typer.Typer) -> None:
     """Add the orchestrator's commands to the ``ems`` app."""
     app.command(help="Run one service in the foreground: "
@@ -352,6 +422,10 @@ def register(app: typer.Typer) -> None:
     app.command()(report)
     app.command()(backup)
     app.command()(restore)
+    certs = typer.Typer(help="TLS certificates for the services (a local CA).",
+                        no_args_is_help=True)
+    certs.command("init")(certs_init)
+    app.add_typer(certs, name="certs")
     from services.orchestrator.run_cli import register as register_runs
 
     register_runs(app)

@@ -34,7 +34,8 @@ def datastore_of(settings: OrchestratorSettings) -> Iterator[DatastoreClient]:
             handles = start_services(settings, specs=[spec], write_state=False)
             stack.callback(stop_services, handles)
         client = DatastoreClient(handles.url("datastore"), token=handles.api_token,
-                                 timeout_s=settings.http_timeout_s)
+                                 timeout_s=settings.http_timeout_s,
+                                 tls=handles.client_tls or settings.client_tls())
         stack.callback(client.close)
         yield client
 

@@ -71,7 +71,8 @@ def _datastore(settings: OrchestratorSettings, url: str | None) -> Iterator[Data
         with datastore_of(settings) as client:
             yield client
         return
-    client = DatastoreClient(url, token=settings.api_token, timeout_s=settings.http_timeout_s)
+    client = DatastoreClient(url, token=settings.api_token, timeout_s=settings.http_timeout_s,
+                             tls=settings.client_tls())
     try:
         yield client
     finally:

@@ -8,6 +8,15 @@ backoff), and records pids, ports, URLs, log files, restart counts and last exit
 state file ``<data_dir>/ems-up.json`` (mode 0600: it holds the token), so another shell can
 ask for the status, restart one service or stop them all. Settings reach a service only
 through the ``EMS_*`` variables of ``shared.settings``; the token is generated per start.
+Secrets do not go into a service's environment (readable in ``/proc/PID/environ``): the
+token and the database URL are written to files of mode 0600 under ``<data_dir>/secrets/``
+and the services read them from there (``EMS_API_TOKEN_FILE``, ``EMS_DATABASE_URL_FILE``).
+
+TLS (``EMS_TLS_CERT_FILE`` + ``EMS_TLS_KEY_FILE``): every service serves HTTPS with that
+certificate, the URLs handed out are ``https://``, and every client (the services', the
+supervisor's probes, ``ems status``) verifies with ``EMS_TLS_CA_FILE``. A service bound
+beyond loopback (``EMS_HOST``, ``EMS_<SERVICE>_HOST``) without TLS is refused before anything
+starts (``shared.tls.check_bind``).
 
 No process outlives its stack: a multi-worker uvicorn's workers die with their master
 (``supervised_app``), the supervisor kills a dead master's whole group before it restarts
@@ -46,7 +55,8 @@ import psutil
 from services.orchestrator.settings import OrchestratorSettings
 from shared.clients.base import ServiceClient
 from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
-from shared.settings import DEFAULT_PORTS, ClientUrls
+from shared.settings import DEFAULT_PORTS, FILE_SUFFIX, ClientUrls, ServiceHosts
+from shared.tls import ClientTls, ServerTls, TlsConfigError, check_bind
 
 SERVICE_ORDER = ("datastore", "estimator", "twin", "controller")
 """The services ``ems up`` starts, in dependency order (each one's dependencies come first)."""
@@ -71,6 +81,9 @@ ENV_API_TOKEN = "EMS_API_TOKEN"
 ENV_DATA_DIR = "EMS_DATA_DIR"
 ENV_BUILDING_FILE = "EMS_BUILDING_FILE"
 ENV_DATABASE_URL = "EMS_DATABASE_URL"
+ENV_API_TOKEN_FILE = ENV_API_TOKEN + FILE_SUFFIX
+ENV_DATABASE_URL_FILE = ENV_DATABASE_URL + FILE_SUFFIX
+SECRETS_DIR_NAME = "secrets"
 ENV_PREFIX = "EMS_"
 ENV_STACK_ID = "EMS_STACK_ID"  # the marker of a stack's processes (supervised_app)
 
@@ -185,6 +198,8 @@ class ServiceHandles:
     supervisor: SupervisorInfo | None = None
     phase: str = "running"
     error: dict[str, Any] | None = field(default=None, repr=False)
+    client_tls: ClientTls | None = None
+    """What the stack's HTTPS services are verified with (None: plain HTTP)."""
 
     def url(self, name: str) -> str:
         try:
@@ -200,8 +215,11 @@ class ServiceHandles:
 
     def environment(self) -> dict[str, str]:
         """The ``EMS_*`` variables a client of this stack (``ems study``) needs."""
-        return client_environment(api_token=self.api_token, data_dir=self.data_dir,
-                                  urls={n: p.url for n, p in self.services.items()})
+        env = client_environment(api_token=self.api_token, data_dir=self.data_dir,
+                                 urls={n: p.url for n, p in self.services.items()})
+        if self.client_tls is not None:
+            env.update(self.client_tls.environment())
+        return env
 
     @classmethod
     def from_json(cls, body: Mapping[str, Any], state_file: Path | None) -> ServiceHandles:
@@ -214,7 +232,7 @@ class ServiceHandles:
             api_token=body["api_token"], data_dir=Path(body["data_dir"]),
             database_url=body["database_url"], host=body["host"], state_file=state_file,
             started_utc=body["started_utc"], phase=str(body.get("phase", "running")),
-            error=body.get("error"),
+            error=body.get("error"), client_tls=client_tls_from_json(body.get("tls_client")),
             supervisor=None if not sup else SupervisorInfo(
                 pid=int(sup["pid"]), create_time=float(sup["create_time"]),
                 socket=str(sup["socket"]), log_file=Path(sup["log_file"])),
@@ -248,6 +266,17 @@ class AlreadyRunning(Conflict):
 # --- configuration → environment --------------------------------------------------------
 
 
+def client_tls_from_json(body: Mapping[str, str] | None) -> ClientTls | None:
+    """The ``tls_client`` of a plan or state file (None: the stack serves plain HTTP)."""
+    if body is None:
+        return None
+    return ClientTls(**{k: None if v is None else Path(v) for k, v in body.items()})
+
+
+def _client_tls_json(tls: ClientTls) -> dict[str, str | None]:
+    return {k: None if v is None else str(v) for k, v in vars(tls).items()}
+
+
 def default_database_url(data_dir: Path) -> str:
     return f"sqlite:///{(data_dir / SQLITE_FILE_NAME).resolve()}"
 
@@ -264,44 +293,98 @@ def client_environment(
 def service_environment(
     name: str,
     *,
-    api_token: str,
+    api_token_file: Path | str,
     data_dir: Path | str,
     urls: Mapping[str, str],
-    database_url: str,
+    database_url_file: Path | str | None,
     building_file: Path | str | None = None,
+    tls: Mapping[str, str] | None = None,
 ) -> dict[str, str]:
     """The ``EMS_*`` variables service ``name`` is started with (``ems up`` and compose agree).
 
-    Every service gets the token, the data directory and the URLs of all services; only the
-    datastore gets the database URL (nobody else needs its credentials).
+    Every service gets the token's file, the data directory, the URLs of all services and the
+    ``EMS_TLS_*`` settings; only the datastore gets the database URL's file (nobody else needs
+    its credentials). Secrets travel as files, never as values in the environment.
     """
-    env = client_environment(api_token=api_token, data_dir=data_dir, urls=urls)
-    if name == "datastore":
-        env[ENV_DATABASE_URL] = database_url
+    env = {ENV_API_TOKEN_FILE: str(api_token_file), ENV_DATA_DIR: str(data_dir)}
+    env.update({url_env_name(n): u for n, u in urls.items()})
+    if name == "datastore" and database_url_file is not None:
+        env[ENV_DATABASE_URL_FILE] = str(database_url_file)
     if building_file is not None:
         env[ENV_BUILDING_FILE] = str(building_file)
+    env.update(tls or {})
     return env
+
+
+_STACK_SECRETS = (ENV_API_TOKEN, ENV_API_TOKEN_FILE, ENV_DATABASE_URL, ENV_DATABASE_URL_FILE)
+"""Secrets the stack hands its services itself (as files): never inherited from the shell."""
 
 
 def _child_environment(settings_env: Mapping[str, str], extra: Mapping[str, str]) -> dict[str, str]:
     # A child inherits the shell's environment (PATH, the virtualenv, and any EMS_* setting a
     # user exported to configure a service, e.g. a solver choice); the stack's own settings
-    # (token, URLs, data dir, database) always win over stale values of the same names.
-    return {**os.environ, "PYTHONUNBUFFERED": "1", **extra, **settings_env}
+    # (token, URLs, data dir, database) always win over stale values of the same names, and a
+    # token or database URL of the shell is not passed on beside the stack's files (both
+    # given is an error; the value would show in /proc/PID/environ).
+    inherited = {k: v for k, v in os.environ.items() if k.upper() not in _STACK_SECRETS}
+    return {**inherited, "PYTHONUNBUFFERED": "1", **extra, **settings_env}
+
+
+def write_secret(path: Path, value: str) -> Path:
+    """Write ``value`` to ``path`` readable by this user only (0600, its folder 0700)."""
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(value)
+    os.replace(tmp, path)
+    return path
+
+
+def secret_files(state_file: Path) -> dict[str, Path]:
+    """The token's and the database URL's files of the stack of ``state_file``."""
+    base = state_file.parent / SECRETS_DIR_NAME / state_file.stem.lstrip(".")
+    return {"api_token": base.with_suffix(".api_token"),
+            "database_url": base.with_suffix(".database_url")}
 
 
 def uvicorn_command(
     spec: ServiceSpec, host: str, *, log_level: str = "info", access_log: bool = False,
-    workers: int = 1,
+    workers: int = 1, tls_args: Sequence[str] = (),
 ) -> list[str]:
-    """The command line that serves one app factory with uvicorn (what ``ems serve`` runs)."""
+    """The command line that serves one app factory with uvicorn (what ``ems serve`` runs);
+    ``tls_args``: :meth:`shared.tls.ServerTls.uvicorn_args` for HTTPS."""
     cmd = [sys.executable, "-m", "uvicorn", spec.app, "--factory", "--host", host,
-           "--port", str(spec.port), "--log-level", log_level]
+           "--port", str(spec.port), "--log-level", log_level, *tls_args]
     if workers > 1:
         cmd += ["--workers", str(workers)]
     if not access_log:
         cmd.append("--no-access-log")
     return cmd
+
+
+def stack_tls(settings: OrchestratorSettings) -> tuple[ServerTls | None, ClientTls]:
+    """The stack's TLS as server and client, checked (:class:`InvalidInput` names the
+    variable)."""
+    try:
+        return settings.server_tls(), settings.client_tls()
+    except TlsConfigError as exc:
+        raise InvalidInput(str(exc)) from None
+
+
+def service_hosts(settings: OrchestratorSettings, specs: Sequence[ServiceSpec],
+                  server_tls: ServerTls | None) -> dict[str, str]:
+    """Each service's interface (``EMS_<SERVICE>_HOST``, else ``EMS_HOST``), checked: a bind
+    beyond loopback without TLS is :class:`InvalidInput` (one line) unless
+    ``EMS_ALLOW_PLAINTEXT=true``."""
+    configured = ServiceHosts()
+    hosts = {s.name: configured.host_of(s.name) or settings.host for s in specs}
+    for name, host in hosts.items():
+        try:
+            check_bind(name, host, server_tls, allow_plaintext=settings.allow_plaintext)
+        except TlsConfigError as exc:
+            raise InvalidInput(str(exc)) from None
+    return hosts
 
 
 # --- start ------------------------------------------------------------------------------
@@ -426,11 +509,13 @@ def start_services(
     state_path = state_file_path(data_dir) if write_state else \
         data_dir / f".ems-private-{secrets.token_hex(8)}.json"
     exit_with_parent = exit_with_parent or not write_state
+    server_tls, client_tls = stack_tls(settings)
+    hosts = service_hosts(settings, specs, server_tls)
     with _start_lock(data_dir):
         if write_state:
             _check_existing(data_dir, settings)
-        taken = [f"{s.name} ({settings.host}:{s.port})" for s in specs
-                 if not _port_free(settings.host, s.port)]
+        taken = [f"{s.name} ({hosts[s.name]}:{s.port})" for s in specs
+                 if not _port_free(hosts[s.name], s.port)]
         if taken:
             orphans = stack_orphans(data_dir)
             hint = (f"; {len(orphans)} leftover process(es) of this data directory "
@@ -440,10 +525,18 @@ def start_services(
         state_path.unlink(missing_ok=True)
         token = settings.api_token or secrets.token_urlsafe(TOKEN_BYTES)
         database_url = settings.database_url or default_database_url(data_dir)
-        urls = {s.name: f"http://{_url_host(settings.host)}:{s.port}" for s in specs}
+        files = secret_files(state_path)
+        write_secret(files["api_token"], token)
+        write_secret(files["database_url"], database_url)
+        scheme = "http" if server_tls is None else "https"
+        urls = {s.name: f"{scheme}://{_url_host(hosts[s.name])}:{s.port}" for s in specs}
+        tls_env = {**({} if server_tls is None else server_tls.environment()),
+                   **client_tls.environment()}
         plan = {
             "data_dir": str(data_dir), "state_file": str(state_path), "api_token": token,
             "host": settings.host,
+            "tls_server_args": [] if server_tls is None else server_tls.uvicorn_args(),
+            "tls_client": None if server_tls is None else _client_tls_json(client_tls),
             "database_url": database_url, "started_utc": datetime.now(UTC).isoformat(),
             "exit_with_parent": os.getpid() if exit_with_parent else None,
             "settings": {
@@ -458,13 +551,15 @@ def start_services(
             },
             "services": [
                 {"name": s.name, "app": s.app, "port": s.port, "url": urls[s.name],
+                 "host": hosts[s.name],
                  # Only the controller is stateless enough for several processes (the twin
                  # holds its simulations in memory) and busy enough to need them.
                  "workers": settings.controller_workers if s.name == "controller" else 1,
                  "log_file": str(log_dir / f"{s.name}.log"),
                  "env": _child_environment(service_environment(
-                     s.name, api_token=token, data_dir=data_dir, urls=urls,
-                     database_url=database_url, building_file=settings.building_file,
+                     s.name, api_token_file=files["api_token"], data_dir=data_dir, urls=urls,
+                     database_url_file=files["database_url"],
+                     building_file=settings.building_file, tls=tls_env,
                  ), extra_env or {})}
                 for s in specs
             ],
@@ -490,6 +585,7 @@ def start_services(
                 popen.wait(timeout=settings.stop_timeout_s + SUPERVISOR_REQUEST_MARGIN_S)
             _sweep(state_path, settings.stop_timeout_s)
             state_path.unlink(missing_ok=True)
+            _remove_secrets(state_path)
             raise
 
 
@@ -519,9 +615,15 @@ def _wait_started(popen: subprocess.Popen[bytes], state_path: Path,
         time.sleep(READY_POLL_S)
 
 
-def ready_at(url: str, timeout_s: float) -> tuple[bool, str]:
-    """(ready?, why not) from ``GET {url}/ready``."""
-    with ServiceClient(url, timeout_s=timeout_s) as client:
+def _remove_secrets(state_file: Path) -> None:
+    for path in secret_files(state_file).values():
+        path.unlink(missing_ok=True)
+
+
+def ready_at(url: str, timeout_s: float, tls: ClientTls | None = None) -> tuple[bool, str]:
+    """(ready?, why not) from ``GET {url}/ready`` (``tls``: what an https URL is verified
+    with)."""
+    with ServiceClient(url, timeout_s=timeout_s, tls=tls) as client:
         try:
             client.request("GET", "/ready")
             return True, ""
@@ -554,7 +656,8 @@ def wait_ready(handles: ServiceHandles, *, timeout_s: float, names: Sequence[str
     why: dict[str, str] = {}
     while pending:
         for name, proc in list(pending.items()):
-            ok, why[name] = ready_at(proc.url, timeout_s=min(2.0, timeout_s))
+            ok, why[name] = ready_at(proc.url, timeout_s=min(2.0, timeout_s),
+                                     tls=handles.client_tls)
             if ok:
                 del pending[name]
         if not pending:
@@ -636,6 +739,7 @@ def stop_services(
             outcome[n] = stop_processes(lambda g=pgid: group_members(g, stack_id), timeout_s)
     if handles.state_file is not None:
         handles.state_file.unlink(missing_ok=True)
+    _remove_secrets(state_file)
     orphans = _sweep(state_file, timeout_s)
     if orphans:
         outcome["orphans"] = " ".join(map(str, orphans))
@@ -700,14 +804,14 @@ def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[S
         alive = proc.alive()
         healthy, ready, version, detail = False, False, None, ""
         if alive:
-            with ServiceClient(proc.url, timeout_s=timeout_s) as client:
+            with ServiceClient(proc.url, timeout_s=timeout_s, tls=handles.client_tls) as client:
                 try:
                     version = str(client.health().get("version"))
                     healthy = True
                 except EmsError as exc:
                     detail = str(exc.detail)
             if healthy:
-                ready, detail = ready_at(proc.url, timeout_s)
+                ready, detail = ready_at(proc.url, timeout_s, handles.client_tls)
         else:
             detail = {"held": "process not running (held down: `ems restart` starts it)",
                       "backoff": "process not running (restart pending)"}.get(
@@ -731,15 +835,24 @@ class Stack:
     handles: ServiceHandles | None
     started: bool
 
+    def settings_update(self) -> dict[str, Any]:
+        """What a client's settings take from the stack: token, URLs, the CA of its TLS."""
+        update: dict[str, Any] = {"api_token": self.api_token, **self.urls.model_dump()}
+        tls = self.handles.client_tls if self.handles is not None else None
+        if tls is not None:
+            update.update(tls_ca_file=tls.ca_file, tls_client_cert_file=tls.cert_file,
+                          tls_client_key_file=tls.key_file)
+        return update
+
     def close(self) -> None:
         """Stop the services if this process started them (else leave them running)."""
         if self.started and self.handles is not None:
             stop_services(self.handles)
 
 
-def _all_ready(urls: Mapping[str, str], timeout_s: float) -> bool:
+def _all_ready(urls: Mapping[str, str], timeout_s: float, tls: ClientTls | None = None) -> bool:
     for url in urls.values():
-        with ServiceClient(url, timeout_s=timeout_s) as client:
+        with ServiceClient(url, timeout_s=timeout_s, tls=tls) as client:
             if not client.is_ready():
                 return False
     return True
@@ -768,11 +881,11 @@ def connect_or_start(
         wait_ready(handles, timeout_s=settings.ready_timeout_s)
         return Stack(handles.client_urls(), handles.api_token, handles, started=False)
     if handles is not None and all(p.alive() for p in handles.services.values()) and _all_ready(
-        {n: p.url for n, p in handles.services.items()}, probe_timeout_s
+        {n: p.url for n, p in handles.services.items()}, probe_timeout_s, handles.client_tls
     ):
         return Stack(handles.client_urls(), handles.api_token, handles, started=False)
     configured = {n: getattr(settings, f"{n}_url") for n in SERVICE_ORDER}
-    if _all_ready(configured, probe_timeout_s):
+    if _all_ready(configured, probe_timeout_s, settings.client_tls()):
         return Stack(ClientUrls(**{f"{n}_url": u for n, u in configured.items()}),
                      settings.api_token, None, started=False)
     if not start:

@@ -104,8 +104,7 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
     if stack.started:
         console.print("started the services for this command (`ems up` keeps them running)")
     try:
-        yield settings.model_copy(update={"api_token": stack.api_token,
-                                          **stack.urls.model_dump()})
+        yield settings.model_copy(update=stack.settings_update())
     finally:
         stack.close()
 

@@ -6,9 +6,11 @@ The same ``EMS_`` variable names as every service: ``EMS_API_TOKEN``, ``EMS_DATA
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from pydantic import Field, model_validator
 
-from shared.settings import DEFAULT_PORTS, ClientUrls, ServiceSettings
+from shared.settings import DEFAULT_PORTS, SECRET, ClientUrls, ServiceSettings
 
 
 class OrchestratorSettings(ServiceSettings, ClientUrls):
@@ -19,10 +21,10 @@ class OrchestratorSettings(ServiceSettings, ClientUrls):
     default ports (plus ``port_offset``), and hands each one the URLs of the others.
     """
 
-    database_url: str | None = Field(
+    database_url: Annotated[str | None, SECRET] = Field(
         default=None,
-        description="the datastore's SQLAlchemy URL for `ems up`; default: an SQLite file "
-        "in data_dir",
+        description="the datastore's SQLAlchemy URL for `ems up` (or from the file "
+        "EMS_DATABASE_URL_FILE); default: an SQLite file in data_dir",
     )
     host: str = Field(default="127.0.0.1", description="interface `ems up` binds the services to")
     port_offset: int = Field(

@@ -158,6 +158,7 @@ class Child:
     workers: int
     env: dict[str, str]
     log_file: Path
+    host: str = "127.0.0.1"        # EMS_<SERVICE>_HOST, else the stack's host
     popen: subprocess.Popen[bytes] | None = None
     pid: int = 0
     create_time: float = 0.0
@@ -192,6 +193,10 @@ class Supervisor:
         self.stack_id = str(self.state_file)
         self.token: str = plan["api_token"]
         self.host: str = plan["host"]
+        # TLS: the servers' uvicorn options, and what the probes verify them with
+        self.tls_args: list[str] = list(plan.get("tls_server_args") or [])
+        self.tls_client: dict[str, str] | None = plan.get("tls_client")
+        self.client_tls = proc.client_tls_from_json(self.tls_client)
         s = plan["settings"]
         self.ready_timeout_s = float(s["ready_timeout_s"])
         self.stop_timeout_s = float(s["stop_timeout_s"])
@@ -204,7 +209,8 @@ class Supervisor:
         self.children: dict[str, Child] = {
             c["name"]: Child(name=c["name"], app=c["app"], port=int(c["port"]), url=c["url"],
                              workers=int(c["workers"]), env=dict(c["env"]),
-                             log_file=Path(c["log_file"]), backoff_s=self.backoff_s)
+                             log_file=Path(c["log_file"]), backoff_s=self.backoff_s,
+                             host=c.get("host", self.host))
             for c in plan["services"]
         }
         self.phase = "starting"
@@ -225,6 +231,7 @@ class Supervisor:
             "version": proc.STATE_VERSION, "started_utc": self.started_utc, "host": self.host,
             "data_dir": self.stack_dir, "database_url": self.plan["database_url"],
             "api_token": self.token, "phase": self.phase, "error": self.error,
+            "tls_client": self.tls_client,
             "supervisor": {"pid": me.pid, "create_time": me.create_time(),
                            "socket": "@" + self.socket_address[1:],
                            "log_file": str(self.data_dir / proc.LOG_DIR_NAME /
@@ -245,8 +252,9 @@ class Supervisor:
 
     def _spawn(self, c: Child) -> None:
         spec = proc.ServiceSpec(c.name, FACTORY, c.port)
-        cmd = proc.uvicorn_command(spec, self.host, log_level=self.log_level,
-                                   access_log=self.access_log, workers=c.workers)
+        cmd = proc.uvicorn_command(spec, c.host, log_level=self.log_level,
+                                   access_log=self.access_log, workers=c.workers,
+                                   tls_args=self.tls_args)
         if self.plan.get("exit_with_parent"):
             # a one-command stack: the service dies with this supervisor (supervised_app.main)
             assert cmd[1:3] == ["-m", "uvicorn"]
@@ -301,14 +309,14 @@ class Supervisor:
 
     def _wait_port(self, c: Child, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
-        while not proc._port_free(self.host, c.port):
+        while not proc._port_free(c.host, c.port):
             if time.monotonic() > deadline:
                 return False
             time.sleep(PORT_WAIT_S)
         return True
 
     def _probe(self, c: Child) -> tuple[bool, str]:
-        return proc.ready_at(c.url, READY_PROBE_S)
+        return proc.ready_at(c.url, READY_PROBE_S, tls=self.client_tls)
 
     # ---------------------------------------------------------------- start
 
@@ -334,7 +342,8 @@ class Supervisor:
                                   f"{c.log_file}:\n{proc.tail(c.log_file)}",
                         "service": name, "log_file": str(c.log_file)}
                     return False
-                ok, why[name] = proc.ready_at(c.url, min(2.0, self.ready_timeout_s))
+                ok, why[name] = proc.ready_at(c.url, min(2.0, self.ready_timeout_s),
+                                              tls=self.client_tls)
                 if ok:
                     c.state, c.up_since = "running", time.monotonic()
                     del pending[name]
@@ -400,7 +409,7 @@ class Supervisor:
                 c.backoff_s = self.backoff_s  # it ran long enough: the next crash is a new one
             return False
         if c.state == "backoff" and now >= c.next_start:
-            if not proc._port_free(self.host, c.port):
+            if not proc._port_free(c.host, c.port):
                 self._clear_group(c)
                 if not c.port_wait_logged:
                     log.warning("%s: port %d still in use; waiting", c.name, c.port)
@@ -440,7 +449,8 @@ class Supervisor:
                     raise proc.ServiceStartError(
                         f"{name} exited during restart (exit code {code}); see {c.log_file}:\n"
                         f"{proc.tail(c.log_file)}", service=name, log_file=str(c.log_file))
-                ok, why = proc.ready_at(c.url, min(2.0, self.ready_timeout_s))
+                ok, why = proc.ready_at(c.url, min(2.0, self.ready_timeout_s),
+                                        tls=self.client_tls)
                 if ok:
                     c.state, c.up_since = "running", time.monotonic()
                     break

@@ -17,6 +17,7 @@ from pydantic import BaseModel
 
 from shared.clients.transport import POOL_CONNECTIONS, PooledSession
 from shared.errors import EmsError, ErrorCode, Unavailable, error_from_code
+from shared.tls import ClientTls
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -70,12 +71,16 @@ class ServiceClient:
         timeout_s: float = 30.0,
         http: HttpSession | None = None,
         connections: int = POOL_CONNECTIONS,
+        tls: ClientTls | None = None,
     ) -> None:
-        """``connections``: kept-alive connections of a client built from ``base_url``."""
+        """``connections``: kept-alive connections of a client built from ``base_url``;
+        ``tls``: the CA an ``https://`` ``base_url`` is verified with and the client
+        certificate to show (``ServiceSettings.client_tls()``; None: the system's CAs)."""
         if http is None:
             if base_url is None:
                 raise ValueError("give a base_url or an httpx.Client")
-            http = PooledSession(base_url, timeout_s=timeout_s, pool_connections=connections)
+            http = PooledSession(base_url, timeout_s=timeout_s, pool_connections=connections,
+                                 tls=tls)
         self._http: HttpSession = http
         self._token = token
 

@@ -10,11 +10,16 @@ costs CPU as much as the server side: httpx took about 0.85 ms of CPU per reques
 exception types, so the client's error handling (a broken kept-alive connection retried once,
 a timeout or a refused connection → ``Unavailable``) is the same for both. Tests still hand a
 client an ``httpx.Client`` (``fastapi.testclient.TestClient``).
+
+An ``https://`` URL is verified (certificate chain and host name) against the CA of the
+:class:`~shared.tls.ClientTls` given (``EMS_TLS_CA_FILE``), else the system's trust store; a
+failed verification is an ``httpx.ConnectError`` that says which CA it was checked with.
 """
 
 from __future__ import annotations
 
 import json
+import ssl
 from collections.abc import Mapping
 from typing import Any
 from urllib.parse import urlencode, urlsplit
@@ -27,7 +32,10 @@ from urllib3.exceptions import (
     NewConnectionError,
     ProtocolError,
     ReadTimeoutError,
+    SSLError,
 )
+
+from shared.tls import ClientTls
 
 POOL_CONNECTIONS = 8
 """Kept-alive connections per client (threads sharing one client beyond this open more)."""
@@ -56,18 +64,22 @@ class PooledSession:
     """``request``/``get``/``close`` of ``httpx.Client`` over one urllib3 connection pool."""
 
     def __init__(self, base_url: str, *, timeout_s: float,
-                 pool_connections: int = POOL_CONNECTIONS) -> None:
+                 pool_connections: int = POOL_CONNECTIONS, tls: ClientTls | None = None) -> None:
+        """``tls``: what an ``https://`` URL is verified with (None: the system's CAs)."""
         parts = urlsplit(base_url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise ValueError(f"not an http(s) URL: {base_url!r}")
         self.base_url = base_url.rstrip("/")
         self._prefix = parts.path.rstrip("/")
-        pool_cls = (urllib3.HTTPSConnectionPool if parts.scheme == "https"
-                    else urllib3.HTTPConnectionPool)
+        self._tls = tls or ClientTls()
+        pool_cls: type[urllib3.HTTPConnectionPool] = urllib3.HTTPConnectionPool
+        kw: dict[str, Any] = {}
+        if parts.scheme == "https":
+            pool_cls, kw = urllib3.HTTPSConnectionPool, self._tls.urllib3_kwargs()
         self._pool = pool_cls(
             parts.hostname, parts.port or (443 if parts.scheme == "https" else 80),
             maxsize=pool_connections, block=False, retries=False,
-            timeout=urllib3.Timeout(connect=timeout_s, read=timeout_s))
+            timeout=urllib3.Timeout(connect=timeout_s, read=timeout_s), **kw)
 
     def request(self, method: str, path: str, *, headers: Mapping[str, str] | None = None,
                 params: Mapping[str, Any] | None = None, content: str | bytes | None = None,
@@ -84,6 +96,12 @@ class PooledSession:
                                       redirect=False, preload_content=True, **kwargs)
         except (ConnectTimeoutError, ReadTimeoutError) as exc:
             raise httpx.TimeoutException(str(exc), request=self._failed(method, url)) from exc
+        except SSLError as exc:
+            trusted = (f"the CA in {self._tls.ca_file}" if self._tls.ca_file is not None
+                       else "the system's CAs (EMS_TLS_CA_FILE unset)")
+            raise httpx.ConnectError(f"TLS with {self.base_url} failed, verified against "
+                                     f"{trusted}: {_ssl_reason(exc)}",
+                                     request=self._failed(method, url)) from exc
         except NewConnectionError as exc:
             raise httpx.ConnectError(str(exc), request=self._failed(method, url)) from exc
         except ProtocolError as exc:
@@ -102,6 +120,16 @@ class PooledSession:
 
     def close(self) -> None:
         self._pool.close()
+
+
+def _ssl_reason(exc: SSLError) -> str:
+    """The innermost reason of a TLS failure (``certificate verify failed: …``)."""
+    reason: BaseException = exc
+    while reason.args and isinstance(reason.args[0], BaseException):
+        reason = reason.args[0]
+    if isinstance(reason, ssl.SSLCertVerificationError):
+        return f"certificate verify failed: {reason.verify_message}"
+    return str(reason)
 
 
 def _param(value: Any) -> Any:

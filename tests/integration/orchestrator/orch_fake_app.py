@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from fastapi import FastAPI
 
 from shared.service import create_service_app
-from shared.settings import ClientUrls, ServiceSettings
+from shared.settings import SECRET, ClientUrls, ServiceSettings
 
 
 class FakeSettings(ServiceSettings):
-    database_url: str | None = None
+    # a secret like the datastore's own: `ems up` hands it over as EMS_DATABASE_URL_FILE
+    database_url: Annotated[str | None, SECRET] = None
 
 
 def _app(name: str, *, ready: bool = True) -> FastAPI:

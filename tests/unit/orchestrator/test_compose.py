@@ -21,11 +21,16 @@ from pydantic_settings import BaseSettings
 
 from services.orchestrator import processes as proc
 from services.orchestrator.settings import OrchestratorSettings
-from shared.settings import DEFAULT_PORTS, ClientUrls, ServiceSettings
+from shared.settings import DEFAULT_PORTS, FILE_SUFFIX, ClientUrls, ServiceSettings, secret_fields
 
 ROOT = Path(__file__).resolve().parents[3]
 PREFIX = "EMS_"
 CONTAINER_DATA_DIR = "/data"
+TOKEN_SECRET = "ems_api_token"
+DB_PASSWORD_SECRET = "ems_db_password"
+ENV_DB_PASSWORD_FILE = "EMS_DATABASE_PASSWORD_FILE"
+# compose binds 0.0.0.0 inside its private network: plain HTTP there is an explicit opt-in
+ENV_ALLOW_PLAINTEXT = "EMS_ALLOW_PLAINTEXT"
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +49,10 @@ def _settings_classes(service: str) -> list[type[BaseSettings]]:
 
 
 def _env_names(cls: type[BaseSettings]) -> set[str]:
+    """Every variable of ``cls``: its fields, and ``…_FILE`` of its secrets."""
     assert cls.model_config.get("env_prefix") == PREFIX, cls
-    return {PREFIX + name.upper() for name in cls.model_fields}
+    return {PREFIX + name.upper() for name in cls.model_fields} | {
+        PREFIX + name.upper() + FILE_SUFFIX for name in secret_fields(cls)}
 
 
 def _known_names() -> set[str]:
@@ -57,9 +64,15 @@ def _known_names() -> set[str]:
 
 
 def _topology_env(name: str) -> dict[str, str]:
+    """What `ems up` gives service ``name``, as compose gives it: the database URL without its
+    password, which comes from the secret file PostgreSQL shares (not the URL's file)."""
     urls = {n: f"http://{n}:{DEFAULT_PORTS[n]}" for n in proc.SERVICE_ORDER}
-    return proc.service_environment(name, api_token="t", data_dir=CONTAINER_DATA_DIR, urls=urls,
-                                    database_url="postgresql+psycopg://x")
+    env = proc.service_environment(name, api_token_file=f"/run/secrets/{TOKEN_SECRET}",
+                                   data_dir=CONTAINER_DATA_DIR, urls=urls,
+                                   database_url_file="/run/secrets/x")
+    if env.pop(proc.ENV_DATABASE_URL_FILE, None) is not None:
+        env.update({proc.ENV_DATABASE_URL: "u", ENV_DB_PASSWORD_FILE: "f"})
+    return {**env, ENV_ALLOW_PLAINTEXT: "true"}
 
 
 def test_the_same_services(compose: dict) -> None:
@@ -90,7 +103,11 @@ def test_each_service_like_ems_up(compose: dict, name: str) -> None:
     for other in proc.SERVICE_ORDER:
         assert env[proc.url_env_name(other)] == expected[proc.url_env_name(other)]
     assert env[proc.ENV_DATA_DIR] == CONTAINER_DATA_DIR
-    assert env[proc.ENV_API_TOKEN].startswith("${EMS_API_TOKEN:?")  # required, never defaulted
+    # the token is a secret file, never an environment value (nor a default)
+    assert proc.ENV_API_TOKEN not in env
+    assert env[proc.ENV_API_TOKEN_FILE] == f"/run/secrets/{TOKEN_SECRET}"
+    assert TOKEN_SECRET in svc["secrets"]
+    assert env[ENV_ALLOW_PLAINTEXT] == "true"
     assert any(v.endswith(":" + CONTAINER_DATA_DIR) for v in svc["volumes"])
     for dep, cond in svc["depends_on"].items():
         assert cond == {"condition": "service_healthy"}
@@ -101,7 +118,7 @@ def test_each_service_like_ems_up(compose: dict, name: str) -> None:
 
 def test_every_variable_is_a_setting_and_every_needed_one_is_given(compose: dict) -> None:
     known = _known_names()
-    topology = {proc.ENV_API_TOKEN, proc.ENV_DATA_DIR, proc.ENV_DATABASE_URL,
+    topology = {proc.ENV_API_TOKEN_FILE, proc.ENV_DATA_DIR, proc.ENV_DATABASE_URL,
                 *(proc.url_env_name(n) for n in proc.SERVICE_ORDER)}
     for name, svc in compose["services"].items():
         if name == "postgres":
@@ -117,8 +134,16 @@ def test_every_variable_is_a_setting_and_every_needed_one_is_given(compose: dict
 def test_postgres_and_the_datastore_url(compose: dict) -> None:
     pg = compose["services"]["postgres"]
     assert "pg_isready" in " ".join(pg["healthcheck"]["test"])
-    url = compose["services"]["datastore"]["environment"][proc.ENV_DATABASE_URL]
-    assert re.match(r"postgresql\+psycopg://\w+:.+@postgres:5432/\w+$", url)
+    ds = compose["services"]["datastore"]
+    url = ds["environment"][proc.ENV_DATABASE_URL]
+    # no password in the URL: both read it from one secret file
+    assert re.match(r"postgresql\+psycopg://\w+@postgres:5432/\w+$", url)
+    assert "POSTGRES_PASSWORD" not in pg["environment"]
+    assert pg["environment"]["POSTGRES_PASSWORD_FILE"] == f"/run/secrets/{DB_PASSWORD_SECRET}"
+    assert ds["environment"][ENV_DB_PASSWORD_FILE] == f"/run/secrets/{DB_PASSWORD_SECRET}"
+    assert DB_PASSWORD_SECRET in pg["secrets"] and DB_PASSWORD_SECRET in ds["secrets"]
+    for secret in (TOKEN_SECRET, DB_PASSWORD_SECRET):
+        assert compose["secrets"][secret]["file"].startswith("${EMS_SECRETS_DIR:-./secrets}/")
     assert compose["services"]["datastore"]["depends_on"]["postgres"] == {
         "condition": "service_healthy"}
 
@@ -128,7 +153,8 @@ def test_orchestrator_profile_runs_the_quick_study(compose: dict) -> None:
     assert orch["profiles"] and orch["command"] == ["study", "--quick"]
     expected = proc.client_environment(api_token="t", data_dir=CONTAINER_DATA_DIR,
                                        urls={n: "u" for n in proc.SERVICE_ORDER})
-    assert set(orch["environment"]) == set(expected)
+    expected = {proc.ENV_API_TOKEN_FILE if k == proc.ENV_API_TOKEN else k for k in expected}
+    assert set(orch["environment"]) == expected | {ENV_ALLOW_PLAINTEXT}
     assert set(orch["depends_on"]) == set(proc.SERVICE_ORDER)
     assert all(c == {"condition": "service_healthy"} for c in orch["depends_on"].values())
 
@@ -199,3 +225,34 @@ def test_dockerfile_copies_exist_and_are_not_ignored() -> None:
     # pip install . reads the README named in pyproject.toml
     copied = " ".join(a for i, a in _dockerfile() if i == "COPY")
     assert "README.md" in copied and "setup.py" in copied and "pyproject.toml" in copied
+
+
+def test_the_tls_override_turns_tls_on_for_every_service(compose: dict) -> None:
+    """docker-compose.tls.yml: each service its own certificate from `ems certs init`, https
+    between them, the CA and the client certificate for every client, plaintext off."""
+    from services.orchestrator.certs import CA_NAME, CERT_SERVICES, CLIENT_NAME
+
+    tls = yaml.safe_load((ROOT / "docker-compose.tls.yml").read_text())
+    assert set(tls["services"]) == {*proc.SERVICE_ORDER, proc.UI_SERVICE, "orchestrator"}
+    for name, svc in tls["services"].items():
+        env = svc["environment"]
+        assert set(env) - {"EMS_UI_COOKIE_SECURE"} <= _known_names(), name
+        assert env[ENV_ALLOW_PLAINTEXT] == "false"
+        assert env["EMS_TLS_CA_FILE"] == f"/certs/{CA_NAME}.crt"
+        assert env["EMS_TLS_CLIENT_CERT_FILE"] == f"/certs/{CLIENT_NAME}.crt"
+        for other in proc.SERVICE_ORDER:
+            assert env[proc.url_env_name(other)] == f"https://{other}:{DEFAULT_PORTS[other]}"
+        # the base file's volumes, plus the certificates read-only
+        assert set(compose["services"][name]["volumes"]) < set(svc["volumes"])
+        assert any(v.endswith(":/certs:ro") and v.startswith("${EMS_TLS_DIR:?")
+                   for v in svc["volumes"])
+        if name == "orchestrator":
+            continue
+        assert name in CERT_SERVICES
+        assert env["EMS_TLS_CERT_FILE"] == f"/certs/{name}.crt"
+        assert env["EMS_TLS_KEY_FILE"] == f"/certs/{name}.key"
+        test = svc["healthcheck"]["test"]
+        assert test[0] == "CMD-SHELL" and len(test) == 2
+        assert f"https://localhost:{DEFAULT_PORTS[name]}" in test[1]
+        assert "client_tls()" in test[1]
+    assert tls["services"]["ui"]["environment"]["EMS_UI_COOKIE_SECURE"] == "true"
