@@ -24,7 +24,12 @@ def serve_gateway(host: str | None = None, port: int | None = None, log_level: s
 
     from services.gateway.app import create_app
 
-    settings = settings or GatewaySettings()
+    try:
+        settings = settings or GatewaySettings()
+    except ValueError as exc:   # a secret given twice or unreadable, an invalid setting
+        print(f"error: the gateway does not start: {' '.join(str(exc).split())}",
+              file=sys.stderr)
+        return EXIT_REFUSED
     update: dict[str, object] = {}
     if host is not None:
         update["gateway_host"] = host

@@ -149,7 +149,7 @@ def _api(settings: UiSettings) -> APIRouter:
             max_age = int(settings.ui_session_hours * 3600)
             value = session_value(settings.api_token, int(time.time()) + max_age)
             response.set_cookie(SESSION_COOKIE, value, max_age=max_age, httponly=True,
-                                samesite="strict", secure=settings.ui_cookie_secure, path="/")
+                                samesite="strict", secure=settings.cookie_secure, path="/")
         return response
 
     @r.get("/overview", dependencies=[Reader], response_model=dict[str, Any],

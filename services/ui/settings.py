@@ -26,4 +26,10 @@ class UiSettings(ServiceSettings, ClientUrls):
     ui_session_hours: float = Field(
         default=12.0, gt=0, le=24 * 30, description="lifetime of a login session cookie [h]")
     ui_cookie_secure: bool = Field(
-        default=False, description="mark the session cookie Secure (behind a TLS proxy)")
+        default=False, description="mark the session cookie Secure (behind a TLS proxy; "
+                                   "always when the ui serves TLS itself)")
+
+    @property
+    def cookie_secure(self) -> bool:
+        """The session cookie is ``Secure`` behind a TLS proxy or when the ui serves TLS."""
+        return self.ui_cookie_secure or self.tls_cert_file is not None
