@@ -104,7 +104,7 @@ def service_settings_class(service: str) -> type[ServiceSettings]:
     classes = {"datastore": "DatastoreSettings", "estimator": "EstimatorSettings",
                "twin": "TwinSettings", "controller": "ControllerSettings", "ui": "UiSettings"}
     module = importlib.import_module(f"services.{service}.settings")
-    return getattr(module, classes[service])  # type: ignore[no-any-return]
+    return getattr(module, classes[service])
 
 
 def one_line(exc: ValueError) -> str:
