@@ -8,7 +8,9 @@
 #   docker compose --profile study run orchestrator   # `ems study --quick` against them
 #
 # Secrets are files (compose `secrets:`, mounted at /run/secrets/), never environment values:
-# the API token and PostgreSQL's password, from EMS_SECRETS_DIR (default ./secrets). TLS: docker-compose.tls.yml
+# the API token (a plain-text token file for EMS_API_TOKEN_FILE, shared/tokens.py: the services
+# read it again when it changes) and PostgreSQL's password, from EMS_SECRETS_DIR (default
+# ./secrets). TLS: docker-compose.tls.yml
 # on top of this file, with the certificates of `ems certs init` (README "Running with
 # compose"). Without it the services speak plain HTTP on the stack's private network, which
 # binding 0.0.0.0 in a container needs to be allowed explicitly: EMS_ALLOW_PLAINTEXT=true;

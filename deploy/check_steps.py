@@ -20,7 +20,7 @@ from shared.settings import ClientUrls, ServiceSettings
 def main() -> int:
     expected: dict[str, int] = json.loads(sys.argv[1])
     settings = ServiceSettings()
-    client = DatastoreClient(ClientUrls().datastore_url, token=settings.api_token,
+    client = DatastoreClient(ClientUrls().datastore_url, token=settings.api_tokens(),
                              timeout_s=60.0, tls=settings.client_tls())
     bad = 0
     try:

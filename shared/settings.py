@@ -4,6 +4,10 @@ Each service subclasses :class:`ServiceSettings` with its own fields. The same v
 names are used by ``ems up`` and docker-compose:
 
 * ``EMS_API_TOKEN`` — bearer token for state-changing requests (unset: no auth)
+* ``EMS_API_TOKEN_FILE`` — a token file instead, which wins over ``EMS_API_TOKEN``
+  (``shared.tokens``): the JSON file ``ems up`` gives its services, so a rotation reaches
+  them while they run, or a plain-text file holding the one token (a Docker or Kubernetes
+  secret)
 * ``EMS_TWIN_URL``, ``EMS_CONTROLLER_URL``, ``EMS_ESTIMATOR_URL``, ``EMS_DATASTORE_URL``
   (``https://`` when the services serve TLS)
 * ``EMS_DATABASE_URL`` — the datastore's SQLAlchemy URL
@@ -14,9 +18,12 @@ names are used by ``ems up`` and docker-compose:
 
 **Secrets from files.** Every setting declared with :data:`SECRET` in its type (the API
 token, database URLs and passwords) is also read from the file that ``EMS_<NAME>_FILE`` names
-(the Docker and Kubernetes secrets convention: ``EMS_API_TOKEN_FILE=/run/secrets/ems_token``),
-once, when the settings are built; a trailing newline is stripped. Giving both variables, or a
-file that cannot be read, is a :class:`SecretFileError` naming them.
+(the Docker and Kubernetes secrets convention: ``EMS_DATABASE_PASSWORD_FILE=/run/secrets/db``).
+A secret with a ``<name>_file`` field of its own — the API token's ``api_token_file`` — is
+read by that field's owner (``shared.tokens``: a token file is read again when it changes,
+and wins over ``EMS_API_TOKEN``). Every other one is read by :class:`SecretFilesSource`,
+once, when the settings are built; a trailing newline is stripped. Giving both variables, or
+a file that cannot be read, is a :class:`SecretFileError` naming them.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from pydantic_settings import (
 )
 
 from shared.tls import ClientTls, ServerTls
+from shared.tokens import TokenSource, token_source, without_line_end
 
 DEFAULT_PORTS = {
     "datastore": 8701,
@@ -45,7 +53,7 @@ DEFAULT_PORTS = {
     "ui": 8707,        # the operator's page (services/ui); 8705 is the orchestrator's
 }
 FILE_SUFFIX = "_FILE"
-"""``EMS_API_TOKEN_FILE`` names the file that holds ``EMS_API_TOKEN``."""
+"""``EMS_DATABASE_URL_FILE`` names the file that holds ``EMS_DATABASE_URL``."""
 
 
 def _url(service: str) -> str:
@@ -76,6 +84,13 @@ def secret_fields(cls: type[BaseSettings]) -> list[str]:
     return [name for name, f in cls.model_fields.items() if is_secret(f)]
 
 
+def own_file_field(cls: type[BaseSettings], name: str) -> str | None:
+    """The field that names the file of the secret ``name`` when ``cls`` declares one
+    (``api_token`` → ``api_token_file``): that secret is not :class:`SecretFilesSource`'s."""
+    field = f"{name}{FILE_SUFFIX.lower()}"
+    return field if field in cls.model_fields else None
+
+
 def read_secret_file(variable: str, path: str) -> str:
     """The secret in ``path`` without its trailing newline (``variable`` names it in errors)."""
     try:
@@ -83,14 +98,15 @@ def read_secret_file(variable: str, path: str) -> str:
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         raise SecretFileError(f"{variable}={path}: cannot read it ({reason})") from None
-    value = text.removesuffix("\n").removesuffix("\r")
+    value = without_line_end(text)
     if not value:
         raise SecretFileError(f"{variable}={path}: the file is empty")
     return value
 
 
 class SecretFilesSource(PydanticBaseSettingsSource):
-    """``EMS_<NAME>_FILE`` of every secret setting: the file's content is the value."""
+    """``EMS_<NAME>_FILE`` of every secret setting without a ``_file`` field of its own: the
+    file's content is the value."""
 
     def __init__(self, settings_cls: type[BaseSettings]) -> None:
         super().__init__(settings_cls)
@@ -99,6 +115,8 @@ class SecretFilesSource(PydanticBaseSettingsSource):
         environ = {k.upper(): v for k, v in os.environ.items()}
         self._values: dict[str, str] = {}
         for name in secret_fields(settings_cls):
+            if own_file_field(settings_cls, name) is not None:
+                continue   # EMS_API_TOKEN_FILE is the api_token_file field (shared.tokens)
             variable = f"{prefix}{name}".upper()
             path = environ.get(variable + FILE_SUFFIX)
             if path is None:
@@ -121,7 +139,13 @@ class ServiceSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EMS_", extra="ignore")
 
     api_token: Annotated[str | None, SECRET] = Field(
-        default=None, description="bearer token for writes (or from the file EMS_API_TOKEN_FILE)")
+        default=None, description="bearer token for writes (EMS_API_TOKEN_FILE wins over it)")
+    api_token_file: Path | None = Field(
+        default=None,
+        description="a token file, read again when it changes; wins over api_token: the JSON "
+        "file of shared.tokens (the current token and rotated-out ones within their grace "
+        "period, what ems up writes) or a plain-text file holding the one token (a Docker or "
+        "Kubernetes secret)")
     data_dir: Path = Field(default=Path("var"), description="data sets, artifacts, caches")
     building_file: Path | None = Field(default=None, description="building description YAML")
     max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0, description="largest request body")
@@ -164,6 +188,10 @@ class ServiceSettings(BaseSettings):
         """What this process's clients trust and show (for ``https://`` service URLs)."""
         return ClientTls.of(self.tls_ca_file, self.tls_client_cert_file,
                             self.tls_client_key_file)
+
+    def api_tokens(self) -> TokenSource:
+        """The tokens this process accepts and sends (the token file's, else ``api_token``)."""
+        return token_source(api_token=self.api_token, api_token_file=self.api_token_file)
 
 
 class ClientUrls(BaseSettings):

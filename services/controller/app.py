@@ -64,7 +64,7 @@ class ControllerPorts:
 
     @classmethod
     def from_settings(cls, settings: ControllerSettings) -> ControllerPorts:
-        token, timeout, tls = settings.api_token, settings.http_timeout_s, settings.client_tls()
+        token, timeout, tls = settings.api_tokens(), settings.http_timeout_s, settings.client_tls()
         gateway = TwinClient(settings.gateway_url or settings.twin_url, token=token,
                              timeout_s=timeout, tls=tls)
         estimator = EstimatorClient(settings.estimator_url, token=token, timeout_s=timeout,
@@ -162,7 +162,9 @@ def _router(settings: ControllerSettings) -> APIRouter:
         "applies `inputs` to a restored plant. "
         "Estimator or solver trouble degrades the cycle (flags in `degraded`); an unknown "
         "run or simulation answers 404, a gateway at another step 409, an unreachable "
-        "gateway or datastore 503.",
+        "gateway or datastore 503. A `strict` cycle (a study's) does not degrade for want "
+        "of ε̃: an estimator (or oracle) that cannot serve it answers 503 with `service` "
+        "naming it, and nothing is recorded or written.",
         responses=problem_responses(404, 409),
     )
     def cycles(req: CycleRequest, request: Request,

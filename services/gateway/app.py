@@ -416,7 +416,7 @@ def create_app(settings: GatewaySettings | None = None, *,
         sinks: list[AuditSink] = [memory, *wired.audit]
         remote = None
         if settings.gateway_audit_to_datastore:
-            remote = DatastoreAudit(settings.datastore_url, settings.api_token,
+            remote = DatastoreAudit(settings.datastore_url, settings.api_tokens(),
                                     settings.gateway_audit_id or building.name,
                                     tls=settings.client_tls())
             remote.start()
@@ -448,7 +448,7 @@ def create_app(settings: GatewaySettings | None = None, *,
 
     app = create_service_app(service="gateway", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready_check)
-    app.add_middleware(ReadAuthMiddleware, api_token=settings.api_token)
+    app.add_middleware(ReadAuthMiddleware, tokens=app.state.tokens)
     app.state.gateway = gw
     r = APIRouter(tags=["gateway"])
 

@@ -19,6 +19,7 @@ from shared.clients.datastore import DatastoreClient
 from shared.errors import EmsError
 from shared.schemas.audit import MAX_AUDIT_BATCH, AuditRecord
 from shared.tls import ClientTls
+from shared.tokens import TokenSource
 
 log = logging.getLogger("resems.gateway.audit")
 
@@ -35,7 +36,8 @@ def to_record(entry: AuditEntry, gateway: str, entry_id: str | None = None) -> A
 class DatastoreAudit:
     """Queue + sender thread (see the module docs)."""
 
-    def __init__(self, datastore_url: str | None, token: str | None, gateway: str, *,
+    def __init__(self, datastore_url: str | None, token: str | TokenSource | None, gateway: str,
+                 *,
                  client_factory: Callable[[], DatastoreClient] | None = None,
                  max_queue: int = 100_000, flush_s: float = 0.5,
                  max_backoff_s: float = 30.0, tls: ClientTls | None = None) -> None:

@@ -11,14 +11,13 @@
 
 from __future__ import annotations
 
-import secrets
-
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.gateway.settings import GatewaySettings
-from shared.errors import ErrorCode
+from shared.errors import EmsError, ErrorCode
 from shared.tls import ServerTls, TlsConfigError, check_bind
 from shared.tls import is_loopback as is_loopback
+from shared.tokens import TokenSource, accepts_bearer
 
 OPEN_PATHS = frozenset({"/health", "/ready"})
 
@@ -31,14 +30,19 @@ def check_startup(settings: GatewaySettings, host: str | None = None) -> None:
     """Raise :class:`GatewaySecurityError` when the gateway must not start so configured."""
     host = settings.gateway_host if host is None else host
     if not settings.gateway_read_only:
-        if not settings.api_token:
+        try:
+            token = settings.api_tokens().current()
+        except EmsError as exc:   # EMS_API_TOKEN_FILE missing or not a token file
+            raise GatewaySecurityError(exc.detail) from None
+        if not token:
             raise GatewaySecurityError(
                 "the gateway writes set-points into a building and refuses to start without an "
-                "API token: set EMS_API_TOKEN (every client then sends it as a bearer token, "
-                "for reads too), or EMS_GATEWAY_READ_ONLY=true for a gateway that only reads")
-        if len(settings.api_token) < settings.gateway_min_token_chars:
+                "API token: set EMS_API_TOKEN or EMS_API_TOKEN_FILE (every client then sends "
+                "it as a bearer token, for reads too), or EMS_GATEWAY_READ_ONLY=true for a "
+                "gateway that only reads")
+        if len(token) < settings.gateway_min_token_chars:
             raise GatewaySecurityError(
-                f"EMS_API_TOKEN has {len(settings.api_token)} characters; a gateway that writes "
+                f"EMS_API_TOKEN has {len(token)} characters; a gateway that writes "
                 f"into a building needs at least {settings.gateway_min_token_chars} "
                 f"(e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')")
     tls = server_tls(settings)
@@ -67,19 +71,20 @@ def server_tls(settings: GatewaySettings) -> ServerTls | None:
 
 
 class ReadAuthMiddleware:
-    """With a token set, safe methods (GET, HEAD, OPTIONS) need the bearer token too."""
+    """With a token set, safe methods (GET, HEAD, OPTIONS) need the bearer token too (one the
+    token source accepts now: a token file's rotation reaches reads as it reaches writes)."""
 
-    def __init__(self, app: ASGIApp, *, api_token: str | None) -> None:
+    def __init__(self, app: ASGIApp, *, tokens: TokenSource) -> None:
         self.app = app
-        self.api_token = api_token
+        self.tokens = tokens
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.api_token or scope.get("path") in OPEN_PATHS:
+        if scope["type"] != "http" or not self.tokens.enabled or \
+                scope.get("path") in OPEN_PATHS:
             await self.app(scope, receive, send)
             return
         headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
-        given = headers.get("authorization", "")
-        if not secrets.compare_digest(given.encode(), f"Bearer {self.api_token}".encode()):
+        if not accepts_bearer(self.tokens, headers.get("authorization", "")):
             from shared.service import problem_response
 
             resp = problem_response(401, "unauthorized", "the gateway needs the API bearer "

@@ -16,8 +16,18 @@ from rich.table import Table
 
 from services.orchestrator.processes import SERVICE_ORDER, UI_SERVICE
 from services.orchestrator.settings import OrchestratorSettings
+from shared.cli_input import (
+    building_checked,
+    data_dir_checked,
+    data_dir_of,
+    error_line,
+    one_line,
+    run_id_checked,
+    settings_or_usage_error,
+    usage_error,
+)
 from shared.errors import EmsError
-from shared.settings import DEFAULT_PORTS, ServiceSettings
+from shared.settings import DEFAULT_PORTS
 
 
 def _out() -> Console:
@@ -26,7 +36,7 @@ def _out() -> Console:
 
 
 def _err() -> Console:
-    return Console(stderr=True)
+    return Console(stderr=True, soft_wrap=True)
 
 
 EXIT_NOT_READY = 1
@@ -39,18 +49,56 @@ DataDir = Annotated[
 ]
 
 
-def _settings(data_dir: Path | None = None, **overrides: object) -> OrchestratorSettings:
-    base = OrchestratorSettings()
+# the options of these commands that set a settings field: a bad value names the option
+_OPTION_OF = {"database_url": "--database-url", "host": "--host",
+              "ready_timeout_s": "--timeout", "stop_timeout_s": "--timeout"}
+
+
+def _settings(data_dir: Path | None = None, *, write: bool = False,
+              **overrides: object) -> OrchestratorSettings:
+    """The ``EMS_*`` settings with the command's options, checked before anything starts: a
+    bad variable or option, or a data directory that is a file (or, ``write``, cannot be
+    written), is a one-line usage error."""
     changes = {k: v for k, v in overrides.items() if v is not None}
-    if data_dir is not None:
-        changes["data_dir"] = data_dir
-    return base.model_copy(update=changes) if changes else base
+    base = settings_or_usage_error(OrchestratorSettings, _OPTION_OF, **changes)
+    checked = data_dir_of(data_dir, base, write=write)
+    return base.model_copy(update={"data_dir": checked}) if data_dir is not None else base
 
 
 def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
-    # soft_wrap: a one-line message stays one line whatever the terminal's width
-    _err().print(f"[red]error:[/red] {exc.detail}", highlight=False, soft_wrap=True)
+    error_line(exc.detail)
     return typer.Exit(code)
+
+
+def _database_url_checked(url: str | None) -> None:
+    """A URL SQLAlchemy can open (a known dialect and driver), or a usage error; the URL is
+    not repeated in the message (it may hold a password)."""
+    if url is None:
+        return
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise usage_error("not an SQLAlchemy URL (e.g. postgresql+psycopg://user@host/db, "
+                          "sqlite:///path)", "--database-url / EMS_DATABASE_URL") from None
+    try:
+        parsed.get_dialect()
+    except NoSuchModuleError:
+        raise usage_error(f"no SQLAlchemy dialect {parsed.drivername!r}",
+                          "--database-url / EMS_DATABASE_URL") from None
+
+
+_SERVICE_SETTINGS = {
+    "datastore": "services.datastore.settings:DatastoreSettings",
+    "estimator": "services.estimator.settings:EstimatorSettings",
+    "twin": "services.twin.settings:TwinSettings",
+    "controller": "services.controller.settings:ControllerSettings",
+    UI_SERVICE: "services.ui.settings:UiSettings",
+    "gateway": "services.gateway.settings:GatewaySettings",
+}
+"""What ``ems serve`` runs: each service's settings class (``EMS_*`` of its own)."""
 
 
 def serve(
@@ -58,63 +106,54 @@ def serve(
     host: Annotated[str | None, typer.Option(
         help="interface to bind (default: EMS_<SERVICE>_HOST, else 127.0.0.1); beyond "
              "loopback only with TLS (EMS_TLS_CERT_FILE, EMS_TLS_KEY_FILE)")] = None,
-    port: Annotated[int | None, typer.Option(help="port (default: the service's)")] = None,
+    port: Annotated[int | None, typer.Option(min=1, max=65_535,
+                                             help="port (default: the service's)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
     access_log: Annotated[bool, typer.Option(help="log every request")] = False,
 ) -> None:
     """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``),
     over HTTPS when ``EMS_TLS_CERT_FILE`` and ``EMS_TLS_KEY_FILE`` are set."""
+    import importlib
     import sys
 
     import uvicorn
+    from uvicorn.config import LOG_LEVELS
 
     from services.orchestrator.processes import ServiceSpec
     from shared.settings import ServiceHosts
-    from shared.tls import check_bind
+    from shared.tls import TlsConfigError, check_bind
 
+    if log_level not in LOG_LEVELS:
+        raise usage_error(f"{log_level!r} is not one of {', '.join(LOG_LEVELS)}", "--log-level")
+    if service not in _SERVICE_SETTINGS:
+        raise usage_error(f"unknown service {service!r}; known: {', '.join(_SERVICE_SETTINGS)}",
+                          "SERVICE")
+    # the service's settings, data directory and building description are checked here: a
+    # bad one is one line now, not a traceback from the app factory inside uvicorn
+    module, name = _SERVICE_SETTINGS[service].split(":")
+    settings = settings_or_usage_error(getattr(importlib.import_module(module), name))
+    data_dir_checked(settings.data_dir, "EMS_DATA_DIR")
+    building_checked(settings.building_file)
     if service == "gateway":    # not part of `ems up`: it runs at a site, beside a building
         from services.gateway.serve import serve_gateway
 
-        raise typer.Exit(serve_gateway(host, port, log_level, access_log))
-    if service not in (*SERVICE_ORDER, UI_SERVICE):
-        _err().print(f"[red]error:[/red] unknown service {service!r}; "
-                          f"known: {', '.join((*SERVICE_ORDER, UI_SERVICE))}")
-        raise typer.Exit(EXIT_ERROR)
+        raise typer.Exit(serve_gateway(host, port, log_level, access_log, settings=settings))
     spec = ServiceSpec.default(service, port)
+    host = host or ServiceHosts().host_of(service) or "127.0.0.1"
     try:
-        # The service's own settings, read here once so that a bad setting (a secret given
-        # twice, a TLS file missing) is one line and exit 2, not a traceback from uvicorn.
-        settings = service_settings_class(service)()
-        host = host or ServiceHosts().host_of(service) or "127.0.0.1"
+        # the TLS files and the token file are checked to load here: a missing one is one
+        # line and exit 2, not a traceback from uvicorn
         tls = settings.server_tls()
         warning = check_bind(service, host, tls, allow_plaintext=settings.allow_plaintext)
-    except ValueError as exc:   # SecretFileError, TlsConfigError, pydantic's ValidationError
-        print(f"error: {service} does not start: {one_line(exc)}", file=sys.stderr)
+        settings.api_tokens()
+    except (TlsConfigError, EmsError) as exc:
+        why = exc.detail if isinstance(exc, EmsError) else str(exc)
+        print(f"error: {service} does not start: {one_line(why)}", file=sys.stderr)
         raise typer.Exit(EXIT_ERROR) from None
     if warning:
         print(warning, file=sys.stderr)
     uvicorn.run(spec.app, factory=True, host=host, port=spec.port, log_level=log_level,
                 access_log=access_log, **({} if tls is None else tls.uvicorn_kwargs()))
-
-
-def service_settings_class(service: str) -> type[ServiceSettings]:
-    """The settings class of a service of ``ems serve`` (``services.<name>.settings``)."""
-    import importlib
-
-    classes = {"datastore": "DatastoreSettings", "estimator": "EstimatorSettings",
-               "twin": "TwinSettings", "controller": "ControllerSettings", "ui": "UiSettings"}
-    module = importlib.import_module(f"services.{service}.settings")
-    return getattr(module, classes[service])
-
-
-def one_line(exc: ValueError) -> str:
-    """A settings error as one line: pydantic's errors as ``EMS_NAME: why; …``."""
-    from pydantic import ValidationError
-
-    if isinstance(exc, ValidationError):
-        return "; ".join((f"EMS_{'.'.join(map(str, e['loc'])).upper()}: " if e["loc"] else "")
-                         + e["msg"] for e in exc.errors())
-    return " ".join(str(exc).split())
 
 
 def up(
@@ -124,12 +163,38 @@ def up(
     ] = None,
     host: Annotated[str | None, typer.Option(help="interface to bind (default 127.0.0.1)")] = None,
     timeout: Annotated[float | None, typer.Option(help="seconds to wait for /ready")] = None,
+    foreground: Annotated[bool, typer.Option(
+        help="be the supervisor, in this process, for an init system that restarts it (no "
+             "keeper); what still runs is adopted")] = False,
+    systemd_unit: Annotated[str | None, typer.Option(
+        help="with --foreground: the systemd unit this runs as (`ems down` stops it there)")]
+        = None,
+    systemd_user: Annotated[bool, typer.Option(
+        help="with --systemd-unit: a unit of the user's manager (systemctl --user)")] = False,
 ) -> None:
-    """Start every service on loopback under a supervisor that keeps them running."""
+    """Start every service on loopback under a supervisor that keeps them running.
+
+    A keeper process restarts the supervisor if it dies; a stack whose supervisor and keeper
+    both died is taken over (its running services adopted). `ems install-service` writes a
+    systemd unit that runs `ems up --foreground` instead.
+    """
     from services.orchestrator.processes import start_services
 
-    settings = _settings(data_dir, database_url=database_url, host=host,
+    settings = _settings(data_dir, write=True, database_url=database_url, host=host,
                          ready_timeout_s=timeout)
+    _database_url_checked(settings.database_url)
+    building_checked(settings.building_file)   # every service loads it: refused here, once
+    if (systemd_unit or systemd_user) and not foreground:
+        _err().print("[red]error:[/red] --systemd-unit and --systemd-user go with --foreground "
+                     "(what the unit of `ems install-service` runs)", highlight=False)
+        raise typer.Exit(EXIT_ERROR)
+    if foreground:
+        init = ({"kind": "systemd", "unit": systemd_unit, "user": systemd_user}
+                if systemd_unit else {"kind": "foreground"})
+        try:
+            start_services(settings, foreground=init)   # exec: returns only by an error
+        except EmsError as exc:
+            raise _fail(exc) from None
     with _out().status("starting " + ", ".join(SERVICE_ORDER) + " …"):
         try:
             handles = start_services(settings)
@@ -145,10 +210,13 @@ def up(
     if handles.supervisor is not None:
         _out().print(f"supervisor: pid {handles.supervisor.pid}, log "
                      f"{handles.supervisor.log_file} (restarts a service that dies)")
-    _out().print(f"state (with the API token): {handles.state_file}")
+    if handles.adopted:
+        _out().print(f"took the stack over: {', '.join(handles.adopted)} kept running")
+    _out().print(f"state: {handles.state_file}; API token: {handles.token_file} "
+                 "(`ems token show` prints it)")
     if UI_SERVICE in handles.services:
         _out().print(f"operator's page: {handles.services[UI_SERVICE].url}/ (log in with the "
-                     "API token: `api_token` in the state file)")
+                     "API token)")
     _out().print("`ems status` checks them, `ems restart SERVICE` restarts one, "
                  "`ems down` stops them.")
 
@@ -196,13 +264,23 @@ def status(data_dir: DataDir = None) -> None:
                       describe_exit(s.last_exit), "" if s.ready else detail)
     _out().print(table)
     sup = handles.supervisor
-    sup_alive = sup is not None and sup.alive()
+    sup_alive = handles.supervisor_running()
     if sup is not None and sup_alive:
         _out().print(f"supervisor: pid {sup.pid} [green]running[/green] (log {sup.log_file})",
                      highlight=False)
     else:
         _out().print("supervisor: [red]not running[/red] — nothing restarts a service that "
-                     "dies; `ems down` then `ems up` starts a supervised stack", highlight=False)
+                     "dies; `ems up` takes the stack over", highlight=False)
+    init = handles.init or {}
+    if init.get("kind") == "systemd":
+        _out().print(f"init: systemd unit {init.get('unit')}"
+                     f"{' (user)' if init.get('user') else ''} restarts the supervisor")
+    elif handles.keeper is not None:
+        k = handles.keeper
+        _out().print(f"keeper: pid {k.pid} "
+                     + ("[green]running[/green]" if k.alive() else "[red]not running[/red]")
+                     + f" (restarts a dead supervisor; log {k.log_file})", highlight=False)
+
     if not all(s.ready for s in rows) or not sup_alive:
         raise typer.Exit(EXIT_NOT_READY)
 
@@ -267,7 +345,10 @@ def env(data_dir: DataDir = None) -> None:
     from services.orchestrator.processes import load_handles
 
     settings = _settings(data_dir)
-    handles = load_handles(settings.data_dir)
+    try:
+        handles = load_handles(settings.data_dir)
+    except EmsError as exc:
+        raise _fail(exc) from None
     if handles is None:
         _err().print(f"no services started from {settings.data_dir.resolve()}")
         raise typer.Exit(EXIT_NOT_RUNNING)
@@ -295,22 +376,32 @@ def report(
     from services.orchestrator.datastore_io import read_study_inputs
     from services.orchestrator.processes import load_handles
     from services.orchestrator.report import write_study_report
-    from shared.building import load_building
     from shared.clients.datastore import DatastoreClient
+    from shared.tokens import TokenFile, TokenSource
 
     if source not in ("prediction", "residual"):
-        _err().print("[red]error:[/red] --source is prediction or residual")
-        raise typer.Exit(EXIT_ERROR)
-    settings = _settings(data_dir)
-    token = settings.api_token
-    url = datastore_url
-    if url is None:
-        handles = load_handles(settings.data_dir)
-        if handles is not None and "datastore" in handles.services:
-            url, token = handles.url("datastore"), token or handles.api_token
-        else:
-            url = settings.datastore_url
-    building = load_building(settings.building_file)
+        raise usage_error(f"{source!r} is not prediction or residual", "--source")
+    for run_id in runs:
+        run_id_checked(run_id, "RUNS")
+    settings = _settings(data_dir, write=out is None)
+    if out is not None:
+        data_dir_checked(out, "--out")
+    building = building_checked(settings.building_file)
+    try:
+        # EMS_API_TOKEN(_FILE) when given, else the token file of the stack that runs here
+        given = settings.api_tokens()
+        token: TokenSource = given
+        url = datastore_url
+        if url is None:
+            handles = load_handles(settings.data_dir)
+            if handles is not None and "datastore" in handles.services:
+                url = handles.url("datastore")
+                if not given.enabled and handles.token_file is not None:
+                    token = TokenFile(handles.token_file)
+            else:
+                url = settings.datastore_url
+    except EmsError as exc:
+        raise _fail(exc) from None
     out_dir = out or settings.data_dir / "reports" / "-".join(runs)[:120]
     client = DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s,
                              tls=settings.client_tls())
@@ -353,6 +444,7 @@ def backup(
     from services.orchestrator.processes import load_handles
 
     settings = _settings(data_dir)
+    data_dir_checked(dest, "DEST")
     try:
         handles = load_handles(settings.data_dir)
         locs = StoreLocations.of(settings.data_dir, datastore_url=(
@@ -374,12 +466,14 @@ def restore(
     from services.orchestrator.backup import restore as do_restore
     from services.orchestrator.processes import load_handles
 
-    settings = _settings(data_dir)
+    if not src.is_dir():
+        raise usage_error(f"{src} is not a directory `ems backup` wrote", "SRC")
+    settings = _settings(data_dir, write=True)
     try:
         handles = load_handles(settings.data_dir)
         if handles is not None and any(p.alive() for p in handles.services.values()):
-            _err().print(f"[red]error:[/red] services are running on {settings.data_dir.resolve()}"
-                         ": `ems down` first", highlight=False)
+            error_line(f"services are running on {settings.data_dir.resolve()}: "
+                       "`ems down` first")
             raise typer.Exit(EXIT_ERROR)
         locs = StoreLocations.of(settings.data_dir, datastore_url=settings.database_url)
         with _out().status(f"restoring from {src} …"):
@@ -426,6 +520,9 @@ def register(app: typer.Typer) -> None:
                         no_args_is_help=True)
     certs.command("init")(certs_init)
     app.add_typer(certs, name="certs")
+    from services.orchestrator.stack_cli import register as register_stack
+
+    register_stack(app)
     from services.orchestrator.run_cli import register as register_runs
 
     register_runs(app)

@@ -80,6 +80,7 @@ class TaskConfig:
     snapshot_every: int = 48
     retry_timeout_s: float = 120.0
     ready_timeout_s: float = 180.0
+    allow_degraded: bool = False          # a study's runs: strict cycles, no degraded step
     controller_workers: int = 1
 
 
@@ -160,6 +161,7 @@ def run_on_node(spec: RunSpec, options: RunOptions, cfg: TaskConfig, keeper: Any
     startup_s = time.monotonic() - t0
     try:
         live = settings.model_copy(update={"api_token": handles.api_token,
+                                           "api_token_file": handles.token_file,
                                            **handles.client_urls().model_dump()})
         clients = StackClients.from_settings(live)
         building = load_building(settings.building_file)
@@ -169,7 +171,8 @@ def run_on_node(spec: RunSpec, options: RunOptions, cfg: TaskConfig, keeper: Any
 
         driver = RunDriver(clients, building, run_dir, options=options,
                            snapshot_every=cfg.snapshot_every,
-                           retry_timeout_s=cfg.retry_timeout_s, on_state=keep)
+                           retry_timeout_s=cfg.retry_timeout_s, on_state=keep,
+                           allow_degraded=cfg.allow_degraded)
         try:
             run = driver.run(spec)
         finally:

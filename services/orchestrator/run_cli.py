@@ -12,7 +12,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
-from datetime import datetime, timedelta
+from datetime import date, datetime, timedelta
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -34,6 +34,7 @@ from shared.boundary.options import OPTION_HELP
 
 if TYPE_CHECKING:
     from services.orchestrator.runner import (
+        DegradedStep,
         ProgressFn,
         RunOptions,
         StackClients,
@@ -42,6 +43,19 @@ if TYPE_CHECKING:
     from services.orchestrator.scenarios import RunSpec
     from services.orchestrator.study import StudyOutcome
 from shared.building import Building
+from shared.cli_input import (
+    EXIT_USAGE,
+    MAX_RUN_ID,
+    SEED_MAX,
+    building_checked,
+    data_dir_checked,
+    data_dir_of,
+    day_of,
+    error_line,
+    run_id_checked,
+    settings_or_usage_error,
+    usage_error,
+)
 from shared.errors import EmsError
 
 console = Console()
@@ -54,7 +68,12 @@ DatasetOptionFlags = Annotated[
     list[str] | None,
     typer.Option("--option", help="data-set option (as `ems data build`, off by default; "
                                   "the run uses the data set its name gives): " + OPTION_HELP)]
-MAX_RUN_ID = 64   # the run-id pattern of the datastore and the controller
+AllowDegraded = Annotated[bool, typer.Option(
+    "--allow-degraded",
+    help="accept degraded steps: the controller's cycles degrade as a building's do (ε̃ = 0 "
+         "while the estimator is away, …) and every degraded step is listed. Without it a "
+         "step waits for a service it needs (up to EMS_SERVICE_WAIT_S) and a degraded step "
+         "is an error, so the result never depends on an outage")]
 
 
 class Executor(StrEnum):
@@ -100,7 +119,11 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
     # SIGTERM (`kill`, a supervisor) unwinds like Ctrl-C, so a stack started here is stopped
     # and the run can be resumed; the default handler would leave the services orphaned.
     signal.signal(signal.SIGTERM, _interrupt)
-    stack = connect_or_start(settings)
+    try:
+        stack = connect_or_start(settings)
+    except EmsError as exc:   # a stack that is not all there, a port taken, a service dead
+        error_line(exc.detail)
+        raise typer.Exit(EXIT_USAGE) from None
     if stack.started:
         console.print("started the services for this command (`ems up` keeps them running)")
     try:
@@ -126,6 +149,7 @@ def shared_datastore(settings: OrchestratorSettings) -> Iterator[OrchestratorSet
                              write_state=False)
     try:
         yield settings.model_copy(update={"api_token": handles.api_token,
+                                          "api_token_file": handles.token_file,
                                           **handles.client_urls().model_dump()})
     finally:
         stop_services(handles)
@@ -169,6 +193,9 @@ class RunProgress:
     def __call__(self, p: StepProgress) -> None:
         if p.run_id not in self.tasks:
             self.tasks[p.run_id] = self.progress.add_task(p.run_id, total=p.n_steps, sim="", rate="")
+        if p.note is not None:   # a wait is shown at once, and until the step goes through
+            self.progress.update(self.tasks[p.run_id], sim=f"step {p.step}: {p.note}")
+            return
         if self.throttle.due(p):
             self.progress.update(self.tasks[p.run_id], completed=p.step,
                                  sim=f"{p.time_utc.astimezone(self.tz):%Y-%m-%d %H:%M}",
@@ -186,8 +213,14 @@ class LineProgress:
         self.out = out
         self.tz = ZoneInfo(tz)
         self.throttle = _Throttle(every_s, clock)
+        self.notes = _Throttle(min(every_s, 10.0), clock)
 
     def __call__(self, p: StepProgress) -> None:
+        if p.note is not None:
+            if self.notes.due(p):
+                self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps}: {p.note}",
+                               highlight=False, soft_wrap=True)
+            return
         if self.throttle.due(p):
             self.out.print(f"{p.run_id}: step {p.step}/{p.n_steps} "
                            f"({100 * p.step / max(p.n_steps, 1):.1f} %), "
@@ -213,9 +246,69 @@ def step_progress(tz: str) -> Iterator[ProgressFn]:
         yield RunProgress(bar, tz=tz)
 
 
-def _settings(data_dir: Path | None) -> OrchestratorSettings:
-    s = OrchestratorSettings()
-    return s.model_copy(update={"data_dir": data_dir}) if data_dir is not None else s
+def _settings(data_dir: Path | None, *, write: bool = True,
+              hint: str = "--data-dir") -> OrchestratorSettings:
+    """The ``EMS_*`` settings with ``--data-dir``, checked: a bad variable, or a data directory
+    that is a file or cannot be written, is a usage error before any service starts."""
+    s = settings_or_usage_error(OrchestratorSettings)
+    checked = data_dir_of(data_dir, s, write=write, hint=hint)
+    return s.model_copy(update={"data_dir": checked}) if data_dir is not None else s
+
+
+def new_run(scenario: str, year: int, building: Building, dataset: str, *, seed: int,
+            quick: bool = False, days: int | None = None, start: date | None = None,
+            warmup_days: float = 7.0) -> tuple[RunSpec, RunOptions]:
+    """The spec and options of a new ``ems run``, or a usage error: a first day outside the
+    run's year, or a period whose data (warm-up and forecast horizon included) lie outside
+    the years a data set has.
+
+    The run id's tag says the period: ``full`` (the year), ``quick`` (the quick study's), or
+    the first day with its year and the days (``20230601-30d``), so two runs of one year from
+    different days, or of different years from the same day, never share an id.
+    """
+    from services.orchestrator.runner import RunOptions
+    from services.orchestrator.scenarios import Period, RunSpec, quick_period, year_period
+    from shared.boundary.store import DATASET_YEARS, span_years
+
+    tz = ZoneInfo(building.site.timezone)
+    if quick and (days is not None or start is not None):
+        raise usage_error("--quick is the quick study's period: leave --start and --days out",
+                          "--quick")
+    if start is not None and start.year != year:
+        raise usage_error(f"{start} is not in {year}: a run's first evaluated day lies in its "
+                          "year (--year)", "--start")
+    if quick:
+        period, tag = quick_period(year, building), "quick"
+    elif days is not None or start is not None:
+        first = datetime.combine(start or date(year, 1, 1), datetime.min.time(), tzinfo=tz)
+        n_days = days if days is not None else 365
+        period = Period(first, first + timedelta(days=n_days), warmup_days, building.ocp.ts_s)
+        tag = f"{first:%Y%m%d}-{n_days}d"
+    else:
+        period, tag = year_period(year, building), "full"   # the study's: 7 days of warm-up
+    horizon = timedelta(seconds=building.ocp.horizon_steps * building.ocp.ts_s)
+    needed = span_years(period.sim_start_utc, period.end_local + horizon, building.site.timezone)
+    if needed[0] not in DATASET_YEARS or needed[-1] not in DATASET_YEARS:
+        raise usage_error(f"a run in {year} reads the data sets of {needed[0]}–{needed[-1]} "
+                          "(its warm-up and forecast horizon included); they exist for "
+                          f"{DATASET_YEARS[0]}–{DATASET_YEARS[-1]}", "--year")
+    spec = RunSpec(scenario, year, period, dataset)
+    options = RunOptions(seed=seed, tag=tag)
+    check_run_ids([options.run_id(spec)])
+    return spec, options
+
+
+def print_degraded(steps: list[DegradedStep]) -> None:
+    """Every degraded step as a table (run, step, reason), or that there was none."""
+    from rich.table import Table
+
+    if not steps:
+        console.print("no degraded steps")
+        return
+    table = Table("run", "step", "reason", title=f"{len(steps)} degraded steps")
+    for d in steps:
+        table.add_row(d.run_id, str(d.step), "; ".join(d.reasons))
+    console.print(table)
 
 
 def run(
@@ -223,76 +316,67 @@ def run(
         help="S0 … S5; SO, SOc: ε̃ from the twin's residual oracle (SOc: comfort only); "
              "S0i, S1i: S0, S1 with the controller model identified from the S0 run of "
              "year − 1 (which must exist, same period options)")] = "S0",
-    year: Annotated[int, typer.Option(help="evaluation year")] = 2023,
+    year: Annotated[int, typer.Option(help="evaluation year (the data sets' years less one "
+                                           "at each end: 2002–2098)")] = 2023,
     days: Annotated[int | None, typer.Option(min=1, max=366,
                                              help="only N days (from --start)")] = None,
-    start: Annotated[str | None, typer.Option(help="first evaluated day, YYYY-MM-DD (local); "
-                                                   "default 1 January")] = None,
+    start: Annotated[str | None, typer.Option(help="first evaluated day, YYYY-MM-DD (local), "
+                                                   "in --year; default 1 January")] = None,
     warmup_days: Annotated[float, typer.Option(min=0, max=30, help="warm-up days")] = 7.0,
     quick: Annotated[bool, typer.Option(help="the quick study's short period")] = False,
     resume: Annotated[str | None, typer.Option(help="continue this run id")] = None,
-    seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX,
+                                      help="seed of the data set, noise and training")] = 42,
     option: DatasetOptionFlags = None,
+    allow_degraded: AllowDegraded = False,
     data_dir: DataDir = None,
 ) -> None:
-    """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN)."""
+    """Run one scenario for one year over REST (resumable: Ctrl-C, then --resume RUN).
+
+    A run over part of a year has an id with its first day, e.g.
+    S0-2023-20230601-30d-synthetic-seed42; every bad argument is refused before a service
+    starts.
+    """
     from services.orchestrator.runner import RunDriver, StackClients
-    from services.orchestrator.scenarios import (
-        Period,
-        RunSpec,
-        quick_period,
-        year_period,
-    )
     from services.orchestrator.scenarios import scenario as scenario_of
-    from shared.building import load_building
 
     try:
         scenario_of(scenario)
-        first_day = datetime.fromisoformat(start) if start else None
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+        raise usage_error(str(exc), "--scenario") from None
+    first_day = day_of(start, "--start") if start is not None else None
+    if resume is not None:
+        if option:
+            raise usage_error("a resumed run keeps its data set: leave --option out", "--option")
+        run_id_checked(resume, "--resume")
     settings = _settings(data_dir)
-    building = load_building(settings.building_file)
-    if resume is not None and option:
-        raise typer.BadParameter("a resumed run keeps its data set: leave --option out",
-                                 param_hint="--option")
+    building = building_checked(settings.building_file)
     dataset = dataset_of(seed, option, building)
+    if resume is None:
+        spec, options = new_run(scenario, year, building, dataset, seed=seed, quick=quick,
+                                days=days, start=first_day, warmup_days=warmup_days)
     with connected(settings) as live:
         clients = StackClients.from_settings(live)
         try:
             if resume is not None:
                 spec, options = _spec_of_run(clients, resume, building)
-            else:
-                tz = ZoneInfo(building.site.timezone)
-                if quick:
-                    period, tag = quick_period(year, building), "quick"
-                elif days is not None or start is not None:
-                    first = (first_day.replace(tzinfo=tz) if first_day
-                             else datetime(year, 1, 1, tzinfo=tz))
-                    n_days = days if days is not None else 365
-                    period = Period(first, first + timedelta(days=n_days), warmup_days,
-                                    building.ocp.ts_s)
-                    tag = f"{first:%m%d}-{n_days}d"
-                else:
-                    period, tag = year_period(year, building), "full"
-                from services.orchestrator.runner import RunOptions
-
-                spec = RunSpec(scenario, year, period, dataset)
-                options = RunOptions(seed=seed, tag=tag)
-                check_run_ids([options.run_id(spec)])
             with step_progress(building.site.timezone) as progress:
                 driver = RunDriver(clients, building, settings.data_dir, options=options,
-                                   progress=progress)
+                                   progress=progress, retry_timeout_s=live.service_wait_s,
+                                   allow_degraded=allow_degraded)
                 t0 = time.monotonic()
                 result = driver.run(spec)
             console.print(f"run {result.run_id}: {result.status.value}, last step "
                           f"{result.last_step}, {time.monotonic() - t0:.1f} s")
+            from services.orchestrator.datastore_io import degraded_steps
+
+            print_degraded(degraded_steps(clients.datastore, [result.run_id]))
         except KeyboardInterrupt:
             err_console.print("interrupted: continue with `ems run --resume RUN`")
             raise typer.Exit(130) from None
         except EmsError as exc:
-            err_console.print(f"[red]error:[/red] {exc.detail}")
-            raise typer.Exit(2) from None
+            error_line(exc.detail)
+            raise typer.Exit(EXIT_USAGE) from None
         finally:
             clients.close()
 
@@ -323,7 +407,8 @@ def study(
     workers: Annotated[int, typer.Option(
         min=1, max=16, help="runs in parallel (a run's steps are sequential and keep about one "
                             "core busy; 5 kept two cores busy here)")] = 5,
-    seed: Annotated[int, typer.Option(help="seed of the data set, noise and training")] = 42,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX,
+                                      help="seed of the data set, noise and training")] = 42,
     seeds: Annotated[str | None, typer.Option(
         help="repeat the study over these seeds (comma-separated, e.g. 42,43,44; replaces "
              "--seed): one report per seed and one with the mean, 95 % confidence interval "
@@ -351,16 +436,18 @@ def study(
     node_dir: Annotated[Path | None, typer.Option(
         help="(ray) where each node keeps the data sets and run directories "
              "(default: <tmp>/resems-ray)")] = None,
+    allow_degraded: AllowDegraded = False,
     data_dir: DataDir = None,
 ) -> None:
     """The study of DESIGN §6: S0 for 2021–2023, S1–S5 for 2022 and 2023, then the report."""
     from services.orchestrator.runner import RunDriver, RunOptions, StackClients
     from services.orchestrator.scenarios import study_runs
     from services.orchestrator.study import run_all, write_report, write_seed_reports
-    from shared.building import load_building
 
     settings = _settings(data_dir)
-    building = load_building(settings.building_file)
+    if out is not None:
+        data_dir_checked(out, "--out")
+    building = building_checked(settings.building_file)
     seed_list = parse_seeds(seeds) if seeds is not None else [seed]
     datasets = {s: dataset_of(s, option, building) for s in seed_list}
     dataset = datasets[seed_list[0]]
@@ -396,7 +483,9 @@ def study(
                 cfg = TaskConfig(database_url=database_url,
                                  building_file=str(settings.building_file.resolve())
                                  if settings.building_file else None,
-                                 node_dir=str(node_dir) if node_dir else None)
+                                 node_dir=str(node_dir) if node_dir else None,
+                                 retry_timeout_s=settings.service_wait_s,
+                                 allow_degraded=allow_degraded)
                 outcome = run_all_ray(specs, options_of, cfg, address=address,
                                       progress=console.print)
             else:
@@ -406,7 +495,8 @@ def study(
                         made.append(clients)
                         return RunDriver(clients, building, settings.data_dir,
                                          options=options_of(spec), progress=progress,
-                                         stop=stop)
+                                         stop=stop, retry_timeout_s=live.service_wait_s,
+                                         allow_degraded=allow_degraded)
 
                     outcome = run_all(specs, make_driver, workers=workers)
             notes = study_notes(outcome, workers, on_ray=on_ray)
@@ -423,17 +513,22 @@ def study(
             else:
                 report_md = write_report(outcome, reader.datastore, building, out_dir,
                                          title=title, notes=notes).report_md
+            from services.orchestrator.datastore_io import degraded_steps
+
+            degraded = degraded_steps(reader.datastore,
+                                      [r.run_id for r in outcome.runs.values()])
         except KeyboardInterrupt:
             err_console.print("interrupted: run `ems study` again to continue where it stopped")
             raise typer.Exit(130) from None
         except EmsError as exc:
-            err_console.print(f"[red]error:[/red] {exc.detail}")
-            raise typer.Exit(2) from None
+            error_line(exc.detail)
+            raise typer.Exit(EXIT_USAGE) from None
         finally:
             for c in made:
                 c.close()
     if seeds is None:
         console.print((out_dir / "summary.md").read_text())
+    print_degraded(degraded)
     console.print(f"report: {report_md}  ({outcome.wall_time_s:.0f} s)")
     (out_dir / "wall_time.json").write_text(json.dumps(
         {"wall_time_s": outcome.wall_time_s, "executor": executor.value, "workers": workers,
@@ -499,13 +594,14 @@ def compare(
 
     if run_b is None and data_dir_b is None:
         raise typer.BadParameter("give a second run id or --data-dir-b")
-    settings_a = _settings(data_dir)
-    settings_b = _settings(data_dir_b) if data_dir_b is not None else settings_a
+    settings_a = _settings(data_dir, write=False)
+    settings_b = (_settings(data_dir_b, write=False, hint="--data-dir-b")
+                  if data_dir_b is not None else settings_a)
     try:
         result = compare_stored_runs(run_a, run_b or run_a, settings_a, settings_b)
     except EmsError as exc:
-        err_console.print(f"[red]error:[/red] {exc.detail}")
-        raise typer.Exit(2) from None
+        error_line(exc.detail)
+        raise typer.Exit(EXIT_USAGE) from None
     if as_json:
         typer.echo(json.dumps(result.to_json(), indent=2, default=str))
         raise typer.Exit(0 if result.identical else 1)

@@ -246,6 +246,31 @@ def test_a_writing_gateway_needs_a_token() -> None:
     _app(_settings(api_token=None, gateway_read_only=True), mapping=m)   # reads only
 
 
+def test_the_token_from_a_token_file(tmp_path: Path) -> None:
+    """EMS_API_TOKEN_FILE (a plain-text secret here) is the gateway's token for reads and
+    writes, and for the start-up check; a rotation in the file reaches the reads too."""
+    m = fast_mapping(Protocol.modbus_tcp)
+    token_file = tmp_path / "token"
+    token_file.write_text("short\n")
+    with pytest.raises(GatewaySecurityError, match="has 5 characters"):
+        _app(_settings(api_token=None, api_token_file=token_file), mapping=m)
+    with pytest.raises(GatewaySecurityError, match="no token file"):
+        _app(_settings(api_token=None, api_token_file=tmp_path / "none"), mapping=m)
+    token_file.write_text(TOKEN + "\n")
+    app = _app(_settings(api_token=None, api_token_file=token_file), mapping=m,
+               drivers={DEV: CountingDriver(m.device(DEV), _field(m))})
+    with TestClient(app) as tc:
+        assert tc.get("/gateway/status", headers=AUTH).status_code == 200
+        assert tc.get("/gateway/status").status_code == 401
+        other = "r" * 40
+        fresh = tmp_path / "token.new"
+        fresh.write_text(other + "\n")
+        fresh.replace(token_file)         # as a secret is updated: a new file moved in place
+        assert tc.get("/gateway/status", headers=AUTH).status_code == 401
+        assert tc.get("/gateway/status",
+                      headers={"Authorization": f"Bearer {other}"}).status_code == 200
+
+
 def test_a_non_loopback_bind_needs_tls(tmp_path: Path) -> None:
     m = fast_mapping(Protocol.modbus_tcp)
     with pytest.raises(GatewaySecurityError, match=r"refuses to bind 0\.0\.0\.0 .* without TLS"):

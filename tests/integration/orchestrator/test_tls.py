@@ -10,7 +10,8 @@
   with ``--host`` or ``EMS_<SERVICE>_HOST``, and ``ems up``.
 * ``ems up`` with TLS settings: every service on https (real datastore and estimator, which
   reads the datastore over https with a client certificate), the supervisor's probes and
-  ``ems status`` verify; no service process has the token in its environment.
+  ``ems status`` verify; no service process has the token in its environment (it has the
+  token file's path), the datastore reads its database URL from a file under ``secrets/``.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from shared.clients.base import ServiceClient
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable
 from shared.tls import ClientTls
+from shared.tokens import read_token_file
 
 HERE = Path(__file__).parent
 TOKEN = "t0ken-from-a-file-" + "x" * 20
@@ -228,13 +230,26 @@ def test_every_service_refuses_a_plaintext_bind_beyond_loopback(service: str, ho
 
 
 def test_a_settings_error_is_one_line_too(tmp_path: Path, certs: CertFiles) -> None:
-    env = {**_base_env(tmp_path), "EMS_API_TOKEN": "also-in-the-environment"}
+    url_file = tmp_path / "db-url"
+    url_file.write_text("sqlite:///x.db\n")
+    env = {**_base_env(tmp_path), "EMS_DATABASE_URL": "sqlite:///y.db",
+           "EMS_DATABASE_URL_FILE": str(url_file)}
     res = subprocess.run([sys.executable, "-m", "services.cli", "serve", "datastore",
                           "--port", str(proc.free_ports(1)[0])], env=env,
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2
-    assert res.stderr.strip() == ("error: datastore does not start: both EMS_API_TOKEN and "
-                                  "EMS_API_TOKEN_FILE are set: give one of them")
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert lines[0].endswith("error: Invalid value: both EMS_DATABASE_URL and "
+                             "EMS_DATABASE_URL_FILE are set: give one of them")
+    # a token file that is not there: refused before uvicorn starts, one line
+    env = {**_base_env(tmp_path), "EMS_API_TOKEN_FILE": str(tmp_path / "no-token")}
+    res = subprocess.run([sys.executable, "-m", "services.cli", "serve", "twin", "--port",
+                          str(proc.free_ports(1)[0])], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"error: twin does not start: no token file at "
+                                  f"{tmp_path / 'no-token'}")
     env = {**_base_env(tmp_path), "EMS_TLS_CERT_FILE": str(certs.servers["twin"][0])}
     res = subprocess.run([sys.executable, "-m", "services.cli", "serve", "twin", "--port",
                           str(proc.free_ports(1)[0])], env=env, capture_output=True,
@@ -309,12 +324,17 @@ def test_ems_up_with_tls_and_the_token_out_of_the_environment(
                              tls=ClientTls(ca_file=certs.ca_cert)) as client, \
                 pytest.raises(Unavailable):
             client.list_runs()
-        # no secret in any service process's environment; the files are the user's alone
+        # no secret in any service process's environment; the files are the user's alone:
+        # the token in the data directory's token file (shared.tokens), the database URL
+        # under secrets/
         files = proc.secret_files(handles.state_file)
-        for path in files.values():
+        assert set(files) == {"database_url"}
+        assert handles.token_file == tmp_path / "var" / proc.TOKEN_FILE_NAME
+        for path in (*files.values(), handles.token_file):
             assert stat.S_IMODE(path.stat().st_mode) == 0o600
-        assert stat.S_IMODE(files["api_token"].parent.stat().st_mode) == 0o700
-        assert files["api_token"].read_text() == shell_token
+        assert stat.S_IMODE(files["database_url"].parent.stat().st_mode) == 0o700
+        assert files["database_url"].read_text() == handles.database_url
+        assert read_token_file(handles.token_file).current == shell_token
         for name in ("datastore", "estimator"):
             master = handles.services[name].process()
             assert master is not None
@@ -322,7 +342,7 @@ def test_ems_up_with_tls_and_the_token_out_of_the_environment(
                 environ = _environ(p)
                 assert shell_token.encode() not in environ, name
                 assert b"\0EMS_API_TOKEN=" not in b"\0" + environ
-                assert f"EMS_API_TOKEN_FILE={files['api_token']}".encode() in environ
+                assert f"EMS_API_TOKEN_FILE={handles.token_file}".encode() in environ
                 assert handles.database_url.encode() not in environ
         ds_env = _environ(handles.services["datastore"].process())
         assert f"EMS_DATABASE_URL_FILE={files['database_url']}".encode() in ds_env
@@ -333,6 +353,7 @@ def test_ems_up_with_tls_and_the_token_out_of_the_environment(
     finally:
         proc.stop_services(proc.load_handles(tmp_path / "var") or handles, timeout_s=10)
     assert not any(p.exists() for p in proc.secret_files(handles.state_file).values())
+    assert handles.token_file.exists()   # the data directory's token outlives the stack
 
 
 def test_the_ca_file_verifies_with_the_stdlib(certs: CertFiles) -> None:

@@ -17,7 +17,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID
 from typer.testing import CliRunner
 
-from services.cli import _register, app
+from services.cli import make_app
 from services.orchestrator.certs import CERT_SERVICES, init_certs
 from shared.errors import Conflict, InvalidInput
 
@@ -28,8 +28,7 @@ HOSTS = ["ems.site.example", "10.1.2.3", "fd00::5"]
 def made(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     """``ems certs init`` run as a user runs it; (the directory, what it printed)."""
     out = tmp_path_factory.mktemp("certs") / "certs"
-    _register()
-    res = CliRunner().invoke(app, ["certs", "init", "--dir", str(out),
+    res = CliRunner().invoke(make_app(), ["certs", "init", "--dir", str(out),
                                    "--hosts", "ems.site.example,10.1.2.3", "--hosts", "fd00::5"])
     assert res.exit_code == 0, res.output
     return out, res.output
