@@ -230,17 +230,19 @@ def _locked(path: Path) -> Iterator[None]:
 
 
 def ensure_token_file(path: Path, explicit: str | None, *, grace_s: float,
-                      now: datetime | None = None) -> TokenFileBody:
+                      now: datetime | None = None,
+                      given_as: str = "EMS_API_TOKEN") -> TokenFileBody:
     """The token file for a start: kept as it is, created when missing, or set to ``explicit``.
 
-    ``explicit`` (the user's ``EMS_API_TOKEN``) becomes the token when it differs from the
-    file's; the file's old one is then accepted ``grace_s`` longer, as after a rotation. A
-    token rotated out before is refused (:class:`Conflict`): giving it again would undo the
-    rotation without anyone noticing.
+    ``explicit`` (the user's ``EMS_API_TOKEN``, or the token of a plain-text file: errors name
+    it ``given_as``) becomes the token when it differs from the file's; the file's old one is
+    then accepted ``grace_s`` longer, as after a rotation. A token rotated out before is
+    refused (:class:`Conflict`): giving it again would undo the rotation without anyone
+    noticing.
     """
     now = now or datetime.now(UTC)
     if explicit is not None and len(explicit) < MIN_TOKEN_CHARS:
-        raise InvalidInput(f"EMS_API_TOKEN has {len(explicit)} characters; a stack's token "
+        raise InvalidInput(f"{given_as} has {len(explicit)} characters; a stack's token "
                            f"needs at least {MIN_TOKEN_CHARS}")
     path.parent.mkdir(parents=True, exist_ok=True)
     with _locked(path):
@@ -253,7 +255,7 @@ def ensure_token_file(path: Path, explicit: str | None, *, grace_s: float,
         if explicit is None or explicit == body.current:
             return body
         if body.retired(explicit):
-            raise Conflict(f"EMS_API_TOKEN holds a token that `ems token rotate` retired from "
+            raise Conflict(f"{given_as} holds a token that `ems token rotate` retired from "
                            f"{path}: unset it (the stack keeps its current token, `ems token "
                            "show` prints it) or set a new one")
         body = body.rotated(explicit, grace_s, now)

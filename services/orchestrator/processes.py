@@ -581,8 +581,25 @@ def _check_existing(data_dir: Path, settings: OrchestratorSettings, *,
     return False
 
 
-def stack_token_file(settings: OrchestratorSettings, data_dir: Path) -> tuple[Path, str | None]:
-    """The JSON token file of the data directory's stack and the token a start sets in it.
+@dataclass(frozen=True)
+class StackToken:
+    """The JSON token file of a data directory's stack, and the token a start sets in it."""
+
+    path: Path
+    explicit: str | None = None
+    """The user's token (None: the file's own is kept, or a new one made)."""
+    given_as: str = ENV_API_TOKEN
+    """Where ``explicit`` came from, for error messages."""
+
+    def ensure(self, grace_s: float) -> None:
+        """The file as a start needs it (``shared.tokens.ensure_token_file``)."""
+        from shared.tokens import ensure_token_file
+
+        ensure_token_file(self.path, self.explicit, grace_s=grace_s, given_as=self.given_as)
+
+
+def stack_token_file(settings: OrchestratorSettings, data_dir: Path) -> StackToken:
+    """The token file of the data directory's stack and the token a start sets in it.
 
     The file: ``EMS_API_TOKEN_FILE`` when it names a JSON token file (or none yet: it is
     created there), else ``<data_dir>/ems-token.json``. The token: that of a plain-text file
@@ -594,24 +611,25 @@ def stack_token_file(settings: OrchestratorSettings, data_dir: Path) -> tuple[Pa
     named = settings.api_token_file
     plain = plain_token(named) if named is not None else None
     if plain is not None:
-        return data_dir / TOKEN_FILE_NAME, plain
-    return named or data_dir / TOKEN_FILE_NAME, settings.api_token
+        return StackToken(data_dir / TOKEN_FILE_NAME, plain,
+                          f"the plain-text token file {named} (EMS_API_TOKEN_FILE)")
+    return StackToken(named or data_dir / TOKEN_FILE_NAME, settings.api_token)
 
 
 def _stack_token_file(settings: OrchestratorSettings, data_dir: Path, state_path: Path,
                       private: bool) -> Path:
     """The token file of a start: the data directory's, kept and reused (``EMS_API_TOKEN``
     sets it; :func:`stack_token_file`), or a private stack's own, gone with it."""
-    from shared.tokens import TokenFileBody, ensure_token_file, new_token, write_token_file
+    from shared.tokens import TokenFileBody, new_token, write_token_file
 
-    path, explicit = stack_token_file(settings, data_dir)
+    token = stack_token_file(settings, data_dir)
     if private:
         path = state_path.with_name(f"{state_path.stem}.token.json")
-        write_token_file(path, TokenFileBody(current=explicit or new_token(),
+        write_token_file(path, TokenFileBody(current=token.explicit or new_token(),
                                              issued_utc=datetime.now(UTC)))
         return path
-    ensure_token_file(path, explicit, grace_s=settings.token_grace_s)
-    return path
+    token.ensure(settings.token_grace_s)
+    return token.path
 
 
 def start_services(

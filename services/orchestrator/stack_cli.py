@@ -29,7 +29,7 @@ def _token_path(settings: OrchestratorSettings) -> Path:
     handles = load_handles(settings.data_dir)
     if handles is not None and handles.token_file is not None:
         return handles.token_file
-    return stack_token_file(settings, settings.data_dir.resolve())[0]
+    return stack_token_file(settings, settings.data_dir.resolve()).path
 
 
 @token_app.command("show")
@@ -63,6 +63,7 @@ def token_rotate(
     grace = settings.token_grace_s if grace_s is None else grace_s
     try:
         path = _token_path(settings)
+        given = stack_token_file(settings, settings.data_dir.resolve())
         body = rotate_token_file(path, grace_s=grace)
     except EmsError as exc:
         raise _fail(exc) from None
@@ -72,10 +73,10 @@ def token_rotate(
            "the old one is refused from now on")
     _out().print(f"rotated the API token in {path}: {old}; `ems token show` prints the new one",
                  highlight=False)
-    if os.environ.get("EMS_API_TOKEN"):
-        _err().print("[yellow]note:[/yellow] EMS_API_TOKEN is set in this shell; unset it (a "
-                     "client of the stack reads the token file) — `ems up` refuses a retired "
-                     "one", highlight=False)
+    if given.explicit is not None:
+        _err().print(f"[yellow]note:[/yellow] {given.given_as} gives a token in this shell; "
+                     "unset it (a client of the stack reads the token file) — `ems up` "
+                     "refuses a retired one", highlight=False)
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -118,8 +119,6 @@ def install_service(
         render_unit,
         unit_directory,
     )
-    from shared.tokens import ensure_token_file
-
     settings = _settings(data_dir)
     data = settings.data_dir.resolve()
     unit = name or default_unit_name(data)
@@ -149,8 +148,7 @@ def install_service(
     try:
         data.mkdir(parents=True, exist_ok=True)
         # the token now (a given EMS_API_TOKEN too), so `ems token show` works before a start
-        path, explicit = stack_token_file(settings, data)
-        ensure_token_file(path, explicit, grace_s=settings.token_grace_s)
+        stack_token_file(settings, data).ensure(settings.token_grace_s)
         _write_private(env_file, env_text)
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(text)

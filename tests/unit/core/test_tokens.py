@@ -282,14 +282,23 @@ def test_ems_up_takes_a_plain_text_file_as_the_token_and_a_json_one_as_the_file(
     plain.write_text(OLD + "\n")
     # a plain-text secret sets the data directory's token file, winning over EMS_API_TOKEN
     settings = OrchestratorSettings(data_dir=data, api_token=NEW, api_token_file=plain)
-    assert stack_token_file(settings, data) == (data / TOKEN_FILE_NAME, OLD)
+    token = stack_token_file(settings, data)
+    assert (token.path, token.explicit) == (data / TOKEN_FILE_NAME, OLD)
+    token.ensure(grace_s=600)
+    assert read_token_file(data / TOKEN_FILE_NAME).current == OLD
+    assert read_tokens(plain).current == OLD      # the secret itself is left as it was
+    rotate_token_file(data / TOKEN_FILE_NAME, grace_s=0)
+    # the secret still holds the retired token: a start refuses it, naming the file
+    with pytest.raises(Conflict, match=f"plain-text token file {plain}.*retired"):
+        stack_token_file(settings, data).ensure(grace_s=600)
     own = tmp_path / "own.json"
     write_token_file(own, TokenFileBody(current=NEW, issued_utc=T0))
-    assert stack_token_file(OrchestratorSettings(data_dir=data, api_token_file=own), data) \
-        == (own, None)
-    assert stack_token_file(OrchestratorSettings(data_dir=data, api_token=NEW), data) \
-        == (data / TOKEN_FILE_NAME, NEW)
+    token = stack_token_file(OrchestratorSettings(data_dir=data, api_token_file=own), data)
+    assert (token.path, token.explicit) == (own, None)
+    token = stack_token_file(OrchestratorSettings(data_dir=data, api_token=NEW), data)
+    assert (token.path, token.explicit, token.given_as) == (data / TOKEN_FILE_NAME, NEW,
+                                                            "EMS_API_TOKEN")
     # a named file that is not there yet: the stack's JSON file is created there
-    assert stack_token_file(OrchestratorSettings(data_dir=data,
-                                                 api_token_file=tmp_path / "new.json"),
-                            data) == (tmp_path / "new.json", None)
+    token = stack_token_file(OrchestratorSettings(data_dir=data,
+                                                  api_token_file=tmp_path / "new.json"), data)
+    assert (token.path, token.explicit) == (tmp_path / "new.json", None)
