@@ -28,6 +28,7 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from shared.errors import InvalidInput, validation_summary
+from shared.settings import SecretFileError
 
 if TYPE_CHECKING:
     from shared.building import Building
@@ -110,6 +111,8 @@ def settings_or_usage_error(cls: type[S], options: Mapping[str, str] | None = No
     field → option) or its variable: a typo in ``EMS_PORT_OFFSET`` is not a traceback."""
     try:
         return cls(**values)
+    except SecretFileError as exc:   # a secret given twice, its file unreadable: it says which
+        raise usage_error(str(exc)) from None
     except ValidationError as exc:
         errors = exc.errors()
         loc = errors[0].get("loc", ()) if errors else ()

@@ -16,6 +16,16 @@ the file itself, so every service stops accepting an old token at the same insta
 that cannot read the file for a moment (deleted, unreadable) keeps what it read last: a
 service neither opens its writes nor locks everyone out because of it. Without a readable file
 at its start it refuses to start.
+
+**A plain-text token file.** ``EMS_API_TOKEN_FILE`` may also name a file that holds just the
+token (the Docker and Kubernetes secrets convention, ``/run/secrets/ems_api_token``): its
+whole content, one trailing line end stripped, is the one current token, with no grace
+period; a file whose first non-blank character is ``{`` is a JSON token file. Such a file is
+read again when it changes like the JSON one (replace it by moving a new file into place, as
+Kubernetes updates a mounted secret: a rewrite in place that keeps the size within one tick of
+the file clock is seen only at the next change), but nothing here rewrites it: ``ems token
+rotate`` rotates the JSON file of ``ems up`` only, and a plain-text file given to ``ems up``
+sets that file's token as ``EMS_API_TOKEN`` would.
 """
 
 from __future__ import annotations
@@ -103,17 +113,78 @@ class TokenFileBody(BaseModel):
                              retired_sha256=retired)
 
 
-def read_token_file(path: Path) -> TokenFileBody:
-    """The token file at ``path``; :class:`InvalidInput` when it is missing or malformed."""
+def without_line_end(text: str) -> str:
+    """``text`` without one trailing line end (``\n`` or ``\r\n``), as ``echo`` and most
+    editors end the one line of a secret file."""
+    return text.removesuffix("\n").removesuffix("\r")
+
+
+def _is_json(data: bytes) -> bool:
+    # a JSON token file is an object; a token (token_urlsafe's alphabet) never starts with "{"
+    return data.lstrip()[:1] == b"{"
+
+
+def _read_bytes(path: Path) -> bytes:
     try:
-        return TokenFileBody.model_validate_json(path.read_bytes())
+        return path.read_bytes()
     except FileNotFoundError:
         raise InvalidInput(f"no token file at {path}") from None
     except OSError as exc:
-        raise InvalidInput(f"cannot read the token file {path}: {exc}") from None
+        raise InvalidInput(f"cannot read the token file {path}: {exc.strerror or exc}") from None
+
+
+def _json_body(path: Path, data: bytes) -> TokenFileBody:
+    try:
+        return TokenFileBody.model_validate_json(data)
     except ValidationError as exc:
         raise InvalidInput(f"the token file {path} is malformed: "
                            f"{exc.errors()[0]['msg']} at {exc.errors()[0]['loc']}") from None
+
+
+def _plain_body(path: Path, data: bytes) -> TokenFileBody:
+    """A plain-text token file as a body: its one token, issued when the file was written."""
+    try:
+        token = without_line_end(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise InvalidInput(f"the token file {path} is neither JSON nor UTF-8 text") from None
+    if not token:
+        raise InvalidInput(f"the token file {path} is empty")
+    # a bearer header carries the token as it is: a space or a second line could never match
+    if any(c.isspace() or not c.isprintable() for c in token):
+        raise InvalidInput(f"the token file {path} is not one token: a plain-text token file "
+                           "holds one line without spaces")
+    if len(token) < MIN_TOKEN_CHARS:
+        raise InvalidInput(f"the token in {path} has {len(token)} characters; a token file's "
+                           f"needs at least {MIN_TOKEN_CHARS}")
+    issued = datetime.fromtimestamp(path.stat().st_mtime, UTC)
+    return TokenFileBody(current=token, issued_utc=issued)
+
+
+def read_token_file(path: Path) -> TokenFileBody:
+    """The JSON token file at ``path`` (what ``ems up`` writes and ``ems token rotate``
+    rotates); :class:`InvalidInput` when it is missing, malformed or plain text."""
+    data = _read_bytes(path)
+    if not _is_json(data):
+        raise InvalidInput(f"the token file {path} is plain text (one fixed token), not the "
+                           "JSON token file of `ems up`: change its token by replacing its "
+                           "content")
+    return _json_body(path, data)
+
+
+def read_tokens(path: Path) -> TokenFileBody:
+    """What a reader accepts from the token file at ``path``: a JSON token file, or a
+    plain-text one (its one token, see the module doc); :class:`InvalidInput` otherwise."""
+    data = _read_bytes(path)
+    return _json_body(path, data) if _is_json(data) else _plain_body(path, data)
+
+
+def plain_token(path: Path) -> str | None:
+    """The token of a plain-text token file at ``path``; None when there is no file there or
+    it is a JSON one. :class:`InvalidInput` when it is unreadable or not one token."""
+    if not path.exists():
+        return None
+    data = _read_bytes(path)
+    return None if _is_json(data) else _plain_body(path, data).current
 
 
 def write_token_file(path: Path, body: TokenFileBody) -> None:
@@ -159,17 +230,19 @@ def _locked(path: Path) -> Iterator[None]:
 
 
 def ensure_token_file(path: Path, explicit: str | None, *, grace_s: float,
-                      now: datetime | None = None) -> TokenFileBody:
+                      now: datetime | None = None,
+                      given_as: str = "EMS_API_TOKEN") -> TokenFileBody:
     """The token file for a start: kept as it is, created when missing, or set to ``explicit``.
 
-    ``explicit`` (the user's ``EMS_API_TOKEN``) becomes the token when it differs from the
-    file's; the file's old one is then accepted ``grace_s`` longer, as after a rotation. A
-    token rotated out before is refused (:class:`Conflict`): giving it again would undo the
-    rotation without anyone noticing.
+    ``explicit`` (the user's ``EMS_API_TOKEN``, or the token of a plain-text file: errors name
+    it ``given_as``) becomes the token when it differs from the file's; the file's old one is
+    then accepted ``grace_s`` longer, as after a rotation. A token rotated out before is
+    refused (:class:`Conflict`): giving it again would undo the rotation without anyone
+    noticing.
     """
     now = now or datetime.now(UTC)
     if explicit is not None and len(explicit) < MIN_TOKEN_CHARS:
-        raise InvalidInput(f"EMS_API_TOKEN has {len(explicit)} characters; a stack's token "
+        raise InvalidInput(f"{given_as} has {len(explicit)} characters; a stack's token "
                            f"needs at least {MIN_TOKEN_CHARS}")
     path.parent.mkdir(parents=True, exist_ok=True)
     with _locked(path):
@@ -182,7 +255,7 @@ def ensure_token_file(path: Path, explicit: str | None, *, grace_s: float,
         if explicit is None or explicit == body.current:
             return body
         if body.retired(explicit):
-            raise Conflict(f"EMS_API_TOKEN holds a token that `ems token rotate` retired from "
+            raise Conflict(f"{given_as} holds a token that `ems token rotate` retired from "
                            f"{path}: unset it (the stack keeps its current token, `ems token "
                            "show` prints it) or set a new one")
         body = body.rotated(explicit, grace_s, now)
@@ -259,7 +332,8 @@ class StaticToken:
 
 
 class TokenFile:
-    """A token file, read again whenever it changed (see the module doc)."""
+    """A token file, JSON or plain text, read again whenever it changed (see the module
+    doc)."""
 
     enabled = True
 
@@ -267,7 +341,7 @@ class TokenFile:
         self.path = Path(path)
         self._lock = threading.Lock()
         self._signature: tuple[int, int, int] | None = None
-        self._body = read_token_file(self.path)   # no file, no start
+        self._body = read_tokens(self.path)   # no file, no start
         self._signature = self._stat()
 
     def _stat(self) -> tuple[int, int, int] | None:
@@ -285,7 +359,7 @@ class TokenFile:
         with self._lock:
             if sig != self._signature:
                 try:
-                    self._body = read_token_file(self.path)
+                    self._body = read_tokens(self.path)
                 except InvalidInput as exc:
                     log.warning("keeping the tokens read before: %s", exc.detail)
                 self._signature = sig

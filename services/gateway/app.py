@@ -416,8 +416,9 @@ def create_app(settings: GatewaySettings | None = None, *,
         sinks: list[AuditSink] = [memory, *wired.audit]
         remote = None
         if settings.gateway_audit_to_datastore:
-            remote = DatastoreAudit(settings.datastore_url, settings.api_token,
-                                    settings.gateway_audit_id or building.name)
+            remote = DatastoreAudit(settings.datastore_url, settings.api_tokens(),
+                                    settings.gateway_audit_id or building.name,
+                                    tls=settings.client_tls())
             remote.start()
             sinks.append(remote)
         runtime = FieldRuntime(mapping, wired.drivers, audit=FanoutAudit(sinks), seed=settings.gateway_seed,
@@ -447,7 +448,7 @@ def create_app(settings: GatewaySettings | None = None, *,
 
     app = create_service_app(service="gateway", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready_check)
-    app.add_middleware(ReadAuthMiddleware, api_token=settings.api_token)
+    app.add_middleware(ReadAuthMiddleware, tokens=app.state.tokens)
     app.state.gateway = gw
     r = APIRouter(tags=["gateway"])
 

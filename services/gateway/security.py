@@ -3,20 +3,21 @@
 * A gateway that writes into a building refuses to start without an API token (or with one
   shorter than ``gateway_min_token_chars``); with a token every request but ``/health`` and
   ``/ready`` needs it — reads too (:class:`ReadAuthMiddleware`).
-* A bind to anything but loopback needs TLS: certificate and key files that exist.
+* A bind to anything but loopback needs TLS (``shared.tls.check_bind``, the rule of every
+  service): ``EMS_TLS_CERT_FILE`` and ``EMS_TLS_KEY_FILE``, or their older gateway names
+  ``EMS_GATEWAY_TLS_CERT_FILE`` / ``EMS_GATEWAY_TLS_KEY_FILE`` (which win when both are set),
+  files that exist and load.
 """
 
 from __future__ import annotations
 
-import ipaddress
-import secrets
-import ssl
-from pathlib import Path
-
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.gateway.settings import GatewaySettings
-from shared.errors import ErrorCode
+from shared.errors import EmsError, ErrorCode
+from shared.tls import ServerTls, TlsConfigError, check_bind
+from shared.tls import is_loopback as is_loopback
+from shared.tokens import TokenSource, accepts_bearer
 
 OPEN_PATHS = frozenset({"/health", "/ready"})
 
@@ -25,69 +26,65 @@ class GatewaySecurityError(RuntimeError):
     """The gateway refuses to start: the message says why and what to set."""
 
 
-def is_loopback(host: str) -> bool:
-    if host in ("localhost", "localhost.localdomain"):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
 def check_startup(settings: GatewaySettings, host: str | None = None) -> None:
     """Raise :class:`GatewaySecurityError` when the gateway must not start so configured."""
     host = settings.gateway_host if host is None else host
     if not settings.gateway_read_only:
-        if not settings.api_token:
+        try:
+            token = settings.api_tokens().current()
+        except EmsError as exc:   # EMS_API_TOKEN_FILE missing or not a token file
+            raise GatewaySecurityError(exc.detail) from None
+        if not token:
             raise GatewaySecurityError(
                 "the gateway writes set-points into a building and refuses to start without an "
-                "API token: set EMS_API_TOKEN (every client then sends it as a bearer token, "
-                "for reads too), or EMS_GATEWAY_READ_ONLY=true for a gateway that only reads")
-        if len(settings.api_token) < settings.gateway_min_token_chars:
+                "API token: set EMS_API_TOKEN or EMS_API_TOKEN_FILE (every client then sends "
+                "it as a bearer token, for reads too), or EMS_GATEWAY_READ_ONLY=true for a "
+                "gateway that only reads")
+        if len(token) < settings.gateway_min_token_chars:
             raise GatewaySecurityError(
-                f"EMS_API_TOKEN has {len(settings.api_token)} characters; a gateway that writes "
+                f"EMS_API_TOKEN has {len(token)} characters; a gateway that writes "
                 f"into a building needs at least {settings.gateway_min_token_chars} "
                 f"(e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')")
-    tls = tls_files(settings)
-    if not is_loopback(host) and tls is None:
-        raise GatewaySecurityError(
-            f"the gateway refuses to bind {host} (not loopback) without TLS: set "
-            f"EMS_GATEWAY_TLS_CERT_FILE and EMS_GATEWAY_TLS_KEY_FILE (PEM), or bind 127.0.0.1")
-
-
-def tls_files(settings: GatewaySettings) -> tuple[Path, Path] | None:
-    """The TLS certificate and key, checked to load; None when neither is set."""
-    cert, key = settings.gateway_tls_cert_file, settings.gateway_tls_key_file
-    if cert is None and key is None:
-        return None
-    if cert is None or key is None:
-        raise GatewaySecurityError("TLS needs both EMS_GATEWAY_TLS_CERT_FILE and "
-                                   "EMS_GATEWAY_TLS_KEY_FILE")
-    for name, path in (("EMS_GATEWAY_TLS_CERT_FILE", cert), ("EMS_GATEWAY_TLS_KEY_FILE", key)):
-        if not path.is_file():
-            raise GatewaySecurityError(f"{name}={path}: no such file")
+    tls = server_tls(settings)
     try:
-        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(str(cert), str(key))
-    except (ssl.SSLError, OSError) as exc:
-        raise GatewaySecurityError(f"the TLS certificate {cert} and key {key} do not load: "
-                                   f"{exc}") from None
-    return cert, key
+        check_bind("the gateway", host, tls, allow_plaintext=settings.allow_plaintext)
+    except TlsConfigError as exc:
+        raise GatewaySecurityError(str(exc)) from None
+
+
+def server_tls(settings: GatewaySettings) -> ServerTls | None:
+    """The gateway's TLS, checked to load; None when no certificate is set. The gateway's own
+    names (``EMS_GATEWAY_TLS_*``, kept from before every service spoke TLS) win over
+    ``EMS_TLS_*``."""
+    gateway_names = (settings.gateway_tls_cert_file is not None
+                     or settings.gateway_tls_key_file is not None)
+    try:
+        if gateway_names:
+            return ServerTls.of(settings.gateway_tls_cert_file, settings.gateway_tls_key_file,
+                                ca=settings.tls_ca_file,
+                                require_client_cert=settings.tls_require_client_cert,
+                                cert_var="EMS_GATEWAY_TLS_CERT_FILE",
+                                key_var="EMS_GATEWAY_TLS_KEY_FILE")
+        return settings.server_tls()
+    except TlsConfigError as exc:
+        raise GatewaySecurityError(str(exc)) from None
 
 
 class ReadAuthMiddleware:
-    """With a token set, safe methods (GET, HEAD, OPTIONS) need the bearer token too."""
+    """With a token set, safe methods (GET, HEAD, OPTIONS) need the bearer token too (one the
+    token source accepts now: a token file's rotation reaches reads as it reaches writes)."""
 
-    def __init__(self, app: ASGIApp, *, api_token: str | None) -> None:
+    def __init__(self, app: ASGIApp, *, tokens: TokenSource) -> None:
         self.app = app
-        self.api_token = api_token
+        self.tokens = tokens
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.api_token or scope.get("path") in OPEN_PATHS:
+        if scope["type"] != "http" or not self.tokens.enabled or \
+                scope.get("path") in OPEN_PATHS:
             await self.app(scope, receive, send)
             return
         headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
-        given = headers.get("authorization", "")
-        if not secrets.compare_digest(given.encode(), f"Bearer {self.api_token}".encode()):
+        if not accepts_bearer(self.tokens, headers.get("authorization", "")):
             from shared.service import problem_response
 
             resp = problem_response(401, "unauthorized", "the gateway needs the API bearer "

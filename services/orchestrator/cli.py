@@ -21,6 +21,7 @@ from shared.cli_input import (
     data_dir_checked,
     data_dir_of,
     error_line,
+    one_line,
     run_id_checked,
     settings_or_usage_error,
     usage_error,
@@ -102,19 +103,25 @@ _SERVICE_SETTINGS = {
 
 def serve(
     service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}, {UI_SERVICE}, gateway")],
-    host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
+    host: Annotated[str | None, typer.Option(
+        help="interface to bind (default: EMS_<SERVICE>_HOST, else 127.0.0.1); beyond "
+             "loopback only with TLS (EMS_TLS_CERT_FILE, EMS_TLS_KEY_FILE)")] = None,
     port: Annotated[int | None, typer.Option(min=1, max=65_535,
                                              help="port (default: the service's)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
     access_log: Annotated[bool, typer.Option(help="log every request")] = False,
 ) -> None:
-    """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``)."""
+    """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``),
+    over HTTPS when ``EMS_TLS_CERT_FILE`` and ``EMS_TLS_KEY_FILE`` are set."""
     import importlib
+    import sys
 
     import uvicorn
     from uvicorn.config import LOG_LEVELS
 
     from services.orchestrator.processes import ServiceSpec
+    from shared.settings import ServiceHosts
+    from shared.tls import TlsConfigError, check_bind
 
     if log_level not in LOG_LEVELS:
         raise usage_error(f"{log_level!r} is not one of {', '.join(LOG_LEVELS)}", "--log-level")
@@ -132,8 +139,21 @@ def serve(
 
         raise typer.Exit(serve_gateway(host, port, log_level, access_log, settings=settings))
     spec = ServiceSpec.default(service, port)
+    host = host or ServiceHosts().host_of(service) or "127.0.0.1"
+    try:
+        # the TLS files and the token file are checked to load here: a missing one is one
+        # line and exit 2, not a traceback from uvicorn
+        tls = settings.server_tls()
+        warning = check_bind(service, host, tls, allow_plaintext=settings.allow_plaintext)
+        settings.api_tokens()
+    except (TlsConfigError, EmsError) as exc:
+        why = exc.detail if isinstance(exc, EmsError) else str(exc)
+        print(f"error: {service} does not start: {one_line(why)}", file=sys.stderr)
+        raise typer.Exit(EXIT_ERROR) from None
+    if warning:
+        print(warning, file=sys.stderr)
     uvicorn.run(spec.app, factory=True, host=host, port=spec.port, log_level=log_level,
-                access_log=access_log)
+                access_log=access_log, **({} if tls is None else tls.uvicorn_kwargs()))
 
 
 def up(
@@ -186,7 +206,7 @@ def up(
     for name, proc in handles.services.items():
         table.add_row(name, proc.url, str(proc.pid), str(proc.log_file))
     _out().print(table)
-    _out().print(f"store: {handles.database_url}")
+    _out().print(f"store: {_without_password(handles.database_url)}")
     if handles.supervisor is not None:
         _out().print(f"supervisor: pid {handles.supervisor.pid}, log "
                      f"{handles.supervisor.log_file} (restarts a service that dies)")
@@ -199,6 +219,17 @@ def up(
                      "API token)")
     _out().print("`ems status` checks them, `ems restart SERVICE` restarts one, "
                  "`ems down` stops them.")
+
+
+def _without_password(url: str) -> str:
+    """A database URL fit for a terminal or a log: its password masked."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        return "(not an SQLAlchemy URL)"
 
 
 def status(data_dir: DataDir = None) -> None:
@@ -346,6 +377,7 @@ def report(
     from services.orchestrator.processes import load_handles
     from services.orchestrator.report import write_study_report
     from shared.clients.datastore import DatastoreClient
+    from shared.tokens import TokenFile, TokenSource
 
     if source not in ("prediction", "residual"):
         raise usage_error(f"{source!r} is not prediction or residual", "--source")
@@ -355,19 +387,24 @@ def report(
     if out is not None:
         data_dir_checked(out, "--out")
     building = building_checked(settings.building_file)
-    token = settings.api_token
-    url = datastore_url
-    if url is None:
-        try:
+    try:
+        # EMS_API_TOKEN(_FILE) when given, else the token file of the stack that runs here
+        given = settings.api_tokens()
+        token: TokenSource = given
+        url = datastore_url
+        if url is None:
             handles = load_handles(settings.data_dir)
-        except EmsError as exc:
-            raise _fail(exc) from None
-        if handles is not None and "datastore" in handles.services:
-            url, token = handles.url("datastore"), token or handles.api_token
-        else:
-            url = settings.datastore_url
+            if handles is not None and "datastore" in handles.services:
+                url = handles.url("datastore")
+                if not given.enabled and handles.token_file is not None:
+                    token = TokenFile(handles.token_file)
+            else:
+                url = settings.datastore_url
+    except EmsError as exc:
+        raise _fail(exc) from None
     out_dir = out or settings.data_dir / "reports" / "-".join(runs)[:120]
-    client = DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s)
+    client = DatastoreClient(url, token=token, timeout_s=settings.http_timeout_s,
+                             tls=settings.client_tls())
     try:
         with _out().status("reading runs …") as st:
             table, frames = read_study_inputs(
@@ -447,6 +484,24 @@ def restore(
     _out().print(f"into {settings.data_dir.resolve()}; `ems up` serves it")
 
 
+def certs_init(
+    directory: Annotated[Path, typer.Option("--dir", help="where the files go")] = Path("certs"),
+    hosts: Annotated[list[str] | None, typer.Option(
+        "--hosts", help="more names or addresses for every server certificate (repeatable, "
+                        "or comma-separated), e.g. the site's host name")] = None,
+    force: Annotated[bool, typer.Option(help="replace an existing CA in --dir")] = False,
+) -> None:
+    """Make a local CA, one server certificate per service and a client certificate."""
+    from services.orchestrator.certs import init_certs, next_steps
+
+    names = [h for arg in hosts or [] for h in arg.split(",") if h.strip()]
+    try:
+        files = init_certs(directory, hosts=names, force=force)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    typer.echo(next_steps(files))
+
+
 def register(app: typer.Typer) -> None:
     """Add the orchestrator's commands to the ``ems`` app."""
     app.command(help="Run one service in the foreground: "
@@ -461,6 +516,10 @@ def register(app: typer.Typer) -> None:
     app.command()(report)
     app.command()(backup)
     app.command()(restore)
+    certs = typer.Typer(help="TLS certificates for the services (a local CA).",
+                        no_args_is_help=True)
+    certs.command("init")(certs_init)
+    app.add_typer(certs, name="certs")
     from services.orchestrator.stack_cli import register as register_stack
 
     register_stack(app)

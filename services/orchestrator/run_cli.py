@@ -127,9 +127,7 @@ def connected(settings: OrchestratorSettings) -> Iterator[OrchestratorSettings]:
     if stack.started:
         console.print("started the services for this command (`ems up` keeps them running)")
     try:
-        yield settings.model_copy(update={"api_token": stack.api_token,
-                                          "api_token_file": stack.api_token_file,
-                                          **stack.urls.model_dump()})
+        yield settings.model_copy(update=stack.settings_update())
     finally:
         stack.close()
 

@@ -132,8 +132,9 @@ Reader = Depends(_require_reader)
 
 
 def _cookie_secure(settings: UiSettings, request: Request) -> bool:
-    """``Secure`` when the ui is reached over TLS, or told so (behind a TLS proxy)."""
-    return settings.ui_cookie_secure or request.url.scheme == "https"
+    """``Secure`` when the ui is reached over TLS, serves TLS itself, or is told so (behind
+    a TLS proxy)."""
+    return settings.cookie_secure or request.url.scheme == "https"
 
 
 def _backend(request: Request) -> UiBackend:
@@ -144,7 +145,8 @@ Backend = Annotated[UiBackend, Depends(_backend)]
 
 
 def _ports(settings: UiSettings) -> UiPorts:
-    kw: dict[str, Any] = {"token": settings.api_tokens(), "timeout_s": settings.http_timeout_s}
+    kw: dict[str, Any] = {"token": settings.api_tokens(), "timeout_s": settings.http_timeout_s,
+                          "tls": settings.client_tls()}
     gateway: TwinClient = (GatewayClient(settings.gateway_url, **kw) if settings.gateway_url
                            else TwinClient(settings.twin_url, **kw))
     return UiPorts(datastore=DatastoreClient(settings.datastore_url, **kw),

@@ -23,7 +23,9 @@ from shared.tokens import (
     TokenFileBody,
     accepts_bearer,
     ensure_token_file,
+    plain_token,
     read_token_file,
+    read_tokens,
     rotate_token_file,
     write_token_file,
 )
@@ -199,3 +201,104 @@ def test_back_to_back_rotations_are_each_seen(tmp_path: Path) -> None:
         token = f"{i:02d}" + "k" * 41
         write_token_file(path, TokenFileBody(current=token, issued_utc=T0))
         assert reader.current() == token
+
+
+# --- a plain-text token file (the Docker and Kubernetes secrets convention) ---------------
+
+
+def test_a_plain_text_file_is_the_one_current_token(tmp_path: Path) -> None:
+    path = tmp_path / "ems_api_token"
+    path.write_text(OLD + "\n")        # as `echo … > secret` writes it
+    body = read_tokens(path)
+    assert body.current == OLD and body.previous == [] and body.accepted(T0) == [OLD]
+    reader = TokenFile(path)
+    assert reader.current() == OLD and reader.accepts(OLD) and not reader.accepts(OLD + "\n")
+    path.write_text(NEW + "\r\n")      # replaced in place: read again, no grace for the old
+    assert reader.current() == NEW and reader.accepted() == [NEW] and not reader.accepts(OLD)
+    path.write_text("  \n" + json.dumps(TokenFileBody(current=OLD, issued_utc=T0)
+                                        .model_dump(mode="json")))
+    assert reader.current() == OLD     # a first non-blank "{": the JSON token file
+
+
+@pytest.mark.parametrize(("content", "why"), [
+    ("", "is empty"), ("\n", "is empty"),
+    ("s" * (MIN_TOKEN_CHARS - 1) + "\n", f"has {MIN_TOKEN_CHARS - 1} characters"),
+    (OLD + "\n" + NEW + "\n", "not one token"), (OLD + "\n\n", "not one token"),
+    (f"{OLD} {NEW}", "not one token"), ("\t" + OLD, "not one token"),
+])
+def test_a_plain_text_file_that_is_not_one_token_is_refused(tmp_path: Path, content: str,
+                                                            why: str) -> None:
+    path = tmp_path / "token"
+    path.write_text(content, newline="")
+    with pytest.raises(InvalidInput, match=why):
+        read_tokens(path)
+    with pytest.raises(InvalidInput, match=why):
+        TokenFile(path)                # a service does not start with it
+    (tmp_path / "bin").write_bytes(b"\xff\xfe" + b"x" * 20)
+    with pytest.raises(InvalidInput, match="neither JSON nor UTF-8"):
+        read_tokens(tmp_path / "bin")
+
+
+def test_rotation_and_the_writers_leave_a_plain_text_file_alone(tmp_path: Path) -> None:
+    path = tmp_path / "token"
+    path.write_text(OLD + "\n")
+    path.chmod(0o600)
+    for call in (lambda: read_token_file(path), lambda: rotate_token_file(path, grace_s=60),
+                 lambda: ensure_token_file(path, None, grace_s=60)):
+        with pytest.raises(InvalidInput, match=r"plain text .*replacing its content"):
+            call()
+    assert path.read_text() == OLD + "\n"
+    assert plain_token(path) == OLD
+    assert plain_token(tmp_path / "none") is None
+    write_token_file(tmp_path / "t.json", TokenFileBody(current=NEW, issued_utc=T0))
+    assert plain_token(tmp_path / "t.json") is None
+
+
+def test_a_service_with_a_plain_text_token_file(tmp_path: Path) -> None:
+    path = tmp_path / "token"
+    path.write_text(OLD + "\n")
+    client = _app(ServiceSettings(api_token_file=path, data_dir=tmp_path))
+
+    def status(token: str) -> int:
+        return client.post("/write", headers={"Authorization": f"Bearer {token}"}).status_code
+
+    assert (status(OLD), status(NEW)) == (200, 401)
+    # replaced as Kubernetes updates a mounted secret: a new file moved into place (a reader
+    # notices by inode, size or mtime; an in-place rewrite of the same size within one tick
+    # of the file clock would go unseen until the next change)
+    fresh = tmp_path / "token.new"
+    fresh.write_text(NEW + "\n")
+    os.replace(fresh, path)
+    assert (status(OLD), status(NEW)) == (401, 200)
+
+
+def test_ems_up_takes_a_plain_text_file_as_the_token_and_a_json_one_as_the_file(
+        tmp_path: Path) -> None:
+    from services.orchestrator.processes import TOKEN_FILE_NAME, stack_token_file
+    from services.orchestrator.settings import OrchestratorSettings
+
+    data = tmp_path / "var"
+    plain = tmp_path / "secret"
+    plain.write_text(OLD + "\n")
+    # a plain-text secret sets the data directory's token file, winning over EMS_API_TOKEN
+    settings = OrchestratorSettings(data_dir=data, api_token=NEW, api_token_file=plain)
+    token = stack_token_file(settings, data)
+    assert (token.path, token.explicit) == (data / TOKEN_FILE_NAME, OLD)
+    token.ensure(grace_s=600)
+    assert read_token_file(data / TOKEN_FILE_NAME).current == OLD
+    assert read_tokens(plain).current == OLD      # the secret itself is left as it was
+    rotate_token_file(data / TOKEN_FILE_NAME, grace_s=0)
+    # the secret still holds the retired token: a start refuses it, naming the file
+    with pytest.raises(Conflict, match=f"plain-text token file {plain}.*retired"):
+        stack_token_file(settings, data).ensure(grace_s=600)
+    own = tmp_path / "own.json"
+    write_token_file(own, TokenFileBody(current=NEW, issued_utc=T0))
+    token = stack_token_file(OrchestratorSettings(data_dir=data, api_token_file=own), data)
+    assert (token.path, token.explicit) == (own, None)
+    token = stack_token_file(OrchestratorSettings(data_dir=data, api_token=NEW), data)
+    assert (token.path, token.explicit, token.given_as) == (data / TOKEN_FILE_NAME, NEW,
+                                                            "EMS_API_TOKEN")
+    # a named file that is not there yet: the stack's JSON file is created there
+    token = stack_token_file(OrchestratorSettings(data_dir=data,
+                                                  api_token_file=tmp_path / "new.json"), data)
+    assert (token.path, token.explicit) == (tmp_path / "new.json", None)
