@@ -17,6 +17,7 @@ class ErrorCode(StrEnum):
     CONFLICT = "conflict"                    # 409: idempotence violations, wrong step
     GONE = "gone"                            # 410: a soft-deleted resource
     UNAUTHORIZED = "unauthorized"            # 401
+    FORBIDDEN = "forbidden"                  # 403: a token without the scope needed
     PAYLOAD_TOO_LARGE = "payload_too_large"  # 413
     UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"  # 415: a body that is not JSON
     METHOD_NOT_ALLOWED = "method_not_allowed"  # 405: a method the path does not have
@@ -32,6 +33,7 @@ ERROR_CODE_TO_HTTP_STATUS: dict[ErrorCode, int] = {
     ErrorCode.CONFLICT: 409,
     ErrorCode.GONE: 410,
     ErrorCode.UNAUTHORIZED: 401,
+    ErrorCode.FORBIDDEN: 403,
     ErrorCode.PAYLOAD_TOO_LARGE: 413,
     ErrorCode.UNSUPPORTED_MEDIA_TYPE: 415,
     ErrorCode.METHOD_NOT_ALLOWED: 405,

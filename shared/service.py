@@ -27,10 +27,18 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from shared.auth import (
+    ANONYMOUS_READER,
+    OPEN,
+    Authenticator,
+    Requires,
+    TokenStore,
+    declared_scope,
+)
+from shared.auth import Scope as AuthScope
 from shared.errors import EmsError, ErrorCode
 from shared.schemas.base import Health, Problem, Readiness
 from shared.settings import ServiceSettings
-from shared.tokens import TokenSource, accepts_bearer
 from shared.version import package_version
 
 log = logging.getLogger("resems")
@@ -229,20 +237,35 @@ def _allowed_methods(request: Request) -> list[str]:
     return sorted(methods)
 
 
-class GuardMiddleware:
-    """Pure ASGI middleware: bearer-token auth on state-changing requests and a body size cap.
+OPEN_PATHS = frozenset({"/health", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"})
+"""Paths any client may read without a token: liveness and the API's own description."""
+PUBLIC = {"x-ems-public": True}
+"""``openapi_extra`` of a route that checks its own credential (the ui's logout): no scope."""
 
+
+class GuardMiddleware:
+    """Pure ASGI middleware: who the request is (bearer token → principal) and a body size cap.
+
+    When a token is configured every request but :data:`OPEN_PATHS` needs one — reads too —
+    else 401 (the reason, never the token, is counted and logged rate-limited); the principal
+    goes to ``request.state.principal`` for the route's ``Requires(scope)`` (403 when short of
+    it). ``EMS_ALLOW_ANONYMOUS_READS`` lets GET/HEAD through as a reader without a token.
+    ``session_paths``: paths (a trailing ``/`` for a prefix) whose requests without a bearer
+    header the app authenticates itself (the ui's session cookie, its logout).
     Oversized bodies are refused with 413 before any handler runs, so nothing changes.
-    ``open_writes``: paths whose state-changing requests the app authenticates itself (the
-    ui's logout, which carries a session cookie, not the token).
     """
 
-    def __init__(self, app: ASGIApp, *, tokens: TokenSource, max_body_bytes: int,
-                 open_writes: frozenset[str] = frozenset()) -> None:
+    def __init__(self, app: ASGIApp, *, auth: Authenticator, service: str, max_body_bytes: int,
+                 session_paths: frozenset[str] = frozenset()) -> None:
         self.app = app
-        self.tokens = tokens
+        self.auth = auth
+        self.service = service
         self.max_body_bytes = max_body_bytes
-        self.open_writes = open_writes
+        self.session_paths = session_paths
+
+    def _session_path(self, path: str) -> bool:
+        return path in self.session_paths or any(
+            p.endswith("/") and path.startswith(p) for p in self.session_paths)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -250,15 +273,29 @@ class GuardMiddleware:
             return
         headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
         path = scope.get("path", "")
-        if (self.tokens.enabled and scope["method"] not in SAFE_METHODS
-                and path not in self.open_writes
-                and not accepts_bearer(self.tokens, headers.get("authorization", ""))):
-            resp = problem_response(
-                401, "unauthorized", "this request needs the API bearer token",
-                code=ErrorCode.UNAUTHORIZED.value, instance=path,
-            )
-            await resp(scope, receive, send)
-            return
+        state = scope.setdefault("state", {})
+        if not self.auth.enabled:
+            state["principal"] = OPEN
+        elif path not in OPEN_PATHS:
+            authorization = headers.get("authorization", "")
+            principal, reason = self.auth.authenticate(authorization)
+            if principal is None and reason == "missing" and self._session_path(path):
+                pass    # the app checks its own credential (a session cookie)
+            elif (principal is None and reason == "missing" and scope["method"] in SAFE_METHODS
+                  and self.auth.allow_anonymous_reads):
+                principal = ANONYMOUS_READER
+            elif principal is None:
+                self.auth.failed(self.service, reason, path)
+                detail = {"missing": "this request needs a bearer token",
+                          "unknown": "the bearer token is not known",
+                          "expired": "the bearer token has expired",
+                          "revoked": "the bearer token was revoked"}[reason]
+                resp = problem_response(401, "unauthorized", detail,
+                                        code=ErrorCode.UNAUTHORIZED.value, instance=path,
+                                        headers={"WWW-Authenticate": "Bearer"})
+                await resp(scope, receive, send)
+                return
+            state["principal"] = principal
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > self.max_body_bytes:
             await self._too_large(scope, receive, send, path)
@@ -317,10 +354,9 @@ def _json_content_type(headers: Mapping[str, str]) -> bool:
 
 PROBLEM_SCHEMA = "ProblemDetails"
 PROBLEM_REF = f"#/components/schemas/{PROBLEM_SCHEMA}"
-BEARER_SCHEME = "bearerAuth"
-
 STATUS_MEANINGS: dict[int, str] = {
-    401: "the bearer token is missing or wrong (state-changing requests need it)",
+    401: "the bearer token is missing, unknown, expired or revoked",
+    403: "the token lacks the scope this operation needs (its security requirement)",
     404: "no such resource (the problem names it)",
     405: "the path does not have this method; `Allow` lists the ones it has",
     409: "the request conflicts with the stored state (the problem names what)",
@@ -354,17 +390,16 @@ def _is_problem_response(response: dict[str, Any]) -> bool:
 
 
 def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
-                              dependency_unavailable: bool,
-                              open_writes: frozenset[str] = frozenset()) -> dict[str, Any]:
+                              dependency_unavailable: bool) -> dict[str, Any]:
     """Make an OpenAPI document say what the app answers (DESIGN §7, §10).
 
     Every operation declares, as ``application/problem+json`` with the ``ProblemDetails``
-    schema: 401 for a state-changing method when a token is configured (plus the bearer
-    security scheme), 404 when the path names a resource, 413 and 415 when it takes a body,
+    schema: 401 and 403 when a token is configured (each operation's security requirement
+    names the scope it needs: ``Requires``), 404 when the path names a resource, 413 and 415 when it takes a body,
     422 when it takes parameters or a body, 503 when the service depends on something that
     may be unreachable — and what its route declares itself (409, 410, …). Error answers the
-    route declared with FastAPI's default schema are rewritten to problem details. The
-    ``open_writes`` paths check their own credential: no bearer scheme, no 401 from it.
+    route declared with FastAPI's default schema are rewritten to problem details. An
+    operation marked :data:`PUBLIC` checks its own credential: an empty security requirement.
     """
     components = schema.setdefault("components", {})
     schemas = components.setdefault("schemas", {})
@@ -373,10 +408,6 @@ def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
     problem["description"] = ("RFC 9457 problem details; `code` is the resEMS error code and "
                               "further members name the offending field, step or resource.")
     schemas[PROBLEM_SCHEMA] = problem
-    if auth:
-        components.setdefault("securitySchemes", {})[BEARER_SCHEME] = {
-            "type": "http", "scheme": "bearer",
-            "description": "EMS_API_TOKEN; needed by every state-changing request"}
     for path, item in schema.get("paths", {}).items():
         for method, op in item.items():
             if not isinstance(op, dict) or method.upper() not in {
@@ -384,10 +415,10 @@ def declare_problem_responses(schema: dict[str, Any], *, auth: bool,
                 continue
             responses: dict[str, Any] = op.setdefault("responses", {})
             codes: set[int] = set()
-            writes = method.upper() not in SAFE_METHODS
-            if auth and writes and path not in open_writes:
-                codes.add(401)
-                op["security"] = [{BEARER_SCHEME: []}]
+            if op.pop("x-ems-public", False) or path in OPEN_PATHS:
+                op["security"] = []     # checks its own credential, or none is needed
+            elif auth and declared_scope(op) is not None:
+                codes |= {401, 403}
             if "{" in path:
                 codes.add(404)
             if "requestBody" in op:
@@ -418,10 +449,13 @@ PROTOCOL_NOTE = """
 **Errors** are RFC 9457 problem details (`application/problem+json`, schema
 `ProblemDetails`) with a resEMS `code`; every operation lists the statuses it can answer.
 A method a path does not have is answered 405 with an `Allow` header; a body that is not
-JSON, 415; a body over the size limit, 413. When the service has an API token, every
-state-changing request needs it as a bearer token (else 401); under `ems up` the token is the
-data directory's token file's, and after `ems token rotate` the old one is still accepted for
-its grace period (`EMS_TOKEN_GRACE_S`)."""
+JSON, 415; a body over the size limit, 413. When the service has a token (the API token or a
+token store), every request but `/health` and this document needs a bearer token — reads
+too — else 401; each operation's security requirement names the scope it needs (`read`,
+`operate`, `control`, `train`, `admin`; every scope implies `read`, `admin` all), else 403.
+The stack's API token (the data directory's token file under `ems up`; after `ems token
+rotate` the old one is still accepted for its grace period, `EMS_TOKEN_GRACE_S`) has scope
+`admin`; `ems token create NAME --scope …` makes named ones."""
 
 
 def create_service_app(
@@ -434,13 +468,16 @@ def create_service_app(
     version: str = CODE_VERSION,
     dependency_unavailable: bool = False,
     open_writes: frozenset[str] = frozenset(),
+    session_paths: frozenset[str] = frozenset(),
     interactive_docs: bool = True,
 ) -> FastAPI:
     """A FastAPI app with problem details, ``/health``, ``/ready``, auth and a body limit.
 
     ``dependency_unavailable``: the service needs a database or another service, so every
     operation but ``/health`` may answer 503 (declared in the OpenAPI document).
-    ``open_writes``: state-changing paths the bearer guard leaves to the app's own check.
+    ``open_writes``, ``session_paths``: paths (``/`` at the end: a prefix) whose requests
+    without a bearer header the guard leaves to the app's own check (``session_principal``
+    in ``app.state``: the ui's session cookie).
     ``interactive_docs``: serve ``/docs`` and ``/redoc`` (they load their scripts from a
     CDN and run inline ones; the ui, with its strict CSP, does without them).
     """
@@ -455,9 +492,13 @@ def create_service_app(
     app.state.settings = settings
     # the one token source of the app: the guard checks with it, the ui's login signs with it
     tokens = app.state.tokens = settings.api_tokens()
+    store = TokenStore(settings.token_store_file) if settings.token_store_file else None
+    auth = app.state.auth = Authenticator(tokens, store,
+                                          allow_anonymous_reads=settings.allow_anonymous_reads)
     install_problem_handlers(app)
-    app.add_middleware(GuardMiddleware, tokens=tokens, max_body_bytes=settings.max_body_bytes,
-                       open_writes=open_writes)
+    app.add_middleware(GuardMiddleware, auth=auth, service=service,
+                       max_body_bytes=settings.max_body_bytes,
+                       session_paths=open_writes | session_paths)
 
     def openapi() -> dict[str, Any]:
         # Built on first use, after the service has added its routes.
@@ -466,17 +507,18 @@ def create_service_app(
                                  openapi_version=app.openapi_version,
                                  description=app.description, routes=app.routes)
             app.openapi_schema = declare_problem_responses(
-                schema, auth=tokens.enabled,
-                dependency_unavailable=dependency_unavailable, open_writes=open_writes)
+                schema, auth=auth.enabled, dependency_unavailable=dependency_unavailable)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
 
-    @app.get("/health", response_model=Health, tags=["meta"], summary="liveness")
+    @app.get("/health", response_model=Health, tags=["meta"], summary="liveness",
+             openapi_extra=PUBLIC)
     async def health() -> Health:
         return Health(service=service, version=version)
 
     @app.get("/ready", response_model=Readiness, tags=["meta"], summary="dependencies reachable",
+             dependencies=[Requires(AuthScope.READ)],
              responses={503: {"model": Readiness,
                               "description": "a dependency is not reachable (see `checks`)"}})
     async def ready() -> JSONResponse:

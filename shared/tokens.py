@@ -118,6 +118,11 @@ def read_token_file(path: Path) -> TokenFileBody:
 
 def write_token_file(path: Path, body: TokenFileBody) -> None:
     """Replace the token file atomically; the new file has mode 0600 from its creation."""
+    write_private_json(path, body)
+
+
+def write_private_json(path: Path, body: BaseModel) -> None:
+    """Replace a private JSON file (a token file, the token store) atomically, mode 0600."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -147,7 +152,7 @@ def check_private(path: Path) -> None:
 
 
 @contextlib.contextmanager
-def _locked(path: Path) -> Iterator[None]:
+def file_lock(path: Path) -> Iterator[None]:
     """One writer at a time (``ems up`` and ``ems token rotate`` from two shells)."""
     lock = path.with_name(path.name + ".lock")
     with open(lock, "a+") as fh:
@@ -172,7 +177,7 @@ def ensure_token_file(path: Path, explicit: str | None, *, grace_s: float,
         raise InvalidInput(f"EMS_API_TOKEN has {len(explicit)} characters; a stack's token "
                            f"needs at least {MIN_TOKEN_CHARS}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    with _locked(path):
+    with file_lock(path):
         if not path.exists():
             body = TokenFileBody(current=explicit or new_token(), issued_utc=now)
             write_token_file(path, body)
@@ -194,7 +199,7 @@ def rotate_token_file(path: Path, *, grace_s: float, now: datetime | None = None
                       new: str | None = None) -> TokenFileBody:
     """A new current token; the old one stays accepted for ``grace_s`` [s]."""
     now = now or datetime.now(UTC)
-    with _locked(path):
+    with file_lock(path):
         check_private(path)
         body = read_token_file(path).rotated(new or new_token(), grace_s, now)
         write_token_file(path, body)

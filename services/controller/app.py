@@ -64,7 +64,7 @@ class ControllerPorts:
 
     @classmethod
     def from_settings(cls, settings: ControllerSettings) -> ControllerPorts:
-        token, timeout = settings.api_tokens(), settings.http_timeout_s
+        token, timeout = settings.client_token(), settings.http_timeout_s
         gateway = TwinClient(settings.gateway_url or settings.twin_url, token=token,
                              timeout_s=timeout)
         estimator = EstimatorClient(settings.estimator_url, token=token, timeout_s=timeout)

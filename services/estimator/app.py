@@ -188,7 +188,7 @@ class EstimatorPorts:
 
     @classmethod
     def from_settings(cls, settings: EstimatorSettings) -> EstimatorPorts:
-        client = DatastoreClient(settings.datastore_url, token=settings.api_tokens(),
+        client = DatastoreClient(settings.datastore_url, token=settings.client_token(),
                                  timeout_s=settings.http_timeout_s)
         return cls(building=load_building(settings.building_file), training_source=client,
                    clients=[client])

@@ -122,7 +122,7 @@ class StackClients:
     @classmethod
     def from_settings(cls, settings: OrchestratorSettings) -> StackClients:
         # the token file's current token when there is one: a run follows `ems token rotate`
-        kw: dict[str, Any] = {"token": settings.api_tokens(), "timeout_s": settings.http_timeout_s}
+        kw: dict[str, Any] = {"token": settings.client_token(), "timeout_s": settings.http_timeout_s}
         # One kept-alive connection to the controller per run (each run drives its own
         # clients): the run's cycles all reach the same controller worker, whose cache holds
         # the record it wrote at k−1, so it never reads it back (issue 13). Parallel runs open

@@ -144,7 +144,7 @@ Backend = Annotated[UiBackend, Depends(_backend)]
 
 
 def _ports(settings: UiSettings) -> UiPorts:
-    kw: dict[str, Any] = {"token": settings.api_tokens(), "timeout_s": settings.http_timeout_s}
+    kw: dict[str, Any] = {"token": settings.client_token(), "timeout_s": settings.http_timeout_s}
     gateway: TwinClient = (GatewayClient(settings.gateway_url, **kw) if settings.gateway_url
                            else TwinClient(settings.twin_url, **kw))
     return UiPorts(datastore=DatastoreClient(settings.datastore_url, **kw),

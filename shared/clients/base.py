@@ -149,7 +149,7 @@ def _error_from_response(service: str, resp: HttpAnswer) -> EmsError:
     detail = str(body.get("detail") or body.get("title") or resp.text[:200])
     code = body.get("code")
     if code is None:
-        code = {404: "not_found", 409: "conflict", 410: "gone", 401: "unauthorized",
+        code = {404: "not_found", 409: "conflict", 410: "gone", 401: "unauthorized", 403: "forbidden",
                 413: "payload_too_large", 415: "unsupported_media_type",
                 422: "invalid_input", 503: "unavailable"}.get(resp.status_code, "internal")
     extra = {k: v for k, v in body.items()
