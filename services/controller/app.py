@@ -26,6 +26,7 @@ from services.controller.ports import Estimator, Gateway, Recorder, ResidualOrac
 from services.controller.scheduler import CycleScheduler
 from services.controller.settings import ControllerSettings
 from services.controller.solving import OcpPool, solve_request
+from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.clients.base import ServiceClient
 from shared.clients.datastore import DatastoreClient
@@ -137,7 +138,7 @@ def _router(settings: ControllerSettings) -> APIRouter:
     router = APIRouter(tags=["controller"])
 
     @router.post(
-        "/solve", response_model=SolveResult, summary="solve the OCP (pure)",
+        "/solve", dependencies=[Requires(Scope.READ)], response_model=SolveResult, summary="solve the OCP (pure)",
         description="Solves the DESIGN §2.3 OCP for the given state x(k), E(k), forecasts over "
         "N steps, ε̃(n|k) (zeros if omitted), prices and the month's import peak. Returns the "
         "plan, the predicted states θ(n|k), x̂(1|k), every cost term (€, and weighted as in "
@@ -150,7 +151,7 @@ def _router(settings: ControllerSettings) -> APIRouter:
                              time_limit_s=settings.solver_time_limit_s)
 
     @router.post(
-        "/cycles", response_model=CycleResult, summary="run one control cycle",
+        "/cycles", dependencies=[Requires(Scope.CONTROL)], response_model=CycleResult, summary="run one control cycle",
         description="One control cycle of run `run_id` at step k against gateway simulation "
         "`simulation_id`: reads the measurement (must be at step k, else 409) and forecast, "
         "gets ε̃ from the estimator (model_name/alias/version; none: ε̃ = 0), solves, records "
@@ -172,7 +173,7 @@ def _router(settings: ControllerSettings) -> APIRouter:
         result: CycleResult = request.app.state.controller.run_cycle(req)
         return json_response(result if record else result.model_copy(update={"record": None}))
 
-    @router.get("/solvers", summary="OCP solvers", response_model=dict[str, Any],
+    @router.get("/solvers", dependencies=[Requires(Scope.READ)], summary="OCP solvers", response_model=dict[str, Any],
                 description="The solvers this controller can use and the default.")
     def solvers() -> dict[str, Any]:
         return {"default": settings.solver.upper(), "available": available_solvers(),

@@ -32,6 +32,7 @@ from services.datastore.db import Database
 from services.datastore.rules import RecordRules
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
+from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.errors import ErrorCode, InvalidInput
 from shared.schemas.base import AwareDatetime
@@ -139,7 +140,7 @@ def _arrow_column(name: str, col: Any) -> pa.Array:
 def _router(rules: RecordRules) -> APIRouter:
     r = APIRouter(tags=["datastore"])
 
-    @r.post("/runs", response_model=Run, status_code=201, summary="create a run",
+    @r.post("/runs", dependencies=[Requires(Scope.CONTROL)], response_model=Run, status_code=201, summary="create a run",
             description="Creates a run (201). The same `run_id` with the same content again "
             "answers 200 with the stored run; with different content 409.",
             responses={200: {"model": Run, "description": "the run existed already"},
@@ -149,7 +150,7 @@ def _router(rules: RecordRules) -> APIRouter:
         response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
         return run
 
-    @r.get("/runs", response_model=list[Run], summary="list runs",
+    @r.get("/runs", dependencies=[Requires(Scope.READ)], response_model=list[Run], summary="list runs",
            description="All runs, oldest first, optionally filtered.")
     def list_runs(request: Request,
                   scenario: Annotated[str | None, Query(max_length=16)] = None,
@@ -157,11 +158,11 @@ def _router(rules: RecordRules) -> APIRouter:
                   status: RunStatus | None = None) -> list[Run]:
         return _store(request).list_runs(scenario=scenario, year=year, status=status)
 
-    @r.get("/runs/{run_id}", response_model=Run, summary="one run")
+    @r.get("/runs/{run_id}", dependencies=[Requires(Scope.READ)], response_model=Run, summary="one run")
     def get_run(run_id: RUN_ID, request: Request) -> Run:
         return _store(request).get_run(run_id)
 
-    @r.patch("/runs/{run_id}", response_model=Run, summary="update status or configuration",
+    @r.patch("/runs/{run_id}", dependencies=[Requires(Scope.CONTROL)], response_model=Run, summary="update status or configuration",
              description="Sets the fields given (status, config); the creation content that "
              "`POST /runs` compares against stays as created. The status only moves forward: "
              "created → running → finished | failed, and failed → running (a resume); setting "
@@ -171,13 +172,13 @@ def _router(rules: RecordRules) -> APIRouter:
     def update_run(run_id: RUN_ID, body: RunUpdate, request: Request) -> Run:
         return _store(request).update_run(run_id, body)
 
-    @r.get("/runs/{run_id}/status", response_model=RunStatusInfo,
+    @r.get("/runs/{run_id}/status", dependencies=[Requires(Scope.READ)], response_model=RunStatusInfo,
            summary="status and last completed step",
            description="What the orchestrator resumes from: continue at `last_step + 1`.")
     def run_status(run_id: RUN_ID, request: Request) -> RunStatusInfo:
         return _store(request).run_status(run_id)
 
-    @r.post("/runs/{run_id}/steps", response_model=StepBatchResult,
+    @r.post("/runs/{run_id}/steps", dependencies=[Requires(Scope.CONTROL)], response_model=StepBatchResult,
             summary="write a batch of step records",
             description="Body: `StepBatch`. All or nothing. A step already stored with the same "
             "content is a no-op (`unchanged`); with different content the whole batch is "
@@ -207,7 +208,7 @@ def _router(rules: RecordRules) -> APIRouter:
         return json_response(
             await run_in_threadpool(_store(request).write_steps, run_id, batch.steps))
 
-    @r.get("/runs/{run_id}/steps", response_model=list[StepRecord],
+    @r.get("/runs/{run_id}/steps", dependencies=[Requires(Scope.READ)], response_model=list[StepRecord],
            summary="read step records by step or time range",
            description="Half-open ranges; ordered by step; at most `limit` records (page on "
            "with `start_step` = last step + 1).")
@@ -222,13 +223,13 @@ def _router(rules: RecordRules) -> APIRouter:
         return _json(store.read_step_dicts(run_id, start_step=start_step, end_step=end_step,
                                            start_utc=start_utc, end_utc=end_utc, limit=page))
 
-    @r.get("/runs/{run_id}/steps/{step}", response_model=StepRecord, summary="one step record",
+    @r.get("/runs/{run_id}/steps/{step}", dependencies=[Requires(Scope.READ)], response_model=StepRecord, summary="one step record",
            description="404 for an unknown run or a step not stored.")
     def get_step(run_id: RUN_ID, step: Annotated[int, Path(ge=-100_000, le=10_000_000)],
                  request: Request) -> StepRecord:
         return _store(request).get_step(run_id, step)
 
-    @r.get("/runs/{run_id}/columns", response_model=StepColumns,
+    @r.get("/runs/{run_id}/columns", dependencies=[Requires(Scope.READ)], response_model=StepColumns,
            summary="read steps as columns (JSON or Parquet)",
            description="`fields` is a comma-separated list of "
            f"{', '.join(codec.COLUMN_FIELDS)} (default: all); `step` is always included. "
@@ -255,7 +256,7 @@ def _router(rules: RecordRules) -> APIRouter:
         body = {k: _json_column(k, v) for k, v in cols.items()}
         return _json({"run_id": run_id, "n_rows": len(body["step"]), "columns": body})
 
-    @r.post("/training-data", response_model=TrainingData,
+    @r.post("/training-data", dependencies=[Requires(Scope.READ)], response_model=TrainingData,
             summary="residuals and features for several runs and windows",
             responses=problem_responses(404),
             description="One row per usable step j: the features at j (built with "

@@ -16,6 +16,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from services.datastore.db import Database
 from services.datastore.tables import metadata
+from shared.auth import Requires, Scope
 from shared.schemas.audit import AuditBatch, AuditRecord, AuditWriteResult
 from shared.schemas.base import AwareDatetime
 
@@ -101,13 +102,13 @@ def audit_router() -> APIRouter:
     def _db(request: Request) -> Database:
         return request.app.state.db
 
-    @r.post("/audit", response_model=AuditWriteResult, summary="append gateway audit records",
+    @r.post("/audit", dependencies=[Requires(Scope.CONTROL)], response_model=AuditWriteResult, summary="append gateway audit records",
             description="Idempotent per entry_id: records stored before are skipped and "
                         "counted as duplicates.")
     async def post_audit(body: AuditBatch, request: Request) -> AuditWriteResult:
         return await run_in_threadpool(write_audit, _db(request), body.records)
 
-    @r.get("/audit", response_model=list[AuditRecord], summary="read gateway audit records",
+    @r.get("/audit", dependencies=[Requires(Scope.READ)], response_model=list[AuditRecord], summary="read gateway audit records",
            description="In time order; start_utc ≤ time_utc < end_utc.")
     async def get_audit(request: Request,
                         gateway: Annotated[str | None, Query(max_length=128)] = None,

@@ -33,6 +33,7 @@ from services.estimator.core import EstimatorService
 from services.estimator.registry import ArtifactStore, Registry, make_engine
 from services.estimator.settings import EstimatorSettings
 from services.estimator.sources import TrainingSource
+from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.clients.base import ServiceClient
 from shared.clients.datastore import DatastoreClient
@@ -67,7 +68,7 @@ Svc = Annotated[EstimatorService, Depends(_service)]
 router = APIRouter(tags=["estimator"])
 
 
-@router.post("/models/{name}/versions", response_model=ModelVersion,
+@router.post("/models/{name}/versions", dependencies=[Requires(Scope.TRAIN)], response_model=ModelVersion,
              status_code=status.HTTP_201_CREATED, summary="train a new version",
              description="Reads the selections from the datastore (rolling windows relative to "
              "`as_of`), fits the building-zone and server-zone regressors, scores a "
@@ -106,13 +107,13 @@ def train(name: ModelName, body: TrainRequest, svc: Svc, response: Response,
     return mv
 
 
-@router.get("/models", response_model=list[ModelSummary], summary="list models",
+@router.get("/models", dependencies=[Requires(Scope.READ)], response_model=list[ModelSummary], summary="list models",
             description="Every model name with its latest live version, count and aliases.")
 def list_models(svc: Svc) -> list[ModelSummary]:
     return svc.list_models()
 
 
-@router.get("/models/{name}/versions", response_model=list[ModelVersion],
+@router.get("/models/{name}/versions", dependencies=[Requires(Scope.READ)], response_model=list[ModelVersion],
             summary="list versions with lineage",
             description="Versions of a model in ascending order; soft-deleted ones only with "
             "`include_deleted=true`.")
@@ -121,7 +122,7 @@ def list_versions(name: ModelName, svc: Svc,
     return svc.versions(name, include_deleted)
 
 
-@router.get("/models/{name}/versions/{version}", response_model=ModelVersion,
+@router.get("/models/{name}/versions/{version}", dependencies=[Requires(Scope.READ)], response_model=ModelVersion,
             summary="one version's lineage",
             description="The version's record. A soft-deleted version is still answered (200): "
             "its lineage stays readable, and `deleted: true` says it was deleted. Using a "
@@ -131,7 +132,7 @@ def get_version(name: ModelName, version: VersionNo, svc: Svc) -> ModelVersion:
     return svc.version(name, version)
 
 
-@router.delete("/models/{name}/versions/{version}", response_model=ModelVersion,
+@router.delete("/models/{name}/versions/{version}", dependencies=[Requires(Scope.ADMIN)], response_model=ModelVersion,
                summary="soft-delete a version",
                description="Marks the version deleted (its lineage and artifacts stay) and "
                "answers its record with `deleted: true` (again for a version deleted before); "
@@ -141,7 +142,7 @@ def delete_version(name: ModelName, version: VersionNo, svc: Svc) -> ModelVersio
     return svc.delete_version(name, version)
 
 
-@router.put("/models/{name}/aliases/{alias}", response_model=Alias,
+@router.put("/models/{name}/aliases/{alias}", dependencies=[Requires(Scope.TRAIN)], response_model=Alias,
             summary="promote / roll back: move an alias",
             description="Points the alias at a version after checking that the version's "
             "artifacts load and match their sha256; a corrupt version → 422 "
@@ -152,12 +153,12 @@ def set_alias(name: ModelName, alias: AliasName, body: AliasUpdate, svc: Svc) ->
     return svc.set_alias(name, alias, body.version)
 
 
-@router.get("/models/{name}/aliases/{alias}", response_model=Alias, summary="read an alias")
+@router.get("/models/{name}/aliases/{alias}", dependencies=[Requires(Scope.READ)], response_model=Alias, summary="read an alias")
 def get_alias(name: ModelName, alias: AliasName, svc: Svc) -> Alias:
     return svc.get_alias(name, alias)
 
 
-@router.post("/predict", response_model=Prediction, summary="ε̃(n|k) over a horizon",
+@router.post("/predict", dependencies=[Requires(Scope.READ)], response_model=Prediction, summary="ε̃(n|k) over a horizon",
              description="One row of `eps_k` per feature row (n = 0..N−1), one column per "
              "zone in the description's order [K]. Missing feature columns, unequal lengths, "
              "NaN/inf, out-of-range ToD/DoW → 422; an unknown model, version or alias → 404; "

@@ -45,10 +45,11 @@ from services.gateway.mapping import (
     with_building_cycle,
 )
 from services.gateway.runtime import AuditEntry, AuditSink, FanoutAudit, FieldRuntime, MemoryAudit
-from services.gateway.security import GatewaySecurityError, ReadAuthMiddleware, check_startup
+from services.gateway.security import GatewaySecurityError, check_startup
 from services.gateway.settings import GatewaySettings
 from services.twin.points import points as gateway_points
 from services.twin.points import validate_inputs
+from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.clock import ClockSettings, SiteClock
 from shared.errors import Conflict, InvalidInput, NotFound
@@ -416,7 +417,7 @@ def create_app(settings: GatewaySettings | None = None, *,
         sinks: list[AuditSink] = [memory, *wired.audit]
         remote = None
         if settings.gateway_audit_to_datastore:
-            remote = DatastoreAudit(settings.datastore_url, settings.api_token,
+            remote = DatastoreAudit(settings.datastore_url, settings.client_token(),
                                     settings.gateway_audit_id or building.name)
             remote.start()
             sinks.append(remote)
@@ -447,7 +448,6 @@ def create_app(settings: GatewaySettings | None = None, *,
 
     app = create_service_app(service="gateway", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready_check)
-    app.add_middleware(ReadAuthMiddleware, api_token=settings.api_token)
     app.state.gateway = gw
     r = APIRouter(tags=["gateway"])
 
@@ -460,36 +460,36 @@ def create_app(settings: GatewaySettings | None = None, *,
         return Conflict(f"a building gateway serves one building (id {BUILDING_ID!r}) on the "
                         f"site clock; {what} is a simulation's business")
 
-    @r.get("/points", response_model=Points, summary="every measurement and input")
+    @r.get("/points", dependencies=[Requires(Scope.READ)], response_model=Points, summary="every measurement and input")
     async def get_points() -> Points:
         return gateway_points(gw().building)
 
-    @r.post("/simulations", response_model=Simulation, status_code=201,
+    @r.post("/simulations", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="not served: the building exists already (409)")
     async def create_simulation(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("creating a simulation")
 
-    @r.post("/simulations/from-snapshot", response_model=Simulation, status_code=201,
+    @r.post("/simulations/from-snapshot", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="not served (409)")
     async def create_from_snapshot(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("restoring a snapshot")
 
-    @r.get("/simulations", response_model=list[Simulation], summary="the one building")
+    @r.get("/simulations", dependencies=[Requires(Scope.READ)], response_model=list[Simulation], summary="the one building")
     async def list_simulations() -> list[Simulation]:
         return [gw().simulation()]
 
-    @r.get("/simulations/{sim_id}", response_model=Simulation, summary="the building")
+    @r.get("/simulations/{sim_id}", dependencies=[Requires(Scope.READ)], response_model=Simulation, summary="the building")
     async def get_simulation(sim_id: SimId) -> Simulation:
         _check_id(sim_id)
         return gw().simulation()
 
-    @r.get("/simulations/{sim_id}/measurements", response_model=Measurement,
+    @r.get("/simulations/{sim_id}/measurements", dependencies=[Requires(Scope.READ)], response_model=Measurement,
            summary="the field values at the current step k, with per-point quality")
     async def get_measurements(sim_id: SimId) -> Measurement:
         _check_id(sim_id)
         return gw().measurement()
 
-    @r.put("/simulations/{sim_id}/inputs", response_model=Simulation,
+    @r.put("/simulations/{sim_id}/inputs", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation,
            summary="write the set-points for step k",
            description="Validated against the bounds of GET /points (422 naming the point; "
                        "nothing is written). Another step than the clock's: 409. Written "
@@ -499,7 +499,7 @@ def create_app(settings: GatewaySettings | None = None, *,
         _check_id(sim_id)
         return await gw().put_inputs(body)
 
-    @r.post("/simulations/{sim_id}/advance", response_model=Simulation,
+    @r.post("/simulations/{sim_id}/advance", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation,
             summary="wait for the next step boundary",
             description="expected_step = k: returns once step k+1 has begun (409 with "
                         "retry_after_s when that is further away than max_advance_wait_s); "
@@ -508,14 +508,14 @@ def create_app(settings: GatewaySettings | None = None, *,
         _check_id(sim_id)
         return await gw().advance(body.expected_step)
 
-    @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
+    @r.get("/simulations/{sim_id}/forecast", dependencies=[Requires(Scope.READ)], response_model=Forecast,
            summary="boundary signals for k..k+N−1 from the forecast provider")
     async def get_forecast(sim_id: SimId,
                            horizon: Annotated[int, Query(ge=1, le=17520)] = 48) -> Forecast:
         _check_id(sim_id)
         return await gw().forecast(horizon)
 
-    @r.get("/simulations/{sim_id}/observation", response_model=Observation,
+    @r.get("/simulations/{sim_id}/observation", dependencies=[Requires(Scope.READ)], response_model=Observation,
            summary="measurement and forecast at step k in one answer")
     async def get_observation(sim_id: SimId,
                               horizon: Annotated[int, Query(ge=1, le=17520)] = 48
@@ -529,34 +529,34 @@ def create_app(settings: GatewaySettings | None = None, *,
             f = await g.forecast(horizon)
         return Observation(measurement=m, forecast=f)
 
-    @r.get("/simulations/{sim_id}/state", summary="not served (409)")
+    @r.get("/simulations/{sim_id}/state", dependencies=[Requires(Scope.READ)], summary="not served (409)")
     async def get_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("a snapshot")
 
-    @r.put("/simulations/{sim_id}/state", summary="not served (409)")
+    @r.put("/simulations/{sim_id}/state", dependencies=[Requires(Scope.CONTROL)], summary="not served (409)")
     async def put_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("restoring a snapshot")
 
-    @r.delete("/simulations/{sim_id}", summary="not served (409)")
+    @r.delete("/simulations/{sim_id}", dependencies=[Requires(Scope.CONTROL)], summary="not served (409)")
     async def delete_simulation(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("deleting a simulation")
 
     g_r = APIRouter(prefix="/gateway", tags=["gateway status"])
 
-    @g_r.get("/status", response_model=GatewayStatus,
+    @g_r.get("/status", dependencies=[Requires(Scope.READ)], response_model=GatewayStatus,
              summary="devices, set-points with their leases, counters")
     async def status() -> GatewayStatus:
         return gw().status()
 
-    @g_r.get("/values", response_model=list[PointValue],
+    @g_r.get("/values", dependencies=[Requires(Scope.READ)], response_model=list[PointValue],
              summary="every mapped point's value and quality now")
     async def values() -> list[PointValue]:
         return gw().point_values()
 
-    @g_r.get("/audit", response_model=list[AuditItem],
+    @g_r.get("/audit", dependencies=[Requires(Scope.READ)], response_model=list[AuditItem],
              summary="the most recent writes and releases (newest last)")
     async def recent_audit(limit: Annotated[int, Query(ge=1, le=10_000)] = 100
                            ) -> list[AuditItem]:

@@ -18,6 +18,7 @@ from services.gateway.runtime import AuditEntry
 from shared.clients.datastore import DatastoreClient
 from shared.errors import EmsError
 from shared.schemas.audit import MAX_AUDIT_BATCH, AuditRecord
+from shared.tokens import TokenSource
 
 log = logging.getLogger("resems.gateway.audit")
 
@@ -34,7 +35,8 @@ def to_record(entry: AuditEntry, gateway: str, entry_id: str | None = None) -> A
 class DatastoreAudit:
     """Queue + sender thread (see the module docs)."""
 
-    def __init__(self, datastore_url: str | None, token: str | None, gateway: str, *,
+    def __init__(self, datastore_url: str | None, token: str | TokenSource | None,
+                 gateway: str, *,
                  client_factory: Callable[[], DatastoreClient] | None = None,
                  max_queue: int = 100_000, flush_s: float = 0.5,
                  max_backoff_s: float = 30.0) -> None:

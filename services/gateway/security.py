@@ -1,24 +1,18 @@
 """Start-up security checks of the gateway (issue #12 item 6), each with a clear message.
 
 * A gateway that writes into a building refuses to start without an API token (or with one
-  shorter than ``gateway_min_token_chars``); with a token every request but ``/health`` and
-  ``/ready`` needs it — reads too (:class:`ReadAuthMiddleware`).
+  shorter than ``gateway_min_token_chars``); with a token every request but ``/health`` needs
+  one — reads too (the shared guard, ``shared.service.GuardMiddleware``, and each route's scope).
 * A bind to anything but loopback needs TLS: certificate and key files that exist.
 """
 
 from __future__ import annotations
 
 import ipaddress
-import secrets
 import ssl
 from pathlib import Path
 
-from starlette.types import ASGIApp, Receive, Scope, Send
-
 from services.gateway.settings import GatewaySettings
-from shared.errors import ErrorCode
-
-OPEN_PATHS = frozenset({"/health", "/ready"})
 
 
 class GatewaySecurityError(RuntimeError):
@@ -72,28 +66,3 @@ def tls_files(settings: GatewaySettings) -> tuple[Path, Path] | None:
         raise GatewaySecurityError(f"the TLS certificate {cert} and key {key} do not load: "
                                    f"{exc}") from None
     return cert, key
-
-
-class ReadAuthMiddleware:
-    """With a token set, safe methods (GET, HEAD, OPTIONS) need the bearer token too."""
-
-    def __init__(self, app: ASGIApp, *, api_token: str | None) -> None:
-        self.app = app
-        self.api_token = api_token
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.api_token or scope.get("path") in OPEN_PATHS:
-            await self.app(scope, receive, send)
-            return
-        headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
-        given = headers.get("authorization", "")
-        if not secrets.compare_digest(given.encode(), f"Bearer {self.api_token}".encode()):
-            from shared.service import problem_response
-
-            resp = problem_response(401, "unauthorized", "the gateway needs the API bearer "
-                                    "token for every request, reads included",
-                                    code=ErrorCode.UNAUTHORIZED.value,
-                                    instance=str(scope.get("path", "")))
-            await resp(scope, receive, send)
-            return
-        await self.app(scope, receive, send)

@@ -26,6 +26,7 @@ from services.twin.mapped_fmu import MappedFmuFactory
 from services.twin.points import points as gateway_points
 from services.twin.settings import TwinSettings
 from services.twin.simulations import SimulationManager
+from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.schemas.gateway import (
     AdvanceRequest,
@@ -137,47 +138,47 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
     # than that (issue 13); their answers are serialized once (``json_response``). The rest
     # stay in the pool (data-set loading, snapshots).
 
-    @r.get("/points", response_model=Points, summary="every measurement and input",
+    @r.get("/points", dependencies=[Requires(Scope.READ)], response_model=Points, summary="every measurement and input",
            description="Name, kind, unit, bounds and description of every point; the zone order "
                        "of every per-zone list.")
     def get_points() -> Points:
         return gateway_points(manager().building)
 
-    @r.post("/simulations", response_model=Simulation, status_code=201,
+    @r.post("/simulations", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="start a simulation",
             description="A new twin instance for a data set from start_utc (step 0). Several "
                         "simulations run side by side, each with its own FMU instance.")
     def create_simulation(body: SimulationCreate) -> Simulation:
         return manager().create(body)
 
-    @r.post("/simulations/from-snapshot", response_model=Simulation, status_code=201,
+    @r.post("/simulations/from-snapshot", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="resume a simulation from a snapshot",
             description="Creates the snapshot's simulation (same id) in this twin and restores "
                         "its state, step and boundary position; 409 if the id exists.")
     def create_from_snapshot(body: Snapshot) -> Simulation:
         return manager().create_from_snapshot(body)
 
-    @r.get("/simulations", response_model=list[Simulation], summary="all simulations")
+    @r.get("/simulations", dependencies=[Requires(Scope.READ)], response_model=list[Simulation], summary="all simulations")
     def list_simulations() -> list[Simulation]:
         return manager().list_all()
 
-    @r.get("/simulations/{sim_id}", response_model=Simulation, summary="one simulation")
+    @r.get("/simulations/{sim_id}", dependencies=[Requires(Scope.READ)], response_model=Simulation, summary="one simulation")
     def get_simulation(sim_id: SimId) -> Simulation:
         return manager().get(sim_id)
 
-    @r.delete("/simulations/{sim_id}", status_code=204, summary="stop and forget a simulation")
+    @r.delete("/simulations/{sim_id}", dependencies=[Requires(Scope.CONTROL)], status_code=204, summary="stop and forget a simulation")
     def delete_simulation(sim_id: SimId) -> Response:
         manager().delete(sim_id)
         return Response(status_code=204)
 
-    @r.get("/simulations/{sim_id}/measurements", response_model=Measurement,
+    @r.get("/simulations/{sim_id}/measurements", dependencies=[Requires(Scope.READ)], response_model=Measurement,
            summary="the measurement at the current step k",
            description="Zone temperatures and battery energy at k, boundary values at time k, "
                        "and what the plant delivered over k−1 → k (None at step 0).")
     async def get_measurements(sim_id: SimId) -> Response:
         return json_response(manager().measurements(sim_id))
 
-    @r.put("/simulations/{sim_id}/inputs", response_model=Simulation,
+    @r.put("/simulations/{sim_id}/inputs", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation,
            summary="write the set-points for step k",
            description="Validated against the bounds of GET /points (422 naming the point; "
                        "nothing changes). Inputs for another step: 409. The same inputs twice: "
@@ -185,7 +186,7 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
     async def put_inputs(sim_id: SimId, body: Inputs) -> Response:
         return json_response(manager().put_inputs(sim_id, body))
 
-    @r.post("/simulations/{sim_id}/advance", response_model=Simulation,
+    @r.post("/simulations/{sim_id}/advance", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation,
             summary="advance by one step (the building's ts_s)",
             description="Steps the building with the inputs written for k. expected_step must "
                         "be k; repeating a request whose advance already happened returns the "
@@ -193,7 +194,7 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
     async def advance(sim_id: SimId, body: AdvanceRequest) -> Response:
         return json_response(manager().advance(sim_id, body.expected_step))
 
-    @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
+    @r.get("/simulations/{sim_id}/forecast", dependencies=[Requires(Scope.READ)], response_model=Forecast,
            summary="boundary signals for k..k+N−1",
            description="Perfect forecasts from the data set, plus θ_air at k−2 and k−1; "
                        "a horizon past the data set's end → 422.")
@@ -201,7 +202,7 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
                  horizon: int = Query(48, ge=1, le=settings.twin_max_horizon_steps)) -> Response:
         return json_response(manager().forecast(sim_id, horizon))
 
-    @r.get("/simulations/{sim_id}/observation", response_model=Observation,
+    @r.get("/simulations/{sim_id}/observation", dependencies=[Requires(Scope.READ)], response_model=Observation,
            summary="measurement and forecast at step k in one answer",
            description="The measurement at the current step k (as GET measurements) and the "
                        "forecast for k..k+N−1 (as GET forecast), read together: one request "
@@ -211,13 +212,13 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
                     ) -> Response:
         return json_response(manager().observation(sim_id, horizon))
 
-    @r.get("/simulations/{sim_id}/state", response_model=Snapshot, summary="snapshot",
+    @r.get("/simulations/{sim_id}/state", dependencies=[Requires(Scope.READ)], response_model=Snapshot, summary="snapshot",
            description="Serialized engine (FMU) state, step, boundary position and the inputs "
                        "written for k.")
     def get_state(sim_id: SimId) -> Snapshot:
         return manager().snapshot(sim_id)
 
-    @r.put("/simulations/{sim_id}/state", response_model=Simulation, summary="restore",
+    @r.put("/simulations/{sim_id}/state", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, summary="restore",
            description="Restores a snapshot of this simulation (same data set, start and seed).")
     def put_state(sim_id: SimId, body: Snapshot) -> Simulation:
         return manager().restore(sim_id, body)
@@ -235,7 +236,7 @@ def _twin_only_router(manager: Callable[[], SimulationManager]) -> APIRouter:
     """What only a simulated building can answer (not part of the building gateway API)."""
     r = APIRouter(tags=[TWIN_ONLY_TAG])
 
-    @r.post("/simulations/{sim_id}/residual-oracle", response_model=ResidualOracle,
+    @r.post("/simulations/{sim_id}/residual-oracle", dependencies=[Requires(Scope.READ)], response_model=ResidualOracle,
             summary="twin only: the true residual ε(n|k) along a plan",
             description="**Twin only — not part of the building gateway API; a real building "
                         "cannot answer it.** For the simulation at step k (`step` must be k, "

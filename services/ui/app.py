@@ -49,6 +49,7 @@ from services.ui.headers import REPORT_FILE_CSP, install_security_headers
 from services.ui.reports import REPORT_FILE, REPORT_NAME
 from services.ui.settings import UiSettings
 from services.ui.views import HISTORY_GROUPS, UiBackend, UiPorts
+from shared.auth import Principal, Requires, Scope
 from shared.building import load_building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
@@ -57,7 +58,7 @@ from shared.clients.gateway import GatewayClient
 from shared.clients.twin import TwinClient
 from shared.errors import EmsError, ErrorCode, InvalidInput
 from shared.schemas.base import AwareDatetime
-from shared.service import create_service_app, problem_responses
+from shared.service import PUBLIC, create_service_app, problem_responses
 
 log = logging.getLogger("resems.ui")
 
@@ -95,6 +96,10 @@ Every answer carries a strict Content-Security-Policy, `X-Frame-Options: DENY`,
 
 # --- auth ---------------------------------------------------------------------------------
 
+SESSION_READER = Principal("ui-session", frozenset({Scope.READ}))
+"""A page's session acts with scope read, whatever the token its login presented."""
+
+
 def _cookie_session(request: Request) -> Session | None:
     """The request's session: its cookie proves a token accepted now, and it is logged in."""
     cookie = request.cookies.get(SESSION_COOKIE)
@@ -115,20 +120,22 @@ def _bearer_token(request: Request) -> str | None:
     return None
 
 
-def _authorized(request: Request) -> bool:
-    """A read of ``/api/…``: the bearer token or a live session, when a token is set."""
-    if not accepted_tokens(request.app.state.tokens):
+def session_principal(request: Request) -> Principal | None:
+    """The principal of a request without a bearer header: its live session, a reader (the
+    page only reads; the guard calls this for ``/api/…``, see ``create_service_app``)."""
+    return SESSION_READER if _cookie_session(request) is not None else None
+
+
+def _still_authorized(request: Request) -> bool:
+    """Whether a long request (the event stream) may go on: its bearer token is still
+    accepted (not rotated out, revoked or expired), or its session is still live."""
+    auth = request.app.state.auth
+    if not auth.enabled:
         return True
-    return _bearer_token(request) is not None or _cookie_session(request) is not None
-
-
-def _require_reader(request: Request) -> None:
-    if not _authorized(request):
-        raise EmsError("this page's data needs a login (POST /api/session with the API "
-                       "bearer token) or the bearer token", code=ErrorCode.UNAUTHORIZED)
-
-
-Reader = Depends(_require_reader)
+    header = request.headers.get("authorization", "")
+    if header:
+        return auth.authenticate(header)[0] is not None
+    return _cookie_session(request) is not None
 
 
 def _cookie_secure(settings: UiSettings, request: Request) -> bool:
@@ -162,14 +169,14 @@ def _static_dir() -> FilePath:
 def _api(settings: UiSettings) -> APIRouter:
     r = APIRouter(prefix="/api", tags=["ui"])
 
-    @r.get("/session", summary="is a login needed, and is there one",
+    @r.get("/session", openapi_extra=PUBLIC, summary="is a login needed, and is there one",
            response_model=dict[str, Any])
     def get_session(request: Request) -> dict[str, Any]:
         required = bool(accepted_tokens(request.app.state.tokens))
         return {"auth_required": required,
                 "authenticated": not required or _cookie_session(request) is not None}
 
-    @r.post("/session", status_code=204, summary="log in: a session cookie for the page",
+    @r.post("/session", dependencies=[Requires(Scope.READ)], status_code=204, summary="log in: a session cookie for the page",
             description="Needs the API token as a bearer header (the shared guard checks it; "
             "a wrong one is 401). Sets an HttpOnly, SameSite=Strict cookie (Secure over TLS "
             "or with EMS_UI_COOKIE_SECURE) valid for EMS_UI_SESSION_HOURS, as long as the "
@@ -195,7 +202,7 @@ def _api(settings: UiSettings) -> APIRouter:
                             secure=_cookie_secure(settings, request), path="/")
         return response
 
-    @r.post("/logout", status_code=204, summary="log out: end this session everywhere",
+    @r.post("/logout", openapi_extra=PUBLIC, status_code=204, summary="log out: end this session everywhere",
             description="Ends the session of the request's cookie in every ui worker (the "
             "session store in the data directory) and clears the cookie. Needs no bearer "
             "token: the cookie is the credential, and SameSite=Strict keeps other sites "
@@ -210,19 +217,19 @@ def _api(settings: UiSettings) -> APIRouter:
                                secure=_cookie_secure(settings, request))
         return response
 
-    @r.get("/overview", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/overview", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="the building, the services' readiness and the runs",
            responses=problem_responses(401))
     def overview(ui: Backend) -> dict[str, Any]:
         return {"building": ui.building(), "services": ui.services(), "runs": ui.runs(),
                 "uplot_version": UPLOT_VERSION}
 
-    @r.get("/now", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/now", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="the last cycle of a run", responses=problem_responses(401, 404))
     def now(ui: Backend, run_id: RUN_ID) -> dict[str, Any]:
         return ui.now(run_id)
 
-    @r.get("/plan", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/plan", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="the plan of a cycle (the last by default), re-solved",
            responses=problem_responses(401, 404, 409),
            description="The controller's `POST /solve` with the cycle's recorded state, ε̃, "
@@ -232,7 +239,7 @@ def _api(settings: UiSettings) -> APIRouter:
              step: Annotated[int | None, Query(ge=0, le=10_000_000)] = None) -> dict[str, Any]:
         return ui.plan(run_id, step)
 
-    @r.get("/history", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/history", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="a run's signals over a period, downsampled",
            responses=problem_responses(401, 404),
            description=f"`group`: {', '.join(HISTORY_GROUPS)}. Half-open period "
@@ -249,31 +256,31 @@ def _api(settings: UiSettings) -> APIRouter:
             raise InvalidInput("end_utc must not be before start_utc", field="end_utc")
         return ui.history(run_id, group, start_utc, end_utc, points)
 
-    @r.get("/models", dependencies=[Reader], response_model=list[dict[str, Any]],
+    @r.get("/models", dependencies=[Requires(Scope.READ)], response_model=list[dict[str, Any]],
            summary="every model: versions, aliases, lineage",
            responses=problem_responses(401))
     def models(ui: Backend) -> list[dict[str, Any]]:
         return ui.models()
 
-    @r.get("/model-usage", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/model-usage", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="which model version decided which steps of a run",
            responses=problem_responses(401, 404))
     def model_usage(ui: Backend, run_id: RUN_ID) -> dict[str, Any]:
         return ui.model_usage(run_id)
 
-    @r.get("/studies", dependencies=[Reader], response_model=list[dict[str, Any]],
+    @r.get("/studies", dependencies=[Requires(Scope.READ)], response_model=list[dict[str, Any]],
            summary="the study reports in the data directory",
            responses=problem_responses(401))
     def studies(ui: Backend) -> list[dict[str, Any]]:
         return ui.studies()
 
-    @r.get("/studies/{study}", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/studies/{study}", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="one study's tables and figures",
            responses=problem_responses(401, 404))
     def study(ui: Backend, study: StudyName) -> dict[str, Any]:
         return ui.study(study)
 
-    @r.get("/studies/{study}/files/{name}", dependencies=[Reader],
+    @r.get("/studies/{study}/files/{name}", dependencies=[Requires(Scope.READ)],
            summary="a file of a study report (figure, CSV, markdown)",
            response_class=StreamingResponse,
            responses={200: {"description": "the file, with a sandboxing CSP of its own",
@@ -287,7 +294,7 @@ def _api(settings: UiSettings) -> APIRouter:
             headers={"Content-Length": str(opened.size_bytes),
                      "Content-Security-Policy": REPORT_FILE_CSP})
 
-    @r.get("/events", dependencies=[Reader], summary="live updates (server-sent events)",
+    @r.get("/events", dependencies=[Requires(Scope.READ)], summary="live updates (server-sent events)",
            response_class=StreamingResponse, responses=problem_responses(401),
            description="`text/event-stream`: an event `runs` with every run's `[status, "
            "last_step]` at once and whenever one changes (the datastore is asked every "
@@ -298,7 +305,7 @@ def _api(settings: UiSettings) -> APIRouter:
                      limit: Annotated[int | None, Query(ge=1, le=1_000_000)] = None
                      ) -> StreamingResponse:
         return StreamingResponse(_event_stream(request, ui, settings.ui_poll_s, limit,
-                                               lambda: _authorized(request)),
+                                               lambda: _still_authorized(request)),
                                  media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store"})
 
@@ -362,8 +369,11 @@ def create_app(settings: UiSettings | None = None, *, ports: UiPorts | None = No
 
     app = create_service_app(service="ui", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready, dependency_unavailable=True,
-                             open_writes=frozenset({LOGOUT_PATH}), interactive_docs=False)
+                             open_writes=frozenset({LOGOUT_PATH}),
+                             session_paths=frozenset({"/api/", "/", "/static/"}),
+                             interactive_docs=False)
     app.state.sessions = SessionStore.in_data_dir(settings.data_dir)
+    app.state.session_principal = session_principal
     # "/api/studies/..%2F" would be redirected to ".../..", which a browser then resolves
     # against the API; the page never needs a slash fixed, so a wrong path is just 404.
     app.router.redirect_slashes = False
