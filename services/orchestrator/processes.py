@@ -57,6 +57,7 @@ from services.orchestrator.settings import OrchestratorSettings
 from shared.clients.base import ServiceClient
 from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
 from shared.settings import DEFAULT_PORTS, ClientUrls
+from shared.tokens import TokenSource
 
 SERVICE_ORDER = ("datastore", "estimator", "twin", "controller")
 """The services ``ems up`` starts, in dependency order (each one's dependencies come first)."""
@@ -700,9 +701,10 @@ def _wait_started(popen: subprocess.Popen[bytes], state_path: Path,
         time.sleep(READY_POLL_S)
 
 
-def ready_at(url: str, timeout_s: float) -> tuple[bool, str]:
-    """(ready?, why not) from ``GET {url}/ready``."""
-    with ServiceClient(url, timeout_s=timeout_s) as client:
+def ready_at(url: str, timeout_s: float, token: str | TokenSource | None = None
+             ) -> tuple[bool, str]:
+    """(ready?, why not) from ``GET {url}/ready`` (a read: it needs the stack's token)."""
+    with ServiceClient(url, timeout_s=timeout_s, token=token) as client:
         try:
             client.request("GET", "/ready")
             return True, ""
@@ -735,7 +737,8 @@ def wait_ready(handles: ServiceHandles, *, timeout_s: float, names: Sequence[str
     why: dict[str, str] = {}
     while pending:
         for name, proc in list(pending.items()):
-            ok, why[name] = ready_at(proc.url, timeout_s=min(2.0, timeout_s))
+            ok, why[name] = ready_at(proc.url, timeout_s=min(2.0, timeout_s),
+                                      token=handles.api_token)
             if ok:
                 del pending[name]
         if not pending:
@@ -937,7 +940,7 @@ def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[S
                 except EmsError as exc:
                     detail = str(exc.detail)
             if healthy:
-                ready, detail = ready_at(proc.url, timeout_s)
+                ready, detail = ready_at(proc.url, timeout_s, token=handles.api_token)
         else:
             detail = {"held": "process not running (held down: `ems restart` starts it)",
                       "backoff": "process not running (restart pending)"}.get(

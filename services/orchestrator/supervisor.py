@@ -408,7 +408,7 @@ class Supervisor:
         return True
 
     def _probe(self, c: Child) -> tuple[bool, str]:
-        return proc.ready_at(c.url, READY_PROBE_S)
+        return proc.ready_at(c.url, READY_PROBE_S, token=self.tokens)
 
     # ---------------------------------------------------------------- start
 
@@ -434,7 +434,7 @@ class Supervisor:
                                   f"{c.log_file}:\n{proc.tail(c.log_file)}",
                         "service": name, "log_file": str(c.log_file)}
                     return False
-                ok, why[name] = proc.ready_at(c.url, min(2.0, self.ready_timeout_s))
+                ok, why[name] = proc.ready_at(c.url, min(2.0, self.ready_timeout_s), token=self.tokens)
                 if ok:
                     c.state, c.up_since = "running", time.monotonic()
                     del pending[name]
@@ -671,7 +671,7 @@ class Supervisor:
                     raise proc.ServiceStartError(
                         f"{name} exited during restart (exit code {code}); see {c.log_file}:\n"
                         f"{proc.tail(c.log_file)}", service=name, log_file=str(c.log_file))
-                ok, why = proc.ready_at(c.url, min(2.0, self.ready_timeout_s))
+                ok, why = proc.ready_at(c.url, min(2.0, self.ready_timeout_s), token=self.tokens)
                 if ok:
                     c.state, c.up_since = "running", time.monotonic()
                     break

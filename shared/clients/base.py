@@ -136,7 +136,9 @@ class ServiceClient:
 
     def is_ready(self) -> bool:
         try:
-            return bool(self._http.get("/ready").json().get("ready"))
+            # /ready is a read: it needs the token like any other
+            answer = self._http.request("GET", "/ready", headers=self._headers())
+            return bool(answer.json().get("ready"))
         except (httpx.HTTPError, OSError, ValueError):
             return False
 

@@ -307,7 +307,7 @@ def test_logout_reaches_every_worker(data_dir: Path, ports: UiPorts) -> None:
 def test_logout_in_the_openapi_document(client: TestClient) -> None:
     doc = client.get("/openapi.json").json()
     op = doc["paths"]["/api/logout"]["post"]
-    assert "security" not in op and "401" not in op["responses"]   # no bearer token needed
+    assert op["security"] == [] and "401" not in op["responses"]   # no bearer token needed
     assert "security" in doc["paths"]["/api/session"]["post"]
     files = doc["paths"]["/api/studies/{study}/files/{name}"]["get"]["responses"]["200"]
     assert "image/png" in files["content"] and "text/csv" in files["content"]

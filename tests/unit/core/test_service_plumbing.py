@@ -9,10 +9,11 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
+from shared.auth import Requires, Scope
 from shared.clients.base import ServiceClient
 from shared.errors import Conflict, InvalidInput, NotFound, Unavailable
 from shared.schemas.base import ApiModel
-from shared.service import create_service_app
+from shared.service import PUBLIC, create_service_app
 from shared.settings import ServiceSettings
 
 
@@ -231,9 +232,12 @@ def test_every_operation_declares_its_error_answers_as_problem_details(service: 
     assert "HTTPValidationError" not in schema["components"]["schemas"]
     for path, method, op in _operations(schema):
         codes = set(op["responses"])
-        writes = method not in {"GET", "HEAD", "OPTIONS"}
-        assert ("401" in codes) == writes, (path, method)
-        assert (op.get("security") == [{"bearerAuth": []}]) == writes
+        # issue 28: every operation but /health needs a token with a scope, reads too
+        guarded = path != "/health"
+        assert ({"401", "403"} <= codes) == guarded, (path, method)
+        assert (op.get("security") == []) == (not guarded), (path, method)
+        if guarded:
+            assert len(op["security"][0]["bearerAuth"]) == 1, (path, method)
         if "{" in path:
             assert "404" in codes, (path, method)
         if "requestBody" in op:
@@ -324,11 +328,11 @@ def test_an_open_write_path_is_left_to_the_app() -> None:
                              settings=ServiceSettings(api_token="s3cret"),
                              open_writes=frozenset({"/logout"}))
 
-    @app.post("/logout", status_code=204)
+    @app.post("/logout", status_code=204, openapi_extra=PUBLIC)
     def logout() -> None:
         return None
 
-    @app.post("/other", status_code=204)
+    @app.post("/other", status_code=204, dependencies=[Requires(Scope.CONTROL)])
     def other() -> None:
         return None
 
@@ -336,5 +340,5 @@ def test_an_open_write_path_is_left_to_the_app() -> None:
     assert c.post("/logout").status_code == 204
     assert c.post("/other").status_code == 401
     doc = c.get("/openapi.json").json()
-    assert "security" not in doc["paths"]["/logout"]["post"]
-    assert "security" in doc["paths"]["/other"]["post"]
+    assert doc["paths"]["/logout"]["post"]["security"] == []
+    assert doc["paths"]["/other"]["post"]["security"] == [{"bearerAuth": ["control"]}]
