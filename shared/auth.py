@@ -214,7 +214,7 @@ def create_token(path: Path, name: str, scopes: Iterable[Scope], *,
         _check_private(path)
         key, body = _read_key(path), read_store(path)
         old = next((t for t in body.tokens if t.name == name), None)
-        if old is not None and not replace and _state(old, now) == "ok":
+        if old is not None and not replace and token_state(old, now) == "ok":
             raise Conflict(f"a token named {name!r} exists: `ems token revoke {name}` first")
         entry = StoredToken(name=name, scopes=sorted(set(scopes), key=list(Scope).index),
                             hmac_sha256=_digest(key, token), created_utc=now,
@@ -240,7 +240,8 @@ def revoke_token(path: Path, name: str, *, now: datetime | None = None) -> Store
         return entry
 
 
-def _state(entry: StoredToken, now: datetime) -> str:
+def token_state(entry: StoredToken, now: datetime) -> str:
+    """``ok``, ``expired`` or ``revoked``."""
     if entry.revoked_utc is not None:
         return "revoked"
     if entry.expires_utc is not None and entry.expires_utc <= now:
@@ -287,7 +288,7 @@ class TokenStore:
                 found = entry
         if found is None:
             return None, "unknown"
-        state = _state(found, now)
+        state = token_state(found, now)
         return (Principal(found.name, frozenset(found.scopes)) if state == "ok" else None), state
 
 

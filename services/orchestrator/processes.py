@@ -53,6 +53,7 @@ from typing import Any, NoReturn
 
 import psutil
 
+from services.orchestrator.principals import issue_service_tokens
 from services.orchestrator.settings import OrchestratorSettings
 from shared.clients.base import ServiceClient
 from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
@@ -576,6 +577,9 @@ def start_services(
         if not takeover:
             state_path.unlink(missing_ok=True)
         token_file = _stack_token_file(settings, data_dir, state_path, private=not write_state)
+        # a token of its own per service (a private stack's services use the API token)
+        own_tokens = issue_service_tokens(data_dir, [s.name for s in specs]) \
+            if write_state else {}
         database_url = settings.database_url or default_database_url(data_dir)
         urls = {s.name: f"http://{_url_host(settings.host)}:{s.port}" for s in specs}
         sup_log = log_dir / SUPERVISOR_LOG_NAME
@@ -612,7 +616,7 @@ def start_services(
                  "env": _child_environment(service_environment(
                      s.name, api_token=None, api_token_file=token_file, data_dir=data_dir,
                      urls=urls, database_url=database_url, building_file=settings.building_file,
-                 ), extra_env or {})}
+                 ) | own_tokens.get(s.name, {}), extra_env or {})}
                 for s in specs
             ],
         }

@@ -1,4 +1,5 @@
-"""``ems install-service`` and ``ems token show/rotate`` (issue 26).
+"""``ems install-service``, ``ems token show/rotate`` (issue 26), ``ems token create/list/revoke``
+(named tokens with scopes, issue 28).
 
 Registered on the ``ems`` app by :func:`register` (from ``services.orchestrator.cli``).
 """
@@ -21,7 +22,8 @@ from services.orchestrator.settings import OrchestratorSettings
 from shared.errors import EmsError
 
 token_app = typer.Typer(help="The stack's API token (the token file in the data directory): "
-                             "show it, rotate it.", no_args_is_help=True)
+                             "show it, rotate it; named tokens with scopes (the token store): "
+                             "create, list, revoke.", no_args_is_help=True)
 
 
 def _token_path(settings: OrchestratorSettings) -> Path:
@@ -76,6 +78,82 @@ def token_rotate(
         _err().print("[yellow]note:[/yellow] EMS_API_TOKEN is set in this shell; unset it (a "
                      "client of the stack reads the token file) — `ems up` refuses a retired "
                      "one", highlight=False)
+
+
+def _store_path(settings: OrchestratorSettings) -> Path:
+    """The token store of the data directory (``EMS_TOKEN_STORE_FILE`` names another)."""
+    from shared.auth import TOKEN_STORE_NAME
+
+    return settings.token_store_file or settings.data_dir.resolve() / TOKEN_STORE_NAME
+
+
+@token_app.command("create")
+def token_create(
+    name: Annotated[str, typer.Argument(help="the principal's name: a-z, 0-9, _ . - (≤ 63)")],
+    scope: Annotated[str, typer.Option(
+        help="comma-separated scopes: read, operate, control, train, admin")],
+    expires: Annotated[str | None, typer.Option(
+        help="lifetime, e.g. 30d, 12h, 90m (default: until revoked)")] = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Create a named token and print it once (only its HMAC is stored)."""
+    import re
+
+    from shared.auth import NAME_PATTERN, create_token, parse_duration, parse_scopes
+    from shared.errors import InvalidInput
+
+    settings = _settings(data_dir)
+    try:
+        if not re.fullmatch(NAME_PATTERN, name):
+            raise InvalidInput(f"{name!r} is not a token name (a-z, 0-9, _ . -, ≤ 63, "
+                               "starting with a letter or digit)")
+        scopes = parse_scopes(scope)
+        lifetime = parse_duration(expires) if expires is not None else None
+        token, entry = create_token(_store_path(settings), name, scopes, expires_in=lifetime)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    until = (f"until {entry.expires_utc:%Y-%m-%d %H:%M} UTC" if entry.expires_utc
+             else "until revoked")
+    _err().print(f"created {name} ({', '.join(entry.scopes)}), valid {until}; the token is "
+                 "printed once, below — it cannot be shown again", highlight=False)
+    typer.echo(token)
+
+
+@token_app.command("list")
+def token_list(data_dir: DataDir = None) -> None:
+    """The named tokens: name, scopes, created, expiry, state (never the token)."""
+    from shared.auth import read_store, token_state
+
+    settings = _settings(data_dir)
+    path = _store_path(settings)
+    if not path.exists():
+        _out().print(f"no named tokens ({path} does not exist)", highlight=False)
+        return
+    try:
+        body = read_store(path)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    now = datetime.now(UTC)
+    for t in body.tokens:
+        expires = f"{t.expires_utc:%Y-%m-%d %H:%M}" if t.expires_utc else "-"
+        typer.echo(f"{t.name}\t{','.join(t.scopes)}\tcreated {t.created_utc:%Y-%m-%d %H:%M}"
+                   f"\texpires {expires}\t{token_state(t, now)}")
+
+
+@token_app.command("revoke")
+def token_revoke(
+    name: Annotated[str, typer.Argument(help="the token's name")],
+    data_dir: DataDir = None,
+) -> None:
+    """Revoke a named token: every running service refuses it at its next request."""
+    from shared.auth import revoke_token
+
+    settings = _settings(data_dir)
+    try:
+        revoke_token(_store_path(settings), name)
+    except EmsError as exc:
+        raise _fail(exc) from None
+    _out().print(f"revoked {name}", highlight=False)
 
 
 def _write_private(path: Path, text: str) -> None:
