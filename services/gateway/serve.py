@@ -11,6 +11,7 @@ import sys
 from services.gateway.mapping import MappingError
 from services.gateway.security import GatewaySecurityError, tls_files
 from services.gateway.settings import GatewaySettings
+from shared.auth import check_anonymous_reads
 from shared.errors import EmsError
 
 EXIT_REFUSED = 2
@@ -29,6 +30,7 @@ def serve_gateway(host: str, port: int | None = None, log_level: str = "info",
         update["gateway_port"] = port
     settings = settings.model_copy(update=update)
     try:
+        check_anonymous_reads(settings.allow_anonymous_reads, host)
         app = create_app(settings)
         tls = tls_files(settings)
     except (GatewaySecurityError, MappingError, EmsError) as exc:

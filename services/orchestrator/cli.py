@@ -16,6 +16,7 @@ from rich.table import Table
 
 from services.orchestrator.processes import SERVICE_ORDER, UI_SERVICE
 from services.orchestrator.settings import OrchestratorSettings
+from shared.auth import check_anonymous_reads
 from shared.cli_input import (
     building_checked,
     data_dir_checked,
@@ -127,6 +128,10 @@ def serve(
     settings = settings_or_usage_error(getattr(importlib.import_module(module), name))
     data_dir_checked(settings.data_dir, "EMS_DATA_DIR")
     building_checked(settings.building_file)
+    try:
+        check_anonymous_reads(settings.allow_anonymous_reads, host)
+    except EmsError as exc:
+        raise usage_error(exc.detail, "EMS_ALLOW_ANONYMOUS_READS") from None
     if service == "gateway":    # not part of `ems up`: it runs at a site, beside a building
         from services.gateway.serve import serve_gateway
 

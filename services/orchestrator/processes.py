@@ -55,6 +55,7 @@ import psutil
 
 from services.orchestrator.principals import issue_service_tokens
 from services.orchestrator.settings import OrchestratorSettings
+from shared.auth import check_anonymous_reads
 from shared.clients.base import ServiceClient
 from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
 from shared.settings import DEFAULT_PORTS, ClientUrls
@@ -553,6 +554,7 @@ def start_services(
     from services.orchestrator.supervisor import ENV_STACK_ROLE, ROLE_SUPERVISOR
 
     settings = settings or OrchestratorSettings()
+    check_anonymous_reads(settings.allow_anonymous_reads, settings.host)
     specs = list(specs) if specs is not None else default_specs(
         ui=write_state and not exit_with_parent, port_offset=settings.port_offset)
     data_dir = settings.data_dir.resolve()
