@@ -279,6 +279,10 @@ class TokenStore:
                 self._signature = sig
             return self._body
 
+    def digest(self, token: str) -> str:
+        """The store's HMAC of ``token`` (what the ui keys a named token's sessions with)."""
+        return _digest(self._key, token)
+
     def lookup(self, token: str, now: datetime) -> tuple[Principal | None, str]:
         """The principal of ``token`` and ``"ok"``, or None and why (unknown, expired, revoked)."""
         digest = _digest(self._key, token).encode()

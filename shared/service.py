@@ -286,7 +286,7 @@ class GuardMiddleware:
                 principal = ANONYMOUS_READER
             elif principal is None:
                 self.auth.failed(self.service, reason, path)
-                detail = {"missing": "this request needs a bearer token",
+                detail = {"missing": "this request needs a bearer token (reads included)",
                           "unknown": "the bearer token is not known",
                           "expired": "the bearer token has expired",
                           "revoked": "the bearer token was revoked"}[reason]

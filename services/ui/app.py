@@ -49,7 +49,7 @@ from services.ui.headers import REPORT_FILE_CSP, install_security_headers
 from services.ui.reports import REPORT_FILE, REPORT_NAME
 from services.ui.settings import UiSettings
 from services.ui.views import HISTORY_GROUPS, UiBackend, UiPorts
-from shared.auth import Principal, Requires, Scope
+from shared.auth import Principal, Requires, Scope, token_state
 from shared.building import load_building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
@@ -100,23 +100,40 @@ SESSION_READER = Principal("ui-session", frozenset({Scope.READ}))
 """A page's session acts with scope read, whatever the token its login presented."""
 
 
+def _session_keys(request: Request) -> tuple[str, ...]:
+    """What a session's MAC may be keyed with now: an accepted API token, or the store's
+    HMAC of a named token that is live (so revoking or expiring it ends its sessions)."""
+    keys = accepted_tokens(request.app.state.tokens)
+    store = request.app.state.auth.store
+    if store is not None:
+        now = datetime.now(UTC)
+        keys += tuple(t.hmac_sha256 for t in store.body().tokens if token_state(t, now) == "ok")
+    return keys
+
+
 def _cookie_session(request: Request) -> Session | None:
     """The request's session: its cookie proves a token accepted now, and it is logged in."""
     cookie = request.cookies.get(SESSION_COOKIE)
     if not cookie:
         return None
-    session = parse_session(cookie, accepted_tokens(request.app.state.tokens), time.time())
+    session = parse_session(cookie, _session_keys(request), time.time())
     if session is None or not request.app.state.sessions.is_active(session):
         return None
     return session
 
 
 def _bearer_token(request: Request) -> str | None:
-    """The accepted token the request presents as a bearer header, if any."""
-    given = request.headers.get("authorization", "").encode()
+    """The session key of the token the request presents as a bearer header, if accepted: the
+    API token itself, or the store's HMAC of a named token (the cookie never holds either)."""
+    given = request.headers.get("authorization", "")
     for token in accepted_tokens(request.app.state.tokens):
-        if secrets.compare_digest(given, f"Bearer {token}".encode()):
+        if secrets.compare_digest(given.encode(), f"Bearer {token}".encode()):
             return token
+    store = request.app.state.auth.store
+    if store is not None and given.startswith("Bearer "):
+        principal, _ = store.lookup(given[len("Bearer "):], datetime.now(UTC))
+        if principal is not None:
+            return store.digest(given[len("Bearer "):])
     return None
 
 
@@ -172,19 +189,20 @@ def _api(settings: UiSettings) -> APIRouter:
     @r.get("/session", openapi_extra=PUBLIC, summary="is a login needed, and is there one",
            response_model=dict[str, Any])
     def get_session(request: Request) -> dict[str, Any]:
-        required = bool(accepted_tokens(request.app.state.tokens))
+        required = request.app.state.auth.enabled
         return {"auth_required": required,
                 "authenticated": not required or _cookie_session(request) is not None}
 
     @r.post("/session", dependencies=[Requires(Scope.READ)], status_code=204, summary="log in: a session cookie for the page",
-            description="Needs the API token as a bearer header (the shared guard checks it; "
+            description="Needs a token as a bearer header: the API token or a named one of any "
+            "scope; the session reads only (the shared guard checks the token; "
             "a wrong one is 401). Sets an HttpOnly, SameSite=Strict cookie (Secure over TLS "
             "or with EMS_UI_COOKIE_SECURE) valid for EMS_UI_SESSION_HOURS, as long as the "
             "token it was made with is accepted, until `POST /api/logout`. A session the "
             "request already had is ended. Body: none or `{}`.")
     def login(request: Request) -> Response:
         response = Response(status_code=204)
-        if not accepted_tokens(request.app.state.tokens):   # no token configured: the page is open
+        if not request.app.state.auth.enabled:   # no token configured: the page is open
             return response
         token = _bearer_token(request)
         if token is None:   # the guard let it through, but it is not a token accepted now
