@@ -232,7 +232,7 @@ def test_status_and_values(gateway) -> None:
     assert st["heartbeats"] >= 1
     vals = tc.get("/gateway/values", headers=AUTH).json()
     assert [v["id"] for v in vals] == [p.id for p in m.points]
-    assert tc.get("/ready").json()["ready"] is True
+    assert tc.get("/ready", headers=AUTH).json()["ready"] is True   # /ready is a read (issue 28)
     assert "/gateway/status" in tc.get("/openapi.json", headers=AUTH).json()["paths"]
 
 
