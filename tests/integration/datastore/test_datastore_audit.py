@@ -55,4 +55,5 @@ def test_audit_refuses_bad_records_and_needs_the_token(settings, tag):
         resp = tc.post("/audit", json={"records": [{"entry_id": "a b"}]},
                        headers={"Authorization": "Bearer s3cret"})
         assert resp.status_code == 422
-        assert DatastoreClient(http=tc).read_audit(gateway=f"gw-{tag}") == []
+        # reads need the token too (issue 28)
+        assert DatastoreClient(http=tc, token="s3cret").read_audit(gateway=f"gw-{tag}") == []
