@@ -13,7 +13,9 @@ class FakeSettings(ServiceSettings):
 
 
 def _app(name: str, *, ready: bool = True) -> FastAPI:
-    settings = FakeSettings()
+    # these apps stand in for services in tests of process management: their reads (/ready,
+    # /settings) are open on loopback; their writes still need the stack's token (issue 28)
+    settings = FakeSettings(allow_anonymous_reads=True)
     urls = ClientUrls()
 
     async def check(_: FastAPI) -> dict[str, bool]:
