@@ -81,8 +81,8 @@ simulation, id `building`, whose step k follows the site clock. `GET measurement
 quality per point (`good`, `stale`, `comm_fail`, `out_of_range`); do not act on a point that is
 not good. `PUT inputs` for step k writes the set-points (clamped, rate-limited, read back);
 after a lease of 1.5 control cycles without a new write each set-point's fallback runs.
-`POST advance` waits for the next step boundary. Every request but /health and /ready needs
-the bearer token.
+`POST advance` waits for the next step boundary. Every request but /health needs a bearer
+token: reads scope `read`, writes (inputs, advance, simulations) scope `control`.
 """
 
 
