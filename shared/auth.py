@@ -385,8 +385,6 @@ def _principal(request: Request, needed: SecurityScopes,
     if missing:
         raise EmsError(f"the token {principal.name!r} lacks the scope {missing[0]!r} this "
                        "operation needs", code=ErrorCode.FORBIDDEN, scope=missing[0])
-    request.state.scope_used = needed.scopes[0] if needed.scopes else None
-    request.state.principal = principal
     return principal
 
 
