@@ -45,10 +45,11 @@ from services.gateway.mapping import (
     with_building_cycle,
 )
 from services.gateway.runtime import AuditEntry, AuditSink, FanoutAudit, FieldRuntime, MemoryAudit
-from services.gateway.security import GatewaySecurityError, ReadAuthMiddleware, check_startup
+from services.gateway.security import GatewaySecurityError, check_startup
 from services.gateway.settings import GatewaySettings
 from services.twin.points import points as gateway_points
 from services.twin.points import validate_inputs
+from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.clock import ClockSettings, SiteClock
 from shared.errors import Conflict, InvalidInput, NotFound
@@ -80,8 +81,8 @@ simulation, id `building`, whose step k follows the site clock. `GET measurement
 quality per point (`good`, `stale`, `comm_fail`, `out_of_range`); do not act on a point that is
 not good. `PUT inputs` for step k writes the set-points (clamped, rate-limited, read back);
 after a lease of 1.5 control cycles without a new write each set-point's fallback runs.
-`POST advance` waits for the next step boundary. Every request but /health and /ready needs
-the bearer token.
+`POST advance` waits for the next step boundary. Every request but /health needs a bearer
+token: reads scope `read`, writes (inputs, advance, simulations) scope `control`.
 """
 
 
@@ -416,7 +417,7 @@ def create_app(settings: GatewaySettings | None = None, *,
         sinks: list[AuditSink] = [memory, *wired.audit]
         remote = None
         if settings.gateway_audit_to_datastore:
-            remote = DatastoreAudit(settings.datastore_url, settings.api_tokens(),
+            remote = DatastoreAudit(settings.datastore_url, settings.client_token(),
                                     settings.gateway_audit_id or building.name,
                                     tls=settings.client_tls())
             remote.start()
@@ -448,7 +449,6 @@ def create_app(settings: GatewaySettings | None = None, *,
 
     app = create_service_app(service="gateway", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready_check)
-    app.add_middleware(ReadAuthMiddleware, tokens=app.state.tokens)
     app.state.gateway = gw
     r = APIRouter(tags=["gateway"])
 
@@ -461,11 +461,11 @@ def create_app(settings: GatewaySettings | None = None, *,
         return Conflict(f"a building gateway serves one building (id {BUILDING_ID!r}) on the "
                         f"site clock; {what} is a simulation's business")
 
-    @r.get("/points", response_model=Points, summary="every measurement and input")
+    @r.get("/points", dependencies=[Requires(Scope.READ)], response_model=Points, summary="every measurement and input")
     async def get_points() -> Points:
         return gateway_points(gw().building)
 
-    @r.post("/simulations", response_model=Simulation, status_code=201,
+    @r.post("/simulations", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="not served: the building exists already (409)",
             responses=problem_responses(409))
     async def create_simulation(body: dict[str, Any]) -> Simulation:
@@ -476,22 +476,22 @@ def create_app(settings: GatewaySettings | None = None, *,
     async def create_from_snapshot(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("restoring a snapshot")
 
-    @r.get("/simulations", response_model=list[Simulation], summary="the one building")
+    @r.get("/simulations", dependencies=[Requires(Scope.READ)], response_model=list[Simulation], summary="the one building")
     async def list_simulations() -> list[Simulation]:
         return [gw().simulation()]
 
-    @r.get("/simulations/{sim_id}", response_model=Simulation, summary="the building")
+    @r.get("/simulations/{sim_id}", dependencies=[Requires(Scope.READ)], response_model=Simulation, summary="the building")
     async def get_simulation(sim_id: SimId) -> Simulation:
         _check_id(sim_id)
         return gw().simulation()
 
-    @r.get("/simulations/{sim_id}/measurements", response_model=Measurement,
+    @r.get("/simulations/{sim_id}/measurements", dependencies=[Requires(Scope.READ)], response_model=Measurement,
            summary="the field values at the current step k, with per-point quality")
     async def get_measurements(sim_id: SimId) -> Measurement:
         _check_id(sim_id)
         return gw().measurement()
 
-    @r.put("/simulations/{sim_id}/inputs", response_model=Simulation,
+    @r.put("/simulations/{sim_id}/inputs", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation,
            summary="write the set-points for step k",
            description="Validated against the bounds of GET /points (422 naming the point; "
                        "nothing is written). Another step than the clock's: 409. Written "
@@ -502,7 +502,7 @@ def create_app(settings: GatewaySettings | None = None, *,
         _check_id(sim_id)
         return await gw().put_inputs(body)
 
-    @r.post("/simulations/{sim_id}/advance", response_model=Simulation,
+    @r.post("/simulations/{sim_id}/advance", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation,
             summary="wait for the next step boundary",
             description="expected_step = k: returns once step k+1 has begun (409 with "
                         "retry_after_s when that is further away than max_advance_wait_s); "
@@ -512,7 +512,7 @@ def create_app(settings: GatewaySettings | None = None, *,
         _check_id(sim_id)
         return await gw().advance(body.expected_step)
 
-    @r.get("/simulations/{sim_id}/forecast", response_model=Forecast,
+    @r.get("/simulations/{sim_id}/forecast", dependencies=[Requires(Scope.READ)], response_model=Forecast,
            summary="boundary signals for k..k+N−1 from the forecast provider",
            description="503 while the provider has nothing to forecast from (a persistence "
                        "forecast before its first good observation).",
@@ -522,7 +522,7 @@ def create_app(settings: GatewaySettings | None = None, *,
         _check_id(sim_id)
         return await gw().forecast(horizon)
 
-    @r.get("/simulations/{sim_id}/observation", response_model=Observation,
+    @r.get("/simulations/{sim_id}/observation", dependencies=[Requires(Scope.READ)], response_model=Observation,
            summary="measurement and forecast at step k in one answer",
            responses=problem_responses(503))
     async def get_observation(sim_id: SimId,
@@ -537,19 +537,19 @@ def create_app(settings: GatewaySettings | None = None, *,
             f = await g.forecast(horizon)
         return Observation(measurement=m, forecast=f)
 
-    @r.get("/simulations/{sim_id}/state", summary="not served (409)",
+    @r.get("/simulations/{sim_id}/state", dependencies=[Requires(Scope.READ)], summary="not served (409)",
            responses=problem_responses(409))
     async def get_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("a snapshot")
 
-    @r.put("/simulations/{sim_id}/state", summary="not served (409)",
+    @r.put("/simulations/{sim_id}/state", dependencies=[Requires(Scope.CONTROL)], summary="not served (409)",
            responses=problem_responses(409))
     async def put_state(sim_id: SimId) -> None:
         _check_id(sim_id)
         raise _simulation_only("restoring a snapshot")
 
-    @r.delete("/simulations/{sim_id}", summary="not served (409)",
+    @r.delete("/simulations/{sim_id}", dependencies=[Requires(Scope.CONTROL)], summary="not served (409)",
               responses=problem_responses(409))
     async def delete_simulation(sim_id: SimId) -> None:
         _check_id(sim_id)
@@ -557,17 +557,17 @@ def create_app(settings: GatewaySettings | None = None, *,
 
     g_r = APIRouter(prefix="/gateway", tags=["gateway status"])
 
-    @g_r.get("/status", response_model=GatewayStatus,
+    @g_r.get("/status", dependencies=[Requires(Scope.READ)], response_model=GatewayStatus,
              summary="devices, set-points with their leases, counters")
     async def status() -> GatewayStatus:
         return gw().status()
 
-    @g_r.get("/values", response_model=list[PointValue],
+    @g_r.get("/values", dependencies=[Requires(Scope.READ)], response_model=list[PointValue],
              summary="every mapped point's value and quality now")
     async def values() -> list[PointValue]:
         return gw().point_values()
 
-    @g_r.get("/audit", response_model=list[AuditItem],
+    @g_r.get("/audit", dependencies=[Requires(Scope.READ)], response_model=list[AuditItem],
              summary="the most recent writes and releases (newest last)")
     async def recent_audit(limit: Annotated[int, Query(ge=1, le=10_000)] = 100
                            ) -> list[AuditItem]:

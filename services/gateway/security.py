@@ -1,8 +1,8 @@
 """Start-up security checks of the gateway (issue #12 item 6), each with a clear message.
 
 * A gateway that writes into a building refuses to start without an API token (or with one
-  shorter than ``gateway_min_token_chars``); with a token every request but ``/health`` and
-  ``/ready`` needs it — reads too (:class:`ReadAuthMiddleware`).
+  shorter than ``gateway_min_token_chars``); with a token every request but ``/health`` needs
+  one — reads too (the shared guard, ``shared.service.GuardMiddleware``, and each route's scope).
 * A bind to anything but loopback needs TLS (``shared.tls.check_bind``, the rule of every
   service): ``EMS_TLS_CERT_FILE`` and ``EMS_TLS_KEY_FILE``, or their older gateway names
   ``EMS_GATEWAY_TLS_CERT_FILE`` / ``EMS_GATEWAY_TLS_KEY_FILE`` (which win when both are set),
@@ -11,15 +11,10 @@
 
 from __future__ import annotations
 
-from starlette.types import ASGIApp, Receive, Scope, Send
-
 from services.gateway.settings import GatewaySettings
-from shared.errors import EmsError, ErrorCode
+from shared.errors import EmsError
 from shared.tls import ServerTls, TlsConfigError, check_bind
 from shared.tls import is_loopback as is_loopback
-from shared.tokens import TokenSource, accepts_bearer
-
-OPEN_PATHS = frozenset({"/health", "/ready"})
 
 
 class GatewaySecurityError(RuntimeError):
@@ -69,28 +64,3 @@ def server_tls(settings: GatewaySettings) -> ServerTls | None:
     except TlsConfigError as exc:
         raise GatewaySecurityError(str(exc)) from None
 
-
-class ReadAuthMiddleware:
-    """With a token set, safe methods (GET, HEAD, OPTIONS) need the bearer token too (one the
-    token source accepts now: a token file's rotation reaches reads as it reaches writes)."""
-
-    def __init__(self, app: ASGIApp, *, tokens: TokenSource) -> None:
-        self.app = app
-        self.tokens = tokens
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.tokens.enabled or \
-                scope.get("path") in OPEN_PATHS:
-            await self.app(scope, receive, send)
-            return
-        headers = {k.decode().lower(): v.decode() for k, v in scope.get("headers", [])}
-        if not accepts_bearer(self.tokens, headers.get("authorization", "")):
-            from shared.service import problem_response
-
-            resp = problem_response(401, "unauthorized", "the gateway needs the API bearer "
-                                    "token for every request, reads included",
-                                    code=ErrorCode.UNAUTHORIZED.value,
-                                    instance=str(scope.get("path", "")))
-            await resp(scope, receive, send)
-            return
-        await self.app(scope, receive, send)

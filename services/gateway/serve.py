@@ -11,6 +11,7 @@ import sys
 from services.gateway.mapping import MappingError
 from services.gateway.security import GatewaySecurityError, server_tls
 from services.gateway.settings import GatewaySettings
+from shared.auth import check_anonymous_reads
 from shared.errors import EmsError
 
 EXIT_REFUSED = 2
@@ -37,6 +38,7 @@ def serve_gateway(host: str | None = None, port: int | None = None, log_level: s
         update["gateway_port"] = port
     settings = settings.model_copy(update=update)
     try:
+        check_anonymous_reads(settings.allow_anonymous_reads, host)
         app = create_app(settings)
         tls = server_tls(settings)
     except (GatewaySecurityError, MappingError, EmsError) as exc:

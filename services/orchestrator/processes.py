@@ -63,11 +63,14 @@ from typing import Any, NoReturn
 
 import psutil
 
+from services.orchestrator.principals import issue_service_tokens
 from services.orchestrator.settings import OrchestratorSettings
+from shared.auth import check_anonymous_reads
 from shared.clients.base import ServiceClient
 from shared.errors import Conflict, EmsError, InvalidInput, NotFound, Unavailable
 from shared.settings import DEFAULT_PORTS, FILE_SUFFIX, ClientUrls, ServiceHosts
 from shared.tls import ClientTls, ServerTls, TlsConfigError, check_bind
+from shared.tokens import TokenSource
 
 SERVICE_ORDER = ("datastore", "estimator", "twin", "controller")
 """The services ``ems up`` starts, in dependency order (each one's dependencies come first)."""
@@ -661,6 +664,7 @@ def start_services(
     from services.orchestrator.supervisor import ENV_STACK_ROLE, ROLE_SUPERVISOR
 
     settings = settings or OrchestratorSettings()
+    check_anonymous_reads(settings.allow_anonymous_reads, settings.host)
     specs = list(specs) if specs is not None else default_specs(
         ui=write_state and not exit_with_parent, port_offset=settings.port_offset)
     data_dir = settings.data_dir.resolve()
@@ -687,6 +691,9 @@ def start_services(
         if not takeover:
             state_path.unlink(missing_ok=True)
         token_file = _stack_token_file(settings, data_dir, state_path, private=not write_state)
+        # a token of its own per service (a private stack's services use the API token)
+        own_tokens = issue_service_tokens(data_dir, [s.name for s in specs]) \
+            if write_state else {}
         database_url = settings.database_url or default_database_url(data_dir)
         files = secret_files(state_path)
         write_secret(files["database_url"], database_url)
@@ -732,7 +739,7 @@ def start_services(
                      s.name, api_token_file=token_file, data_dir=data_dir, urls=urls,
                      database_url_file=files["database_url"],
                      building_file=settings.building_file, tls=tls_env,
-                 ), extra_env or {})}
+                 ) | own_tokens.get(s.name, {}), extra_env or {})}
                 for s in specs
             ],
         }
@@ -827,10 +834,11 @@ def _remove_secrets(state_file: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def ready_at(url: str, timeout_s: float, tls: ClientTls | None = None) -> tuple[bool, str]:
-    """(ready?, why not) from ``GET {url}/ready`` (``tls``: what an https URL is verified
-    with)."""
-    with ServiceClient(url, timeout_s=timeout_s, tls=tls) as client:
+def ready_at(url: str, timeout_s: float, tls: ClientTls | None = None,
+             token: str | TokenSource | None = None) -> tuple[bool, str]:
+    """(ready?, why not) from ``GET {url}/ready`` (a read: it needs the stack's token;
+    ``tls``: what an https URL is verified with)."""
+    with ServiceClient(url, timeout_s=timeout_s, tls=tls, token=token) as client:
         try:
             client.request("GET", "/ready")
             return True, ""
@@ -864,7 +872,7 @@ def wait_ready(handles: ServiceHandles, *, timeout_s: float, names: Sequence[str
     while pending:
         for name, proc in list(pending.items()):
             ok, why[name] = ready_at(proc.url, timeout_s=min(2.0, timeout_s),
-                                     tls=handles.client_tls)
+                                     tls=handles.client_tls, token=handles.api_token)
             if ok:
                 del pending[name]
         if not pending:
@@ -1068,7 +1076,8 @@ def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[S
                 except EmsError as exc:
                     detail = str(exc.detail)
             if healthy:
-                ready, detail = ready_at(proc.url, timeout_s, handles.client_tls)
+                ready, detail = ready_at(proc.url, timeout_s, handles.client_tls,
+                                         token=handles.api_token)
         else:
             detail = {"held": "process not running (held down: `ems restart` starts it)",
                       "backoff": "process not running (restart pending)"}.get(

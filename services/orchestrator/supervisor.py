@@ -416,7 +416,7 @@ class Supervisor:
         return True
 
     def _probe(self, c: Child) -> tuple[bool, str]:
-        return proc.ready_at(c.url, READY_PROBE_S, tls=self.client_tls)
+        return proc.ready_at(c.url, READY_PROBE_S, tls=self.client_tls, token=self.tokens)
 
     # ---------------------------------------------------------------- start
 
@@ -443,7 +443,7 @@ class Supervisor:
                         "service": name, "log_file": str(c.log_file)}
                     return False
                 ok, why[name] = proc.ready_at(c.url, min(2.0, self.ready_timeout_s),
-                                              tls=self.client_tls)
+                                              tls=self.client_tls, token=self.tokens)
                 if ok:
                     c.state, c.up_since = "running", time.monotonic()
                     del pending[name]
@@ -681,7 +681,7 @@ class Supervisor:
                         f"{name} exited during restart (exit code {code}); see {c.log_file}:\n"
                         f"{proc.tail(c.log_file)}", service=name, log_file=str(c.log_file))
                 ok, why = proc.ready_at(c.url, min(2.0, self.ready_timeout_s),
-                                        tls=self.client_tls)
+                                        tls=self.client_tls, token=self.tokens)
                 if ok:
                     c.state, c.up_since = "running", time.monotonic()
                     break

@@ -49,6 +49,7 @@ from services.ui.headers import REPORT_FILE_CSP, install_security_headers
 from services.ui.reports import REPORT_FILE, REPORT_NAME
 from services.ui.settings import UiSettings
 from services.ui.views import HISTORY_GROUPS, UiBackend, UiPorts
+from shared.auth import Principal, Requires, Scope, token_state
 from shared.building import load_building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
@@ -57,7 +58,7 @@ from shared.clients.gateway import GatewayClient
 from shared.clients.twin import TwinClient
 from shared.errors import EmsError, ErrorCode, InvalidInput
 from shared.schemas.base import AwareDatetime
-from shared.service import create_service_app, problem_responses
+from shared.service import PUBLIC, create_service_app, problem_responses
 
 log = logging.getLogger("resems.ui")
 
@@ -95,40 +96,63 @@ Every answer carries a strict Content-Security-Policy, `X-Frame-Options: DENY`,
 
 # --- auth ---------------------------------------------------------------------------------
 
+SESSION_READER = Principal("ui-session", frozenset({Scope.READ}))
+"""A page's session acts with scope read, whatever the token its login presented."""
+
+
+def _session_keys(request: Request) -> tuple[str, ...]:
+    """What a session's MAC may be keyed with now: an accepted API token, or the store's
+    HMAC of a named token that is live (so revoking or expiring it ends its sessions)."""
+    keys = accepted_tokens(request.app.state.tokens)
+    store = request.app.state.auth.store
+    if store is not None:
+        now = datetime.now(UTC)
+        keys += tuple(t.hmac_sha256 for t in store.body().tokens if token_state(t, now) == "ok")
+    return keys
+
+
 def _cookie_session(request: Request) -> Session | None:
     """The request's session: its cookie proves a token accepted now, and it is logged in."""
     cookie = request.cookies.get(SESSION_COOKIE)
     if not cookie:
         return None
-    session = parse_session(cookie, accepted_tokens(request.app.state.tokens), time.time())
+    session = parse_session(cookie, _session_keys(request), time.time())
     if session is None or not request.app.state.sessions.is_active(session):
         return None
     return session
 
 
 def _bearer_token(request: Request) -> str | None:
-    """The accepted token the request presents as a bearer header, if any."""
-    given = request.headers.get("authorization", "").encode()
+    """The session key of the token the request presents as a bearer header, if accepted: the
+    API token itself, or the store's HMAC of a named token (the cookie never holds either)."""
+    given = request.headers.get("authorization", "")
     for token in accepted_tokens(request.app.state.tokens):
-        if secrets.compare_digest(given, f"Bearer {token}".encode()):
+        if secrets.compare_digest(given.encode(), f"Bearer {token}".encode()):
             return token
+    store = request.app.state.auth.store
+    if store is not None and given.startswith("Bearer "):
+        principal, _ = store.lookup(given[len("Bearer "):], datetime.now(UTC))
+        if principal is not None:
+            return store.digest(given[len("Bearer "):])
     return None
 
 
-def _authorized(request: Request) -> bool:
-    """A read of ``/api/…``: the bearer token or a live session, when a token is set."""
-    if not accepted_tokens(request.app.state.tokens):
+def session_principal(request: Request) -> Principal | None:
+    """The principal of a request without a bearer header: its live session, a reader (the
+    page only reads; the guard calls this for ``/api/…``, see ``create_service_app``)."""
+    return SESSION_READER if _cookie_session(request) is not None else None
+
+
+def _still_authorized(request: Request) -> bool:
+    """Whether a long request (the event stream) may go on: its bearer token is still
+    accepted (not rotated out, revoked or expired), or its session is still live."""
+    auth = request.app.state.auth
+    if not auth.enabled:
         return True
-    return _bearer_token(request) is not None or _cookie_session(request) is not None
-
-
-def _require_reader(request: Request) -> None:
-    if not _authorized(request):
-        raise EmsError("this page's data needs a login (POST /api/session with the API "
-                       "bearer token) or the bearer token", code=ErrorCode.UNAUTHORIZED)
-
-
-Reader = Depends(_require_reader)
+    header = request.headers.get("authorization", "")
+    if header:
+        return auth.authenticate(header)[0] is not None
+    return _cookie_session(request) is not None
 
 
 def _cookie_secure(settings: UiSettings, request: Request) -> bool:
@@ -145,7 +169,7 @@ Backend = Annotated[UiBackend, Depends(_backend)]
 
 
 def _ports(settings: UiSettings) -> UiPorts:
-    kw: dict[str, Any] = {"token": settings.api_tokens(), "timeout_s": settings.http_timeout_s,
+    kw: dict[str, Any] = {"token": settings.client_token(), "timeout_s": settings.http_timeout_s,
                           "tls": settings.client_tls()}
     gateway: TwinClient = (GatewayClient(settings.gateway_url, **kw) if settings.gateway_url
                            else TwinClient(settings.twin_url, **kw))
@@ -164,22 +188,23 @@ def _static_dir() -> FilePath:
 def _api(settings: UiSettings) -> APIRouter:
     r = APIRouter(prefix="/api", tags=["ui"])
 
-    @r.get("/session", summary="is a login needed, and is there one",
+    @r.get("/session", openapi_extra=PUBLIC, summary="is a login needed, and is there one",
            response_model=dict[str, Any])
     def get_session(request: Request) -> dict[str, Any]:
-        required = bool(accepted_tokens(request.app.state.tokens))
+        required = request.app.state.auth.enabled
         return {"auth_required": required,
                 "authenticated": not required or _cookie_session(request) is not None}
 
-    @r.post("/session", status_code=204, summary="log in: a session cookie for the page",
-            description="Needs the API token as a bearer header (the shared guard checks it; "
+    @r.post("/session", dependencies=[Requires(Scope.READ)], status_code=204, summary="log in: a session cookie for the page",
+            description="Needs a token as a bearer header: the API token or a named one of any "
+            "scope; the session reads only (the shared guard checks the token; "
             "a wrong one is 401). Sets an HttpOnly, SameSite=Strict cookie (Secure over TLS "
             "or with EMS_UI_COOKIE_SECURE) valid for EMS_UI_SESSION_HOURS, as long as the "
             "token it was made with is accepted, until `POST /api/logout`. A session the "
             "request already had is ended. Body: none or `{}`.")
     def login(request: Request) -> Response:
         response = Response(status_code=204)
-        if not accepted_tokens(request.app.state.tokens):   # no token configured: the page is open
+        if not request.app.state.auth.enabled:   # no token configured: the page is open
             return response
         token = _bearer_token(request)
         if token is None:   # the guard let it through, but it is not a token accepted now
@@ -197,7 +222,7 @@ def _api(settings: UiSettings) -> APIRouter:
                             secure=_cookie_secure(settings, request), path="/")
         return response
 
-    @r.post("/logout", status_code=204, summary="log out: end this session everywhere",
+    @r.post("/logout", openapi_extra=PUBLIC, status_code=204, summary="log out: end this session everywhere",
             description="Ends the session of the request's cookie in every ui worker (the "
             "session store in the data directory) and clears the cookie. Needs no bearer "
             "token: the cookie is the credential, and SameSite=Strict keeps other sites "
@@ -212,19 +237,19 @@ def _api(settings: UiSettings) -> APIRouter:
                                secure=_cookie_secure(settings, request))
         return response
 
-    @r.get("/overview", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/overview", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="the building, the services' readiness and the runs",
            responses=problem_responses(401))
     def overview(ui: Backend) -> dict[str, Any]:
         return {"building": ui.building(), "services": ui.services(), "runs": ui.runs(),
                 "uplot_version": UPLOT_VERSION}
 
-    @r.get("/now", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/now", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="the last cycle of a run", responses=problem_responses(401, 404))
     def now(ui: Backend, run_id: RUN_ID) -> dict[str, Any]:
         return ui.now(run_id)
 
-    @r.get("/plan", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/plan", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="the plan of a cycle (the last by default), re-solved",
            responses=problem_responses(401, 404, 409),
            description="The controller's `POST /solve` with the cycle's recorded state, ε̃, "
@@ -234,7 +259,7 @@ def _api(settings: UiSettings) -> APIRouter:
              step: Annotated[int | None, Query(ge=0, le=10_000_000)] = None) -> dict[str, Any]:
         return ui.plan(run_id, step)
 
-    @r.get("/history", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/history", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="a run's signals over a period, downsampled",
            responses=problem_responses(401, 404),
            description=f"`group`: {', '.join(HISTORY_GROUPS)}. Half-open period "
@@ -251,31 +276,31 @@ def _api(settings: UiSettings) -> APIRouter:
             raise InvalidInput("end_utc must not be before start_utc", field="end_utc")
         return ui.history(run_id, group, start_utc, end_utc, points)
 
-    @r.get("/models", dependencies=[Reader], response_model=list[dict[str, Any]],
+    @r.get("/models", dependencies=[Requires(Scope.READ)], response_model=list[dict[str, Any]],
            summary="every model: versions, aliases, lineage",
            responses=problem_responses(401))
     def models(ui: Backend) -> list[dict[str, Any]]:
         return ui.models()
 
-    @r.get("/model-usage", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/model-usage", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="which model version decided which steps of a run",
            responses=problem_responses(401, 404))
     def model_usage(ui: Backend, run_id: RUN_ID) -> dict[str, Any]:
         return ui.model_usage(run_id)
 
-    @r.get("/studies", dependencies=[Reader], response_model=list[dict[str, Any]],
+    @r.get("/studies", dependencies=[Requires(Scope.READ)], response_model=list[dict[str, Any]],
            summary="the study reports in the data directory",
            responses=problem_responses(401))
     def studies(ui: Backend) -> list[dict[str, Any]]:
         return ui.studies()
 
-    @r.get("/studies/{study}", dependencies=[Reader], response_model=dict[str, Any],
+    @r.get("/studies/{study}", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="one study's tables and figures",
            responses=problem_responses(401, 404))
     def study(ui: Backend, study: StudyName) -> dict[str, Any]:
         return ui.study(study)
 
-    @r.get("/studies/{study}/files/{name}", dependencies=[Reader],
+    @r.get("/studies/{study}/files/{name}", dependencies=[Requires(Scope.READ)],
            summary="a file of a study report (figure, CSV, markdown)",
            response_class=StreamingResponse,
            responses={200: {"description": "the file, with a sandboxing CSP of its own",
@@ -289,7 +314,7 @@ def _api(settings: UiSettings) -> APIRouter:
             headers={"Content-Length": str(opened.size_bytes),
                      "Content-Security-Policy": REPORT_FILE_CSP})
 
-    @r.get("/events", dependencies=[Reader], summary="live updates (server-sent events)",
+    @r.get("/events", dependencies=[Requires(Scope.READ)], summary="live updates (server-sent events)",
            response_class=StreamingResponse, responses=problem_responses(401),
            description="`text/event-stream`: an event `runs` with every run's `[status, "
            "last_step]` at once and whenever one changes (the datastore is asked every "
@@ -300,7 +325,7 @@ def _api(settings: UiSettings) -> APIRouter:
                      limit: Annotated[int | None, Query(ge=1, le=1_000_000)] = None
                      ) -> StreamingResponse:
         return StreamingResponse(_event_stream(request, ui, settings.ui_poll_s, limit,
-                                               lambda: _authorized(request)),
+                                               lambda: _still_authorized(request)),
                                  media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store"})
 
@@ -364,8 +389,11 @@ def create_app(settings: UiSettings | None = None, *, ports: UiPorts | None = No
 
     app = create_service_app(service="ui", settings=settings, description=DESCRIPTION,
                              lifespan=lifespan, ready_check=ready, dependency_unavailable=True,
-                             open_writes=frozenset({LOGOUT_PATH}), interactive_docs=False)
+                             open_writes=frozenset({LOGOUT_PATH}),
+                             session_paths=frozenset({"/api/", "/", "/static/"}),
+                             interactive_docs=False)
     app.state.sessions = SessionStore.in_data_dir(settings.data_dir)
+    app.state.session_principal = session_principal
     # "/api/studies/..%2F" would be redirected to ".../..", which a browser then resolves
     # against the API; the page never needs a slash fixed, so a wrong path is just 404.
     app.router.redirect_slashes = False

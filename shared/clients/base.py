@@ -141,7 +141,9 @@ class ServiceClient:
 
     def is_ready(self) -> bool:
         try:
-            return bool(self._http.get("/ready").json().get("ready"))
+            # /ready is a read: it needs the token like any other
+            answer = self._http.request("GET", "/ready", headers=self._headers())
+            return bool(answer.json().get("ready"))
         except (httpx.HTTPError, OSError, ValueError):
             return False
 
@@ -154,7 +156,7 @@ def _error_from_response(service: str, resp: HttpAnswer) -> EmsError:
     detail = str(body.get("detail") or body.get("title") or resp.text[:200])
     code = body.get("code")
     if code is None:
-        code = {404: "not_found", 409: "conflict", 410: "gone", 401: "unauthorized",
+        code = {404: "not_found", 409: "conflict", 410: "gone", 401: "unauthorized", 403: "forbidden",
                 413: "payload_too_large", 415: "unsupported_media_type",
                 422: "invalid_input", 503: "unavailable"}.get(resp.status_code, "internal")
     extra = {k: v for k, v in body.items()
