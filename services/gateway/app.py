@@ -471,7 +471,7 @@ def create_app(settings: GatewaySettings | None = None, *,
     async def create_simulation(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("creating a simulation")
 
-    @r.post("/simulations/from-snapshot", response_model=Simulation, status_code=201,
+    @r.post("/simulations/from-snapshot", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="not served (409)", responses=problem_responses(409))
     async def create_from_snapshot(body: dict[str, Any]) -> Simulation:
         raise _simulation_only("restoring a snapshot")

@@ -28,7 +28,10 @@ from shared.tokens import MIN_TOKEN_CHARS, TokenFile
 
 SECRET_WORDS = ("token", "password", "secret", "database_url")
 """A field whose name says it holds one of these must be declared a secret."""
-NOT_SECRETS = {"gateway_min_token_chars", "token_grace_s"}   # a length and a duration
+# a length, a duration, and the paths of token files that hold hashes or re-read tokens
+# themselves (shared.auth's store, a service's own token file: read by shared.tokens)
+NOT_SECRETS = {"gateway_min_token_chars", "token_grace_s", "token_store_file",
+               "client_token_file"}
 
 
 def _settings_classes() -> list[type[BaseSettings]]:
