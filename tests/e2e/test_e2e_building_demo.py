@@ -9,9 +9,10 @@ from services.gateway.vbuilding.demo import run_demo
 
 @pytest.mark.slow
 def test_building_demo_runs_an_hour_over_modbus(tmp_path):
-    # 6 s per step: room for a first cycle on a loaded machine (it must write within its step)
+    # 6 s per step, the cycle 1.8 s into it; the clock starts when every process is ready,
+    # so a slow start on a busy machine does not eat into the first step
     s = run_demo(protocol="modbus", hours=1.0, speed=300.0, day="2023-01-16",
-                 dataset="synthetic-seed42", compare=False, data_dir=tmp_path, lead_s=15.0)
+                 dataset="synthetic-seed42", compare=False, data_dir=tmp_path)
     assert s.steps_expected == 2 and s.cycles == 2
     assert s.released_cycles == 0 and s.held_cycles == 0
     assert s.writes >= 2 * 18                   # every set-point of every cycle, audited

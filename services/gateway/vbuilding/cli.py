@@ -57,7 +57,7 @@ def build(settings: VBuildingSettings, *, speed: float, host: str = "127.0.0.1",
     cs = ClockSettings()
     anchor = False
     if clock is None:
-        if cs.clock_wall_epoch_utc is not None:
+        if cs.clock_wall_epoch_utc is not None or cs.clock_start_file is not None:
             clock = cs.clock()
         else:   # the data set's time, from now on (speed 1: a real-time virtual building)
             clock, anchor = SiteClock.accelerated(speed, start), True

@@ -10,8 +10,10 @@ Starts, each as its own process on free loopback ports, with a fresh SQLite data
 4. the controller with its wall-clock scheduler on (``EMS_SCHEDULE_ENABLED``), driving the
    gateway every cycle (``EMS_SCHEDULE_OFFSET_S`` after each step boundary);
 
-all on one accelerated site clock (``EMS_CLOCK_*``) whose step 0 begins once they are up. It
-waits for ``--hours`` of simulated time, stops everything (the gateway's shutdown runs its
+all on one accelerated site clock (``EMS_CLOCK_*``), held (``EMS_CLOCK_START_FILE``) until
+every one of them answers ready: step 0 begins then, however long a busy machine took to start
+them (a clock started at launch let the first cycle come too late). It waits until the cycle of
+the last of ``--hours`` of simulated time is recorded, stops everything (the gateway's shutdown runs its
 fallbacks) and prints a summary read back from the datastore: cycles recorded, degraded
 cycles, tracking RMSE over the building zones (DESIGN §6), set-point writes in the audit
 trail, and the steps the virtual PLC ran under EMS and local control. ``--compare`` then runs
@@ -36,8 +38,8 @@ from zoneinfo import ZoneInfo
 
 import typer
 
-LEAD_S = 30.0           # wall seconds between starting the processes and step 0
 OFFSET_FRACTION = 0.3   # a cycle runs this far into its step (the field is read meanwhile)
+READY_TIMEOUT_S = 300.0  # longest wall wait for one process to answer ready (a busy machine)
 
 
 @dataclass
@@ -163,8 +165,9 @@ def building_demo(
         help="then run the same period through the SiL loop (S0, twin) and compare")] = False,
     data_dir: Annotated[Path | None, typer.Option("--data-dir",
                                                   help="data directory (default EMS_DATA_DIR)")] = None,
-    lead: Annotated[float, typer.Option(
-        min=5, max=600, help="wall seconds from starting the services to the first step")] = LEAD_S,
+    ready_timeout: Annotated[float, typer.Option(
+        min=5, max=3600, help="longest wall wait for one process to be ready [s]; the clock "
+                              "starts when all are")] = READY_TIMEOUT_S,
 ) -> None:
     """Run a building on an accelerated clock: the virtual building (twin FMU behind Modbus TCP
     or OPC UA), the gateway and the controller's wall-clock scheduler; print a summary."""
@@ -173,7 +176,8 @@ def building_demo(
         raise typer.Exit(2)
     try:
         summary = run_demo(protocol=protocol, hours=hours, speed=speed, day=start,
-                           dataset=dataset, compare=compare, data_dir=data_dir, lead_s=lead)
+                           dataset=dataset, compare=compare, data_dir=data_dir,
+                           ready_timeout_s=ready_timeout)
     except RuntimeError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -181,11 +185,13 @@ def building_demo(
 
 
 def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: str,
-             compare: bool, data_dir: Path | None, lead_s: float = LEAD_S) -> Summary:
+             compare: bool, data_dir: Path | None,
+             ready_timeout_s: float = READY_TIMEOUT_S) -> Summary:
     from services.orchestrator.processes import free_ports
     from shared.boundary.store import load_span
     from shared.building import load_building
     from shared.clients.datastore import DatastoreClient
+    from shared.clients.gateway import BUILDING_SIMULATION_ID, GatewayClient
     from shared.clock import SiteClock
     from shared.schemas.datastore import RunCreate
     from shared.settings import ServiceSettings
@@ -216,20 +222,21 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
     procs: list[Proc] = []
     t_wall0 = time.monotonic()
     step_wall_s = step_s / speed
+    wait_s = ready_timeout_s
     try:
         ds = _spawn("datastore", _uvicorn("services.datastore.app:create_app", p_ds),
                     {**common, "EMS_DATABASE_URL": f"sqlite:///{demo_dir / 'resems.db'}"},
                     log_dir, f"http://127.0.0.1:{p_ds}")
         procs.append(ds)
-        _wait_http(ds, "/ready", 60)
+        _wait_http(ds, "/ready", wait_s)
         store = DatastoreClient(ds.url, token=token, timeout_s=30)
         store.create_run(RunCreate(
             run_id=run_id, scenario="S0", year=year, dataset=dataset,
             building_fingerprint=building.fingerprint(), code_version=code_version(),
             config={"kind": "building-demo", "protocol": protocol, "speed": speed,
                     "start_utc": start.isoformat(), "n_steps": n_steps}))
-        clock = SiteClock(speed=speed, wall_epoch_utc=datetime.now(UTC) + timedelta(seconds=lead_s),
-                          sim_epoch_utc=start)
+        # every process gets the clock held at the run's start; it starts once all are ready
+        clock = SiteClock.held(speed, start, start_file=demo_dir / "clock-start.json")
         clock_env = clock.settings().environment()
         mapping_file = demo_dir / "mapping.yaml"
         state_file = demo_dir / "vbuilding.json"
@@ -241,60 +248,48 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                                   "--start", start.isoformat(), "--data-dir", str(data_dir)],
                     {**common, **clock_env}, log_dir, f"http://127.0.0.1:{p_ctrl}")
         procs.append(vb)
-        _wait_http(vb, "/state", 90)
-        gw_env = {**common, **clock_env, "EMS_GATEWAY_MAPPING_FILE": str(mapping_file),
-                  "EMS_GATEWAY_START_UTC": start.isoformat(),
-                  "EMS_GATEWAY_MAX_ADVANCE_WAIT_S": "60",
-                  "EMS_FORECAST_SOURCE": "dataset", "EMS_FORECAST_DATASET": dataset}
-        gw_cmd = _uvicorn("services.gateway.app:create_app", p_gw)
-        gw = _spawn("gateway", gw_cmd, gw_env, log_dir, f"http://127.0.0.1:{p_gw}")
+        _wait_http(vb, "/state", wait_s)
+        gw = _spawn("gateway", _uvicorn("services.gateway.app:create_app", p_gw),
+                    {**common, **clock_env, "EMS_GATEWAY_MAPPING_FILE": str(mapping_file),
+                     "EMS_GATEWAY_START_UTC": start.isoformat(),
+                     "EMS_GATEWAY_MAX_ADVANCE_WAIT_S": "60",
+                     "EMS_FORECAST_SOURCE": "dataset", "EMS_FORECAST_DATASET": dataset},
+                    log_dir, f"http://127.0.0.1:{p_gw}")
         procs.append(gw)
-        count_from = start   # the gateway's (and the scheduler's) step 0
-        try:
-            _wait_http(gw, "/health", 60)
-        except RuntimeError:
-            if "lies in the future" not in _tail(gw.log, 40):
-                raise
-            # A gateway that refuses a step 0 in its clock's future counts its steps from a
-            # day earlier; the cycles before the run's start (the building waits at its
-            # initial state until then) are left out of the summary.
-            procs.remove(gw)
-            count_from = start - timedelta(days=1)
-            gw_env["EMS_GATEWAY_START_UTC"] = count_from.isoformat()
-            gw = _spawn("gateway", gw_cmd, gw_env, log_dir, f"http://127.0.0.1:{p_gw}")
-            procs.append(gw)
-            _wait_http(gw, "/health", 60)
+        _wait_http(gw, "/ready", wait_s)      # ready: connected to the virtual building
+        # ... and serving what a cycle asks: its first forecast reads the data set, seconds on
+        # a busy machine that would otherwise come out of the first step
+        gw_client = GatewayClient(gw.url, token=token, timeout_s=wait_s)
+        gw_client.observation(BUILDING_SIMULATION_ID, building.ocp.horizon_steps)
+        gw_client.close()
         ctl = _spawn("controller", _uvicorn("services.controller.app:create_app", p_ctl),
                      {**common, **clock_env, "EMS_GATEWAY_URL": gw.url,
                       "EMS_SCHEDULE_ENABLED": "true", "EMS_SCHEDULE_RUN_ID": run_id,
-                      "EMS_SCHEDULE_SIMULATION_ID": "building",
-                      "EMS_SCHEDULE_START_UTC": count_from.isoformat(),
+                      "EMS_SCHEDULE_SIMULATION_ID": BUILDING_SIMULATION_ID,
+                      "EMS_SCHEDULE_START_UTC": start.isoformat(),
                       "EMS_SCHEDULE_OFFSET_S": repr(OFFSET_FRACTION * step_s),
                       "EMS_SCHEDULE_RETRY_S": repr(max(60.0, 0.05 * speed))},
                      log_dir, f"http://127.0.0.1:{p_ctl}")
         procs.append(ctl)
-        _wait_http(ctl, "/health", 90)
-        first_step = round((start - count_from).total_seconds() / step_s)
-        if datetime.now(UTC) > clock.to_wall(start):
-            late = (datetime.now(UTC) - clock.to_wall(start)).total_seconds()
-            typer.echo(f"note: the services came up {late:.1f} s (wall) after the first step "
-                       f"began ({late / step_wall_s:.2f} steps)", err=True)
-        # the run: n steps of the site clock, then one more cycle offset to record the last one
+        # /health answers once the lifespan is done: the OCP built and its solver warmed
+        _wait_http(ctl, "/health", wait_s)
+        clock.start()   # step 0 begins now, in every process
+        # the run: n steps of the site clock, until the last one's cycle is recorded (the
+        # highest step, so a missed cycle before it does not keep the loop waiting)
         end = start + timedelta(seconds=step_s * n_steps)
         deadline = clock.to_wall(end) + timedelta(seconds=30 + 2 * step_wall_s)
         while datetime.now(UTC) < deadline:
             for p in procs:
                 if not p.alive():
                     raise RuntimeError(f"{p.name} died; see {p.log}:\n{_tail(p.log)}")
-            last = store.run_status(run_id).last_step
-            if last is not None and last >= first_step + n_steps - 1:
+            latest = store.run_status(run_id).latest_step
+            if latest is not None and latest >= n_steps - 1:
                 break
             time.sleep(min(1.0, step_wall_s / 2))
         plc = _json_get(vb.url + "/state")
         ctl.stop()
         gw.stop()
-        records = [r.model_copy(update={"step": r.step - first_step})
-                   for r in store.read_steps(run_id, start_utc=start)]
+        records = store.read_steps(run_id, start_utc=start)
         writes = len(store.read_audit(action="write", limit=100_000,   # wall-clock times
                                       start_utc=clock.to_wall(start),
                                       end_utc=clock.to_wall(end)))

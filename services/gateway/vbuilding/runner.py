@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from enum import StrEnum
 from typing import Any
 
@@ -160,6 +160,8 @@ class VirtualBuilding:
             k = self.plant.step_index
             if await self._sleep_until(self.boundary_wall(k + 1)):
                 return
+            if datetime.now(UTC) < self.boundary_wall(k + 1):
+                continue   # a held clock started meanwhile (or not yet): its boundary moved
             async with self._lock:
                 await self._read_io()
                 self._step_once()

@@ -25,6 +25,7 @@ from shared.clock import SiteClock
 
 SITE_TOKEN = "virtual-site-token-0123456789"
 DEFAULT_START = datetime(2023, 2, 1, tzinfo=UTC)
+READY_TIMEOUT_S = 120.0   # longest wall wait for every point to read good (a busy machine)
 
 
 @dataclass
@@ -74,7 +75,9 @@ def virtual_site(building: Building, protocol: Protocol, data_dir: Path, *,
     port, = free_ports(1)
     mapping = accelerated(load_example(protocol, building), port=port, speed=speed)
     source = SyntheticBoundarySource(building, seed=boundary_seed)
-    clock = SiteClock.accelerated(speed, start_utc)
+    # held until the building serves and the gateway reads every point good: a slow start
+    # on a busy machine comes out of no step
+    clock = SiteClock.held(speed, start_utc)
 
     def make() -> VirtualBuilding:
         if engine == "fake":
@@ -102,5 +105,6 @@ def virtual_site(building: Building, protocol: Protocol, data_dir: Path, *,
             client = GatewayClient(http=http, token=SITE_TOKEN)
             site = Site(client=client, http=http, building=vb, mapping=mapping, clock=clock,
                         start_utc=start_utc, token=SITE_TOKEN, ts_s=float(building.ocp.ts_s))
-            site.wait_good()
+            site.wait_good(READY_TIMEOUT_S)
+            clock.start()
             yield site
