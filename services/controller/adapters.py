@@ -77,7 +77,9 @@ class RecorderAdapter:
             return None
 
     def last_step(self, run_id: str) -> int | None:
-        return self.client.run_status(run_id).last_step
+        # the highest recorded step, past a gap of missed cycles (the contiguous last_step
+        # would stay before the gap, and every later cycle would count the gap as missed)
+        return self.client.run_status(run_id).latest_step
 
     def create_run(self, body: RunCreate) -> Run:
         return self.client.create_run(body)

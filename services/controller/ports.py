@@ -63,5 +63,5 @@ class Recorder(Protocol):
         ...
 
     def last_step(self, run_id: str) -> int | None:
-        """The last recorded step of a run, None if none."""
+        """The highest recorded step of a run (past any missing steps), None if none."""
         ...

@@ -5,8 +5,9 @@ step boundary (``EMS_SCHEDULE_OFFSET_S``; the gateway reads the field meanwhile)
 the site clock (``shared/clock.py``): the wall clock at a site, an accelerated one in front of
 a virtual building — ``now`` and ``wait`` are then in simulated time. After a restart the scheduler reads the last
 recorded step from the datastore and runs the step that is due now — a real gateway only
-measures the present, so steps missed while down cannot be replayed; they are counted and
-logged as skipped. The run is created in the datastore on the first tick if it does not exist
+measures the present, so steps missed while down (or whose cycle failed) cannot be replayed;
+they are counted and logged as skipped, once: the last recorded step is the highest one, past
+any gap. The run is created in the datastore on the first tick if it does not exist
 (scenario ``site``). Two cycles for the same step never run: one lock in this process, the
 datastore's last step, and the controller's replay of an already recorded step.
 """
@@ -109,10 +110,12 @@ class CycleScheduler:
                 return TickOutcome(due, None, 0, f"{exc.code.value}: {exc.detail}")
             if last is not None and last >= due:
                 return TickOutcome(due, None, 0)
+            # steps after the last recorded one that were not run (down, or a failed cycle);
+            # counted once: the recorder's last step is the highest recorded, past any gap
             skipped = due - (0 if last is None else last + 1)
             if skipped > 0:
-                log.warning("run %s: %d step(s) missed while down; running step %d",
-                            self.run_id, skipped, due)
+                log.warning("run %s: %d step(s) missed since the last recorded one; running "
+                            "step %d", self.run_id, skipped, due)
             req = CycleRequest(run_id=self.run_id, simulation_id=self.simulation_id, step=due,
                                model_name=self.model_name, model_alias=self.model_alias)
             try:

@@ -234,10 +234,10 @@ class Store:
                                .where(runs.c.run_id == run_id)).first()
             if row is None:
                 raise NotFound(f"no run {run_id!r}", run_id=run_id)
-            n = conn.execute(sa.select(sa.func.count()).select_from(steps)
-                             .where(steps.c.run_id == run_id)).scalar_one()
+            n, latest = conn.execute(sa.select(sa.func.count(), sa.func.max(steps.c.step))
+                                     .where(steps.c.run_id == run_id)).one()
         return RunStatusInfo(run_id=run_id, status=RunStatus(row.status),
-                             last_step=row.last_step, n_steps=n)
+                             last_step=row.last_step, n_steps=n, latest_step=latest)
 
     # ---- steps: writes ----------------------------------------------------------------
 

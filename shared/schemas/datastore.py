@@ -126,6 +126,9 @@ class RunStatusInfo(ApiModel):
     status: RunStatus
     last_step: int | None = Field(default=None, description="last completed step, None if none")
     n_steps: int = Field(ge=0, description="number of stored steps")
+    latest_step: int | None = Field(
+        default=None, description="the highest stored step, None if none: later than "
+        "last_step when steps in between are missing (a scheduled run's missed cycles)")
 
 
 class RunUpdate(ApiModel):
