@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from shared.boundary import store as boundary_store
 from shared.boundary.build import build_year
 from shared.boundary.store import (
     DatasetMeta,
@@ -82,14 +82,22 @@ def test_span_across_a_year_boundary_is_continuous(year_2023, year_2022, data_di
         assert step[boundary - 1] <= np.percentile(step, 99), col
 
 
-def test_span_is_quick_when_cached(year_2023, year_2022, data_dir, building):
+def test_span_is_served_from_the_cache(year_2023, year_2022, data_dir, building,
+                                       monkeypatch):
     start = pd.Timestamp("2022-12-25", tz="UTC")
     end = pd.Timestamp("2023-01-02", tz="UTC")
-    load_span(NAME, start, end, data_dir, building=building)
-    t0 = time.perf_counter()
+    first = load_span(NAME, start, end, data_dir, building=building)
+
+    def not_again(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a cached year was read or built again")
+
+    # a cached span reads no parquet file and builds no year (not timed: a bar on its speed
+    # would measure the machine)
+    monkeypatch.setattr(boundary_store, "_read", not_again)
+    monkeypatch.setattr(boundary_store, "build_year", not_again)
     for _ in range(5):
-        load_span(NAME, start, end, data_dir, building=building)
-    assert (time.perf_counter() - t0) / 5 < 0.5
+        pd.testing.assert_frame_equal(load_span(NAME, start, end, data_dir, building=building),
+                                      first)
 
 
 def test_span_rejects_naive_and_empty(data_dir):

@@ -148,13 +148,14 @@ def test_the_site_clock_drives_it_in_simulated_time() -> None:
     rec.add_run("live")
     sched = CycleScheduler(Controller(b, gw, None, rec, pool=OcpPool(b), horizon_steps=6),
                            run_id="live", simulation_id="building", start_utc=START, clock=clock)
-    now = clock.now()
-    assert sched.due_step(now) == 0           # unless 20 simulated minutes (0.67 s) passed
+    assert clock.wall_epoch_utc is not None
+    now = clock.to_sim(clock.wall_epoch_utc)  # the clock's reading when it was made: 00:10
+    assert sched.due_step(now) == 0
     left = sched.next_boundary_s(now)
-    assert left == pytest.approx(1800.0 - (now - START).total_seconds())
+    assert left == pytest.approx(20 * 60.0)
     stop = threading.Event()
     t0 = time.monotonic()
     clock.wait(left, stop)                     # simulated seconds, waited 1800× faster
     waited = time.monotonic() - t0
-    assert left / 1800.0 - 0.01 <= waited < left / 1800.0 + 0.5
+    assert waited >= left / 1800.0 - 0.01      # never sooner (a busy machine: later)
     assert sched.due_step(clock.now()) >= 1

@@ -16,6 +16,7 @@ from shared.errors import NotFound, Unavailable
 
 OK = (b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: %d\r\n"
       b"\r\n%s")
+SLOW_ANSWER_S = 60.0   # a server that answers this late has not answered (daemon threads)
 
 
 class RawServer:
@@ -112,13 +113,15 @@ def test_a_dropped_kept_alive_connection_is_sent_again_once() -> None:
 
 
 def test_a_timeout_is_unavailable_and_not_repeated() -> None:
-    server = RawServer(delay_s=1.0)
+    # the server would answer after a minute: only the client's 0.2 s timeout ends the
+    # request within half of it, however slow the machine (no bar on the timeout's precision)
+    server = RawServer(delay_s=SLOW_ANSWER_S)
     try:
         client = ServiceClient(f"http://127.0.0.1:{server.port}", timeout_s=0.2)
         t0 = time.monotonic()
         with pytest.raises(Unavailable):
             client.request("GET", "/slow")
-        assert time.monotonic() - t0 < 0.9
+        assert time.monotonic() - t0 < SLOW_ANSWER_S / 2
         assert len(server.lines) == 1
     finally:
         server.close()

@@ -16,6 +16,8 @@ from services.orchestrator.study import run_all
 from shared.building import load_building
 from shared.schemas.datastore import Run, RunStatus
 
+BLOCK_S = 120.0   # longest a fake run waits for what it waits for (never reached)
+
 
 def _run(spec: RunSpec, status: RunStatus = RunStatus.finished) -> Run:
     return Run(run_id=f"{spec.scenario}-{spec.year}", scenario=spec.scenario, year=spec.year,
@@ -25,20 +27,26 @@ def _run(spec: RunSpec, status: RunStatus = RunStatus.finished) -> Run:
 
 class FakeDriver:
     def __init__(self, log: list[tuple[str, str]], lock: threading.Lock, active: list[int],
-                 stop: threading.Event, block: bool = False) -> None:
+                 stop: threading.Event, block: bool = False,
+                 together: threading.Event | None = None) -> None:
         self.log, self.lock, self.active, self.stop, self.block = log, lock, active, stop, block
+        self.together = together or threading.Event()   # set once two runs are active
         self.steps_run = 0
 
     def run(self, spec: RunSpec) -> Run:
         with self.lock:
             self.active[0] += 1
             self.active[1] = max(self.active[1], self.active[0])
+            if self.active[0] >= 2:
+                self.together.set()
             self.log.append(("start", spec.scenario))
         if self.block:
-            self.stop.wait(10)
+            self.stop.wait(BLOCK_S)
             status = RunStatus.running if self.stop.is_set() else RunStatus.finished
         else:
-            time.sleep(0.05)
+            # until two runs were active at once (the worker limit lets them): no sleep that
+            # assumes the second thread starts within it
+            self.together.wait(BLOCK_S)
             status = RunStatus.finished
             self.steps_run = 0 if spec.scenario == "S9" else 48   # S9 had finished before
         with self.lock:
@@ -53,7 +61,9 @@ def test_needs_finish_first_and_workers_limit_parallelism() -> None:
              RunSpec("S9", 2023, p)]
     log: list[tuple[str, str]] = []
     lock, active = threading.Lock(), [0, 0]
-    out = run_all(specs, lambda stop, _spec: FakeDriver(log, lock, active, stop), workers=2)
+    together = threading.Event()
+    out = run_all(specs, lambda stop, _spec: FakeDriver(log, lock, active, stop,
+                                                        together=together), workers=2)
     assert set(out.runs) == {s.uid for s in specs}
     assert active[1] == 2
     assert log.index(("end", "S0")) < log.index(("start", "S4"))
@@ -86,6 +96,7 @@ def test_interrupt_stops_the_runs_and_reraises() -> None:
             run_all(specs, make, workers=2)
     finally:
         signal.signal(signal.SIGUSR1, old)
-    assert time.monotonic() - t0 < 5          # the blocked runs returned once told to stop
+    # the blocked runs returned once told to stop, not when their block ran out
+    assert time.monotonic() - t0 < BLOCK_S / 2
     assert seen and all(s.is_set() for s in seen)
     assert log.count(("end", "S0")) == 2 and active[0] == 0
