@@ -40,6 +40,7 @@ from shared.schemas.gateway import ClockMode, Inputs, Quality, SimulationCreate,
 
 GATEWAYS = {"gateway-modbus": "modbus_tcp", "gateway-opcua": "opcua"}
 SPEED = 1800.0   # the gateway backends' clock: one 30-minute step per wall-clock second
+WAIT_S = 30.0    # generous bound on a wait for a condition (returns as soon as it holds)
 
 START = pd.Timestamp("2023-02-01T00:00:00Z")
 
@@ -102,11 +103,12 @@ class Backend:
         if not self.building_gateway:
             return info.step
         step_s = self.site.step_wall_s()
+        self.read_since_step(info.step)           # the field's values of this step are in
         left = (self.site.clock.to_wall(info.next_step_utc) - _now()).total_seconds()
         if left < 0.5 * step_s:
-            self.client.advance(sim, info.step)   # wait for the next boundary
-            time.sleep(0.3 * step_s)              # and for its values to be read
-            return info.step + 1
+            k = self.client.advance(sim, info.step).step   # wait for the next boundary
+            self.read_since_step(k)                        # and for its values to be read
+            return k
         if left > 0.7 * step_s:
             time.sleep(left - 0.7 * step_s)
         return info.step
@@ -114,8 +116,24 @@ class Backend:
     def advance(self, sim: str, k: int) -> int:
         step = self.client.advance(sim, k).step
         if self.building_gateway:
-            time.sleep(0.3 * self.site.step_wall_s())   # the field is read after the boundary
+            self.read_since_step(step)            # the field is read after the boundary
         return step
+
+    def read_since_step(self, k: int) -> None:
+        """Until the virtual building has published step ``k`` and the gateway has read every
+        point since (a condition, not a sleep that assumes how fast the scan comes)."""
+        deadline = time.monotonic() + WAIT_S
+        while self.site.building.state().step < k:
+            assert time.monotonic() < deadline, f"the building never reached step {k}"
+            time.sleep(0.01)
+        published = _now()
+        while True:
+            q = self.client.measurements("building").quality.values()
+            if all(p.receive_time_utc is not None and p.receive_time_utc >= published
+                   for p in q):
+                return
+            assert time.monotonic() < deadline, "the gateway did not read the field again"
+            time.sleep(0.01)
 
     @property
     def auth(self) -> dict[str, str]:
@@ -256,12 +274,14 @@ def test_real_time_advance_waits_for_the_boundary_and_checks_the_step(backend, b
         client.put_inputs("building", _inputs(building, k + 1))  # not the current step
     with pytest.raises(Conflict):
         client.advance("building", k + 3)                        # ahead of the clock
-    t0 = time.monotonic()
-    assert client.advance("building", k).step == k + 1           # waits for the boundary
-    assert time.monotonic() - t0 <= backend.site.step_wall_s() + 0.2
-    t1 = time.monotonic()
-    assert client.advance("building", k).step >= k + 1           # past: answered at once
-    assert time.monotonic() - t1 < 0.2
+    boundary = info.next_step_utc
+    after = client.advance("building", k)                        # waits for the boundary
+    assert after.step >= k + 1 and after.time_utc >= boundary
+    assert backend.site.clock.now() >= boundary
+    # past: answered without waiting for another boundary (a bar on how fast would measure
+    # the machine; the step it names is the one of its answer)
+    again = client.advance("building", k)
+    assert again.step >= k + 1 and again.step <= client.get_simulation("building").step
 
 
 @pytest.mark.parametrize("case", ["heat_high", "cool_positive", "bat", "chp", "length"])

@@ -92,7 +92,8 @@ def test_backup_while_running_restore_into_an_empty_dir_same_report(tmp_path: Pa
         eps_original = _prediction(stack, run.run_id)
         # a second backup into the same directory is refused, nothing overwritten
         again = runner.invoke(app, ["backup", str(backup), "--data-dir", str(data)])
-        assert again.exit_code == 2 and "not empty" in again.output
+        # the message as a line of words (the console may wrap it anywhere)
+        assert again.exit_code == 2 and "not empty" in " ".join(again.output.split())
         # restoring onto the running stack is refused
         busy = runner.invoke(app, ["restore", str(backup), "--data-dir", str(data)])
         assert busy.exit_code == 2 and "ems down" in busy.output

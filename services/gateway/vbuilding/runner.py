@@ -280,7 +280,7 @@ class BuildingThread:
         self._ready.set()
         await self.building.run()
 
-    def start(self, timeout_s: float = 30.0) -> BuildingThread:
+    def start(self, timeout_s: float = 180.0) -> BuildingThread:   # a busy machine: generous
         self.thread.start()
         if not self._ready.wait(timeout_s):
             raise TimeoutError("the virtual building did not start")

@@ -27,7 +27,7 @@ from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable
 from shared.schemas.datastore import RunCreate, RunStatus, RunUpdate, StepRecord
 
-STARTUP_TIMEOUT_S = 30.0
+STARTUP_TIMEOUT_S = 120.0   # a service process starting on a busy machine
 
 
 @contextmanager

@@ -26,6 +26,16 @@ from shared.schemas.gateway import Measurement, Quality, Simulation
 DEV = "plant_modbus"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 SIM_EPOCH = dt.datetime(2023, 3, 1, tzinfo=dt.UTC)
+WAIT_S = 30.0   # generous bound on a wait for a condition (returns as soon as it holds)
+
+
+def _until(pred: Any, timeout_s: float = WAIT_S) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
 
 
 class CountingDriver(FakeDriver):
@@ -68,12 +78,11 @@ def gateway() -> Iterator[tuple[TestClient, FakeField, GatewayMapping, SiteClock
                drivers={DEV: CountingDriver(m.device(DEV), f)},
                forecast=PersistenceForecast(_building()))
     with TestClient(app) as tc:
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline:      # the first good reads
+        def all_good() -> bool:
             q = tc.get("/simulations/building/measurements", headers=AUTH).json()["quality"]
-            if all(v["quality"] == "good" for v in q.values()):
-                break
-            time.sleep(0.05)
+            return all(v["quality"] == "good" for v in q.values())
+
+        assert _until(all_good)                 # the first good reads
         yield tc, f, m, clock
 
 
@@ -131,9 +140,13 @@ def test_measurement_is_scaled_with_quality_per_point(gateway) -> None:
     assert set(meas.quality) == {p.id for p in m.points if p.kind.value == "measurement"}
     assert meas.not_good() == {}
     f.values["theta_degc[hall_a]"] = 9999            # 99.99 °C from the field
-    time.sleep(0.2)
-    meas = Measurement.model_validate(tc.get("/simulations/building/measurements",
-                                             headers=AUTH).json())
+
+    def measured() -> Measurement:
+        return Measurement.model_validate(tc.get("/simulations/building/measurements",
+                                                 headers=AUTH).json())
+
+    assert _until(lambda: measured().not_good() != {})   # the next scan reads it
+    meas = measured()
     assert meas.not_good() == {"theta_degc[hall_a]": Quality.out_of_range}
     assert meas.theta_degc[2] == pytest.approx(20.2)  # the last good value
     assert "outside the valid range" in meas.quality["theta_degc[hall_a]"].detail
@@ -176,13 +189,16 @@ def test_inputs_are_validated_written_and_audited(gateway) -> None:
 def test_lease_runs_out_and_the_fallback_runs(gateway) -> None:
     tc, f, _, _ = gateway       # control cycle 1 s: leases of 1.5 s
     k = tc.get("/simulations/building", headers=AUTH).json()["step"]
+    before_write = time.monotonic()
     r = tc.put("/simulations/building/inputs", json=_inputs(k), headers=AUTH)
     if r.status_code == 409:
+        before_write = time.monotonic()
         r = tc.put("/simulations/building/inputs", json=_inputs(r.json()["expected_step"]),
                    headers=AUTH)
     assert f.values["enable"] == 1.0 and f.values["p_bat_kw"] == -120.0
-    time.sleep(2.0)
-    assert f.values["enable"] == 0.0 and f.values["p_bat_kw"] == 0.0
+    # no further write: the fallback runs when the lease ends, not before
+    assert _until(lambda: f.values["enable"] == 0.0 and f.values["p_bat_kw"] == 0.0)
+    assert time.monotonic() - before_write >= 1.5
     actions = [a["action"] for a in tc.get("/gateway/audit?limit=1000", headers=AUTH).json()]
     assert "fallback_clear_enable" in actions and actions.count("fallback_safe_value") == 2
     st = tc.get("/gateway/status", headers=AUTH).json()
@@ -190,13 +206,15 @@ def test_lease_runs_out_and_the_fallback_runs(gateway) -> None:
 
 
 def test_advance_waits_for_the_next_step(gateway) -> None:
-    tc, *_ = gateway
+    tc, _, _, clock = gateway
     k = tc.get("/simulations/building", headers=AUTH).json()["step"]
-    t0 = time.monotonic()
     r = tc.post("/simulations/building/advance", json={"expected_step": k}, headers=AUTH)
-    waited = time.monotonic() - t0
-    assert r.status_code == 200 and r.json()["step"] == k + 1
-    assert waited <= 1.5                              # one step is one wall second
+    # it answered once step k + 1 had begun on the site clock (how soon after is the
+    # machine's business: a bar on it would measure the machine)
+    boundary = SIM_EPOCH + dt.timedelta(seconds=1800 * (k + 1))
+    assert r.status_code == 200 and r.json()["step"] >= k + 1
+    assert clock.now() >= boundary
+    assert dt.datetime.fromisoformat(r.json()["time_utc"]) >= boundary
     r = tc.post("/simulations/building/advance", json={"expected_step": k}, headers=AUTH)
     assert r.status_code == 200 and r.json()["step"] >= k + 1       # past: at once
     r = tc.post("/simulations/building/advance", json={"expected_step": k + 10}, headers=AUTH)

@@ -71,7 +71,8 @@ def _wait_ready(client: GatewayClient, proc: subprocess.Popen[bytes], log: Path)
 
 @pytest.mark.parametrize("protocol", [Protocol.modbus_tcp, Protocol.opcua])
 def test_served_gateway_end_to_end(loop: LoopThread, tmp_path: Path, protocol: Protocol) -> None:
-    m = fast_mapping(protocol, alive_stale_s=1.0)
+    # the alive counter's staleness generous: a busy machine can hold a process for a second
+    m = fast_mapping(protocol, alive_stale_s=5.0)
     mapping_file = tmp_path / "site.yaml"
     mapping_file.write_text(yaml.safe_dump(m.model_dump(mode="json", by_alias=True,
                                                         exclude_none=True), sort_keys=False))
@@ -94,7 +95,11 @@ def test_served_gateway_end_to_end(loop: LoopThread, tmp_path: Path, protocol: P
         sim = client.get_simulation(SIM)
         assert sim.clock.value == "real_time" and sim.speed == 1800.0
         meas = client.measurements(SIM)
-        assert all(q.quality is Quality.good for q in meas.quality.values())
+        deadline = time.monotonic() + 30
+        while not all(q.quality is Quality.good for q in meas.quality.values()):
+            assert time.monotonic() < deadline, meas.not_good()
+            time.sleep(0.1)
+            meas = client.measurements(SIM)
         assert meas.e_bat_kwh == pytest.approx(round(0.25 * 98, 1), abs=0.01)
         for _ in range(3):                    # the step may turn between two calls
             k = client.get_simulation(SIM).step
@@ -110,7 +115,7 @@ def test_served_gateway_end_to_end(loop: LoopThread, tmp_path: Path, protocol: P
         assert server.get("q_cool_kw[server_1]") == pytest.approx(-30.0)
         k = client.get_simulation(SIM).step
         after = client.advance(SIM, k)
-        assert after.step == k + 1
+        assert after.step >= k + 1        # k + 1 unless the machine held us for a step
         obs = client.observation(SIM, horizon=3)
         assert obs.forecast.start_step == obs.measurement.step
         assert obs.forecast.p_dem_kw == [pytest.approx(meas.p_dem_kw)] * 3

@@ -38,24 +38,26 @@ def test_vbuilding_process_serves_and_takes_faults(tmp_path):
         m = load_mapping(mapping, load_building())
         assert m.devices[0].port == port and m.control_cycle_s == pytest.approx(1.0)
         url = f"http://127.0.0.1:{control}"
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60
         while True:
             try:
-                s = httpx.get(url + "/state", timeout=2).json()
+                s = httpx.get(url + "/state", timeout=10).json()
                 break
             except httpx.HTTPError:
                 assert time.monotonic() < deadline
                 time.sleep(0.2)
         assert s["protocol"] == "modbus_tcp" and s["mode"] == "local" and s["fault"] == "none"
-        time.sleep(1.2)
-        assert httpx.get(url + "/state", timeout=2).json()["step"] >= 1
-        r = httpx.post(url + "/fault", json={"fault": "hang"}, timeout=5)
+        deadline = time.monotonic() + 60          # one step is a wall second at 1800×
+        while httpx.get(url + "/state", timeout=10).json()["step"] < 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        r = httpx.post(url + "/fault", json={"fault": "hang"}, timeout=10)
         assert r.status_code == 200 and r.json()["fault"] == "hang"
-        assert httpx.post(url + "/fault", json={"fault": "melt"}, timeout=5).status_code == 422
-        assert httpx.get(url + "/state", timeout=2).json()["fault"] == "hang"   # unchanged
-        steps = httpx.get(url + "/steps", params={"since": 0}, timeout=2).json()
+        assert httpx.post(url + "/fault", json={"fault": "melt"}, timeout=10).status_code == 422
+        assert httpx.get(url + "/state", timeout=10).json()["fault"] == "hang"   # unchanged
+        steps = httpx.get(url + "/steps", params={"since": 0}, timeout=10).json()
         assert steps and all(x["mode"] == "local" for x in steps)
-        assert httpx.post(url + "/shutdown", timeout=5).status_code == 202
+        assert httpx.post(url + "/shutdown", timeout=10).status_code == 202
         assert proc.wait(20) == 0
     finally:
         if proc.poll() is None:

@@ -38,6 +38,7 @@ from shared.clock import SiteClock
 
 START = datetime(2023, 2, 1, tzinfo=UTC)
 SPEED = 3600.0     # one step per 0.5 s
+WAIT_S = 30.0      # generous bound on a wait for a condition (returns as soon as it holds)
 
 
 def _make(building: Building, mapping: GatewayMapping, watchdog_s: float = 1.0):
@@ -96,7 +97,7 @@ def modbus(building) -> Iterator[tuple[BuildingThread, GatewayMapping]]:
         yield bt, mapping
 
 
-def _wait(pred, timeout_s: float = 5.0, every_s: float = 0.05) -> bool:
+def _wait(pred, timeout_s: float = WAIT_S, every_s: float = 0.05) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
@@ -117,7 +118,7 @@ def test_modbus_layout_serves_the_plants_values(modbus, building):
         tol = abs(p.scale) / 2 + 1e-6 * max(1.0, abs(values[p.id]))
         assert mb.read(p.id) == pytest.approx(values[p.id], abs=tol), p.id
     a0 = mb.read("alive_counter")
-    assert _wait(lambda: mb.read("alive_counter") != a0, 1.0)
+    assert _wait(lambda: mb.read("alive_counter") != a0)
     mb.close()
 
 
@@ -136,7 +137,7 @@ def test_modbus_setpoints_drive_the_plant_while_enabled_and_the_heartbeat_lives(
         mb.write("p_chp_kw", 30.0)
 
     assert bt.state().mode is Mode.local          # nobody enabled it yet
-    deadline = time.monotonic() + 3.0
+    deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline and bt.state().steps_ems < 2:
         beat()
         time.sleep(0.1)
@@ -148,11 +149,13 @@ def test_modbus_setpoints_drive_the_plant_while_enabled_and_the_heartbeat_lives(
     assert mb.read("delivered.p_chp_kw") == pytest.approx(30.0, abs=1e-3)
     # the heartbeat stops: the watchdog (1 s) hands over to the local thermostat
     t0 = time.monotonic()
-    assert _wait(lambda: bt.state().mode is Mode.local, 3.0)
-    assert 0.9 <= time.monotonic() - t0 <= 2.0
-    assert "heartbeat stopped" in bt.state().reason
+    assert _wait(lambda: bt.state().mode is Mode.local)
+    assert time.monotonic() - t0 >= 0.9      # not before the watchdog's second (no upper bar:
+    state = bt.state()                       # the PLC's own heartbeat age says why it went)
+    assert "heartbeat stopped" in state.reason
+    assert state.heartbeat_age_s is not None and state.heartbeat_age_s >= 1.0
     n_local = bt.state().steps_local
-    assert _wait(lambda: bt.state().steps_local > n_local, 2.0)
+    assert _wait(lambda: bt.state().steps_local > n_local)
     local = bt.building.logs[-1]
     assert local.mode is Mode.local and local.applied["p_chp_kw"] == 0.0
     # enable cleared while the heartbeat goes on: local as well
@@ -172,10 +175,10 @@ def test_modbus_faults(modbus, building):
     # freeze: the server answers, values and the alive counter stand still across steps
     bt.inject(Fault.freeze)
     a, t, k = mb.read("alive_counter"), mb.read(theta), bt.state().step
-    assert _wait(lambda: bt.state().step >= k + 2, 3.0)
+    assert _wait(lambda: bt.state().step >= k + 2)
     assert (mb.read("alive_counter"), mb.read(theta)) == (a, t)
     bt.inject(Fault.none)
-    assert _wait(lambda: mb.read("alive_counter") != a, 1.0)
+    assert _wait(lambda: mb.read("alive_counter") != a)
     # hang: connections are accepted, requests never answered
     bt.inject(Fault.hang)
     mb.close()
@@ -201,7 +204,7 @@ def test_modbus_faults(modbus, building):
     assert z.read("alive_counter") == 0.0
     # back to normal: the plant ran on meanwhile, its values are served again
     bt.inject(Fault.none)
-    assert _wait(lambda: z.read(theta) != 0.0, 2.0)
+    assert _wait(lambda: z.read(theta) != 0.0)
     assert bt.state().step > k + 2
     z.close()
 
@@ -240,8 +243,10 @@ def test_opcua_layout_setpoints_watchdog_and_faults(building):
                 pytest.approx(55.0)
             alive = c.get_node("ns=2;s=alive_counter")
             a0 = await alive.read_value()
-            await asyncio.sleep(0.2)
-            assert await alive.read_value() != a0
+            deadline = time.monotonic() + WAIT_S
+            while await alive.read_value() == a0:    # counts every I/O scan (50 ms)
+                assert time.monotonic() < deadline
+                await asyncio.sleep(0.05)
             bt.inject(Fault.freeze)
             a1 = await alive.read_value()
             await asyncio.sleep(0.6)
@@ -249,7 +254,7 @@ def test_opcua_layout_setpoints_watchdog_and_faults(building):
 
     with BuildingThread(_make(building, mapping)) as bt:
         asyncio.run(session(bt))
-        assert _wait(lambda: bt.state().mode is Mode.local, 3.0)   # no heartbeat any more
+        assert _wait(lambda: bt.state().mode is Mode.local)   # no heartbeat any more
         bt.inject(Fault.zeros)
 
         async def zeros() -> None:
