@@ -67,9 +67,11 @@ def _prediction(stack: proc.ServiceHandles, model: str) -> list[list[float]]:
             features=FeatureFrame(columns={k: v.tolist() for k, v in cols.items()}))).eps_k
 
 
-def test_backup_while_running_restore_into_an_empty_dir_same_report(tmp_path: Path) -> None:
+def test_backup_while_running_restore_into_an_empty_dir_same_report(tmp_path: Path,
+                                                                    with_datasets) -> None:
     runner, app = CliRunner(), _cli()
     data, backup, restored = tmp_path / "var", tmp_path / "backup", tmp_path / "restored"
+    with_datasets(data)
     settings = OrchestratorSettings(data_dir=data, ready_timeout_s=180)
     specs = [proc.ServiceSpec.default(n, p)
              for n, p in zip(proc.SERVICE_ORDER, proc.free_ports(4), strict=True)]

@@ -8,7 +8,8 @@ from services.gateway.vbuilding.demo import run_demo
 
 
 @pytest.mark.slow
-def test_building_demo_runs_an_hour_over_modbus(tmp_path):
+def test_building_demo_runs_an_hour_over_modbus(tmp_path, with_datasets):
+    with_datasets(tmp_path)
     # 6 s per step, the cycle 1.8 s into it; the clock starts when every process is ready,
     # so a slow start on a busy machine does not eat into the first step
     s = run_demo(protocol="modbus", hours=1.0, speed=300.0, day="2023-01-16",

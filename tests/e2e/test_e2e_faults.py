@@ -66,8 +66,9 @@ FUZZ_SEED = 20261215
 
 
 @pytest.fixture(scope="module")
-def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
-    return OrchestratorSettings(data_dir=tmp_path_factory.mktemp("faults"), ready_timeout_s=180,
+def settings(tmp_path_factory: pytest.TempPathFactory, with_datasets) -> OrchestratorSettings:
+    return OrchestratorSettings(data_dir=with_datasets(tmp_path_factory.mktemp("faults")),
+                                ready_timeout_s=180,
                                 controller_workers=2)
 
 

@@ -42,8 +42,9 @@ OTHER = Period(datetime(2023, 7, 10, tzinfo=BERLIN), datetime(2023, 7, 12, tzinf
 
 
 @pytest.fixture(scope="module")
-def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
-    return OrchestratorSettings(data_dir=tmp_path_factory.mktemp("repro"), ready_timeout_s=180,
+def settings(tmp_path_factory: pytest.TempPathFactory, with_datasets) -> OrchestratorSettings:
+    return OrchestratorSettings(data_dir=with_datasets(tmp_path_factory.mktemp("repro")),
+                                ready_timeout_s=180,
                                 controller_workers=2)
 
 

@@ -47,8 +47,9 @@ FEB_1_STEP = PERIOD.warmup_steps + 3 * 48
 
 
 @pytest.fixture(scope="module")
-def settings(tmp_path_factory: pytest.TempPathFactory) -> OrchestratorSettings:
-    return OrchestratorSettings(data_dir=tmp_path_factory.mktemp("e2e"), ready_timeout_s=180)
+def settings(tmp_path_factory: pytest.TempPathFactory, with_datasets) -> OrchestratorSettings:
+    return OrchestratorSettings(data_dir=with_datasets(tmp_path_factory.mktemp("e2e")),
+                                ready_timeout_s=180)
 
 
 @pytest.fixture(scope="module")

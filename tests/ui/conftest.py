@@ -10,6 +10,6 @@ from ui_stack import UiStack, seeded_stack  # isort: skip
 
 
 @pytest.fixture(scope="session")
-def ui_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[UiStack]:
-    with seeded_stack(tmp_path_factory.mktemp("ui-stack")) as stack:
+def ui_stack(tmp_path_factory: pytest.TempPathFactory, with_datasets) -> Iterator[UiStack]:
+    with seeded_stack(with_datasets(tmp_path_factory.mktemp("ui-stack"))) as stack:
         yield stack

@@ -28,8 +28,8 @@ from shared.schemas.gateway import SimulationCreate
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("ctl")
+def stack(tmp_path_factory, with_datasets):
+    tmp = with_datasets(tmp_path_factory.mktemp("ctl"))
     with TestClient(create_twin(TwinSettings(data_dir=tmp, twin_engine="fake"))) as twin_tc, \
             TestClient(create_datastore(DatastoreSettings(data_dir=tmp, database_url=None,
                                                           db_schema=None))) as ds_tc:

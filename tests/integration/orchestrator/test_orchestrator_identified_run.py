@@ -26,8 +26,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def study(building: Building, tmp_path_factory: pytest.TempPathFactory):
-    tmp = tmp_path_factory.mktemp("identified-run")
+def study(building: Building, tmp_path_factory: pytest.TempPathFactory, with_datasets):
+    tmp = with_datasets(tmp_path_factory.mktemp("identified-run"))
     tz = ZoneInfo(building.site.timezone)
     s0 = Period(datetime(2022, 1, 17, tzinfo=tz), datetime(2022, 1, 20, tzinfo=tz), 0.25,
                 building.ocp.ts_s)   # 6 h warm-up, 3 days: trained on 2.25, validated on 0.75

@@ -20,8 +20,8 @@ from shared.schemas.controller import ORACLE_MODEL_NAME
 
 
 @pytest.fixture(scope="module")
-def runs(building: Building, tmp_path_factory: pytest.TempPathFactory):
-    tmp = tmp_path_factory.mktemp("oracle-run")
+def runs(building: Building, tmp_path_factory: pytest.TempPathFactory, with_datasets):
+    tmp = with_datasets(tmp_path_factory.mktemp("oracle-run"))
     tz = ZoneInfo(building.site.timezone)
     # 6 h of warm-up, then one winter day (local)
     period = Period(datetime(2023, 1, 17, tzinfo=tz), datetime(2023, 1, 18, tzinfo=tz), 0.25,

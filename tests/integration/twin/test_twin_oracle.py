@@ -36,8 +36,8 @@ HORIZON = 12
 
 
 @pytest.fixture(scope="module")
-def twin(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TwinClient]:
-    tmp = tmp_path_factory.mktemp("oracle")
+def twin(tmp_path_factory: pytest.TempPathFactory, with_datasets) -> Iterator[TwinClient]:
+    tmp = with_datasets(tmp_path_factory.mktemp("oracle"))
     with TestClient(create_twin(TwinSettings(data_dir=tmp, twin_engine="fmu"))) as tc:
         yield TwinClient(http=tc)
 
