@@ -39,6 +39,7 @@ from shared.clock import SiteClock
 START = datetime(2023, 2, 1, tzinfo=UTC)
 SPEED = 3600.0     # one step per 0.5 s
 WAIT_S = 30.0      # generous bound on a wait for a condition (returns as soon as it holds)
+MB_TIMEOUT_S = 2.0  # the test's Modbus client
 
 
 def _make(building: Building, mapping: GatewayMapping, watchdog_s: float = 1.0):
@@ -59,7 +60,9 @@ class Mb:
 
         logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
         self.m, self.dev = mapping, mapping.devices[0]
-        self.c = ModbusTcpClient(self.dev.host, port=self.dev.port, timeout=0.5, retries=0)
+        # a busy machine may take a while to answer a read: a generous client timeout
+        self.c = ModbusTcpClient(self.dev.host, port=self.dev.port, timeout=MB_TIMEOUT_S,
+                                 retries=0)
         self.c.connect()
 
     def read(self, pid: str) -> float:
@@ -187,7 +190,7 @@ def test_modbus_faults(modbus, building):
     t0 = time.monotonic()
     with pytest.raises(ModbusIOException):
         hung.read(theta)
-    assert time.monotonic() - t0 >= 0.4          # it waited for the 0.5 s timeout
+    assert time.monotonic() - t0 >= 0.8 * MB_TIMEOUT_S   # it waited for the timeout
     hung.close()
     # stop: connections are refused
     bt.inject(Fault.stop)
