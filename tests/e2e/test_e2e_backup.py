@@ -67,9 +67,11 @@ def _prediction(stack: proc.ServiceHandles, model: str) -> list[list[float]]:
             features=FeatureFrame(columns={k: v.tolist() for k, v in cols.items()}))).eps_k
 
 
-def test_backup_while_running_restore_into_an_empty_dir_same_report(tmp_path: Path) -> None:
+def test_backup_while_running_restore_into_an_empty_dir_same_report(tmp_path: Path,
+                                                                    with_datasets) -> None:
     runner, app = CliRunner(), _cli()
     data, backup, restored = tmp_path / "var", tmp_path / "backup", tmp_path / "restored"
+    with_datasets(data)
     settings = OrchestratorSettings(data_dir=data, ready_timeout_s=180)
     specs = [proc.ServiceSpec.default(n, p)
              for n, p in zip(proc.SERVICE_ORDER, proc.free_ports(4), strict=True)]
@@ -92,7 +94,8 @@ def test_backup_while_running_restore_into_an_empty_dir_same_report(tmp_path: Pa
         eps_original = _prediction(stack, run.run_id)
         # a second backup into the same directory is refused, nothing overwritten
         again = runner.invoke(app, ["backup", str(backup), "--data-dir", str(data)])
-        assert again.exit_code == 2 and "not empty" in again.output
+        # the message as a line of words (the console may wrap it anywhere)
+        assert again.exit_code == 2 and "not empty" in " ".join(again.output.split())
         # restoring onto the running stack is refused
         busy = runner.invoke(app, ["restore", str(backup), "--data-dir", str(data)])
         assert busy.exit_code == 2 and "ems down" in busy.output

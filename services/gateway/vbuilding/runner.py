@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from enum import StrEnum
 from typing import Any
 
@@ -160,6 +160,8 @@ class VirtualBuilding:
             k = self.plant.step_index
             if await self._sleep_until(self.boundary_wall(k + 1)):
                 return
+            if datetime.now(UTC) < self.boundary_wall(k + 1):
+                continue   # a held clock started meanwhile (or not yet): its boundary moved
             async with self._lock:
                 await self._read_io()
                 self._step_once()
@@ -278,7 +280,7 @@ class BuildingThread:
         self._ready.set()
         await self.building.run()
 
-    def start(self, timeout_s: float = 30.0) -> BuildingThread:
+    def start(self, timeout_s: float = 180.0) -> BuildingThread:   # a busy machine: generous
         self.thread.start()
         if not self._ready.wait(timeout_s):
             raise TimeoutError("the virtual building did not start")
