@@ -1,10 +1,13 @@
 """The example mapping files for a building description (``shared/data/gateway-points.*.yaml``).
 
 :func:`example_mapping` lays out every point the controller needs (and the delivered values,
-heartbeat, enable and alive counter) on one Modbus TCP device or one OPC UA server, the way a
-site integrator would: Modbus measurements in input registers and set-points in holding
-registers, scaled integers where a PLC would use them (temperatures in 0.01 °C, cooling as a
-positive 0.1 kW count); OPC UA as Double variables ``ns=2;s=<point>``. The shipped files are
+heartbeat, enable and alive counter) on one Modbus TCP device, one OPC UA server or one BACnet/IP
+device, the way a site integrator would: Modbus measurements in input registers and set-points
+in holding registers, scaled integers where a PLC would use them (temperatures in 0.01 °C,
+cooling as a positive 0.1 kW count); OPC UA as Double variables ``ns=2;s=<point>``; BACnet as
+analog-input objects for the measurements and the alive counter, commandable analog-output
+objects for the set-points (written at priority 8, relinquished when their lease ends), an
+analog-value heartbeat and a binary-value enable. The shipped files are
 these functions' output for ``shared/data/building.yaml`` (a test keeps them equal).
 
 ``python -m services.gateway.examples`` rewrites the shipped files.
@@ -32,9 +35,13 @@ from services.gateway.mapping import (
 from shared.building import Building, load_building
 
 EXAMPLE_FILES = {Protocol.modbus_tcp: "gateway-points.modbus.yaml",
-                 Protocol.opcua: "gateway-points.opcua.yaml"}
+                 Protocol.opcua: "gateway-points.opcua.yaml",
+                 Protocol.bacnet_ip: "gateway-points.bacnet.yaml"}
 SCHEMA_FILE = "gateway-points.schema.json"
-DEFAULT_PORTS = {Protocol.modbus_tcp: 5020, Protocol.opcua: 4840}
+DEFAULT_PORTS = {Protocol.modbus_tcp: 5020, Protocol.opcua: 4840, Protocol.bacnet_ip: 47808}
+DEVICE_IDS = {Protocol.modbus_tcp: "plant_modbus", Protocol.opcua: "plant_opcua",
+              Protocol.bacnet_ip: "plant_bacnet"}
+BACNET_DEVICE_INSTANCE = 1200   # the plant controller's device object
 OPCUA_NAMESPACE = "urn:resems:building"   # registered first on the server: index 2
 
 _HEADER = """\
@@ -44,6 +51,12 @@ _HEADER = """\
 # Engineering value = raw * scale + offset, in the gateway API's units and signs (DESIGN §2.2:
 # supply > 0, consumption < 0; battery > 0 charges). Set-points are clamped to `limits`; after
 # `lease_s` (default 1.5 control cycles) without a new write their `fallback` runs.
+"""
+
+
+_BACNET_NOTE = """\
+# BACnet: set-points are written at their `priority` (8) and the `release` fallback relinquishes
+# them (NULL at 8), so the plant controller's own program, which commands them at 16, takes over.
 """
 
 
@@ -72,16 +85,20 @@ def _unit(name: str) -> str:
 def example_mapping(building: Building, protocol: Protocol, host: str = "127.0.0.1",
                     port: int | None = None) -> dict[str, Any]:
     """The example mapping (as YAML-ready data) of ``building`` on one device of ``protocol``."""
-    if protocol is Protocol.bacnet_ip:
-        raise ValueError("no BACnet example: this build has no BACnet driver")
     port = port or DEFAULT_PORTS[protocol]
-    dev_id = "plant_modbus" if protocol is Protocol.modbus_tcp else "plant_opcua"
+    dev_id = DEVICE_IDS[protocol]
     device: dict[str, Any] = {"id": dev_id, "protocol": protocol.value, "host": host,
                               "port": port, "timeout_s": 1.0, "retries": 1, "scan_period_s": 1.0}
     if protocol is Protocol.modbus_tcp:
         device |= {"unit_id": 1, "byte_order": "big", "word_order": "big"}
-    else:
+    elif protocol is Protocol.opcua:
         device |= {"endpoint": f"opc.tcp://{host}:{port}/resems/", "security_mode": "none"}
+    else:
+        device["bacnet"] = {"device_instance": BACNET_DEVICE_INSTANCE, "read_multiple": True,
+                            "max_properties_per_request": 40, "cov": True,
+                            "cov_lifetime_s": 300}
+    if protocol is Protocol.bacnet_ip:
+        return _bacnet_mapping(building, device)
     required, delivered = measurement_names(building)
     ranges = _meas_ranges(building)
     next_reg = {ModbusTable.input: 0, ModbusTable.holding: 0, ModbusTable.coil: 0}
@@ -142,12 +159,43 @@ def example_mapping(building: Building, protocol: Protocol, host: str = "127.0.0
             "heartbeat_period_s": 5.0, "devices": [device], "points": points}
 
 
+def _bacnet_mapping(building: Building, device: dict[str, Any]) -> dict[str, Any]:
+    """The BACnet layout: analog-input measurements (alive counter at instance 0), commandable
+    analog-output set-points at priority 8 relinquished on release (the plant controller's own
+    program commands them at 16), heartbeat analog-value 1, enable binary-value 1."""
+    dev_id = device["id"]
+    required, delivered = measurement_names(building)
+    ranges = _meas_ranges(building)
+    points: list[dict[str, Any]] = [
+        {"id": "heartbeat", "device": dev_id, "kind": "heartbeat", "priority": 8,
+         "address": {"object_type": "analog-value", "instance": 1, "type": "uint16"}},
+        {"id": "enable", "device": dev_id, "kind": "enable", "priority": 8,
+         "address": {"object_type": "binary-value", "instance": 1, "type": "bool"}},
+        {"id": "alive_counter", "device": dev_id, "kind": "alive_counter", "stale_after_s": 5.0,
+         "address": {"object_type": "analog-input", "instance": 0, "type": "uint16"}}]
+    for i, name in enumerate(required + delivered, start=1):
+        points.append({"id": name, "device": dev_id, "kind": "measurement", "unit": _unit(name),
+                       "address": {"object_type": "analog-input", "instance": i,
+                                   "type": "float32"},
+                       "valid_range": list(ranges[name])})
+    for i, (name, (lo, hi)) in enumerate(setpoint_bounds(building).items(), start=1):
+        points.append({"id": name, "device": dev_id, "kind": "setpoint", "unit": "kW",
+                       "address": {"object_type": "analog-output", "instance": i,
+                                   "type": "float32"},
+                       "limits": [lo, hi], "fallback": "release", "priority": 8})
+    return {"version": 1, "building": building.name, "control_cycle_s": building.ocp.ts_s,
+            "heartbeat_period_s": 5.0, "devices": [device], "points": points}
+
+
 def example_text(building: Building, protocol: Protocol, **kw: Any) -> str:
     """The example mapping as YAML text with its header comment."""
     data = example_mapping(building, protocol, **kw)
     parse_mapping(data, building)      # never ship an invalid example
     body = yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
-    return _HEADER.format(protocol=protocol.value, building=building.name) + body
+    head = _HEADER.format(protocol=protocol.value, building=building.name)
+    if protocol is Protocol.bacnet_ip:
+        head += _BACNET_NOTE
+    return head + body
 
 
 def shipped_example(protocol: Protocol) -> Path:

@@ -1,7 +1,7 @@
 """The gateway's point-mapping file (issue #12 item 1): which field device holds which API point.
 
-A mapping file (YAML) lists **devices** (a Modbus TCP server, an OPC UA server; BACnet/IP is
-admitted by the model, its driver is not part of this build) and **points**. A point maps one
+A mapping file (YAML) lists **devices** (a Modbus TCP server, an OPC UA server, a BACnet/IP
+device) and **points**. A point maps one
 value of the building gateway API — a measurement such as ``theta_degc[hall_a]`` or a set-point
 such as ``q_heat_kw[hall_a]`` — or one of the gateway's own signals (``heartbeat``, ``enable``,
 ``alive_counter``) to an address on a device.
@@ -66,15 +66,65 @@ class OpcuaSecurityMode(StrEnum):
     sign_and_encrypt = "sign_and_encrypt"
 
 
+HostPort = Annotated[str, Field(pattern=r"^[A-Za-z0-9.-]{1,253}:\d{1,5}$",
+                                examples=["127.0.0.1:47808"])]
+
+
+class BacnetSettings(_Strict):
+    """A BACnet/IP device's settings (the ``bacnet`` block of a ``bacnet_ip`` device).
+
+    The device is reached at the device's ``host:port`` (UDP); the gateway is a BACnet device
+    of its own, bound to ``local_address``. Nothing is broadcast: the device is addressed
+    directly, never discovered with Who-Is.
+    """
+
+    device_instance: int = Field(ge=0, le=4194302, description="the device object's instance "
+                                 "number; checked when the gateway connects")
+    network: int | None = Field(default=None, ge=1, le=65534, description="the BACnet network "
+                                "number of the device when it sits behind a BACnet router "
+                                "(then `router` is required); none: on the gateway's own network")
+    router: HostPort | None = Field(default=None, description="host:port of the BACnet router "
+                                    "to `network` on the gateway's network (no "
+                                    "Who-Is-Router-To-Network is sent)")
+    local_address: HostPort | None = Field(
+        default=None, description="the gateway's own BACnet/IP address host:port (port 0: any "
+        "free one); default 127.0.0.1:0 for a device on loopback, required otherwise")
+    local_network: int | None = Field(default=None, ge=1, le=65534, description="the network "
+                                      "number of the gateway's own BACnet/IP network, when it "
+                                      "is configured on the site")
+    local_device_instance: int = Field(default=4194300, ge=0, le=4194302, description="the "
+                                       "gateway's own device instance (unique on the site)")
+    bbmd: HostPort | None = Field(default=None, description="register as a foreign device with "
+                                  "this BBMD (host:port); none: a normal device on its network")
+    foreign_ttl_s: int = Field(default=300, ge=30, le=65535, description="foreign-device "
+                               "registration lifetime [s] (renewed before it ends)")
+    read_multiple: bool = Field(default=True, description="read with ReadPropertyMultiple when "
+                                "the device offers it (single ReadProperty otherwise, and after "
+                                "the device refuses it)")
+    max_properties_per_request: int = Field(default=40, ge=1, le=500, description="properties "
+                                            "per ReadPropertyMultiple request")
+    cov: bool = Field(default=True, description="subscribe to change-of-value notifications "
+                      "for measurements where the device supports it (polled otherwise)")
+    cov_lifetime_s: int = Field(default=300, ge=2, le=86400, description="COV subscription "
+                                "lifetime [s]; renewed at half of it")
+
+    @model_validator(mode="after")
+    def _routed(self) -> Self:
+        if (self.network is None) != (self.router is None):
+            raise ValueError("bacnet.network and bacnet.router go together: a device on another "
+                             "BACnet network is reached through a router")
+        return self
+
+
 class Device(_Strict):
     """One field device (one connection)."""
 
     id: Ident
     protocol: Protocol
     host: str = Field(default="127.0.0.1", description="host name or IP address")
-    port: int = Field(ge=1, le=65535, description="TCP port (Modbus 502, OPC UA 4840, BACnet 47808)")
-    unit_id: int = Field(default=1, ge=0, le=4194303,
-                         description="Modbus unit (device) id 0–255, or BACnet device instance")
+    port: int = Field(ge=1, le=65535, description="TCP port (Modbus 502, OPC UA 4840), or "
+                      "the UDP port of a BACnet/IP device (47808)")
+    unit_id: int = Field(default=1, ge=0, le=255, description="Modbus unit (device) id")
     endpoint: str | None = Field(default=None, description="OPC UA endpoint URL; default "
                                  "opc.tcp://host:port/")
     security_mode: OpcuaSecurityMode = Field(default=OpcuaSecurityMode.none,
@@ -91,9 +141,25 @@ class Device(_Strict):
     word_order: Order = Field(default=Order.big, description="register order of 32/64-bit values")
     max_registers_per_read: int = Field(default=120, ge=1, le=125,
                                         description="Modbus: registers per read request")
+    bacnet: BacnetSettings | None = Field(default=None, description="BACnet/IP: device "
+                                          "instance, routing, BBMD, COV and read settings")
 
     @model_validator(mode="after")
     def _protocol_rules(self) -> Self:
+        if self.protocol is Protocol.bacnet_ip:
+            if self.bacnet is None:
+                raise ValueError(f"device {self.id!r}: a BACnet/IP device needs its bacnet "
+                                 f"settings (at least bacnet.device_instance)")
+            # a dumped mapping carries the default: only another value is a mistake
+            if self.unit_id != 1:
+                raise ValueError(f"device {self.id!r}: unit_id is a Modbus setting; a BACnet "
+                                 f"device is named by bacnet.device_instance")
+            if self.bacnet.local_address is None and not _is_loopback(self.host):
+                raise ValueError(f"device {self.id!r}: give bacnet.local_address, the "
+                                 f"gateway's address on the BACnet network (host:port)")
+        elif self.bacnet is not None:
+            raise ValueError(f"device {self.id!r}: bacnet settings are for a bacnet_ip device, "
+                             f"not {self.protocol.value}")
         if self.protocol is Protocol.opcua:
             if self.security_mode is not OpcuaSecurityMode.none and (
                     self.certificate is None or self.private_key is None):
@@ -108,6 +174,24 @@ class Device(_Strict):
     def url(self) -> str:
         """The OPC UA endpoint (``opc.tcp://host:port/`` unless set)."""
         return self.endpoint or f"opc.tcp://{self.host}:{self.port}/"
+
+    @property
+    def bacnet_local_address(self) -> str:
+        """The gateway's own BACnet/IP address for this device (``host:port``)."""
+        if self.bacnet is None:
+            raise ValueError(f"device {self.id!r} is not a BACnet/IP device")
+        return self.bacnet.local_address or "127.0.0.1:0"
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 # --- addresses -------------------------------------------------------------------------------
@@ -193,14 +277,34 @@ class OpcuaAddress(_Strict):
         return True
 
 
+#: a BACnet analog value is a REAL: floats, and the integers a REAL holds exactly
+_BACNET_ANALOG_TYPES = (DataType.float32, DataType.int16, DataType.uint16)
+_BACNET_MULTISTATE_TYPES = (DataType.uint16, DataType.uint32)
+
+
 class BacnetAddress(_Strict):
     object_type: Literal["analog-input", "analog-output", "analog-value", "binary-input",
                          "binary-output", "binary-value", "multi-state-value"]
-    instance: int = Field(ge=0, le=4194302)
+    instance: int = Field(ge=0, le=4194302, description="the object's instance number")
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
-    prop: str = Field(default="present-value", alias="property")
-    type: DataType = DataType.float32
+    prop: str = Field(default="present-value", alias="property",
+                      pattern=r"^[a-z][a-z0-9-]{0,63}$",
+                      description="the property read and written (BACnet's name)")
+    type: DataType = Field(default=DataType.float32, description="the raw type: float32, "
+                           "int16 or uint16 for analog objects (a REAL), bool for binary ones, "
+                           "uint16 or uint32 for multi-state ones (states 1…n)")
+
+    @model_validator(mode="after")
+    def _type_fits(self) -> Self:
+        kind = self.object_type.split("-")[0]
+        allowed, what = {"analog": (_BACNET_ANALOG_TYPES, "a REAL"),
+                         "binary": ((DataType.bool,), "active or inactive"),
+                         "multi": (_BACNET_MULTISTATE_TYPES, "an unsigned state 1…n")}[kind]
+        if self.prop == "present-value" and self.type not in allowed:
+            raise ValueError(f"the present value of a {self.object_type} is {what}: type must "
+                             f"be one of {[t.value for t in allowed]}, not {self.type.value}")
+        return self
 
     @property
     def writable(self) -> bool:
@@ -225,6 +329,10 @@ class Fallback(StrEnum):
     release = "release"            # give the point back (BACnet relinquish; Modbus/OPC UA release_value)
     safe_value = "safe_value"      # write safe_value
     clear_enable = "clear_enable"  # clear the enable point: the site's local control takes over
+
+
+DEFAULT_BACNET_PRIORITY = 8
+"""BACnet's priority for manual operators' and supervisory programs' commands (Clause 19.2)."""
 
 
 class Point(_Strict):
@@ -255,8 +363,8 @@ class Point(_Strict):
                                        "enable point; default the one on the same device")
     release_value: float | None = Field(default=None, description="Modbus/OPC UA: the value "
                                         "that hands the point to local control (fallback release)")
-    priority: int | None = Field(default=None, ge=1, le=16,
-                                 description="BACnet write priority (default 8)")
+    priority: int | None = Field(default=None, ge=1, le=16, description="BACnet: the priority "
+                                 "written at and relinquished at on release (default 8)")
     readback_tolerance: float | None = Field(default=None, ge=0, description="set-point: "
                                              "largest read-back deviation [unit]; default one "
                                              "raw step for integers, 1e-4 relative for floats")
@@ -310,7 +418,14 @@ class Point(_Strict):
         if self.kind in (PointKind.heartbeat, PointKind.alive_counter) and \
                 not is_integer(self.address.type):
             raise ValueError(f"a {self.kind.value} is a counter: use an integer type")
+        if self.priority is not None and not isinstance(self.address, BacnetAddress):
+            raise ValueError("priority is BACnet's write priority: only BACnet points have it")
         return self
+
+    @property
+    def write_priority(self) -> int:
+        """The BACnet priority this point is written and relinquished at (default 8)."""
+        return self.priority if self.priority is not None else DEFAULT_BACNET_PRIORITY
 
     def to_raw(self, value: float) -> float:
         """Engineering value → raw value (integers rounded)."""
@@ -356,6 +471,7 @@ class GatewayMapping(_Strict):
         ids: set[str] = set()
         enables: dict[str, list[str]] = {}
         alive: dict[str, str] = {}
+        objects: dict[tuple[str, str, int, str], str] = {}
         for i, p in enumerate(self.points):
             where = f"points[{i}] {p.id!r}"
             if p.id in ids:
@@ -381,6 +497,16 @@ class GatewayMapping(_Strict):
                     dev.protocol is not Protocol.bacnet_ip and p.release_value is None:
                 problems.append(f"{where}: fallback release on a {dev.protocol.value} device "
                                 f"needs release_value ({dev.protocol.value} has no relinquish)")
+            if isinstance(p.address, BacnetAddress):
+                if p.release_value is not None:
+                    problems.append(f"{where}: release_value is for protocols without "
+                                    f"relinquish; BACnet releases by writing NULL at the "
+                                    f"point's priority")
+                key = (p.device, p.address.object_type, p.address.instance, p.address.prop)
+                if key in objects:
+                    problems.append(f"{where}: {p.address.object_type} {p.address.instance} "
+                                    f"{p.address.prop} is mapped already by {objects[key]!r}")
+                objects.setdefault(key, p.id)
         by_id = {p.id: p for p in self.points}
         for i, p in enumerate(self.points):
             if p.kind is not PointKind.setpoint or p.fallback is not Fallback.clear_enable:

@@ -42,7 +42,7 @@ def _refused(data: dict) -> str:
     return str(exc.value)
 
 
-@pytest.mark.parametrize("protocol", [Protocol.modbus_tcp, Protocol.opcua])
+@pytest.mark.parametrize("protocol", [Protocol.modbus_tcp, Protocol.opcua, Protocol.bacnet_ip])
 def test_shipped_examples_are_valid_and_complete(protocol: Protocol) -> None:
     m = examples.load_example(protocol, BUILDING)
     required, delivered = measurement_names(BUILDING)
@@ -59,7 +59,7 @@ def test_shipped_examples_are_valid_and_complete(protocol: Protocol) -> None:
 
 
 def test_shipped_files_equal_the_generator() -> None:
-    for protocol in (Protocol.modbus_tcp, Protocol.opcua):
+    for protocol in (Protocol.modbus_tcp, Protocol.opcua, Protocol.bacnet_ip):
         assert examples.shipped_example(protocol).read_text() == \
             examples.example_text(BUILDING, protocol)
     shipped = Path(examples.shipped_example(Protocol.modbus_tcp)).with_name(examples.SCHEMA_FILE)
@@ -209,3 +209,81 @@ def test_the_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert "measurement 'p_pv_kw': the controller needs it" in capsys.readouterr().err
     assert main(["schema"]) == 0
     assert json.loads(capsys.readouterr().out) == json_schema()
+
+
+# --- BACnet/IP --------------------------------------------------------------------------------
+def test_the_bacnet_example_commands_at_8_and_relinquishes() -> None:
+    m = examples.load_example(Protocol.bacnet_ip, BUILDING)
+    dev = m.devices[0]
+    assert dev.bacnet is not None and dev.bacnet.device_instance == 1200
+    assert dev.bacnet_local_address == "127.0.0.1:0"     # loopback: an ephemeral local port
+    sps = m.of_kind(PointKind.setpoint)
+    assert {p.address.object_type for p in sps} == {"analog-output"}
+    assert all(p.fallback.value == "release" and p.write_priority == 8 for p in sps)
+    assert {p.address.object_type for p in m.of_kind(PointKind.measurement)} == {"analog-input"}
+    objects = [(p.address.object_type, p.address.instance) for p in m.points]
+    assert len(set(objects)) == len(objects)
+
+
+def _bacnet_example() -> dict:
+    return _example(Protocol.bacnet_ip)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d["devices"][0].pop("bacnet"), "needs its bacnet settings"),
+    (lambda d: d["devices"][0].update(unit_id=12), "unit_id is a Modbus setting"),
+    (lambda d: d["devices"][0].update(host="10.1.2.3"), "give bacnet.local_address"),
+    (lambda d: d["devices"][0]["bacnet"].update(network=5), "go together"),
+    (lambda d: d["devices"][0]["bacnet"].update(bbmd="bbmd.example:47808x"),
+     "String should match pattern"),
+    (lambda d: d["devices"][0]["bacnet"].update(device_instance=4194303), "less than or equal"),
+])
+def test_bacnet_device_refusals(change, message: str) -> None:
+    d = _bacnet_example()
+    change(d)
+    assert message in _refused(d)
+
+
+def test_bacnet_point_refusals() -> None:
+    d = _bacnet_example()
+    i = _index(d, "enable")
+    d["points"][i]["address"]["type"] = "float32"      # a binary value is active/inactive
+    msg = _refused(d)
+    assert f"points[{i}] 'enable'" in msg and "must be one of ['bool']" in msg
+    d = _bacnet_example()
+    i = _index(d, "p_pv_kw")
+    d["points"][i]["address"]["type"] = "float64"      # an analog value is a REAL
+    assert "is a REAL" in _refused(d)
+    d = _bacnet_example()
+    i, j = _index(d, "p_pv_kw"), _index(d, "p_dem_kw")
+    d["points"][j]["address"] = dict(d["points"][i]["address"])
+    assert "is mapped already by 'p_dem_kw'" in _refused(d)   # p_dem_kw comes first
+    d = _bacnet_example()
+    i = _index(d, "p_bat_kw")
+    d["points"][i]["release_value"] = 0.0              # BACnet relinquishes
+    assert "BACnet releases by writing NULL" in _refused(d)
+    d = _bacnet_example()
+    i = _index(d, "p_bat_kw")
+    d["points"][i]["priority"] = 17
+    assert "less than or equal to 16" in _refused(d)
+    d = _bacnet_example()
+    i = _index(d, "theta_degc[hall_a]")
+    d["points"][i]["address"].update(object_type="analog-value", instance=900)
+    assert parse_mapping(d, BUILDING)                   # any object type may be read
+
+
+def test_priority_is_bacnet_only() -> None:
+    d = _example(Protocol.modbus_tcp)
+    i = _index(d, "p_bat_kw")
+    d["points"][i]["priority"] = 8
+    assert "only BACnet points have it" in _refused(d)
+
+
+def test_bacnet_routing_and_foreign_registration_settings() -> None:
+    d = _bacnet_example()
+    d["devices"][0]["bacnet"].update(network=7, router="127.0.0.1:47900", bbmd="127.0.0.1:47901",
+                                     foreign_ttl_s=60, local_address="127.0.0.1:47999")
+    dev = parse_mapping(d, BUILDING).devices[0]
+    assert dev.bacnet is not None and (dev.bacnet.network, dev.bacnet.router) == \
+        (7, "127.0.0.1:47900")
+    assert dev.bacnet_local_address == "127.0.0.1:47999"
