@@ -96,6 +96,11 @@ class DeviceStatus(ApiModel):
     reads: int = 0
     requests: int = 0
     failures: int = 0
+    driver: dict[str, int | float | str] = Field(
+        default_factory=dict, description="the driver's own figures; BACnet/IP: read_multiple "
+        "(1: ReadPropertyMultiple in use), cov (1: COV subscriptions in use), "
+        "cov_subscriptions, cov_pending (points still to subscribe), bbmd_registration "
+        "(0: registered as a foreign device)")
 
 
 class SetpointStatus(ApiModel):
@@ -323,7 +328,8 @@ class BuildingGateway:
                                         connected=st.connected, last_error=st.last_error,
                                         reconnect_attempts=st.attempts,
                                         next_retry_s=st.next_retry_s, reads=st.reads,
-                                        requests=h.requests, failures=h.failures))
+                                        requests=h.requests, failures=h.failures,
+                                        driver=dict(h.extra)))
         sps = []
         for p in self.mapping.of_kind(PointKind.setpoint):
             s = rt.setpoints[p.id]

@@ -426,6 +426,11 @@ def field_server(mapping: GatewayMapping, device_id: str, **kw: Any) -> FieldSer
     """The point-table server for a device's protocol."""
     if mapping.device(device_id).protocol is Protocol.modbus_tcp:
         return ModbusPointServer(mapping, device_id, **kw)
+    if mapping.device(device_id).protocol is Protocol.bacnet_ip:
+        # imported here: the BACnet server builds on this module's FieldServer
+        from services.gateway.vbuilding.bacnet_server import BacnetPointServer
+
+        return BacnetPointServer(mapping, device_id, **kw)
     return OpcuaPointServer(mapping, device_id, **kw)
 
 

@@ -26,5 +26,8 @@ def make_driver(device: Device) -> Driver:
         from services.gateway.drivers.opcua import OpcuaDriver
 
         return OpcuaDriver(device)
-    raise DriverError(f"device {device.id!r}: no {device.protocol.value} driver in this build "
-                      f"(the mapping admits BACnet/IP; a bacpypes3 driver fits the interface)")
+    if device.protocol is Protocol.bacnet_ip:
+        from services.gateway.drivers.bacnet import BacnetDriver
+
+        return BacnetDriver(device)
+    raise DriverError(f"device {device.id!r}: no {device.protocol.value} driver in this build")

@@ -1,5 +1,6 @@
 """One contract for every field driver: the in-memory one, Modbus TCP against a pymodbus
-server and OPC UA against an asyncua server, both on loopback ports of the test."""
+server, OPC UA against an asyncua server and BACnet/IP against a bacpypes3 device, all on
+loopback ports of the test."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from services.gateway.drivers.base import DeviceUnavailable, Driver
 from services.gateway.drivers.fake import FakeDriver, FakeField
 from services.gateway.fieldservers import FieldServer, field_server
 from services.gateway.mapping import (
+    BacnetAddress,
     GatewayMapping,
     ModbusAddress,
     OpcuaAddress,
@@ -24,7 +26,9 @@ from services.gateway.mapping import (
     parse_mapping,
 )
 
-BACKENDS = ["fake", "modbus", "opcua"]
+BACKENDS = ["fake", "modbus", "opcua", "bacnet"]
+PROTOCOL_OF = {"fake": Protocol.modbus_tcp, "modbus": Protocol.modbus_tcp,
+               "opcua": Protocol.opcua, "bacnet": Protocol.bacnet_ip}
 
 
 class FakeServer:
@@ -56,7 +60,7 @@ def _mapping(protocol: Protocol) -> GatewayMapping:
     m = fast_mapping(protocol, timeout_s=0.3)
     data = m.model_dump(mode="json", by_alias=True, exclude_none=True)
     for p in data["points"]:
-        if p["id"] == "q_rad_kw":
+        if p["id"] == "q_rad_kw" and protocol is not Protocol.bacnet_ip:   # BACnet relinquishes
             p.update(fallback="release", release_value=0.0)
     return parse_mapping(data)
 
@@ -73,8 +77,7 @@ def backend(request: pytest.FixtureRequest, loop: LoopThread) -> Iterator[tuple[
                                                                                   GatewayMapping]]:
     """One server per backend for the module (started once, restarted by the fault tests)."""
     name = request.param
-    protocol = Protocol.opcua if name == "opcua" else Protocol.modbus_tcp
-    m = _mapping(protocol)
+    m = _mapping(PROTOCOL_OF[name])
     server: Any = FakeServer(m, m.devices[0].id) if name == "fake" else \
         field_server(m, m.devices[0].id, alive_period_s=None)
     loop.run(server.start())
@@ -102,9 +105,10 @@ def _run(loop: LoopThread, backend: tuple[str, Any, GatewayMapping],
 
 def _ghost(m: GatewayMapping) -> Point:
     dev = m.devices[0]
-    addr: Any = ({"table": "input", "register": 9000, "type": "float32"}
-                 if dev.protocol is Protocol.modbus_tcp else
-                 {"node_id": "ns=2;s=no_such_node", "type": "float64"})
+    addr: Any = {Protocol.modbus_tcp: {"table": "input", "register": 9000, "type": "float32"},
+                 Protocol.opcua: {"node_id": "ns=2;s=no_such_node", "type": "float64"},
+                 Protocol.bacnet_ip: {"object_type": "analog-input", "instance": 9000,
+                                      "type": "float32"}}[dev.protocol]
     return Point.model_validate({"id": "ghost", "device": dev.id, "kind": "measurement",
                                  "address": addr})
 
@@ -148,12 +152,16 @@ def test_write_reaches_the_device_and_reads_back(loop: LoopThread, backend: Any)
 
 
 def test_release_writes_the_release_value(loop: LoopThread, backend: Any) -> None:
+    """Modbus and OPC UA write the release value; BACnet relinquishes its priority and the
+    device's own value (its relinquish default) is in force again."""
     async def body(drv: Driver, srv: Any, m: GatewayMapping) -> None:
         p = m.point("q_rad_kw")
+        await srv.set("q_rad_kw", 12.0)       # the site's own value
         await drv.write(p, p.to_raw(400.0))
         assert srv.get("q_rad_kw") == 400.0
         await drv.release(p, priority=8)
-        assert srv.get("q_rad_kw") == 0.0
+        released = 12.0 if m.devices[0].protocol is Protocol.bacnet_ip else 0.0
+        assert srv.get("q_rad_kw") == released
     _run(loop, backend, body)
 
 
@@ -200,12 +208,13 @@ def test_a_hung_device_times_out(loop: LoopThread, backend: Any) -> None:
 
 
 def test_the_drivers_send_their_protocols_addresses() -> None:
-    mb, ua = _mapping(Protocol.modbus_tcp), _mapping(Protocol.opcua)
+    mb, ua, bn = (_mapping(p) for p in (Protocol.modbus_tcp, Protocol.opcua, Protocol.bacnet_ip))
     assert isinstance(mb.point("p_pv_kw").address, ModbusAddress)
     assert isinstance(ua.point("p_pv_kw").address, OpcuaAddress)
-    from services.gateway.drivers import DriverError
+    assert isinstance(bn.point("p_pv_kw").address, BacnetAddress)
+    from services.gateway.drivers.bacnet import BacnetDriver
     from services.gateway.mapping import Device
 
-    bacnet = Device(id="bms", protocol=Protocol.bacnet_ip, port=47808, unit_id=1234)
-    with pytest.raises(DriverError, match="no bacnet_ip driver"):
-        make_driver(bacnet)
+    bacnet = Device(id="bms", protocol=Protocol.bacnet_ip, port=47808,
+                    bacnet={"device_instance": 1234})
+    assert isinstance(make_driver(bacnet), BacnetDriver)

@@ -1,4 +1,4 @@
-"""Fault tests: the runtime over real Modbus TCP and OPC UA servers on loopback.
+"""Fault tests: the runtime over real Modbus TCP, OPC UA and BACnet/IP servers on loopback.
 
 Killed server → comm_fail within 3 s; hung server → comm_fail after the timeout; a server
 restarted serving zeros (its alive counter standing) is never taken as good; frozen values with
@@ -32,11 +32,19 @@ def loop() -> Iterator[LoopThread]:
     lt.close()
 
 
-@pytest.fixture(scope="module", params=["modbus", "opcua"])
+PROTOCOLS = {"modbus": Protocol.modbus_tcp, "opcua": Protocol.opcua,
+             "bacnet": Protocol.bacnet_ip}
+# BACnet's reads cost tens of milliseconds of CPU here (bacpypes3 is pure Python, server and
+# client share this process): polled every 0.1 s, a point is stale after 0.3 s without a read
+SCAN_S = {Protocol.bacnet_ip: 0.1}
+
+
+@pytest.fixture(scope="module", params=list(PROTOCOLS))
 def site(request: pytest.FixtureRequest, loop: LoopThread) -> Iterator[tuple[FieldServer,
                                                                               GatewayMapping]]:
-    protocol = Protocol.opcua if request.param == "opcua" else Protocol.modbus_tcp
-    m = fast_mapping(protocol, timeout_s=TIMEOUT_S, alive_stale_s=ALIVE_STALE_S)
+    protocol = PROTOCOLS[request.param]
+    m = fast_mapping(protocol, timeout_s=TIMEOUT_S, alive_stale_s=ALIVE_STALE_S,
+                     scan_s=SCAN_S.get(protocol, 0.05))
     server = field_server(m, m.devices[0].id, alive_period_s=0.05)
     loop.run(server.start())
     yield server, m
