@@ -5,14 +5,16 @@ Runs over HTTP (FastAPI TestClient + the typed client) against
 * the twin service with the C twin FMU, with the fake twin, and with a user FMU through a
   mapping file (the twin FMU addressed only by its variable names) — ``simulated`` clock;
 * the gateway service (``services.gateway``) in front of the virtual building
-  (``services.gateway.vbuilding``, the twin FMU behind a field server) over Modbus TCP and over
-  OPC UA — ``real_time`` clock, accelerated 1800× (one step per wall-clock second).
+  (``services.gateway.vbuilding``, the twin FMU behind a field server) over Modbus TCP, OPC UA
+  and BACnet/IP — ``real_time`` clock, accelerated 1800× (one step per wall-clock second;
+  BACnet 900×).
 
 What a simulation alone can do (create several, snapshots, run off the data set's end, the
 battery over eight steps) is tested on the twin backends; a building gateway serves one
 building whose time moves by itself, and the same contract tests read its current step.
 Field values reach the gateway through the mapping's scaled registers: comparisons with the
-boundary data allow the register resolution (0.01 °C for temperatures on Modbus).
+boundary data allow the register resolution (0.01 °C for temperatures on Modbus, a REAL's
+float32 rounding on BACnet).
 """
 
 from __future__ import annotations
@@ -38,8 +40,13 @@ from shared.clients.twin import TwinClient
 from shared.errors import Conflict, InvalidInput, NotFound
 from shared.schemas.gateway import ClockMode, Inputs, Quality, SimulationCreate, quality_names
 
-GATEWAYS = {"gateway-modbus": "modbus_tcp", "gateway-opcua": "opcua"}
+GATEWAYS = {"gateway-modbus": "modbus_tcp", "gateway-opcua": "opcua",
+            "gateway-bacnet": "bacnet_ip"}
 SPEED = 1800.0   # the gateway backends' clock: one 30-minute step per wall-clock second
+# BACnet/IP on bacpypes3 (pure Python, gateway and building in this one process) costs about a
+# fifth of a core at 1800x, mostly the change-of-value notifications of every step; on a loaded
+# machine that left the test thread too little to act within a 1-s step: 2 s per step
+SPEED_OF = {"gateway-bacnet": 900.0}
 
 START = pd.Timestamp("2023-02-01T00:00:00Z")
 
@@ -85,7 +92,7 @@ class Backend:
     @property
     def theta_tol(self) -> float:
         """Resolution of a temperature as the field reports it [K]."""
-        return 0.005 + 1e-9 if self.kind == "gateway-modbus" else 1e-9
+        return {"gateway-modbus": 0.005 + 1e-9, "gateway-bacnet": 1e-5}.get(self.kind, 1e-9)
 
     def sim(self) -> str:
         """A simulation at its step 0 (twin), or the building (gateway)."""
@@ -136,7 +143,8 @@ def backend(request, building, tmp_path_factory) -> Iterator[Backend]:
         from services.gateway.vbuilding.site import virtual_site
 
         with virtual_site(building, Protocol(GATEWAYS[request.param]), data_dir, engine="fmu",
-                          start_utc=START.to_pydatetime(), speed=SPEED) as site:
+                          start_utc=START.to_pydatetime(),
+                          speed=SPEED_OF.get(request.param, SPEED)) as site:
             yield Backend(request.param, site.client, site)
         return
     if request.param == "mapped-fmu":
@@ -246,7 +254,8 @@ def test_real_time_advance_waits_for_the_boundary_and_checks_the_step(backend, b
     client = backend.client
     k = backend.fresh_step("building")
     info = client.get_simulation("building")
-    assert info.clock is ClockMode.real_time and info.speed == pytest.approx(SPEED)
+    assert info.clock is ClockMode.real_time and \
+        info.speed == pytest.approx(SPEED_OF.get(backend.kind, SPEED))
     assert info.next_step_utc == info.time_utc + pd.Timedelta(minutes=30)
     client.put_inputs("building", _inputs(building, k))
     client.put_inputs("building", _inputs(building, k))          # same content: no-op

@@ -1,4 +1,4 @@
-"""``ems vbuilding``: serve the twin as a Modbus TCP or OPC UA building on loopback."""
+"""``ems vbuilding``: serve the twin as a Modbus TCP, OPC UA or BACnet/IP building on loopback."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from services.gateway.vbuilding.config import DEFAULT_SPEED, VBuildingSettings
+from services.gateway.vbuilding.config import DEFAULT_SPEED, PROTOCOLS, VBuildingSettings
 from shared.cli_input import (
     EXIT_USAGE,
     building_checked,
@@ -115,7 +115,7 @@ _OPTION_OF = {"vbuilding_port": "--port", "vbuilding_control_port": "--control-p
 
 
 def vbuilding(
-    protocol: Annotated[str, typer.Option(help="modbus | opcua")] = "modbus",
+    protocol: Annotated[str, typer.Option(help="modbus | opcua | bacnet")] = "modbus",
     speed: Annotated[float, typer.Option(
         help="simulated seconds per wall-clock second (900: one 30-min step every 2 s; "
              "1: real time); ignored when EMS_CLOCK_* give the clock")] = DEFAULT_SPEED,
@@ -136,12 +136,12 @@ def vbuilding(
     engine: Annotated[str | None, typer.Option(help="fmu | fake")] = None,
     data_dir: Annotated[Path | None, typer.Option("--data-dir", help="data directory")] = None,
 ) -> None:
-    """Serve the twin FMU as a building: a Modbus TCP or OPC UA server on loopback, with a
-    simulated PLC (watchdog → local thermostat) and fault injection (see its README)."""
+    """Serve the twin FMU as a building: a Modbus TCP, OPC UA or BACnet/IP server on loopback,
+    with a simulated PLC (watchdog → local thermostat) and fault injection (see its README)."""
     from services.gateway.vbuilding.runner import VirtualBuilding
 
-    if protocol not in ("modbus", "opcua"):
-        raise usage_error(f"{protocol!r} is not modbus or opcua", "--protocol")
+    if protocol not in PROTOCOLS:
+        raise usage_error(f"{protocol!r} is not modbus, opcua or bacnet", "--protocol")
     if not speed > 0:
         raise usage_error(f"{speed:g} is not a speed: simulated seconds per wall second > 0",
                           "--speed")
@@ -194,7 +194,7 @@ def vbuilding(
 
 def register(app: typer.Typer) -> None:
     """Add ``ems vbuilding`` (and ``ems building-demo``) to the ``ems`` app."""
-    app.command(help="Serve the twin as a virtual building over Modbus TCP or OPC UA "
+    app.command(help="Serve the twin as a virtual building over Modbus TCP, OPC UA or BACnet/IP "
                      "(a PLC with watchdog and local thermostat; fault injection).")(vbuilding)
     from services.gateway.vbuilding.demo import building_demo
 

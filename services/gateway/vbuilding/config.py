@@ -13,7 +13,7 @@ from services.gateway.mapping import GatewayMapping, PointKind, Protocol, parse_
 from shared.building import Building
 from shared.settings import ServiceSettings
 
-PROTOCOLS = {"modbus": Protocol.modbus_tcp, "opcua": Protocol.opcua}
+PROTOCOLS = {"modbus": Protocol.modbus_tcp, "opcua": Protocol.opcua, "bacnet": Protocol.bacnet_ip}
 DEFAULT_SPEED = 900.0
 """Simulated seconds per wall-clock second by default: one 30-minute step every 2 s."""
 
@@ -21,7 +21,7 @@ DEFAULT_SPEED = 900.0
 class VBuildingSettings(ServiceSettings):
     """``EMS_VBUILDING_*`` (and the common ``EMS_DATA_DIR``, ``EMS_BUILDING_FILE``)."""
 
-    vbuilding_protocol: Literal["modbus", "opcua"] = "modbus"
+    vbuilding_protocol: Literal["modbus", "opcua", "bacnet"] = "modbus"
     vbuilding_mapping_file: Path | None = Field(
         default=None, description="the point mapping to serve; default the shipped example "
                                   "for the protocol (shared/data/gateway-points.<protocol>.yaml)")

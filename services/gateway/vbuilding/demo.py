@@ -36,6 +36,7 @@ from zoneinfo import ZoneInfo
 
 import typer
 
+from services.gateway.vbuilding.config import PROTOCOLS
 from shared.cli_input import (
     EXIT_USAGE,
     building_checked,
@@ -165,7 +166,7 @@ def summarize(records: list[Any], building: Any, n_steps: int) -> dict[str, Any]
 
 
 def building_demo(
-    protocol: Annotated[str, typer.Option(help="modbus | opcua")] = "modbus",
+    protocol: Annotated[str, typer.Option(help="modbus | opcua | bacnet")] = "modbus",
     hours: Annotated[float, typer.Option(min=0.5, max=24 * 14, help="simulated hours")] = 24.0,
     speed: Annotated[float, typer.Option(
         help="simulated seconds per wall-clock second (600: a 30-min step every 3 s)")] = 600.0,
@@ -197,8 +198,8 @@ def _check_demo_input(protocol: str, speed: float, day: str, hours: float,
     the ``EMS_*`` settings and the building description."""
     from shared.settings import ServiceSettings
 
-    if protocol not in ("modbus", "opcua"):
-        raise usage_error(f"{protocol!r} is not modbus or opcua", "--protocol")
+    if protocol not in PROTOCOLS:
+        raise usage_error(f"{protocol!r} is not modbus, opcua or bacnet", "--protocol")
     if not speed > 0:
         raise usage_error(f"{speed:g} is not a speed: simulated seconds per wall second > 0",
                           "--speed")

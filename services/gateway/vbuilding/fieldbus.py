@@ -336,8 +336,12 @@ def field_server(mapping: GatewayMapping, device: Device, host: str = "127.0.0.1
         return ModbusFieldServer(mapping, device, host)
     if device.protocol is Proto.opcua:
         return OpcuaFieldServer(mapping, device, host)
-    raise ValueError(f"device {device.id!r}: the virtual building serves Modbus TCP and OPC UA, "
-                     f"not {device.protocol.value}")
+    if device.protocol is Proto.bacnet_ip:
+        from services.gateway.vbuilding.bacnet_server import BacnetFieldServer
+
+        return BacnetFieldServer(mapping, device, host)
+    raise ValueError(f"device {device.id!r}: the virtual building serves Modbus TCP, OPC UA "
+                     f"and BACnet/IP, not {device.protocol.value}")
 
 
 def devices_served(mapping: GatewayMapping) -> Iterable[Device]:

@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from services.gateway.mapping import GatewayMapping, PointKind
+from services.gateway.mapping import GatewayMapping, PointKind, Protocol
+from services.gateway.vbuilding.bacnet_server import UdpHangServer
 from services.gateway.vbuilding.fieldbus import FieldServer, HangServer, field_server
 from services.gateway.vbuilding.plant import (
     Mode,
@@ -77,6 +78,7 @@ class BuildingState:
     protocol: str
     speed: float
     theta_degc: list[float] = field(default_factory=list)
+    field_bus: dict[str, Any] = field(default_factory=dict)
 
 
 class VirtualBuilding:
@@ -91,7 +93,10 @@ class VirtualBuilding:
         self.mapping, self.plant, self.clock, self.host = mapping, plant, clock, host
         self.device = mapping.devices[0]
         self.server: FieldServer = field_server(mapping, self.device, host)
-        self.hang_server: HangServer | None = None
+        # a server with priority arrays (BACnet) gets the PLC's own program at its priority
+        self._command_local = getattr(self.server, "command_local", None)
+        self._field_state = getattr(self.server, "field_state", None)
+        self.hang_server: HangServer | UdpHangServer | None = None
         self.io_period_s = io_period_s
         self.watchdog_s = watchdog_s if watchdog_s is not None else 3.0 * mapping.heartbeat_period_s
         self.plc = Plc(watchdog_s=self.watchdog_s, clock=time.monotonic)
@@ -212,6 +217,9 @@ class VirtualBuilding:
         values = self.plant.values()
         values |= {p.id: float(self.alive) for p in self.mapping.of_kind(PointKind.alive_counter)}
         await self.server.publish(values)
+        if self._command_local is not None:
+            await self._command_local(local_thermostat(self.plant.building,
+                                                       np.asarray(self.plant.current.theta_degc)))
 
     # --- faults -------------------------------------------------------------------------------
     async def inject(self, fault: Fault) -> None:
@@ -234,8 +242,9 @@ class VirtualBuilding:
                 self.plc.reset()
             if fault in serving and (previous not in serving or fault is Fault.zeros):
                 await self.server.start()
-            if fault is Fault.hang:
-                self.hang_server = HangServer(self.host, self.device.port)
+            if fault is Fault.hang:   # BACnet/IP is UDP: a bound port that answers nothing
+                hang = UdpHangServer if self.device.protocol is Protocol.bacnet_ip else HangServer
+                self.hang_server = hang(self.host, self.device.port)
                 await self.hang_server.start()
             if fault is Fault.none:
                 await self._publish()
@@ -248,7 +257,8 @@ class VirtualBuilding:
             heartbeat_age_s=self.plc.heartbeat_age_s(), alive_counter=self.alive,
             steps_ems=self.steps_ems, steps_local=self.steps_local, port=self.device.port,
             protocol=self.device.protocol.value, speed=self.clock.speed,
-            theta_degc=list(m.theta_degc))
+            theta_degc=list(m.theta_degc),
+            field_bus=self._field_state() if self._field_state is not None else {})
 
 
 class BuildingThread:

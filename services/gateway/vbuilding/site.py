@@ -54,6 +54,17 @@ class Site:
             time.sleep(0.05)
         return False
 
+    def wait_settled(self, timeout_s: float = 60.0) -> bool:
+        """Until no driver has work pending (BACnet: every COV subscription made), so that a
+        test starts from the steady state and not from the burst of subscriptions."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            status = self.http.get("/gateway/status", headers=self.auth).json()
+            if all(d["driver"].get("cov_pending", 0) == 0 for d in status["devices"]):
+                return True
+            time.sleep(0.1)
+        return False
+
 
 @contextlib.contextmanager
 def virtual_site(building: Building, protocol: Protocol, data_dir: Path, *,
@@ -103,4 +114,5 @@ def virtual_site(building: Building, protocol: Protocol, data_dir: Path, *,
             site = Site(client=client, http=http, building=vb, mapping=mapping, clock=clock,
                         start_utc=start_utc, token=SITE_TOKEN, ts_s=float(building.ocp.ts_s))
             site.wait_good()
+            site.wait_settled()
             yield site

@@ -154,7 +154,7 @@ CASES: list[tuple[str, dict[str, str], str]] = [
     # ems building-demo
     ("building-demo --start 1800-01-16", {}, "1800 is outside the data sets' years"),
     ("building-demo --start 2023-02-30", {}, "day is out of range for month"),
-    ("building-demo --protocol bacnet", {}, "'bacnet' is not modbus or opcua"),
+    ("building-demo --protocol knx", {}, "'knx' is not modbus, opcua or bacnet"),
     ("building-demo --speed 0", {}, "0 is not a speed"),
     ("building-demo --hours 0.1", {}, "'--hours'"),
     ("building-demo --data-dir {file}", {}, "{file} is a file"),
@@ -167,7 +167,7 @@ CASES: list[tuple[str, dict[str, str], str]] = [
     ("report S0-2023", {"EMS_BUILDING_FILE": "{scalar}"}, "holds a number"),
     # the other commands that take a data directory, a year or a building description
     ("vbuilding --year 2100", {}, "2100 is outside the data sets' years"),
-    ("vbuilding --protocol bacnet", {}, "'bacnet' is not modbus or opcua"),
+    ("vbuilding --protocol knx", {}, "'knx' is not modbus, opcua or bacnet"),
     ("vbuilding --port 70000", {}, "--port"),
     ("vbuilding", {"EMS_DATA_DIR": "{file}"}, "EMS_DATA_DIR: {file} is a file"),
     ("vbuilding", {"EMS_BUILDING_FILE": "{garbage}"}, "not valid YAML"),
