@@ -43,7 +43,8 @@ class StateOut(ApiModel):
     theta_degc: list[float]
     field_bus: dict[str, Any] = Field(
         default_factory=dict, description="the field server's own state; BACnet/IP: "
-        "writes_by_priority (present-value commands received per priority), commanded_at "
+        "writes_by_priority (present-value commands received per priority), "
+        "relinquished_by_priority (NULL commands per priority), commanded_at "
         "(set-points, heartbeat and enable per priority in control), relinquished (those at "
         "their relinquish default), starts")
 

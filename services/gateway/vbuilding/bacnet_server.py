@@ -46,14 +46,13 @@ from bacpypes3.local.binary import (
     BinaryInputObject,
     BinaryOutputObject,
     BinaryValueObject,
-    BinaryValueObjectCmd,
 )
 from bacpypes3.local.cmd import Commandable
 from bacpypes3.local.cov import GenericCriteria
 from bacpypes3.local.device import DeviceObject
 from bacpypes3.local.multistate import MultiStateValueObject
 from bacpypes3.local.networkport import NetworkPortObject
-from bacpypes3.primitivedata import Date, Null, Time
+from bacpypes3.primitivedata import Date, Null, TagClass, TagNumber, Time
 
 from services.gateway.fieldservers import FieldServer
 from services.gateway.mapping import (
@@ -90,6 +89,12 @@ class _MultiStateValueCmd(Commandable, MultiStateValueObject):
     """A commandable multi-state value (bacpypes3 ships the output, not the value)."""
 
 
+class _BinaryValueCmd(Commandable, BinaryValueObject):
+    """A commandable binary value on bacpypes3's *local* object, which keeps the property
+    monitors COV needs (its ``BinaryValueObjectCmd`` builds on the plain one and fails a
+    subscription)."""
+
+
 _CLASSES: dict[str, tuple[type, type]] = {   # object type → (plain, commandable)
     name: (_any_change(plain), _any_change(cmd)) for name, (plain, cmd) in {
         "analog-input": (AnalogInputObject, AnalogInputObject),
@@ -97,7 +102,7 @@ _CLASSES: dict[str, tuple[type, type]] = {   # object type → (plain, commandab
         "analog-value": (AnalogValueObject, AnalogValueObjectCmd),
         "binary-input": (BinaryInputObject, BinaryInputObject),
         "binary-output": (BinaryOutputObject, BinaryOutputObject),
-        "binary-value": (BinaryValueObject, BinaryValueObjectCmd),
+        "binary-value": (BinaryValueObject, _BinaryValueCmd),
         "multi-state-value": (MultiStateValueObject, _MultiStateValueCmd)}.items()}
 
 
@@ -145,7 +150,9 @@ class BacnetObjects:
         self.hung = False
         self.starts = 0
         self._last_start_s = 0.0
-        self.writes_by_priority: Counter[int] = Counter()   # present-value commands received
+        # present-value commands (and relinquishes: NULL) received, per priority
+        self.writes_by_priority: Counter[int] = Counter()
+        self.relinquished_by_priority: Counter[int] = Counter()
         self._by_objid = {(_addr(p).object_type, _addr(p).instance): p
                           for p in self.points.values()}
 
@@ -221,7 +228,13 @@ class BacnetObjects:
                 if p is not None and str(apdu.propertyIdentifier) == _addr(p).prop:
                     if p.kind not in WRITE_KINDS:   # what the site reports is not written
                         raise PropertyError("writeAccessDenied")
-                    served.writes_by_priority[int(apdu.priority or LOCAL_PRIORITY)] += 1
+                    tags = [t for t in apdu.propertyValue.tagList   # inside its context tags
+                            if t.tag_class not in (TagClass.opening, TagClass.closing)]
+                    null = len(tags) == 1 and tags[0].tag_class == TagClass.application and \
+                        tags[0].tag_number == TagNumber.null
+                    counter = served.relinquished_by_priority if null else \
+                        served.writes_by_priority
+                    counter[int(apdu.priority or LOCAL_PRIORITY)] += 1
                 await super().do_WritePropertyRequest(apdu)
 
             async def do_SubscribeCOVRequest(self, apdu: Any) -> None:
@@ -332,6 +345,8 @@ class BacnetObjects:
         at = self.commanded_at()
         return {"writes_by_priority": {str(k): v for k, v in
                                        sorted(self.writes_by_priority.items())},
+                "relinquished_by_priority": {str(k): v for k, v in
+                                             sorted(self.relinquished_by_priority.items())},
                 "commanded_at": {str(k): sum(1 for v in at.values() if v == k)
                                  for k in sorted({v for v in at.values() if v is not None})},
                 "relinquished": sum(1 for v in at.values() if v is None),
