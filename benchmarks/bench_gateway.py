@@ -1,4 +1,4 @@
-"""Gateway benchmark (issue #12 item 10) against loopback pymodbus / asyncua servers.
+"""Gateway benchmark (issue #12 item 10) against loopback pymodbus / asyncua / bacpypes3 servers.
 
     python benchmarks/bench_gateway.py [--reads 200] [--writes 100] [--faults 5]
 
@@ -6,15 +6,20 @@ For each protocol, with the shipped example mapping (57 points on one device) mo
 loopback port and polled every ``--scan`` seconds:
 
 * ``read_ms``: one ``read_many`` of every readable point (measurements, set-points, signals):
-  median and p95;
+  median and p95 (BACnet: polled, ReadPropertyMultiple of every point, COV off;
+  ``read_cov_ms`` the same call once the COV subscriptions stand — the alive counter and the
+  device's restart time read, the rest from notifications);
 * ``write_confirmed_ms``: one set-point written through the runtime until its read-back is
   confirmed: median and p95;
 * ``detect_lost_s``: server killed → every measurement ``comm_fail`` (median, max);
 * ``detect_hung_s``: server hung (accepts, never answers) → every measurement ``comm_fail``;
 * ``first_good_after_restart_s``: server back (after ``--down`` s away) → every measurement
   good again, which needs one alive-counter increment after the reconnect;
-* ``lease_to_fallback_s``: lease end → the enable point cleared on the server (the gateway's
-  share of "EMS dies → the building falls back").
+* ``lease_to_fallback_s``: lease end → the fallback done on the server (the gateway's share
+  of "EMS dies → the building falls back"): the enable point cleared (Modbus, OPC UA), the
+  set-point's priority 8 relinquished (BACnet).
+
+UDP has no connection: a killed BACnet device is noticed by its timeout, like a hung one.
 
 Prints JSON. Times are wall-clock; the machine's load shows in the p95.
 """
@@ -38,7 +43,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from services.gateway.drivers import make_driver
 from services.gateway.examples import load_example
 from services.gateway.fieldservers import FieldServer, field_server, with_port
-from services.gateway.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
+from services.gateway.mapping import (
+    DEFAULT_BACNET_PRIORITY,
+    GatewayMapping,
+    PointKind,
+    Protocol,
+    parse_mapping,
+)
 from services.gateway.runtime import READ_KINDS, FieldRuntime, MemoryAudit
 from services.orchestrator.processes import free_ports
 from shared.schemas.gateway import Quality
@@ -99,16 +110,27 @@ async def bench_protocol(protocol: Protocol, args: argparse.Namespace) -> dict[s
                            "points": len(m.points)}
     readable = [p for p in m.points if p.kind in READ_KINDS]
 
-    drv = make_driver(dev)
-    await drv.connect()
-    lat = []
-    for _ in range(args.reads):
-        t = time.perf_counter()
-        got = await drv.read_many(readable)
-        lat.append(time.perf_counter() - t)
-        assert all(r.error is None for r in got.values())
-    await drv.close()
-    out["read_ms"] = _ms(lat) | {"points_read": len(readable)}
+    async def reads(device: Any) -> list[float]:
+        drv = make_driver(device)
+        await drv.connect()
+        if device.bacnet is not None and device.bacnet.cov:   # the steady state: subscribed
+            await drv.read_many(readable)
+            await _wait(lambda: drv.health().extra.get("cov_pending") == 0, 60.0)
+        lat = []
+        for _ in range(args.reads):
+            t = time.perf_counter()
+            got = await drv.read_many(readable)
+            lat.append(time.perf_counter() - t)
+            assert all(r.error is None for r in got.values())
+        await drv.close()
+        return lat
+
+    if dev.bacnet is not None:
+        polled = dev.model_copy(update={"bacnet": dev.bacnet.model_copy(update={"cov": False})})
+        out["read_ms"] = _ms(await reads(polled)) | {"points_read": len(readable)}
+        out["read_cov_ms"] = _ms(await reads(dev)) | {"points_read": len(readable)}
+    else:
+        out["read_ms"] = _ms(await reads(dev)) | {"points_read": len(readable)}
 
     rt = FieldRuntime(m, {dev.id: make_driver(dev)}, audit=MemoryAudit(), seed=1,
                       tick_s=0.01, backoff_base_s=args.scan)
@@ -139,14 +161,24 @@ async def bench_protocol(protocol: Protocol, args: argparse.Namespace) -> dict[s
     out["first_good_after_restart_s"] = _s(back) | {"down_s": args.down}
 
     fb = []
+    pid = "q_heat_kw[hall_a]"
+    bacnet = protocol is Protocol.bacnet_ip
+    slot = DEFAULT_BACNET_PRIORITY - 1
+
+    def fallen_back() -> bool:
+        if bacnet:
+            return server.priority_array(pid)[slot] is None   # type: ignore[attr-defined]
+        return server.get("enable") == 0.0
+
     for _ in range(args.faults):
-        await rt.write_setpoints({"q_heat_kw[hall_a]": 50.0})
+        await rt.write_setpoints({pid: 50.0})
         assert server.get("enable") == 1.0
-        lease_end = rt.setpoints["q_heat_kw[hall_a]"].lease_until
+        lease_end = rt.setpoints[pid].lease_until
         assert lease_end is not None
-        await _wait(lambda: server.get("enable") == 0.0, args.lease + 5.0)
+        await _wait(fallen_back, args.lease + 5.0)
         fb.append(time.monotonic() - lease_end)
-    out["lease_to_fallback_s"] = _s(fb) | {"lease_s": args.lease}
+    out["lease_to_fallback_s"] = _s(fb) | {"lease_s": args.lease,
+                                           "fallback": str(m.point(pid).fallback)}
     await rt.stop(fall_back=False)
     await server.stop()
     return out
@@ -159,7 +191,7 @@ async def main(args: argparse.Namespace) -> dict[str, Any]:
                    "alive_stale_after_s": args.alive_stale, "reads": args.reads,
                    "writes": args.writes, "faults": args.faults,
                    "backoff": "base = scan period, ×2 per failure, cap 30 s, ×U[0.5, 1)"}}
-    for protocol in (Protocol.modbus_tcp, Protocol.opcua):
+    for protocol in (Protocol.modbus_tcp, Protocol.opcua, Protocol.bacnet_ip):
         result[protocol.value] = await bench_protocol(protocol, args)
     return result
 

@@ -66,7 +66,8 @@ class OpcuaSecurityMode(StrEnum):
     sign_and_encrypt = "sign_and_encrypt"
 
 
-HostPort = Annotated[str, Field(pattern=r"^[A-Za-z0-9.-]{1,253}:\d{1,5}$",
+# a BACnet/IP address is an IPv4 address and a UDP port (its MAC is the two together)
+HostPort = Annotated[str, Field(pattern=r"^(\d{1,3}\.){3}\d{1,3}:\d{1,5}$",
                                 examples=["127.0.0.1:47808"])]
 
 
@@ -110,6 +111,14 @@ class BacnetSettings(_Strict):
 
     @model_validator(mode="after")
     def _routed(self) -> Self:
+        for name in ("router", "local_address", "bbmd"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            host, port = value.rsplit(":", 1)
+            if not _is_ipv4(host) or not 0 <= int(port) <= 65535 or \
+                    (int(port) == 0 and name != "local_address"):
+                raise ValueError(f"bacnet.{name}: {value!r} is not an IPv4 address and UDP port")
         if (self.network is None) != (self.router is None):
             raise ValueError("bacnet.network and bacnet.router go together: a device on another "
                              "BACnet network is reached through a router")
@@ -154,6 +163,9 @@ class Device(_Strict):
             if self.unit_id != 1:
                 raise ValueError(f"device {self.id!r}: unit_id is a Modbus setting; a BACnet "
                                  f"device is named by bacnet.device_instance")
+            if not _is_ipv4(self.host):
+                raise ValueError(f"device {self.id!r}: a BACnet/IP device is reached at its "
+                                 f"IPv4 address, not {self.host!r}")
             if self.bacnet.local_address is None and not _is_loopback(self.host):
                 raise ValueError(f"device {self.id!r}: give bacnet.local_address, the "
                                  f"gateway's address on the BACnet network (host:port)")
@@ -181,6 +193,16 @@ class Device(_Strict):
         if self.bacnet is None:
             raise ValueError(f"device {self.id!r} is not a BACnet/IP device")
         return self.bacnet.local_address or "127.0.0.1:0"
+
+
+def _is_ipv4(host: str) -> bool:
+    import ipaddress
+
+    try:
+        ipaddress.IPv4Address(host)
+    except ValueError:
+        return False
+    return True
 
 
 def _is_loopback(host: str) -> bool:

@@ -482,7 +482,9 @@ class BacnetDriver(Driver):
                 out[p.id] = RawReading(number) if number is not None else RawReading(
                     None, error=f"point {p.id!r}: {t.prop} is {value!r}, not a number")
             else:
-                out[p.id] = RawReading(self._cov_values[t.key[:2]])
+                value = self._cov_values.get(t.key[:2])
+                out[p.id] = RawReading(value) if value is not None else RawReading(
+                    None, error=f"point {p.id!r}: no notification yet")
         if self.cov:
             for p in points:
                 t = targets.get(p.id)

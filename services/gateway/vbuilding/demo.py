@@ -4,7 +4,8 @@ Starts, each as its own process on free loopback ports, with a fresh SQLite data
 ``<data_dir>/building-demo/<run id>/``:
 
 1. the datastore;
-2. the virtual building (``ems vbuilding``: the twin FMU behind a Modbus TCP or OPC UA server);
+2. the virtual building (``ems vbuilding``: the twin FMU behind a Modbus TCP, OPC UA or BACnet/IP
+   server);
 3. the gateway (``services.gateway.app``) with the mapping the virtual building wrote, the
    token, the data set as forecast provider, its audit trail in the datastore;
 4. the controller with its wall-clock scheduler on (``EMS_SCHEDULE_ENABLED``), driving the
@@ -14,7 +15,9 @@ all on one accelerated site clock (``EMS_CLOCK_*``) whose step 0 begins once the
 waits for ``--hours`` of simulated time, stops everything (the gateway's shutdown runs its
 fallbacks) and prints a summary read back from the datastore: cycles recorded, degraded
 cycles, tracking RMSE over the building zones (DESIGN §6), set-point writes in the audit
-trail, and the steps the virtual PLC ran under EMS and local control. ``--compare`` then runs
+trail, the steps the virtual PLC ran under EMS and local control and, once the gateway has
+stopped, the field server's own account (BACnet: the commands and relinquishes it received per
+priority, who commands its set-points). ``--compare`` then runs
 the same period through the SiL loop (``ems run``'s driver against the twin, scenario S0, no
 warm-up) and prints both RMSEs.
 """
@@ -93,6 +96,7 @@ class Summary:
     plc_steps_local: int | None
     wall_s: float
     degraded_reasons: dict[str, int] = field(default_factory=dict)
+    field_bus: dict[str, Any] = field(default_factory=dict)   # after the gateway stopped
     compare: dict[str, Any] | None = None
 
 
@@ -179,8 +183,9 @@ def building_demo(
     lead: Annotated[float, typer.Option(
         min=5, max=600, help="wall seconds from starting the services to the first step")] = LEAD_S,
 ) -> None:
-    """Run a building on an accelerated clock: the virtual building (twin FMU behind Modbus TCP
-    or OPC UA), the gateway and the controller's wall-clock scheduler; print a summary."""
+    """Run a building on an accelerated clock: the virtual building (twin FMU behind Modbus TCP,
+    OPC UA or BACnet/IP), the gateway and the controller's wall-clock scheduler; print a
+    summary."""
     _check_demo_input(protocol, speed, start, hours, data_dir)
     try:
         summary = run_demo(protocol=protocol, hours=hours, speed=speed, day=start,
@@ -324,6 +329,8 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
         plc = _json_get(vb.url + "/state")
         ctl.stop()
         gw.stop()
+        # what the gateway's stop left on the field bus (BACnet: its commands relinquished)
+        field_bus = _json_get(vb.url + "/state").get("field_bus", {})
         records = [r.model_copy(update={"step": r.step - first_step})
                    for r in store.read_steps(run_id, start_utc=start)]
         writes = len(store.read_audit(action="write", limit=100_000,   # wall-clock times
@@ -334,7 +341,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
         summary = Summary(run_id=run_id, protocol=protocol, speed=speed, hours=hours,
                           start_utc=start.isoformat(), steps_expected=n_steps, writes=writes,
                           plc_steps_ems=plc.get("steps_ems"), plc_steps_local=plc.get("steps_local"),
-                          wall_s=round(time.monotonic() - t_wall0, 1), **s)
+                          wall_s=round(time.monotonic() - t_wall0, 1), field_bus=field_bus, **s)
         if compare:
             summary.compare = _compare(store, common, log_dir, ds.url, building, start, n_steps,
                                        year, dataset, data_dir, demo_dir / "sil")

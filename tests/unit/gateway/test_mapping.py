@@ -234,8 +234,11 @@ def _bacnet_example() -> dict:
     (lambda d: d["devices"][0].update(unit_id=12), "unit_id is a Modbus setting"),
     (lambda d: d["devices"][0].update(host="10.1.2.3"), "give bacnet.local_address"),
     (lambda d: d["devices"][0]["bacnet"].update(network=5), "go together"),
-    (lambda d: d["devices"][0]["bacnet"].update(bbmd="bbmd.example:47808x"),
+    (lambda d: d["devices"][0]["bacnet"].update(bbmd="bbmd.example:47808"),
      "String should match pattern"),
+    (lambda d: d["devices"][0]["bacnet"].update(bbmd="127.0.0.999:47808"),
+     "is not an IPv4 address and UDP port"),
+    (lambda d: d["devices"][0].update(host="plc.local"), "reached at its IPv4 address"),
     (lambda d: d["devices"][0]["bacnet"].update(device_instance=4194303), "less than or equal"),
 ])
 def test_bacnet_device_refusals(change, message: str) -> None:
