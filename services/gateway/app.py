@@ -97,6 +97,11 @@ class DeviceStatus(ApiModel):
     reads: Integer = 0
     requests: Integer = 0
     failures: Integer = 0
+    driver: dict[str, int | float | str] = Field(
+        default_factory=dict, description="the driver's own figures; BACnet/IP: read_multiple "
+        "(1: ReadPropertyMultiple in use), cov (1: COV subscriptions in use), "
+        "cov_subscriptions, cov_pending (points still to subscribe), bbmd_registration "
+        "(0: registered as a foreign device)")
 
 
 class SetpointStatus(ApiModel):
@@ -324,7 +329,8 @@ class BuildingGateway:
                                         connected=st.connected, last_error=st.last_error,
                                         reconnect_attempts=st.attempts,
                                         next_retry_s=st.next_retry_s, reads=st.reads,
-                                        requests=h.requests, failures=h.failures))
+                                        requests=h.requests, failures=h.failures,
+                                        driver=dict(h.extra)))
         sps = []
         for p in self.mapping.of_kind(PointKind.setpoint):
             s = rt.setpoints[p.id]

@@ -8,11 +8,12 @@ from services.gateway.vbuilding.demo import run_demo
 
 
 @pytest.mark.slow
-def test_building_demo_runs_an_hour_over_modbus(tmp_path, with_datasets):
+@pytest.mark.parametrize("protocol", ["modbus", "bacnet"])
+def test_building_demo_runs_an_hour(tmp_path, with_datasets, protocol):
     with_datasets(tmp_path)
     # 6 s per step, the cycle 1.8 s into it; the clock starts when every process is ready,
     # so a slow start on a busy machine does not eat into the first step
-    s = run_demo(protocol="modbus", hours=1.0, speed=300.0, day="2023-01-16",
+    s = run_demo(protocol=protocol, hours=1.0, speed=300.0, day="2023-01-16",
                  dataset="synthetic-seed42", compare=False, data_dir=tmp_path)
     assert s.steps_expected == 2 and s.cycles == 2
     assert s.released_cycles == 0 and s.held_cycles == 0
@@ -20,3 +21,10 @@ def test_building_demo_runs_an_hour_over_modbus(tmp_path, with_datasets):
     assert s.plc_steps_local == 0               # the building never fell back
     assert 0.0 < s.rmse_k < 5.0 and s.rmse_steps == 2
     assert (tmp_path / "building-demo" / s.run_id / "summary.json").exists()
+    if protocol == "bacnet":
+        # the EMS commanded at 8 — set-points, enable, heartbeat — and nothing else did; its
+        # stop relinquished every set-point: the PLC's own program at 16 commands them all
+        bus = s.field_bus
+        assert set(bus["writes_by_priority"]) == {"8"} and bus["writes_by_priority"]["8"] >= 36
+        assert bus["relinquished_by_priority"] == {"8": 19}
+        assert bus["commanded_at"]["16"] == 18      # all but q_rad_kw, which the plant derives

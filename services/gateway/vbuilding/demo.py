@@ -4,7 +4,8 @@ Starts, each as its own process on free loopback ports, with a fresh SQLite data
 ``<data_dir>/building-demo/<run id>/``:
 
 1. the datastore;
-2. the virtual building (``ems vbuilding``: the twin FMU behind a Modbus TCP or OPC UA server);
+2. the virtual building (``ems vbuilding``: the twin FMU behind a Modbus TCP, OPC UA or BACnet/IP
+   server);
 3. the gateway (``services.gateway.app``) with the mapping the virtual building wrote, the
    token, the data set as forecast provider, its audit trail in the datastore;
 4. the controller with its wall-clock scheduler on (``EMS_SCHEDULE_ENABLED``), driving the
@@ -16,7 +17,9 @@ them (a clock started at launch let the first cycle come too late). It waits unt
 the last of ``--hours`` of simulated time is recorded, stops everything (the gateway's shutdown runs its
 fallbacks) and prints a summary read back from the datastore: cycles recorded, degraded
 cycles, tracking RMSE over the building zones (DESIGN §6), set-point writes in the audit
-trail, and the steps the virtual PLC ran under EMS and local control. ``--compare`` then runs
+trail, the steps the virtual PLC ran under EMS and local control and, once the gateway has
+stopped, the field server's own account (BACnet: the commands and relinquishes it received per
+priority, who commands its set-points). ``--compare`` then runs
 the same period through the SiL loop (``ems run``'s driver against the twin, scenario S0, no
 warm-up) and prints both RMSEs.
 """
@@ -38,6 +41,7 @@ from zoneinfo import ZoneInfo
 
 import typer
 
+from services.gateway.vbuilding.config import PROTOCOLS
 from shared.cli_input import (
     EXIT_USAGE,
     building_checked,
@@ -94,6 +98,7 @@ class Summary:
     plc_steps_local: int | None
     wall_s: float
     degraded_reasons: dict[str, int] = field(default_factory=dict)
+    field_bus: dict[str, Any] = field(default_factory=dict)   # after the gateway stopped
     compare: dict[str, Any] | None = None
 
 
@@ -167,7 +172,7 @@ def summarize(records: list[Any], building: Any, n_steps: int) -> dict[str, Any]
 
 
 def building_demo(
-    protocol: Annotated[str, typer.Option(help="modbus | opcua")] = "modbus",
+    protocol: Annotated[str, typer.Option(help="modbus | opcua | bacnet")] = "modbus",
     hours: Annotated[float, typer.Option(min=0.5, max=24 * 14, help="simulated hours")] = 24.0,
     speed: Annotated[float, typer.Option(
         help="simulated seconds per wall-clock second (600: a 30-min step every 3 s)")] = 600.0,
@@ -181,8 +186,9 @@ def building_demo(
         min=5, max=3600, help="longest wall wait for one process to be ready [s]; the clock "
                               "starts when all are")] = READY_TIMEOUT_S,
 ) -> None:
-    """Run a building on an accelerated clock: the virtual building (twin FMU behind Modbus TCP
-    or OPC UA), the gateway and the controller's wall-clock scheduler; print a summary."""
+    """Run a building on an accelerated clock: the virtual building (twin FMU behind Modbus TCP,
+    OPC UA or BACnet/IP), the gateway and the controller's wall-clock scheduler; print a
+    summary."""
     _check_demo_input(protocol, speed, start, hours, data_dir)
     try:
         summary = run_demo(protocol=protocol, hours=hours, speed=speed, day=start,
@@ -201,8 +207,8 @@ def _check_demo_input(protocol: str, speed: float, day: str, hours: float,
     the ``EMS_*`` settings and the building description."""
     from shared.settings import ServiceSettings
 
-    if protocol not in ("modbus", "opcua"):
-        raise usage_error(f"{protocol!r} is not modbus or opcua", "--protocol")
+    if protocol not in PROTOCOLS:
+        raise usage_error(f"{protocol!r} is not modbus, opcua or bacnet", "--protocol")
     if not speed > 0:
         raise usage_error(f"{speed:g} is not a speed: simulated seconds per wall second > 0",
                           "--speed")
@@ -319,6 +325,8 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
         plc = _json_get(vb.url + "/state")
         ctl.stop()
         gw.stop()
+        # what the gateway's stop left on the field bus (BACnet: its commands relinquished)
+        field_bus = _json_get(vb.url + "/state").get("field_bus", {})
         records = store.read_steps(run_id, start_utc=start)
         writes = len(store.read_audit(action="write", limit=100_000,   # wall-clock times
                                       start_utc=clock.to_wall(start),
@@ -328,7 +336,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
         summary = Summary(run_id=run_id, protocol=protocol, speed=speed, hours=hours,
                           start_utc=start.isoformat(), steps_expected=n_steps, writes=writes,
                           plc_steps_ems=plc.get("steps_ems"), plc_steps_local=plc.get("steps_local"),
-                          wall_s=round(time.monotonic() - t_wall0, 1), **s)
+                          wall_s=round(time.monotonic() - t_wall0, 1), field_bus=field_bus, **s)
         if compare:
             summary.compare = _compare(store, common, log_dir, ds.url, building, start, n_steps,
                                        year, dataset, data_dir, demo_dir / "sil")
