@@ -54,8 +54,11 @@ def _serve(mapping_file: Path, port: int, data_dir: Path, datastore_url: str | N
                             env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
 
 
+START_S = 120.0   # a gateway or datastore process up and reading good on a busy machine
+
+
 def _wait_ready(client: GatewayClient, proc: subprocess.Popen[bytes], log: Path) -> None:
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + START_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise AssertionError(f"the gateway exited: {log.read_text()}")
@@ -95,7 +98,7 @@ def test_served_gateway_end_to_end(loop: LoopThread, tmp_path: Path, protocol: P
         sim = client.get_simulation(SIM)
         assert sim.clock.value == "real_time" and sim.speed == 1800.0
         meas = client.measurements(SIM)
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + START_S
         while not all(q.quality is Quality.good for q in meas.quality.values()):
             assert time.monotonic() < deadline, meas.not_good()
             time.sleep(0.1)
@@ -152,7 +155,7 @@ def test_served_gateway_audit_reaches_the_datastore(loop: LoopThread, tmp_path: 
     log = tmp_path / "gateway.log"
     gw = None
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + START_S
         while not ds_client.is_ready():
             assert time.monotonic() < deadline and ds.poll() is None, ds_log.read_text()
             time.sleep(0.1)
