@@ -31,7 +31,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Query
 from fastapi import Path as PathParam
-from pydantic import Field, StrictFloat
+from pydantic import Field, StrictFloat, StrictStr
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.audit import DatastoreAudit
@@ -97,7 +97,7 @@ class DeviceStatus(ApiModel):
     reads: Integer = 0
     requests: Integer = 0
     failures: Integer = 0
-    driver: dict[str, int | float | str] = Field(
+    driver: dict[str, Integer | StrictFloat | StrictStr] = Field(
         default_factory=dict, description="the driver's own figures; BACnet/IP: read_multiple "
         "(1: ReadPropertyMultiple in use), cov (1: COV subscriptions in use), "
         "cov_subscriptions, cov_pending (points still to subscribe), bbmd_registration "
