@@ -142,6 +142,23 @@ def raw_number(value: Any) -> float | None:
     return None
 
 
+def _consume(task: asyncio.Future[Any]) -> None:
+    if not task.cancelled():
+        task.exception()   # retrieved: an abort that came after the caller gave up is no error
+
+
+async def _shielded(aw: Awaitable[T]) -> T:
+    """``aw`` in a task of its own that a caller's timeout does not cancel.
+
+    bacpypes3 completes a request's future when its own timer aborts the request; a future
+    cancelled by the caller's timeout just before that makes its timer task fail
+    (``InvalidStateError``, "Task exception was never retrieved"). Shielded, the request runs
+    to bacpypes3's abort and its outcome is dropped if nobody waits any more."""
+    task = asyncio.ensure_future(aw)
+    task.add_done_callback(_consume)
+    return await asyncio.shield(task)
+
+
 def _describe(exc: ErrorRejectAbortNack) -> str:
     if isinstance(exc, ErrorPDU):
         return f"BACnet error {getattr(exc, 'errorClass', '?')}/{getattr(exc, 'errorCode', '?')}"
@@ -181,6 +198,7 @@ class BacnetDriver(Driver):
         self._device_objid = ObjectIdentifier(("device", self.cfg.device_instance))
         self._app: _GatewayApplication | None = None
         self._answering = False          # the last request was answered
+        self._broken = False             # a request went unanswered: reconnect first
         self._targets: dict[str, _Target] = {}
         self.read_multiple = False       # ReadPropertyMultiple in use on this connection
         self.cov = False                 # COV subscriptions in use on this connection
@@ -210,11 +228,16 @@ class BacnetDriver(Driver):
             return TooLarge(msg)
         return PointRefused(msg)
 
-    async def _request(self, what: str, aw: Awaitable[T]) -> T:
-        """One request, bounded; BACnet's errors as driver errors (see the module docs)."""
+    async def _request(self, what: str, aw: Awaitable[T], *, breaks: bool = True) -> T:
+        """One request, bounded; BACnet's errors as driver errors (see the module docs).
+
+        A request that gets no answer breaks the connection, as a timeout closes a Modbus or
+        OPC UA one: the calls after it fail at once until the next ``connect``, so a hung
+        device costs one timeout, not one per call (``breaks=False``: the background COV
+        subscriptions, whose timeout the reads will confirm or not)."""
         async def _answer() -> T:
             try:
-                return await aw
+                return await _shielded(aw)
             except ErrorRejectAbortNack as exc:   # BaseException: caught by name
                 raise self._error(exc, what) from None
             except DriverError:
@@ -230,14 +253,16 @@ class BacnetDriver(Driver):
             result = await self._bounded(_answer(), what)
         except DeviceUnavailable:
             self._answering = False
+            self._broken = self._broken or breaks
             raise
         self._answering = True
         return result
 
     def _require(self) -> _GatewayApplication:
-        if self._app is None:
+        if self._app is None or self._broken:
             self._health.connected = False
-            raise DeviceUnavailable(f"device {self.device.id!r}: not connected")
+            raise DeviceUnavailable(f"device {self.device.id!r}: not connected"
+                                    + (" (a request went unanswered)" if self._broken else ""))
         return self._app
 
     def _target(self, point: Point) -> _Target:
@@ -281,7 +306,7 @@ class BacnetDriver(Driver):
         except (ValueError, TypeError, RuntimeError, OSError) as exc:
             self._failed(f"BACnet stack: {type(exc).__name__}: {exc}")
             raise DeviceUnavailable(self._health.last_error) from None
-        self._app = app
+        self._app, self._broken = app, False
         self._process_id = self._health.connects % 4194303 + 1
         self.read_multiple, self.cov, self._chunk = False, False, self.cfg.max_properties_per_request
         self._subs.clear()
@@ -361,9 +386,9 @@ class BacnetDriver(Driver):
         """Cancel the COV subscriptions (a device has few slots), at most half a second."""
         async def cancel(sub: _Subscription) -> None:
             with contextlib.suppress(Exception, ErrorRejectAbortNack):
-                await app.request(SubscribeCOVRequest(
+                await _shielded(app.request(SubscribeCOVRequest(
                     subscriberProcessIdentifier=self._process_id,
-                    monitoredObjectIdentifier=sub.target.objid, destination=self.peer))
+                    monitoredObjectIdentifier=sub.target.objid, destination=self.peer)))
 
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(min(0.5, self.call_timeout_s)):
@@ -502,7 +527,7 @@ class BacnetDriver(Driver):
         """Make and renew the COV subscriptions of the points read, beside the reads (so that
         the first reads are not delayed by dozens of subscriptions), a few at a time. A device
         that does not answer is the reads' business; this task just tries again later."""
-        while self._app is app and self.cov:
+        while self._app is app and self.cov and not self._broken:
             now = time.monotonic()
             due = [t for obj, t in list(self._cov_wanted.items())
                    if obj not in self._cov_refused and
@@ -535,7 +560,7 @@ class BacnetDriver(Driver):
                 SubscribeCOVRequest(subscriberProcessIdentifier=self._process_id,
                                     monitoredObjectIdentifier=t.objid,
                                     issueConfirmedNotifications=False, lifetime=lifetime,
-                                    destination=self.peer)))
+                                    destination=self.peer)), breaks=False)
         except ServiceRefused:
             self.cov = False            # the device does not do COV after all: poll
             self._health.extra["cov"] = 0

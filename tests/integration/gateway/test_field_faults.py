@@ -35,8 +35,8 @@ def loop() -> Iterator[LoopThread]:
 PROTOCOLS = {"modbus": Protocol.modbus_tcp, "opcua": Protocol.opcua,
              "bacnet": Protocol.bacnet_ip}
 # BACnet's reads cost tens of milliseconds of CPU here (bacpypes3 is pure Python, server and
-# client share this process): polled every 0.1 s, a point is stale after 0.3 s without a read
-SCAN_S = {Protocol.bacnet_ip: 0.1}
+# client share this process): polled every 0.2 s, a point is stale after 0.6 s without a read
+SCAN_S = {Protocol.bacnet_ip: 0.2}
 
 
 @pytest.fixture(scope="module", params=list(PROTOCOLS))

@@ -18,7 +18,7 @@ import yaml
 from gw_helpers import TOKEN, LoopThread, fast_mapping  # type: ignore[import-not-found]
 
 from services.gateway.fieldservers import field_server
-from services.gateway.mapping import Protocol
+from services.gateway.mapping import PointKind, Protocol
 from services.orchestrator.processes import free_ports
 from shared.clients.datastore import DatastoreClient
 from shared.clients.gateway import BUILDING_SIMULATION_ID as SIM
@@ -69,9 +69,11 @@ def _wait_ready(client: GatewayClient, proc: subprocess.Popen[bytes], log: Path)
     raise AssertionError(f"the gateway never read all points good: {log.read_text()}")
 
 
-@pytest.mark.parametrize("protocol", [Protocol.modbus_tcp, Protocol.opcua])
+@pytest.mark.parametrize("protocol", [Protocol.modbus_tcp, Protocol.opcua, Protocol.bacnet_ip])
 def test_served_gateway_end_to_end(loop: LoopThread, tmp_path: Path, protocol: Protocol) -> None:
-    m = fast_mapping(protocol, alive_stale_s=1.0)
+    # BACnet's reads cost tens of ms of CPU here: polled every 0.1 s (stale after 0.3 s)
+    m = fast_mapping(protocol, alive_stale_s=1.0,
+                     scan_s=0.1 if protocol is Protocol.bacnet_ip else 0.05)
     mapping_file = tmp_path / "site.yaml"
     mapping_file.write_text(yaml.safe_dump(m.model_dump(mode="json", by_alias=True,
                                                         exclude_none=True), sort_keys=False))
@@ -119,7 +121,11 @@ def test_served_gateway_end_to_end(loop: LoopThread, tmp_path: Path, protocol: P
         rc = proc.wait(20)
         client.close()
     assert rc in (0, -signal.SIGTERM), log.read_text()   # uvicorn re-raises the signal
-    assert server.get("enable") == 0.0        # clear_enable: the site's local control
+    if protocol is Protocol.bacnet_ip:   # release: every set-point relinquished at 8, so the
+        # device's own values (its relinquish defaults, 0 here) are in force again
+        assert all(server.priority_array(p.id)[7] is None for p in m.of_kind(PointKind.setpoint))
+    else:
+        assert server.get("enable") == 0.0    # clear_enable: the site's local control
     assert server.get("p_bat_kw") == 0.0 and server.get("p_chp_kw") == 0.0   # safe values
     loop.run(server.stop())
 
