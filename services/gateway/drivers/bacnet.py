@@ -142,6 +142,19 @@ def raw_number(value: Any) -> float | None:
     return None
 
 
+def _quiet_after_close(udp: Any) -> None:
+    """Send nothing once the socket is closed: a request still pending in bacpypes3 when the
+    driver closes would make asyncio fail on the closed transport in a task of its own."""
+    send = udp.indication
+
+    async def indication(pdu: Any) -> None:
+        transport = getattr(udp, "local_transport", None)
+        if transport is None or not transport.is_closing():
+            await send(pdu)
+
+    udp.indication = indication
+
+
 def _consume(task: asyncio.Future[Any]) -> None:
     if not task.cancelled():
         task.exception()   # retrieved: an abort that came after the caller gave up is no error
@@ -297,6 +310,8 @@ class BacnetDriver(Driver):
             port_object.fdSubscriptionLifetime = cfg.foreign_ttl_s
         app = _GatewayApplication.from_object_list([device_object, port_object])
         app.cov_sink = self._on_cov
+        for link in app.link_layers.values():
+            _quiet_after_close(link.server)
         return app
 
     async def connect(self) -> None:

@@ -249,7 +249,9 @@ class BacnetObjects:
         return app
 
     def _gate(self, udp: Any) -> None:
-        """A hung device: datagrams in and out are dropped while :attr:`hung` is set."""
+        """A hung device: datagrams in and out are dropped while :attr:`hung` is set; and
+        nothing is sent once the socket is closed (bacpypes3 sends its notifications from
+        tasks that may run after the close, and asyncio fails on a closed transport)."""
         incoming, outgoing = udp.confirmation, udp.indication
 
         async def confirmation(pdu: Any) -> None:
@@ -257,7 +259,8 @@ class BacnetObjects:
                 await incoming(pdu)
 
         async def indication(pdu: Any) -> None:
-            if not self.hung:
+            transport = getattr(udp, "local_transport", None)
+            if not self.hung and not (transport is not None and transport.is_closing()):
                 await outgoing(pdu)
 
         udp.confirmation, udp.indication = confirmation, indication
