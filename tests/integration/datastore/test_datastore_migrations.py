@@ -45,7 +45,9 @@ def test_auth_token_guards_writes(settings, tag):
         with pytest.raises(EmsError) as err:
             anonymous.create_run(body)
         assert err.value.code.value == "unauthorized"
-        assert anonymous.list_runs(scenario=tag) == []  # reads need no token
+        with pytest.raises(EmsError) as err:   # reads need a token too (issue 28)
+            anonymous.list_runs(scenario=tag)
+        assert err.value.code.value == "unauthorized"
         authorised = DatastoreClient(http=tc, token="s3cret")
         assert authorised.create_run(body).run_id == f"{tag}-auth"
 

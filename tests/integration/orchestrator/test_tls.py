@@ -60,7 +60,9 @@ def _base_env(tmp: Path) -> dict[str, str]:
     token_file = tmp / "token"
     token_file.write_text(TOKEN + "\n")
     token_file.chmod(0o600)
-    return {**env, "EMS_DATA_DIR": str(tmp / "var"), "EMS_API_TOKEN_FILE": str(token_file)}
+    # reads on loopback without a token, so the readiness probes need none (issue 28)
+    return {**env, "EMS_DATA_DIR": str(tmp / "var"), "EMS_API_TOKEN_FILE": str(token_file),
+            "EMS_ALLOW_ANONYMOUS_READS": "true"}
 
 
 def _serve(service: str, port: int, env: dict[str, str], log: Path,
@@ -187,7 +189,7 @@ def test_client_certificates_required(certs: CertFiles, other_certs: CertFiles,
     url = f"https://127.0.0.1:{port}"
     mine = ClientTls(ca_file=certs.ca_cert, cert_file=certs.client[0], key_file=certs.client[1])
     try:
-        with DatastoreClient(url, tls=mine) as client:
+        with DatastoreClient(url, tls=mine, token=TOKEN) as client:
             _wait_ready(client, popen, log)
             assert client.list_runs() == []
         for tls in (ClientTls(ca_file=certs.ca_cert),                 # no certificate
