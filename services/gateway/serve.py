@@ -38,9 +38,9 @@ def serve_gateway(host: str | None = None, port: int | None = None, log_level: s
         update["gateway_port"] = port
     settings = settings.model_copy(update=update)
     try:
-        check_anonymous_reads(settings.allow_anonymous_reads, host)
         app = create_app(settings)
-        tls = server_tls(settings)
+        tls = server_tls(settings)      # refuses a plaintext bind beyond loopback first
+        check_anonymous_reads(settings.allow_anonymous_reads, settings.gateway_host)
     except (GatewaySecurityError, MappingError, EmsError) as exc:
         print(f"error: the gateway does not start: {exc}", file=sys.stderr)
         return EXIT_REFUSED

@@ -135,10 +135,6 @@ def serve(
     settings = settings_or_usage_error(getattr(importlib.import_module(module), name))
     data_dir_checked(settings.data_dir, "EMS_DATA_DIR")
     building_checked(settings.building_file)
-    try:
-        check_anonymous_reads(settings.allow_anonymous_reads, host)
-    except EmsError as exc:
-        raise usage_error(exc.detail, "EMS_ALLOW_ANONYMOUS_READS") from None
     if service == "gateway":    # not part of `ems up`: it runs at a site, beside a building
         from services.gateway.serve import serve_gateway
 
@@ -155,6 +151,10 @@ def serve(
         why = exc.detail if isinstance(exc, EmsError) else str(exc)
         print(f"error: {service} does not start: {one_line(why)}", file=sys.stderr)
         raise typer.Exit(EXIT_ERROR) from None
+    try:    # after the TLS check: a plaintext bind beyond loopback is named first
+        check_anonymous_reads(settings.allow_anonymous_reads, host)
+    except EmsError as exc:
+        raise usage_error(exc.detail, "EMS_ALLOW_ANONYMOUS_READS") from None
     if warning:
         print(warning, file=sys.stderr)
     uvicorn.run(spec.app, factory=True, host=host, port=spec.port, log_level=log_level,

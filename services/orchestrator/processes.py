@@ -664,7 +664,6 @@ def start_services(
     from services.orchestrator.supervisor import ENV_STACK_ROLE, ROLE_SUPERVISOR
 
     settings = settings or OrchestratorSettings()
-    check_anonymous_reads(settings.allow_anonymous_reads, settings.host)
     specs = list(specs) if specs is not None else default_specs(
         ui=write_state and not exit_with_parent, port_offset=settings.port_offset)
     data_dir = settings.data_dir.resolve()
@@ -675,6 +674,8 @@ def start_services(
     exit_with_parent = exit_with_parent or not write_state
     server_tls, client_tls = stack_tls(settings)
     hosts = service_hosts(settings, specs, server_tls)
+    for host in hosts.values():     # after the TLS check: a plaintext bind is named first
+        check_anonymous_reads(settings.allow_anonymous_reads, host)
     takeover = False
     with _start_lock(data_dir):
         if write_state:
