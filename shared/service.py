@@ -165,6 +165,16 @@ def _redacted(request: Request, obj: Any) -> Any:
     return redact_paths(obj, server_path_labels(request.app.state.settings))
 
 
+def _retry_after(exc: EmsError) -> dict[str, str] | None:
+    """``Retry-After`` (RFC 9110 §10.2.3, whole seconds) for a 503 or 429 whose error says
+    when to come back (``retry_after_s``), so a generic HTTP client backs off too."""
+    wait_s = exc.extra.get("retry_after_s")
+    if exc.status not in (429, 503) or not isinstance(wait_s, int | float) \
+            or isinstance(wait_s, bool) or not math.isfinite(wait_s) or wait_s < 0:
+        return None
+    return {"Retry-After": str(math.ceil(wait_s))}
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Every error leaves the app as RFC 9457 problem details; no traceback ever does."""
 
@@ -176,6 +186,7 @@ def install_problem_handlers(app: FastAPI) -> None:
             _redacted(request, exc.detail),
             code=exc.code.value,
             instance=str(request.url.path),
+            headers=_retry_after(exc),
             **_redacted(request, exc.extra),
         )
 

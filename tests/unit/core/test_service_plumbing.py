@@ -342,3 +342,33 @@ def test_an_open_write_path_is_left_to_the_app() -> None:
     doc = c.get("/openapi.json").json()
     assert doc["paths"]["/logout"]["post"]["security"] == []
     assert doc["paths"]["/other"]["post"]["security"] == [{"bearerAuth": ["control"]}]
+
+
+@pytest.mark.parametrize(("wait_s", "header"), [(2.4, "3"), (0, "0"), (None, None)])
+def test_a_503_that_says_when_carries_retry_after(wait_s: float | None,
+                                                   header: str | None) -> None:
+    """An error with ``retry_after_s`` tells a generic HTTP client too (whole seconds, up)."""
+    app, _ = _app()
+
+    @app.post("/busy")
+    def busy() -> None:
+        extra = {} if wait_s is None else {"retry_after_s": wait_s}
+        raise Unavailable("the training is still running", **extra)
+
+    r = TestClient(app).post("/busy")
+    assert r.status_code == 503
+    assert r.headers.get("retry-after") == header
+    if wait_s is not None:
+        assert r.json()["retry_after_s"] == wait_s
+
+
+def test_a_conflict_with_retry_after_s_has_no_retry_after_header() -> None:
+    """``Retry-After`` is for 503 and 429 (RFC 9110): a 409 keeps it in the body only."""
+    app, _ = _app()
+
+    @app.post("/later")
+    def later() -> None:
+        raise Conflict("the next boundary is 40 s away", retry_after_s=40.0)
+
+    r = TestClient(app).post("/later")
+    assert r.status_code == 409 and "retry-after" not in r.headers
