@@ -116,10 +116,12 @@ class ServiceClient:
                 break
             except _BROKEN_CONNECTION as exc:
                 if not again:
-                    raise Unavailable(f"{self.service} unreachable: {exc}") from exc
+                    raise Unavailable(f"{self.service} unreachable: {exc}",
+                                      service=self.service) from exc
                 again = False
             except (httpx.TransportError, OSError) as exc:
-                raise Unavailable(f"{self.service} unreachable: {exc}") from exc
+                raise Unavailable(f"{self.service} unreachable: {exc}",
+                                  service=self.service) from exc
         if resp.status_code >= 400:
             raise _error_from_response(self.service, resp)
         return resp
@@ -163,5 +165,10 @@ def _error_from_response(service: str, resp: HttpAnswer) -> EmsError:
              if k not in {"detail", "code", "title", "type", "status", "instance"}}
     err = error_from_code(code, f"{service}: {detail}", **extra)
     if err.code is ErrorCode.INTERNAL and resp.status_code >= 500:
-        return Unavailable(f"{service} failed: {detail}", status_code=resp.status_code)
+        return Unavailable(f"{service} failed: {detail}", status_code=resp.status_code,
+                           service=service)
+    if err.code is ErrorCode.UNAVAILABLE:
+        # the service that was away: the one that answered, or the one it relays (a
+        # controller's 503 from its datastore names the datastore)
+        err.extra.setdefault("service", service)
     return err

@@ -372,3 +372,27 @@ def test_a_conflict_with_retry_after_s_has_no_retry_after_header() -> None:
 
     r = TestClient(app).post("/later")
     assert r.status_code == 409 and "retry-after" not in r.headers
+
+
+@pytest.mark.parametrize(("body", "named"), [
+    ({"code": "unavailable", "detail": "datastore unreachable", "service": "datastore"},
+     "datastore"),                                     # relayed: the one that was away
+    ({"code": "unavailable", "detail": "starting"}, "controller"),   # its own 503
+    ({"detail": "boom"}, "controller"),                # a 500
+])
+def test_a_503_names_the_service_that_was_away(body: dict, named: str) -> None:
+    status = 500 if "code" not in body else 503
+    http = httpx.Client(base_url="http://svc", transport=httpx.MockTransport(
+        lambda request: httpx.Response(status, json=body)))
+    client = ServiceClient(http=http)
+    client.service = "controller"
+    with pytest.raises(Unavailable) as caught:
+        client.request("POST", "/cycles")
+    assert caught.value.extra["service"] == named
+
+
+def test_an_unreachable_service_is_named() -> None:
+    client = _client(BrokenOnce(failures=1, error=httpx.ConnectError))
+    with pytest.raises(Unavailable) as caught:
+        client.request("GET", "/x")
+    assert caught.value.extra["service"] == client.service
