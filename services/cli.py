@@ -39,6 +39,13 @@ def _register(app: typer.Typer) -> None:
     else:
         register_vbuilding(app)
 
+    try:
+        from services.gateway.cli import register as register_gateway
+    except ImportError as exc:
+        print(f"ems: `ems gateway` unavailable: {exc}", file=sys.stderr)
+    else:
+        register_gateway(app)
+
 
 def main() -> None:
     make_app()()

@@ -691,7 +691,18 @@ def _format_errors(exc: ValidationError, data: Any) -> list[str]:
 
 def parse_mapping(data: Any, building: Building | None = None,
                   source: str = "mapping") -> GatewayMapping:
-    """Validate parsed YAML; with ``building``, also :func:`check_against_building`."""
+    """Validate parsed YAML; with ``building``, also :func:`check_against_building`. A draft
+    from ``ems gateway discover`` (``services.gateway.draft``) is refused as one, first."""
+    from services.gateway.draft import draft_problem, without_draft
+
+    draft = draft_problem(data)
+    if draft is not None:
+        problems = [draft]
+        try:
+            GatewayMapping.model_validate(without_draft(data))
+        except ValidationError as exc:
+            problems += _format_errors(exc, data)
+        raise MappingError(problems, source)
     try:
         mapping = GatewayMapping.model_validate(data)
     except ValidationError as exc:

@@ -1,0 +1,196 @@
+"""``ems gateway discover`` and ``ems gateway commission`` against the virtual building
+(issue 29 items 3 and 4), over each protocol: the building's field server runs in the test and
+serves the shipped example mapping, which is the reference a discovery must reproduce.
+
+BACnet/IP and OPC UA name their objects and variables, so the draft maps every point as the
+served mapping does (ids, kinds, objects/nodes, types, units and scales); Modbus has no names,
+so the draft maps nothing, lists the registers that answer (exactly those the served mapping
+uses) and ``check`` calls it a draft. ``commission`` passes on the served mapping (and on the
+drafts that are complete), fails naming the point on a wrong address or an implausible value,
+and ``--write-test`` leaves every set-point as it found it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+from vbuilding_fixture import served_building, write_mapping_file  # type: ignore[import-not-found]
+
+from services.cli import make_app
+from services.gateway.mapping import (
+    GatewayMapping,
+    ModbusAddress,
+    PointKind,
+    Protocol,
+    register_count,
+)
+from shared.building import load_building
+
+pytestmark = pytest.mark.slow
+ENV = {"EMS_DATASTORE_URL": None, "COLUMNS": "200"}
+
+
+def ems(*args: str) -> Any:
+    return CliRunner().invoke(make_app(), list(args), env=ENV)
+
+
+@pytest.fixture(scope="module", params=[Protocol.bacnet_ip, Protocol.opcua, Protocol.modbus_tcp],
+                ids=["bacnet", "opcua", "modbus"])
+def served(request: pytest.FixtureRequest) -> Iterator[GatewayMapping]:
+    with served_building(load_building(), request.param) as mapping:
+        yield mapping
+
+
+def _discover(mapping: GatewayMapping, out: Path) -> Any:
+    dev = mapping.devices[0]
+    if dev.protocol is Protocol.bacnet_ip:
+        return ems("gateway", "discover", "bacnet", "--address", f"{dev.host}:{dev.port}",
+                   "--who-is-time", "2", "--out", str(out))
+    if dev.protocol is Protocol.opcua:
+        return ems("gateway", "discover", "opcua", dev.url, "--out", str(out))
+    return ems("gateway", "discover", "modbus", f"{dev.host}:{dev.port}", "--device-id",
+               str(dev.unit_id), "--input", "0-99", "--holding", "0-99", "--coil", "0-15",
+               "--out", str(out))
+
+
+def _essentials(p: dict[str, Any]) -> dict[str, Any]:
+    addr = dict(p["address"])
+    addr.pop("property", None)      # BACnet's default, present-value
+    return {"kind": p["kind"], "address": addr, "unit": p.get("unit", ""),
+            "scale": p.get("scale", 1.0), "offset": p.get("offset", 0.0),
+            "limits": p.get("limits")}
+
+
+def test_discover_drafts_the_served_mapping(served: GatewayMapping, tmp_path: Path) -> None:
+    out = tmp_path / "draft.yaml"
+    result = _discover(served, out)
+    assert result.exit_code == 0, result.output
+    assert "discover:" in result.stderr          # progress on stderr, the draft in the file
+    draft = yaml.safe_load(out.read_text())
+    reference = served.model_dump(mode="json", by_alias=True, exclude_none=True)["points"]
+    checked = ems("gateway", "check", str(out))
+    if served.devices[0].protocol is Protocol.modbus_tcp:
+        assert draft["points"] == []
+        block = draft["draft"]
+        needed = {p.id for p in served.points if p.kind in (PointKind.measurement,
+                                                             PointKind.setpoint)}
+        assert set(block["unmapped"]) == needed - {"q_rad_kw"} - {
+            p for p in needed if p.startswith("delivered.")}
+        answered: dict[str, set[int]] = {}
+        for f in block["found"]:
+            answered.setdefault(f["table"], set()).add(f["register"])
+        used: dict[str, set[int]] = {}
+        for p in served.points:
+            a = p.address
+            assert isinstance(a, ModbusAddress)
+            used.setdefault(a.table.value, set()).update(range(a.reg, a.reg + register_count(a.type)))
+        assert answered["input"] == used["input"]
+        assert answered["holding"] == used["holding"]
+        assert used["coil"] <= answered["coil"]
+        # a draft is named as one, in one line first, not a traceback
+        assert checked.exit_code == 2
+        first = checked.stderr.splitlines()[0]
+        assert "draft" in first and "not yet complete" in first
+        assert "Traceback" not in checked.output
+        return
+    assert "draft" not in draft                  # every needed point found by name
+    mine = {p["id"]: _essentials(p) for p in draft["points"]}
+    theirs = {p["id"]: _essentials(p) for p in reference}
+    assert mine == theirs
+    assert checked.exit_code == 0, checked.output
+    # the draft commissions as the served mapping does
+    res = ems("gateway", "commission", str(out), "--json")
+    assert res.exit_code == 0, res.output
+    assert all(p["ok"] for p in json.loads(res.stdout)["points"])
+
+
+def _commission(path: Path, *extra: str) -> tuple[Any, dict[str, Any]]:
+    res = ems("gateway", "commission", str(path), "--json", *extra)
+    return res, json.loads(res.stdout) if res.stdout.strip().startswith("{") else {}
+
+
+def test_commission_passes_on_the_served_mapping(served: GatewayMapping, tmp_path: Path) -> None:
+    path = write_mapping_file(served, tmp_path / "site.yaml")
+    res, report = _commission(path)
+    assert res.exit_code == 0, res.output
+    assert len(report["points"]) == len(served.points)
+    for p in report["points"]:
+        assert p["reachable"] and p["quality"] == "good" and p["ok"], p
+        assert p["raw"] is not None and p["value"] is not None
+    theta = next(p for p in report["points"] if p["point"] == "theta_degc[hall_a]")
+    assert theta["bounds"] == [-40.0, 70.0]      # the building's plausible section
+    table = ems("gateway", "commission", str(path))
+    assert table.exit_code == 0
+    assert "theta_degc[hall_a]" in table.stdout and "good" in table.stdout
+
+
+def _edited(mapping: GatewayMapping, path: Path, **changes: dict[str, Any]) -> Path:
+    data = mapping.model_dump(mode="json", by_alias=True, exclude_none=True)
+    for p in data["points"]:
+        for key, value in changes.get(p["id"], {}).items():
+            if value is None:
+                p.pop(key, None)
+            else:
+                p[key] = value
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _wrong_address(mapping: GatewayMapping, pid: str) -> dict[str, Any]:
+    a = mapping.point(pid).address.model_dump(mode="json", by_alias=True)
+    if "node_id" in a:
+        return a | {"node_id": "ns=2;s=no_such_node"}
+    if "object_type" in a:
+        return a | {"instance": 4000}
+    return a | {"register": 900}
+
+
+def test_commission_fails_on_a_wrong_address(served: GatewayMapping, tmp_path: Path) -> None:
+    pid = "theta_degc[hall_a]"
+    path = _edited(served, tmp_path / "wrong.yaml",
+                   **{pid: {"address": _wrong_address(served, pid)}})
+    res, report = _commission(path)
+    assert res.exit_code == 1
+    bad = [p for p in report["points"] if not p["ok"]]
+    assert [p["point"] for p in bad] == [pid]
+    assert bad[0]["quality"] == "refused"
+    assert pid in res.stderr
+
+
+def test_commission_fails_on_an_implausible_value(served: GatewayMapping, tmp_path: Path) -> None:
+    # ×1000: a zone at ~20 000 °C; one with its valid range, one judged by the building's bounds
+    path = _edited(served, tmp_path / "scale.yaml",
+                   **{"theta_degc[hall_a]": {"scale": 1000 * served.point("theta_degc[hall_a]").scale},
+                      "theta_degc[hall_b]": {"scale": 1000 * served.point("theta_degc[hall_b]").scale,
+                                             "valid_range": None}})
+    res, report = _commission(path)
+    assert res.exit_code == 1
+    bad = {p["point"]: p["quality"] for p in report["points"] if not p["ok"]}
+    assert bad == {"theta_degc[hall_a]": "out_of_range", "theta_degc[hall_b]": "implausible"}
+    assert "theta_degc[hall_a]" in res.stderr and "theta_degc[hall_b]" in res.stderr
+
+
+def test_write_test_changes_nothing(served: GatewayMapping, tmp_path: Path) -> None:
+    path = write_mapping_file(served, tmp_path / "site.yaml")
+    setpoints = [p.id for p in served.of_kind(PointKind.setpoint)]
+    _, before = _commission(path)
+    res, report = _commission(path, "--write-test", "--value", "p_chp_kw=40")
+    assert res.exit_code == 0, res.output
+    tested = {p["point"]: p["write"] for p in report["points"] if p["write"] is not None}
+    assert set(tested) == set(setpoints)
+    assert all(w["confirmed"] and w["restored"] is not False for w in tested.values()), tested
+    assert tested["p_chp_kw"]["readback"] == pytest.approx(40.0, abs=0.11)
+    assert tested["p_chp_kw"]["restored"] is True
+    assert "not configured" in report["audit"]   # no datastore: said so
+    _, after = _commission(path)
+    values = {p["point"]: p["value"] for p in before["points"] if p["point"] in setpoints}
+    assert {p["point"]: p["value"] for p in after["points"] if p["point"] in setpoints} == values
+    # a test value outside the limits is refused before anything is written
+    refused = ems("gateway", "commission", str(path), "--write-test", "--value", "p_chp_kw=1e6")
+    assert refused.exit_code == 2 and "outside its limits" in refused.stderr
