@@ -326,7 +326,9 @@ def _table(checks: list[Any], file: Path) -> None:
     from rich.text import Text
 
     t = Table(title=f"commissioning {file}")
-    for col in ("point", "device", "kind", "reachable", "raw", "value", "unit", "quality",
+    longest = max((len(c.point) for c in checks), default=5)
+    t.add_column("point", no_wrap=True, min_width=longest)   # a point's name is never cut
+    for col in ("device", "kind", "reachable", "raw", "value", "unit", "quality",
                 "valid range", "building bounds", "write test"):
         t.add_column(col)
 

@@ -194,3 +194,54 @@ def test_write_test_changes_nothing(served: GatewayMapping, tmp_path: Path) -> N
     # a test value outside the limits is refused before anything is written
     refused = ems("gateway", "commission", str(path), "--write-test", "--value", "p_chp_kw=1e6")
     assert refused.exit_code == 2 and "outside its limits" in refused.stderr
+
+
+# --- refused input and a device that is not there: one line each ---------------------------------
+def _closed_port() -> int:
+    from services.orchestrator.processes import free_ports
+
+    return free_ports(1)[0]
+
+
+@pytest.mark.parametrize("args", [
+    ["discover", "modbus", "127.0.0.1:99999", "--input", "0-9"],
+    ["discover", "modbus", "127.0.0.1:502", "--input", "9-1"],
+    ["discover", "modbus", "127.0.0.1:502"],
+    ["discover", "opcua", "http://127.0.0.1:4840/"],
+    ["discover", "bacnet", "--address", "plant:47808"],
+    ["discover", "bacnet", "--network", "10.0.0.300/24"],
+    ["discover", "bacnet", "--address", "127.0.0.1:47808", "--timeout", "0"],
+])
+def test_bad_options_are_one_line_usage_errors(args: list[str]) -> None:
+    res = ems("gateway", *args)
+    assert res.exit_code == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "error" in res.stderr
+
+
+def test_nothing_there_is_one_line(tmp_path: Path) -> None:
+    port = _closed_port()
+    res = ems("gateway", "discover", "modbus", f"127.0.0.1:{port}", "--input", "0-9",
+              "--timeout", "0.5")
+    assert res.exit_code == 1
+    assert "cannot connect" in res.stderr or "refused" in res.stderr
+    assert "Traceback" not in res.output
+    res = ems("gateway", "discover", "bacnet", "--address", f"127.0.0.1:{port}",
+              "--who-is-time", "0.5")
+    assert res.exit_code == 1 and "no device answered" in res.stderr
+    res = ems("gateway", "discover", "opcua", f"opc.tcp://127.0.0.1:{port}/", "--timeout", "0.5")
+    assert res.exit_code == 1 and "cannot connect" in res.stderr
+
+
+def test_commission_of_an_unreachable_device_fails_every_point(tmp_path: Path) -> None:
+    from services.gateway.examples import load_example
+
+    m = load_example(Protocol.modbus_tcp)
+    gone = m.model_copy(update={"devices": [m.devices[0].model_copy(
+        update={"port": _closed_port(), "timeout_s": 0.3, "retries": 0})]})
+    path = write_mapping_file(gone, tmp_path / "gone.yaml")
+    res, report = _commission(path)
+    assert res.exit_code == 1
+    assert report["points"] and all(not p["reachable"] and p["quality"] == "comm_fail"
+                                    for p in report["points"])
+    bad = ems("gateway", "commission", str(path), "--point", "no_such_point")
+    assert bad.exit_code == 2 and "no_such_point" in bad.stderr
