@@ -218,13 +218,13 @@ async def commission(mapping: GatewayMapping, building: Building, *,
                         mine[p.id].write = await _write_test(driver, p, mine[p.id],
                                                              values.get(p.id), audit)
         except DeviceUnavailable as exc:
+            # the device went away: what was not read is comm_fail, what was not write-tested
+            # (a set-point read before it went) fails its write test
             for c in mine.values():
-                if c.quality == "comm_fail" or c.write is None:
-                    c.reachable = c.reachable and c.quality != "comm_fail"
-                    if c.quality == "comm_fail":
-                        c.error = str(exc)
-                    elif write_test and c.kind == PointKind.setpoint.value:
-                        c.write = WriteTest(requested=math.nan, error=str(exc))
+                if c.quality == "comm_fail":
+                    c.reachable, c.error = False, str(exc)
+                elif write_test and c.kind == PointKind.setpoint.value and c.write is None:
+                    c.write = WriteTest(requested=math.nan, error=str(exc))
         finally:
             await driver.close()
     return checks

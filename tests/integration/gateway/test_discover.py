@@ -245,3 +245,38 @@ def test_commission_of_an_unreachable_device_fails_every_point(tmp_path: Path) -
                                     for p in report["points"])
     bad = ems("gateway", "commission", str(path), "--point", "no_such_point")
     assert bad.exit_code == 2 and "no_such_point" in bad.stderr
+
+
+def test_write_test_is_audited_in_the_datastore(tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the gateway's datastore configured, every write of the test (and its release or
+    restore) is a record of the gateway's audit trail."""
+    from fastapi.testclient import TestClient
+
+    import shared.clients.datastore as ds
+    from services.datastore.app import create_app
+    from services.datastore.settings import DatastoreSettings
+
+    settings = DatastoreSettings(data_dir=tmp_path, database_url=None, api_token=None)
+    # the audit path is the same for every protocol: Modbus, the quickest to serve
+    with served_building(load_building(), Protocol.modbus_tcp) as served, \
+            TestClient(create_app(settings)) as tc:
+        real = ds.DatastoreClient
+
+        class Kept(real):   # type: ignore[misc,valid-type]
+            def close(self) -> None:   # the test's TestClient stays open
+                pass
+
+        monkeypatch.setattr(ds, "DatastoreClient", lambda *a, **kw: Kept(http=tc))
+        path = write_mapping_file(served, tmp_path / "site.yaml")
+        res = CliRunner().invoke(make_app(), ["gateway", "commission", str(path), "--json",
+                                              "--write-test", "--point", "p_chp_kw",
+                                              "--value", "p_chp_kw=25"],
+                                 env={"EMS_DATASTORE_URL": "http://127.0.0.1:1",
+                                      "EMS_GATEWAY_AUDIT_ID": "site-commissioning"})
+        assert res.exit_code == 0, res.output
+        assert "2 write(s) recorded" in json.loads(res.stdout)["audit"]
+        records = real(http=tc).read_audit(gateway="site-commissioning")
+    assert [(r.point, r.action, r.confirmed) for r in records] == [
+        ("p_chp_kw", "commission_write", True), ("p_chp_kw", "commission_restore", True)]
+    assert records[0].requested == 25.0
