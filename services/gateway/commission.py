@@ -6,7 +6,8 @@ it: reachable (the device answered and did not refuse the point), the raw and th
 its quality — ``good``; ``comm_fail`` (no answer), ``refused`` (the device refused the point),
 ``out_of_range`` (outside the point's ``valid_range``), ``implausible`` (outside what the
 building can be: its ``plausible`` temperatures, the battery's capacity, the API's signs,
-the plant's set-point bounds) — and its unit.
+the plant's set-point bounds), ``frozen`` (an alive counter that does not count within its
+staleness, at most 10 s) — and its unit.
 
 ``write_test``: each set-point is written its current value (or a given test value, within
 its limits) at its own priority, the read-back confirmed within the point's tolerance; a test
@@ -35,6 +36,8 @@ from shared.building import Building
 AuditFn = Callable[[AuditEntry], None]
 READBACK_TRIES = 5      # reads of a written value until it reads back (a device may lag)
 READBACK_PAUSE_S = 0.1
+MAX_ALIVE_WAIT_S = 10.0   # longest wait for an alive counter to count
+ALIVE_POLL_S = 0.1
 
 
 def building_bounds(building: Building) -> dict[str, tuple[float, float]]:
@@ -182,6 +185,20 @@ async def _write_test(driver: Any, point: Point, check: PointCheck, value: float
     return test
 
 
+async def _alive(driver: Any, point: Point, check: PointCheck, within_s: float) -> None:
+    """An alive counter must count: read it until it changes, at most ``within_s`` (its
+    staleness); one that does not is ``frozen`` — the device's program has stopped."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + within_s
+    while loop.time() < deadline:
+        await asyncio.sleep(ALIVE_POLL_S)
+        got = (await driver.read_many([point]))[point.id]
+        if got.value is not None and got.value != check.raw:
+            return
+    check.quality = "frozen"
+    check.error = f"the alive counter stayed at {check.raw:g} for {within_s:g} s"
+
+
 async def commission(mapping: GatewayMapping, building: Building, *,
                      points: Sequence[str] | None = None, write_test: bool = False,
                      values: dict[str, float] | None = None, audit: AuditFn | None = None,
@@ -212,6 +229,10 @@ async def commission(mapping: GatewayMapping, building: Building, *,
                 r = readings.get(p.id)
                 judge(mine[p.id], p, None if r is None else r.value,
                       "no reading" if r is None else r.error)
+            for p in pts:
+                if p.kind is PointKind.alive_counter and mine[p.id].quality == "good":
+                    await _alive(driver, p, mine[p.id], min(mapping.stale_after_s(p),
+                                                            MAX_ALIVE_WAIT_S))
             if write_test:
                 for p in pts:
                     if p.kind is PointKind.setpoint:

@@ -197,12 +197,23 @@ async def discover_bacnet(building: Building, *, address: str | None = None,
     except (ValueError, TypeError, RuntimeError, OSError) as exc:
         raise DiscoveryError(f"BACnet stack on {local}:{port}: {exc}") from None
 
-    async def read(addr: Any, objid: Any, prop: str) -> Any:
+    async def read(addr: Any, objid: Any, prop: str, index: int | None = None) -> Any:
         try:
             async with asyncio.timeout(timeout_s + 0.5):
-                return await app.read_property(addr, objid, prop)
+                return await app.read_property(addr, objid, prop, index)
         except ErrorRejectAbortNack as exc:   # a BaseException in bacpypes3: made an error
             raise _Refused(f"{prop}: {exc}") from None
+
+    async def object_list(addr: Any, objid: Any) -> list[Any]:
+        """The device's object list: whole, or (a device that cannot send it in one APDU
+        without segmentation) element by element after its length."""
+        try:
+            return list(await read(addr, objid, "object-list"))
+        except _Refused:
+            n = int(await read(addr, objid, "object-list", 0))
+            if not 0 <= n <= 100_000:
+                raise _Refused(f"object-list: a length of {n}") from None
+            return [await read(addr, objid, "object-list", i) for i in range(1, n + 1)]
 
     try:
         await asyncio.sleep(0)   # the socket binds in a task
@@ -223,11 +234,13 @@ async def discover_bacnet(building: Building, *, address: str | None = None,
             dev_objid = ObjectIdentifier(("device", inst))
             try:
                 name = str(await read(i_am.pduSource, dev_objid, "object-name"))
-                objects = list(await read(i_am.pduSource, dev_objid, "object-list"))
+                objects = await object_list(i_am.pduSource, dev_objid)
             except (TimeoutError, Exception) as exc:   # bacpypes3 errors are many
                 raise DiscoveryError(f"device {inst} at {host}:{dport}: reading its object "
                                      f"list failed: {type(exc).__name__}: {exc}") from None
             dev_id = _ident(name, f"bacnet_{inst}")
+            if any(d["id"] == dev_id for d in result.devices):   # two devices of one name
+                dev_id = f"{dev_id}_{inst}"
             dev: dict[str, Any] = {"id": dev_id, "protocol": "bacnet_ip", "host": host,
                                    "port": int(dport), "timeout_s": 1.0, "retries": 1,
                                    "bacnet": {"device_instance": inst}}

@@ -20,7 +20,11 @@ from typing import Any
 import pytest
 import yaml
 from typer.testing import CliRunner
-from vbuilding_fixture import served_building, write_mapping_file  # type: ignore[import-not-found]
+from vbuilding_fixture import (  # type: ignore[import-not-found]
+    ServedBuilding,
+    served_building,
+    write_mapping_file,
+)
 
 from services.cli import make_app
 from services.gateway.mapping import (
@@ -42,9 +46,15 @@ def ems(*args: str) -> Any:
 
 @pytest.fixture(scope="module", params=[Protocol.bacnet_ip, Protocol.opcua, Protocol.modbus_tcp],
                 ids=["bacnet", "opcua", "modbus"])
-def served(request: pytest.FixtureRequest) -> Iterator[GatewayMapping]:
-    with served_building(load_building(), request.param) as mapping:
-        yield mapping
+def site(request: pytest.FixtureRequest) -> Iterator[ServedBuilding]:
+    with served_building(load_building(), request.param) as served:
+        yield served
+
+
+@pytest.fixture
+def served(site: ServedBuilding) -> GatewayMapping:
+    """The mapping the virtual building serves: the reference."""
+    return site.mapping
 
 
 def _discover(mapping: GatewayMapping, out: Path) -> Any:
@@ -176,6 +186,21 @@ def test_commission_fails_on_an_implausible_value(served: GatewayMapping, tmp_pa
     assert "theta_degc[hall_a]" in res.stderr and "theta_degc[hall_b]" in res.stderr
 
 
+def test_commission_finds_a_frozen_alive_counter(site: ServedBuilding, tmp_path: Path) -> None:
+    path = write_mapping_file(site.mapping, tmp_path / "site.yaml")
+    site.fault("freeze")
+    try:
+        res, report = _commission(path, "--point", "alive_counter", "--point", "p_pv_kw")
+    finally:
+        site.fault("none")
+    assert res.exit_code == 1
+    assert {p["point"]: p["quality"] for p in report["points"]} == {
+        "alive_counter": "frozen", "p_pv_kw": "good"}
+    assert "alive_counter" in res.stderr
+    res, _ = _commission(path, "--point", "alive_counter")
+    assert res.exit_code == 0, res.output
+
+
 def test_write_test_changes_nothing(served: GatewayMapping, tmp_path: Path) -> None:
     path = write_mapping_file(served, tmp_path / "site.yaml")
     setpoints = [p.id for p in served.of_kind(PointKind.setpoint)]
@@ -259,8 +284,9 @@ def test_write_test_is_audited_in_the_datastore(tmp_path: Path,
 
     settings = DatastoreSettings(data_dir=tmp_path, database_url=None, api_token=None)
     # the audit path is the same for every protocol: Modbus, the quickest to serve
-    with served_building(load_building(), Protocol.modbus_tcp) as served, \
+    with served_building(load_building(), Protocol.modbus_tcp) as site, \
             TestClient(create_app(settings)) as tc:
+        served = site.mapping
         real = ds.DatastoreClient
 
         class Kept(real):   # type: ignore[misc,valid-type]

@@ -4,7 +4,8 @@ these tests import the virtual building from (it is moving into the twin's packa
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -19,10 +20,16 @@ START = datetime(2023, 2, 1, tzinfo=UTC)
 SPEED = 60.0   # one 30-min step every 30 s: values hold still during a test's reads
 
 
+@dataclass
+class ServedBuilding:
+    mapping: GatewayMapping          # what it serves (``ems vbuilding --mapping-out``'s)
+    fault: Callable[[str], None]     # inject a fault: none | stop | hang | zeros | freeze
+
+
 @contextlib.contextmanager
-def served_building(building: Building, protocol: Protocol) -> Iterator[GatewayMapping]:
+def served_building(building: Building, protocol: Protocol) -> Iterator[ServedBuilding]:
     """The virtual building (fake twin, synthetic boundary) serving the shipped example of
-    ``protocol`` on a free loopback port; yields the mapping it serves (``--mapping-out``'s)."""
+    ``protocol`` on a free loopback port."""
     from services.gateway.vbuilding.config import accelerated
     from services.gateway.vbuilding.plant import VirtualPlant
     from services.gateway.vbuilding.runner import BuildingThread, VirtualBuilding
@@ -41,8 +48,8 @@ def served_building(building: Building, protocol: Protocol) -> Iterator[GatewayM
         return VirtualBuilding(mapping, plant, SiteClock.accelerated(SPEED, START),
                                anchor_clock=True)
 
-    with BuildingThread(make):
-        yield mapping
+    with BuildingThread(make) as vb:
+        yield ServedBuilding(mapping=mapping, fault=vb.inject)
 
 
 def write_mapping_file(mapping: GatewayMapping, path: Path) -> Path:
