@@ -140,6 +140,15 @@ def discover_opcua(
     endpoint: Annotated[str, typer.Argument(help="opc.tcp://host:port/path")],
     out: OutOpt = None,
     building: BuildingOpt = None,
+    security_mode: Annotated[str, typer.Option(
+        help="none | sign | sign_and_encrypt")] = "none",
+    security_policy: Annotated[str, typer.Option(
+        help="Basic256Sha256 | Aes128Sha256RsaOaep | Aes256Sha256RsaPss")] = "Basic256Sha256",
+    certificate: Annotated[Path | None, typer.Option(
+        help="client certificate (DER or PEM), for sign / sign_and_encrypt")] = None,
+    private_key: Annotated[Path | None, typer.Option(help="client private key (PEM)")] = None,
+    server_certificate: Annotated[Path | None, typer.Option(
+        help="the server's certificate to pin")] = None,
     timeout: Annotated[float, typer.Option(help="per request [s]")] = 2.0,
     max_time: Annotated[float, typer.Option(help="the whole discovery at most [s]")] = 120.0,
 ) -> None:
@@ -149,9 +158,27 @@ def discover_opcua(
     if not endpoint.startswith("opc.tcp://"):
         raise usage_error(f"{endpoint!r} is not an OPC UA endpoint opc.tcp://host:port/…",
                           "ENDPOINT")
+    if security_mode not in ("none", "sign", "sign_and_encrypt"):
+        raise usage_error(f"{security_mode!r} is not none, sign or sign_and_encrypt",
+                          "--security-mode")
+    if security_policy not in ("Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss"):
+        raise usage_error(f"{security_policy!r} is not a security policy of the gateway",
+                          "--security-policy")
+    security: dict[str, Any] | None = None
+    if security_mode != "none":
+        for hint, path in (("--certificate", certificate), ("--private-key", private_key),
+                           ("--server-certificate", server_certificate)):
+            if path is None and hint != "--server-certificate":
+                raise usage_error(f"security mode {security_mode} needs {hint}", hint)
+            if path is not None and not path.is_file():
+                raise usage_error(f"{path}: no such file", hint)
+        security = {"security_mode": security_mode, "security_policy": security_policy,
+                    "certificate": str(certificate), "private_key": str(private_key),
+                    "server_certificate": None if server_certificate is None
+                    else str(server_certificate)}
     b = _building(building)
     result = _run(run(b, endpoint, timeout_s=_positive(timeout, "--timeout"),
-                      progress=_progress), _positive(max_time, "--max-time"))
+                      progress=_progress, security=security), _positive(max_time, "--max-time"))
     _finish(result, b, out)
 
 

@@ -304,8 +304,13 @@ _OPCUA_TYPES = {1: "bool", 2: "int16", 3: "uint16", 4: "int16", 5: "uint16", 6: 
 
 async def discover_opcua(building: Building, endpoint: str, *, timeout_s: float = 2.0,
                          progress: Progress = _quiet, max_nodes: int = MAX_OPCUA_NODES,
-                         max_depth: int = MAX_OPCUA_DEPTH) -> Discovery:
-    """Browse an OPC UA server's address space from the Objects folder (security none)."""
+                         max_depth: int = MAX_OPCUA_DEPTH,
+                         security: dict[str, Any] | None = None) -> Discovery:
+    """Browse an OPC UA server's address space from the Objects folder.
+
+    ``security``: the device settings of the mapping for message security
+    (``security_mode`` sign / sign_and_encrypt, ``security_policy``, ``certificate``,
+    ``private_key``, ``server_certificate``); they go into the draft's device as given."""
     from urllib.parse import urlparse
 
     from asyncua import Client, ua
@@ -319,11 +324,24 @@ async def discover_opcua(building: Building, endpoint: str, *, timeout_s: float 
     result = Discovery(source=f"ems gateway discover opcua {endpoint}")
     api = ApiPoints(building)
     dev_id = _ident(f"opcua_{host}_{port}", "opcua")
+    sec = {k: v for k, v in (security or {}).items() if v is not None}
     result.devices.append({"id": dev_id, "protocol": "opcua", "host": host, "port": port,
-                           "endpoint": endpoint, "timeout_s": 1.0, "retries": 1})
+                           "endpoint": endpoint, "timeout_s": 1.0, "retries": 1, **sec})
     client = Client(endpoint, timeout=timeout_s)
-    progress(f"connecting to {endpoint}")
+    mode = sec.get("security_mode", "none")
+    progress(f"connecting to {endpoint} (security {mode})")
     try:
+        if mode != "none":
+            from asyncua.crypto import security_policies
+
+            policy = getattr(security_policies,
+                             f"SecurityPolicy{sec.get('security_policy', 'Basic256Sha256')}")
+            await client.set_security(
+                policy, str(sec["certificate"]), str(sec["private_key"]),
+                server_certificate=None if sec.get("server_certificate") is None
+                else str(sec["server_certificate"]),
+                mode=ua.MessageSecurityMode.Sign if mode == "sign"
+                else ua.MessageSecurityMode.SignAndEncrypt)
         async with asyncio.timeout(timeout_s * 2 + 1):
             await client.connect()
     except (TimeoutError, OSError, ua.UaError, Exception) as exc:

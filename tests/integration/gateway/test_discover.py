@@ -306,3 +306,80 @@ def test_write_test_is_audited_in_the_datastore(tmp_path: Path,
     assert [(r.point, r.action, r.confirmed) for r in records] == [
         ("p_chp_kw", "commission_write", True), ("p_chp_kw", "commission_restore", True)]
     assert records[0].requested == 25.0
+
+
+def test_opcua_discovery_with_security_converts_engineering_units(tmp_path: Path) -> None:
+    """A site's OPC UA server (SignAndEncrypt only) whose variables carry EngineeringUnits in
+    °F and W: the draft's scale and offset make °C and kW of them (the textbook formulas), a
+    set-point on a read-only variable is not mapped, and the device keeps its security."""
+    from asyncua import Server, ua
+    from asyncua.crypto.cert_gen import setup_self_signed_certificate
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+    from gw_helpers import LoopThread  # type: ignore[import-not-found]
+
+    from services.orchestrator.processes import free_ports
+
+    port = free_ports(1)[0]
+    url = f"opc.tcp://127.0.0.1:{port}/site/"
+    holder: dict[str, Any] = {}
+
+    async def start() -> None:
+        await setup_self_signed_certificate(
+            tmp_path / "server.pem", tmp_path / "server.der", "urn:resems:test:server",
+            "127.0.0.1", [ExtendedKeyUsageOID.SERVER_AUTH], {"commonName": "server"})
+        await setup_self_signed_certificate(
+            tmp_path / "client.pem", tmp_path / "client.der", "urn:freeopcua:client",
+            "127.0.0.1", [ExtendedKeyUsageOID.CLIENT_AUTH], {"commonName": "client"})
+        server = Server()
+        await server.init()
+        server.set_endpoint(url)
+        server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
+        await server.load_certificate(str(tmp_path / "server.der"))
+        await server.load_private_key(str(tmp_path / "server.pem"))
+        idx = await server.register_namespace("urn:site")
+        plant = await server.nodes.objects.add_folder(idx, "Plant")
+
+        async def var(name: str, value: float, unit: tuple[str, int] | None,
+                      writable: bool = False) -> None:
+            node = await plant.add_variable(ua.NodeId(f"Plant.{name}", idx),
+                                            ua.QualifiedName(name, idx), float(value))
+            if unit is not None:
+                eu = ua.EUInformation(NamespaceUri="http://www.opcfoundation.org/UA/units/un/cefact",
+                                      UnitId=unit[1], DisplayName=ua.LocalizedText(unit[0]))
+                await node.add_property(ua.NodeId(f"Plant.{name}.EngineeringUnits", idx),
+                                        ua.QualifiedName("EngineeringUnits", 0), eu)
+            if writable:
+                await node.set_writable()
+
+        await var("Theta_Air_DegC", 41.0, ("°F", 4604232))        # FAH
+        await var("p_pv_kw", 12500.0, ("W", 5723220))              # WTT
+        await var("p_chp_kw", 0.0, ("kW", 4937544))                # KWT, read-only here
+        await var("supply_fan_speed", 55.0, ("%", 20529))
+        await server.start()
+        holder["server"] = server
+
+    loop = LoopThread()
+    try:
+        loop.run(start())
+        out = tmp_path / "draft.yaml"
+        res = ems("gateway", "discover", "opcua", url, "--security-mode", "sign_and_encrypt",
+                  "--certificate", str(tmp_path / "client.der"),
+                  "--private-key", str(tmp_path / "client.pem"), "--out", str(out))
+        assert res.exit_code == 0, res.output
+    finally:
+        if "server" in holder:
+            loop.run(holder["server"].stop())
+        loop.close()
+    text = out.read_text()
+    draft = yaml.safe_load(text)
+    dev = draft["devices"][0]
+    assert dev["security_mode"] == "sign_and_encrypt" and dev["endpoint"] == url
+    points = {p["id"]: p for p in draft["points"]}
+    assert set(points) == {"theta_air_degc", "p_pv_kw"}
+    air = points["theta_air_degc"]
+    assert air["address"] == {"node_id": "ns=2;s=Plant.Theta_Air_DegC", "type": "float64"}
+    assert 41.0 * air["scale"] + air["offset"] == pytest.approx(5.0)     # 41 °F = 5 °C
+    assert points["p_pv_kw"]["scale"] == pytest.approx(1e-3) and "offset" not in points["p_pv_kw"]
+    assert "p_chp_kw: found at" in text and "read-only" in text
+    assert "supply_fan_speed" in text                  # found, matched to nothing
+    assert "p_chp_kw" in draft["draft"]["unmapped"]
