@@ -89,12 +89,21 @@ class PointCheck:
             self.write.confirmed and self.write.restored is not False))
 
     def as_json(self) -> dict[str, Any]:
-        d = asdict(self)
+        """The check as JSON data (a number that is not finite — an open bound, a value never
+        read — is null)."""
+        d = _finite(asdict(self))
         d["ok"] = self.ok
-        for key in ("valid_range", "bounds"):
-            if d[key] is not None:
-                d[key] = [None if math.isinf(v) else v for v in d[key]]
         return d
+
+
+def _finite(data: Any) -> Any:
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: _finite(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [_finite(v) for v in data]
+    return data
 
 
 def _inside(value: float, rng: tuple[float, float]) -> bool:

@@ -108,6 +108,8 @@ def test_discover_drafts_the_served_mapping(served: GatewayMapping, tmp_path: Pa
         first = checked.stderr.splitlines()[0]
         assert "draft" in first and "not yet complete" in first
         assert "Traceback" not in checked.output
+        refused = ems("gateway", "commission", str(out))     # nor is a draft commissioned
+        assert refused.exit_code == 2 and "not yet complete" in refused.stderr
         return
     assert "draft" not in draft                  # every needed point found by name
     mine = {p["id"]: _essentials(p) for p in draft["points"]}
