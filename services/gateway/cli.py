@@ -335,9 +335,12 @@ def _send_audit(entries: list[Any], building: Any) -> str:
                 f"(EMS_DATASTORE_URL); {len(entries)} write(s) made")
     name = settings.gateway_audit_id or building.name
     try:
-        with DatastoreClient(settings.datastore_url, token=settings.client_token(),
-                             timeout_s=10.0, tls=settings.client_tls()) as client:
+        client = DatastoreClient(settings.datastore_url, token=settings.client_token(),
+                                 timeout_s=10.0, tls=settings.client_tls())
+        try:
             client.write_audit([to_record(e, name) for e in entries])
+        finally:
+            client.close()
     except Exception as exc:   # the writes were made: say that they are not recorded
         return f"audit failed: {len(entries)} write(s) not recorded: {exc}"
     return f"audit: {len(entries)} write(s) recorded in the datastore as gateway {name!r}"

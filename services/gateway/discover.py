@@ -356,7 +356,7 @@ async def discover_opcua(building: Building, endpoint: str, *, timeout_s: float 
     seen: set[str] = set()
     variables: list[dict[str, Any]] = []
     try:
-        server_node = ua.NodeId(ua.ObjectIds.Server)
+        server_node = client.get_node(ua.ObjectIds.Server).nodeid
         queue: list[tuple[Any, int]] = [(client.nodes.objects, 0)]
         while queue and len(seen) < max_nodes:
             node, depth = queue.pop(0)
