@@ -74,7 +74,7 @@ def _essentials(p: dict[str, Any]) -> dict[str, Any]:
     addr.pop("property", None)      # BACnet's default, present-value
     return {"kind": p["kind"], "address": addr, "unit": p.get("unit", ""),
             "scale": p.get("scale", 1.0), "offset": p.get("offset", 0.0),
-            "limits": p.get("limits")}
+            "limits": p.get("limits"), "priority": p.get("priority")}
 
 
 def test_discover_drafts_the_served_mapping(served: GatewayMapping, tmp_path: Path) -> None:
@@ -115,6 +115,12 @@ def test_discover_drafts_the_served_mapping(served: GatewayMapping, tmp_path: Pa
     mine = {p["id"]: _essentials(p) for p in draft["points"]}
     theirs = {p["id"]: _essentials(p) for p in reference}
     assert mine == theirs
+    dev, ref = draft["devices"][0], served.devices[0]
+    assert (dev["host"], dev["port"]) == (ref.host, ref.port)
+    if ref.bacnet is not None:
+        assert dev["bacnet"]["device_instance"] == ref.bacnet.device_instance
+    else:
+        assert dev["endpoint"] == ref.url
     assert checked.exit_code == 0, checked.output
     # the draft commissions as the served mapping does
     res = ems("gateway", "commission", str(out), "--json")
