@@ -229,6 +229,11 @@ async def discover_bacnet(building: Building, *, address: str | None = None,
                                  (f" at {address}" if address else f" on {local}"))
         for i_am in i_ams:
             inst = int(i_am.iAmDeviceIdentifier[1])
+            if getattr(i_am.pduSource, "addrTuple", None) is None:
+                # behind a BACnet router (a remote station): the draft cannot name its route
+                result.notes.append(f"device {inst} answered from {i_am.pduSource}, behind a "
+                                    f"router: map it with bacnet.network and bacnet.router")
+                continue
             host, dport = i_am.pduSource.addrTuple
             progress(f"device {inst} at {host}:{dport}: reading its object list")
             dev_objid = ObjectIdentifier(("device", inst))
@@ -244,8 +249,8 @@ async def discover_bacnet(building: Building, *, address: str | None = None,
             dev: dict[str, Any] = {"id": dev_id, "protocol": "bacnet_ip", "host": host,
                                    "port": int(dport), "timeout_s": 1.0, "retries": 1,
                                    "bacnet": {"device_instance": inst}}
-            if not host.startswith("127.") and network:
-                dev["bacnet"]["local_address"] = f"{network.split('/')[0]}:47808"
+            if not host.startswith("127."):   # the gateway's own address on that network
+                dev["bacnet"]["local_address"] = f"{local.split('/')[0]}:{port}"
             result.devices.append(dev)
             progress(f"device {inst} {name!r}: {len(objects)} objects")
             for objid in objects:
