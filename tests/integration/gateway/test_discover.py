@@ -77,9 +77,27 @@ def _essentials(p: dict[str, Any]) -> dict[str, Any]:
             "limits": p.get("limits"), "priority": p.get("priority")}
 
 
+def _modbus_tables(mapping: GatewayMapping) -> dict[str, list[int]]:
+    """Input registers 0–59 and holding registers 0–27 read with a plain pymodbus client."""
+    from pymodbus.client import ModbusTcpClient
+
+    dev = mapping.devices[0]
+    c = ModbusTcpClient(dev.host, port=dev.port, timeout=2.0, retries=0)
+    assert c.connect()
+    try:
+        return {"input": list(c.read_input_registers(0, count=60, device_id=dev.unit_id).registers),
+                "holding": list(c.read_holding_registers(0, count=28,
+                                                         device_id=dev.unit_id).registers)}
+    finally:
+        c.close()
+
+
 def test_discover_drafts_the_served_mapping(served: GatewayMapping, tmp_path: Path) -> None:
     out = tmp_path / "draft.yaml"
+    modbus = served.devices[0].protocol is Protocol.modbus_tcp
+    before = _modbus_tables(served) if modbus else {}
     result = _discover(served, out)
+    after = _modbus_tables(served) if modbus else {}
     assert result.exit_code == 0, result.output
     assert "discover:" in result.stderr          # progress on stderr, the draft in the file
     draft = yaml.safe_load(out.read_text())
@@ -103,6 +121,12 @@ def test_discover_drafts_the_served_mapping(served: GatewayMapping, tmp_path: Pa
         assert answered["input"] == used["input"]
         assert answered["holding"] == used["holding"]
         assert used["coil"] <= answered["coil"]
+        # the raw values are the registers' (read independently just before and after; a
+        # value may change in between, the alive counter always does)
+        for f in block["found"]:
+            if f["table"] in before and f["register"] > 0:
+                r = f["register"]
+                assert f["raw"] in (before[f["table"]][r], after[f["table"]][r]), f
         # a draft is named as one, in one line first, not a traceback
         assert checked.exit_code == 2
         first = checked.stderr.splitlines()[0]
