@@ -358,7 +358,8 @@ def _table(checks: list[Any], file: Path) -> None:
     t = Table(title=f"commissioning {file}")
     longest = max((len(c.point) for c in checks), default=5)
     t.add_column("point", no_wrap=True, min_width=longest)   # a point's name is never cut
-    for col in ("device", "kind", "reachable", "raw", "value", "unit", "quality",
+    t.add_column("device", no_wrap=True, min_width=max((len(c.device) for c in checks), default=6))
+    for col in ("kind", "reachable", "raw", "value", "unit", "quality",
                 "valid range", "building bounds", "write test"):
         t.add_column(col)
 
