@@ -7,8 +7,11 @@ A *principal* is a named token with *scopes*:
 * ``control`` — what the control loop needs: simulations, set-points, cycles, run records
 * ``train`` — estimator writes: train a version, move an alias
 * ``admin`` — everything, and what cannot be undone: delete a model version
+* ``audit`` — append request audit records (``POST /audit/requests``) and nothing else: what
+  every service's own token holds so that its audit trail reaches the datastore
 
-Every scope but ``admin`` implies ``read``; ``admin`` implies every scope. A route states
+Every scope but ``admin`` and ``audit`` implies ``read`` (an audit writer reads nothing);
+``admin`` implies every scope. A route states
 the scope it needs as data next to itself, ``dependencies=[Requires(Scope.TRAIN)]``; FastAPI
 puts it in the OpenAPI document as the operation's security requirement
 (``{"bearerAuth": ["train"]}``).
@@ -50,7 +53,14 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer, SecurityS
 from pydantic import AwareDatetime, BaseModel, Field, ValidationError
 
 from shared.errors import Conflict, EmsError, ErrorCode, InvalidInput, NotFound
-from shared.tokens import BEARER, TokenSource, file_lock, new_token, write_private_json
+from shared.tokens import (
+    BEARER,
+    ReloadingFile,
+    TokenSource,
+    file_lock,
+    new_token,
+    write_private_json,
+)
 
 log = logging.getLogger("resems.auth")
 
@@ -73,17 +83,20 @@ class Scope(StrEnum):
     CONTROL = "control"
     TRAIN = "train"
     ADMIN = "admin"
+    AUDIT = "audit"
 
 
 ALL_SCOPES = frozenset(Scope)
+NOT_IMPLYING_READ = frozenset({Scope.AUDIT})
+"""Scopes that grant only themselves: a token holding just ``audit`` cannot read."""
 
 
 def effective_scopes(held: Iterable[Scope]) -> frozenset[Scope]:
-    """What ``held`` grants: every scope implies read, admin implies all."""
+    """What ``held`` grants: every scope but ``audit`` implies read, admin implies all."""
     held = frozenset(held)
     if Scope.ADMIN in held:
         return ALL_SCOPES
-    return held | {Scope.READ} if held else held
+    return held | {Scope.READ} if held - NOT_IMPLYING_READ else held
 
 
 def parse_scopes(text: str) -> list[Scope]:
@@ -254,30 +267,11 @@ class TokenStore:
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self._lock = threading.Lock()
         self._key = _read_key(self.path)          # no key, no start
-        self._body = read_store(self.path)
-        self._signature = self._stat()
-
-    def _stat(self) -> tuple[int, int, int] | None:
-        try:
-            st = os.stat(self.path)
-        except OSError:
-            return None
-        return (st.st_ino, st.st_size, st.st_mtime_ns)
+        self._file = ReloadingFile(self.path, read_store, "token store")
 
     def body(self) -> TokenStoreBody:
-        sig = self._stat()
-        if sig is None or sig == self._signature:
-            return self._body
-        with self._lock:
-            if sig != self._signature:
-                try:
-                    self._body = read_store(self.path)
-                except InvalidInput as exc:   # a moment without the file: keep the last good one
-                    log.warning("keeping the token store read before: %s", exc.detail)
-                self._signature = sig
-            return self._body
+        return self._file.get()
 
     def digest(self, token: str) -> str:
         """The store's HMAC of ``token`` (what the ui keys a named token's sessions with)."""
@@ -378,6 +372,8 @@ def _principal(request: Request, needed: SecurityScopes,
         # a path the app authenticates itself (the ui's session cookie)
         hook = getattr(request.app.state, "session_principal", None)
         principal = hook(request) if hook is not None else None
+        if principal is not None:
+            request.state.principal = principal     # the audit trail names it
     if principal is None:
         raise EmsError("this request needs a bearer token (or a session)",
                        code=ErrorCode.UNAUTHORIZED)

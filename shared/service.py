@@ -12,12 +12,13 @@ import os
 import re
 import sys
 import tempfile
-from collections.abc import Awaitable, Callable, Mapping
-from contextlib import AbstractAsyncContextManager
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
@@ -27,6 +28,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from shared.audit_trail import AuditMiddleware, Deliver, trail_for
 from shared.auth import (
     ANONYMOUS_READER,
     OPEN,
@@ -286,6 +288,7 @@ class GuardMiddleware:
                 principal = ANONYMOUS_READER
             elif principal is None:
                 self.auth.failed(self.service, reason, path)
+                state["auth_refused"] = reason      # for the audit trail: why, never the token
                 detail = {"missing": "this request needs a bearer token (reads included)",
                           "unknown": "the bearer token is not known",
                           "expired": "the bearer token has expired",
@@ -470,6 +473,7 @@ def create_service_app(
     open_writes: frozenset[str] = frozenset(),
     session_paths: frozenset[str] = frozenset(),
     interactive_docs: bool = True,
+    audit_deliver: Deliver | None = None,
 ) -> FastAPI:
     """A FastAPI app with problem details, ``/health``, ``/ready``, auth and a body limit.
 
@@ -480,16 +484,34 @@ def create_service_app(
     in ``app.state``: the ui's session cookie).
     ``interactive_docs``: serve ``/docs`` and ``/redoc`` (they load their scripts from a
     CDN and run inline ones; the ui, with its strict CSP, does without them).
+    ``audit_deliver``: where the request audit trail goes (``shared.audit_trail``; the
+    datastore's own database); default: the configured datastore, else memory only.
     """
     docs = {} if interactive_docs else {"docs_url": None, "redoc_url": None}
+    trail = trail_for(service, settings, audit_deliver)
+
+    @asynccontextmanager
+    async def with_trail(app: FastAPI) -> AsyncIterator[None]:
+        try:
+            if lifespan is None:
+                yield
+            else:
+                async with lifespan(app):
+                    yield
+        finally:
+            # what is queued goes out before the service's resources (the database) close
+            await run_in_threadpool(trail.flush, 5.0)
+            await run_in_threadpool(trail.close, 1.0)
+
     app = FastAPI(
         title=f"resEMS {service}",
         description=description + PROTOCOL_NOTE,
         version=version,
-        lifespan=lifespan,
+        lifespan=with_trail,
         **docs,
     )
     app.state.settings = settings
+    app.state.audit_trail = trail
     # the one token source of the app: the guard checks with it, the ui's login signs with it
     tokens = app.state.tokens = settings.api_tokens()
     store = TokenStore(settings.token_store_file) if settings.token_store_file else None
@@ -499,6 +521,8 @@ def create_service_app(
     app.add_middleware(GuardMiddleware, auth=auth, service=service,
                        max_body_bytes=settings.max_body_bytes,
                        session_paths=open_writes | session_paths)
+    # outside the guard: its refusals are recorded too
+    app.add_middleware(AuditMiddleware, trail=trail, service=service)
 
     def openapi() -> dict[str, Any]:
         # Built on first use, after the service has added its routes.
@@ -524,7 +548,7 @@ def create_service_app(
     async def ready() -> JSONResponse:
         checks = await ready_check(app) if ready_check else {}
         ok = all(checks.values())
-        body = Readiness(ready=ok, checks=checks)
+        body = Readiness(ready=ok, checks=checks, detail={"audit": trail.status()})
         return JSONResponse(body.model_dump(), status_code=200 if ok else 503)
 
     return app

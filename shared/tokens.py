@@ -40,11 +40,11 @@ import stat
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Generic, Literal, Protocol, TypeVar
 
 from pydantic import AwareDatetime, BaseModel, Field, ValidationError
 
@@ -336,17 +336,24 @@ class StaticToken:
         return _matches(token, self.accepted())
 
 
-class TokenFile:
-    """A token file, JSON or plain text, read again whenever it changed (see the module
-    doc)."""
+T = TypeVar("T")
 
-    enabled = True
 
-    def __init__(self, path: Path) -> None:
+class ReloadingFile(Generic[T]):
+    """A file's parsed content, read again whenever its stat (inode, size, mtime) changed.
+
+    ``load`` parses the file and raises :class:`InvalidInput` when it cannot; the first read
+    happens here (no file, no start), a later failure keeps the last good content and logs
+    ``what`` — a token file or the token store replaced atomically may be missing for a
+    moment. One stat per call: cheap enough to do before every request.
+    """
+
+    def __init__(self, path: Path, load: Callable[[Path], T], what: str) -> None:
         self.path = Path(path)
+        self._load = load
+        self._what = what
         self._lock = threading.Lock()
-        self._signature: tuple[int, int, int] | None = None
-        self._body = read_tokens(self.path)   # no file, no start
+        self._body = load(self.path)
         self._signature = self._stat()
 
     def _stat(self) -> tuple[int, int, int] | None:
@@ -356,7 +363,7 @@ class TokenFile:
             return None
         return (st.st_ino, st.st_size, st.st_mtime_ns)
 
-    def body(self) -> TokenFileBody:
+    def get(self) -> T:
         """The file's content now (the last good one if it cannot be read)."""
         sig = self._stat()
         if sig is None or sig == self._signature:
@@ -364,11 +371,26 @@ class TokenFile:
         with self._lock:
             if sig != self._signature:
                 try:
-                    self._body = read_tokens(self.path)
+                    self._body = self._load(self.path)
                 except InvalidInput as exc:
-                    log.warning("keeping the tokens read before: %s", exc.detail)
+                    log.warning("keeping the %s read before: %s", self._what, exc.detail)
                 self._signature = sig
             return self._body
+
+
+class TokenFile:
+    """A token file, JSON or plain text, read again whenever it changed (see the module
+    doc)."""
+
+    enabled = True
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._file = ReloadingFile(self.path, read_tokens, "tokens")
+
+    def body(self) -> TokenFileBody:
+        """The file's content now (the last good one if it cannot be read)."""
+        return self._file.get()
 
     def current(self) -> str:
         return self.body().current

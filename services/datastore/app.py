@@ -29,6 +29,7 @@ from pydantic import ValidationError
 from services.datastore import codec
 from services.datastore.audit import audit_router
 from services.datastore.db import Database
+from services.datastore.request_audit import DatabaseDelivery, request_audit_router
 from services.datastore.rules import RecordRules
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
@@ -308,7 +309,9 @@ def create_app(settings: DatastoreSettings | None = None, *,
         return {"database": db is not None and await run_in_threadpool(db.ping)}
 
     app = create_service_app(service="datastore", settings=settings, description=DESCRIPTION,
-                             lifespan=lifespan, ready_check=ready, dependency_unavailable=True)
+                             lifespan=lifespan, ready_check=ready, dependency_unavailable=True,
+                             audit_deliver=DatabaseDelivery(
+                                 lambda: getattr(app.state, "db", None)))
 
     @app.exception_handler(sa.exc.OperationalError)
     async def _database_down(request: Request, exc: sa.exc.OperationalError) -> Response:
@@ -320,4 +323,5 @@ def create_app(settings: DatastoreSettings | None = None, *,
 
     app.include_router(_router(rules))
     app.include_router(audit_router())
+    app.include_router(request_audit_router())
     return app

@@ -22,16 +22,18 @@ ENV_TOKEN_STORE_FILE = "EMS_TOKEN_STORE_FILE"
 ENV_CLIENT_TOKEN_FILE = "EMS_CLIENT_TOKEN_FILE"
 
 SERVICE_SCOPES: dict[str, tuple[Scope, ...]] = {
+    # Every service sends its request audit trail to the datastore (audit: append only).
     # the controller: simulations and set-points on the twin/gateway, its cycle records in the
     # datastore (control); reads the estimator and the datastore (implied by control)
-    "controller": (Scope.CONTROL,),
+    "controller": (Scope.CONTROL, Scope.AUDIT),
     # the estimator reads training data from the datastore
-    "estimator": (Scope.READ,),
+    "estimator": (Scope.READ, Scope.AUDIT),
     # the operator's page only reads
-    "ui": (Scope.READ,),
-    # the datastore and the twin call no one; a reader's token is the least they could hold
+    "ui": (Scope.READ, Scope.AUDIT),
+    # the datastore writes its own trail into its database and calls no one; the twin calls
+    # no one but the trail
     "datastore": (Scope.READ,),
-    "twin": (Scope.READ,),
+    "twin": (Scope.READ, Scope.AUDIT),
 }
 
 

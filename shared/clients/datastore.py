@@ -24,6 +24,12 @@ from shared.schemas.datastore import (
     TrainingData,
     TrainingQuery,
 )
+from shared.schemas.request_audit import (
+    RequestAuditBatch,
+    RequestAuditPage,
+    RequestAuditRecord,
+    RequestAuditWriteResult,
+)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -192,6 +198,28 @@ class DatastoreClient(ServiceClient):
         params |= _ranges(None, None, start_utc, end_utc)
         params["limit"] = limit
         return _AUDIT.validate_python(self.request("GET", "/audit", params=params).json())
+
+    # ---- the request audit trail (issue 28 item 6) ----------------------------------------
+
+    def write_request_audit(self, records: Sequence[RequestAuditRecord]
+                            ) -> RequestAuditWriteResult:
+        """Append request audit records (idempotent per record_id; scope ``audit``)."""
+        return self.send_model("POST", "/audit/requests",
+                               RequestAuditBatch(records=list(records)),
+                               RequestAuditWriteResult, idempotent=True)
+
+    def read_request_audit(self, *, cursor: str | None = None, limit: int = 1000,
+                           start_utc: datetime | None = None, end_utc: datetime | None = None,
+                           **filters: str) -> RequestAuditPage:
+        """One page of request audit records in time order (scope ``admin``); ``filters``:
+        service, principal, method, route, resource, outcome (``409``, ``4xx``)."""
+        params: dict[str, Any] = {k: v for k, v in filters.items() if v is not None}
+        params |= _ranges(None, None, start_utc, end_utc)
+        params["limit"] = limit
+        if cursor is not None:
+            params["cursor"] = cursor
+        return RequestAuditPage.model_validate_json(
+            self.request("GET", "/audit/requests", params=params).content)
 
 
 __all__ = ["DatastoreClient"]

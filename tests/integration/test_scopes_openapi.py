@@ -45,7 +45,7 @@ NOWHERE = "http://127.0.0.1:9"        # the discard port: peers are unreachable 
 PUBLIC_OPERATIONS = {("ui", "GET", "/api/session"), ("ui", "POST", "/api/logout")}
 """Operations that check their own credential (a session cookie) or none; with a reason each:
 the login probe says whether a login is needed, the logout's credential is its cookie."""
-PRINCIPALS = ("anonymous", "read", "operate", "control", "train", "admin")
+PRINCIPALS = ("anonymous", "read", "operate", "control", "train", "admin", "audit")
 REFUSED = ("missing", "wrong", "expired", "revoked")
 
 
@@ -119,8 +119,9 @@ def _call(client: TestClient, method: str, path: str, token: str | None) -> int:
 
 
 def _holds(principal: str, needed: str) -> bool:
-    return principal == needed or principal == "admin" or (needed == "read"
-                                                           and principal != "anonymous")
+    # every scope but audit (append audit records, nothing else) implies read
+    return principal == needed or principal == "admin" or (
+        needed == "read" and principal not in ("anonymous", "audit"))
 
 
 def _measure(clients: dict[str, TestClient], tokens: dict[str, Any]

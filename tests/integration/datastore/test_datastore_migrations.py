@@ -6,6 +6,7 @@ from datetime import timedelta
 
 import pytest
 import sqlalchemy as sa
+from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
@@ -74,7 +75,7 @@ def test_upgrade_to_0003_keeps_records_and_adds_next_move(tmp_path):
                 row = codec.record_to_row(run_id, rec)
                 conn.execute(sa.insert(steps).values(
                     {k: v for k, v in row.items() if k in columns}))
-        db.upgrade()
+        db.upgrade("0003")
         assert db.current_revision() == "0003"
     finally:
         db.dispose()
@@ -92,3 +93,39 @@ def test_upgrade_to_0003_keeps_records_and_adds_next_move(tmp_path):
         with pytest.raises(EmsError) as exc:
             client.write_steps(run_id, [bad])
         assert "next_move.p_chp_kw" in str(exc.value)
+
+
+def test_0004_adds_the_request_audit_table_and_downgrades(settings):
+    """0003 → 0004 creates ``request_audit`` (runs kept), 0004 → 0003 drops it again; on
+    SQLite and PostgreSQL (a schema of its own: the session's is at head already)."""
+    if settings.db_schema:
+        settings = settings.model_copy(update={"db_schema": settings.db_schema + "_m4"})
+    db = Database(settings, migrate=False)
+    try:
+        db.upgrade("0003")
+        with db.write() as conn:
+            conn.execute(sa.insert(runs).values(
+                run_id="kept", scenario="S0", year=2022, dataset="synthetic",
+                building_fingerprint="abc", code_version="test", config={}, status="created",
+                last_step=None, create_hash="0" * 64, created_utc_us=0, updated_utc_us=0))
+        with db.read() as conn:
+            assert "request_audit" not in sa.inspect(conn).get_table_names()
+        db.upgrade("0004")
+        with db.read() as conn:
+            assert "request_audit" in sa.inspect(conn).get_table_names()
+            assert conn.execute(sa.select(runs.c.run_id)).scalars().all() == ["kept"]
+            indexes = {i["name"] for i in sa.inspect(conn).get_indexes("request_audit")}
+        assert {"ix_request_audit_time", "ix_request_audit_resource"} <= indexes
+        cfg = alembic_config()
+        with db.locked_begin() as conn:
+            cfg.attributes["connection"] = conn
+            command.downgrade(cfg, "0003")
+        with db.read() as conn:
+            assert "request_audit" not in sa.inspect(conn).get_table_names()
+        db.upgrade()
+        assert db.current_revision() == "0004"
+    finally:
+        if settings.db_schema:
+            with db.write() as conn:
+                conn.execute(sa.text(f'DROP SCHEMA IF EXISTS "{settings.db_schema}" CASCADE'))
+        db.dispose()
