@@ -6,9 +6,9 @@ POST/PUT/PATCH/DELETE: the time it arrived, the service, the principal the guard
 (``anonymous`` without a token, ``unknown`` for a token refused as unknown, expired or
 revoked), the scope the operation declares in the OpenAPI document, the method, the route
 *template* and the path parameters, the final status and a request id (sent back as
-``X-Request-Id``). Never a body, a query string, a header or a token. Operations that need
-only ``read`` (the computing POSTs: predict, solve, training data) change nothing and are not
-recorded, nor is a successful append of the trail itself (``POST /audit/requests``: it would
+``X-Request-Id``). Never a body, a query string, a header or a token. Operations marked
+``COMPUTES`` in the document (``x-ems-computes``: the POSTs predict, solve, training data,
+residual oracle) change nothing and are not recorded, nor is a successful append of the trail itself (``POST /audit/requests``: it would
 record its own delivery).
 
 :class:`AuditTrail` queues the records (bounded: when full the oldest is dropped and counted,
@@ -53,6 +53,8 @@ Deliver = Callable[[list[RequestAuditRecord]], None]
 TRAIL_ROUTE = "/audit/requests"
 DROP_LOG_INTERVAL_S = 60.0
 REQUEST_ID_HEADER = b"x-request-id"
+COMPUTES_EXTENSION = "x-ems-computes"
+"""The OpenAPI extension of an operation that changes nothing (``shared.service.COMPUTES``)."""
 
 
 class AuditTrail:
@@ -65,9 +67,9 @@ class AuditTrail:
         self.target = target
         self._deliver = deliver
         self._queue: deque[RequestAuditRecord] = deque()
-        self._max_queue = max_queue
-        self._flush_s = flush_s
-        self._max_backoff_s = max_backoff_s
+        self.max_queue = max_queue
+        self.flush_s = flush_s
+        self.max_backoff_s = max_backoff_s
         self._cv = threading.Condition()
         self._stop = False
         self._thread: threading.Thread | None = None
@@ -86,7 +88,7 @@ class AuditTrail:
 
     def record(self, rec: RequestAuditRecord) -> None:
         with self._cv:
-            if len(self._queue) >= self._max_queue:
+            if len(self._queue) >= self.max_queue:
                 self._queue.popleft()
                 self.dropped += 1
                 self._log_drops()
@@ -148,11 +150,11 @@ class AuditTrail:
 
     def _run(self) -> None:
         assert self._deliver is not None
-        backoff = self._flush_s
+        backoff = self.flush_s
         while True:
             with self._cv:
                 if not self._queue and not self._stop:
-                    self._cv.wait(self._flush_s)
+                    self._cv.wait(self.flush_s)
                 if not self._queue and self._stop:
                     return
                 batch = [self._queue[i] for i in range(min(len(self._queue),
@@ -170,16 +172,16 @@ class AuditTrail:
                                   "%s", self.service, len(self._queue), self.last_error)
                         return
                     self._cv.wait(backoff)
-                backoff = min(backoff * 2, self._max_backoff_s)
+                backoff = min(backoff * 2, self.max_backoff_s)
                 continue
             except Exception:       # a bug must not kill the sender: log, back off, retry
                 log.exception("%s: delivering request audit records failed", self.service)
                 with self._cv:
                     self.failures += 1
                     self._cv.wait(backoff)
-                backoff = min(backoff * 2, self._max_backoff_s)
+                backoff = min(backoff * 2, self.max_backoff_s)
                 continue
-            backoff = self._flush_s
+            backoff = self.flush_s
             with self._cv:
                 ids = {r.record_id for r in batch}
                 # the head is the batch unless overflow dropped some of it meanwhile
@@ -234,9 +236,9 @@ class AuditMiddleware:
         self.app = app
         self.trail = trail
         self.service = service
-        self._ops: list[tuple[re.Pattern[str], str, dict[str, str | None]]] | None = None
+        self._ops: list[tuple[re.Pattern[str], str, dict[str, tuple[str | None, bool]]]] | None = None
 
-    def _operations(self, app: Any) -> list[tuple[re.Pattern[str], str, dict[str, str | None]]]:
+    def _operations(self, app: Any) -> list[tuple[re.Pattern[str], str, dict[str, tuple[str | None, bool]]]]:
         """(path regex, route template, {method: declared scope}) of the app's OpenAPI
         document, literal routes before parametrized ones (``/models/{name}/aliases`` is
         not ``/models/{name}/versions/{version}``)."""
@@ -247,31 +249,33 @@ class AuditMiddleware:
                 pattern = re.sub(r"\\\{([A-Za-z_][A-Za-z0-9_]*)\\\}", r"(?P<\1>[^/]+)",
                                  re.escape(path))
                 ops.append((re.compile(f"^{pattern}$"), path,
-                            {m.upper(): declared_scope(op) for m, op in item.items()
-                             if isinstance(op, dict)}))
+                            {m.upper(): (declared_scope(op), bool(op.get(COMPUTES_EXTENSION)))
+                             for m, op in item.items() if isinstance(op, dict)}))
             self._ops = sorted(ops, key=lambda o: (o[1].count("{"), o[1]))
         return self._ops
 
     def _route_of(self, app: Any, scope: Scope
-                  ) -> tuple[str | None, dict[str, Any], str | None]:
-        """The route template, its path parameters and the scope it declares. The router
+                  ) -> tuple[str | None, dict[str, Any], tuple[str | None, bool]]:
+        """The route template, its path parameters, the scope it declares and whether it only
+        computes. The router
         put the route it chose in the scope; a request the guard refused never reached it,
         so its path is matched against the OpenAPI document's templates."""
         method = scope["method"]
         chosen = scope.get("route")
         template = getattr(chosen, "path", None)
         params = dict(scope.get("path_params") or {})
+        unknown: tuple[str | None, bool] = (None, False)
         if app is None:
-            return template, params, None
+            return template, params, unknown
         for regex, path, methods in self._operations(app):
             if template is not None:
                 if path == template:
-                    return template, params, methods.get(method)
+                    return template, params, methods.get(method, unknown)
                 continue
             m = regex.match(scope.get("path", ""))
             if m is not None and method in methods:
                 return path, m.groupdict(), methods[method]
-        return template, params, None
+        return template, params, unknown
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] not in AUDITED_METHODS:
@@ -301,8 +305,8 @@ class AuditMiddleware:
     def _record(self, scope: Scope, state: dict[str, Any], arrived: datetime,
                 request_id: str, status: int) -> None:
         method = scope["method"]
-        route, params, needed = self._route_of(scope.get("app"), scope)
-        if needed == "read" or (route == TRAIL_ROUTE and status < 400):
+        route, params, (needed, computes) = self._route_of(scope.get("app"), scope)
+        if computes or (route == TRAIL_ROUTE and status < 400):
             return
         principal = state.get("principal")
         if principal is not None:

@@ -28,7 +28,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from shared.audit_trail import AuditMiddleware, Deliver, trail_for
+from shared.audit_trail import COMPUTES_EXTENSION, AuditMiddleware, Deliver, trail_for
 from shared.auth import (
     ANONYMOUS_READER,
     OPEN,
@@ -243,6 +243,9 @@ OPEN_PATHS = frozenset({"/health", "/openapi.json", "/docs", "/docs/oauth2-redir
 """Paths any client may read without a token: liveness and the API's own description."""
 PUBLIC = {"x-ems-public": True}
 """``openapi_extra`` of a route that checks its own credential (the ui's logout): no scope."""
+COMPUTES = {COMPUTES_EXTENSION: True}
+"""``openapi_extra`` of a POST that only computes and changes nothing (predict, solve,
+training data, the residual oracle): the request audit trail does not record it."""
 
 
 class GuardMiddleware:

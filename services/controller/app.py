@@ -34,7 +34,7 @@ from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
 from shared.clock import ClockSettings
 from shared.schemas.controller import CycleRequest, CycleResult, SolveRequest, SolveResult
-from shared.service import create_service_app, json_response, problem_responses
+from shared.service import COMPUTES, create_service_app, json_response, problem_responses
 
 DESCRIPTION = """Model predictive controller of resEMS.
 
@@ -140,7 +140,7 @@ def _router(settings: ControllerSettings) -> APIRouter:
     router = APIRouter(tags=["controller"])
 
     @router.post(
-        "/solve", dependencies=[Requires(Scope.READ)], response_model=SolveResult, summary="solve the OCP (pure)",
+        "/solve", dependencies=[Requires(Scope.READ)], openapi_extra=COMPUTES, response_model=SolveResult, summary="solve the OCP (pure)",
         description="Solves the DESIGN §2.3 OCP for the given state x(k), E(k), forecasts over "
         "N steps, ε̃(n|k) (zeros if omitted), prices and the month's import peak. Returns the "
         "plan, the predicted states θ(n|k), x̂(1|k), every cost term (€, and weighted as in "

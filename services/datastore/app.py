@@ -50,7 +50,13 @@ from shared.schemas.datastore import (
     TrainingData,
     TrainingQuery,
 )
-from shared.service import create_service_app, json_response, problem_response, problem_responses
+from shared.service import (
+    COMPUTES,
+    create_service_app,
+    json_response,
+    problem_response,
+    problem_responses,
+)
 
 log = logging.getLogger("resems.datastore")
 
@@ -257,7 +263,7 @@ def _router(rules: RecordRules) -> APIRouter:
         body = {k: _json_column(k, v) for k, v in cols.items()}
         return _json({"run_id": run_id, "n_rows": len(body["step"]), "columns": body})
 
-    @r.post("/training-data", dependencies=[Requires(Scope.READ)], response_model=TrainingData,
+    @r.post("/training-data", dependencies=[Requires(Scope.READ)], openapi_extra=COMPUTES, response_model=TrainingData,
             summary="residuals and features for several runs and windows",
             responses=problem_responses(404),
             description="One row per usable step j: the features at j (built with "

@@ -50,7 +50,7 @@ from shared.schemas.estimator import (
     PredictRequest,
     TrainRequest,
 )
-from shared.service import create_service_app, json_response, problem_responses
+from shared.service import COMPUTES, create_service_app, json_response, problem_responses
 
 log = logging.getLogger("resems.estimator")
 
@@ -158,7 +158,7 @@ def get_alias(name: ModelName, alias: AliasName, svc: Svc) -> Alias:
     return svc.get_alias(name, alias)
 
 
-@router.post("/predict", dependencies=[Requires(Scope.READ)], response_model=Prediction, summary="ε̃(n|k) over a horizon",
+@router.post("/predict", dependencies=[Requires(Scope.READ)], openapi_extra=COMPUTES, response_model=Prediction, summary="ε̃(n|k) over a horizon",
              description="One row of `eps_k` per feature row (n = 0..N−1), one column per "
              "zone in the description's order [K]. Missing feature columns, unequal lengths, "
              "NaN/inf, out-of-range ToD/DoW → 422; an unknown model, version or alias → 404; "

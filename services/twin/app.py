@@ -40,7 +40,7 @@ from shared.schemas.gateway import (
     Snapshot,
 )
 from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
-from shared.service import create_service_app, json_response, problem_responses
+from shared.service import COMPUTES, create_service_app, json_response, problem_responses
 
 SimId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="simulation id")]
 
@@ -247,7 +247,7 @@ def _twin_only_router(manager: Callable[[], SimulationManager]) -> APIRouter:
                         "formed as the recorded residual is (delivered inputs, θ_air of the data "
                         "set, the gray-box Q_other). The simulation is left exactly as it was. "
                         "Bad shapes, bounds or NaN: 422; a plan past the data set's end: 422.",
-            responses=problem_responses(409), openapi_extra={"x-twin-only": True})
+            responses=problem_responses(409), openapi_extra={"x-twin-only": True, **COMPUTES})
     def residual_oracle(sim_id: SimId, body: ResidualOracleRequest) -> ResidualOracle:
         return manager().residual_oracle(sim_id, body)
 
