@@ -57,6 +57,17 @@ COMPUTES_EXTENSION = "x-ems-computes"
 """The OpenAPI extension of an operation that changes nothing (``shared.service.COMPUTES``)."""
 
 
+AUDIT_RESOURCE_STATE = "audit_resource_ids"
+
+
+def name_resource(request: Any, **ids: str) -> None:
+    """A route that creates a resource named in its body or answer (``POST /runs``, ``POST
+    /simulations``) names it for the audit record, beside the path's ids: the record keeps
+    the id, never the body."""
+    current = getattr(request.state, AUDIT_RESOURCE_STATE, None) or {}
+    setattr(request.state, AUDIT_RESOURCE_STATE, {**current, **ids})
+
+
 class AuditTrail:
     """Queue + sender thread (see the module doc). ``deliver`` None: memory only."""
 
@@ -308,6 +319,7 @@ class AuditMiddleware:
         route, params, (needed, computes) = self._route_of(scope.get("app"), scope)
         if computes or (route == TRAIL_ROUTE and status < 400):
             return
+        params = {**params, **(state.get(AUDIT_RESOURCE_STATE) or {})}
         principal = state.get("principal")
         if principal is not None:
             name = principal.name

@@ -33,6 +33,7 @@ from services.datastore.request_audit import DatabaseDelivery, request_audit_rou
 from services.datastore.rules import RecordRules
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
+from shared.audit_trail import name_resource
 from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.errors import ErrorCode, InvalidInput
@@ -154,6 +155,7 @@ def _router(rules: RecordRules) -> APIRouter:
                        **problem_responses(409)})
     def create_run(body: RunCreate, request: Request, response: Response) -> Run:
         run, created = _store(request).create_run(body)
+        name_resource(request, run_id=run.run_id)
         response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
         return run
 

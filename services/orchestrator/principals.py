@@ -35,10 +35,24 @@ SERVICE_SCOPES: dict[str, tuple[Scope, ...]] = {
     "datastore": (Scope.READ,),
     "twin": (Scope.READ, Scope.AUDIT),
 }
+RUNNER = "runner"
+"""Not a service: the token ``ems run`` and ``ems study`` use against the stack ``ems up``
+started (``svc-runner``), not the admin token."""
+RUNNER_SCOPES: tuple[Scope, ...] = (Scope.CONTROL, Scope.TRAIN)
+"""What a run does (``runner.py``, ``study.py``): create, start and finish runs in the
+datastore, create, drive, snapshot and delete twin simulations, the controller's cycles
+(control); train estimator versions and move aliases (train); reads (implied)."""
+SERVICE_SCOPES[RUNNER] = RUNNER_SCOPES
 
 
 def principal_name(service: str) -> str:
     return f"svc-{service}"
+
+
+def runner_token_file(data_dir: Path) -> Path | None:
+    """The runner's token file of the stack in ``data_dir`` (None: the stack issued none)."""
+    path = data_dir / SERVICE_TOKENS_DIR / f"{RUNNER}.json"
+    return path if path.is_file() else None
 
 
 def issue_service_tokens(data_dir: Path, services: Iterable[str],

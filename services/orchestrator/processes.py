@@ -63,7 +63,7 @@ from typing import Any, NoReturn
 
 import psutil
 
-from services.orchestrator.principals import issue_service_tokens
+from services.orchestrator.principals import RUNNER, issue_service_tokens, runner_token_file
 from services.orchestrator.settings import OrchestratorSettings
 from shared.auth import check_anonymous_reads
 from shared.clients.base import ServiceClient
@@ -693,7 +693,8 @@ def start_services(
             state_path.unlink(missing_ok=True)
         token_file = _stack_token_file(settings, data_dir, state_path, private=not write_state)
         # a token of its own per service (a private stack's services use the API token)
-        own_tokens = issue_service_tokens(data_dir, [s.name for s in specs]) \
+        # and one for `ems run` / `ems study` against this stack (svc-runner)
+        own_tokens = issue_service_tokens(data_dir, [*(s.name for s in specs), RUNNER]) \
             if write_state else {}
         database_url = settings.database_url or default_database_url(data_dir)
         files = secret_files(state_path)
@@ -1110,6 +1111,9 @@ class Stack:
         update: dict[str, Any] = {"api_token": self.api_token,
                                   "api_token_file": self.api_token_file,
                                   **self.urls.model_dump()}
+        runner = runner_token_file(self.handles.data_dir) if self.handles is not None else None
+        if runner is not None:      # a run sends the runner's token, not the admin one
+            update["client_token_file"] = runner
         tls = self.handles.client_tls if self.handles is not None else None
         if tls is not None:
             update.update(tls_ca_file=tls.ca_file, tls_client_cert_file=tls.cert_file,

@@ -26,6 +26,7 @@ from services.twin.mapped_fmu import MappedFmuFactory
 from services.twin.points import points as gateway_points
 from services.twin.settings import TwinSettings
 from services.twin.simulations import SimulationManager
+from shared.audit_trail import name_resource
 from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.schemas.gateway import (
@@ -148,15 +149,19 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
             summary="start a simulation",
             description="A new twin instance for a data set from start_utc (step 0). Several "
                         "simulations run side by side, each with its own FMU instance.")
-    def create_simulation(body: SimulationCreate) -> Simulation:
-        return manager().create(body)
+    def create_simulation(body: SimulationCreate, request: Request) -> Simulation:
+        sim = manager().create(body)
+        name_resource(request, sim_id=sim.id)
+        return sim
 
     @r.post("/simulations/from-snapshot", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="resume a simulation from a snapshot",
             description="Creates the snapshot's simulation (same id) in this twin and restores "
                         "its state, step and boundary position; 409 if the id exists.")
-    def create_from_snapshot(body: Snapshot) -> Simulation:
-        return manager().create_from_snapshot(body)
+    def create_from_snapshot(body: Snapshot, request: Request) -> Simulation:
+        sim = manager().create_from_snapshot(body)
+        name_resource(request, sim_id=sim.id)
+        return sim
 
     @r.get("/simulations", dependencies=[Requires(Scope.READ)], response_model=list[Simulation], summary="all simulations")
     def list_simulations() -> list[Simulation]:

@@ -248,15 +248,16 @@ def test_a_service_delivers_its_trail_with_its_own_token_and_waits_out_an_outage
             reader = DatastoreClient(f"http://127.0.0.1:{port}", token=admin)
             try:
                 page = reader.read_request_audit(service="twin")
+                # the creation names the simulation it made (from the answer, not the body)
                 assert [(r.principal, r.route, r.resource_ids, r.status)
-                        for r in page.records] == [("t-admin", "/simulations", {}, 201)] * 3
-                # a simulation's own route names it
+                        for r in page.records] == [("t-admin", "/simulations", {"sim_id": i}, 201)
+                                                   for i in sim_ids]
                 sid = sim_ids[0]
                 assert tc.delete(f"/simulations/{sid}", headers=h).status_code in (200, 204)
                 assert trail.flush(30.0)
                 mine = reader.read_request_audit(service="twin", resource=sid).records
                 assert [(r.method, r.route) for r in mine] == \
-                    [("DELETE", "/simulations/{sim_id}")]
+                    [("POST", "/simulations"), ("DELETE", "/simulations/{sim_id}")]
                 # the trail's deliveries are not recorded; a token holding only audit reads
                 # nothing, read does not read the trail
                 assert reader.read_request_audit(service="datastore").records == []

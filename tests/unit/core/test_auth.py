@@ -162,6 +162,32 @@ def test_ems_up_gives_each_service_its_own_token(tmp_path: Path) -> None:
     assert read_token_file(Path(again["controller"]["EMS_CLIENT_TOKEN_FILE"])).current in seen
 
 
+def test_the_runner_gets_a_token_of_its_own_and_an_audit_token_reads_nothing(
+        tmp_path: Path) -> None:
+    from services.orchestrator.principals import RUNNER, runner_token_file
+    from services.orchestrator.processes import Stack
+    from shared.settings import ClientUrls
+
+    assert runner_token_file(tmp_path) is None
+    env = issue_service_tokens(tmp_path, ["controller", RUNNER])
+    path = runner_token_file(tmp_path)
+    assert path is not None and str(path) == env[RUNNER]["EMS_CLIENT_TOKEN_FILE"]
+    principal, _ = TokenStore(tmp_path / TOKEN_STORE_NAME).lookup(
+        read_token_file(path).current, datetime.now(UTC))
+    assert principal is not None and principal.name == "svc-runner"
+    assert principal.scopes == {Scope.CONTROL, Scope.TRAIN}
+    assert not principal.grants(Scope.ADMIN) and not principal.grants(Scope.AUDIT)
+    # `ems run` / `ems study` against the stack send it (the admin token stays the stack's)
+    handles = type("Handles", (), {"data_dir": tmp_path, "client_tls": None})()
+    update = Stack(ClientUrls(), "admin-token", handles, started=False).settings_update()
+    assert update["client_token_file"] == path and update["api_token"] == "admin-token"
+    # audit grants itself only; every other scope implies read
+    assert effective_scopes([Scope.AUDIT]) == {Scope.AUDIT}
+    assert effective_scopes([Scope.AUDIT, Scope.CONTROL]) == {Scope.AUDIT, Scope.CONTROL,
+                                                               Scope.READ}
+    assert Scope.AUDIT in effective_scopes([Scope.ADMIN])
+
+
 def test_token_commands(tmp_path: Path) -> None:
     from services.cli import make_app
 
