@@ -5,6 +5,7 @@ A service's ``create_app(settings)`` calls :func:`create_service_app` and adds i
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -495,16 +496,16 @@ def create_service_app(
 
     @asynccontextmanager
     async def with_trail(app: FastAPI) -> AsyncIterator[None]:
-        try:
-            if lifespan is None:
+        async with contextlib.AsyncExitStack() as stack:
+            if lifespan is not None:
+                await stack.enter_async_context(lifespan(app))
+            try:
                 yield
-            else:
-                async with lifespan(app):
-                    yield
-        finally:
-            # what is queued goes out before the service's resources (the database) close
-            await run_in_threadpool(trail.flush, 5.0)
-            await run_in_threadpool(trail.close, 1.0)
+            finally:
+                # what is queued goes out in one more try, before the service's own resources
+                # (the datastore's database) close, and not held up by a datastore that is
+                # down (it may stop first): a shutdown stays within its grace period
+                await run_in_threadpool(trail.close, 2.0)
 
     app = FastAPI(
         title=f"resEMS {service}",
