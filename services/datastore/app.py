@@ -72,6 +72,9 @@ DESCRIPTION = """The system of record: runs and one record per control step.
 * Step writes are batches, all or nothing and idempotent: a step stored again with the same
   content is a no-op (counted as `unchanged`), with different content a 409 naming the step.
 * Ranges are half-open: `start_step ≤ step < end_step`, `start_utc ≤ time_utc < end_utc`.
+* The request audit trail (`/audit/requests`): every state-changing request of every
+  service — who, which route and resource, when, the status; appended with scope `audit`,
+  read with `admin`.
 * Columnar reads flatten per-zone lists to `<field>_<i>` (i 1-based, zone order of the
   building description), e.g. `theta_degc_1..theta_degc_9`, `residual_prev_1..9`.
 """
