@@ -24,7 +24,7 @@ from fastapi.concurrency import run_in_threadpool
 from services.datastore.db import Database
 from services.datastore.tables import metadata
 from shared.auth import Requires, Scope
-from shared.errors import EmsError, ErrorCode, InvalidInput
+from shared.errors import EmsError, ErrorCode
 from shared.schemas.base import AwareDatetime
 from shared.schemas.request_audit import (
     CURSOR_PATTERN,
@@ -109,9 +109,8 @@ def read_request_audit(db: Database, *, service: str | None = None,
                        outcome: str | None = None, start_utc: datetime | None = None,
                        end_utc: datetime | None = None, cursor: str | None = None,
                        limit: int = 1000) -> RequestAuditPage:
-    """Records in time order (``start_utc ≤ time_utc < end_utc``), after ``cursor``."""
-    if start_utc is not None and end_utc is not None and end_utc < start_utc:
-        raise InvalidInput("end_utc must not be before start_utc")
+    """Records in time order (``start_utc ≤ time_utc < end_utc``: an end before the start is
+    an empty range, as in ``GET /audit``), after ``cursor``."""
     t = request_audit
     q = sa.select(t)
     for column, value in ((t.c.service, service), (t.c.principal, principal),

@@ -100,6 +100,7 @@ def test_filters_time_range_and_cursor(api, t0) -> None:
     assert ids(outcome="409") == [3]
     assert ids(start_utc=t0 + timedelta(seconds=2), end_utc=t0 + timedelta(seconds=4)) == [2, 3]
     assert ids(service="datastore", outcome="2xx") == [1, 2]
+    assert ids(start_utc=t0 + timedelta(seconds=4), end_utc=t0 + timedelta(seconds=2)) == []
     # pages of two, by the cursor
     seen, cursor = [], None
     while True:
@@ -113,8 +114,7 @@ def test_filters_time_range_and_cursor(api, t0) -> None:
 
 @pytest.mark.parametrize("query", [
     {"outcome": "6xx"}, {"outcome": "20"}, {"method": "GET"}, {"cursor": "abc"},
-    {"limit": 0}, {"limit": 10_001}, {"service": "a b"},
-    {"start_utc": "2026-03-02T00:00:00Z", "end_utc": "2026-03-01T00:00:00Z"},
+    {"limit": 0}, {"limit": 10_001}, {"service": "a b"}, {"start_utc": "2026-03-01"},
 ])
 def test_bad_queries_are_422(api, query) -> None:
     tc = api["admin"]._http
