@@ -17,7 +17,8 @@ HTTP to the datastore (``POST /audit/requests`` with the service's own token, sc
 ``audit``), or, in the datastore, straight into its database — retrying with a capped backoff
 while the target is down. A record keeps its id across retries, so a batch the datastore
 stored but whose answer was lost stores nothing twice. Without a datastore URL (a unit test)
-the records stay in memory (:meth:`AuditTrail.recent`) and the service says so once.
+the records stay in memory (:meth:`AuditTrail.recent`, the latest 10,000; older ones are
+counted as dropped without a log line) and the service says so once.
 ``/ready`` shows the trail's figures in ``detail.audit``.
 """
 
@@ -102,7 +103,8 @@ class AuditTrail:
             if len(self._queue) >= self.max_queue:
                 self._queue.popleft()
                 self.dropped += 1
-                self._log_drops()
+                if self._deliver is not None:   # memory only: a ring buffer, by design
+                    self._log_drops()
             self._queue.append(rec)
             if self._deliver is not None and self._thread is None and not self._stop:
                 self._thread = threading.Thread(target=self._run, daemon=True,
