@@ -33,6 +33,7 @@ from services.estimator.core import EstimatorService
 from services.estimator.registry import ArtifactStore, Registry, make_engine
 from services.estimator.settings import EstimatorSettings
 from services.estimator.sources import TrainingSource
+from shared.audit_trail import name_resource
 from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.clients.base import ServiceClient
@@ -91,7 +92,7 @@ router = APIRouter(tags=["estimator"])
              responses={200: {"model": ModelVersion,
                               "description": "a repeat: the version its key registered"},
                         **problem_responses(409)})
-def train(name: ModelName, body: TrainRequest, svc: Svc, response: Response,
+def train(name: ModelName, body: TrainRequest, svc: Svc, request: Request, response: Response,
           idempotency_key: Annotated[str | None, Header(
               alias=IDEMPOTENCY_KEY_HEADER, pattern=IDEMPOTENCY_KEY_PATTERN,
               description="names this training: a repeat with the same key answers the "
@@ -99,11 +100,13 @@ def train(name: ModelName, body: TrainRequest, svc: Svc, response: Response,
               "from what it trains, e.g. the run, the as-of time, the selections, the seed)",
           )] = None) -> ModelVersion:
     if idempotency_key is None:
-        return svc.train(name, body)
-    mv, replayed = svc.train_idempotent(name, body, idempotency_key)
-    if replayed:
-        response.status_code = status.HTTP_200_OK
-        response.headers["Idempotent-Replayed"] = "true"
+        mv = svc.train(name, body)
+    else:
+        mv, replayed = svc.train_idempotent(name, body, idempotency_key)
+        if replayed:
+            response.status_code = status.HTTP_200_OK
+            response.headers["Idempotent-Replayed"] = "true"
+    name_resource(request, version=str(mv.version))    # the audit names the version made
     return mv
 
 

@@ -325,3 +325,19 @@ def test_a_retried_batch_is_stored_once() -> None:
     assert trail.flush(10.0)
     trail.close(1.0)
     assert attempts >= 2 and len(stored) == 4 and trail.sent == 4
+
+
+def test_without_a_datastore_url_the_trail_says_once_it_stays_in_memory(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.delenv("EMS_DATASTORE_URL", raising=False)
+    with caplog.at_level(logging.INFO, logger="resems.audit_trail"):
+        app = twin_app(TwinSettings(data_dir=tmp_path, twin_engine="fake"))
+        with TestClient(app) as tc:
+            for _ in range(3):
+                assert tc.post("/simulations", json=SIM).status_code == 201
+            ready = tc.get("/ready").json()
+    said = [m for m in caplog.messages if "memory only" in m]
+    assert len(said) == 1 and "twin" in said[0]
+    assert len(app.state.audit_trail.recent()) == 3
+    assert ready["detail"]["audit"].startswith("to memory only")

@@ -305,6 +305,17 @@ def test_soft_delete(make_client) -> None:
         c.get_alias("m", "old")                          # nothing changed
     assert c.delete_version("m", 1).deleted              # deleting again: the same record
     assert c.train("m", _req(Selection(run_id="s0-2022"))).version == 3  # numbers not reused
+    # the request audit trail: who trained and deleted which version (the version a training
+    # made is named from its answer), a refused delete with its 409
+    trail = [(r.method, r.route, r.resource_ids, r.status)
+             for r in tc.app.state.audit_trail.recent() if r.route and "versions" in r.route]
+    assert trail == [
+        ("POST", "/models/{name}/versions", {"name": "m", "version": "1"}, 201),
+        ("POST", "/models/{name}/versions", {"name": "m", "version": "2"}, 201),
+        ("DELETE", "/models/{name}/versions/{version}", {"name": "m", "version": "2"}, 409),
+        ("DELETE", "/models/{name}/versions/{version}", {"name": "m", "version": "1"}, 200),
+        ("DELETE", "/models/{name}/versions/{version}", {"name": "m", "version": "1"}, 200),
+        ("POST", "/models/{name}/versions", {"name": "m", "version": "3"}, 201)]
 
 
 def test_concurrent_trainings_get_distinct_versions(make_client) -> None:
