@@ -26,10 +26,7 @@ from __future__ import annotations
 
 import logging
 import re
-import threading
-import time
 import uuid
-from collections import deque
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
@@ -37,7 +34,7 @@ from typing import Any
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from shared.auth import declared_scope
-from shared.errors import EmsError
+from shared.batch_queue import BatchQueue
 from shared.schemas.request_audit import (
     AUDITED_METHODS,
     MAX_REQUEST_AUDIT_BATCH,
@@ -52,7 +49,6 @@ log = logging.getLogger("resems.audit_trail")
 Deliver = Callable[[list[RequestAuditRecord]], None]
 """Stores a batch or raises (EmsError, OSError): the trail retries it."""
 TRAIL_ROUTE = "/audit/requests"
-DROP_LOG_INTERVAL_S = 60.0
 REQUEST_ID_HEADER = b"x-request-id"
 COMPUTES_EXTENSION = "x-ems-computes"
 """The OpenAPI extension of an operation that changes nothing (``shared.service.COMPUTES``)."""
@@ -69,139 +65,21 @@ def name_resource(request: Any, **ids: str) -> None:
     setattr(request.state, AUDIT_RESOURCE_STATE, {**current, **ids})
 
 
-class AuditTrail:
-    """Queue + sender thread (see the module doc). ``deliver`` None: memory only."""
+class AuditTrail(BatchQueue[RequestAuditRecord]):
+    """A service's request audit trail: queue + sender thread (see the module doc);
+    ``deliver`` None: memory only."""
 
     def __init__(self, service: str, deliver: Deliver | None, *, target: str,
                  max_queue: int = 10_000, flush_s: float = 0.5,
                  max_backoff_s: float = 30.0) -> None:
+        super().__init__(f"{service}: request audit", deliver, key=_record_id, target=target,
+                         max_queue=max_queue, max_batch=MAX_REQUEST_AUDIT_BATCH,
+                         flush_s=flush_s, max_backoff_s=max_backoff_s)
         self.service = service
-        self.target = target
-        self._deliver = deliver
-        self._queue: deque[RequestAuditRecord] = deque()
-        self.max_queue = max_queue
-        self.flush_s = flush_s
-        self.max_backoff_s = max_backoff_s
-        self._cv = threading.Condition()
-        self._stop = False
-        self._thread: threading.Thread | None = None
-        self.sent = 0
-        self.dropped = 0
-        self.failures = 0
-        self.last_error: str | None = None
-        self._dropped_logged = 0
-        self._last_drop_log_s = -DROP_LOG_INTERVAL_S
-        if deliver is None:
-            log.info("%s: request audit records are kept in memory only (%s)", service, target)
 
-    @property
-    def delivers(self) -> bool:
-        return self._deliver is not None
 
-    def record(self, rec: RequestAuditRecord) -> None:
-        with self._cv:
-            if len(self._queue) >= self.max_queue:
-                self._queue.popleft()
-                self.dropped += 1
-                if self._deliver is not None:   # memory only: a ring buffer, by design
-                    self._log_drops()
-            self._queue.append(rec)
-            if self._deliver is not None and self._thread is None and not self._stop:
-                self._thread = threading.Thread(target=self._run, daemon=True,
-                                                name=f"audit-trail-{self.service}")
-                self._thread.start()
-            self._cv.notify()
-
-    def _log_drops(self) -> None:
-        now_s = time.monotonic()
-        if now_s - self._last_drop_log_s < DROP_LOG_INTERVAL_S:
-            return
-        new, self._dropped_logged = self.dropped - self._dropped_logged, self.dropped
-        self._last_drop_log_s = now_s
-        log.error("%s: request audit queue full: %d record(s) dropped since the last report, "
-                  "%d in all (%s: %s)", self.service, new, self.dropped, self.target,
-                  self.last_error)
-
-    def pending(self) -> int:
-        with self._cv:
-            return len(self._queue)
-
-    def recent(self) -> list[RequestAuditRecord]:
-        """What is queued: in memory-only mode, every record kept (oldest first)."""
-        with self._cv:
-            return list(self._queue)
-
-    def status(self) -> str:
-        """One line for ``/ready``'s detail."""
-        where = self.target if self.delivers else f"memory only ({self.target})"
-        text = (f"to {where}: {self.sent} sent, {self.pending()} queued, "
-                f"{self.dropped} dropped")
-        if self.failures:
-            text += f", {self.failures} failed deliveries (last: {self.last_error})"
-        return text
-
-    def flush(self, timeout_s: float = 5.0) -> bool:
-        """Wait until the queue is empty (True) or ``timeout_s`` passed (False)."""
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            self._cv.notify_all()
-            while self._queue and self._deliver is not None:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cv.wait(min(left, 0.05))
-        return True
-
-    def close(self, timeout_s: float = 5.0) -> None:
-        """Deliver what is queued (for up to ``timeout_s``), then stop."""
-        with self._cv:
-            self._stop = True
-            self._cv.notify_all()
-            thread = self._thread
-        if thread is not None:
-            thread.join(timeout_s)
-
-    def _run(self) -> None:
-        assert self._deliver is not None
-        backoff = self.flush_s
-        while True:
-            with self._cv:
-                if not self._queue and not self._stop:
-                    self._cv.wait(self.flush_s)
-                if not self._queue and self._stop:
-                    return
-                batch = [self._queue[i] for i in range(min(len(self._queue),
-                                                           MAX_REQUEST_AUDIT_BATCH))]
-            if not batch:
-                continue
-            try:
-                self._deliver(batch)
-            except (EmsError, OSError) as exc:
-                with self._cv:
-                    self.failures += 1
-                    self.last_error = str(exc)[:200]
-                    if self._stop:
-                        log.error("%s: %d request audit record(s) not delivered at shutdown: "
-                                  "%s", self.service, len(self._queue), self.last_error)
-                        return
-                    self._cv.wait(backoff)
-                backoff = min(backoff * 2, self.max_backoff_s)
-                continue
-            except Exception:       # a bug must not kill the sender: log, back off, retry
-                log.exception("%s: delivering request audit records failed", self.service)
-                with self._cv:
-                    self.failures += 1
-                    self._cv.wait(backoff)
-                backoff = min(backoff * 2, self.max_backoff_s)
-                continue
-            backoff = self.flush_s
-            with self._cv:
-                ids = {r.record_id for r in batch}
-                # the head is the batch unless overflow dropped some of it meanwhile
-                while self._queue and self._queue[0].record_id in ids:
-                    self._queue.popleft()
-                self.sent += len(batch)
-                self._cv.notify_all()
+def _record_id(rec: RequestAuditRecord) -> str:
+    return rec.record_id
 
 
 def configured_datastore_url(settings: ServiceSettings) -> str | None:

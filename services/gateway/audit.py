@@ -3,25 +3,21 @@
 :class:`DatastoreAudit` queues entries and a background thread sends them in batches
 (``POST /audit``, idempotent per entry id), retrying with a capped backoff while the datastore
 is unreachable. The queue is bounded; entries that overflow it are counted as ``dropped`` and
-logged (the in-memory trail of ``GET /gateway/audit`` still has them).
+logged (the in-memory trail of ``GET /gateway/audit`` still has them). The queue and its
+sender are :class:`shared.batch_queue.BatchQueue`, as the services' request audit trail's.
 """
 
 from __future__ import annotations
 
-import logging
-import threading
 import uuid
-from collections import deque
 from collections.abc import Callable
 
 from services.gateway.runtime import AuditEntry
+from shared.batch_queue import BatchQueue
 from shared.clients.datastore import DatastoreClient
-from shared.errors import EmsError
 from shared.schemas.audit import MAX_AUDIT_BATCH, AuditRecord
 from shared.tls import ClientTls
 from shared.tokens import TokenSource
-
-log = logging.getLogger("resems.gateway.audit")
 
 
 def to_record(entry: AuditEntry, gateway: str, entry_id: str | None = None) -> AuditRecord:
@@ -34,7 +30,8 @@ def to_record(entry: AuditEntry, gateway: str, entry_id: str | None = None) -> A
 
 
 class DatastoreAudit:
-    """Queue + sender thread (see the module docs)."""
+    """The gateway's records into a :class:`~shared.batch_queue.BatchQueue` whose sender
+    posts them to the datastore (see the module docs)."""
 
     def __init__(self, datastore_url: str | None, token: str | TokenSource | None, gateway: str,
                  *,
@@ -44,77 +41,48 @@ class DatastoreAudit:
         self.gateway = gateway
         self._factory = client_factory or (lambda: DatastoreClient(datastore_url, token=token,
                                                                    timeout_s=10.0, tls=tls))
-        self._queue: deque[AuditRecord] = deque()
-        self._max_queue = max_queue
-        self._flush_s = flush_s
-        self._max_backoff_s = max_backoff_s
-        self._cv = threading.Condition()
-        self._stop = False
-        self._thread: threading.Thread | None = None
-        self.sent = 0
-        self.dropped = 0
-        self.failures = 0
-        self.last_error: str | None = None
+        self._client: DatastoreClient | None = None
+        self._queue: BatchQueue[AuditRecord] = BatchQueue(
+            f"gateway {gateway}: audit", self._send, key=_entry_id,
+            target=datastore_url or "the datastore", max_queue=max_queue,
+            max_batch=MAX_AUDIT_BATCH, flush_s=flush_s, max_backoff_s=max_backoff_s)
+
+    def _send(self, batch: list[AuditRecord]) -> None:
+        if self._client is None:        # made in the sender thread, on first use
+            self._client = self._factory()
+        self._client.write_audit(batch)
 
     def record(self, entry: AuditEntry) -> None:
-        rec = to_record(entry, self.gateway)
-        with self._cv:
-            if len(self._queue) >= self._max_queue:
-                self._queue.popleft()
-                self.dropped += 1
-                if self.dropped == 1 or self.dropped % 1000 == 0:
-                    log.error("audit queue full: %d entries dropped (datastore: %s)",
-                              self.dropped, self.last_error)
-            self._queue.append(rec)
-            self._cv.notify()
+        self._queue.record(to_record(entry, self.gateway))
 
     def pending(self) -> int:
-        with self._cv:
-            return len(self._queue)
+        return self._queue.pending()
+
+    @property
+    def sent(self) -> int:
+        return self._queue.sent
+
+    @property
+    def dropped(self) -> int:
+        return self._queue.dropped
+
+    @property
+    def failures(self) -> int:
+        return self._queue.failures
+
+    @property
+    def last_error(self) -> str | None:
+        return self._queue.last_error
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="gateway-audit", daemon=True)
-        self._thread.start()
+        self._queue.start()
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Send what is queued (for up to ``timeout_s``), then stop."""
-        with self._cv:
-            self._stop = True
-            self._cv.notify()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        """Send what is queued (one more try, for up to ``timeout_s``), then stop."""
+        self._queue.close(timeout_s)
+        if self._client is not None:
+            self._client.close()
 
-    def _run(self) -> None:
-        client = self._factory()
-        backoff = self._flush_s
-        try:
-            while True:
-                with self._cv:
-                    if not self._queue and not self._stop:
-                        self._cv.wait(self._flush_s)
-                    if not self._queue and self._stop:
-                        return
-                    batch = [self._queue[i] for i in range(min(len(self._queue),
-                                                               MAX_AUDIT_BATCH))]
-                if not batch:
-                    continue
-                try:
-                    client.write_audit(batch)
-                except (EmsError, OSError) as exc:
-                    self.failures += 1
-                    self.last_error = str(exc)
-                    if self._stop:
-                        log.error("audit: %d entries not sent at shutdown: %s",
-                                  self.pending(), exc)
-                        return
-                    with self._cv:
-                        self._cv.wait(backoff)
-                    backoff = min(backoff * 2, self._max_backoff_s)
-                    continue
-                backoff = self._flush_s
-                with self._cv:
-                    for _ in batch:     # only this thread pops, so the head is the batch
-                        self._queue.popleft()
-                    self.sent += len(batch)
-        finally:
-            client.close()
+
+def _entry_id(rec: AuditRecord) -> str:
+    return rec.entry_id

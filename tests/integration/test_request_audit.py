@@ -331,7 +331,7 @@ def test_without_a_datastore_url_the_trail_says_once_it_stays_in_memory(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         caplog: pytest.LogCaptureFixture) -> None:
     monkeypatch.delenv("EMS_DATASTORE_URL", raising=False)
-    with caplog.at_level(logging.INFO, logger="resems.audit_trail"):
+    with caplog.at_level(logging.INFO, logger="resems.batch_queue"):
         app = twin_app(TwinSettings(data_dir=tmp_path, twin_engine="fake"))
         with TestClient(app) as tc:
             for _ in range(3):
