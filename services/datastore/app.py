@@ -29,9 +29,11 @@ from pydantic import ValidationError
 from services.datastore import codec
 from services.datastore.audit import audit_router
 from services.datastore.db import Database
+from services.datastore.request_audit import DatabaseDelivery, request_audit_router
 from services.datastore.rules import RecordRules
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
+from shared.audit_trail import name_resource
 from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.errors import ErrorCode, InvalidInput
@@ -49,7 +51,13 @@ from shared.schemas.datastore import (
     TrainingData,
     TrainingQuery,
 )
-from shared.service import create_service_app, json_response, problem_response, problem_responses
+from shared.service import (
+    COMPUTES,
+    create_service_app,
+    json_response,
+    problem_response,
+    problem_responses,
+)
 
 log = logging.getLogger("resems.datastore")
 
@@ -64,6 +72,9 @@ DESCRIPTION = """The system of record: runs and one record per control step.
 * Step writes are batches, all or nothing and idempotent: a step stored again with the same
   content is a no-op (counted as `unchanged`), with different content a 409 naming the step.
 * Ranges are half-open: `start_step ≤ step < end_step`, `start_utc ≤ time_utc < end_utc`.
+* The request audit trail (`/audit/requests`): every state-changing request of every
+  service — who, which route and resource, when, the status; appended with scope `audit`,
+  read with `admin`.
 * Columnar reads flatten per-zone lists to `<field>_<i>` (i 1-based, zone order of the
   building description), e.g. `theta_degc_1..theta_degc_9`, `residual_prev_1..9`.
 """
@@ -147,6 +158,7 @@ def _router(rules: RecordRules) -> APIRouter:
                        **problem_responses(409)})
     def create_run(body: RunCreate, request: Request, response: Response) -> Run:
         run, created = _store(request).create_run(body)
+        name_resource(request, run_id=run.run_id)
         response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
         return run
 
@@ -256,7 +268,7 @@ def _router(rules: RecordRules) -> APIRouter:
         body = {k: _json_column(k, v) for k, v in cols.items()}
         return _json({"run_id": run_id, "n_rows": len(body["step"]), "columns": body})
 
-    @r.post("/training-data", dependencies=[Requires(Scope.READ)], response_model=TrainingData,
+    @r.post("/training-data", dependencies=[Requires(Scope.READ)], openapi_extra=COMPUTES, response_model=TrainingData,
             summary="residuals and features for several runs and windows",
             responses=problem_responses(404),
             description="One row per usable step j: the features at j (built with "
@@ -308,7 +320,9 @@ def create_app(settings: DatastoreSettings | None = None, *,
         return {"database": db is not None and await run_in_threadpool(db.ping)}
 
     app = create_service_app(service="datastore", settings=settings, description=DESCRIPTION,
-                             lifespan=lifespan, ready_check=ready, dependency_unavailable=True)
+                             lifespan=lifespan, ready_check=ready, dependency_unavailable=True,
+                             audit_deliver=DatabaseDelivery(
+                                 lambda: getattr(app.state, "db", None)))
 
     @app.exception_handler(sa.exc.OperationalError)
     async def _database_down(request: Request, exc: sa.exc.OperationalError) -> Response:
@@ -320,4 +334,5 @@ def create_app(settings: DatastoreSettings | None = None, *,
 
     app.include_router(_router(rules))
     app.include_router(audit_router())
+    app.include_router(request_audit_router())
     return app

@@ -22,21 +22,37 @@ ENV_TOKEN_STORE_FILE = "EMS_TOKEN_STORE_FILE"
 ENV_CLIENT_TOKEN_FILE = "EMS_CLIENT_TOKEN_FILE"
 
 SERVICE_SCOPES: dict[str, tuple[Scope, ...]] = {
+    # Every service sends its request audit trail to the datastore (audit: append only).
     # the controller: simulations and set-points on the twin/gateway, its cycle records in the
     # datastore (control); reads the estimator and the datastore (implied by control)
-    "controller": (Scope.CONTROL,),
+    "controller": (Scope.CONTROL, Scope.AUDIT),
     # the estimator reads training data from the datastore
-    "estimator": (Scope.READ,),
+    "estimator": (Scope.READ, Scope.AUDIT),
     # the operator's page only reads
-    "ui": (Scope.READ,),
-    # the datastore and the twin call no one; a reader's token is the least they could hold
+    "ui": (Scope.READ, Scope.AUDIT),
+    # the datastore writes its own trail into its database and calls no one; the twin calls
+    # no one but the trail
     "datastore": (Scope.READ,),
-    "twin": (Scope.READ,),
+    "twin": (Scope.READ, Scope.AUDIT),
 }
+RUNNER = "runner"
+"""Not a service: the token ``ems run`` and ``ems study`` use against the stack ``ems up``
+started (``svc-runner``), not the admin token."""
+RUNNER_SCOPES: tuple[Scope, ...] = (Scope.CONTROL, Scope.TRAIN)
+"""What a run does (``runner.py``, ``study.py``): create, start and finish runs in the
+datastore, create, drive, snapshot and delete twin simulations, the controller's cycles
+(control); train estimator versions and move aliases (train); reads (implied)."""
+SERVICE_SCOPES[RUNNER] = RUNNER_SCOPES
 
 
 def principal_name(service: str) -> str:
     return f"svc-{service}"
+
+
+def runner_token_file(data_dir: Path) -> Path | None:
+    """The runner's token file of the stack in ``data_dir`` (None: the stack issued none)."""
+    path = data_dir / SERVICE_TOKENS_DIR / f"{RUNNER}.json"
+    return path if path.is_file() else None
 
 
 def issue_service_tokens(data_dir: Path, services: Iterable[str],

@@ -26,6 +26,7 @@ from services.twin.mapped_fmu import MappedFmuFactory
 from services.twin.points import points as gateway_points
 from services.twin.settings import TwinSettings
 from services.twin.simulations import SimulationManager
+from shared.audit_trail import name_resource
 from shared.auth import Requires, Scope
 from shared.building import Building, load_building
 from shared.schemas.gateway import (
@@ -40,7 +41,7 @@ from shared.schemas.gateway import (
     Snapshot,
 )
 from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
-from shared.service import create_service_app, json_response, problem_responses
+from shared.service import COMPUTES, create_service_app, json_response, problem_responses
 
 SimId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="simulation id")]
 
@@ -148,15 +149,19 @@ def create_app(settings: TwinSettings | None = None, *, ports: TwinPorts | None 
             summary="start a simulation",
             description="A new twin instance for a data set from start_utc (step 0). Several "
                         "simulations run side by side, each with its own FMU instance.")
-    def create_simulation(body: SimulationCreate) -> Simulation:
-        return manager().create(body)
+    def create_simulation(body: SimulationCreate, request: Request) -> Simulation:
+        sim = manager().create(body)
+        name_resource(request, sim_id=sim.id)
+        return sim
 
     @r.post("/simulations/from-snapshot", dependencies=[Requires(Scope.CONTROL)], response_model=Simulation, status_code=201,
             summary="resume a simulation from a snapshot",
             description="Creates the snapshot's simulation (same id) in this twin and restores "
                         "its state, step and boundary position; 409 if the id exists.")
-    def create_from_snapshot(body: Snapshot) -> Simulation:
-        return manager().create_from_snapshot(body)
+    def create_from_snapshot(body: Snapshot, request: Request) -> Simulation:
+        sim = manager().create_from_snapshot(body)
+        name_resource(request, sim_id=sim.id)
+        return sim
 
     @r.get("/simulations", dependencies=[Requires(Scope.READ)], response_model=list[Simulation], summary="all simulations")
     def list_simulations() -> list[Simulation]:
@@ -247,7 +252,7 @@ def _twin_only_router(manager: Callable[[], SimulationManager]) -> APIRouter:
                         "formed as the recorded residual is (delivered inputs, θ_air of the data "
                         "set, the gray-box Q_other). The simulation is left exactly as it was. "
                         "Bad shapes, bounds or NaN: 422; a plan past the data set's end: 422.",
-            responses=problem_responses(409), openapi_extra={"x-twin-only": True})
+            responses=problem_responses(409), openapi_extra={"x-twin-only": True, **COMPUTES})
     def residual_oracle(sim_id: SimId, body: ResidualOracleRequest) -> ResidualOracle:
         return manager().residual_oracle(sim_id, body)
 
