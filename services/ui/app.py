@@ -253,8 +253,10 @@ def _api(settings: UiSettings) -> APIRouter:
            summary="the plan of a cycle (the last by default), re-solved",
            responses=problem_responses(401, 404, 409),
            description="The controller's `POST /solve` with the cycle's recorded state, ε̃, "
-           "month's peak and solver and its forecast; 409 when there is no plan (released "
-           "to local control) or no forecast for the step.")
+           "month's peak and solver and its forecast: the recorded boundary of steps "
+           "k..k+N−1, else the live simulation's forecast, else the run's data set in the "
+           "data directory (`forecast_source` says which); 409 when there is no plan "
+           "(released to local control) or no forecast for the step.")
     def plan(ui: Backend, run_id: RUN_ID,
              step: Annotated[int | None, Query(ge=0, le=10_000_000)] = None) -> dict[str, Any]:
         return ui.plan(run_id, step)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from services.ui.downsample import minmax_buckets
 from services.ui.reports import (
@@ -27,12 +28,13 @@ from services.ui.reports import (
     open_report_file,
     report_index,
 )
+from shared.boundary.store import load_span
 from shared.building import Building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
-from shared.errors import Conflict, EmsError, InvalidInput, NotFound
+from shared.errors import Conflict, CorruptArtifact, EmsError, InvalidInput, NotFound
 from shared.plant import battery_energy_next_kwh
 from shared.schemas.controller import SolveRequest
 from shared.schemas.datastore import StepRecord
@@ -217,7 +219,9 @@ class UiBackend:
         /solve`` with the record's state, ε̃(n|k), month's peak and solver and the cycle's
         forecast gives the cycle's plan again. The forecast is the recorded boundary of steps
         k..k+N−1 when they are stored (the twin's forecast is perfect), else the live
-        gateway's at k (or at k+1 with step k's boundary in front). How well the first move
+        gateway's at k (or at k+1 with step k's boundary in front), else the run's data set
+        in the data directory (a finished run's last N−1 steps, or a live run whose twin has
+        moved on past k+1 while the page asked). How well the first move
         of the re-solved plan matches the recorded one is part of the answer.
         """
         rec = (self._last_record(run_id) if step is None
@@ -284,9 +288,12 @@ class UiBackend:
                     "recorded boundary of steps k..k+N−1 (the twin's perfect forecast)")
         sim = self._live_simulation(rec)
         if sim is None:
+            dataset = self._dataset_forecast(run_id, rec, n)
+            if dataset is not None:
+                return dataset
             raise Conflict(f"no forecast for step {k}: steps {k}..{k + n - 1} are not all "
-                           f"recorded and no live simulation of the run is at step {k} or "
-                           f"{k + 1}", step=k)
+                           f"recorded, no live simulation of the run is at step {k} or "
+                           f"{k + 1}, and the run's data set does not cover them", step=k)
         if sim.step == k:
             fc = self.c.gateway.forecast(sim.id, n)
             return ([t.isoformat() for t in fc.time_utc], _boundary(fc, 0, n),
@@ -301,6 +308,27 @@ class UiBackend:
         return (times, {f: head[f] + tail[f] for f in fields},
                 f"step k's recorded boundary and the live forecast of {self.c.gateway.service} "
                 f"simulation {sim.id} from step k+1")
+
+    def _dataset_forecast(self, run_id: str, rec: StepRecord, n: int
+                          ) -> tuple[list[str], dict[str, list[float]], str] | None:
+        """Steps k..k+N−1 of the run's boundary data set, read from the data directory the
+        ui shares with the twin: the rows the twin's forecast at k was cut from (its forecast
+        is perfect, ``services/twin/simulations.py``). This is the plan's forecast for the
+        last N−1 steps of a run (not all recorded) once its simulation has moved on or
+        ended; None when this data directory does not hold the data set (a real site's run,
+        a data set built elsewhere) or it does not reach k+N−1."""
+        dataset = self.c.datastore.get_run(run_id).dataset
+        start = pd.Timestamp(rec.time_utc)
+        try:
+            frame = load_span(dataset, start, start + pd.Timedelta(seconds=self.ts_s * n),
+                              self.data_dir, building=self.b)
+        except (NotFound, InvalidInput, CorruptArtifact):
+            return None
+        fields = ("theta_air_degc", "p_dem_kw", "p_pv_kw")
+        return ([t.isoformat() for t in frame.index.to_pydatetime()],
+                {f: frame[f].to_numpy(dtype=float).tolist() for f in fields},
+                f"data set {dataset} at steps k..k+N−1 (what the twin's perfect forecast "
+                "reads)")
 
     # --- history ----------------------------------------------------------------------
     def _columns(self, run_id: str, fields: tuple[str, ...], *,

@@ -13,6 +13,7 @@ import csv
 import json
 import math
 import typing
+from datetime import datetime
 
 import httpx
 import numpy as np
@@ -298,3 +299,26 @@ def test_the_page_session_cannot_read_the_state_file(ui_stack: UiStack) -> None:
             assert c.get(f"/api/studies/{STUDY}").status_code == 401
     finally:
         planted.unlink()
+
+
+def test_plan_of_a_step_past_the_live_forecast_from_the_data_set(ui: httpx.Client,
+                                                                 ui_stack: UiStack) -> None:
+    """Steps k..k+N−1 not all recorded and the twin past k+1 (a finished run's last steps,
+    or a live run that moved on): the forecast is the run's data set, the twin's own source,
+    so the re-solve gives the recorded first move again (it was a 409 before issue 30)."""
+    k = LIVE_STEPS - 5
+    body = ui.get("/api/plan", params={"run_id": RUN_LIVE, "step": k}).json()
+    assert body["step"] == k and body["forecast_source"].startswith("data set ")
+    assert body["first_move_max_abs_diff_kw"] < 1e-6
+    n = BUILDING.ocp.horizon_steps
+    assert len(body["forecast_time_utc"]) == n and len(body["boundary"]["p_dem_kw"]) == n
+    # the data set's rows for the recorded steps are the recorded boundary
+    cols = ui_stack.clients.datastore.read_columns(
+        RUN_LIVE, ["time_utc", "theta_air_degc", "p_dem_kw", "p_pv_kw"], start_step=k,
+        end_step=k + n)
+    m = len(cols["step"])
+    assert m == LIVE_STEPS - k
+    for f in ("theta_air_degc", "p_dem_kw", "p_pv_kw"):
+        np.testing.assert_allclose(body["boundary"][f][:m], cols[f])
+    assert [datetime.fromisoformat(t) for t in body["forecast_time_utc"][:m]] == [
+        datetime.fromisoformat(t) if isinstance(t, str) else t for t in cols["time_utc"]]

@@ -22,9 +22,10 @@ from typing import Any
 import pytest
 
 from services.datastore.synthetic import synthetic_steps
-from shared.schemas.datastore import RunCreate
+from shared.schemas.datastore import RunCreate, RunStatus, RunUpdate
 
-from ui_stack import BUILDING, DATASET, RUN_LIVE, RUN_YEAR, YEAR_STEPS, UiStack  # isort: skip
+from ui_stack import (  # isort: skip
+    BUILDING, DATASET, LIVE_STEPS, RUN_LIVE, RUN_YEAR, YEAR_STEPS, UiStack)
 
 CHROMIUM = os.environ.get("EMS_UI_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 try:
@@ -258,3 +259,52 @@ def test_logout_ends_the_session(browser: Browser, ui_stack: UiStack) -> None:
         w.page.close()
     finally:
         ctx.close()
+
+
+def test_the_plan_of_any_step_of_a_finished_run(context: BrowserContext, ui_stack: UiStack,
+                                                shots: Path) -> None:
+    """A finished run's Plan shows its last step (once a 409 "no forecast"), and the step
+    picker re-solves the plan of the step chosen; no "follow live" for a finished run."""
+    run_id, n = "finished-copy", LIVE_STEPS - 10
+    ds = ui_stack.clients.datastore
+    ds.create_run(RunCreate(run_id=run_id, scenario="S1", year=2023, dataset=DATASET,
+                            building_fingerprint=BUILDING.fingerprint(), code_version="copy"))
+    ds.write_steps(run_id, ds.read_steps(RUN_LIVE, 0, n))
+    ds.update_run(run_id, RunUpdate(status=RunStatus.running))
+    ds.update_run(run_id, RunUpdate(status=RunStatus.finished))
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={run_id}#plan")
+    w.rendered("plan")
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    assert w.page.is_hidden("#plan-follow-label")
+    assert w.page.input_value("#plan-step") == str(n - 1)
+    assert w.page.get_attribute("#plan-slider", "max") == str(n - 1)
+    assert f"Plan of step {n - 1} " in w.page.text_content("#plan-info")
+    assert "data set" in w.page.text_content("#plan-info")
+    w.page.evaluate("() => document.body.removeAttribute('data-rendered-plan')")
+    w.page.fill("#plan-step", "20")
+    w.page.press("#plan-step", "Enter")
+    w.rendered("plan")
+    expect(w.page.locator("#plan-info")).to_contain_text("Plan of step 20 ")
+    assert "recorded boundary" in w.page.text_content("#plan-info")
+    charts = _charts(w.page)
+    assert {c["rows"] for c in charts} == {BUILDING.ocp.horizon_steps,
+                                           BUILDING.ocp.horizon_steps + 1}
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    w.page.screenshot(path=str(shots / "plan-finished.png"), full_page=True)
+    assert not w.errors, w.errors
+    assert w.csp_violations() == []
+    w.page.close()
+
+
+def test_the_plan_follows_a_live_run(context: BrowserContext, ui_stack: UiStack) -> None:
+    """While a run goes on, "follow live" is the default: the last step, and no 409."""
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#plan")
+    w.rendered("plan")
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    assert w.page.is_checked("#plan-follow")
+    last = ui_stack.clients.datastore.run_status(RUN_LIVE).last_step
+    assert w.page.input_value("#plan-step") == str(last)
+    assert not w.errors, w.errors
+    w.page.close()

@@ -7,7 +7,7 @@ const VIEWS = ["now", "plan", "history", "models", "study"];
 const REFRESH_DEBOUNCE_MS = 500;
 
 const state = { overview: null, run: null, view: "now", charts: {}, marks: {}, events: null,
-  refreshTimer: null };
+  refreshTimer: null, planStep: null, planFollow: null };
 // What the browser test reads: the last render time of each view [ms] and the views rendered
 // (also as attributes data-rendered-<view> of <body>: a test can wait for a selector, which
 // needs no string evaluated as script — the page's CSP allows no eval).
@@ -173,7 +173,10 @@ function openEvents() {
       api("/api/overview").then((o) => { state.overview = o; fillRuns(o.runs); }).catch(() => {});
     }
     const mine = state.run && JSON.stringify(before[state.run]) !== JSON.stringify(body.runs[state.run]);
-    if (known.length && mine && ["now", "plan", "models"].includes(state.view)) scheduleRefresh();
+    // a plan of a chosen step stays as it is: only the picker's range grows
+    const pinned = state.view === "plan" && !$("plan-follow").checked;
+    if (known.length && mine && pinned) planStep();
+    else if (known.length && mine && ["now", "plan", "models"].includes(state.view)) scheduleRefresh();
   });
 }
 
@@ -266,8 +269,65 @@ async function renderNow() {
 
 // --- plan ------------------------------------------------------------------------------------
 
+// The run's status and last step: the event stream's marks when it has them (the newest),
+// else the overview's listing.
+function runMark(runId) {
+  const m = state.marks[runId];
+  if (m) return { status: m[0], last_step: m[1] };
+  const r = ((state.overview && state.overview.runs) || []).find((x) => x.run_id === runId);
+  return r ? { status: r.status, last_step: r.last_step } : { status: null, last_step: null };
+}
+
+// The step picker: a number and a slider over the run's steps; "follow live" (the default
+// while the run goes on) shows the last step and moves with it.
+function planStep() {
+  const mark = runMark(state.run);
+  const live = mark.status === "running";
+  const follow = $("plan-follow");
+  follow.disabled = !live;
+  if (!live) follow.checked = false;
+  else if (state.planFollow === null) follow.checked = true;
+  $("plan-follow-label").hidden = !live;
+  const last = mark.last_step ?? 0;
+  for (const input of [$("plan-step"), $("plan-slider")]) input.max = String(last);
+  let step = follow.checked || state.planStep === null ? last : Math.min(state.planStep, last);
+  if (!Number.isFinite(step) || step < 0) step = last;
+  return step;
+}
+
+function showPlanStep(step) {
+  $("plan-step").value = String(step);
+  $("plan-slider").value = String(step);
+}
+
+async function fetchPlan() {
+  const step = planStep();
+  showPlanStep(step);
+  try {
+    return await api("/api/plan", { run_id: state.run, step });
+  } catch (err) {
+    // live, the page may ask just as the run moves on: once more, for the newer step
+    if (!(err instanceof ApiError && err.status === 409 && $("plan-follow").checked)) throw err;
+    state.overview = await api("/api/overview");
+    fillRuns(state.overview.runs);
+    const newer = planStep();
+    showPlanStep(newer);
+    return api("/api/plan", { run_id: state.run, step: newer });
+  }
+}
+
+function pickPlanStep(value) {
+  const step = Number.parseInt(value, 10);
+  if (!Number.isFinite(step) || step < 0) return;
+  state.planStep = step;
+  state.planFollow = false;
+  $("plan-follow").checked = false;
+  render("plan");
+}
+
 async function renderPlan() {
-  const d = await api("/api/plan", { run_id: state.run });
+  const d = await fetchPlan();
+  showPlanStep(d.step);
   const b = state.overview.building;
   const p = d.plan;
   const n = p.p_bat_kw.length;
@@ -405,7 +465,20 @@ const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, model
 // --- wiring ----------------------------------------------------------------------------------
 
 window.addEventListener("hashchange", route);
-$("run").addEventListener("change", (e) => { state.run = e.target.value; render(state.view); });
+$("run").addEventListener("change", (e) => {
+  state.run = e.target.value;
+  state.planStep = null;
+  state.planFollow = null;
+  render(state.view);
+});
+$("plan-step").addEventListener("change", (e) => pickPlanStep(e.target.value));
+$("plan-slider").addEventListener("input", (e) => { $("plan-step").value = e.target.value; });
+$("plan-slider").addEventListener("change", (e) => pickPlanStep(e.target.value));
+$("plan-follow").addEventListener("change", (e) => {
+  state.planFollow = e.target.checked;
+  if (e.target.checked) state.planStep = null;
+  render("plan");
+});
 $("history-form").addEventListener("submit", (e) => { e.preventDefault(); render("history"); });
 $("study").addEventListener("change", () => render("study"));
 $("logout").addEventListener("click", () => { logout().catch((err) => message(`logout: ${err.message}`)); });
