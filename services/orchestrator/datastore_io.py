@@ -12,24 +12,11 @@ from collections.abc import Callable, Sequence
 
 import pandas as pd
 
-from services.orchestrator.frames import REPORT_FIELDS, normalize_step_frame
 from services.orchestrator.report import runs_table
 from services.orchestrator.runner import DegradedStep
 from shared.building import Building
 from shared.clients.datastore import DatastoreClient
-
-
-def read_run_frame(
-    client: DatastoreClient,
-    run_id: str,
-    building: Building,
-    *,
-    delivered: bool = False,
-) -> pd.DataFrame:
-    """One run's step frame in the documented flat shape (``frames`` module)."""
-    fields = [*REPORT_FIELDS, "delivered"] if delivered else list(REPORT_FIELDS)
-    frame = client.read_columns_frame(run_id, fields=fields)
-    return normalize_step_frame(frame, building)
+from shared.step_frame import read_run_frame
 
 
 def read_study_inputs(

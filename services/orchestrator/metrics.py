@@ -1,5 +1,8 @@
 """Study metrics and energy KPIs (DESIGN §6, §2.3): plain functions on arrays and frames.
 
+The energy and cost KPIs live in :mod:`shared.energy` (the operator's page computes the same
+numbers); they are re-exported here for the report.
+
 Prediction quality, with r(k) = x(k+1) − x̂(1|k) the remaining one-step error of the
 compensated prediction (for S0, where ε̃ = 0, the raw residual) and w_i = C_i / Σ_j C_j::
 
@@ -8,7 +11,7 @@ compensated prediction (for S0, where ε̃ = 0, the raw residual) and w_i = C_i 
     RMSE    = Σ_{i∈building} w_b,i sqrt(mean_k (θ_i(k) − θ_set)²)   (tracking)
 
 Everything here is in kelvin [K]; the report shows 10⁻³ K. Frames follow the column
-contract of :mod:`services.orchestrator.frames`. Warm-up steps never count. Months are
+contract of :mod:`shared.step_frame`. Warm-up steps never count. Months are
 local calendar months in the building's time zone (Europe/Berlin by default).
 """
 
@@ -19,29 +22,23 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
-from services.orchestrator.frames import (
-    DELIVERED_PREFIX,
+from shared.building import Building
+from shared.energy import MONTH, energy_kpis, local_month, monthly_energy, step_powers
+from shared.errors import InvalidInput
+from shared.step_frame import by_step as _sorted
+from shared.step_frame import (
     has_zone_columns,
     zone_columns,
     zone_matrix,
 )
-from shared.building import Building
-from shared.errors import InvalidInput
-from shared.plant import (
-    boiler_gas_kwh,
-    boiler_heat_kw,
-    chp_gas_kwh,
-    dumped_heat_kw,
-    energy_cost_eur,
-    peak_cost_eur,
-)
+from shared.step_frame import successor_rows as _successor
+
+__all__ = ["MONTH", "energy_kpis", "local_month", "monthly_energy", "step_powers"]
 
 ErrorSource = Literal["prediction", "residual"]
 """How r(k) is formed: ``prediction`` is x(k+1) − x̂(1|k) (DESIGN §6); ``residual`` is
 ε(k) − ε̃(0|k) from the recorded residual, which uses the *delivered* inputs and so
 excludes the effect of the plant clipping a planned move (equal when nothing is clipped)."""
-
-MONTH = "month"
 
 # --- array core ----------------------------------------------------------------------
 
@@ -78,24 +75,6 @@ def tracking_rmse(theta_degc: np.ndarray, weights: np.ndarray, theta_set_degc: f
 
 
 # --- frames --------------------------------------------------------------------------
-
-
-def local_month(time_utc: pd.Series, timezone: str) -> pd.Series:
-    """``YYYY-MM`` of each timestamp's local calendar month."""
-    local = pd.to_datetime(time_utc, utc=True).dt.tz_convert(timezone)
-    return local.dt.strftime("%Y-%m")
-
-
-def _sorted(frame: pd.DataFrame) -> pd.DataFrame:
-    return frame.sort_values("step", kind="stable").reset_index(drop=True)
-
-
-def _successor(steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For sorted steps: the row index of step k+1 (clamped) and whether it is recorded."""
-    nxt = np.searchsorted(steps, steps + 1)
-    nxt_c = np.minimum(nxt, max(len(steps) - 1, 0))
-    has_next = (nxt < len(steps)) & (steps[nxt_c] == steps + 1)
-    return nxt_c, has_next
 
 
 def remaining_error(
@@ -198,143 +177,6 @@ def monthly_metrics(
     out["n_error_steps"] = out["n_error_steps"].fillna(0).astype(int)
     out["n_steps"] = out["n_steps"].fillna(0).astype(int)
     return out[["wmare_k", "wmre_k", "rmse_k", "n_error_steps", "n_steps"]]
-
-
-# --- energy and cost (DESIGN §2.3) ----------------------------------------------------
-
-
-def _planned_q_rad_kw(frame: pd.DataFrame, building: Building) -> np.ndarray:
-    if "q_rad_kw" in frame.columns:
-        return frame["q_rad_kw"].to_numpy(dtype=float)
-    n_b = len(building.building_idx)
-    if not has_zone_columns(frame, "q_heat_kw", n_b) or "p_chp_kw" not in frame.columns:
-        return np.full(len(frame), np.nan)
-    q_heat = zone_matrix(frame, "q_heat_kw", n_b).sum(axis=1)
-    # Q_heat = Q_rad + Q_chp (DESIGN §2.2); CHP heat beyond the demand is not boiler gas.
-    return np.maximum(boiler_heat_kw(building.plant, q_heat,
-                                     frame["p_chp_kw"].to_numpy(dtype=float)), 0.0)
-
-
-def step_powers(frame: pd.DataFrame, building: Building) -> pd.DataFrame:
-    """Grid, CHP and boiler power over each step k → k+1 [kW], and where each value came from.
-
-    The plant's delivered values (reported at k+1) are used where recorded; otherwise the
-    plan made at k. Columns ``step``, ``time_utc``, ``warmup``, ``p_grid_kw``, ``p_chp_kw``,
-    ``q_rad_kw``, ``delivered`` (bool: all three from the plant).
-    """
-    f = _sorted(frame)
-    steps = f["step"].to_numpy(dtype=np.int64)
-    planned = {
-        "p_grid_kw": f["p_grid_kw"].to_numpy(dtype=float) if "p_grid_kw" in f else None,
-        "p_chp_kw": f["p_chp_kw"].to_numpy(dtype=float) if "p_chp_kw" in f else None,
-        "q_rad_kw": _planned_q_rad_kw(f, building),
-    }
-    nxt_c, has_next = _successor(steps)
-    out = pd.DataFrame({"step": steps, "time_utc": f["time_utc"], "warmup": f["warmup"]})
-    all_delivered = np.ones(len(f), dtype=bool)
-    for name, plan in planned.items():
-        plan_values = np.full(len(f), np.nan) if plan is None else plan
-        col = DELIVERED_PREFIX + name
-        if col in f.columns:
-            delivered = np.where(has_next, f[col].to_numpy(dtype=float)[nxt_c], np.nan)
-        else:
-            delivered = np.full(len(f), np.nan)
-        use = np.isfinite(delivered)
-        all_delivered &= use
-        out[name] = np.where(use, delivered, plan_values)
-    out["delivered"] = all_delivered
-    out["q_heat_total_kw"] = _step_heat_kw(f, building, nxt_c, has_next)
-    missing = [c for c in planned if out[c].isna().all() and len(out)]
-    if missing:
-        raise InvalidInput(f"no power data for {', '.join(missing)} (planned or delivered)")
-    return out
-
-
-def _step_heat_kw(f: pd.DataFrame, building: Building, nxt_c: np.ndarray,
-                  has_next: np.ndarray) -> np.ndarray:
-    """Σ Q_heat,i over each step k → k+1 [kW]: delivered where recorded, else planned, else NaN."""
-    n_b = len(building.building_idx)
-    out = np.full(len(f), np.nan)
-    if has_zone_columns(f, "q_heat_kw", n_b):
-        out = zone_matrix(f, "q_heat_kw", n_b).sum(axis=1)
-    if has_zone_columns(f, DELIVERED_PREFIX + "q_heat_kw", n_b):
-        delivered = zone_matrix(f, DELIVERED_PREFIX + "q_heat_kw", n_b).sum(axis=1)
-        delivered = np.where(has_next, delivered[nxt_c], np.nan)
-        out = np.where(np.isfinite(delivered), delivered, out)
-    return out
-
-
-def _energy_table(powers: pd.DataFrame, building: Building) -> pd.DataFrame:
-    ts_h = building.ocp.ts_h
-    plant, prices = building.plant, building.prices
-    p_grid = powers["p_grid_kw"].to_numpy(dtype=float)
-    import_kw = np.maximum(p_grid, 0.0)
-    export_kw = np.maximum(-p_grid, 0.0)
-    q_rad_kwh = powers["q_rad_kw"].to_numpy(dtype=float) * ts_h
-    p_chp_kwh = powers["p_chp_kw"].to_numpy(dtype=float) * ts_h
-    gas_boiler = boiler_gas_kwh(plant, q_rad_kwh)
-    gas_chp = chp_gas_kwh(plant, p_chp_kwh)
-    # CHP heat the emergency cooler rejected (Σ Q_heat = Q_rad + Q_chp − Q_dump); 0 where the
-    # zones' heat is unknown
-    dumped_kw = dumped_heat_kw(plant, powers["q_heat_total_kw"].to_numpy(dtype=float),
-                               powers["p_chp_kw"].to_numpy(dtype=float),
-                               powers["q_rad_kw"].to_numpy(dtype=float))
-    dumped_kwh = np.nan_to_num(np.maximum(dumped_kw, 0.0)) * ts_h
-    return pd.DataFrame(
-        {
-            MONTH: local_month(powers["time_utc"], building.site.timezone).to_numpy(),
-            "import_kw": import_kw,
-            "grid_import_kwh": import_kw * ts_h,
-            "grid_export_kwh": export_kw * ts_h,
-            "gas_boiler_kwh": gas_boiler,
-            "gas_chp_kwh": gas_chp,
-            "chp_electricity_kwh": p_chp_kwh,
-            "chp_heat_dumped_kwh": dumped_kwh,
-            # ℓ_mon of DESIGN §2.3 without the peak, as the OCP prices it (shared.plant)
-            "energy_cost_eur": energy_cost_eur(prices, plant, import_kwh=import_kw * ts_h,
-                                               export_kwh=export_kw * ts_h, q_rad_kwh=q_rad_kwh,
-                                               p_chp_kwh=p_chp_kwh),
-            "delivered": powers["delivered"].to_numpy(dtype=bool),
-        }
-    )
-
-
-def monthly_energy(frame: pd.DataFrame, building: Building) -> pd.DataFrame:
-    """Per local month: import/export/gas [kWh], ``peak_import_kw``, energy, peak and total cost [€].
-
-    The peak cost of a month is c_peak times its highest import (what the OCP's incremental
-    peak terms add up to over the month, starting from no import).
-    """
-    powers = step_powers(frame, building)
-    table = _energy_table(powers.loc[~powers["warmup"].astype(bool)], building)
-    sums = ["grid_import_kwh", "grid_export_kwh", "gas_boiler_kwh", "gas_chp_kwh",
-            "chp_electricity_kwh", "chp_heat_dumped_kwh", "energy_cost_eur"]
-    out = table.groupby(MONTH).agg(
-        **{c: (c, "sum") for c in sums},
-        peak_import_kw=("import_kw", "max"),
-        n_steps=("import_kw", "size"),
-        n_planned_fallback=("delivered", lambda s: int((~s).sum())),
-    )
-    out["gas_total_kwh"] = out["gas_boiler_kwh"] + out["gas_chp_kwh"]
-    out["peak_cost_eur"] = peak_cost_eur(building.prices, out["peak_import_kw"])
-    out["total_cost_eur"] = out["energy_cost_eur"] + out["peak_cost_eur"]
-    return out.sort_index()
-
-
-def energy_kpis(frame: pd.DataFrame, building: Building) -> dict[str, float | int]:
-    """Run totals: grid import/export, gas (boilers, CHP) [kWh], peak import [kW], cost [€]."""
-    monthly = monthly_energy(frame, building)
-    total = {
-        c: float(monthly[c].sum())
-        for c in ("grid_import_kwh", "grid_export_kwh", "gas_boiler_kwh", "gas_chp_kwh",
-                  "gas_total_kwh", "chp_electricity_kwh", "chp_heat_dumped_kwh",
-                  "energy_cost_eur", "peak_cost_eur",
-                  "total_cost_eur")
-    }
-    total["peak_import_kw"] = float(monthly["peak_import_kw"].max()) if len(monthly) else 0.0
-    total["n_steps"] = int(monthly["n_steps"].sum())
-    total["n_planned_fallback"] = int(monthly["n_planned_fallback"].sum())
-    return total
 
 
 ORACLE = "SO"

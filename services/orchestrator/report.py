@@ -1,7 +1,7 @@
 """The study report (DESIGN §6): tables, figures, their data as CSV, and ``report.md``.
 
 Input: a table of runs and, per run, its step frame (the column contract of
-:mod:`services.orchestrator.frames`). The runs table needs ``run_id``, ``scenario`` and
+:mod:`shared.step_frame`). The runs table needs ``run_id``, ``scenario`` and
 ``year``; ``dataset``, ``code_version``, ``building_fingerprint``, ``status`` and
 ``config`` are carried into the versions table when present (:func:`runs_table` builds it
 from the datastore's ``Run`` models).
@@ -38,15 +38,15 @@ import numpy as np
 import pandas as pd
 
 from services.orchestrator import metrics
-from services.orchestrator.frames import (
-    degraded_counts,
-    normalize_step_frame,
-    used_model_versions,
-)
 from services.orchestrator.metrics import ErrorSource
 from shared.building import Building
 from shared.errors import InvalidInput
 from shared.schemas.controller import MODEL_BUILDING_KEY
+from shared.step_frame import (
+    degraded_counts,
+    normalize_step_frame,
+    used_model_versions,
+)
 
 MILLI_K_PER_K = 1000.0
 """The report shows errors in 10⁻³ K (mK), like DESIGN §6's table."""

@@ -38,11 +38,11 @@ import pandas as pd
 from scipy import stats
 
 from services.orchestrator import metrics
-from services.orchestrator.frames import normalize_step_frame, zone_matrix
 from services.orchestrator.metrics import FULL_PERIOD, MONTH, ErrorSource
 from services.orchestrator.report import MILLI_K_PER_K, markdown_table
 from shared.building import Building
 from shared.errors import InvalidInput
+from shared.step_frame import normalize_step_frame, zone_matrix
 
 DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("S1", "S2"), ("S3", "S2"), ("S4", "S2"),
                                               ("S5", "S2"))

@@ -13,10 +13,10 @@ from inprocess_stack import DATASET, in_process_driver
 
 from services.orchestrator import metrics
 from services.orchestrator.datastore_io import read_run_frame
-from services.orchestrator.frames import used_model_versions
 from services.orchestrator.scenarios import Period, RunSpec
 from shared.building import Building
 from shared.schemas.controller import ORACLE_MODEL_NAME
+from shared.step_frame import used_model_versions
 
 
 @pytest.fixture(scope="module")

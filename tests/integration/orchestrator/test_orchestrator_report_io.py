@@ -10,10 +10,10 @@ import pytest
 
 from services.orchestrator import metrics
 from services.orchestrator.datastore_io import read_run_frame, read_study_inputs
-from services.orchestrator.frames import zone_columns
 from services.orchestrator.report import write_study_report
 from shared.building import Building
 from shared.schemas.datastore import RunCreate, StepRecord
+from shared.step_frame import zone_columns
 
 N_STEPS = 420
 WARMUP = 336

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from services.orchestrator.frames import zone_columns
 from shared.building import Building
+from shared.step_frame import zone_columns
 
 WARMUP_STEPS = 336
 

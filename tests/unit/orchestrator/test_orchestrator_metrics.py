@@ -14,9 +14,9 @@ from numpy.testing import assert_allclose
 from orchestrator_synthetic import make_run_frame
 
 from services.orchestrator import metrics
-from services.orchestrator.frames import normalize_step_frame, zone_columns
 from shared.building import Building
 from shared.errors import InvalidInput
+from shared.step_frame import normalize_step_frame, zone_columns
 
 C_TH = np.array([30, 30, 120, 100, 40, 25, 20, 4, 3], float)  # DESIGN §2.1, kWh/K
 C_ALL = C_TH.sum()  # 372

@@ -23,6 +23,8 @@ Optional columns (used when present)
 ``p_chp_kw``               planned CHP electrical power for k → k+1 [kW]
 ``q_heat_kw_j``            planned heating of building zone j for k → k+1 [kW]
 ``q_rad_kw``               planned boiler heat [kW]; else Σ q_heat − p_chp / c_cur
+``p_bat_kw``               planned battery power for k → k+1 [kW], > 0 charges
+``p_pv_kw``                PV power at k [kW], ≥ 0 (the recorded boundary)
 ``delivered_<name>``       what the plant delivered over k−1 → k, reported at k, for
                            ``p_grid_kw``, ``p_chp_kw``, ``q_rad_kw``, ``p_bat_kw`` and
                            ``q_heat_kw_j`` / ``q_cool_kw_i``; preferred over the plan
@@ -44,6 +46,7 @@ import numpy as np
 import pandas as pd
 
 from shared.building import Building
+from shared.clients.datastore import DatastoreClient
 from shared.errors import InvalidInput
 from shared.schemas.controller import ORACLE_MODEL_NAME
 
@@ -72,6 +75,19 @@ def zone_columns(prefix: str, n: int) -> list[str]:
 def zone_matrix(frame: pd.DataFrame, prefix: str, n: int) -> np.ndarray:
     """The (T, n) float array of the columns ``prefix_1..n``."""
     return frame[zone_columns(prefix, n)].to_numpy(dtype=float)
+
+
+def by_step(frame: pd.DataFrame) -> pd.DataFrame:
+    """The frame's rows ordered by ``step`` (stable), with a fresh index."""
+    return frame.sort_values("step", kind="stable").reset_index(drop=True)
+
+
+def successor_rows(steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For sorted steps: the row index of step k+1 (clamped) and whether it is recorded."""
+    nxt = np.searchsorted(steps, steps + 1)
+    nxt_c = np.minimum(nxt, max(len(steps) - 1, 0))
+    has_next = (nxt < len(steps)) & (steps[nxt_c] == steps + 1)
+    return nxt_c, has_next
 
 
 def has_zone_columns(frame: pd.DataFrame, prefix: str, n: int) -> bool:
@@ -197,3 +213,18 @@ def degraded_counts(frame: pd.DataFrame) -> dict[str, int]:
             counts[key] = counts.get(key, 0) + 1
     return counts
 
+
+def read_run_frame(
+    client: DatastoreClient,
+    run_id: str,
+    building: Building,
+    *,
+    delivered: bool = False,
+    extra: Iterable[str] = (),
+) -> pd.DataFrame:
+    """One run's step frame in the documented flat shape, read from the datastore: the
+    report's fields (``REPORT_FIELDS``), ``extra`` ones (``p_bat_kw``, ``p_pv_kw`` for the
+    operator's energy summary) and, when asked, what the plant delivered."""
+    fields = [*REPORT_FIELDS, *extra, *(["delivered"] if delivered else [])]
+    frame = client.read_columns_frame(run_id, fields=fields)
+    return normalize_step_frame(frame, building)
