@@ -278,6 +278,18 @@ def _api(settings: UiSettings) -> APIRouter:
             raise InvalidInput("end_utc must not be before start_utc", field="end_utc")
         return ui.history(run_id, group, start_utc, end_utc, points)
 
+    @r.get("/energy", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
+           summary="energy and cost of a run per local day or month",
+           responses=problem_responses(401, 404),
+           description="From the run's recorded steps (warm-up excluded), by the report's "
+           "own functions: grid import and export, CHP and boiler fuel, CHP electricity, PV, "
+           "battery charge and discharge [kWh], the highest import [kW], energy cost and, per "
+           "month, the peak's cost and the total [€]; `totals` are the run's KPIs as in the "
+           "report's kpis.csv. Days and months are local in the building's time zone.")
+    def energy(ui: Backend, run_id: RUN_ID,
+               period: Annotated[Literal["day", "month"], Query()] = "day") -> dict[str, Any]:
+        return ui.energy(run_id, period)
+
     @r.get("/models", dependencies=[Requires(Scope.READ)], response_model=list[dict[str, Any]],
            summary="every model: versions, aliases, lineage",
            responses=problem_responses(401))

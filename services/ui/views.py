@@ -34,11 +34,13 @@ from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
+from shared.energy import DAY, MONTH, Period, energy_kpis, energy_summary
 from shared.errors import Conflict, CorruptArtifact, EmsError, InvalidInput, NotFound
 from shared.plant import battery_energy_next_kwh
 from shared.schemas.controller import SolveRequest
 from shared.schemas.datastore import StepRecord
 from shared.schemas.gateway import Forecast, Quality
+from shared.step_frame import read_run_frame
 
 # cost_terms keys the controller writes (services/controller/cycle.py); read, never written here
 MONTH_PEAK_KEY = "month_peak_kw"
@@ -56,6 +58,9 @@ HISTORY_GROUPS: dict[str, tuple[str, ...]] = {
     "residuals": ("residual_prev", "eps_tilde_0"),
 }
 """The history view's signal groups → datastore columnar fields."""
+
+ENERGY_UNITS = {"kwh": "kWh", "kw": "kW", "eur": "€"}
+"""The energy summary's columns end in their unit: ``_kwh``, ``_kw``, ``_eur``."""
 
 STUDY_TABLES = (("summary.csv", "Tracking error per scenario and year [10⁻³ K]"),
                 ("kpis.csv", "Energy and cost KPIs per run"),
@@ -356,6 +361,31 @@ class UiBackend:
         out = self._columns(run_id, HISTORY_GROUPS[group], start_utc=start_utc,
                             end_utc=end_utc, max_points=points)
         return {"run_id": run_id, "group": group, "zones": self.b.zone_names, **out}
+
+    # --- energy and cost --------------------------------------------------------------
+    def energy(self, run_id: str, period: Period) -> dict[str, Any]:
+        """Energy and cost per local day or month and the run's totals, from the recorded
+        steps by the report's own functions (``shared.energy``: what ``ems report`` writes
+        to ``monthly_energy.csv`` and ``kpis.csv``), with what the plant delivered preferred
+        over the plan, as ``ems study`` reports them."""
+        if period not in (DAY, MONTH):
+            raise InvalidInput(f"unknown period {period!r}; known: day, month",
+                               field="period")
+        status = self.c.datastore.run_status(run_id)   # 404 for an unknown run
+        out: dict[str, Any] = {"run_id": run_id, "period": period,
+                               "timezone": self.b.site.timezone, "units": ENERGY_UNITS,
+                               "rows": [], "totals": None}
+        if status.last_step is None:
+            return out
+        frame = read_run_frame(self.c.datastore, run_id, self.b, delivered=True,
+                               extra=("p_bat_kw", "p_pv_kw"))
+        if frame["warmup"].all():
+            return out
+        table = energy_summary(frame, self.b, period)
+        out["rows"] = [{period: str(key), **{c: _num(row[c]) for c in table.columns}}
+                       for key, row in table.iterrows()]
+        out["totals"] = {k: _num(v) for k, v in energy_kpis(frame, self.b).items()}
+        return out
 
     # --- models -----------------------------------------------------------------------
     def models(self) -> list[dict[str, Any]]:

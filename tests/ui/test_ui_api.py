@@ -33,7 +33,8 @@ READS = [("/api/overview", {}), ("/api/now", {"run_id": RUN_LIVE}),
          ("/api/plan", {"run_id": RUN_LIVE}), ("/api/history", {"run_id": RUN_LIVE}),
          ("/api/models", {}), ("/api/model-usage", {"run_id": RUN_LIVE}),
          ("/api/studies", {}), (f"/api/studies/{STUDY}", {}),
-         (f"/api/studies/{STUDY}/files/summary.csv", {}), ("/api/events", {"limit": 1})]
+         (f"/api/studies/{STUDY}/files/summary.csv", {}), ("/api/events", {"limit": 1}),
+         ("/api/energy", {"run_id": RUN_LIVE})]
 """Every read the page makes (one of each)."""
 
 
@@ -322,3 +323,57 @@ def test_plan_of_a_step_past_the_live_forecast_from_the_data_set(ui: httpx.Clien
         np.testing.assert_allclose(body["boundary"][f][:m], cols[f])
     assert [datetime.fromisoformat(t) for t in body["forecast_time_utc"][:m]] == [
         datetime.fromisoformat(t) if isinstance(t, str) else t for t in cols["time_utc"]]
+
+
+def test_energy_per_month_is_the_reports_kpis(ui: httpx.Client, ui_stack: UiStack) -> None:
+    """Issue 30, item 5: the page's monthly energy and cost are the report's numbers for the
+    same run (``ems report``'s own reading and tables: monthly_energy.csv and kpis.csv); the
+    days add up to the months; PV and the battery by hand from the recorded columns."""
+    from services.orchestrator.datastore_io import read_study_inputs
+    from services.orchestrator.report import study_tables
+
+    runs, frames = read_study_inputs(ui_stack.clients.datastore, [RUN_LIVE], BUILDING,
+                                     delivered=True)
+    tables = study_tables(runs, frames, BUILDING)
+    month = ui.get("/api/energy", params={"run_id": RUN_LIVE, "period": "month"}).json()
+    ref = tables.monthly_energy.set_index("month")
+    assert [r["month"] for r in month["rows"]] == list(ref.index) == ["2023-01", "2023-02"]
+    for row in month["rows"]:
+        for col in ("grid_import_kwh", "grid_export_kwh", "gas_boiler_kwh", "gas_chp_kwh",
+                    "gas_total_kwh", "chp_electricity_kwh", "energy_cost_eur",
+                    "peak_import_kw", "peak_cost_eur", "total_cost_eur", "n_steps"):
+            assert row[col] == pytest.approx(float(ref.loc[row["month"], col]), rel=1e-12), col
+    kpis = tables.kpis.iloc[0]
+    for col in ("grid_import_kwh", "gas_total_kwh", "total_cost_eur", "peak_import_kw"):
+        assert month["totals"][col] == pytest.approx(float(kpis[col]), rel=1e-12), col
+    assert month["totals"]["total_cost_eur"] == pytest.approx(
+        sum(r["total_cost_eur"] for r in month["rows"]))
+    day = ui.get("/api/energy", params={"run_id": RUN_LIVE, "period": "day"}).json()
+    assert [r["day"] for r in day["rows"]][:2] == ["2023-01-31", "2023-02-01"]   # no warm-up
+    for col in ("grid_import_kwh", "energy_cost_eur", "pv_kwh", "battery_charge_kwh"):
+        assert sum(r[col] for r in day["rows"]) == pytest.approx(
+            sum(r[col] for r in month["rows"])), col
+    assert all(r["peak_cost_eur"] is None for r in day["rows"])
+    # by hand: PV and battery throughput over the non-warm-up steps (the plan's P_bat where
+    # the plant's delivered value of the next step is not recorded)
+    recs = ui_stack.clients.datastore.read_steps(RUN_LIVE)
+    ts_h, pv, charge, discharge = BUILDING.ocp.ts_h, 0.0, 0.0, 0.0
+    for rec, nxt in zip(recs, [*recs[1:], None], strict=True):
+        if rec.warmup:
+            continue
+        p_bat = None if nxt is None else (nxt.delivered or {}).get("p_bat_kw")
+        p_bat = rec.p_bat_kw if p_bat is None else p_bat
+        pv += rec.p_pv_kw * ts_h
+        charge += max(p_bat, 0.0) * ts_h
+        discharge += max(-p_bat, 0.0) * ts_h
+    assert sum(r["pv_kwh"] for r in month["rows"]) == pytest.approx(pv)
+    assert sum(r["battery_charge_kwh"] for r in month["rows"]) == pytest.approx(charge)
+    assert sum(r["battery_discharge_kwh"] for r in month["rows"]) == pytest.approx(discharge)
+    assert pv > 0 and charge + discharge > 0
+
+
+def test_energy_refusals(ui: httpx.Client) -> None:
+    r = ui.get("/api/energy", params={"run_id": "no-such-run"})
+    assert r.status_code == 404 and r.headers["content-type"].startswith("application/problem")
+    assert ui.get("/api/energy", params={"run_id": RUN_LIVE, "period": "week"}
+                  ).status_code == 422

@@ -308,3 +308,34 @@ def test_the_plan_follows_a_live_run(context: BrowserContext, ui_stack: UiStack)
     assert w.page.input_value("#plan-step") == str(last)
     assert not w.errors, w.errors
     w.page.close()
+
+
+def test_the_energy_summary_shows_the_apis_numbers(context: BrowserContext, ui_stack: UiStack,
+                                                   shots: Path) -> None:
+    """The Energy view's table holds /api/energy's rows (per day, then per month) and the
+    run's totals; the API's month numbers are the report's KPIs (test_ui_api.py)."""
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#energy")
+    w.rendered("energy")
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    headers = {"Authorization": f"Bearer {ui_stack.token}"}
+    for period in ("day", "month"):
+        if period == "month":
+            w.page.evaluate("() => document.body.removeAttribute('data-rendered-energy')")
+            w.page.select_option("#energy-period", "month")
+            w.rendered("energy")
+        api = context.request.get(f"{ui_stack.ui_url}/api/energy?run_id={RUN_LIVE}"
+                                  f"&period={period}", headers=headers).json()
+        cells = w.page.evaluate("() => [...document.querySelectorAll('#energy-table tr')]"
+                                ".map((r) => [...r.children].map((c) => c.textContent))")
+        assert cells[0][0] == period and cells[0][1] == "grid import [kWh]"
+        body = cells[1:-1]
+        assert [r[0] for r in body] == [r[period] for r in api["rows"]]
+        assert [r[1] for r in body] == [f"{r['grid_import_kwh']:.0f}" for r in api["rows"]]
+        assert cells[-1][0] == "run"
+        assert cells[-1][1] == f"{api['totals']['grid_import_kwh']:.0f}"
+        if period == "month":
+            w.page.screenshot(path=str(shots / "energy.png"), full_page=True)
+    assert not w.errors, w.errors
+    assert w.csp_violations() == []
+    w.page.close()

@@ -3,7 +3,7 @@
 
 const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
   "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#637939"];
-const VIEWS = ["now", "plan", "history", "models", "study"];
+const VIEWS = ["now", "plan", "history", "energy", "models", "study"];
 const REFRESH_DEBOUNCE_MS = 500;
 
 const state = { overview: null, run: null, view: "now", charts: {}, marks: {}, events: null,
@@ -176,7 +176,7 @@ function openEvents() {
     // a plan of a chosen step stays as it is: only the picker's range grows
     const pinned = state.view === "plan" && !$("plan-follow").checked;
     if (known.length && mine && pinned) planStep();
-    else if (known.length && mine && ["now", "plan", "models"].includes(state.view)) scheduleRefresh();
+    else if (known.length && mine && ["now", "plan", "energy", "models"].includes(state.view)) scheduleRefresh();
   });
 }
 
@@ -394,6 +394,36 @@ async function renderHistory() {
     + `data ${tData.toFixed(0)} ms, first render ${total.toFixed(0)} ms.`;
 }
 
+// --- energy and cost -------------------------------------------------------------------------
+
+// [column, heading, decimals]: the summary's columns (DESIGN §2.2's signs: import and export
+// are both counted positive here, each in its own column)
+const ENERGY_COLUMNS = [
+  ["grid_import_kwh", "grid import [kWh]", 0], ["grid_export_kwh", "grid export [kWh]", 0],
+  ["pv_kwh", "PV [kWh]", 0], ["chp_electricity_kwh", "CHP electricity [kWh]", 0],
+  ["gas_chp_kwh", "CHP fuel [kWh]", 0], ["gas_boiler_kwh", "boiler fuel [kWh]", 0],
+  ["battery_charge_kwh", "battery charged [kWh]", 0], ["battery_discharge_kwh", "battery discharged [kWh]", 0],
+  ["peak_import_kw", "peak import [kW]", 1], ["energy_cost_eur", "energy cost [€]", 0],
+  ["peak_cost_eur", "peak cost [€]", 0], ["total_cost_eur", "total cost [€]", 0],
+  ["n_steps", "steps", 0]];
+
+async function renderEnergy() {
+  const period = $("energy-period").value;
+  const d = await api("/api/energy", { run_id: state.run, period });
+  const head = el("tr", {}, el("th", {}, period), ...ENERGY_COLUMNS.map(([, h]) => el("th", {}, h)));
+  const rows = d.rows.map((r) => el("tr", {}, el("td", {}, r[period]),
+    ...ENERGY_COLUMNS.map(([c, , dec]) => el("td", {}, fmt(r[c], dec)))));
+  const t = d.totals;
+  const total = t ? [el("tr", { class: "total" }, el("td", {}, "run"),
+    ...ENERGY_COLUMNS.map(([c, , dec]) => el("td", {}, c in t ? fmt(t[c], dec) : "")))] : [];
+  $("energy-table").replaceChildren(head, ...rows, ...total);
+  $("energy-info").textContent = d.rows.length
+    ? `Per local ${period} (${d.timezone}), warm-up excluded, from the recorded steps: the plant's `
+      + "delivered power where recorded, else the plan; the same functions as the report's KPIs. "
+      + "The peak import is priced per month (a day has no peak cost); the run row is the report's kpis.csv."
+    : "No steps past the warm-up recorded yet.";
+}
+
 // --- models ----------------------------------------------------------------------------------
 
 async function renderModels() {
@@ -460,7 +490,7 @@ async function renderStudy() {
   await Promise.all(figures.map((f) => f.loaded));
 }
 
-const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, models: renderModels, study: renderStudy };
+const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, energy: renderEnergy, models: renderModels, study: renderStudy };
 
 // --- wiring ----------------------------------------------------------------------------------
 
@@ -481,6 +511,7 @@ $("plan-follow").addEventListener("change", (e) => {
 });
 $("history-form").addEventListener("submit", (e) => { e.preventDefault(); render("history"); });
 $("study").addEventListener("change", () => render("study"));
+$("energy-period").addEventListener("change", () => render("energy"));
 $("logout").addEventListener("click", () => { logout().catch((err) => message(`logout: ${err.message}`)); });
 $("login-form").addEventListener("submit", (e) => { login(e).catch((err) => { $("login-error").textContent = err.message; }); });
 window.addEventListener("resize", () => {
