@@ -16,8 +16,10 @@ import os
 import shutil
 import time
 from collections.abc import Iterator
+from datetime import datetime
 from pathlib import Path
 from typing import Any
+from zoneinfo import ZoneInfo
 
 import pytest
 
@@ -338,4 +340,75 @@ def test_the_energy_summary_shows_the_apis_numbers(context: BrowserContext, ui_s
             w.page.screenshot(path=str(shots / "energy.png"), full_page=True)
     assert not w.errors, w.errors
     assert w.csp_violations() == []
+    w.page.close()
+
+
+def _legend_time(page: Page, ts: float) -> str:
+    """The Now chart's legend time with the cursor on the point at ``ts``: uPlot formats it
+    with the chart's tzDate, as it does the axis ticks."""
+    return page.evaluate("""(ts) => { const u = state.charts.now;
+        u.setCursor({ left: u.valToPos(ts, "x"), top: 10 });
+        return u.root.querySelector(".u-legend .u-series .u-value").textContent; }""", ts)
+
+
+def _upl(t: datetime) -> str:
+    """uPlot's default legend time format, {YYYY}-{MM}-{DD} {h}:{mm}{aa}."""
+    return f"{t:%Y-%m-%d} {t.hour % 12 or 12}:{t:%M}{'am' if t.hour < 12 else 'pm'}"
+
+
+def test_times_in_the_buildings_zone_by_default_utc_on_request(
+        browser: Browser, ui_stack: UiStack) -> None:
+    """A browser in another zone (New York) still sees the building's local time on the cards
+    and the chart axes (uPlot's tzDate), and UTC everywhere when asked."""
+    ctx = browser.new_context(viewport={"width": 1400, "height": 900},
+                              timezone_id="America/New_York")
+    ctx.add_init_script(CSP_WATCH)
+    try:
+        w = Watched(ctx.new_page())
+        _log_in(w, ui_stack)
+        w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#now")
+        w.rendered("now")
+        rec = ui_stack.clients.datastore.get_step(
+            RUN_LIVE, ui_stack.clients.datastore.run_status(RUN_LIVE).last_step)
+        local = rec.time_utc.astimezone(ZoneInfo(BUILDING.site.timezone))
+        card = w.page.text_content("#now-cycle")
+        assert local.strftime("%Y-%m-%d %H:%M GMT+1") in card, card   # CET in February
+        assert w.page.input_value("#tz") == BUILDING.site.timezone
+        assert w.page.text_content("#history-start-zone") == BUILDING.site.timezone
+        assert _legend_time(w.page, rec.time_utc.timestamp()) == _upl(local)
+        w.page.evaluate("() => document.body.removeAttribute('data-rendered-now')")
+        w.page.select_option("#tz", "UTC")
+        w.rendered("now")
+        assert rec.time_utc.strftime("%Y-%m-%d %H:%M UTC") in w.page.text_content("#now-cycle")
+        assert _legend_time(w.page, rec.time_utc.timestamp()) == _upl(rec.time_utc)
+        assert "import +, export −" in w.page.text_content("#now-grid")
+        assert not w.errors, w.errors
+        assert w.csp_violations() == []
+        w.page.close()
+    finally:
+        ctx.close()
+
+
+def test_the_run_selector_defaults_to_the_running_run_and_stays_current(
+        context: BrowserContext, ui_stack: UiStack) -> None:
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/#now")
+    w.rendered("now")
+    runs = ui_stack.clients.datastore.list_runs()
+    assert runs[-1].run_id != RUN_LIVE                  # not the last created …
+    assert w.page.input_value("#run") == RUN_LIVE       # … but the one going on
+    run_id = "selector-synthetic"
+    ds = ui_stack.clients.datastore
+    ds.create_run(RunCreate(run_id=run_id, scenario="S0", year=2023, dataset=DATASET,
+                            building_fingerprint=BUILDING.fingerprint(), code_version="synthetic"))
+    steps = synthetic_steps(4, seed=3, horizon=None)
+    ds.write_steps(run_id, steps[:2])
+    option = w.page.locator(f"#run option[value='{run_id}']")
+    expect(option).to_have_text(f"{run_id} (created, step 1)", timeout=30_000)
+    ds.update_run(run_id, RunUpdate(status=RunStatus.running))
+    ds.write_steps(run_id, steps[2:])
+    expect(option).to_have_text(f"{run_id} (running, step 3)", timeout=30_000)
+    ds.update_run(run_id, RunUpdate(status=RunStatus.finished))
+    expect(option).to_have_text(f"{run_id} (finished, step 3)", timeout=30_000)
+    assert not w.errors, w.errors
     w.page.close()

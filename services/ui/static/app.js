@@ -55,7 +55,55 @@ function el(tag, attrs, ...children) {
 }
 
 const fmt = (v, d = 1) => (v === null || v === undefined || Number.isNaN(v)) ? "–" : Number(v).toFixed(d);
-const utc = (iso) => iso ? iso.replace("T", " ").replace(/(\.\d+)?(\+00:00|Z)$/, " UTC") : "–";
+// --- time zone: the building's by default, UTC on request; every card, table and axis -------
+
+// the zone times are shown in: the building's (from its description) or "UTC"
+function zone() { return state.tz || "UTC"; }
+const ZONE_FORMATS = {};
+function zoneFormat(tz) {
+  if (!ZONE_FORMATS[tz]) {
+    ZONE_FORMATS[tz] = new Intl.DateTimeFormat("en-CA", { timeZone: tz, year: "numeric", month: "2-digit",
+      day: "2-digit", hour: "2-digit", minute: "2-digit", hourCycle: "h23", timeZoneName: "short" });
+  }
+  return ZONE_FORMATS[tz];
+}
+function zoneParts(ms, tz) {
+  const p = {};
+  for (const { type, value } of zoneFormat(tz).formatToParts(new Date(ms))) p[type] = value;
+  return p;
+}
+// "2023-02-01 12:30 GMT+1": an instant in the chosen zone, the zone named
+function utc(iso) {
+  if (!iso) return "–";
+  const ms = Date.parse(iso);
+  if (Number.isNaN(ms)) return iso;
+  const p = zoneParts(ms, zone());
+  return `${p.year}-${p.month}-${p.day} ${p.hour}:${p.minute} ${zone() === "UTC" ? "UTC" : p.timeZoneName}`;
+}
+// the zone's offset from UTC at an instant [ms]
+function zoneOffsetMs(ms, tz) {
+  const p = zoneParts(ms, tz);
+  return Date.UTC(+p.year, +p.month - 1, +p.day, +p.hour % 24, +p.minute) - Math.floor(ms / 60000) * 60000;
+}
+// a datetime-local value ("2023-02-01T12:30") read as a wall time of the chosen zone → ISO UTC
+function isoFromZoneInput(v) {
+  if (!v) return null;
+  const m = /^(\d{4})-(\d{2})-(\d{2})T(\d{2}):(\d{2})/.exec(v);
+  if (!m) return null;
+  const wall = Date.UTC(+m[1], +m[2] - 1, +m[3], +m[4], +m[5]);
+  let t = wall - zoneOffsetMs(wall, zone());
+  t = wall - zoneOffsetMs(t, zone());   // once more: the offset at the instant itself (DST)
+  return new Date(t).toISOString();
+}
+function fillZones(building) {
+  const select = $("tz");
+  const wanted = new URLSearchParams(location.search).get("tz");
+  select.replaceChildren(el("option", { value: building.timezone }, `building (${building.timezone})`),
+    el("option", { value: "UTC" }, "UTC"));
+  state.tz = wanted === "UTC" ? "UTC" : building.timezone;
+  select.value = state.tz;
+  for (const id of ["history-start-zone", "history-end-zone"]) $(id).textContent = state.tz;
+}
 
 function message(text) {
   const m = $("message");
@@ -82,7 +130,8 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
   const data = [x, ...series.map((s) => s.values)];
   const u = new uPlot({
     title, width: chartWidth(container), height: opts.height || 260,
-    scales: { x: { time: true } },
+    scales: { x: { time: true }, y: { range: yRange } },
+    tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), zone()),
     axes: [{}, { label: yLabel, size: 60 }],
     series: [{ label: "time" }, ...series.map((s, i) => ({
       label: s.label, stroke: s.color || PALETTE[i % PALETTE.length], width: 1.2,
@@ -93,6 +142,17 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
   }, data, container);
   state.charts[key] = u;
   return u;
+}
+
+// The y range: uPlot's padded one, but a constant series (ε̃ all zero, one model version)
+// gets ±1 around its value (or ±10 %) instead of a 0–100 axis; no data: 0–1.
+function yRange(u, min, max) {
+  if (min === null || max === null || !Number.isFinite(min) || !Number.isFinite(max)) return [0, 1];
+  if (min === max) {
+    const pad = Math.max(1, Math.abs(min) * 0.1);
+    return [min - pad, max + pad];
+  }
+  return uPlot.rangeNum(min, max, 0.1, true);
 }
 
 function column(series, prefix, names) {
@@ -134,6 +194,7 @@ async function start() {
   $("logout").hidden = !session.auth_required;
   state.overview = await api("/api/overview");
   renderServices(state.overview.services);
+  fillZones(state.overview.building);
   fillRuns(state.overview.runs);
   openEvents();
   route();
@@ -144,15 +205,28 @@ function renderServices(services) {
     el("span", { class: ok ? "up" : "down", title: ok ? "ready" : "not ready" }, `${name} ${ok ? "✓" : "✗"}`)));
 }
 
+function runLabel(r) {
+  return `${r.run_id} (${r.status}, step ${r.last_step ?? "–"})`;
+}
+
 function fillRuns(runs) {
   const select = $("run");
   const wanted = new URLSearchParams(location.search).get("run") || state.run;
-  select.replaceChildren(...runs.map((r) =>
-    el("option", { value: r.run_id }, `${r.run_id} (${r.status}, step ${r.last_step ?? "–"})`)));
+  select.replaceChildren(...runs.map((r) => el("option", { value: r.run_id }, runLabel(r))));
   const ids = runs.map((r) => r.run_id);
-  // default: the run that moved last (the last created), or the one asked for
-  state.run = ids.includes(wanted) ? wanted : (ids[ids.length - 1] || null);
+  // default: the run going on (the last created of those running), else the last created
+  const running = runs.filter((r) => r.status === "running").map((r) => r.run_id);
+  state.run = ids.includes(wanted) ? wanted
+    : (running[running.length - 1] || ids[ids.length - 1] || null);
   if (state.run) select.value = state.run;
+}
+
+// the selector's labels follow the event stream's marks: status and last step of every run
+function markRuns(marks) {
+  for (const option of $("run").options) {
+    const m = marks[option.value];
+    if (m) option.textContent = runLabel({ run_id: option.value, status: m[0], last_step: m[1] });
+  }
 }
 
 function openEvents() {
@@ -168,6 +242,7 @@ function openEvents() {
     const body = JSON.parse(e.data);
     const before = state.marks;
     state.marks = body.runs;
+    markRuns(body.runs);
     const known = Object.keys(before);
     if (known.length && Object.keys(body.runs).some((id) => !known.includes(id))) {
       api("/api/overview").then((o) => { state.overview = o; fillRuns(o.runs); }).catch(() => {});
@@ -234,14 +309,15 @@ async function renderNow() {
     el("h4", {}, "Battery"),
     el("div", { class: "big" }, `${fmt(b.e_bat_kwh)} kWh`),
     el("div", { class: "bar" }, el("div", { style: { width: `${Math.max(0, Math.min(1, frac)) * 100}%` } })),
-    el("div", {}, `limits ${fmt(b.min_kwh, 0)}–${fmt(b.max_kwh, 0)} kWh, P_bat ${fmt(b.p_bat_kw)} kW`));
+    el("div", {}, `limits ${fmt(b.min_kwh, 0)}–${fmt(b.max_kwh, 0)} kWh, P_bat ${fmt(b.p_bat_kw)} kW (charging +)`));
   const g = d.grid;
   $("now-grid").replaceChildren(
-    el("h4", {}, "Grid"),
+    el("h4", {}, "Grid (import +, export −)"),
     el("div", { class: "big" }, `${fmt(g.p_grid_kw)} kW`),
     el("div", { class: "bar" }, el("div", { style: { width: `${g.month_peak_kw > 0 ? Math.max(0, Math.min(1, g.p_grid_kw / g.month_peak_kw)) * 100 : 0}%` } })),
     el("div", {}, `this month's peak ${fmt(g.month_peak_kw)} kW (before this step ${fmt(g.month_peak_before_kw)} kW)`),
-    el("div", {}, `CHP ${fmt(g.p_chp_kw)} kW · PV ${fmt(g.p_pv_kw)} kW · load ${fmt(g.p_dem_kw)} kW`));
+    el("div", {}, `CHP ${fmt(g.p_chp_kw)} kW · PV ${fmt(g.p_pv_kw)} kW · load ${fmt(g.p_dem_kw)} kW`),
+    el("div", { class: "info" }, "grid: import +, export −; load: consumption −"));
   const zones = state.overview.building.zones;
   lineChart("now", $("now-chart"), "Zone temperatures, last 24 h [°C]", d.recent.x_time_s,
     column(d.recent.series, "theta_degc", zones), "°C");
@@ -341,26 +417,24 @@ async function renderPlan() {
   lineChart("plan-temps", $("plan-temps"), "Predicted temperatures θ(n|k) [°C]", xs, cols(p.theta_degc, b.zones), "°C");
   lineChart("plan-eps", $("plan-eps"), "ε̃(n|k) per zone [K]", xu, cols(d.eps_tilde_k, b.zones), "K", { stepped: true });
   lineChart("plan-heat", $("plan-heat"), "Heating per zone [kW]", xu, cols(p.q_heat_kw, b.building_zones), "kW", { stepped: true });
-  lineChart("plan-cool", $("plan-cool"), "Cooling per zone [kW]", xu, cols(p.q_cool_kw, b.zones), "kW", { stepped: true });
+  lineChart("plan-cool", $("plan-cool"), "Cooling per zone [kW] (heat removed: −)", xu, cols(p.q_cool_kw, b.zones), "kW", { stepped: true });
   lineChart("plan-plant", $("plan-plant"), "CHP, boiler, heat rejected, battery, grid [kW]", xu, [
-    { label: "P_chp", values: p.p_chp_kw }, { label: "Q_chp", values: p.q_chp_kw },
-    { label: "Q_boiler", values: p.q_rad_kw }, { label: "Q_dump", values: p.q_dump_kw },
-    { label: "P_bat", values: p.p_bat_kw },
-    { label: "P_grid", values: p.p_grid_kw }], "kW", { stepped: true });
+    { label: "P_chp (+)", values: p.p_chp_kw }, { label: "Q_chp (+)", values: p.q_chp_kw },
+    { label: "Q_boiler (+)", values: p.q_rad_kw }, { label: "Q_dump", values: p.q_dump_kw },
+    { label: "P_bat (charge +)", values: p.p_bat_kw },
+    { label: "P_grid (import +, export −)", values: p.p_grid_kw }], "kW", { stepped: true });
   lineChart("plan-battery", $("plan-battery"), "Battery energy E(n|k) [kWh]", xs,
     [{ label: "E_bat", values: p.e_bat_kwh }], "kWh");
 }
 
 // --- history ---------------------------------------------------------------------------------
 
-function isoFromLocalInput(v) { return v ? `${v}:00Z` : null; }
-
 async function renderHistory() {
   const group = $("history-group").value;
   const t0 = performance.now();
   const d = await api("/api/history", { run_id: state.run, group,
-    start_utc: isoFromLocalInput($("history-start").value),
-    end_utc: isoFromLocalInput($("history-end").value), points: $("history-points").value });
+    start_utc: isoFromZoneInput($("history-start").value),
+    end_utc: isoFromZoneInput($("history-end").value), points: $("history-points").value });
   const tData = performance.now() - t0;
   const box = $("history-charts");
   destroyCharts("history");
@@ -372,10 +446,10 @@ async function renderHistory() {
     temperatures: [["Zone temperatures [°C]", [...column(s, "theta_degc", zones)], "°C"],
       ["Ambient temperature [°C]", [{ label: "θ_air", values: s.theta_air_degc }], "°C"]],
     inputs: [["Heating per zone [kW]", column(s, "q_heat_kw", b.building_zones), "kW"],
-      ["Cooling per zone [kW]", column(s, "q_cool_kw", zones), "kW"],
-      ["CHP, battery, grid, PV, load [kW]", [{ label: "P_chp", values: s.p_chp_kw },
-        { label: "P_bat", values: s.p_bat_kw }, { label: "P_grid", values: s.p_grid_kw },
-        { label: "P_pv", values: s.p_pv_kw }, { label: "P_dem", values: s.p_dem_kw }], "kW"],
+      ["Cooling per zone [kW] (heat removed: −)", column(s, "q_cool_kw", zones), "kW"],
+      ["CHP, battery, grid, PV, load [kW]", [{ label: "P_chp (+)", values: s.p_chp_kw },
+        { label: "P_bat (charge +)", values: s.p_bat_kw }, { label: "P_grid (import +, export −)", values: s.p_grid_kw },
+        { label: "P_pv (+)", values: s.p_pv_kw }, { label: "P_dem (load −)", values: s.p_dem_kw }], "kW"],
       ["Battery energy [kWh]", [{ label: "E_bat", values: s.e_bat_kwh }], "kWh"]],
     residuals: [["Residuals ε(k−1) per zone [K]", column(s, "residual_prev", zones), "K"],
       ["Estimates ε̃(0|k) per zone [K]", column(s, "eps_tilde_0", zones), "K"]],
@@ -512,6 +586,11 @@ $("plan-follow").addEventListener("change", (e) => {
 $("history-form").addEventListener("submit", (e) => { e.preventDefault(); render("history"); });
 $("study").addEventListener("change", () => render("study"));
 $("energy-period").addEventListener("change", () => render("energy"));
+$("tz").addEventListener("change", (e) => {
+  state.tz = e.target.value;
+  for (const id of ["history-start-zone", "history-end-zone"]) $(id).textContent = state.tz;
+  render(state.view);
+});
 $("logout").addEventListener("click", () => { logout().catch((err) => message(`logout: ${err.message}`)); });
 $("login-form").addEventListener("submit", (e) => { login(e).catch((err) => { $("login-error").textContent = err.message; }); });
 window.addEventListener("resize", () => {
