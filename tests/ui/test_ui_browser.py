@@ -412,3 +412,81 @@ def test_the_run_selector_defaults_to_the_running_run_and_stays_current(
     expect(option).to_have_text(f"{run_id} (finished, step 3)", timeout=30_000)
     assert not w.errors, w.errors
     w.page.close()
+
+
+@pytest.mark.parametrize("view", ("now", "plan", "history", "energy", "models"))
+def test_usable_at_390_px(browser: Browser, ui_stack: UiStack, shots: Path, view: str) -> None:
+    """Issue 30, item 7: on a phone's width the page is no wider than the screen (the
+    header wraps, tables scroll sideways on their own) and the service status is on it."""
+    ctx = browser.new_context(viewport={"width": 390, "height": 844})
+    ctx.add_init_script(CSP_WATCH)
+    try:
+        w = Watched(ctx.new_page())
+        _log_in(w, ui_stack)
+        w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#{view}")
+        w.rendered(view)
+        assert w.page.is_hidden("#message"), w.page.text_content("#message")
+        width = w.page.evaluate("() => document.documentElement.scrollWidth")
+        assert width <= 390, width
+        box = w.page.locator("#services").bounding_box()
+        assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 390, box
+        if view == "now":
+            w.page.screenshot(path=str(shots / "mobile-390.png"), full_page=True)
+        assert not w.errors, w.errors
+        assert w.csp_violations() == []
+        w.page.close()
+    finally:
+        ctx.close()
+
+
+def _luminance(css_rgb: str) -> float:
+    """Relative luminance (WCAG) of a computed ``rgb(r, g, b)`` colour."""
+    r, g, b = (int(v) / 255 for v in css_rgb[css_rgb.index("(") + 1:css_rgb.index(")")]
+               .split(",")[:3])
+
+    def lin(c: float) -> float:
+        return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
+
+    return 0.2126 * lin(r) + 0.7152 * lin(g) + 0.0722 * lin(b)
+
+
+def _rgb(hex_colour: str) -> str:
+    """``#rrggbb`` as ``rgb(r, g, b)``."""
+    h = hex_colour.lstrip("#")
+    return f"rgb({int(h[0:2], 16)}, {int(h[2:4], 16)}, {int(h[4:6], 16)})"
+
+
+def test_dark_mode_follows_the_browser(browser: Browser, ui_stack: UiStack,
+                                       shots: Path) -> None:
+    """``prefers-color-scheme: dark``: dark backgrounds under light text, the charts' axes
+    drawn in the light text colour; the light scheme stays light."""
+    colours = {}
+    for scheme in ("light", "dark"):
+        ctx = browser.new_context(viewport={"width": 1400, "height": 900},
+                                  color_scheme=scheme)
+        ctx.add_init_script(CSP_WATCH)
+        try:
+            w = Watched(ctx.new_page())
+            _log_in(w, ui_stack)
+            w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#now")
+            w.rendered("now")
+            colours[scheme] = w.page.evaluate("""() => {
+                const bg = (s) => getComputedStyle(document.querySelector(s)).backgroundColor;
+                return { body: bg("body"), card: bg(".card"), chart: bg(".chart"),
+                         text: getComputedStyle(document.body).color,
+                         axis: [state.charts.now].map((u) => (typeof u.axes[0].stroke
+                             === "function" ? u.axes[0].stroke(u, 0) : u.axes[0].stroke))[0] };
+            }""")
+            if scheme == "dark":
+                w.page.screenshot(path=str(shots / "dark.png"), full_page=True)
+            assert not w.errors, w.errors
+            assert w.csp_violations() == []
+            w.page.close()
+        finally:
+            ctx.close()
+    dark, light = colours["dark"], colours["light"]
+    for part in ("body", "card", "chart"):
+        assert _luminance(dark[part]) < 0.05, (part, dark[part])
+        assert _luminance(light[part]) > 0.8, (part, light[part])
+    assert _luminance(dark["text"]) > 0.6 and _luminance(light["text"]) < 0.1
+    assert _luminance(_rgb(dark["axis"])) > 0.6 and _luminance(_rgb(light["axis"])) < 0.1

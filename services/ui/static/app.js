@@ -120,7 +120,16 @@ function destroyCharts(prefix) {
 }
 
 function chartWidth(container) {
-  return Math.max(320, container.clientWidth - 16);
+  return Math.max(200, container.clientWidth - 16);
+}
+
+// the page's colours (app.css, light or dark with the browser's setting) for uPlot's canvas
+function cssVar(name) {
+  return getComputedStyle(document.documentElement).getPropertyValue(name).trim();
+}
+function axis(extra) {
+  const fg = cssVar("--fg"), line = cssVar("--line");
+  return { stroke: fg, grid: { stroke: line, width: 1 }, ticks: { stroke: line, width: 1 }, ...extra };
 }
 
 // A line chart of series over shared x (UNIX seconds). series: [{label, values, dash?}]
@@ -132,7 +141,7 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
     title, width: chartWidth(container), height: opts.height || 260,
     scales: { x: { time: true }, y: { range: yRange } },
     tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), zone()),
-    axes: [{}, { label: yLabel, size: 60 }],
+    axes: [axis({}), axis({ label: yLabel, size: 60 })],
     series: [{ label: "time" }, ...series.map((s, i) => ({
       label: s.label, stroke: s.color || PALETTE[i % PALETTE.length], width: 1.2,
       dash: s.dash, paths: opts.stepped ? uPlot.paths.stepped({ align: 1 }) : undefined,
