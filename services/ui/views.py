@@ -321,14 +321,14 @@ class UiBackend:
         is perfect, ``services/twin/simulations.py``). This is the plan's forecast for the
         last N−1 steps of a run (not all recorded) once its simulation has moved on or
         ended; None when this data directory does not hold the data set (a real site's run,
-        a data set built elsewhere) or it does not reach k+N−1."""
+        a data set built elsewhere; the ui never builds one) or it does not reach k+N−1."""
         dataset = self.c.datastore.get_run(run_id).dataset
         start = pd.Timestamp(rec.time_utc)
         try:
             frame = load_span(dataset, start, start + pd.Timedelta(seconds=self.ts_s * n),
-                              self.data_dir, building=self.b)
-        except (NotFound, InvalidInput, CorruptArtifact):
-            return None
+                              self.data_dir, building=self.b, build_missing=False)
+        except (NotFound, InvalidInput, CorruptArtifact, Conflict):
+            return None   # never built here: the page only reads
         fields = ("theta_air_degc", "p_dem_kw", "p_pv_kw")
         return ([t.isoformat() for t in frame.index.to_pydatetime()],
                 {f: frame[f].to_numpy(dtype=float).tolist() for f in fields},

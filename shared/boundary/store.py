@@ -262,10 +262,12 @@ def span_years(start_utc: pd.Timestamp | dt.datetime, end_utc: pd.Timestamp | dt
 
 
 def load_span(name: str, start_utc: pd.Timestamp, end_utc: pd.Timestamp, data_dir: Path, *,
-              building: Building | None = None) -> pd.DataFrame:
+              building: Building | None = None, build_missing: bool = True) -> pd.DataFrame:
     """Rows of data set ``name`` in [start_utc, end_utc), across as many years as needed.
 
-    The result has a continuous 30-minute index; a missing row is an error.
+    The result has a continuous 30-minute index; a missing row is an error. A missing
+    synthetic year is built on demand unless ``build_missing`` is False (a reader that must
+    not write, such as the operator's page: :class:`NotFound` then).
     """
     start, end = pd.Timestamp(start_utc), pd.Timestamp(end_utc)
     if start.tzinfo is None or end.tzinfo is None:
@@ -274,7 +276,7 @@ def load_span(name: str, start_utc: pd.Timestamp, end_utc: pd.Timestamp, data_di
     if not start < end:
         raise InvalidInput(f"empty span: {start} ≥ {end}", field="end_utc")
     tz = building.site.timezone if building else "Europe/Berlin"
-    parts = [load_year(name, y, data_dir, building=building)[0]
+    parts = [load_year(name, y, data_dir, building=building, build_missing=build_missing)[0]
              for y in span_years(start, end, tz)]
     df = pd.concat(parts) if len(parts) > 1 else parts[0]
     df = df.loc[(df.index >= start) & (df.index < end)]
