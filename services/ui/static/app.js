@@ -395,6 +395,7 @@ async function fetchPlan() {
     if (!(err instanceof ApiError && err.status === 409 && $("plan-follow").checked)) throw err;
     state.overview = await api("/api/overview");
     fillRuns(state.overview.runs);
+    for (const r of state.overview.runs) state.marks[r.run_id] = [r.status, r.last_step];
     const newer = planStep();
     showPlanStep(newer);
     return api("/api/plan", { run_id: state.run, step: newer });
