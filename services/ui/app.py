@@ -253,8 +253,10 @@ def _api(settings: UiSettings) -> APIRouter:
            summary="the plan of a cycle (the last by default), re-solved",
            responses=problem_responses(401, 404, 409),
            description="The controller's `POST /solve` with the cycle's recorded state, ε̃, "
-           "month's peak and solver and its forecast; 409 when there is no plan (released "
-           "to local control) or no forecast for the step.")
+           "month's peak and solver and its forecast: the recorded boundary of steps "
+           "k..k+N−1, else the live simulation's forecast, else the run's data set in the "
+           "data directory (`forecast_source` says which); 409 when there is no plan "
+           "(released to local control) or no forecast for the step.")
     def plan(ui: Backend, run_id: RUN_ID,
              step: Annotated[int | None, Query(ge=0, le=10_000_000)] = None) -> dict[str, Any]:
         return ui.plan(run_id, step)
@@ -275,6 +277,18 @@ def _api(settings: UiSettings) -> APIRouter:
         if start_utc is not None and end_utc is not None and end_utc < start_utc:
             raise InvalidInput("end_utc must not be before start_utc", field="end_utc")
         return ui.history(run_id, group, start_utc, end_utc, points)
+
+    @r.get("/energy", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
+           summary="energy and cost of a run per local day or month",
+           responses=problem_responses(401, 404),
+           description="From the run's recorded steps (warm-up excluded), by the report's "
+           "own functions: grid import and export, CHP and boiler fuel, CHP electricity, PV, "
+           "battery charge and discharge [kWh], the highest import [kW], energy cost and, per "
+           "month, the peak's cost and the total [€]; `totals` are the run's KPIs as in the "
+           "report's kpis.csv. Days and months are local in the building's time zone.")
+    def energy(ui: Backend, run_id: RUN_ID,
+               period: Annotated[Literal["day", "month"], Query()] = "day") -> dict[str, Any]:
+        return ui.energy(run_id, period)
 
     @r.get("/models", dependencies=[Requires(Scope.READ)], response_model=list[dict[str, Any]],
            summary="every model: versions, aliases, lineage",

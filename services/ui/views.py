@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from services.ui.downsample import minmax_buckets
 from services.ui.reports import (
@@ -27,16 +28,19 @@ from services.ui.reports import (
     open_report_file,
     report_index,
 )
+from shared.boundary.store import load_span
 from shared.building import Building
 from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
-from shared.errors import Conflict, EmsError, InvalidInput, NotFound
+from shared.energy import DAY, MONTH, Period, energy_kpis, energy_summary
+from shared.errors import Conflict, CorruptArtifact, EmsError, InvalidInput, NotFound
 from shared.plant import battery_energy_next_kwh
 from shared.schemas.controller import SolveRequest
 from shared.schemas.datastore import StepRecord
 from shared.schemas.gateway import Forecast, Quality
+from shared.step_frame import read_run_frame
 
 # cost_terms keys the controller writes (services/controller/cycle.py); read, never written here
 MONTH_PEAK_KEY = "month_peak_kw"
@@ -54,6 +58,9 @@ HISTORY_GROUPS: dict[str, tuple[str, ...]] = {
     "residuals": ("residual_prev", "eps_tilde_0"),
 }
 """The history view's signal groups → datastore columnar fields."""
+
+ENERGY_UNITS = {"kwh": "kWh", "kw": "kW", "eur": "€"}
+"""The energy summary's columns end in their unit: ``_kwh``, ``_kw``, ``_eur``."""
 
 STUDY_TABLES = (("summary.csv", "Tracking error per scenario and year [10⁻³ K]"),
                 ("kpis.csv", "Energy and cost KPIs per run"),
@@ -217,7 +224,9 @@ class UiBackend:
         /solve`` with the record's state, ε̃(n|k), month's peak and solver and the cycle's
         forecast gives the cycle's plan again. The forecast is the recorded boundary of steps
         k..k+N−1 when they are stored (the twin's forecast is perfect), else the live
-        gateway's at k (or at k+1 with step k's boundary in front). How well the first move
+        gateway's at k (or at k+1 with step k's boundary in front), else the run's data set
+        in the data directory (a finished run's last N−1 steps, or a live run whose twin has
+        moved on past k+1 while the page asked). How well the first move
         of the re-solved plan matches the recorded one is part of the answer.
         """
         rec = (self._last_record(run_id) if step is None
@@ -284,9 +293,12 @@ class UiBackend:
                     "recorded boundary of steps k..k+N−1 (the twin's perfect forecast)")
         sim = self._live_simulation(rec)
         if sim is None:
+            dataset = self._dataset_forecast(run_id, rec, n)
+            if dataset is not None:
+                return dataset
             raise Conflict(f"no forecast for step {k}: steps {k}..{k + n - 1} are not all "
-                           f"recorded and no live simulation of the run is at step {k} or "
-                           f"{k + 1}", step=k)
+                           f"recorded, no live simulation of the run is at step {k} or "
+                           f"{k + 1}, and the run's data set does not cover them", step=k)
         if sim.step == k:
             fc = self.c.gateway.forecast(sim.id, n)
             return ([t.isoformat() for t in fc.time_utc], _boundary(fc, 0, n),
@@ -301,6 +313,27 @@ class UiBackend:
         return (times, {f: head[f] + tail[f] for f in fields},
                 f"step k's recorded boundary and the live forecast of {self.c.gateway.service} "
                 f"simulation {sim.id} from step k+1")
+
+    def _dataset_forecast(self, run_id: str, rec: StepRecord, n: int
+                          ) -> tuple[list[str], dict[str, list[float]], str] | None:
+        """Steps k..k+N−1 of the run's boundary data set, read from the data directory the
+        ui shares with the twin: the rows the twin's forecast at k was cut from (its forecast
+        is perfect, ``services/twin/simulations.py``). This is the plan's forecast for the
+        last N−1 steps of a run (not all recorded) once its simulation has moved on or
+        ended; None when this data directory does not hold the data set (a real site's run,
+        a data set built elsewhere; the ui never builds one) or it does not reach k+N−1."""
+        dataset = self.c.datastore.get_run(run_id).dataset
+        start = pd.Timestamp(rec.time_utc)
+        try:
+            frame = load_span(dataset, start, start + pd.Timedelta(seconds=self.ts_s * n),
+                              self.data_dir, building=self.b, build_missing=False)
+        except (NotFound, InvalidInput, CorruptArtifact, Conflict):
+            return None   # never built here: the page only reads
+        fields = ("theta_air_degc", "p_dem_kw", "p_pv_kw")
+        return ([t.isoformat() for t in frame.index.to_pydatetime()],
+                {f: frame[f].to_numpy(dtype=float).tolist() for f in fields},
+                f"data set {dataset} at steps k..k+N−1 (what the twin's perfect forecast "
+                "reads)")
 
     # --- history ----------------------------------------------------------------------
     def _columns(self, run_id: str, fields: tuple[str, ...], *,
@@ -328,6 +361,31 @@ class UiBackend:
         out = self._columns(run_id, HISTORY_GROUPS[group], start_utc=start_utc,
                             end_utc=end_utc, max_points=points)
         return {"run_id": run_id, "group": group, "zones": self.b.zone_names, **out}
+
+    # --- energy and cost --------------------------------------------------------------
+    def energy(self, run_id: str, period: Period) -> dict[str, Any]:
+        """Energy and cost per local day or month and the run's totals, from the recorded
+        steps by the report's own functions (``shared.energy``: what ``ems report`` writes
+        to ``monthly_energy.csv`` and ``kpis.csv``), with what the plant delivered preferred
+        over the plan, as ``ems study`` reports them."""
+        if period not in (DAY, MONTH):
+            raise InvalidInput(f"unknown period {period!r}; known: day, month",
+                               field="period")
+        status = self.c.datastore.run_status(run_id)   # 404 for an unknown run
+        out: dict[str, Any] = {"run_id": run_id, "period": period,
+                               "timezone": self.b.site.timezone, "units": ENERGY_UNITS,
+                               "rows": [], "totals": None}
+        if status.last_step is None:
+            return out
+        frame = read_run_frame(self.c.datastore, run_id, self.b, delivered=True,
+                               extra=("p_bat_kw", "p_pv_kw"))
+        if frame["warmup"].all():
+            return out
+        table = energy_summary(frame, self.b, period)
+        out["rows"] = [{period: str(key), **{c: _num(row[c]) for c in table.columns}}
+                       for key, row in table.iterrows()]
+        out["totals"] = {k: _num(v) for k, v in energy_kpis(frame, self.b).items()}
+        return out
 
     # --- models -----------------------------------------------------------------------
     def models(self) -> list[dict[str, Any]]:

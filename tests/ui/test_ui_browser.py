@@ -16,15 +16,18 @@ import os
 import shutil
 import time
 from collections.abc import Iterator
+from datetime import datetime
 from pathlib import Path
 from typing import Any
+from zoneinfo import ZoneInfo
 
 import pytest
 
 from services.datastore.synthetic import synthetic_steps
-from shared.schemas.datastore import RunCreate
+from shared.schemas.datastore import RunCreate, RunStatus, RunUpdate
 
-from ui_stack import BUILDING, DATASET, RUN_LIVE, RUN_YEAR, YEAR_STEPS, UiStack  # isort: skip
+from ui_stack import (  # isort: skip
+    BUILDING, DATASET, LIVE_STEPS, RUN_LIVE, RUN_YEAR, YEAR_STEPS, UiStack)
 
 CHROMIUM = os.environ.get("EMS_UI_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 try:
@@ -258,3 +261,232 @@ def test_logout_ends_the_session(browser: Browser, ui_stack: UiStack) -> None:
         w.page.close()
     finally:
         ctx.close()
+
+
+def test_the_plan_of_any_step_of_a_finished_run(context: BrowserContext, ui_stack: UiStack,
+                                                shots: Path) -> None:
+    """A finished run's Plan shows its last step (once a 409 "no forecast"), and the step
+    picker re-solves the plan of the step chosen; no "follow live" for a finished run."""
+    run_id, n = "finished-copy", LIVE_STEPS - 10
+    ds = ui_stack.clients.datastore
+    ds.create_run(RunCreate(run_id=run_id, scenario="S1", year=2023, dataset=DATASET,
+                            building_fingerprint=BUILDING.fingerprint(), code_version="copy"))
+    ds.write_steps(run_id, ds.read_steps(RUN_LIVE, 0, n))
+    ds.update_run(run_id, RunUpdate(status=RunStatus.running))
+    ds.update_run(run_id, RunUpdate(status=RunStatus.finished))
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={run_id}#plan")
+    w.rendered("plan")
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    assert w.page.is_hidden("#plan-follow-label")
+    assert w.page.input_value("#plan-step") == str(n - 1)
+    assert w.page.get_attribute("#plan-slider", "max") == str(n - 1)
+    assert f"Plan of step {n - 1} " in w.page.text_content("#plan-info")
+    assert "data set" in w.page.text_content("#plan-info")
+    w.page.evaluate("() => document.body.removeAttribute('data-rendered-plan')")
+    w.page.fill("#plan-step", "20")
+    w.page.press("#plan-step", "Enter")
+    w.rendered("plan")
+    expect(w.page.locator("#plan-info")).to_contain_text("Plan of step 20 ")
+    assert "recorded boundary" in w.page.text_content("#plan-info")
+    charts = _charts(w.page)
+    assert {c["rows"] for c in charts} == {BUILDING.ocp.horizon_steps,
+                                           BUILDING.ocp.horizon_steps + 1}
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    w.page.screenshot(path=str(shots / "plan-finished.png"), full_page=True)
+    assert not w.errors, w.errors
+    assert w.csp_violations() == []
+    w.page.close()
+
+
+def test_the_plan_follows_a_live_run(context: BrowserContext, ui_stack: UiStack) -> None:
+    """While a run goes on, "follow live" is the default: the last step, and no 409."""
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#plan")
+    w.rendered("plan")
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    assert w.page.is_checked("#plan-follow")
+    last = ui_stack.clients.datastore.run_status(RUN_LIVE).last_step
+    assert w.page.input_value("#plan-step") == str(last)
+    assert not w.errors, w.errors
+    w.page.close()
+
+
+def test_the_energy_summary_shows_the_apis_numbers(context: BrowserContext, ui_stack: UiStack,
+                                                   shots: Path) -> None:
+    """The Energy view's table holds /api/energy's rows (per day, then per month) and the
+    run's totals; the API's month numbers are the report's KPIs (test_ui_api.py)."""
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#energy")
+    w.rendered("energy")
+    assert w.page.is_hidden("#message"), w.page.text_content("#message")
+    headers = {"Authorization": f"Bearer {ui_stack.token}"}
+    for period in ("day", "month"):
+        if period == "month":
+            w.page.evaluate("() => document.body.removeAttribute('data-rendered-energy')")
+            w.page.select_option("#energy-period", "month")
+            w.rendered("energy")
+        api = context.request.get(f"{ui_stack.ui_url}/api/energy?run_id={RUN_LIVE}"
+                                  f"&period={period}", headers=headers).json()
+        cells = w.page.evaluate("() => [...document.querySelectorAll('#energy-table tr')]"
+                                ".map((r) => [...r.children].map((c) => c.textContent))")
+        assert cells[0][0] == period and cells[0][1] == "grid import [kWh]"
+        body = cells[1:-1]
+        assert [r[0] for r in body] == [r[period] for r in api["rows"]]
+        assert [r[1] for r in body] == [f"{r['grid_import_kwh']:.0f}" for r in api["rows"]]
+        assert cells[-1][0] == "run"
+        assert cells[-1][1] == f"{api['totals']['grid_import_kwh']:.0f}"
+        if period == "month":
+            w.page.screenshot(path=str(shots / "energy.png"), full_page=True)
+    assert not w.errors, w.errors
+    assert w.csp_violations() == []
+    w.page.close()
+
+
+def _legend_time(page: Page, ts: float) -> str:
+    """The Now chart's legend time with the cursor on the point at ``ts``: uPlot formats it
+    with the chart's tzDate, as it does the axis ticks."""
+    return page.evaluate("""(ts) => { const u = state.charts.now;
+        u.setCursor({ left: u.valToPos(ts, "x"), top: 10 });
+        return u.root.querySelector(".u-legend .u-series .u-value").textContent; }""", ts)
+
+
+def _upl(t: datetime) -> str:
+    """uPlot's default legend time format, {YYYY}-{MM}-{DD} {h}:{mm}{aa}."""
+    return f"{t:%Y-%m-%d} {t.hour % 12 or 12}:{t:%M}{'am' if t.hour < 12 else 'pm'}"
+
+
+def test_times_in_the_buildings_zone_by_default_utc_on_request(
+        browser: Browser, ui_stack: UiStack) -> None:
+    """A browser in another zone (New York) still sees the building's local time on the cards
+    and the chart axes (uPlot's tzDate), and UTC everywhere when asked."""
+    ctx = browser.new_context(viewport={"width": 1400, "height": 900},
+                              timezone_id="America/New_York")
+    ctx.add_init_script(CSP_WATCH)
+    try:
+        w = Watched(ctx.new_page())
+        _log_in(w, ui_stack)
+        w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#now")
+        w.rendered("now")
+        rec = ui_stack.clients.datastore.get_step(
+            RUN_LIVE, ui_stack.clients.datastore.run_status(RUN_LIVE).last_step)
+        local = rec.time_utc.astimezone(ZoneInfo(BUILDING.site.timezone))
+        card = w.page.text_content("#now-cycle")
+        assert local.strftime("%Y-%m-%d %H:%M GMT+1") in card, card   # CET in February
+        assert w.page.input_value("#tz") == BUILDING.site.timezone
+        assert w.page.text_content("#history-start-zone") == BUILDING.site.timezone
+        assert _legend_time(w.page, rec.time_utc.timestamp()) == _upl(local)
+        w.page.evaluate("() => document.body.removeAttribute('data-rendered-now')")
+        w.page.select_option("#tz", "UTC")
+        w.rendered("now")
+        assert rec.time_utc.strftime("%Y-%m-%d %H:%M UTC") in w.page.text_content("#now-cycle")
+        assert _legend_time(w.page, rec.time_utc.timestamp()) == _upl(rec.time_utc)
+        assert "import +, export −" in w.page.text_content("#now-grid")
+        assert not w.errors, w.errors
+        assert w.csp_violations() == []
+        w.page.close()
+    finally:
+        ctx.close()
+
+
+def test_the_run_selector_defaults_to_the_running_run_and_stays_current(
+        context: BrowserContext, ui_stack: UiStack) -> None:
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/#now")
+    w.rendered("now")
+    runs = ui_stack.clients.datastore.list_runs()
+    assert runs[-1].run_id != RUN_LIVE                  # not the last created …
+    assert w.page.input_value("#run") == RUN_LIVE       # … but the one going on
+    run_id = "selector-synthetic"
+    ds = ui_stack.clients.datastore
+    ds.create_run(RunCreate(run_id=run_id, scenario="S0", year=2023, dataset=DATASET,
+                            building_fingerprint=BUILDING.fingerprint(), code_version="synthetic"))
+    steps = synthetic_steps(4, seed=3, horizon=None)
+    ds.write_steps(run_id, steps[:2])
+    option = w.page.locator(f"#run option[value='{run_id}']")
+    expect(option).to_have_text(f"{run_id} (created, step 1)", timeout=30_000)
+    ds.update_run(run_id, RunUpdate(status=RunStatus.running))
+    ds.write_steps(run_id, steps[2:])
+    expect(option).to_have_text(f"{run_id} (running, step 3)", timeout=30_000)
+    ds.update_run(run_id, RunUpdate(status=RunStatus.finished))
+    expect(option).to_have_text(f"{run_id} (finished, step 3)", timeout=30_000)
+    assert not w.errors, w.errors
+    w.page.close()
+
+
+@pytest.mark.parametrize("view", ("now", "plan", "history", "energy", "models"))
+def test_usable_at_390_px(browser: Browser, ui_stack: UiStack, shots: Path, view: str) -> None:
+    """Issue 30, item 7: on a phone's width the page is no wider than the screen (the
+    header wraps, tables scroll sideways on their own) and the service status is on it."""
+    ctx = browser.new_context(viewport={"width": 390, "height": 844})
+    ctx.add_init_script(CSP_WATCH)
+    try:
+        w = Watched(ctx.new_page())
+        _log_in(w, ui_stack)
+        w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#{view}")
+        w.rendered(view)
+        assert w.page.is_hidden("#message"), w.page.text_content("#message")
+        width = w.page.evaluate("() => document.documentElement.scrollWidth")
+        assert width <= 390, width
+        box = w.page.locator("#services").bounding_box()
+        assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 390, box
+        if view == "now":
+            w.page.screenshot(path=str(shots / "mobile-390.png"), full_page=True)
+        assert not w.errors, w.errors
+        assert w.csp_violations() == []
+        w.page.close()
+    finally:
+        ctx.close()
+
+
+def _luminance(css_rgb: str) -> float:
+    """Relative luminance (WCAG) of a computed ``rgb(r, g, b)`` colour."""
+    r, g, b = (int(v) / 255 for v in css_rgb[css_rgb.index("(") + 1:css_rgb.index(")")]
+               .split(",")[:3])
+
+    def lin(c: float) -> float:
+        return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
+
+    return 0.2126 * lin(r) + 0.7152 * lin(g) + 0.0722 * lin(b)
+
+
+def _rgb(hex_colour: str) -> str:
+    """``#rrggbb`` as ``rgb(r, g, b)``."""
+    h = hex_colour.lstrip("#")
+    return f"rgb({int(h[0:2], 16)}, {int(h[2:4], 16)}, {int(h[4:6], 16)})"
+
+
+def test_dark_mode_follows_the_browser(browser: Browser, ui_stack: UiStack,
+                                       shots: Path) -> None:
+    """``prefers-color-scheme: dark``: dark backgrounds under light text, the charts' axes
+    drawn in the light text colour; the light scheme stays light."""
+    colours = {}
+    for scheme in ("light", "dark"):
+        ctx = browser.new_context(viewport={"width": 1400, "height": 900},
+                                  color_scheme=scheme)
+        ctx.add_init_script(CSP_WATCH)
+        try:
+            w = Watched(ctx.new_page())
+            _log_in(w, ui_stack)
+            w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#now")
+            w.rendered("now")
+            colours[scheme] = w.page.evaluate("""() => {
+                const bg = (s) => getComputedStyle(document.querySelector(s)).backgroundColor;
+                return { body: bg("body"), card: bg(".card"), chart: bg(".chart"),
+                         text: getComputedStyle(document.body).color,
+                         axis: [state.charts.now].map((u) => (typeof u.axes[0].stroke
+                             === "function" ? u.axes[0].stroke(u, 0) : u.axes[0].stroke))[0] };
+            }""")
+            if scheme == "dark":
+                w.page.screenshot(path=str(shots / "dark.png"), full_page=True)
+            assert not w.errors, w.errors
+            assert w.csp_violations() == []
+            w.page.close()
+        finally:
+            ctx.close()
+    dark, light = colours["dark"], colours["light"]
+    for part in ("body", "card", "chart"):
+        assert _luminance(dark[part]) < 0.05, (part, dark[part])
+        assert _luminance(light[part]) > 0.8, (part, light[part])
+    assert _luminance(dark["text"]) > 0.6 and _luminance(light["text"]) < 0.1
+    assert _luminance(_rgb(dark["axis"])) > 0.6 and _luminance(_rgb(light["axis"])) < 0.1

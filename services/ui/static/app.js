@@ -3,11 +3,11 @@
 
 const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
   "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#637939"];
-const VIEWS = ["now", "plan", "history", "models", "study"];
+const VIEWS = ["now", "plan", "history", "energy", "models", "study"];
 const REFRESH_DEBOUNCE_MS = 500;
 
 const state = { overview: null, run: null, view: "now", charts: {}, marks: {}, events: null,
-  refreshTimer: null };
+  refreshTimer: null, planStep: null, planFollow: null };
 // What the browser test reads: the last render time of each view [ms] and the views rendered
 // (also as attributes data-rendered-<view> of <body>: a test can wait for a selector, which
 // needs no string evaluated as script — the page's CSP allows no eval).
@@ -55,7 +55,55 @@ function el(tag, attrs, ...children) {
 }
 
 const fmt = (v, d = 1) => (v === null || v === undefined || Number.isNaN(v)) ? "–" : Number(v).toFixed(d);
-const utc = (iso) => iso ? iso.replace("T", " ").replace(/(\.\d+)?(\+00:00|Z)$/, " UTC") : "–";
+// --- time zone: the building's by default, UTC on request; every card, table and axis -------
+
+// the zone times are shown in: the building's (from its description) or "UTC"
+function zone() { return state.tz || "UTC"; }
+const ZONE_FORMATS = {};
+function zoneFormat(tz) {
+  if (!ZONE_FORMATS[tz]) {
+    ZONE_FORMATS[tz] = new Intl.DateTimeFormat("en-CA", { timeZone: tz, year: "numeric", month: "2-digit",
+      day: "2-digit", hour: "2-digit", minute: "2-digit", hourCycle: "h23", timeZoneName: "short" });
+  }
+  return ZONE_FORMATS[tz];
+}
+function zoneParts(ms, tz) {
+  const p = {};
+  for (const { type, value } of zoneFormat(tz).formatToParts(new Date(ms))) p[type] = value;
+  return p;
+}
+// "2023-02-01 12:30 GMT+1": an instant in the chosen zone, the zone named
+function utc(iso) {
+  if (!iso) return "–";
+  const ms = Date.parse(iso);
+  if (Number.isNaN(ms)) return iso;
+  const p = zoneParts(ms, zone());
+  return `${p.year}-${p.month}-${p.day} ${p.hour}:${p.minute} ${zone() === "UTC" ? "UTC" : p.timeZoneName}`;
+}
+// the zone's offset from UTC at an instant [ms]
+function zoneOffsetMs(ms, tz) {
+  const p = zoneParts(ms, tz);
+  return Date.UTC(+p.year, +p.month - 1, +p.day, +p.hour % 24, +p.minute) - Math.floor(ms / 60000) * 60000;
+}
+// a datetime-local value ("2023-02-01T12:30") read as a wall time of the chosen zone → ISO UTC
+function isoFromZoneInput(v) {
+  if (!v) return null;
+  const m = /^(\d{4})-(\d{2})-(\d{2})T(\d{2}):(\d{2})/.exec(v);
+  if (!m) return null;
+  const wall = Date.UTC(+m[1], +m[2] - 1, +m[3], +m[4], +m[5]);
+  let t = wall - zoneOffsetMs(wall, zone());
+  t = wall - zoneOffsetMs(t, zone());   // once more: the offset at the instant itself (DST)
+  return new Date(t).toISOString();
+}
+function fillZones(building) {
+  const select = $("tz");
+  const wanted = new URLSearchParams(location.search).get("tz");
+  select.replaceChildren(el("option", { value: building.timezone }, `building (${building.timezone})`),
+    el("option", { value: "UTC" }, "UTC"));
+  state.tz = wanted === "UTC" ? "UTC" : building.timezone;
+  select.value = state.tz;
+  for (const id of ["history-start-zone", "history-end-zone"]) $(id).textContent = state.tz;
+}
 
 function message(text) {
   const m = $("message");
@@ -72,7 +120,16 @@ function destroyCharts(prefix) {
 }
 
 function chartWidth(container) {
-  return Math.max(320, container.clientWidth - 16);
+  return Math.max(200, container.clientWidth - 16);
+}
+
+// the page's colours (app.css, light or dark with the browser's setting) for uPlot's canvas
+function cssVar(name) {
+  return getComputedStyle(document.documentElement).getPropertyValue(name).trim();
+}
+function axis(extra) {
+  const fg = cssVar("--fg"), line = cssVar("--line");
+  return { stroke: fg, grid: { stroke: line, width: 1 }, ticks: { stroke: line, width: 1 }, ...extra };
 }
 
 // A line chart of series over shared x (UNIX seconds). series: [{label, values, dash?}]
@@ -82,8 +139,9 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
   const data = [x, ...series.map((s) => s.values)];
   const u = new uPlot({
     title, width: chartWidth(container), height: opts.height || 260,
-    scales: { x: { time: true } },
-    axes: [{}, { label: yLabel, size: 60 }],
+    scales: { x: { time: true }, y: { range: yRange } },
+    tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), zone()),
+    axes: [axis({}), axis({ label: yLabel, size: 60 })],
     series: [{ label: "time" }, ...series.map((s, i) => ({
       label: s.label, stroke: s.color || PALETTE[i % PALETTE.length], width: 1.2,
       dash: s.dash, paths: opts.stepped ? uPlot.paths.stepped({ align: 1 }) : undefined,
@@ -93,6 +151,17 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
   }, data, container);
   state.charts[key] = u;
   return u;
+}
+
+// The y range: uPlot's padded one, but a constant series (ε̃ all zero, one model version)
+// gets ±1 around its value (or ±10 %) instead of a 0–100 axis; no data: 0–1.
+function yRange(u, min, max) {
+  if (min === null || max === null || !Number.isFinite(min) || !Number.isFinite(max)) return [0, 1];
+  if (min === max) {
+    const pad = Math.max(1, Math.abs(min) * 0.1);
+    return [min - pad, max + pad];
+  }
+  return uPlot.rangeNum(min, max, 0.1, true);
 }
 
 function column(series, prefix, names) {
@@ -134,6 +203,7 @@ async function start() {
   $("logout").hidden = !session.auth_required;
   state.overview = await api("/api/overview");
   renderServices(state.overview.services);
+  fillZones(state.overview.building);
   fillRuns(state.overview.runs);
   openEvents();
   route();
@@ -144,15 +214,28 @@ function renderServices(services) {
     el("span", { class: ok ? "up" : "down", title: ok ? "ready" : "not ready" }, `${name} ${ok ? "✓" : "✗"}`)));
 }
 
+function runLabel(r) {
+  return `${r.run_id} (${r.status}, step ${r.last_step ?? "–"})`;
+}
+
 function fillRuns(runs) {
   const select = $("run");
   const wanted = new URLSearchParams(location.search).get("run") || state.run;
-  select.replaceChildren(...runs.map((r) =>
-    el("option", { value: r.run_id }, `${r.run_id} (${r.status}, step ${r.last_step ?? "–"})`)));
+  select.replaceChildren(...runs.map((r) => el("option", { value: r.run_id }, runLabel(r))));
   const ids = runs.map((r) => r.run_id);
-  // default: the run that moved last (the last created), or the one asked for
-  state.run = ids.includes(wanted) ? wanted : (ids[ids.length - 1] || null);
+  // default: the run going on (the last created of those running), else the last created
+  const running = runs.filter((r) => r.status === "running").map((r) => r.run_id);
+  state.run = ids.includes(wanted) ? wanted
+    : (running[running.length - 1] || ids[ids.length - 1] || null);
   if (state.run) select.value = state.run;
+}
+
+// the selector's labels follow the event stream's marks: status and last step of every run
+function markRuns(marks) {
+  for (const option of $("run").options) {
+    const m = marks[option.value];
+    if (m) option.textContent = runLabel({ run_id: option.value, status: m[0], last_step: m[1] });
+  }
 }
 
 function openEvents() {
@@ -168,12 +251,16 @@ function openEvents() {
     const body = JSON.parse(e.data);
     const before = state.marks;
     state.marks = body.runs;
+    markRuns(body.runs);
     const known = Object.keys(before);
     if (known.length && Object.keys(body.runs).some((id) => !known.includes(id))) {
       api("/api/overview").then((o) => { state.overview = o; fillRuns(o.runs); }).catch(() => {});
     }
     const mine = state.run && JSON.stringify(before[state.run]) !== JSON.stringify(body.runs[state.run]);
-    if (known.length && mine && ["now", "plan", "models"].includes(state.view)) scheduleRefresh();
+    // a plan of a chosen step stays as it is: only the picker's range grows
+    const pinned = state.view === "plan" && !$("plan-follow").checked;
+    if (known.length && mine && pinned) planStep();
+    else if (known.length && mine && ["now", "plan", "energy", "models"].includes(state.view)) scheduleRefresh();
   });
 }
 
@@ -231,14 +318,15 @@ async function renderNow() {
     el("h4", {}, "Battery"),
     el("div", { class: "big" }, `${fmt(b.e_bat_kwh)} kWh`),
     el("div", { class: "bar" }, el("div", { style: { width: `${Math.max(0, Math.min(1, frac)) * 100}%` } })),
-    el("div", {}, `limits ${fmt(b.min_kwh, 0)}–${fmt(b.max_kwh, 0)} kWh, P_bat ${fmt(b.p_bat_kw)} kW`));
+    el("div", {}, `limits ${fmt(b.min_kwh, 0)}–${fmt(b.max_kwh, 0)} kWh, P_bat ${fmt(b.p_bat_kw)} kW (charging +)`));
   const g = d.grid;
   $("now-grid").replaceChildren(
-    el("h4", {}, "Grid"),
+    el("h4", {}, "Grid (import +, export −)"),
     el("div", { class: "big" }, `${fmt(g.p_grid_kw)} kW`),
     el("div", { class: "bar" }, el("div", { style: { width: `${g.month_peak_kw > 0 ? Math.max(0, Math.min(1, g.p_grid_kw / g.month_peak_kw)) * 100 : 0}%` } })),
     el("div", {}, `this month's peak ${fmt(g.month_peak_kw)} kW (before this step ${fmt(g.month_peak_before_kw)} kW)`),
-    el("div", {}, `CHP ${fmt(g.p_chp_kw)} kW · PV ${fmt(g.p_pv_kw)} kW · load ${fmt(g.p_dem_kw)} kW`));
+    el("div", {}, `CHP ${fmt(g.p_chp_kw)} kW · PV ${fmt(g.p_pv_kw)} kW · load ${fmt(g.p_dem_kw)} kW`),
+    el("div", { class: "info" }, "grid: import +, export −; load: consumption −"));
   const zones = state.overview.building.zones;
   lineChart("now", $("now-chart"), "Zone temperatures, last 24 h [°C]", d.recent.x_time_s,
     column(d.recent.series, "theta_degc", zones), "°C");
@@ -266,8 +354,66 @@ async function renderNow() {
 
 // --- plan ------------------------------------------------------------------------------------
 
+// The run's status and last step: the event stream's marks when it has them (the newest),
+// else the overview's listing.
+function runMark(runId) {
+  const m = state.marks[runId];
+  if (m) return { status: m[0], last_step: m[1] };
+  const r = ((state.overview && state.overview.runs) || []).find((x) => x.run_id === runId);
+  return r ? { status: r.status, last_step: r.last_step } : { status: null, last_step: null };
+}
+
+// The step picker: a number and a slider over the run's steps; "follow live" (the default
+// while the run goes on) shows the last step and moves with it.
+function planStep() {
+  const mark = runMark(state.run);
+  const live = mark.status === "running";
+  const follow = $("plan-follow");
+  follow.disabled = !live;
+  if (!live) follow.checked = false;
+  else if (state.planFollow === null) follow.checked = true;
+  $("plan-follow-label").hidden = !live;
+  const last = mark.last_step ?? 0;
+  for (const input of [$("plan-step"), $("plan-slider")]) input.max = String(last);
+  let step = follow.checked || state.planStep === null ? last : Math.min(state.planStep, last);
+  if (!Number.isFinite(step) || step < 0) step = last;
+  return step;
+}
+
+function showPlanStep(step) {
+  $("plan-step").value = String(step);
+  $("plan-slider").value = String(step);
+}
+
+async function fetchPlan() {
+  const step = planStep();
+  showPlanStep(step);
+  try {
+    return await api("/api/plan", { run_id: state.run, step });
+  } catch (err) {
+    // live, the page may ask just as the run moves on: once more, for the newer step
+    if (!(err instanceof ApiError && err.status === 409 && $("plan-follow").checked)) throw err;
+    state.overview = await api("/api/overview");
+    fillRuns(state.overview.runs);
+    for (const r of state.overview.runs) state.marks[r.run_id] = [r.status, r.last_step];
+    const newer = planStep();
+    showPlanStep(newer);
+    return api("/api/plan", { run_id: state.run, step: newer });
+  }
+}
+
+function pickPlanStep(value) {
+  const step = Number.parseInt(value, 10);
+  if (!Number.isFinite(step) || step < 0) return;
+  state.planStep = step;
+  state.planFollow = false;
+  $("plan-follow").checked = false;
+  render("plan");
+}
+
 async function renderPlan() {
-  const d = await api("/api/plan", { run_id: state.run });
+  const d = await fetchPlan();
+  showPlanStep(d.step);
   const b = state.overview.building;
   const p = d.plan;
   const n = p.p_bat_kw.length;
@@ -281,26 +427,24 @@ async function renderPlan() {
   lineChart("plan-temps", $("plan-temps"), "Predicted temperatures θ(n|k) [°C]", xs, cols(p.theta_degc, b.zones), "°C");
   lineChart("plan-eps", $("plan-eps"), "ε̃(n|k) per zone [K]", xu, cols(d.eps_tilde_k, b.zones), "K", { stepped: true });
   lineChart("plan-heat", $("plan-heat"), "Heating per zone [kW]", xu, cols(p.q_heat_kw, b.building_zones), "kW", { stepped: true });
-  lineChart("plan-cool", $("plan-cool"), "Cooling per zone [kW]", xu, cols(p.q_cool_kw, b.zones), "kW", { stepped: true });
+  lineChart("plan-cool", $("plan-cool"), "Cooling per zone [kW] (heat removed: −)", xu, cols(p.q_cool_kw, b.zones), "kW", { stepped: true });
   lineChart("plan-plant", $("plan-plant"), "CHP, boiler, heat rejected, battery, grid [kW]", xu, [
-    { label: "P_chp", values: p.p_chp_kw }, { label: "Q_chp", values: p.q_chp_kw },
-    { label: "Q_boiler", values: p.q_rad_kw }, { label: "Q_dump", values: p.q_dump_kw },
-    { label: "P_bat", values: p.p_bat_kw },
-    { label: "P_grid", values: p.p_grid_kw }], "kW", { stepped: true });
+    { label: "P_chp (+)", values: p.p_chp_kw }, { label: "Q_chp (+)", values: p.q_chp_kw },
+    { label: "Q_boiler (+)", values: p.q_rad_kw }, { label: "Q_dump", values: p.q_dump_kw },
+    { label: "P_bat (charge +)", values: p.p_bat_kw },
+    { label: "P_grid (import +, export −)", values: p.p_grid_kw }], "kW", { stepped: true });
   lineChart("plan-battery", $("plan-battery"), "Battery energy E(n|k) [kWh]", xs,
     [{ label: "E_bat", values: p.e_bat_kwh }], "kWh");
 }
 
 // --- history ---------------------------------------------------------------------------------
 
-function isoFromLocalInput(v) { return v ? `${v}:00Z` : null; }
-
 async function renderHistory() {
   const group = $("history-group").value;
   const t0 = performance.now();
   const d = await api("/api/history", { run_id: state.run, group,
-    start_utc: isoFromLocalInput($("history-start").value),
-    end_utc: isoFromLocalInput($("history-end").value), points: $("history-points").value });
+    start_utc: isoFromZoneInput($("history-start").value),
+    end_utc: isoFromZoneInput($("history-end").value), points: $("history-points").value });
   const tData = performance.now() - t0;
   const box = $("history-charts");
   destroyCharts("history");
@@ -312,10 +456,10 @@ async function renderHistory() {
     temperatures: [["Zone temperatures [°C]", [...column(s, "theta_degc", zones)], "°C"],
       ["Ambient temperature [°C]", [{ label: "θ_air", values: s.theta_air_degc }], "°C"]],
     inputs: [["Heating per zone [kW]", column(s, "q_heat_kw", b.building_zones), "kW"],
-      ["Cooling per zone [kW]", column(s, "q_cool_kw", zones), "kW"],
-      ["CHP, battery, grid, PV, load [kW]", [{ label: "P_chp", values: s.p_chp_kw },
-        { label: "P_bat", values: s.p_bat_kw }, { label: "P_grid", values: s.p_grid_kw },
-        { label: "P_pv", values: s.p_pv_kw }, { label: "P_dem", values: s.p_dem_kw }], "kW"],
+      ["Cooling per zone [kW] (heat removed: −)", column(s, "q_cool_kw", zones), "kW"],
+      ["CHP, battery, grid, PV, load [kW]", [{ label: "P_chp (+)", values: s.p_chp_kw },
+        { label: "P_bat (charge +)", values: s.p_bat_kw }, { label: "P_grid (import +, export −)", values: s.p_grid_kw },
+        { label: "P_pv (+)", values: s.p_pv_kw }, { label: "P_dem (load −)", values: s.p_dem_kw }], "kW"],
       ["Battery energy [kWh]", [{ label: "E_bat", values: s.e_bat_kwh }], "kWh"]],
     residuals: [["Residuals ε(k−1) per zone [K]", column(s, "residual_prev", zones), "K"],
       ["Estimates ε̃(0|k) per zone [K]", column(s, "eps_tilde_0", zones), "K"]],
@@ -332,6 +476,36 @@ async function renderHistory() {
   $("history-info").textContent = `${d.n_steps} steps, ${d.x_time_s.length} rows drawn `
     + `(min/max of ${d.bucket_steps} step${d.bucket_steps > 1 ? "s" : ""} per pair); `
     + `data ${tData.toFixed(0)} ms, first render ${total.toFixed(0)} ms.`;
+}
+
+// --- energy and cost -------------------------------------------------------------------------
+
+// [column, heading, decimals]: the summary's columns (DESIGN §2.2's signs: import and export
+// are both counted positive here, each in its own column)
+const ENERGY_COLUMNS = [
+  ["grid_import_kwh", "grid import [kWh]", 0], ["grid_export_kwh", "grid export [kWh]", 0],
+  ["pv_kwh", "PV [kWh]", 0], ["chp_electricity_kwh", "CHP electricity [kWh]", 0],
+  ["gas_chp_kwh", "CHP fuel [kWh]", 0], ["gas_boiler_kwh", "boiler fuel [kWh]", 0],
+  ["battery_charge_kwh", "battery charged [kWh]", 0], ["battery_discharge_kwh", "battery discharged [kWh]", 0],
+  ["peak_import_kw", "peak import [kW]", 1], ["energy_cost_eur", "energy cost [€]", 0],
+  ["peak_cost_eur", "peak cost [€]", 0], ["total_cost_eur", "total cost [€]", 0],
+  ["n_steps", "steps", 0]];
+
+async function renderEnergy() {
+  const period = $("energy-period").value;
+  const d = await api("/api/energy", { run_id: state.run, period });
+  const head = el("tr", {}, el("th", {}, period), ...ENERGY_COLUMNS.map(([, h]) => el("th", {}, h)));
+  const rows = d.rows.map((r) => el("tr", {}, el("td", {}, r[period]),
+    ...ENERGY_COLUMNS.map(([c, , dec]) => el("td", {}, fmt(r[c], dec)))));
+  const t = d.totals;
+  const total = t ? [el("tr", { class: "total" }, el("td", {}, "run"),
+    ...ENERGY_COLUMNS.map(([c, , dec]) => el("td", {}, c in t ? fmt(t[c], dec) : "")))] : [];
+  $("energy-table").replaceChildren(head, ...rows, ...total);
+  $("energy-info").textContent = d.rows.length
+    ? `Per local ${period} (${d.timezone}), warm-up excluded, from the recorded steps: the plant's `
+      + "delivered power where recorded, else the plan; the same functions as the report's KPIs. "
+      + "The peak import is priced per month (a day has no peak cost); the run row is the report's kpis.csv."
+    : "No steps past the warm-up recorded yet.";
 }
 
 // --- models ----------------------------------------------------------------------------------
@@ -400,14 +574,33 @@ async function renderStudy() {
   await Promise.all(figures.map((f) => f.loaded));
 }
 
-const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, models: renderModels, study: renderStudy };
+const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, energy: renderEnergy, models: renderModels, study: renderStudy };
 
 // --- wiring ----------------------------------------------------------------------------------
 
 window.addEventListener("hashchange", route);
-$("run").addEventListener("change", (e) => { state.run = e.target.value; render(state.view); });
+$("run").addEventListener("change", (e) => {
+  state.run = e.target.value;
+  state.planStep = null;
+  state.planFollow = null;
+  render(state.view);
+});
+$("plan-step").addEventListener("change", (e) => pickPlanStep(e.target.value));
+$("plan-slider").addEventListener("input", (e) => { $("plan-step").value = e.target.value; });
+$("plan-slider").addEventListener("change", (e) => pickPlanStep(e.target.value));
+$("plan-follow").addEventListener("change", (e) => {
+  state.planFollow = e.target.checked;
+  if (e.target.checked) state.planStep = null;
+  render("plan");
+});
 $("history-form").addEventListener("submit", (e) => { e.preventDefault(); render("history"); });
 $("study").addEventListener("change", () => render("study"));
+$("energy-period").addEventListener("change", () => render("energy"));
+$("tz").addEventListener("change", (e) => {
+  state.tz = e.target.value;
+  for (const id of ["history-start-zone", "history-end-zone"]) $(id).textContent = state.tz;
+  render(state.view);
+});
 $("logout").addEventListener("click", () => { logout().catch((err) => message(`logout: ${err.message}`)); });
 $("login-form").addEventListener("submit", (e) => { login(e).catch((err) => { $("login-error").textContent = err.message; }); });
 window.addEventListener("resize", () => {
