@@ -240,7 +240,9 @@ def _without_password(url: str) -> str:
 def status(data_dir: DataDir = None) -> None:
     """Health, readiness, restarts and last exit of each service `ems up` started.
 
-    Exit 1 if a service is not ready or the supervisor is not running.
+    Asks with `EMS_API_TOKEN` / `EMS_API_TOKEN_FILE` when one is set (a `read` token is
+    enough), else with the stack's own. Exit 1 if a service is not ready or the supervisor is
+    not running.
     """
     from services.orchestrator.processes import describe_exit, load_handles, service_status
 
@@ -253,7 +255,8 @@ def status(data_dir: DataDir = None) -> None:
         _err().print(f"no services started from {settings.data_dir.resolve()} "
                           "(`ems up` starts them)")
         raise typer.Exit(EXIT_NOT_RUNNING)
-    rows = service_status(handles)
+    given = settings.api_tokens() if settings.api_token or settings.api_token_file else None
+    rows = service_status(handles, token=given)
     table = Table(title=f"resEMS services (started {handles.started_utc})")
     for col in ("service", "url", "pid", "process", "health", "ready", "restarts",
                 "last exit", "detail"):

@@ -1064,8 +1064,11 @@ def describe_exit(last_exit: Mapping[str, Any] | None) -> str:
     return f"{what} at {at} UTC" if at else str(what)
 
 
-def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[ServiceStatus]:
-    """Process, ``/health`` and ``/ready`` of every service, with its restarts and last exit."""
+def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0,
+                   token: str | TokenSource | None = None) -> list[ServiceStatus]:
+    """Process, ``/health`` and ``/ready`` of every service, with its restarts and last exit.
+    ``token``: what ``/ready`` is asked with (it needs ``read``), else the stack's own."""
+    token = token if token is not None else handles.api_token
     out = []
     for name, proc in handles.services.items():
         alive = proc.alive()
@@ -1078,8 +1081,7 @@ def service_status(handles: ServiceHandles, *, timeout_s: float = 2.0) -> list[S
                 except EmsError as exc:
                     detail = str(exc.detail)
             if healthy:
-                ready, detail = ready_at(proc.url, timeout_s, handles.client_tls,
-                                         token=handles.api_token)
+                ready, detail = ready_at(proc.url, timeout_s, handles.client_tls, token=token)
         else:
             detail = {"held": "process not running (held down: `ems restart` starts it)",
                       "backoff": "process not running (restart pending)"}.get(

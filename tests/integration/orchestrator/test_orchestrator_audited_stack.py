@@ -11,11 +11,14 @@ from pathlib import Path
 from zoneinfo import ZoneInfo
 
 import pytest
+from typer.testing import CliRunner
 
+from services.cli import make_app
 from services.orchestrator import processes as proc
 from services.orchestrator.runner import RunDriver, RunOptions, StackClients
 from services.orchestrator.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
+from shared.auth import TOKEN_STORE_NAME, Scope, create_token
 from shared.building import Building
 from shared.clients.datastore import DatastoreClient
 from shared.schemas.request_audit import RequestAuditRecord
@@ -72,6 +75,11 @@ def test_a_run_against_the_stack_is_audited_under_the_runners_name(
             mine = _trail(reader, service="datastore", resource=run.run_id)
         finally:
             reader.close()
+        # `ems status` with nothing but a reader's token (a dashboard's), and with a wrong one
+        read_token, _ = create_token(data_dir / TOKEN_STORE_NAME, "dashboard", [Scope.READ])
+        status = {name: CliRunner().invoke(make_app(), ["status", "--data-dir", str(data_dir)],
+                                           env={"EMS_API_TOKEN": token, "COLUMNS": "200"})
+                  for name, token in (("read", read_token), ("wrong", "x" * 32))}
     finally:
         outcome = proc.stop_services(handles)
     assert set(outcome.values()) == {"terminated"}
@@ -84,3 +92,5 @@ def test_a_run_against_the_stack_is_audited_under_the_runners_name(
     assert {r.principal for r in ctl} == {"svc-runner"}
     assert {r.principal for r in twin} == {"svc-runner"}
     assert twin[0].resource_ids.get("sim_id")
+    assert status["read"].exit_code == 0, status["read"].output
+    assert status["wrong"].exit_code == 1, status["wrong"].output      # 401: not ready
