@@ -63,6 +63,7 @@ from bacpypes3.primitivedata import Null, ObjectIdentifier
 from bacpypes3.vendor import get_vendor_info
 
 from services.gateway.drivers.base import (
+    SPLIT_RETRY_READS,
     DeviceUnavailable,
     Driver,
     DriverError,
@@ -224,6 +225,8 @@ class BacnetDriver(Driver):
         self._cov_refused: set[tuple[int, int]] = set()
         self._read_from_device: set[tuple[int, int]] = set()   # written since the last read
         self._restart_stamp: Any = None
+        # properties a device refused a whole request for → polls they are read alone
+        self._alone: dict[tuple[int, int, int], int] = {}
         self.notifications = 0
         self.restarts_seen = 0
 
@@ -427,10 +430,32 @@ class BacnetDriver(Driver):
         return None
 
     # --- reads ---------------------------------------------------------------------------------
+    async def _read_one(self, t: _Target) -> tuple[Any, str | None]:
+        app = self._require()
+        try:
+            value = await self._request(f"read {t.objid[0]} {t.objid[1]} {t.prop}",
+                                        app.read_property(self.peer, t.objid, t.prop))
+        except PointRefused as exc:
+            return None, str(exc)
+        return value, None
+
     async def _read_multiple(self, targets: list[_Target]) -> dict[tuple[int, int, int],
                                                                     tuple[Any, str | None]]:
+        """Read ``targets``: ReadPropertyMultiple in chunks, single reads where it is refused.
+
+        A device that refuses a whole request for one bad object (some answer an unknown
+        object with an error for the request, not for the property) does not take the other
+        properties down: the chunk is read property by property, and the properties refused
+        on their own are read alone for the next :data:`SPLIT_RETRY_READS` polls (then tried
+        in the request again), so a poll does not pay the refusal each time."""
         app = self._require()
         out: dict[tuple[int, int, int], tuple[Any, str | None]] = {}
+        for key, left in list(self._alone.items()):
+            self._alone[key] = left - 1
+            if left <= 0:
+                del self._alone[key]
+        alone = [t for t in targets if t.key in self._alone]
+        targets = [t for t in targets if t.key not in self._alone]
         i = 0
         while i < len(targets) and self.read_multiple:
             chunk = targets[i:i + self._chunk]
@@ -453,9 +478,12 @@ class BacnetDriver(Driver):
                     break
                 self._chunk = max(1, self._chunk // 2)
                 continue
-            except PointRefused as exc:   # the whole request refused: each of its properties
+            except PointRefused as exc:   # the whole request refused: each property alone
                 for t in chunk:
-                    out[t.key] = (None, str(exc))
+                    out[t.key] = await self._read_one(t) if len(chunk) > 1 else (None, str(exc))
+                    if len(chunk) > 1 and out[t.key][1] is not None:
+                        self._alone[t.key] = SPLIT_RETRY_READS
+                self._health.extra["read_alone"] = len(self._alone)
                 i += len(chunk)
                 continue
             if not isinstance(res, list):
@@ -469,13 +497,9 @@ class BacnetDriver(Driver):
             for t in chunk:
                 out.setdefault(t.key, (None, "not in the device's answer"))
             i += len(chunk)
-        for t in targets[i:]:      # single reads: the device refuses RPM (or it is off)
-            try:
-                value = await self._request(f"read {t.objid[0]} {t.objid[1]} {t.prop}",
-                                            app.read_property(self.peer, t.objid, t.prop))
-                out[t.key] = (value, None)
-            except PointRefused as exc:
-                out[t.key] = (None, str(exc))
+        # single reads: the device refuses RPM (or it is off), and the properties read alone
+        for t in [*targets[i:], *alone]:
+            out[t.key] = await self._read_one(t)
         return out
 
     def _from_cov(self, point: Point, t: _Target) -> bool:

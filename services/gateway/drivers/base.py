@@ -31,6 +31,10 @@ from services.gateway.mapping import Device, Point
 
 T = TypeVar("T")
 
+SPLIT_RETRY_READS = 30
+"""Polls a request the device refused whole is read point by point before it is tried whole
+again (one bad address must not cost a failing request on every poll)."""
+
 
 class DriverError(Exception):
     """A driver failure."""

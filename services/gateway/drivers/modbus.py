@@ -1,8 +1,12 @@
 """Modbus TCP driver (pymodbus 3.16 ``AsyncModbusTcpClient``; ``device_id=`` is the unit id).
 
 Reads are grouped per table into contiguous requests (gaps up to :data:`MAX_GAP` registers,
-at most the device's ``max_registers_per_read``); a Modbus exception response marks the
-points of that request refused, a timeout or a lost connection raises
+at most the device's ``max_registers_per_read``). A Modbus exception response to a request of
+several points is not blamed on all of them: the request is retried point by point, only the
+points the device refuses on their own are marked refused (with their own address in the
+message), and the split is remembered — the next polls read that block point by point and try
+it whole again only every :data:`SPLIT_RETRY_READS` polls (a device whose address map was
+fixed goes back to one request). A timeout or a lost connection raises
 :class:`~services.gateway.drivers.base.DeviceUnavailable`. pymodbus's own reconnect is off:
 the runtime's poller reconnects with its backoff.
 """
@@ -18,6 +22,7 @@ from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from services.gateway.drivers.base import (
+    SPLIT_RETRY_READS,
     DeviceUnavailable,
     Driver,
     PointRefused,
@@ -41,6 +46,8 @@ logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 
 MAX_GAP = 8          # registers read across between two points rather than a second request
 MAX_BITS = 1968      # coils / discrete inputs per request (Modbus allows 2000)
+
+Block = tuple[ModbusTable, int, int]     # table, start, count of one read request
 
 
 def _addr(point: Point) -> ModbusAddress:
@@ -80,6 +87,8 @@ class ModbusTcpDriver(Driver):
     def __init__(self, device: Device) -> None:
         super().__init__(device)
         self._client: AsyncModbusTcpClient | None = None
+        # blocks refused whole → polls left before the whole block is tried again
+        self.split_blocks: dict[Block, int] = {}
 
     def _new_client(self) -> AsyncModbusTcpClient:
         d = self.device
@@ -138,34 +147,60 @@ class ModbusTcpDriver(Driver):
             await self.close()
             raise
 
-    async def read_many(self, points: Sequence[Point]) -> dict[str, RawReading]:
-        out: dict[str, RawReading] = {}
+    async def _read_block(self, table: ModbusTable, start: int, count: int,
+                          group: Sequence[Point], out: dict[str, RawReading]) -> bool:
+        """Read one request's points into ``out``; False when the device answered it with a
+        Modbus exception (``out`` then holds that error for each of them)."""
         readers = {ModbusTable.holding: AsyncModbusTcpClient.read_holding_registers,
                    ModbusTable.input: AsyncModbusTcpClient.read_input_registers,
                    ModbusTable.coil: AsyncModbusTcpClient.read_coils,
                    ModbusTable.discrete: AsyncModbusTcpClient.read_discrete_inputs}
         d = self.device
-        for table, start, count, group in plan_reads(points, d.max_registers_per_read):
-            rr = await self._call(f"read {table.value} {start}+{count}", readers[table], start,
-                                  count=count)
-            if rr.isError():
-                msg = f"Modbus exception {getattr(rr, 'exception_code', '?')} reading " \
-                      f"{table.value} {start}+{count}"
-                for p in group:
-                    out[p.id] = RawReading(None, error=msg)
-                continue
-            if table in (ModbusTable.coil, ModbusTable.discrete):
-                bits = list(rr.bits)
-                for p in group:
-                    out[p.id] = RawReading(1.0 if bits[_addr(p).reg - start] else 0.0)
-                continue
-            regs = list(rr.registers)
+        rr = await self._call(f"read {table.value} {start}+{count}", readers[table], start,
+                              count=count)
+        if rr.isError():
+            msg = f"Modbus exception {getattr(rr, 'exception_code', '?')} reading " \
+                  f"{table.value} {start}+{count}"
             for p in group:
-                a = _addr(p)
-                off = a.reg - start
-                words = regs[off:off + register_count(a.type)]
-                out[p.id] = RawReading(decode_registers(words, a.type, d.byte_order,
-                                                        d.word_order))
+                out[p.id] = RawReading(None, error=msg)
+            return False
+        if table in (ModbusTable.coil, ModbusTable.discrete):
+            bits = list(rr.bits)
+            for p in group:
+                out[p.id] = RawReading(1.0 if bits[_addr(p).reg - start] else 0.0)
+            return True
+        regs = list(rr.registers)
+        for p in group:
+            a = _addr(p)
+            off = a.reg - start
+            words = regs[off:off + register_count(a.type)]
+            out[p.id] = RawReading(decode_registers(words, a.type, d.byte_order, d.word_order))
+        return True
+
+    async def _read_points_alone(self, table: ModbusTable, group: Sequence[Point],
+                                 out: dict[str, RawReading]) -> None:
+        bits = table in (ModbusTable.coil, ModbusTable.discrete)
+        for p in group:
+            a = _addr(p)
+            await self._read_block(table, a.reg, 1 if bits else register_count(a.type), [p], out)
+
+    async def read_many(self, points: Sequence[Point]) -> dict[str, RawReading]:
+        out: dict[str, RawReading] = {}
+        for table, start, count, group in plan_reads(points, self.device.max_registers_per_read):
+            block = (table, start, count)
+            left = self.split_blocks.get(block)
+            if left is not None and left > 0:
+                self.split_blocks[block] = left - 1
+                await self._read_points_alone(table, group, out)
+                continue
+            if await self._read_block(table, start, count, group, out):
+                self.split_blocks.pop(block, None)
+                continue
+            if len(group) > 1:
+                # one bad address must not take its neighbours down: each point on its own
+                self.split_blocks[block] = SPLIT_RETRY_READS
+                await self._read_points_alone(table, group, out)
+        self._health.extra["split_blocks"] = len(self.split_blocks)
         return out
 
     async def write(self, point: Point, raw: float, priority: int | None = None) -> None:

@@ -317,3 +317,60 @@ def test_a_device_behind_a_router_is_reached_through_it(loop) -> None:
             router.close()
 
     _serve(loop, m, body)
+
+
+def test_a_whole_request_refused_for_one_object_isolates_it(loop) -> None:
+    """Some devices answer an unknown object in a ReadPropertyMultiple with an error for the
+    whole request (bacpypes3 answers per property): the driver reads that chunk property by
+    property, marks only the unknown object, and reads it alone on the next polls."""
+    m = _mapping(cov=False)
+    ghost_map = m.model_dump(mode="json", by_alias=True, exclude_none=True)
+    ghost_map["points"].append({"id": "ghost", "device": m.devices[0].id, "kind": "measurement",
+                                "address": {"object_type": "analog-value", "instance": 4000,
+                                            "type": "float32"}})
+    gm = parse_mapping(ghost_map)
+    points = [p for p in gm.points if p.kind in READ_KINDS]      # the ghost is the last
+
+    async def body(drv: BacnetDriver, srv: BacnetPointServer) -> None:
+        from services.gateway.drivers.base import PointRefused
+
+        await drv.connect()
+        app = drv._app
+        real = app.read_property_multiple
+        asked: list[int] = []
+
+        async def strict_rpm(peer: Any, spec: list[Any]) -> Any:   # refuses the whole request
+            asked.append(len(spec) // 2)
+            if any(getattr(x, "__len__", None) and len(x) == 2 and int(x[1]) == 4000
+                   for x in spec[::2]):
+                raise PointRefused("read properties: BACnet error object/unknown-object")
+            return await real(peer, spec)
+
+        ref = await drv.read_many(points[:-1])       # every point but the ghost
+        want = {pid: r.value for pid, r in ref.items()}
+        assert all(v is not None for v in want.values())
+        app.read_property_multiple = strict_rpm
+        got = await drv.read_many(points)
+        assert got["ghost"].value is None and "unknown-object" in got["ghost"].error
+        assert {pid: got[pid].value for pid in want} == pytest.approx(want)   # set-points too
+        # the next poll: the ghost alone, the rest in requests that are answered
+        asked.clear()
+        n0 = drv.health().requests
+        got = await drv.read_many(points)
+        assert "unknown-object" in got["ghost"].error
+        assert {pid: got[pid].value for pid in want} == pytest.approx(want)
+        assert sum(asked) == len(points) - 1 and drv.health().requests - n0 == len(asked) + 1
+
+    async def main() -> None:
+        srv = BacnetPointServer(m, m.devices[0].id, alive_period_s=None)   # no object 4000
+        for i, p in enumerate(m.of_kind(PointKind.measurement)):
+            await srv.set(p.id, 1.5 + i)
+        await srv.start()
+        drv = BacnetDriver(gm.devices[0])
+        try:
+            await body(drv, srv)
+        finally:
+            await drv.close()
+            await srv.stop()
+
+    loop.run(main(), timeout_s=90)
