@@ -529,6 +529,7 @@ class GatewayMapping(_Strict):
                     problems.append(f"{where}: {p.address.object_type} {p.address.instance} "
                                     f"{p.address.prop} is mapped already by {objects[key]!r}")
                 objects.setdefault(key, p.id)
+        problems += self._overlaps()
         by_id = {p.id: p for p in self.points}
         for i, p in enumerate(self.points):
             if p.kind is not PointKind.setpoint or p.fallback is not Fallback.clear_enable:
@@ -546,6 +547,46 @@ class GatewayMapping(_Strict):
         if problems:
             raise ValueError("; ".join(problems))
         return self
+
+    def _overlaps(self) -> list[str]:
+        """Points that share a field address: Modbus registers (or bits) per device and table,
+        each value as wide as its type (a float32 takes two registers), the gateway's own
+        heartbeat, enable and alive-counter points included; an OPC UA node mapped twice.
+        Each problem names both entries."""
+        problems: list[str] = []
+        spans: dict[tuple[str, str], list[tuple[int, int, int]]] = {}
+        nodes: dict[tuple[str, str], int] = {}
+        for i, p in enumerate(self.points):
+            a = p.address
+            if isinstance(a, ModbusAddress):
+                width = 1 if a.table in (ModbusTable.coil, ModbusTable.discrete) else \
+                    register_count(a.type)
+                spans.setdefault((p.device, a.table.value), []).append((a.reg, a.reg + width, i))
+            elif isinstance(a, OpcuaAddress):
+                key = (p.device, a.node_id)
+                if key in nodes:
+                    j = nodes[key]
+                    problems.append(f"points[{i}] {p.id!r}: node {a.node_id} is mapped already "
+                                    f"by points[{j}] {self.points[j].id!r}")
+                nodes.setdefault(key, i)
+
+        def span(table: str, lo: int, hi: int) -> str:
+            return f"{table} {lo}" if hi - lo == 1 else f"{table} {lo}–{hi - 1}"
+
+        for (_, table), entries in spans.items():
+            entries.sort()
+            reach: tuple[int, int, int] | None = None   # the entry that reaches furthest
+            for lo, hi, i in entries:
+                if reach is not None and lo < reach[1]:
+                    j = reach[2]
+                    p, q = self.points[i], self.points[j]
+                    problems.append(f"points[{i}] {p.id!r}: {span(table, lo, hi)} "
+                                    f"({p.address.type.value}) overlaps points[{j}] {q.id!r} at "
+                                    f"{span(table, reach[0], reach[1])} "
+                                    f"({q.address.type.value})")
+                if reach is None or hi > reach[1]:
+                    reach = (lo, hi, i)
+        return problems
 
     # --- lookups -------------------------------------------------------------------------
     def device(self, device_id: str) -> Device:

@@ -290,3 +290,53 @@ def test_bacnet_routing_and_foreign_registration_settings() -> None:
     assert dev.bacnet is not None and (dev.bacnet.network, dev.bacnet.router) == \
         (7, "127.0.0.1:47900")
     assert dev.bacnet_local_address == "127.0.0.1:47999"
+
+
+@pytest.mark.parametrize("point,address,message", [
+    # a float32 set-point at holding 2, inside the float32 at 1–2
+    ("q_heat_kw[office_south]", {"table": "holding", "register": 2, "type": "float32"},
+     "points[{i}] 'q_heat_kw[office_south]': holding 2–3 (float32) overlaps points[{j}] "
+     "'q_heat_kw[office_north]' at holding 1–2 (float32)"),
+    # a set-point on the heartbeat's register
+    ("p_bat_kw", {"table": "holding", "register": 0, "type": "int16"},
+     "points[{i}] 'p_bat_kw': holding 0 (int16) overlaps points[{j}] 'heartbeat' at holding 0 "
+     "(uint16)"),
+    # a server load at input 13, inside p_dem_kw at 12–13
+    ("p_server_kw[server_1]", {"table": "input", "register": 13, "type": "float32"},
+     "points[{i}] 'p_server_kw[server_1]': input 13–14 (float32) overlaps points[{j}] "
+     "'p_dem_kw' at input 12–13 (float32)"),
+    # a uint32 alive counter at input 0 reaches into the first temperature at 1
+    ("alive_counter", {"table": "input", "register": 0, "type": "uint32"},
+     "points[{k}] 'theta_degc[office_north]': input 1 (int16) overlaps points[{i}] "
+     "'alive_counter' at input 0–1 (uint32)"),
+])
+def test_overlapping_registers_are_named(point: str, address: dict, message: str) -> None:
+    d = _example()
+    i = _index(d, point)
+    d["points"][i]["address"] = address
+    other = {"q_heat_kw[office_south]": "q_heat_kw[office_north]", "p_bat_kw": "heartbeat",
+             "p_server_kw[server_1]": "p_dem_kw", "alive_counter": "alive_counter"}[point]
+    text = _refused(d)
+    assert message.format(i=i, j=_index(d, other),
+                          k=_index(d, "theta_degc[office_north]")) in text
+
+
+def test_same_register_in_another_table_or_device_is_no_overlap() -> None:
+    d = _example()
+    # input 0 (the alive counter) and holding 0 (the heartbeat) and coil 0 (enable) coexist
+    assert examples.load_example(Protocol.modbus_tcp, BUILDING)
+    second = copy.deepcopy(d["devices"][0]) | {"id": "other", "port": 5021}
+    d["devices"].append(second)
+    d["points"].append({"id": "spare", "device": "other", "kind": "measurement",
+                        "address": {"table": "input", "register": 12, "type": "float32"}})
+    with pytest.raises(MappingError, match="not a measurement of the gateway API"):
+        parse_mapping(d, BUILDING)              # refused for its name, not for an overlap
+    assert parse_mapping(d).point("spare")
+
+
+def test_an_opcua_node_mapped_twice_is_named() -> None:
+    d = _example(Protocol.opcua)
+    i, j = _index(d, "p_pv_kw"), _index(d, "p_dem_kw")
+    d["points"][i]["address"]["node_id"] = d["points"][j]["address"]["node_id"]
+    assert f"points[{i}] 'p_pv_kw': node {d['points'][j]['address']['node_id']} is mapped " \
+           f"already by points[{j}] 'p_dem_kw'" in _refused(d)
