@@ -16,7 +16,8 @@
   ``good``. A value that is not good keeps the last good value (0 if none ever came).
 * **Set-point writes** (:meth:`FieldRuntime.write_setpoints`): the value is clamped to the
   point's limits, limited to ``max_rate_per_s`` (the rest follows as a ramp, one step per
-  tick), written, read back and confirmed within the point's tolerance. The device's enable
+  tick; a step moves at most ``max_rate_per_s × tick_s`` from the last value written,
+  however long the point was idle or the loop was held up — no credit builds up), written, read back and confirmed within the point's tolerance. The device's enable
   point is set before the first write. Each write renews the point's **lease**
   (``lease_s``, default 1.5 control cycles); when a lease ends its **fallback** runs:
   ``safe_value`` writes the safe value, ``release`` hands the point back (BACnet relinquish;
@@ -457,7 +458,9 @@ class FieldRuntime:
                 return target        # nothing known to ramp from
             basis, since = c.value, c.good_mono
         assert since is not None
-        room = p.max_rate_per_s * max(now - since, 0.0)
+        # no idle credit: the time since the last write counts at most one tick of the loop
+        # that writes the ramp, so a point left alone for minutes does not jump at once
+        room = p.max_rate_per_s * min(max(now - since, 0.0), self.tick_s)
         return basis + max(-room, min(room, target - basis))
 
     async def _write_confirmed(self, p: Point, value: float) -> tuple[float | None, bool]:

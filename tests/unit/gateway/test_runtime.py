@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from typing import Any
 
@@ -203,7 +204,7 @@ def test_unconfirmed_read_back() -> None:
 def test_rate_limit_ramps_to_the_target() -> None:
     async def main() -> None:
         m = _mapping(**{"p_chp_kw": {"max_rate_per_s": 10.0}})
-        rt, f, clock = _runtime(m)
+        rt, f, clock = _runtime(m, tick_s=1.0)            # a ramp step a second
         await _alive_counting(rt, f, clock)               # read back 0 kW: the ramp's start
         clock.t += 0.5
         (r,) = await rt.write_setpoints({"p_chp_kw": 100.0})
@@ -219,6 +220,32 @@ def test_rate_limit_ramps_to_the_target() -> None:
         assert all(b - a <= 10.0 + 1e-9 for a, b in zip([5.0, *written], written, strict=False))
         assert f.values["p_chp_kw"] == 1000               # uint16 × 0.1 kW
         assert {e.action for e in rt.audit.entries} >= {"ramp"}
+    run(main())
+
+
+def test_rate_limit_gives_no_credit_for_idle_time() -> None:
+    """Issue 29 defect 3: with max_rate_per_s 2 on p_chp_kw, a write after 27 s idle jumped
+    from 100 to 45.9 kW at once. Every change is bounded from the last value written: one
+    tick (0.1 s) of room, then 2 kW/s."""
+    async def main() -> None:
+        m = _mapping(**{"p_chp_kw": {"max_rate_per_s": 2.0}})
+        rt, f, clock = _runtime(m)                        # tick_s 0.1
+        f.values["p_chp_kw"] = 1000                       # the plant runs at 100 kW
+        await _alive_counting(rt, f, clock)
+        (r,) = await rt.write_setpoints({"p_chp_kw": 100.0})
+        assert r.written == pytest.approx(100.0) and not r.rate_limited
+        clock.t += 27.0                                   # idle
+        (r,) = await rt.write_setpoints({"p_chp_kw": 45.9})
+        assert r.rate_limited and r.written == pytest.approx(99.8)   # 2 kW/s × 0.1 s
+        trail = [(clock.t, r.written)]
+        for dt in [0.1] * 20 + [5.0] + [0.1] * 5:         # a 5 s hold-up of the loop as well
+            clock.t += dt
+            await rt.tick()
+            trail.append((clock.t, rt.setpoints["p_chp_kw"].written))
+        for (t0, a), (t1, b) in itertools.pairwise(trail):
+            assert abs(b - a) <= 2.0 * min(t1 - t0, 0.1) + 1e-9
+        assert trail[-1][1] == pytest.approx(99.8 - 0.2 * 26)
+        assert f.values["p_chp_kw"] == round(trail[-1][1] * 10)    # uint16 × 0.1 kW
     run(main())
 
 
