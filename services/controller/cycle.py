@@ -18,7 +18,7 @@ from datetime import datetime
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from pydantic import ValidationError
+from pydantic import StrictFloat, ValidationError
 
 from services.controller.ocp import DEFAULT_SOLVER, OcpInputs, OcpResult
 from services.controller.ports import Estimator, Gateway, Recorder, ResidualOracle
@@ -88,6 +88,19 @@ class ModelBundle:
     model: DiscreteModel
     q_other: np.ndarray
     pool: OcpPool
+
+
+class FilledMeasurement(Measurement):
+    """A measurement whose never-read points are filled (:meth:`Controller._fill_unread`):
+    every value a number; their quality still says they were not read."""
+
+    # narrower than the base (no null); a list is invariant to mypy, not to what is stored
+    theta_degc: list[StrictFloat]  # type: ignore[assignment]
+    e_bat_kwh: StrictFloat
+    theta_air_degc: StrictFloat
+    p_dem_kw: StrictFloat
+    p_server_kw: list[StrictFloat]  # type: ignore[assignment]
+    p_pv_kw: StrictFloat
 
 
 class Controller:
@@ -225,13 +238,14 @@ class Controller:
         if meas.step != k:
             raise Conflict(f"the gateway is at step {meas.step}, the cycle asked for {k}",
                            gateway_step=meas.step)
-        bad_state = self._not_good(meas, self.state_points)
-        if not bad_state:
-            self._check_measurement(meas)
         self._check_forecast(fc, k)
         cached = self._last_records.get(req.run_id)
         prev = (cached if cached is not None and cached.step == k - 1
                 else self.recorder.get_step(req.run_id, k - 1))
+        meas = self._fill_unread(meas, fc, prev, degraded)
+        bad_state = self._not_good(meas, self.state_points)
+        if not bad_state:
+            self._check_measurement(meas)
         extra_terms: dict[str, float] = {}
         bad_boundary = self._not_good(meas, self.boundary_points)
         if bad_boundary:
@@ -355,6 +369,58 @@ class Controller:
         meas = self.gateway.measurements(simulation_id)
         return meas, self.gateway.forecast(simulation_id, self.horizon)
 
+    def _fill_unread(self, meas: Measurement, fc: Forecast, prev: StepRecord | None,
+                     degraded: list[str]) -> FilledMeasurement:
+        """The measurement with its never-read points (null; their quality is not good, so
+        nothing acts on them) filled for the record and the checks: a zone temperature and
+        the battery energy with the previous plan's prediction for k (the description's
+        initial state without one), a boundary value with the forecast for k. Delivered
+        values stay null (the residual then uses the planned inputs)."""
+        b, k = self.building, meas.step
+        names = b.zone_names
+        planned = prev is not None and prev.step == k - 1
+        unread: list[str] = []
+        used: list[str] = []
+        theta: list[float] = []
+        for i, v in enumerate(meas.theta_degc):
+            if v is None:
+                v = float(prev.x_hat_next_degc[i] if planned and prev is not None
+                          else b.initial_state.theta_degc[i])
+                unread.append(f"theta_degc[{names[i]}]")
+            theta.append(v)
+        e_bat = meas.e_bat_kwh
+        if e_bat is None:
+            e_bat = (battery_energy_next_kwh(prev.e_bat_kwh, prev.p_bat_kw, b.ocp.ts_h)
+                     if planned and prev is not None else b.initial_state.e_bat_kwh)
+            unread.append("e_bat_kwh")
+        if unread:
+            used.append("the previous plan's prediction" if planned else
+                        "the description's initial state")
+        boundary: dict[str, float] = {}
+        for name in ("theta_air_degc", "p_dem_kw", "p_pv_kw"):
+            value = getattr(meas, name)
+            if value is None:
+                value = float(getattr(fc, name)[0])
+                unread.append(name)
+            boundary[name] = value
+        servers: list[float] = []
+        for j, v in enumerate(meas.p_server_kw):
+            if v is None:
+                v = float(fc.p_server_kw[0][j])
+                unread.append(f"p_server_kw[{names[b.server_idx[j]]}]")
+            servers.append(v)
+        n_state = sum(1 for n in unread if n.startswith(("theta_degc", "e_bat")))
+        if len(unread) > n_state:
+            used.append("the forecast for step k")
+        if unread:
+            degraded.append(f"unread_points: {', '.join(unread[:4])}"
+                            f"{' …' if len(unread) > 4 else ''} never read; recorded as "
+                            f"{' and '.join(used)}")
+        # not validated again: the quality map still says which values were not read
+        return FilledMeasurement.model_construct(
+            **{**dict(meas), "theta_degc": theta, "e_bat_kwh": e_bat, "p_server_kw": servers,
+               **boundary})
+
     @staticmethod
     def _not_good(meas: Measurement, names: list[str]) -> dict[str, Quality]:
         return {n: q for n in names if (q := meas.quality_of(n)) is not Quality.good}
@@ -374,7 +440,7 @@ class Controller:
         e_next = battery_energy_next_kwh(prev.e_bat_kwh, prev.p_bat_kw, self.building.ocp.ts_h)
         return np.array(prev.x_hat_next_degc, float), float(e_next), since
 
-    def _release(self, req: CycleRequest, meas: Measurement, fc: Forecast,
+    def _release(self, req: CycleRequest, meas: FilledMeasurement, fc: Forecast,
                  prev: StepRecord | None, bad: dict[str, Quality],
                  degraded: list[str]) -> CycleResult:
         """Record step k as released to local control; nothing is written to the gateway.
@@ -415,7 +481,7 @@ class Controller:
         )
         return self._record_and_apply(req, record, None)
 
-    def _check_measurement(self, meas: Measurement) -> None:
+    def _check_measurement(self, meas: FilledMeasurement) -> None:
         b = self.building
         if len(meas.theta_degc) != b.n_zones:
             raise InvalidInput(f"gateway measurement has {len(meas.theta_degc)} zone "
@@ -440,7 +506,7 @@ class Controller:
         if any(p > 0 for p in fc.p_dem_kw) or any(p < 0 for p in fc.p_pv_kw):
             raise InvalidInput("forecast signs: P_dem must be ≤ 0 and P_pv ≥ 0 (DESIGN §2.2)")
 
-    def _residual_prev(self, prev: StepRecord | None, meas: Measurement,
+    def _residual_prev(self, prev: StepRecord | None, meas: FilledMeasurement,
                        degraded: list[str], bundle: ModelBundle | None = None
                        ) -> np.ndarray | None:
         """ε(k−1) = x(k) − (A x(k−1) + B u(k−1) + S d(k−1)) with the delivered inputs (§5), with
@@ -545,7 +611,7 @@ class Controller:
         local = t.astimezone(self.tz)
         return local.year, local.month
 
-    def _month_peak(self, prev: StepRecord | None, meas: Measurement) -> float:
+    def _month_peak(self, prev: StepRecord | None, meas: FilledMeasurement) -> float:
         """Highest import over this calendar month's (local) earlier steps [kW].
 
         Derived from the previous record (its peak before k−1 and the import over k−1:
@@ -555,9 +621,9 @@ class Controller:
             return 0.0
         before = float(prev.cost_terms.get(MONTH_PEAK_KEY, 0.0))
         grid_good = meas.quality_of(DELIVERED_PREFIX + "p_grid_kw") is Quality.good
-        imported = (meas.delivered.p_grid_kw if meas.delivered is not None and grid_good
-                    else prev.p_grid_kw)
-        return max(before, float(imported), 0.0)
+        imported = meas.delivered.p_grid_kw if meas.delivered is not None and grid_good \
+            else None
+        return max(before, float(prev.p_grid_kw if imported is None else imported), 0.0)
 
     def _fallback(self, prev: StepRecord | None, k: int, fc: Forecast, status: str,
                   error: str | None, degraded: list[str], theta_k: np.ndarray,
@@ -573,7 +639,7 @@ class Controller:
         degraded.append(reason + "; applied the rule-based fallback")
         return rule_based_move(model_building, theta_k, fc.p_dem_kw[0], fc.p_pv_kw[0])
 
-    def _predict_next(self, meas: Measurement, move: Move, eps0: np.ndarray,
+    def _predict_next(self, meas: FilledMeasurement, move: Move, eps0: np.ndarray,
                       theta_k: np.ndarray, bundle: ModelBundle) -> np.ndarray:
         u = stack_inputs(np.array(move.q_heat_kw), np.array(move.q_cool_kw))
         d = stack_disturbances(meas.theta_air_degc, bundle.q_other)

@@ -8,7 +8,8 @@ writes, leases, heartbeat) in the server's event loop. It serves one building, s
 ⌊(now − start_utc) / ts⌋.
 
 * ``GET measurements`` — the cached field values with per-point quality (``quality`` map);
-  a value that is not good is the last good one (0 if none ever came).
+  a value that is not good is the last good one, ``null`` (quality ``stale``, "not read yet")
+  for a point never read good — right after start no 0.0 stands for a value nobody read.
 * ``PUT inputs`` — validated like the twin's (422 naming the point, nothing written), for the
   current step only (409 otherwise); written clamped, rate-limited and read back; the same
   inputs again re-write what was not confirmed; different inputs for the same step: 409.
@@ -136,7 +137,7 @@ class PointValue(ApiModel):
     id: str
     kind: str
     device: str
-    value: StrictFloat
+    value: StrictFloat | None = Field(description="null: never read good (quality stale)")
     unit: str
     quality: PointQuality
 
@@ -225,7 +226,7 @@ class BuildingGateway:
         k, t = self.step_now()
         vals = self.runtime.values()
 
-        def v(name: str) -> float:
+        def v(name: str) -> float | None:
             return vals[name].value
 
         delivered = None

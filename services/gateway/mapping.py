@@ -611,9 +611,12 @@ class GatewayMapping(_Strict):
         return 1.5 * self.control_cycle_s
 
     def stale_after_s(self, point: Point) -> float:
-        """When a point's value turns stale [s]: its own, else 3 scan periods of its device."""
+        """When a point's value turns stale [s]: its own, else 3 scan periods of its device
+        (a heartbeat, written not read: two heartbeat periods)."""
         if point.stale_after_s is not None:
             return point.stale_after_s
+        if point.kind is PointKind.heartbeat:
+            return 2.0 * self.heartbeat_period_s
         return 3.0 * self.device(point.device).scan_period_s
 
     def enable_point_of(self, point: Point) -> Point | None:

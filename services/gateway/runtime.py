@@ -13,7 +13,12 @@
   the point's ``valid_range``, or not a finite number), ``stale`` (no good read within
   ``stale_after_s``, or the device's alive counter has stopped — or has not counted once since
   the gateway connected, which is how a device restarted without its program is caught), else
-  ``good``. A value that is not good keeps the last good value (0 if none ever came).
+  ``good``. A value that is not good keeps the last good value; a point never read good has
+  none (``None``) and is ``stale`` "not read yet" until its first read — never a 0.0 that
+  looks like a measurement. The alive counter itself is ``stale`` while it stands (a frozen
+  program's counter is as untrustworthy as its values). A heartbeat point, which is written
+  and not read, carries the last counter written: ``good`` while the writes succeed (stale
+  after ``stale_after_s``, default two heartbeat periods), ``comm_fail`` when one fails.
 * **Set-point writes** (:meth:`FieldRuntime.write_setpoints`): the value is clamped to the
   point's limits, limited to ``max_rate_per_s`` (the rest follows as a ramp, one step per
   tick; a step moves at most ``max_rate_per_s × tick_s`` from the last value written,
@@ -67,9 +72,9 @@ READ_KINDS = (PointKind.measurement, PointKind.alive_counter, PointKind.setpoint
 class CachedValue:
     """The cache entry of one point."""
 
-    value: float = 0.0                   # the last good engineering value (0 if none)
+    value: float | None = None           # the last good engineering value (None: none yet)
     raw: float | None = None             # the last raw value read (good or not)
-    read_quality: Quality = Quality.comm_fail
+    read_quality: Quality = Quality.stale
     detail: str | None = "not read yet"
     source_time: datetime | None = None
     receive_time: datetime | None = None
@@ -80,7 +85,7 @@ class CachedValue:
 class PointState:
     """A point's value and quality as reported at one moment."""
 
-    value: float
+    value: float | None                  # None: never read good
     quality: Quality
     source_time: datetime | None
     receive_time: datetime | None
@@ -429,7 +434,8 @@ class FieldRuntime:
             limit = self.mapping.stale_after_s(p)
             if c.good_mono is None or now - c.good_mono > limit:
                 quality, detail = Quality.stale, f"no good read for more than {limit:g} s"
-            elif p.kind is not PointKind.alive_counter:
+            elif p.kind is not PointKind.heartbeat:
+                # the alive counter too: a counter that stands is not a good value
                 problem = self._alive_problem(p.device, now)
                 if problem is not None:
                     quality, detail = Quality.stale, problem
@@ -454,7 +460,7 @@ class FieldRuntime:
         basis, since = st.written, st.written_mono
         if basis is None:
             c = self.cache[p.id]
-            if c.read_quality is not Quality.good or c.good_mono is None:
+            if c.read_quality is not Quality.good or c.good_mono is None or c.value is None:
                 return target        # nothing known to ramp from
             basis, since = c.value, c.good_mono
         assert since is not None
@@ -657,13 +663,21 @@ class FieldRuntime:
         for p in hbs:
             hi = int(raw_range(p.address.type)[1])
             raw = self.heartbeat_value % (min(hi, 2**31 - 1) + 1)
+            c = self.cache[p.id]
             try:
                 async with self._lock(p.device):
                     await self.drivers[p.device].write(p, float(raw), p.priority)
-                self.counters.heartbeats += 1
-                written += 1
-            except (DriverError, OSError, DeviceUnavailable):
+            except (DriverError, OSError, DeviceUnavailable) as exc:
                 self.counters.heartbeat_failures += 1
+                c.read_quality, c.detail = Quality.comm_fail, f"heartbeat write: {exc}"
+                continue
+            self.counters.heartbeats += 1
+            written += 1
+            # written, not read: its value is the counter last written, its time the write's
+            c.value, c.raw, c.read_quality, c.detail = p.to_eng(float(raw)), float(raw), \
+                Quality.good, None
+            c.source_time = c.receive_time = self._utcnow()
+            c.good_mono = self._mono()
         return written
 
     async def _loop(self) -> None:

@@ -38,10 +38,10 @@ from shared.errors import Conflict, InvalidInput, NotFound
 from shared.model import DiscreteModel, discrete_model, q_other_kw
 from shared.schemas.gateway import (
     DELIVERED_PREFIX,
-    Delivered,
+    CompleteDelivered,
+    CompleteMeasurement,
     Forecast,
     Inputs,
-    Measurement,
     Observation,
     PointQuality,
     Simulation,
@@ -186,12 +186,12 @@ class SimulationManager:
 
     # --- stepping ------------------------------------------------------------------------
 
-    def measurements(self, sim_id: str) -> Measurement:
+    def measurements(self, sim_id: str) -> CompleteMeasurement:
         sim = self._get(sim_id)
         with sim.lock:
             return self._measure(sim)
 
-    def _measure(self, sim: _Sim) -> Measurement:
+    def _measure(self, sim: _Sim) -> CompleteMeasurement:
         """The measurement at the current step (``sim.lock`` held)."""
         k = sim.info.step
         i = self._rows(sim, k, k + 1).start
@@ -201,7 +201,7 @@ class SimulationManager:
         delivered = None
         if out.delivered is not None:
             d = out.delivered
-            delivered = Delivered(q_heat_kw=[float(v) for v in d.q_heat_kw],
+            delivered = CompleteDelivered(q_heat_kw=[float(v) for v in d.q_heat_kw],
                                   q_cool_kw=[float(v) for v in d.q_cool_kw],
                                   p_bat_kw=d.p_bat_kw, p_chp_kw=d.p_chp_kw, q_rad_kw=d.q_rad_kw,
                                   p_grid_kw=d.p_grid_kw)
@@ -209,12 +209,12 @@ class SimulationManager:
         t = sim.info.time_utc
         good = PointQuality(source_time_utc=t, receive_time_utc=t)
         names = self._quality_names[delivered is not None]
-        return Measurement(step=k, time_utc=t,
-                           theta_degc=[float(v) for v in out.theta_degc], e_bat_kwh=out.e_bat_kwh,
-                           theta_air_degc=row.theta_air_degc,
-                           p_dem_kw=row.p_dem_kw, p_server_kw=servers,
-                           p_pv_kw=row.p_pv_kw, delivered=delivered,
-                           quality={n: good for n in names})
+        return CompleteMeasurement(step=k, time_utc=t,
+                                   theta_degc=[float(v) for v in out.theta_degc],
+                                   e_bat_kwh=out.e_bat_kwh, theta_air_degc=row.theta_air_degc,
+                                   p_dem_kw=row.p_dem_kw, p_server_kw=servers,
+                                   p_pv_kw=row.p_pv_kw, delivered=delivered,
+                                   quality={n: good for n in names})
 
     def observation(self, sim_id: str, horizon: int) -> Observation:
         """The measurement and the forecast at the same step k, read under one lock."""

@@ -134,6 +134,8 @@ COST_TERMS: dict[str, str] = {
 
 DEGRADED_FLAGS: dict[str, str] = {
     "boundary_not_good": "a boundary measurement was not good",
+    "unread_points": "points never read (null in the measurement): recorded as the plan's "
+                     "prediction, the forecast or the description's initial state",
     "held_previous_plan": "the state was not good: the previous plan's move was applied",
     "released_to_local_control": "nothing was written: the site's own control runs the step",
     "e_bat_clipped": "the measured battery energy lay outside its limits",

@@ -10,7 +10,9 @@ One API for a simulation and a building:
   the delivered values as ``delivered.<field>``, e.g. ``delivered.q_heat_kw[office_north]``,
   ``delivered.p_grid_kw`` (:func:`quality_names`; the gateway's mapping file uses the same ids). A point missing from the map is
   ``good`` (the twin, and gateways older than the map, report nothing else). A value whose
-  quality is not ``good`` is the last one received (0 if none ever was) and must not be acted on.
+  quality is not ``good`` is the last one received and must not be acted on; a point never
+  read is ``null`` (with a quality that is not good: a null value is never good, and a
+  measurement that says otherwise is refused).
 * **Observation.** ``GET /simulations/{id}/observation?horizon=N`` returns the measurement
   and the forecast at the same step k in one answer (:class:`Observation`).
 * **Clock.** ``Simulation.clock`` says who moves time. ``simulated`` (the twin): step k moves
@@ -28,8 +30,9 @@ One API for a simulation and a building:
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import Self
 
-from pydantic import Field, StrictFloat
+from pydantic import Field, StrictFloat, model_validator
 
 from shared.schemas.base import ApiModel, AwareDatetime, Integer, StepIndex
 
@@ -141,12 +144,13 @@ class Simulation(ApiModel):
 class Delivered(ApiModel):
     """What the plant really delivered over step k−1 → k (clipped to its limits)."""
 
-    q_heat_kw: list[StrictFloat] = Field(description="heating per building zone [kW], ≥ 0")
-    q_cool_kw: list[StrictFloat] = Field(description="cooling per zone [kW], ≤ 0")
-    p_bat_kw: StrictFloat = Field(description="battery power [kW], > 0 charges")
-    p_chp_kw: StrictFloat = Field(description="CHP electrical power [kW], ≥ 0")
-    q_rad_kw: StrictFloat = Field(description="boiler heat [kW], ≥ 0")
-    p_grid_kw: StrictFloat = Field(description="grid power [kW], > 0 imports")
+    q_heat_kw: list[StrictFloat | None] = Field(description="heating per building zone [kW], "
+                                                "≥ 0; null: never read (see quality)")
+    q_cool_kw: list[StrictFloat | None] = Field(description="cooling per zone [kW], ≤ 0")
+    p_bat_kw: StrictFloat | None = Field(description="battery power [kW], > 0 charges")
+    p_chp_kw: StrictFloat | None = Field(description="CHP electrical power [kW], ≥ 0")
+    q_rad_kw: StrictFloat | None = Field(description="boiler heat [kW], ≥ 0")
+    p_grid_kw: StrictFloat | None = Field(description="grid power [kW], > 0 imports")
 
 
 class Measurement(ApiModel):
@@ -154,12 +158,16 @@ class Measurement(ApiModel):
 
     step: StepIndex
     time_utc: AwareDatetime
-    theta_degc: list[StrictFloat] = Field(description="measured zone air temperatures [°C]")
-    e_bat_kwh: StrictFloat = Field(description="battery energy [kWh]")
-    theta_air_degc: StrictFloat = Field(description="ambient air temperature [°C]")
-    p_dem_kw: StrictFloat = Field(description="building electrical load [kW], ≤ 0, servers included")
-    p_server_kw: list[StrictFloat] = Field(description="metered server loads [kW], ≤ 0, per server zone")
-    p_pv_kw: StrictFloat = Field(description="PV power [kW], ≥ 0")
+    theta_degc: list[StrictFloat | None] = Field(
+        description="measured zone air temperatures [°C]; null: a point never read (its "
+                    "quality is not good), the same for every value below")
+    e_bat_kwh: StrictFloat | None = Field(description="battery energy [kWh]")
+    theta_air_degc: StrictFloat | None = Field(description="ambient air temperature [°C]")
+    p_dem_kw: StrictFloat | None = Field(description="building electrical load [kW], ≤ 0, "
+                                                     "servers included")
+    p_server_kw: list[StrictFloat | None] = Field(description="metered server loads [kW], ≤ 0, "
+                                                              "per server zone")
+    p_pv_kw: StrictFloat | None = Field(description="PV power [kW], ≥ 0")
     delivered: Delivered | None = Field(
         default=None, description="inputs delivered over step k−1 (None at the first step)"
     )
@@ -169,6 +177,31 @@ class Measurement(ApiModel):
                     "for delivered values, e.g. delivered.q_heat_kw[hall_a]): quality, source "
                     "and receive time; a point not listed is good")
 
+    @model_validator(mode="after")
+    def _null_is_not_good(self) -> Self:
+        """A null value (a point never read) must come with a quality that says so: a scalar
+        point's own entry, and for a per-zone list at least as many entries of that field
+        (``theta_degc[<zone>]``, …) not good as the list has nulls."""
+        fields: list[tuple[str, StrictFloat | list[StrictFloat | None] | None]] = [
+            (n, getattr(self, n)) for n in ("theta_degc", "e_bat_kwh", "theta_air_degc",
+                                            "p_dem_kw", "p_server_kw", "p_pv_kw")]
+        if self.delivered is not None:
+            fields += [(DELIVERED_PREFIX + n, getattr(self.delivered, n))
+                       for n in ("q_heat_kw", "q_cool_kw", "p_bat_kw", "p_chp_kw", "q_rad_kw",
+                                 "p_grid_kw")]
+        for name, value in fields:
+            if isinstance(value, list):
+                nulls = sum(v is None for v in value)
+                bad = sum(1 for k, q in self.quality.items()
+                          if k.startswith(name + "[") and q.quality is not Quality.good)
+                if nulls > bad:
+                    raise ValueError(f"{name}: {nulls} null value(s) and {bad} point(s) whose "
+                                     f"quality is not good (a point never read is stale)")
+            elif value is None and self.quality_of(name) is Quality.good:
+                raise ValueError(f"{name}: a null value needs a quality that is not good (a "
+                                 f"point never read is stale)")
+        return self
+
     def quality_of(self, name: str) -> Quality:
         """The quality of point ``name`` (good when the measurement does not list it)."""
         q = self.quality.get(name)
@@ -177,6 +210,31 @@ class Measurement(ApiModel):
     def not_good(self) -> dict[str, Quality]:
         """Every listed point whose quality is not good, by name."""
         return {n: q.quality for n, q in self.quality.items() if q.quality is not Quality.good}
+
+
+class CompleteDelivered(Delivered):
+    """Delivered values that are all numbers (what a simulation reports)."""
+
+    # narrower than the base (no null); a list is invariant to mypy, not to what is stored
+    q_heat_kw: list[StrictFloat]  # type: ignore[assignment]
+    q_cool_kw: list[StrictFloat]  # type: ignore[assignment]
+    p_bat_kw: StrictFloat
+    p_chp_kw: StrictFloat
+    q_rad_kw: StrictFloat
+    p_grid_kw: StrictFloat
+
+
+class CompleteMeasurement(Measurement):
+    """A measurement whose every value is a number: what a simulation (the twin) reports,
+    where every point is measured at every step. A building gateway's may hold nulls."""
+
+    theta_degc: list[StrictFloat]  # type: ignore[assignment]
+    e_bat_kwh: StrictFloat
+    theta_air_degc: StrictFloat
+    p_dem_kw: StrictFloat
+    p_server_kw: list[StrictFloat]  # type: ignore[assignment]
+    p_pv_kw: StrictFloat
+    delivered: CompleteDelivered | None = None
 
 
 class Inputs(ApiModel):

@@ -159,7 +159,8 @@ def test_frozen_values_with_a_stopped_alive_counter_turn_stale(loop, site) -> No
         took = await _wait(_all(rt, m, Quality.stale), WAIT_S)
         assert took is not None and took >= ALIVE_STALE_S - 0.1
         assert "stopped" in (rt.state("p_pv_kw").detail or "")
-        assert rt.state("alive_counter").quality is Quality.good
+        s = rt.state("alive_counter")          # the frozen counter itself (issue 29)
+        assert s.quality is Quality.stale and "stopped" in (s.detail or "")
         server.freeze(False)
         assert await _wait(_all(rt, m, Quality.good), WAIT_S) is not None
     _scenario(loop, site, body)

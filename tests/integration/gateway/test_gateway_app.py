@@ -362,3 +362,52 @@ def test_a_start_in_the_future_counts_negative_steps() -> None:
 def _app(settings: GatewaySettings, **ports: Any) -> FastAPI:
     """The gateway app with some of its ports replaced (mapping, clock, drivers, …)."""
     return create_app(settings, ports=GatewayPorts.from_settings(settings, **ports))
+
+
+def test_points_never_read_are_null_not_zero() -> None:
+    """Issue 29, defect 6: a point never read is null (not 0.0) in /measurements and
+    /gateway/values; the heartbeat, written not read, is good with the counter it wrote."""
+    m = fast_mapping(Protocol.modbus_tcp, control_cycle_s=1.0)
+    f = _field(m)
+    f.refused.add("p_pv_kw")                           # a bad address: never read
+    f.refused.add("delivered.p_grid_kw")
+    clock = SiteClock.accelerated(1800.0, SIM_EPOCH + dt.timedelta(seconds=900))
+    app = _app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
+               drivers={DEV: CountingDriver(m.device(DEV), f)},
+               forecast=PersistenceForecast(_building()))
+    with TestClient(app) as tc:
+        def measured() -> dict[str, Any]:
+            return tc.get("/simulations/building/measurements", headers=AUTH).json()
+
+        assert _until(lambda: measured()["quality"]["p_dem_kw"]["quality"] == "good")
+        raw = measured()
+        assert raw["p_pv_kw"] is None and raw["p_dem_kw"] == -250.0
+        assert raw["delivered"]["p_grid_kw"] is None
+        assert raw["quality"]["p_pv_kw"]["quality"] == "comm_fail"
+        meas = Measurement.model_validate(raw)     # the schema the clients parse
+        assert set(meas.not_good()) == {"p_pv_kw", "delivered.p_grid_kw"}
+
+        def heartbeat() -> dict[str, Any]:
+            vals = tc.get("/gateway/values", headers=AUTH).json()
+            return next(v for v in vals if v["id"] == "heartbeat")
+
+        assert _until(lambda: heartbeat()["quality"]["quality"] == "good")
+        assert heartbeat()["value"] >= 1.0
+        vals = {v["id"]: v for v in tc.get("/gateway/values", headers=AUTH).json()}
+        assert vals["p_pv_kw"]["value"] is None
+
+
+def test_a_device_never_reached_answers_nulls() -> None:
+    m = fast_mapping(Protocol.modbus_tcp, control_cycle_s=1.0)
+    f = _field(m)
+    f.down = True
+    clock = SiteClock.accelerated(1800.0, SIM_EPOCH + dt.timedelta(seconds=900))
+    app = _app(_settings(gateway_start_utc=SIM_EPOCH), mapping=m, clock=clock,
+               drivers={DEV: CountingDriver(m.device(DEV), f)},
+               forecast=PersistenceForecast(_building()))
+    with TestClient(app) as tc:
+        r = tc.get("/simulations/building/measurements", headers=AUTH)
+        assert r.status_code == 200
+        meas = Measurement.model_validate(r.json())
+        assert meas.theta_degc == [None] * 9 and meas.p_pv_kw is None
+        assert {q.quality for q in meas.quality.values()} <= {Quality.stale, Quality.comm_fail}

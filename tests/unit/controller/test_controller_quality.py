@@ -6,6 +6,7 @@ from datetime import UTC, datetime
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from services.controller.cycle import (
     HELD_SINCE_KEY,
@@ -17,7 +18,7 @@ from services.controller.fakes import FakeGateway, FakeObservingGateway, FakeRec
 from shared.building import Building
 from shared.plant import battery_energy_next_kwh
 from shared.schemas.controller import CycleRequest
-from shared.schemas.gateway import Quality
+from shared.schemas.gateway import Measurement, Quality
 
 HORIZON = 8
 START = datetime(2023, 1, 10, tzinfo=UTC)
@@ -134,3 +135,69 @@ def test_one_observation_request_per_cycle_where_served(building, pool):
     gw, _, ctl = make(building, pool, gateway=FakeObservingGateway)
     ctl.run_cycle(req(0))
     assert gw.observations == 1
+
+
+class NullingGateway(FakeGateway):
+    """A gateway right after its start: the points in ``nulls`` were never read (null, stale)."""
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.nulls: set[str] = set()
+
+    def measurements(self, simulation_id: str) -> Measurement:
+        data = super().measurements(simulation_id).model_dump(mode="json")
+        names = self.b.zone_names
+        for name in self.nulls:
+            data["quality"][name] = {"quality": "stale", "detail": "not read yet"}
+            field, _, zone_name = name.partition("[")
+            if field == "theta_degc":
+                data[field][names.index(zone_name[:-1])] = None
+            elif field == "p_server_kw":
+                servers = [names[i] for i in self.b.server_idx]
+                data[field][servers.index(zone_name[:-1])] = None
+            else:
+                data[field] = None
+        return Measurement.model_validate(data)
+
+
+def test_never_read_points_are_null_and_recorded_as_predicted_or_forecast(building, pool):
+    gw, rec, ctl = make(building, pool, gateway=NullingGateway)
+    first = ctl.run_cycle(req(0))
+    gw.advance()
+    server = building.zone_names[building.server_idx[0]]
+    gw.nulls = {zone(building, 2), "p_pv_kw", f"p_server_kw[{server}]"}
+    fc = gw.forecast("sim-1", HORIZON)
+    held = ctl.run_cycle(req(1))
+    assert gw.put_calls == 2                               # held plan written, nothing crashed
+    unread = [f for f in held.degraded if f.startswith("unread_points")]
+    assert len(unread) == 1 and zone(building, 2) in unread[0] and "p_pv_kw" in unread[0]
+    r = held.record
+    assert r.theta_degc[2] == first.record.x_hat_next_degc[2]          # x̂(1|0)
+    assert r.theta_degc[0] == gw.theta[0]                                # as measured
+    assert r.p_pv_kw == fc.p_pv_kw[0] and r.p_server_kw[0] == fc.p_server_kw[0][0]
+    assert rec.steps["r1"][1] == r
+
+
+def test_a_never_read_state_without_a_plan_releases_with_the_initial_state(building, pool):
+    gw, _, ctl = make(building, pool, gateway=NullingGateway)
+    gw.nulls = {"e_bat_kwh"}
+    out = ctl.run_cycle(req(0))
+    assert gw.put_calls == 0 and out.record.solver_status == "released"
+    assert out.record.e_bat_kwh == building.initial_state.e_bat_kwh
+    assert any(f.startswith("unread_points: e_bat_kwh never read; recorded as the "
+                            "description's initial state") for f in out.degraded)
+
+
+def test_a_null_value_must_not_be_good(building):
+    gw = FakeGateway(building, start_utc=START)
+    data = gw.measurements("sim-1").model_dump(mode="json")
+    data["p_pv_kw"] = None
+    with pytest.raises(ValidationError, match="p_pv_kw: a null value needs a quality"):
+        Measurement.model_validate(data)
+    data["quality"]["p_pv_kw"] = {"quality": "stale"}
+    assert Measurement.model_validate(data).p_pv_kw is None
+    data["theta_degc"][1] = None                           # a list: a zone not good per null
+    with pytest.raises(ValidationError, match="theta_degc: 1 null value"):
+        Measurement.model_validate(data)
+    data["quality"][zone(building, 1)] = {"quality": "stale"}
+    assert Measurement.model_validate(data).theta_degc[1] is None

@@ -135,10 +135,40 @@ def test_frozen_values_with_a_stopped_alive_counter_are_stale() -> None:
         s = rt.state("theta_degc[hall_a]")
         assert s.quality is Quality.stale
         assert "alive counter stopped at 1" in s.detail
-        assert rt.state("alive_counter").quality is Quality.good   # itself is read fine
+        # the frozen counter itself is stale too (issue 29, defect 6), its value the last read
+        s = rt.state("alive_counter")
+        assert s.quality is Quality.stale and "stopped at 1" in s.detail and s.value == 1.0
         f.values["alive_counter"] = 2                     # counting again: good again
         await _poll_once(rt)
         assert rt.state("theta_degc[hall_a]").quality is Quality.good
+        assert rt.state("alive_counter").quality is Quality.good
+    run(main())
+
+
+def test_never_read_points_are_null_and_stale_not_zero() -> None:
+    """Issue 29, defect 6: right after start no 0.0 for a point never read, and no permanent
+    comm_fail "not read yet" (the heartbeat is written, not read)."""
+    async def main() -> None:
+        rt, f, clock = _runtime()
+        every = rt.values(kinds=tuple(PointKind))
+        assert all(s.value is None and s.quality is Quality.stale and s.detail == "not read yet"
+                   for s in every.values())
+        f.refused.add("p_pv_kw")                          # never answers
+        await _alive_counting(rt, f, clock)
+        s = rt.state("p_pv_kw")
+        assert s.value is None and s.quality is Quality.comm_fail
+        assert rt.state("p_dem_kw").value == 0.0 and rt.state("p_dem_kw").quality is Quality.good
+        # the heartbeat: good with the counter it wrote, stale after two heartbeat periods
+        assert rt.state("heartbeat").quality is Quality.stale
+        assert await rt.beat() == 1
+        s = rt.state("heartbeat")
+        assert s.quality is Quality.good and s.value == 1.0 and f.values["heartbeat"] == 1.0
+        clock.t += 2 * rt.mapping.heartbeat_period_s + 0.01
+        assert rt.state("heartbeat").quality is Quality.stale
+        f.refused.add("heartbeat")                        # a write refused: comm_fail, named
+        assert await rt.beat() == 0
+        s = rt.state("heartbeat")
+        assert s.quality is Quality.comm_fail and "heartbeat write" in s.detail
     run(main())
 
 
