@@ -355,7 +355,7 @@ class BuildingGateway:
         for p in self.mapping.points:
             s = vals[p.id]
             out.append(PointValue(id=p.id, kind=p.kind.value, device=p.device, value=s.value,
-                                  unit=p.unit,
+                                  unit=p.api_unit_text,
                                   quality=PointQuality(quality=s.quality,
                                                        source_time_utc=s.source_time,
                                                        receive_time_utc=s.receive_time,

@@ -6,9 +6,14 @@ value of the building gateway API — a measurement such as ``theta_degc[hall_a]
 such as ``q_heat_kw[hall_a]`` — or one of the gateway's own signals (``heartbeat``, ``enable``,
 ``alive_counter``) to an address on a device.
 
-Engineering value and raw field value: ``value = raw * scale + offset`` (the API's unit, e.g.
-kW or °C, and the device's raw integer or float). Limits and ranges are in engineering units;
-the validator checks that they fit the raw data type after scaling.
+Engineering value and raw field value: ``value = raw * scale + offset`` in the point's
+``unit`` (the device's: °F, K, W, MW, MWh …; default the API's), converted with :mod:`pint`
+to the API point's unit (°C, kW, kWh — its name's suffix ``_degc``, ``_kw``, ``_kwh``) on
+read and back on write; temperatures are converted as absolute temperatures (°F → °C is an
+offset and a scale). An unknown unit, or one of another dimension than the API's, is refused
+with the entry named. Limits, ranges, safe and release values, tolerances and rates are in
+the API's unit (what the controller writes and reads); the validator checks that they fit the
+raw data type after conversion and scaling.
 
 :func:`load_mapping` reads and validates a file and, given the building description, checks
 that every point the controller needs is mapped; every problem raises :class:`MappingError`
@@ -19,6 +24,7 @@ gateway's driver and a (virtual) field server use.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import struct
@@ -338,6 +344,55 @@ _ADDRESS_OF = {Protocol.modbus_tcp: ModbusAddress, Protocol.opcua: OpcuaAddress,
                Protocol.bacnet_ip: BacnetAddress}
 
 
+# --- units -----------------------------------------------------------------------------------
+API_UNITS = {"degc": "degC", "kwh": "kWh", "kw": "kW"}
+"""An API point's unit by its name's suffix (``theta_degc[…]``, ``e_bat_kwh``, ``p_pv_kw``)."""
+
+
+def api_unit(point_id: str) -> str | None:
+    """The gateway API's unit of a point name (None: not an API measurement or set-point)."""
+    base = point_id.removeprefix("delivered.").split("[")[0]
+    return API_UNITS.get(base.rsplit("_", 1)[-1]) if "_" in base else None
+
+
+@functools.cache
+def _registry() -> Any:
+    import pint
+
+    return pint.UnitRegistry()
+
+
+@functools.cache
+def unit_conversion(unit: str, to: str | None) -> tuple[float, float]:
+    """``(a, b)`` with ``value[to] = a · value[unit] + b`` (every conversion between the units
+    of one dimension is affine: a scale, and for temperatures an offset). ``to`` None: a
+    value without an API unit, which must be a number (dimensionless). ValueError names an
+    unknown unit or two units that do not convert."""
+    if unit == (to or "") and unit in ("", *API_UNITS.values()):
+        return 1.0, 0.0      # the API's own unit (no registry to build)
+    import pint
+
+    ureg = _registry()
+    try:
+        src = ureg.Unit(unit)
+    except (pint.errors.UndefinedUnitError, ValueError, TypeError, AttributeError,
+            AssertionError) as exc:
+        raise ValueError(f"unit {unit!r} is not a unit (pint: {exc}); e.g. degC, degF, K, "
+                         f"W, kW, MW, Wh, kWh, MWh") from None
+    if unit == (to or ""):
+        return 1.0, 0.0
+    dst = ureg.Unit(to or "dimensionless")
+    if src.dimensionality != dst.dimensionality:
+        raise ValueError(f"unit {unit!r} does not convert to the API's "
+                         f"{to or 'plain number'} ({src.dimensionality} is not "
+                         f"{dst.dimensionality})")
+    # the scale from a difference (a temperature difference has no offset), the offset from 0
+    step = ureg.Quantity(1.0, src) - ureg.Quantity(0.0, src)
+    a = float(step.to((ureg.Quantity(1.0, dst) - ureg.Quantity(0.0, dst)).units).magnitude)
+    b = float(ureg.Quantity(0.0, src).to(dst).magnitude)
+    return a, b
+
+
 # --- points ----------------------------------------------------------------------------------
 class PointKind(StrEnum):
     measurement = "measurement"      # an API measurement (read)
@@ -365,7 +420,11 @@ class Point(_Strict):
     device: Ident
     kind: PointKind
     address: Address
-    unit: str = Field(default="", description="engineering unit of the API, e.g. kW, degC")
+    unit: str = Field(default="", max_length=64, description="the unit of raw × scale + "
+                      "offset as the device gives it (pint's names: degC, degF, K, W, kW, MW, "
+                      "Wh, kWh, MWh …), converted to the API point's unit (degC, kW, kWh) on "
+                      "read and back on write; default the API's unit. Limits, ranges and "
+                      "rates are in the API's unit")
     scale: float = Field(default=1.0, description="value = raw × scale + offset")
     offset: float = 0.0
     valid_range: tuple[float, float] | None = Field(
@@ -395,6 +454,7 @@ class Point(_Strict):
     def _rules(self) -> Self:
         if self.scale == 0 or not math.isfinite(self.scale) or not math.isfinite(self.offset):
             raise ValueError("scale must be finite and non-zero, offset finite")
+        self._conversion()     # an unknown or incompatible unit is refused here
         for name in ("valid_range", "limits"):
             rng = getattr(self, name)
             if rng is not None and not rng[0] <= rng[1]:
@@ -405,14 +465,15 @@ class Point(_Strict):
             if rng is None:
                 continue
             for v in rng:
-                r = (v - self.offset) / self.scale
+                r = self._raw_of(v)
                 if not raw_lo <= r <= raw_hi:
-                    raise ValueError(f"{name} value {v} {self.unit} is raw {r:g}, outside the "
-                                     f"range of {self.address.type} [{raw_lo:g}, {raw_hi:g}]")
+                    raise ValueError(f"{name} value {v} {self.api_unit_text} is raw {r:g}, "
+                                     f"outside the range of {self.address.type} "
+                                     f"[{raw_lo:g}, {raw_hi:g}]")
         for name in ("safe_value", "release_value"):
             v = getattr(self, name)
             if v is not None:
-                r = (v - self.offset) / self.scale
+                r = self._raw_of(v)
                 if not raw_lo <= r <= raw_hi:
                     raise ValueError(f"{name} {v} is raw {r:g}, outside the range of "
                                      f"{self.address.type}")
@@ -449,21 +510,48 @@ class Point(_Strict):
         """The BACnet priority this point is written and relinquished at (default 8)."""
         return self.priority if self.priority is not None else DEFAULT_BACNET_PRIORITY
 
+    @property
+    def api_unit(self) -> str | None:
+        """The API's unit of this point (None for the gateway's own signals)."""
+        if self.kind in (PointKind.heartbeat, PointKind.enable, PointKind.alive_counter):
+            return None
+        return api_unit(self.id)
+
+    @property
+    def api_unit_text(self) -> str:
+        """The unit of the values the gateway reports and takes (for messages and the API)."""
+        return self.api_unit or self.unit
+
+    def _conversion(self) -> tuple[float, float]:
+        """(a, b): API value = a · device value + b (:func:`unit_conversion`)."""
+        to = self.api_unit
+        if to is None and self.kind in (PointKind.measurement, PointKind.setpoint):
+            # not an API name (``check`` against the building says so): its unit stands
+            if self.unit:
+                unit_conversion(self.unit, self.unit)
+            return 1.0, 0.0
+        return unit_conversion(self.unit or (to or ""), to)
+
+    def _raw_of(self, value: float) -> float:
+        a, b = self._conversion()
+        return ((value - b) / a - self.offset) / self.scale
+
     def to_raw(self, value: float) -> float:
-        """Engineering value → raw value (integers rounded)."""
-        r = (value - self.offset) / self.scale
+        """API value → raw value (unit converted back, integers rounded)."""
+        r = self._raw_of(value)
         return float(round(r)) if is_integer(self.address.type) else r
 
     def to_eng(self, raw: float) -> float:
-        """Raw value → engineering value."""
-        return raw * self.scale + self.offset
+        """Raw value → the API's value: raw × scale + offset in the point's unit, converted."""
+        a, b = self._conversion()
+        return a * (raw * self.scale + self.offset) + b
 
     def tolerance(self, value: float) -> float:
-        """The read-back tolerance at ``value`` [unit]."""
+        """The read-back tolerance at ``value`` [API unit]."""
         if self.readback_tolerance is not None:
             return self.readback_tolerance
         if is_integer(self.address.type):
-            return abs(self.scale) * 1.0001
+            return abs(self.scale * self._conversion()[0]) * 1.0001
         return 1e-4 * max(1.0, abs(value))
 
 

@@ -387,11 +387,12 @@ class FieldRuntime:
             eng = p.to_eng(r.value)
             if p.valid_range is not None and not p.valid_range[0] <= eng <= p.valid_range[1]:
                 c.read_quality = Quality.out_of_range
-                c.detail = f"{eng:g} {p.unit} lies outside the valid range " \
+                c.detail = f"{eng:g} {p.api_unit_text} lies outside the valid range " \
                            f"[{p.valid_range[0]:g}, {p.valid_range[1]:g}]"
                 continue
             if problem:
-                c.read_quality, c.detail = Quality.stale, f"{problem} (read {eng:g} {p.unit})"
+                c.read_quality, c.detail = Quality.stale, \
+                    f"{problem} (read {eng:g} {p.api_unit_text})"
                 continue
             c.value, c.read_quality, c.detail = eng, Quality.good, None
             c.source_time = r.source_time or now_utc
@@ -581,7 +582,8 @@ class FieldRuntime:
         st.written, st.written_mono, st.confirmed = value, now, ok
         if ok:
             self.counters.confirmed_writes += 1
-        err = None if ok else (f"read back {rb} {p.unit}, wrote {value:g} {p.unit}"
+        err = None if ok else (f"read back {rb} {p.api_unit_text}, wrote {value:g} "
+                               f"{p.api_unit_text}"
                                if rb is not None else "no read-back value")
         self.audit.record(AuditEntry(self._utcnow(), p.device, p.id, action, requested=requested,
                                      written=value, readback=rb, confirmed=ok, clamped=clamped,

@@ -340,3 +340,66 @@ def test_an_opcua_node_mapped_twice_is_named() -> None:
     d["points"][i]["address"]["node_id"] = d["points"][j]["address"]["node_id"]
     assert f"points[{i}] 'p_pv_kw': node {d['points'][j]['address']['node_id']} is mapped " \
            f"already by points[{j}] 'p_dem_kw'" in _refused(d)
+
+
+# --- units (issue 29, build item 5) -------------------------------------------------------------
+def _with_units(**changes: dict) -> tuple[dict, object]:
+    d = _example()
+    for pid, upd in changes.items():
+        d["points"][_index(d, pid)].update(upd)
+    return d, parse_mapping(d, BUILDING)
+
+
+def test_device_units_are_converted_to_the_apis_hand_computed() -> None:
+    _, m = _with_units(**{
+        "theta_degc[hall_a]": {"unit": "degF", "scale": 0.1},          # int16 0.1 °F
+        "theta_air_degc": {"unit": "K", "scale": 0.01, "offset": 273.15,
+                           "address": {"table": "input", "register": 11, "type": "int16"}},
+        "p_pv_kw": {"unit": "W"},
+        "p_dem_kw": {"unit": "MW"},
+        "e_bat_kwh": {"unit": "MWh", "scale": 0.0001},
+        "p_chp_kw": {"unit": "W", "scale": 10.0},                       # uint16 × 10 W
+    })
+    t = m.point("theta_degc[hall_a]")
+    assert t.api_unit == "degC"
+    assert t.to_eng(700) == pytest.approx((70.0 - 32.0) * 5.0 / 9.0, abs=1e-12)   # 21.11 °C
+    assert t.to_eng(320) == pytest.approx(0.0, abs=1e-12)                         # 32 °F
+    assert t.to_eng(-400) == pytest.approx(-40.0, abs=1e-12)                      # −40 = −40
+    assert t.to_raw(100.0) == 2120.0                                              # 212 °F
+    # a temperature is an offset and a scale: 0.1 °F of raw step is 1/18 K in °C
+    assert t.tolerance(20.0) == pytest.approx(0.1 * 5.0 / 9.0 * 1.0001)
+    a = m.point("theta_air_degc")            # raw 0.01 K steps over 273.15 K
+    assert a.to_eng(2115) == pytest.approx(21.15, abs=1e-9)                       # 294.30 K
+    assert a.to_eng(0) == pytest.approx(0.0, abs=1e-9)
+    assert m.point("p_pv_kw").to_eng(12500.0) == pytest.approx(12.5)
+    assert m.point("p_dem_kw").to_eng(-0.25) == pytest.approx(-250.0)
+    assert m.point("p_dem_kw").to_raw(-250.0) == pytest.approx(-0.25)
+    assert m.point("e_bat_kwh").to_eng(490) == pytest.approx(49.0)               # 0.049 MWh
+    chp = m.point("p_chp_kw")                # written: 45.9 kW = 45 900 W = raw 4590
+    assert chp.to_raw(45.9) == 4590.0 and chp.to_eng(4590) == pytest.approx(45.9)
+    assert chp.limits == (0.0, 199.0)        # limits stay in the API's kW (as in the file)
+
+
+def test_incompatible_or_unknown_units_are_refused_with_the_entry_named() -> None:
+    d = _example()
+    i, j = _index(d, "theta_degc[office_north]"), _index(d, "p_dem_kw")
+    d["points"][i]["unit"] = "kW"
+    d["points"][j]["unit"] = "furlongs_a_fortnight"
+    text = _refused(d)
+    assert f"points[{i}] 'theta_degc[office_north]': unit 'kW' does not convert to the " \
+           f"API's degC" in text
+    assert f"points[{j}] 'p_dem_kw': unit 'furlongs_a_fortnight' is not a unit" in text
+    d = _example()
+    d["points"][_index(d, "e_bat_kwh")]["unit"] = "kW"        # power is not energy
+    assert "unit 'kW' does not convert to the API's kWh" in _refused(d)
+    d = _example()
+    d["points"][_index(d, "heartbeat")]["unit"] = "degC"      # a counter is a number
+    assert "'heartbeat': unit 'degC' does not convert to the API's plain number" in _refused(d)
+
+
+def test_the_default_unit_is_the_apis() -> None:
+    d = _example()
+    for p in d["points"]:
+        p.pop("unit", None)
+    m = parse_mapping(d, BUILDING)
+    assert m.point("p_pv_kw").to_eng(12.5) == 12.5 and m.point("p_pv_kw").api_unit == "kW"

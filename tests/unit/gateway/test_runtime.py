@@ -427,3 +427,18 @@ def test_a_device_that_connects_but_never_answers_backs_off() -> None:
         assert st.attempts >= 3
         assert st.next_retry_s is not None and st.next_retry_s >= 0.01 * 2 ** 2 * 0.5
     run(main())
+
+
+def test_units_are_converted_on_read_and_inverted_on_write() -> None:
+    async def main() -> None:
+        m = _mapping(**{"p_chp_kw": {"unit": "W", "scale": 10.0},
+                        "theta_degc[hall_a]": {"unit": "degF", "scale": 0.1}})
+        rt, f, clock = _runtime(m)
+        f.values["theta_degc[hall_a]"] = 700                 # 70.0 °F
+        await _alive_counting(rt, f, clock)
+        s = rt.state("theta_degc[hall_a]")
+        assert s.quality is Quality.good and s.value == pytest.approx(38.0 * 5.0 / 9.0)
+        (r,) = await rt.write_setpoints({"p_chp_kw": 45.9})
+        assert f.values["p_chp_kw"] == 4590                   # 45 900 W in 10 W steps
+        assert r.confirmed and r.readback == pytest.approx(45.9)
+    run(main())
