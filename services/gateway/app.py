@@ -393,7 +393,7 @@ class GatewayPorts:
                                     "the point-mapping file of its site (examples: "
                                     "shared/data/gateway-points.modbus.yaml, …opcua.yaml)"],
                                    "gateway")
-            mapping = load_mapping(settings.gateway_mapping_file, b)
+            mapping = load_mapping(settings.gateway_mapping_file, b, check_files=True)
         if settings.gateway_control_cycle_s is not None:
             mapping = mapping.model_copy(
                 update={"control_cycle_s": settings.gateway_control_cycle_s})

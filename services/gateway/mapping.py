@@ -33,7 +33,16 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from shared.building import Building
 
@@ -294,11 +303,25 @@ class ModbusAddress(_Strict):
         return self.table in (ModbusTable.holding, ModbusTable.coil)
 
 
+NODE_ID_PATTERN = r"^(ns=\d+;)?[isgb]=.+$"
+
+
 class OpcuaAddress(_Strict):
-    node_id: str = Field(pattern=r"^(ns=\d+;)?[isgb]=.+$",
+    node_id: str = Field(max_length=4096, json_schema_extra={"pattern": NODE_ID_PATTERN},
                          description="OPC UA node id, e.g. ns=2;s=resems.theta_degc.hall_a")
     type: DataType = Field(default=DataType.float64,
                            description="the variant type written (Boolean, Int16, …, Double)")
+
+    @field_validator("node_id")
+    @classmethod
+    def _node_id(cls, value: str) -> str:
+        import re
+
+        if not re.match(NODE_ID_PATTERN, value):
+            raise ValueError(f"{value!r} is not an OPC UA node id: [ns=<namespace index>;]"
+                             f"<i|s|g|b>=<identifier>, e.g. ns=2;s=resems.theta_degc.hall_a "
+                             f"or i=2258")
+        return value
 
     @property
     def writable(self) -> bool:
@@ -339,7 +362,29 @@ class BacnetAddress(_Strict):
         return not self.object_type.endswith("-input")
 
 
-Address = ModbusAddress | OpcuaAddress | BacnetAddress
+def _address_kind(value: Any) -> str | None:
+    """Which protocol an address is, by its keys: each address is validated as that one only,
+    so a bad entry gets one message, not one per protocol it is not."""
+    if isinstance(value, BaseModel):
+        return type(value).__name__
+    if not isinstance(value, dict):
+        return None
+    if "node_id" in value:
+        return "OpcuaAddress"
+    if "object_type" in value or "instance" in value:
+        return "BacnetAddress"
+    if "table" in value or "register" in value or "reg" in value:
+        return "ModbusAddress"
+    return None
+
+
+Address = Annotated[
+    Annotated[ModbusAddress, Tag("ModbusAddress")] | Annotated[OpcuaAddress, Tag("OpcuaAddress")]
+    | Annotated[BacnetAddress, Tag("BacnetAddress")],
+    Discriminator(_address_kind, custom_error_type="address_kind",
+                  custom_error_message="an address needs table and register (Modbus), node_id "
+                                       "(OPC UA) or object_type and instance (BACnet)"),
+]
 _ADDRESS_OF = {Protocol.modbus_tcp: ModbusAddress, Protocol.opcua: OpcuaAddress,
                Protocol.bacnet_ip: BacnetAddress}
 
@@ -854,8 +899,38 @@ def with_building_cycle(mapping: GatewayMapping, building: Building) -> GatewayM
     return mapping.model_copy(update={"control_cycle_s": float(building.ocp.ts_s)})
 
 
-def load_mapping(path: str | Path, building: Building | None = None) -> GatewayMapping:
-    """Read, validate and check a mapping file; :class:`MappingError` names each bad entry."""
+def file_problems(mapping: GatewayMapping) -> list[str]:
+    """The files a mapping names (OPC UA client certificate and key, the pinned server
+    certificate) that this machine cannot read: missing, not a file, or not readable by this
+    process. Relative paths are taken from the working directory, as the driver opens them."""
+    problems: list[str] = []
+    for i, d in enumerate(mapping.devices):
+        for name in ("certificate", "private_key", "server_certificate"):
+            path = getattr(d, name)
+            if path is None:
+                continue
+            where = f"devices[{i}] {d.id!r} {name}"
+            if not path.exists():
+                problems.append(f"{where}: {str(path)!r} does not exist")
+            elif not path.is_file():
+                problems.append(f"{where}: {str(path)!r} is not a file")
+            else:
+                try:
+                    with path.open("rb") as fh:
+                        fh.read(1)
+                except OSError as exc:
+                    problems.append(f"{where}: {str(path)!r} cannot be read by this process "
+                                    f"({exc.strerror})")
+    return problems
+
+
+def load_mapping(path: str | Path, building: Building | None = None, *,
+                 check_files: bool = False) -> GatewayMapping:
+    """Read, validate and check a mapping file; :class:`MappingError` names each bad entry.
+
+    ``check_files``: also that the certificate and key files it names can be read here
+    (:func:`file_problems`; the gateway and ``check`` do, a virtual building serving the same
+    file elsewhere need not)."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
@@ -863,7 +938,12 @@ def load_mapping(path: str | Path, building: Building | None = None) -> GatewayM
         raise MappingError([f"cannot read the file: {exc.strerror}"], str(path)) from None
     except yaml.YAMLError as exc:
         raise MappingError([f"not valid YAML: {exc}"], str(path)) from None
-    return parse_mapping(data, building, str(path))
+    mapping = parse_mapping(data, building, str(path))
+    if check_files:
+        problems = file_problems(mapping)
+        if problems:
+            raise MappingError(problems, str(path))
+    return mapping
 
 
 def json_schema() -> dict[str, Any]:
@@ -938,7 +1018,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write(json_schema_text())
         return 0
     try:
-        m = load_mapping(args.file, load_building(args.building))
+        m = load_mapping(args.file, load_building(args.building), check_files=True)
     except MappingError as exc:
         for problem in exc.problems:
             print(f"{args.file}: {problem}", file=sys.stderr)

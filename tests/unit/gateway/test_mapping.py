@@ -403,3 +403,52 @@ def test_the_default_unit_is_the_apis() -> None:
         p.pop("unit", None)
     m = parse_mapping(d, BUILDING)
     assert m.point("p_pv_kw").to_eng(12.5) == 12.5 and m.point("p_pv_kw").api_unit == "kW"
+
+
+# --- one message per bad entry, certificate files (issue 29, defects 4 and 5) -------------------
+def test_a_bad_address_gets_one_message_naming_the_entry() -> None:
+    d = _example(Protocol.opcua)
+    i = _index(d, "p_pv_kw")
+    d["points"][i]["address"]["node_id"] = "garbage-node-id"
+    with pytest.raises(MappingError) as exc:
+        parse_mapping(d, BUILDING)
+    assert exc.value.problems == [
+        f"points[{i}] 'p_pv_kw' address.node_id: 'garbage-node-id' is not an OPC UA node id: "
+        f"[ns=<namespace index>;]<i|s|g|b>=<identifier>, e.g. ns=2;s=resems.theta_degc.hall_a "
+        f"or i=2258"]
+    d = _example()
+    j = _index(d, "p_dem_kw")
+    d["points"][j]["address"]["register"] = -1
+    with pytest.raises(MappingError) as exc:
+        parse_mapping(d, BUILDING)
+    assert len(exc.value.problems) == 1
+    assert exc.value.problems[0].startswith(f"points[{j}] 'p_dem_kw' address.register: ")
+    d["points"][j]["address"] = {"registr": 12}               # which protocol is it?
+    with pytest.raises(MappingError) as exc:
+        parse_mapping(d, BUILDING)
+    assert exc.value.problems == [f"points[{j}] 'p_dem_kw' address: an address needs table and "
+                                  f"register (Modbus), node_id (OPC UA) or object_type and "
+                                  f"instance (BACnet)"]
+
+
+def test_check_refuses_certificate_files_that_cannot_be_read(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from services.gateway.mapping import main
+
+    d = _example(Protocol.opcua)
+    cert = tmp_path / "client.der"
+    cert.write_bytes(b"\x30\x82")
+    d["devices"][0] |= {"security_mode": "sign", "certificate": str(cert),
+                        "private_key": str(tmp_path / "missing.pem"),
+                        "server_certificate": str(tmp_path)}
+    site = tmp_path / "site.yaml"
+    site.write_text(yaml.safe_dump(d))
+    assert main(["check", str(site)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        f"{site}: devices[0] 'plant_opcua' private_key: '{tmp_path / 'missing.pem'}' does not "
+        f"exist",
+        f"{site}: devices[0] 'plant_opcua' server_certificate: '{tmp_path}' is not a file"]
+    with pytest.raises(MappingError, match="private_key"):
+        load_mapping(site, BUILDING, check_files=True)
+    assert load_mapping(site, BUILDING).devices[0].certificate == cert   # the file alone
