@@ -401,7 +401,8 @@ class GatewayPorts:
         return cls(
             mapping=mapping, building=b, clock=clock or ClockSettings().clock(),
             forecast=forecast or build_provider(ForecastSettings(data_dir=settings.data_dir), b),
-            drivers=drivers or {d.id: make_driver(d) for d in mapping.devices},
+            drivers=drivers or {d.id: make_driver(d, opcua_password=settings.gateway_opcua_password)
+                                for d in mapping.devices},
             audit=() if audit is None else (audit,))
 
 

@@ -38,6 +38,7 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    SecretStr,
     Tag,
     ValidationError,
     field_validator,
@@ -157,7 +158,20 @@ class Device(_Strict):
         Field(default="Basic256Sha256", description="OPC UA security policy (when signing)")
     certificate: Path | None = Field(default=None, description="client certificate (OPC UA)")
     private_key: Path | None = Field(default=None, description="client private key (OPC UA)")
-    server_certificate: Path | None = Field(default=None, description="server certificate (OPC UA)")
+    server_certificate: Path | None = Field(default=None, description="OPC UA: the server's "
+                                            "certificate, pinned (PEM or DER): a server "
+                                            "offering another one is refused")
+    trust_any_server: bool = Field(default=False, description="OPC UA with message security "
+                                   "and no server_certificate pinned: accept whatever "
+                                   "certificate the server offers (logged as a warning at "
+                                   "every connect); false: such a device is refused")
+    username: str | None = Field(default=None, min_length=1, max_length=256,
+                                 description="OPC UA user name identity (anonymous if unset)")
+    password: SecretStr | None = Field(default=None, description="OPC UA: the user's "
+                                       "password; better password_file, or the gateway's "
+                                       "EMS_GATEWAY_OPCUA_PASSWORD(_FILE)")
+    password_file: Path | None = Field(default=None, description="OPC UA: a file holding the "
+                                       "user's password (its trailing newline dropped)")
     timeout_s: float = Field(default=1.0, gt=0, le=30, description="request timeout [s]")
     retries: int = Field(default=1, ge=0, le=10, description="retries of a failed request")
     scan_period_s: float = Field(default=1.0, gt=0, le=3600, description="poll period [s]")
@@ -188,13 +202,35 @@ class Device(_Strict):
             raise ValueError(f"device {self.id!r}: bacnet settings are for a bacnet_ip device, "
                              f"not {self.protocol.value}")
         if self.protocol is Protocol.opcua:
-            if self.security_mode is not OpcuaSecurityMode.none and (
-                    self.certificate is None or self.private_key is None):
+            secure = self.security_mode is not OpcuaSecurityMode.none
+            if secure and (self.certificate is None or self.private_key is None):
                 raise ValueError(f"device {self.id!r}: OPC UA security mode "
                                  f"{self.security_mode.value} needs certificate and private_key")
-        elif self.security_mode is not OpcuaSecurityMode.none or self.endpoint is not None:
-            raise ValueError(f"device {self.id!r}: endpoint and security_mode are OPC UA settings, "
-                             f"not {self.protocol.value}")
+            if secure and self.server_certificate is None and not self.trust_any_server:
+                raise ValueError(f"device {self.id!r}: security mode "
+                                 f"{self.security_mode.value} with no server_certificate "
+                                 f"pinned would accept any server's certificate: pin it "
+                                 f"(server_certificate) or set trust_any_server: true")
+            if self.trust_any_server and (not secure or self.server_certificate is not None):
+                raise ValueError(f"device {self.id!r}: trust_any_server is for a secure "
+                                 f"endpoint without a pinned server_certificate")
+            if self.password is not None and self.password_file is not None:
+                raise ValueError(f"device {self.id!r}: give password or password_file, not "
+                                 f"both")
+            if self.username is None and (self.password is not None or
+                                          self.password_file is not None):
+                raise ValueError(f"device {self.id!r}: a password needs its username")
+        else:
+            opcua_only = [n for n in ("endpoint", "username", "password", "password_file",
+                                      "server_certificate", "certificate", "private_key")
+                          if getattr(self, n) is not None]
+            if self.security_mode is not OpcuaSecurityMode.none:
+                opcua_only.insert(0, "security_mode")
+            if self.trust_any_server:
+                opcua_only.append("trust_any_server")
+            if opcua_only:
+                raise ValueError(f"device {self.id!r}: {', '.join(opcua_only)}: OPC UA "
+                                 f"settings, not {self.protocol.value}")
         return self
 
     @property
@@ -905,7 +941,7 @@ def file_problems(mapping: GatewayMapping) -> list[str]:
     process. Relative paths are taken from the working directory, as the driver opens them."""
     problems: list[str] = []
     for i, d in enumerate(mapping.devices):
-        for name in ("certificate", "private_key", "server_certificate"):
+        for name in ("certificate", "private_key", "server_certificate", "password_file"):
             path = getattr(d, name)
             if path is None:
                 continue

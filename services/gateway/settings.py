@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from datetime import datetime
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field
 
-from shared.settings import DEFAULT_PORTS, ServiceSettings
+from shared.settings import DEFAULT_PORTS, SECRET, ServiceSettings
 
 GATEWAY_PORT = DEFAULT_PORTS["gateway"]   # 8706: 8705 is the orchestrator's
 
@@ -47,5 +48,9 @@ class GatewaySettings(ServiceSettings):
     gateway_audit_id: str | None = Field(
         default=None, description="the gateway's name in the audit trail (default: the "
                                   "building's name)")
+    gateway_opcua_password: Annotated[str | None, SECRET] = Field(
+        default=None, description="the password of OPC UA devices with a username and no "
+                                  "password of their own in the mapping (also "
+                                  "EMS_GATEWAY_OPCUA_PASSWORD_FILE); never logged")
     datastore_url: str = Field(default="http://127.0.0.1:8701",
                                description="where the audit trail goes")

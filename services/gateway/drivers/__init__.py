@@ -16,8 +16,9 @@ __all__ = ["DeviceUnavailable", "Driver", "DriverError", "DriverHealth", "PointR
            "RawReading", "make_driver"]
 
 
-def make_driver(device: Device) -> Driver:
-    """The driver for a device's protocol."""
+def make_driver(device: Device, *, opcua_password: str | None = None) -> Driver:
+    """The driver for a device's protocol (``opcua_password``: the password of an OPC UA
+    device with a username and none of its own in the mapping)."""
     if device.protocol is Protocol.modbus_tcp:
         from services.gateway.drivers.modbus import ModbusTcpDriver
 
@@ -25,7 +26,7 @@ def make_driver(device: Device) -> Driver:
     if device.protocol is Protocol.opcua:
         from services.gateway.drivers.opcua import OpcuaDriver
 
-        return OpcuaDriver(device)
+        return OpcuaDriver(device, password=opcua_password)
     if device.protocol is Protocol.bacnet_ip:
         from services.gateway.drivers.bacnet import BacnetDriver
 
