@@ -273,7 +273,7 @@ def commission_cmd(
 
     b = _building(building)
     try:
-        mapping = load_mapping(file, b)
+        mapping = load_mapping(file, b, check_files=True)
     except MappingError as exc:
         for problem in exc.problems:
             error_line(f"{file}: {problem}")

@@ -224,7 +224,8 @@ async def commission(mapping: GatewayMapping, building: Building, *,
         if device.bacnet is not None and device.bacnet.cov:
             device = device.model_copy(update={"bacnet": device.bacnet.model_copy(
                 update={"cov": False})})
-        mine = {p.id: PointCheck(point=p.id, device=device.id, kind=p.kind.value, unit=p.unit,
+        mine = {p.id: PointCheck(point=p.id, device=device.id, kind=p.kind.value,
+                                 unit=p.api_unit_text,
                                  valid_range=p.valid_range, bounds=bounds.get(p.id))
                 for p in pts}
         checks += mine.values()
