@@ -4,9 +4,11 @@ Reads are grouped per table into contiguous requests (gaps up to :data:`MAX_GAP`
 at most the device's ``max_registers_per_read``). A Modbus exception response to a request of
 several points is not blamed on all of them: the request is retried point by point, only the
 points the device refuses on their own are marked refused (with their own address in the
-message), and the split is remembered — the next polls read that block point by point and try
-it whole again only every :data:`SPLIT_RETRY_READS` polls (a device whose address map was
-fixed goes back to one request). A timeout or a lost connection raises
+message), and the split is remembered — the next polls read those points alone and the rest
+in blocks without them (a block whose points all read alone, but not together, is read point
+by point: its gap registers are not served), and try them in a block again after
+:data:`SPLIT_RETRY_READS` polls (a device whose address map was fixed goes back to one
+request). A timeout or a lost connection raises
 :class:`~services.gateway.drivers.base.DeviceUnavailable`. pymodbus's own reconnect is off:
 the runtime's poller reconnects with its backoff.
 """
@@ -87,7 +89,10 @@ class ModbusTcpDriver(Driver):
     def __init__(self, device: Device) -> None:
         super().__init__(device)
         self._client: AsyncModbusTcpClient | None = None
-        # blocks refused whole → polls left before the whole block is tried again
+        # points refused on their own → polls left before they are read in a block again
+        self.alone_points: dict[str, int] = {}
+        # blocks refused whole whose every point reads alone (unserved gap registers) →
+        # polls left before the whole block is tried again
         self.split_blocks: dict[Block, int] = {}
 
     def _new_client(self) -> AsyncModbusTcpClient:
@@ -186,7 +191,16 @@ class ModbusTcpDriver(Driver):
 
     async def read_many(self, points: Sequence[Point]) -> dict[str, RawReading]:
         out: dict[str, RawReading] = {}
-        for table, start, count, group in plan_reads(points, self.device.max_registers_per_read):
+        # points the device refused on their own: read alone (each its own failing request),
+        # out of the blocks, until they are tried in a block again
+        for pid, left in list(self.alone_points.items()):
+            if left <= 0:
+                del self.alone_points[pid]
+            else:
+                self.alone_points[pid] = left - 1
+        alone = [p for p in points if p.id in self.alone_points]
+        blocked = [p for p in points if p.id not in self.alone_points]
+        for table, start, count, group in plan_reads(blocked, self.device.max_registers_per_read):
             block = (table, start, count)
             left = self.split_blocks.get(block)
             if left is not None and left > 0:
@@ -198,8 +212,18 @@ class ModbusTcpDriver(Driver):
                 continue
             if len(group) > 1:
                 # one bad address must not take its neighbours down: each point on its own
-                self.split_blocks[block] = SPLIT_RETRY_READS
                 await self._read_points_alone(table, group, out)
+                refused = [p.id for p in group if out[p.id].error is not None]
+                for pid in refused:
+                    self.alone_points[pid] = SPLIT_RETRY_READS
+                if not refused:    # each point reads alone, the block does not: its gaps
+                    self.split_blocks[block] = SPLIT_RETRY_READS
+        for p in alone:
+            a = _addr(p)
+            bits = a.table in (ModbusTable.coil, ModbusTable.discrete)
+            await self._read_block(a.table, a.reg, 1 if bits else register_count(a.type), [p],
+                                   out)
+        self._health.extra["points_read_alone"] = len(self.alone_points)
         self._health.extra["split_blocks"] = len(self.split_blocks)
         return out
 

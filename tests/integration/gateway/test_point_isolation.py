@@ -51,21 +51,27 @@ def test_a_bad_address_marks_only_its_point() -> None:
             s = rt.state("p_pv_kw")
             assert s.quality is Quality.comm_fail and "input 62+2" in s.detail
             assert rt.state("delivered.p_grid_kw").quality is not Quality.comm_fail
-            # the split is remembered: the next poll asks no failing block request
-            assert len(drv.split_blocks) == 1
+            # the split is remembered: the next poll asks no failing block request, the
+            # bad point alone and the rest in blocks without it
+            assert drv.alone_points == {"p_pv_kw": SPLIT_RETRY_READS} and not drv.split_blocks
             before = drv.health().requests
             again = await drv.read_many(points)
-            singles = sum(1 for p in points if p.address.table.value == "input")
-            others = drv.health().requests - before - singles
-            assert others == 2             # holding 0+27 and the coil: one request each
+            # holding 0+27, coil 0, input 0+60 and p_pv_kw alone
+            assert drv.health().requests - before == 4
             assert again["p_pv_kw"].error == bad.error and again["p_dem_kw"].value == 1.5
-            # now and then the whole block is tried again (and split again while it fails)
+            assert sum(1 for r in again.values() if r.error) == 1
+            # after SPLIT_RETRY_READS polls the point is tried in its block again (and split
+            # again while it fails: one failing block request and the singles, once)
             for _ in range(SPLIT_RETRY_READS - 1):   # the split reads, the first one above
                 await drv.read_many(points)
             before = drv.health().requests
             await drv.read_many(points)
-            assert drv.health().requests - before == 1 + singles + 2
-            assert len(drv.split_blocks) == 1
+            singles = sum(1 for p in points if p.address.table.value == "input")
+            assert drv.health().requests - before == 2 + 1 + singles
+            assert drv.alone_points == {"p_pv_kw": SPLIT_RETRY_READS}
+            before = drv.health().requests
+            await drv.read_many(points)
+            assert drv.health().requests - before == 4
             await drv.close()
         finally:
             await server.stop()
