@@ -8,7 +8,8 @@ writes, leases, heartbeat) in the server's event loop. It serves one building, s
 ⌊(now − start_utc) / ts⌋.
 
 * ``GET measurements`` — the cached field values with per-point quality (``quality`` map);
-  a value that is not good is the last good one (0 if none ever came).
+  a value that is not good is the last good one, ``null`` (quality ``stale``, "not read yet")
+  for a point never read good — right after start no 0.0 stands for a value nobody read.
 * ``PUT inputs`` — validated like the twin's (422 naming the point, nothing written), for the
   current step only (409 otherwise); written clamped, rate-limited and read back; the same
   inputs again re-write what was not confirmed; different inputs for the same step: 409.
@@ -136,7 +137,7 @@ class PointValue(ApiModel):
     id: str
     kind: str
     device: str
-    value: StrictFloat
+    value: StrictFloat | None = Field(description="null: never read good (quality stale)")
     unit: str
     quality: PointQuality
 
@@ -225,7 +226,7 @@ class BuildingGateway:
         k, t = self.step_now()
         vals = self.runtime.values()
 
-        def v(name: str) -> float:
+        def v(name: str) -> float | None:
             return vals[name].value
 
         delivered = None
@@ -354,7 +355,7 @@ class BuildingGateway:
         for p in self.mapping.points:
             s = vals[p.id]
             out.append(PointValue(id=p.id, kind=p.kind.value, device=p.device, value=s.value,
-                                  unit=p.unit,
+                                  unit=p.api_unit_text,
                                   quality=PointQuality(quality=s.quality,
                                                        source_time_utc=s.source_time,
                                                        receive_time_utc=s.receive_time,
@@ -392,7 +393,7 @@ class GatewayPorts:
                                     "the point-mapping file of its site (examples: "
                                     "shared/data/gateway-points.modbus.yaml, …opcua.yaml)"],
                                    "gateway")
-            mapping = load_mapping(settings.gateway_mapping_file, b)
+            mapping = load_mapping(settings.gateway_mapping_file, b, check_files=True)
         if settings.gateway_control_cycle_s is not None:
             mapping = mapping.model_copy(
                 update={"control_cycle_s": settings.gateway_control_cycle_s})
@@ -400,7 +401,8 @@ class GatewayPorts:
         return cls(
             mapping=mapping, building=b, clock=clock or ClockSettings().clock(),
             forecast=forecast or build_provider(ForecastSettings(data_dir=settings.data_dir), b),
-            drivers=drivers or {d.id: make_driver(d) for d in mapping.devices},
+            drivers=drivers or {d.id: make_driver(d, opcua_password=settings.gateway_opcua_password)
+                                for d in mapping.devices},
             audit=() if audit is None else (audit,))
 
 

@@ -6,9 +6,14 @@ value of the building gateway API — a measurement such as ``theta_degc[hall_a]
 such as ``q_heat_kw[hall_a]`` — or one of the gateway's own signals (``heartbeat``, ``enable``,
 ``alive_counter``) to an address on a device.
 
-Engineering value and raw field value: ``value = raw * scale + offset`` (the API's unit, e.g.
-kW or °C, and the device's raw integer or float). Limits and ranges are in engineering units;
-the validator checks that they fit the raw data type after scaling.
+Engineering value and raw field value: ``value = raw * scale + offset`` in the point's
+``unit`` (the device's: °F, K, W, MW, MWh …; default the API's), converted with :mod:`pint`
+to the API point's unit (°C, kW, kWh — its name's suffix ``_degc``, ``_kw``, ``_kwh``) on
+read and back on write; temperatures are converted as absolute temperatures (°F → °C is an
+offset and a scale). An unknown unit, or one of another dimension than the API's, is refused
+with the entry named. Limits, ranges, safe and release values, tolerances and rates are in
+the API's unit (what the controller writes and reads); the validator checks that they fit the
+raw data type after conversion and scaling.
 
 :func:`load_mapping` reads and validates a file and, given the building description, checks
 that every point the controller needs is mapped; every problem raises :class:`MappingError`
@@ -19,6 +24,7 @@ gateway's driver and a (virtual) field server use.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import struct
@@ -27,7 +33,17 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    SecretStr,
+    Tag,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from shared.building import Building
 
@@ -142,7 +158,20 @@ class Device(_Strict):
         Field(default="Basic256Sha256", description="OPC UA security policy (when signing)")
     certificate: Path | None = Field(default=None, description="client certificate (OPC UA)")
     private_key: Path | None = Field(default=None, description="client private key (OPC UA)")
-    server_certificate: Path | None = Field(default=None, description="server certificate (OPC UA)")
+    server_certificate: Path | None = Field(default=None, description="OPC UA: the server's "
+                                            "certificate, pinned (PEM or DER): a server "
+                                            "offering another one is refused")
+    trust_any_server: bool = Field(default=False, description="OPC UA with message security "
+                                   "and no server_certificate pinned: accept whatever "
+                                   "certificate the server offers (logged as a warning at "
+                                   "every connect); false: such a device is refused")
+    username: str | None = Field(default=None, min_length=1, max_length=256,
+                                 description="OPC UA user name identity (anonymous if unset)")
+    password: SecretStr | None = Field(default=None, description="OPC UA: the user's "
+                                       "password; better password_file, or the gateway's "
+                                       "EMS_GATEWAY_OPCUA_PASSWORD(_FILE)")
+    password_file: Path | None = Field(default=None, description="OPC UA: a file holding the "
+                                       "user's password (its trailing newline dropped)")
     timeout_s: float = Field(default=1.0, gt=0, le=30, description="request timeout [s]")
     retries: int = Field(default=1, ge=0, le=10, description="retries of a failed request")
     scan_period_s: float = Field(default=1.0, gt=0, le=3600, description="poll period [s]")
@@ -173,13 +202,35 @@ class Device(_Strict):
             raise ValueError(f"device {self.id!r}: bacnet settings are for a bacnet_ip device, "
                              f"not {self.protocol.value}")
         if self.protocol is Protocol.opcua:
-            if self.security_mode is not OpcuaSecurityMode.none and (
-                    self.certificate is None or self.private_key is None):
+            secure = self.security_mode is not OpcuaSecurityMode.none
+            if secure and (self.certificate is None or self.private_key is None):
                 raise ValueError(f"device {self.id!r}: OPC UA security mode "
                                  f"{self.security_mode.value} needs certificate and private_key")
-        elif self.security_mode is not OpcuaSecurityMode.none or self.endpoint is not None:
-            raise ValueError(f"device {self.id!r}: endpoint and security_mode are OPC UA settings, "
-                             f"not {self.protocol.value}")
+            if secure and self.server_certificate is None and not self.trust_any_server:
+                raise ValueError(f"device {self.id!r}: security mode "
+                                 f"{self.security_mode.value} with no server_certificate "
+                                 f"pinned would accept any server's certificate: pin it "
+                                 f"(server_certificate) or set trust_any_server: true")
+            if self.trust_any_server and (not secure or self.server_certificate is not None):
+                raise ValueError(f"device {self.id!r}: trust_any_server is for a secure "
+                                 f"endpoint without a pinned server_certificate")
+            if self.password is not None and self.password_file is not None:
+                raise ValueError(f"device {self.id!r}: give password or password_file, not "
+                                 f"both")
+            if self.username is None and (self.password is not None or
+                                          self.password_file is not None):
+                raise ValueError(f"device {self.id!r}: a password needs its username")
+        else:
+            opcua_only = [n for n in ("endpoint", "username", "password", "password_file",
+                                      "server_certificate", "certificate", "private_key")
+                          if getattr(self, n) is not None]
+            if self.security_mode is not OpcuaSecurityMode.none:
+                opcua_only.insert(0, "security_mode")
+            if self.trust_any_server:
+                opcua_only.append("trust_any_server")
+            if opcua_only:
+                raise ValueError(f"device {self.id!r}: {', '.join(opcua_only)}: OPC UA "
+                                 f"settings, not {self.protocol.value}")
         return self
 
     @property
@@ -288,11 +339,25 @@ class ModbusAddress(_Strict):
         return self.table in (ModbusTable.holding, ModbusTable.coil)
 
 
+NODE_ID_PATTERN = r"^(ns=\d+;)?[isgb]=.+$"
+
+
 class OpcuaAddress(_Strict):
-    node_id: str = Field(pattern=r"^(ns=\d+;)?[isgb]=.+$",
+    node_id: str = Field(max_length=4096, json_schema_extra={"pattern": NODE_ID_PATTERN},
                          description="OPC UA node id, e.g. ns=2;s=resems.theta_degc.hall_a")
     type: DataType = Field(default=DataType.float64,
                            description="the variant type written (Boolean, Int16, …, Double)")
+
+    @field_validator("node_id")
+    @classmethod
+    def _node_id(cls, value: str) -> str:
+        import re
+
+        if not re.match(NODE_ID_PATTERN, value):
+            raise ValueError(f"{value!r} is not an OPC UA node id: [ns=<namespace index>;]"
+                             f"<i|s|g|b>=<identifier>, e.g. ns=2;s=resems.theta_degc.hall_a "
+                             f"or i=2258")
+        return value
 
     @property
     def writable(self) -> bool:
@@ -333,9 +398,80 @@ class BacnetAddress(_Strict):
         return not self.object_type.endswith("-input")
 
 
-Address = ModbusAddress | OpcuaAddress | BacnetAddress
+def _address_kind(value: Any) -> str | None:
+    """Which protocol an address is, by its keys: each address is validated as that one only,
+    so a bad entry gets one message, not one per protocol it is not."""
+    if isinstance(value, BaseModel):
+        return type(value).__name__
+    if not isinstance(value, dict):
+        return None
+    if "node_id" in value:
+        return "OpcuaAddress"
+    if "object_type" in value or "instance" in value:
+        return "BacnetAddress"
+    if "table" in value or "register" in value or "reg" in value:
+        return "ModbusAddress"
+    return None
+
+
+Address = Annotated[
+    Annotated[ModbusAddress, Tag("ModbusAddress")] | Annotated[OpcuaAddress, Tag("OpcuaAddress")]
+    | Annotated[BacnetAddress, Tag("BacnetAddress")],
+    Discriminator(_address_kind, custom_error_type="address_kind",
+                  custom_error_message="an address needs table and register (Modbus), node_id "
+                                       "(OPC UA) or object_type and instance (BACnet)"),
+]
 _ADDRESS_OF = {Protocol.modbus_tcp: ModbusAddress, Protocol.opcua: OpcuaAddress,
                Protocol.bacnet_ip: BacnetAddress}
+
+
+# --- units -----------------------------------------------------------------------------------
+API_UNITS = {"degc": "degC", "kwh": "kWh", "kw": "kW"}
+"""An API point's unit by its name's suffix (``theta_degc[…]``, ``e_bat_kwh``, ``p_pv_kw``)."""
+
+
+def api_unit(point_id: str) -> str | None:
+    """The gateway API's unit of a point name (None: not an API measurement or set-point)."""
+    base = point_id.removeprefix("delivered.").split("[")[0]
+    return API_UNITS.get(base.rsplit("_", 1)[-1]) if "_" in base else None
+
+
+@functools.cache
+def _registry() -> Any:
+    import pint
+
+    return pint.UnitRegistry()
+
+
+@functools.cache
+def unit_conversion(unit: str, to: str | None) -> tuple[float, float]:
+    """``(a, b)`` with ``value[to] = a · value[unit] + b`` (every conversion between the units
+    of one dimension is affine: a scale, and for temperatures an offset). ``to`` None: a
+    value without an API unit, which must be a number (dimensionless). ValueError names an
+    unknown unit or two units that do not convert."""
+    if unit == (to or "") and unit in ("", *API_UNITS.values()):
+        return 1.0, 0.0      # the API's own unit (no registry to build)
+    import pint
+
+    ureg = _registry()
+    try:
+        src = ureg.Unit(unit)
+    except (pint.errors.UndefinedUnitError, ValueError, TypeError, AttributeError,
+            AssertionError) as exc:
+        raise ValueError(f"unit {unit!r} is not a unit (pint: {exc}); e.g. degC, degF, K, "
+                         f"W, kW, MW, Wh, kWh, MWh") from None
+    if unit == (to or ""):
+        return 1.0, 0.0
+    dst = ureg.Unit(to or "dimensionless")
+    if src.dimensionality != dst.dimensionality:
+        raise ValueError(f"unit {unit!r} does not convert to the API's "
+                         f"{to or 'plain number'} ({src.dimensionality} is not "
+                         f"{dst.dimensionality})")
+    # the scale from a difference (a temperature difference has no offset), the offset from 0
+    step = ureg.Quantity(1.0, src) - ureg.Quantity(0.0, src)
+    a = float(step.to((ureg.Quantity(1.0, dst) - ureg.Quantity(0.0, dst)).units).magnitude)
+    b = float(ureg.Quantity(0.0, src).to(dst).magnitude)
+    return a, b
 
 
 # --- points ----------------------------------------------------------------------------------
@@ -365,7 +501,11 @@ class Point(_Strict):
     device: Ident
     kind: PointKind
     address: Address
-    unit: str = Field(default="", description="engineering unit of the API, e.g. kW, degC")
+    unit: str = Field(default="", max_length=64, description="the unit of raw × scale + "
+                      "offset as the device gives it (pint's names: degC, degF, K, W, kW, MW, "
+                      "Wh, kWh, MWh …), converted to the API point's unit (degC, kW, kWh) on "
+                      "read and back on write; default the API's unit. Limits, ranges and "
+                      "rates are in the API's unit")
     scale: float = Field(default=1.0, description="value = raw × scale + offset")
     offset: float = 0.0
     valid_range: tuple[float, float] | None = Field(
@@ -395,6 +535,7 @@ class Point(_Strict):
     def _rules(self) -> Self:
         if self.scale == 0 or not math.isfinite(self.scale) or not math.isfinite(self.offset):
             raise ValueError("scale must be finite and non-zero, offset finite")
+        self._conversion()     # an unknown or incompatible unit is refused here
         for name in ("valid_range", "limits"):
             rng = getattr(self, name)
             if rng is not None and not rng[0] <= rng[1]:
@@ -405,14 +546,15 @@ class Point(_Strict):
             if rng is None:
                 continue
             for v in rng:
-                r = (v - self.offset) / self.scale
+                r = self._raw_of(v)
                 if not raw_lo <= r <= raw_hi:
-                    raise ValueError(f"{name} value {v} {self.unit} is raw {r:g}, outside the "
-                                     f"range of {self.address.type} [{raw_lo:g}, {raw_hi:g}]")
+                    raise ValueError(f"{name} value {v} {self.api_unit_text} is raw {r:g}, "
+                                     f"outside the range of {self.address.type} "
+                                     f"[{raw_lo:g}, {raw_hi:g}]")
         for name in ("safe_value", "release_value"):
             v = getattr(self, name)
             if v is not None:
-                r = (v - self.offset) / self.scale
+                r = self._raw_of(v)
                 if not raw_lo <= r <= raw_hi:
                     raise ValueError(f"{name} {v} is raw {r:g}, outside the range of "
                                      f"{self.address.type}")
@@ -449,21 +591,48 @@ class Point(_Strict):
         """The BACnet priority this point is written and relinquished at (default 8)."""
         return self.priority if self.priority is not None else DEFAULT_BACNET_PRIORITY
 
+    @property
+    def api_unit(self) -> str | None:
+        """The API's unit of this point (None for the gateway's own signals)."""
+        if self.kind in (PointKind.heartbeat, PointKind.enable, PointKind.alive_counter):
+            return None
+        return api_unit(self.id)
+
+    @property
+    def api_unit_text(self) -> str:
+        """The unit of the values the gateway reports and takes (for messages and the API)."""
+        return self.api_unit or self.unit
+
+    def _conversion(self) -> tuple[float, float]:
+        """(a, b): API value = a · device value + b (:func:`unit_conversion`)."""
+        to = self.api_unit
+        if to is None and self.kind in (PointKind.measurement, PointKind.setpoint):
+            # not an API name (``check`` against the building says so): its unit stands
+            if self.unit:
+                unit_conversion(self.unit, self.unit)
+            return 1.0, 0.0
+        return unit_conversion(self.unit or (to or ""), to)
+
+    def _raw_of(self, value: float) -> float:
+        a, b = self._conversion()
+        return ((value - b) / a - self.offset) / self.scale
+
     def to_raw(self, value: float) -> float:
-        """Engineering value → raw value (integers rounded)."""
-        r = (value - self.offset) / self.scale
+        """API value → raw value (unit converted back, integers rounded)."""
+        r = self._raw_of(value)
         return float(round(r)) if is_integer(self.address.type) else r
 
     def to_eng(self, raw: float) -> float:
-        """Raw value → engineering value."""
-        return raw * self.scale + self.offset
+        """Raw value → the API's value: raw × scale + offset in the point's unit, converted."""
+        a, b = self._conversion()
+        return a * (raw * self.scale + self.offset) + b
 
     def tolerance(self, value: float) -> float:
-        """The read-back tolerance at ``value`` [unit]."""
+        """The read-back tolerance at ``value`` [API unit]."""
         if self.readback_tolerance is not None:
             return self.readback_tolerance
         if is_integer(self.address.type):
-            return abs(self.scale) * 1.0001
+            return abs(self.scale * self._conversion()[0]) * 1.0001
         return 1e-4 * max(1.0, abs(value))
 
 
@@ -529,6 +698,7 @@ class GatewayMapping(_Strict):
                     problems.append(f"{where}: {p.address.object_type} {p.address.instance} "
                                     f"{p.address.prop} is mapped already by {objects[key]!r}")
                 objects.setdefault(key, p.id)
+        problems += self._overlaps()
         by_id = {p.id: p for p in self.points}
         for i, p in enumerate(self.points):
             if p.kind is not PointKind.setpoint or p.fallback is not Fallback.clear_enable:
@@ -546,6 +716,46 @@ class GatewayMapping(_Strict):
         if problems:
             raise ValueError("; ".join(problems))
         return self
+
+    def _overlaps(self) -> list[str]:
+        """Points that share a field address: Modbus registers (or bits) per device and table,
+        each value as wide as its type (a float32 takes two registers), the gateway's own
+        heartbeat, enable and alive-counter points included; an OPC UA node mapped twice.
+        Each problem names both entries."""
+        problems: list[str] = []
+        spans: dict[tuple[str, str], list[tuple[int, int, int]]] = {}
+        nodes: dict[tuple[str, str], int] = {}
+        for i, p in enumerate(self.points):
+            a = p.address
+            if isinstance(a, ModbusAddress):
+                width = 1 if a.table in (ModbusTable.coil, ModbusTable.discrete) else \
+                    register_count(a.type)
+                spans.setdefault((p.device, a.table.value), []).append((a.reg, a.reg + width, i))
+            elif isinstance(a, OpcuaAddress):
+                key = (p.device, a.node_id)
+                if key in nodes:
+                    j = nodes[key]
+                    problems.append(f"points[{i}] {p.id!r}: node {a.node_id} is mapped already "
+                                    f"by points[{j}] {self.points[j].id!r}")
+                nodes.setdefault(key, i)
+
+        def span(table: str, lo: int, hi: int) -> str:
+            return f"{table} {lo}" if hi - lo == 1 else f"{table} {lo}–{hi - 1}"
+
+        for (_, table), entries in spans.items():
+            entries.sort()
+            reach: tuple[int, int, int] | None = None   # the entry that reaches furthest
+            for lo, hi, i in entries:
+                if reach is not None and lo < reach[1]:
+                    j = reach[2]
+                    p, q = self.points[i], self.points[j]
+                    problems.append(f"points[{i}] {p.id!r}: {span(table, lo, hi)} "
+                                    f"({p.address.type.value}) overlaps points[{j}] {q.id!r} at "
+                                    f"{span(table, reach[0], reach[1])} "
+                                    f"({q.address.type.value})")
+                if reach is None or hi > reach[1]:
+                    reach = (lo, hi, i)
+        return problems
 
     # --- lookups -------------------------------------------------------------------------
     def device(self, device_id: str) -> Device:
@@ -570,9 +780,12 @@ class GatewayMapping(_Strict):
         return 1.5 * self.control_cycle_s
 
     def stale_after_s(self, point: Point) -> float:
-        """When a point's value turns stale [s]: its own, else 3 scan periods of its device."""
+        """When a point's value turns stale [s]: its own, else 3 scan periods of its device
+        (a heartbeat, written not read: two heartbeat periods)."""
         if point.stale_after_s is not None:
             return point.stale_after_s
+        if point.kind is PointKind.heartbeat:
+            return 2.0 * self.heartbeat_period_s
         return 3.0 * self.device(point.device).scan_period_s
 
     def enable_point_of(self, point: Point) -> Point | None:
@@ -722,8 +935,38 @@ def with_building_cycle(mapping: GatewayMapping, building: Building) -> GatewayM
     return mapping.model_copy(update={"control_cycle_s": float(building.ocp.ts_s)})
 
 
-def load_mapping(path: str | Path, building: Building | None = None) -> GatewayMapping:
-    """Read, validate and check a mapping file; :class:`MappingError` names each bad entry."""
+def file_problems(mapping: GatewayMapping) -> list[str]:
+    """The files a mapping names (OPC UA client certificate and key, the pinned server
+    certificate) that this machine cannot read: missing, not a file, or not readable by this
+    process. Relative paths are taken from the working directory, as the driver opens them."""
+    problems: list[str] = []
+    for i, d in enumerate(mapping.devices):
+        for name in ("certificate", "private_key", "server_certificate", "password_file"):
+            path = getattr(d, name)
+            if path is None:
+                continue
+            where = f"devices[{i}] {d.id!r} {name}"
+            if not path.exists():
+                problems.append(f"{where}: {str(path)!r} does not exist")
+            elif not path.is_file():
+                problems.append(f"{where}: {str(path)!r} is not a file")
+            else:
+                try:
+                    with path.open("rb") as fh:
+                        fh.read(1)
+                except OSError as exc:
+                    problems.append(f"{where}: {str(path)!r} cannot be read by this process "
+                                    f"({exc.strerror})")
+    return problems
+
+
+def load_mapping(path: str | Path, building: Building | None = None, *,
+                 check_files: bool = False) -> GatewayMapping:
+    """Read, validate and check a mapping file; :class:`MappingError` names each bad entry.
+
+    ``check_files``: also that the certificate and key files it names can be read here
+    (:func:`file_problems`; the gateway and ``check`` do, a virtual building serving the same
+    file elsewhere need not)."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
@@ -731,7 +974,12 @@ def load_mapping(path: str | Path, building: Building | None = None) -> GatewayM
         raise MappingError([f"cannot read the file: {exc.strerror}"], str(path)) from None
     except yaml.YAMLError as exc:
         raise MappingError([f"not valid YAML: {exc}"], str(path)) from None
-    return parse_mapping(data, building, str(path))
+    mapping = parse_mapping(data, building, str(path))
+    if check_files:
+        problems = file_problems(mapping)
+        if problems:
+            raise MappingError(problems, str(path))
+    return mapping
 
 
 def json_schema() -> dict[str, Any]:
@@ -806,7 +1054,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write(json_schema_text())
         return 0
     try:
-        m = load_mapping(args.file, load_building(args.building))
+        m = load_mapping(args.file, load_building(args.building), check_files=True)
     except MappingError as exc:
         for problem in exc.problems:
             print(f"{args.file}: {problem}", file=sys.stderr)

@@ -13,10 +13,16 @@
   the point's ``valid_range``, or not a finite number), ``stale`` (no good read within
   ``stale_after_s``, or the device's alive counter has stopped — or has not counted once since
   the gateway connected, which is how a device restarted without its program is caught), else
-  ``good``. A value that is not good keeps the last good value (0 if none ever came).
+  ``good``. A value that is not good keeps the last good value; a point never read good has
+  none (``None``) and is ``stale`` "not read yet" until its first read — never a 0.0 that
+  looks like a measurement. The alive counter itself is ``stale`` while it stands (a frozen
+  program's counter is as untrustworthy as its values). A heartbeat point, which is written
+  and not read, carries the last counter written: ``good`` while the writes succeed (stale
+  after ``stale_after_s``, default two heartbeat periods), ``comm_fail`` when one fails.
 * **Set-point writes** (:meth:`FieldRuntime.write_setpoints`): the value is clamped to the
   point's limits, limited to ``max_rate_per_s`` (the rest follows as a ramp, one step per
-  tick), written, read back and confirmed within the point's tolerance. The device's enable
+  tick; a step moves at most ``max_rate_per_s × tick_s`` from the last value written,
+  however long the point was idle or the loop was held up — no credit builds up), written, read back and confirmed within the point's tolerance. The device's enable
   point is set before the first write. Each write renews the point's **lease**
   (``lease_s``, default 1.5 control cycles); when a lease ends its **fallback** runs:
   ``safe_value`` writes the safe value, ``release`` hands the point back (BACnet relinquish;
@@ -66,9 +72,9 @@ READ_KINDS = (PointKind.measurement, PointKind.alive_counter, PointKind.setpoint
 class CachedValue:
     """The cache entry of one point."""
 
-    value: float = 0.0                   # the last good engineering value (0 if none)
+    value: float | None = None           # the last good engineering value (None: none yet)
     raw: float | None = None             # the last raw value read (good or not)
-    read_quality: Quality = Quality.comm_fail
+    read_quality: Quality = Quality.stale
     detail: str | None = "not read yet"
     source_time: datetime | None = None
     receive_time: datetime | None = None
@@ -79,7 +85,7 @@ class CachedValue:
 class PointState:
     """A point's value and quality as reported at one moment."""
 
-    value: float
+    value: float | None                  # None: never read good
     quality: Quality
     source_time: datetime | None
     receive_time: datetime | None
@@ -381,11 +387,12 @@ class FieldRuntime:
             eng = p.to_eng(r.value)
             if p.valid_range is not None and not p.valid_range[0] <= eng <= p.valid_range[1]:
                 c.read_quality = Quality.out_of_range
-                c.detail = f"{eng:g} {p.unit} lies outside the valid range " \
+                c.detail = f"{eng:g} {p.api_unit_text} lies outside the valid range " \
                            f"[{p.valid_range[0]:g}, {p.valid_range[1]:g}]"
                 continue
             if problem:
-                c.read_quality, c.detail = Quality.stale, f"{problem} (read {eng:g} {p.unit})"
+                c.read_quality, c.detail = Quality.stale, \
+                    f"{problem} (read {eng:g} {p.api_unit_text})"
                 continue
             c.value, c.read_quality, c.detail = eng, Quality.good, None
             c.source_time = r.source_time or now_utc
@@ -428,7 +435,8 @@ class FieldRuntime:
             limit = self.mapping.stale_after_s(p)
             if c.good_mono is None or now - c.good_mono > limit:
                 quality, detail = Quality.stale, f"no good read for more than {limit:g} s"
-            elif p.kind is not PointKind.alive_counter:
+            elif p.kind is not PointKind.heartbeat:
+                # the alive counter too: a counter that stands is not a good value
                 problem = self._alive_problem(p.device, now)
                 if problem is not None:
                     quality, detail = Quality.stale, problem
@@ -453,11 +461,13 @@ class FieldRuntime:
         basis, since = st.written, st.written_mono
         if basis is None:
             c = self.cache[p.id]
-            if c.read_quality is not Quality.good or c.good_mono is None:
+            if c.read_quality is not Quality.good or c.good_mono is None or c.value is None:
                 return target        # nothing known to ramp from
             basis, since = c.value, c.good_mono
         assert since is not None
-        room = p.max_rate_per_s * max(now - since, 0.0)
+        # no idle credit: the time since the last write counts at most one tick of the loop
+        # that writes the ramp, so a point left alone for minutes does not jump at once
+        room = p.max_rate_per_s * min(max(now - since, 0.0), self.tick_s)
         return basis + max(-room, min(room, target - basis))
 
     async def _write_confirmed(self, p: Point, value: float) -> tuple[float | None, bool]:
@@ -572,7 +582,8 @@ class FieldRuntime:
         st.written, st.written_mono, st.confirmed = value, now, ok
         if ok:
             self.counters.confirmed_writes += 1
-        err = None if ok else (f"read back {rb} {p.unit}, wrote {value:g} {p.unit}"
+        err = None if ok else (f"read back {rb} {p.api_unit_text}, wrote {value:g} "
+                               f"{p.api_unit_text}"
                                if rb is not None else "no read-back value")
         self.audit.record(AuditEntry(self._utcnow(), p.device, p.id, action, requested=requested,
                                      written=value, readback=rb, confirmed=ok, clamped=clamped,
@@ -654,13 +665,21 @@ class FieldRuntime:
         for p in hbs:
             hi = int(raw_range(p.address.type)[1])
             raw = self.heartbeat_value % (min(hi, 2**31 - 1) + 1)
+            c = self.cache[p.id]
             try:
                 async with self._lock(p.device):
                     await self.drivers[p.device].write(p, float(raw), p.priority)
-                self.counters.heartbeats += 1
-                written += 1
-            except (DriverError, OSError, DeviceUnavailable):
+            except (DriverError, OSError, DeviceUnavailable) as exc:
                 self.counters.heartbeat_failures += 1
+                c.read_quality, c.detail = Quality.comm_fail, f"heartbeat write: {exc}"
+                continue
+            self.counters.heartbeats += 1
+            written += 1
+            # written, not read: its value is the counter last written, its time the write's
+            c.value, c.raw, c.read_quality, c.detail = p.to_eng(float(raw)), float(raw), \
+                Quality.good, None
+            c.source_time = c.receive_time = self._utcnow()
+            c.good_mono = self._mono()
         return written
 
     async def _loop(self) -> None:

@@ -290,3 +290,165 @@ def test_bacnet_routing_and_foreign_registration_settings() -> None:
     assert dev.bacnet is not None and (dev.bacnet.network, dev.bacnet.router) == \
         (7, "127.0.0.1:47900")
     assert dev.bacnet_local_address == "127.0.0.1:47999"
+
+
+@pytest.mark.parametrize("point,address,message", [
+    # a float32 set-point at holding 2, inside the float32 at 1–2
+    ("q_heat_kw[office_south]", {"table": "holding", "register": 2, "type": "float32"},
+     "points[{i}] 'q_heat_kw[office_south]': holding 2–3 (float32) overlaps points[{j}] "
+     "'q_heat_kw[office_north]' at holding 1–2 (float32)"),
+    # a set-point on the heartbeat's register
+    ("p_bat_kw", {"table": "holding", "register": 0, "type": "int16"},
+     "points[{i}] 'p_bat_kw': holding 0 (int16) overlaps points[{j}] 'heartbeat' at holding 0 "
+     "(uint16)"),
+    # a server load at input 13, inside p_dem_kw at 12–13
+    ("p_server_kw[server_1]", {"table": "input", "register": 13, "type": "float32"},
+     "points[{i}] 'p_server_kw[server_1]': input 13–14 (float32) overlaps points[{j}] "
+     "'p_dem_kw' at input 12–13 (float32)"),
+    # a uint32 alive counter at input 0 reaches into the first temperature at 1
+    ("alive_counter", {"table": "input", "register": 0, "type": "uint32"},
+     "points[{k}] 'theta_degc[office_north]': input 1 (int16) overlaps points[{i}] "
+     "'alive_counter' at input 0–1 (uint32)"),
+])
+def test_overlapping_registers_are_named(point: str, address: dict, message: str) -> None:
+    d = _example()
+    i = _index(d, point)
+    d["points"][i]["address"] = address
+    other = {"q_heat_kw[office_south]": "q_heat_kw[office_north]", "p_bat_kw": "heartbeat",
+             "p_server_kw[server_1]": "p_dem_kw", "alive_counter": "alive_counter"}[point]
+    text = _refused(d)
+    assert message.format(i=i, j=_index(d, other),
+                          k=_index(d, "theta_degc[office_north]")) in text
+
+
+def test_same_register_in_another_table_or_device_is_no_overlap() -> None:
+    d = _example()
+    # input 0 (the alive counter) and holding 0 (the heartbeat) and coil 0 (enable) coexist
+    assert examples.load_example(Protocol.modbus_tcp, BUILDING)
+    second = copy.deepcopy(d["devices"][0]) | {"id": "other", "port": 5021}
+    d["devices"].append(second)
+    d["points"].append({"id": "spare", "device": "other", "kind": "measurement",
+                        "address": {"table": "input", "register": 12, "type": "float32"}})
+    with pytest.raises(MappingError, match="not a measurement of the gateway API"):
+        parse_mapping(d, BUILDING)              # refused for its name, not for an overlap
+    assert parse_mapping(d).point("spare")
+
+
+def test_an_opcua_node_mapped_twice_is_named() -> None:
+    d = _example(Protocol.opcua)
+    i, j = _index(d, "p_pv_kw"), _index(d, "p_dem_kw")
+    d["points"][i]["address"]["node_id"] = d["points"][j]["address"]["node_id"]
+    assert f"points[{i}] 'p_pv_kw': node {d['points'][j]['address']['node_id']} is mapped " \
+           f"already by points[{j}] 'p_dem_kw'" in _refused(d)
+
+
+# --- units (issue 29, build item 5) -------------------------------------------------------------
+def _with_units(**changes: dict) -> tuple[dict, object]:
+    d = _example()
+    for pid, upd in changes.items():
+        d["points"][_index(d, pid)].update(upd)
+    return d, parse_mapping(d, BUILDING)
+
+
+def test_device_units_are_converted_to_the_apis_hand_computed() -> None:
+    _, m = _with_units(**{
+        "theta_degc[hall_a]": {"unit": "degF", "scale": 0.1},          # int16 0.1 °F
+        "theta_air_degc": {"unit": "K", "scale": 0.01, "offset": 273.15,
+                           "address": {"table": "input", "register": 11, "type": "int16"}},
+        "p_pv_kw": {"unit": "W"},
+        "p_dem_kw": {"unit": "MW"},
+        "e_bat_kwh": {"unit": "MWh", "scale": 0.0001},
+        "p_chp_kw": {"unit": "W", "scale": 10.0},                       # uint16 × 10 W
+    })
+    t = m.point("theta_degc[hall_a]")
+    assert t.api_unit == "degC"
+    assert t.to_eng(700) == pytest.approx((70.0 - 32.0) * 5.0 / 9.0, abs=1e-12)   # 21.11 °C
+    assert t.to_eng(320) == pytest.approx(0.0, abs=1e-12)                         # 32 °F
+    assert t.to_eng(-400) == pytest.approx(-40.0, abs=1e-12)                      # −40 = −40
+    assert t.to_raw(100.0) == 2120.0                                              # 212 °F
+    # a temperature is an offset and a scale: 0.1 °F of raw step is 1/18 K in °C
+    assert t.tolerance(20.0) == pytest.approx(0.1 * 5.0 / 9.0 * 1.0001)
+    a = m.point("theta_air_degc")            # raw 0.01 K steps over 273.15 K
+    assert a.to_eng(2115) == pytest.approx(21.15, abs=1e-9)                       # 294.30 K
+    assert a.to_eng(0) == pytest.approx(0.0, abs=1e-9)
+    assert m.point("p_pv_kw").to_eng(12500.0) == pytest.approx(12.5)
+    assert m.point("p_dem_kw").to_eng(-0.25) == pytest.approx(-250.0)
+    assert m.point("p_dem_kw").to_raw(-250.0) == pytest.approx(-0.25)
+    assert m.point("e_bat_kwh").to_eng(490) == pytest.approx(49.0)               # 0.049 MWh
+    chp = m.point("p_chp_kw")                # written: 45.9 kW = 45 900 W = raw 4590
+    assert chp.to_raw(45.9) == 4590.0 and chp.to_eng(4590) == pytest.approx(45.9)
+    assert chp.limits == (0.0, 199.0)        # limits stay in the API's kW (as in the file)
+
+
+def test_incompatible_or_unknown_units_are_refused_with_the_entry_named() -> None:
+    d = _example()
+    i, j = _index(d, "theta_degc[office_north]"), _index(d, "p_dem_kw")
+    d["points"][i]["unit"] = "kW"
+    d["points"][j]["unit"] = "furlongs_a_fortnight"
+    text = _refused(d)
+    assert f"points[{i}] 'theta_degc[office_north]': unit 'kW' does not convert to the " \
+           f"API's degC" in text
+    assert f"points[{j}] 'p_dem_kw': unit 'furlongs_a_fortnight' is not a unit" in text
+    d = _example()
+    d["points"][_index(d, "e_bat_kwh")]["unit"] = "kW"        # power is not energy
+    assert "unit 'kW' does not convert to the API's kWh" in _refused(d)
+    d = _example()
+    d["points"][_index(d, "heartbeat")]["unit"] = "degC"      # a counter is a number
+    assert "'heartbeat': unit 'degC' does not convert to the API's plain number" in _refused(d)
+
+
+def test_the_default_unit_is_the_apis() -> None:
+    d = _example()
+    for p in d["points"]:
+        p.pop("unit", None)
+    m = parse_mapping(d, BUILDING)
+    assert m.point("p_pv_kw").to_eng(12.5) == 12.5 and m.point("p_pv_kw").api_unit == "kW"
+
+
+# --- one message per bad entry, certificate files (issue 29, defects 4 and 5) -------------------
+def test_a_bad_address_gets_one_message_naming_the_entry() -> None:
+    d = _example(Protocol.opcua)
+    i = _index(d, "p_pv_kw")
+    d["points"][i]["address"]["node_id"] = "garbage-node-id"
+    with pytest.raises(MappingError) as exc:
+        parse_mapping(d, BUILDING)
+    assert exc.value.problems == [
+        f"points[{i}] 'p_pv_kw' address.node_id: 'garbage-node-id' is not an OPC UA node id: "
+        f"[ns=<namespace index>;]<i|s|g|b>=<identifier>, e.g. ns=2;s=resems.theta_degc.hall_a "
+        f"or i=2258"]
+    d = _example()
+    j = _index(d, "p_dem_kw")
+    d["points"][j]["address"]["register"] = -1
+    with pytest.raises(MappingError) as exc:
+        parse_mapping(d, BUILDING)
+    assert len(exc.value.problems) == 1
+    assert exc.value.problems[0].startswith(f"points[{j}] 'p_dem_kw' address.register: ")
+    d["points"][j]["address"] = {"registr": 12}               # which protocol is it?
+    with pytest.raises(MappingError) as exc:
+        parse_mapping(d, BUILDING)
+    assert exc.value.problems == [f"points[{j}] 'p_dem_kw' address: an address needs table and "
+                                  f"register (Modbus), node_id (OPC UA) or object_type and "
+                                  f"instance (BACnet)"]
+
+
+def test_check_refuses_certificate_files_that_cannot_be_read(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from services.gateway.mapping import main
+
+    d = _example(Protocol.opcua)
+    cert = tmp_path / "client.der"
+    cert.write_bytes(b"\x30\x82")
+    d["devices"][0] |= {"security_mode": "sign", "certificate": str(cert),
+                        "private_key": str(tmp_path / "missing.pem"),
+                        "server_certificate": str(tmp_path)}
+    site = tmp_path / "site.yaml"
+    site.write_text(yaml.safe_dump(d))
+    assert main(["check", str(site)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        f"{site}: devices[0] 'plant_opcua' private_key: '{tmp_path / 'missing.pem'}' does not "
+        f"exist",
+        f"{site}: devices[0] 'plant_opcua' server_certificate: '{tmp_path}' is not a file"]
+    with pytest.raises(MappingError, match="private_key"):
+        load_mapping(site, BUILDING, check_files=True)
+    assert load_mapping(site, BUILDING).devices[0].certificate == cert   # the file alone

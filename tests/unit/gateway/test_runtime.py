@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from typing import Any
 
@@ -134,10 +135,40 @@ def test_frozen_values_with_a_stopped_alive_counter_are_stale() -> None:
         s = rt.state("theta_degc[hall_a]")
         assert s.quality is Quality.stale
         assert "alive counter stopped at 1" in s.detail
-        assert rt.state("alive_counter").quality is Quality.good   # itself is read fine
+        # the frozen counter itself is stale too (issue 29, defect 6), its value the last read
+        s = rt.state("alive_counter")
+        assert s.quality is Quality.stale and "stopped at 1" in s.detail and s.value == 1.0
         f.values["alive_counter"] = 2                     # counting again: good again
         await _poll_once(rt)
         assert rt.state("theta_degc[hall_a]").quality is Quality.good
+        assert rt.state("alive_counter").quality is Quality.good
+    run(main())
+
+
+def test_never_read_points_are_null_and_stale_not_zero() -> None:
+    """Issue 29, defect 6: right after start no 0.0 for a point never read, and no permanent
+    comm_fail "not read yet" (the heartbeat is written, not read)."""
+    async def main() -> None:
+        rt, f, clock = _runtime()
+        every = rt.values(kinds=tuple(PointKind))
+        assert all(s.value is None and s.quality is Quality.stale and s.detail == "not read yet"
+                   for s in every.values())
+        f.refused.add("p_pv_kw")                          # never answers
+        await _alive_counting(rt, f, clock)
+        s = rt.state("p_pv_kw")
+        assert s.value is None and s.quality is Quality.comm_fail
+        assert rt.state("p_dem_kw").value == 0.0 and rt.state("p_dem_kw").quality is Quality.good
+        # the heartbeat: good with the counter it wrote, stale after two heartbeat periods
+        assert rt.state("heartbeat").quality is Quality.stale
+        assert await rt.beat() == 1
+        s = rt.state("heartbeat")
+        assert s.quality is Quality.good and s.value == 1.0 and f.values["heartbeat"] == 1.0
+        clock.t += 2 * rt.mapping.heartbeat_period_s + 0.01
+        assert rt.state("heartbeat").quality is Quality.stale
+        f.refused.add("heartbeat")                        # a write refused: comm_fail, named
+        assert await rt.beat() == 0
+        s = rt.state("heartbeat")
+        assert s.quality is Quality.comm_fail and "heartbeat write" in s.detail
     run(main())
 
 
@@ -203,7 +234,7 @@ def test_unconfirmed_read_back() -> None:
 def test_rate_limit_ramps_to_the_target() -> None:
     async def main() -> None:
         m = _mapping(**{"p_chp_kw": {"max_rate_per_s": 10.0}})
-        rt, f, clock = _runtime(m)
+        rt, f, clock = _runtime(m, tick_s=1.0)            # a ramp step a second
         await _alive_counting(rt, f, clock)               # read back 0 kW: the ramp's start
         clock.t += 0.5
         (r,) = await rt.write_setpoints({"p_chp_kw": 100.0})
@@ -219,6 +250,32 @@ def test_rate_limit_ramps_to_the_target() -> None:
         assert all(b - a <= 10.0 + 1e-9 for a, b in zip([5.0, *written], written, strict=False))
         assert f.values["p_chp_kw"] == 1000               # uint16 × 0.1 kW
         assert {e.action for e in rt.audit.entries} >= {"ramp"}
+    run(main())
+
+
+def test_rate_limit_gives_no_credit_for_idle_time() -> None:
+    """Issue 29 defect 3: with max_rate_per_s 2 on p_chp_kw, a write after 27 s idle jumped
+    from 100 to 45.9 kW at once. Every change is bounded from the last value written: one
+    tick (0.1 s) of room, then 2 kW/s."""
+    async def main() -> None:
+        m = _mapping(**{"p_chp_kw": {"max_rate_per_s": 2.0}})
+        rt, f, clock = _runtime(m)                        # tick_s 0.1
+        f.values["p_chp_kw"] = 1000                       # the plant runs at 100 kW
+        await _alive_counting(rt, f, clock)
+        (r,) = await rt.write_setpoints({"p_chp_kw": 100.0})
+        assert r.written == pytest.approx(100.0) and not r.rate_limited
+        clock.t += 27.0                                   # idle
+        (r,) = await rt.write_setpoints({"p_chp_kw": 45.9})
+        assert r.rate_limited and r.written == pytest.approx(99.8)   # 2 kW/s × 0.1 s
+        trail = [(clock.t, r.written)]
+        for dt in [0.1] * 20 + [5.0] + [0.1] * 5:         # a 5 s hold-up of the loop as well
+            clock.t += dt
+            await rt.tick()
+            trail.append((clock.t, rt.setpoints["p_chp_kw"].written))
+        for (t0, a), (t1, b) in itertools.pairwise(trail):
+            assert abs(b - a) <= 2.0 * min(t1 - t0, 0.1) + 1e-9
+        assert trail[-1][1] == pytest.approx(99.8 - 0.2 * 26)
+        assert f.values["p_chp_kw"] == round(trail[-1][1] * 10)    # uint16 × 0.1 kW
     run(main())
 
 
@@ -369,4 +426,19 @@ def test_a_device_that_connects_but_never_answers_backs_off() -> None:
         # without the fix the attempts would restart at 0 on every successful connect
         assert st.attempts >= 3
         assert st.next_retry_s is not None and st.next_retry_s >= 0.01 * 2 ** 2 * 0.5
+    run(main())
+
+
+def test_units_are_converted_on_read_and_inverted_on_write() -> None:
+    async def main() -> None:
+        m = _mapping(**{"p_chp_kw": {"unit": "W", "scale": 10.0},
+                        "theta_degc[hall_a]": {"unit": "degF", "scale": 0.1}})
+        rt, f, clock = _runtime(m)
+        f.values["theta_degc[hall_a]"] = 700                 # 70.0 °F
+        await _alive_counting(rt, f, clock)
+        s = rt.state("theta_degc[hall_a]")
+        assert s.quality is Quality.good and s.value == pytest.approx(38.0 * 5.0 / 9.0)
+        (r,) = await rt.write_setpoints({"p_chp_kw": 45.9})
+        assert f.values["p_chp_kw"] == 4590                   # 45 900 W in 10 W steps
+        assert r.confirmed and r.readback == pytest.approx(45.9)
     run(main())
