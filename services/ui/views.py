@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from services.ui.downsample import minmax_buckets
+from shared.downsample import minmax_buckets
 from services.ui.reports import (
     OpenedFile,
     find_report,

@@ -1,4 +1,4 @@
-"""Min/max bucket downsampling (services/ui/downsample.py) against a plain-Python reference."""
+"""Min/max bucket downsampling (shared/downsample.py) against a plain-Python reference."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from services.ui.downsample import minmax_buckets
+from shared.downsample import minmax_buckets
 
 
 def reference(x: list[float], y: list[float], max_points: int) -> tuple[list, list]:
