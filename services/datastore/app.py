@@ -33,6 +33,7 @@ from services.datastore.request_audit import DatabaseDelivery, request_audit_rou
 from services.datastore.rules import RecordRules
 from services.datastore.settings import DatastoreSettings
 from services.datastore.store import Store
+from services.datastore.trends import trends_router
 from shared.audit_trail import name_resource
 from shared.auth import Requires, Scope
 from shared.building import Building, load_building
@@ -75,6 +76,8 @@ DESCRIPTION = """The system of record: runs and one record per control step.
 * The request audit trail (`/audit/requests`): every state-changing request of every
   service — who, which route and resource, when, the status; appended with scope `audit`,
   read with `admin`.
+* The trend log (`/trends`): every field point a gateway polls, sampled at an interval,
+  with its quality; read raw or in buckets (min/mean/max, worst quality), or as CSV.
 * Columnar reads flatten per-zone lists to `<field>_<i>` (i 1-based, zone order of the
   building description), e.g. `theta_degc_1..theta_degc_9`, `residual_prev_1..9`.
 """
@@ -335,4 +338,5 @@ def create_app(settings: DatastoreSettings | None = None, *,
     app.include_router(_router(rules))
     app.include_router(audit_router())
     app.include_router(request_audit_router())
+    app.include_router(trends_router(settings.trend_csv_max_days))
     return app

@@ -44,6 +44,10 @@ class DatastoreSettings(ServiceSettings):
     read_page_steps: int = Field(
         default=5_000, ge=1, le=20_000, description="most step records one GET returns"
     )
+    trend_csv_max_days: float = Field(
+        default=31.0, gt=0, le=3660, description="longest range of one GET /trends.csv "
+        "(undownsampled) [days]"
+    )
 
     @model_validator(mode="after")
     def _one_password(self) -> DatastoreSettings:

@@ -30,6 +30,7 @@ from shared.schemas.request_audit import (
     RequestAuditRecord,
     RequestAuditWriteResult,
 )
+from shared.schemas.trends import TrendBatch, TrendSample, TrendSeries, TrendWriteResult
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -220,6 +221,38 @@ class DatastoreClient(ServiceClient):
             params["cursor"] = cursor
         return RequestAuditPage.model_validate_json(
             self.request("GET", "/audit/requests", params=params).content)
+
+    # ---- the trend log (issue 29 item 7) ---------------------------------------------------
+
+    def write_trends(self, samples: Sequence[TrendSample]) -> TrendWriteResult:
+        """Append trend samples (idempotent per gateway, point and time; scope ``control``)."""
+        return self.send_model("POST", "/trends", TrendBatch(samples=list(samples)),
+                               TrendWriteResult, idempotent=True)
+
+    def _trend_params(self, point: str, start: datetime, end: datetime,
+                      gateway: str | None) -> dict[str, Any]:
+        params: dict[str, Any] = {"point": point, "start": start.isoformat(),
+                                  "end": end.isoformat()}
+        if gateway is not None:
+            params["gateway"] = gateway
+        return params
+
+    def read_trend(self, point: str, start: datetime, end: datetime, *,
+                   gateway: str | None = None, max_points: int | None = None) -> TrendSeries:
+        """One point's samples in ``start ≤ time < end``: raw, or bucketed beyond
+        ``max_points`` (the datastore's default 1000)."""
+        params = self._trend_params(point, start, end, gateway)
+        if max_points is not None:
+            params["max_points"] = max_points
+        return TrendSeries.model_validate_json(
+            self.request("GET", "/trends", params=params).content)
+
+    def read_trend_csv(self, point: str, start: datetime, end: datetime, *,
+                       gateway: str | None = None) -> str:
+        """The raw samples as CSV text (header ``gateway,point,time_utc,value,quality,
+        read_utc``)."""
+        return self.request("GET", "/trends.csv",
+                            params=self._trend_params(point, start, end, gateway)).text
 
 
 __all__ = ["DatastoreClient"]

@@ -78,6 +78,8 @@ SEMANTIC_RULES: dict[str, str] = {
     "POST /cycles": "model_alias or model_version, not both, and only with a model_name; "
                     "no model_name with eps_source oracle",
     "GET /api/history": "end_utc ≥ start_utc",
+    "GET /trends": "end > start",
+    "GET /trends.csv": "end > start, at most EMS_TREND_CSV_MAX_DAYS (31) days apart",
 }
 POSITIVE_ACCEPTED = ["2xx", "3xx", "401", "403", "404", "409", "410", "429"]
 

@@ -122,8 +122,48 @@ def test_0004_adds_the_request_audit_table_and_downgrades(settings):
             command.downgrade(cfg, "0003")
         with db.read() as conn:
             assert "request_audit" not in sa.inspect(conn).get_table_names()
-        db.upgrade()
+        db.upgrade("0004")
         assert db.current_revision() == "0004"
+    finally:
+        if settings.db_schema:
+            with db.write() as conn:
+                conn.execute(sa.text(f'DROP SCHEMA IF EXISTS "{settings.db_schema}" CASCADE'))
+        db.dispose()
+
+
+def test_0005_adds_the_trend_table_and_downgrades(settings):
+    """0004 → 0005 creates ``trend_samples`` with its key and its point + time index (the
+    request audit kept), 0005 → 0004 drops it again; on SQLite and PostgreSQL."""
+    if settings.db_schema:
+        settings = settings.model_copy(update={"db_schema": settings.db_schema + "_m5"})
+    db = Database(settings, migrate=False)
+    try:
+        db.upgrade("0004")
+        with db.write() as conn:
+            conn.execute(sa.text(
+                "INSERT INTO request_audit (record_id, request_id, time_utc_us, service, "
+                "principal, method, resource, resource_ids, status) VALUES ('r1', 'q1', 0, "
+                "'twin', 'p', 'POST', '', '{}', 201)"))
+        with db.read() as conn:
+            assert "trend_samples" not in sa.inspect(conn).get_table_names()
+        db.upgrade("0005")
+        with db.read() as conn:
+            insp = sa.inspect(conn)
+            assert "trend_samples" in insp.get_table_names()
+            assert insp.get_pk_constraint("trend_samples")["constrained_columns"] == [
+                "gateway", "point", "time_utc_us"]
+            indexes = {i["name"]: i["column_names"] for i in insp.get_indexes("trend_samples")}
+            assert indexes["ix_trend_samples_point_time"] == ["point", "time_utc_us"]
+            assert conn.execute(sa.text("SELECT record_id FROM request_audit")).scalars().all() \
+                == ["r1"]
+        cfg = alembic_config()
+        with db.locked_begin() as conn:
+            cfg.attributes["connection"] = conn
+            command.downgrade(cfg, "0004")
+        with db.read() as conn:
+            assert "trend_samples" not in sa.inspect(conn).get_table_names()
+        db.upgrade()
+        assert db.current_revision() == "0005"
     finally:
         if settings.db_schema:
             with db.write() as conn:
