@@ -76,8 +76,15 @@ def _us(t: datetime) -> int:
     return round(t.timestamp() * _US)
 
 
-def _time(us: int | None) -> datetime | None:
-    return None if us is None else datetime(1970, 1, 1, tzinfo=UTC) + timedelta(microseconds=us)
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+
+
+def _time(us: int) -> datetime:
+    return _EPOCH + timedelta(microseconds=us)
+
+
+def _time_or_none(us: int | None) -> datetime | None:
+    return None if us is None else _time(us)
 
 
 def write_trends(db: Database, samples: list[TrendSample]) -> TrendWriteResult:
@@ -124,7 +131,7 @@ def _query(point: str, gateway: str | None, start: datetime, end: datetime) -> s
 def _sample(row: sa.Row) -> TrendSample:
     return TrendSample(gateway=row.gateway, point=row.point, time_utc=_time(row.time_utc_us),
                        value=row.value, quality=Quality(row.quality),
-                       read_utc=_time(row.read_utc_us))
+                       read_utc=_time_or_none(row.read_utc_us))
 
 
 def read_trend(db: Database, *, point: str, start: datetime, end: datetime,
@@ -133,10 +140,10 @@ def read_trend(db: Database, *, point: str, start: datetime, end: datetime,
     _check_range(start, end)
     with db.read() as conn:
         rows = conn.execute(_query(point, gateway, start, end)).all()
-    base = dict(point=point, gateway=gateway, start_utc=start, end_utc=end,
-                n_samples=len(rows))
     if len(rows) <= max_points:
-        return TrendSeries(mode=TrendMode.raw, samples=[_sample(r) for r in rows], **base)
+        return TrendSeries(point=point, gateway=gateway, start_utc=start, end_utc=end,
+                           n_samples=len(rows), mode=TrendMode.raw,
+                           samples=[_sample(r) for r in rows])
     times = np.fromiter((r.time_utc_us for r in rows), dtype=np.int64, count=len(rows))
     values = np.fromiter((np.nan if r.value is None else r.value for r in rows),
                          dtype=float, count=len(rows))
@@ -153,8 +160,9 @@ def read_trend(db: Database, *, point: str, start: datetime, end: datetime,
                for f, la, c, nv, lo, mu, hi, w in zip(b.first, b.last, b.count, b.n_values,
                                                       b.min, b.mean, b.max, worst,
                                                       strict=True)]
-    return TrendSeries(mode=TrendMode.buckets, samples_per_bucket=b.bucket_steps,
-                       buckets=buckets, **base)
+    return TrendSeries(point=point, gateway=gateway, start_utc=start, end_utc=end,
+                       n_samples=len(rows), mode=TrendMode.buckets,
+                       samples_per_bucket=b.bucket_steps, buckets=buckets)
 
 
 def _csv_text(row: tuple[object, ...]) -> str:
@@ -164,8 +172,7 @@ def _csv_text(row: tuple[object, ...]) -> str:
 
 
 def _iso(us: int | None) -> str:
-    t = _time(us)
-    return "" if t is None else t.isoformat().replace("+00:00", "Z")
+    return "" if us is None else _time(us).isoformat().replace("+00:00", "Z")
 
 
 def stream_trend_csv(db: Database, *, point: str, start: datetime, end: datetime,
