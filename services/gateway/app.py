@@ -48,6 +48,7 @@ from services.gateway.mapping import (
 from services.gateway.runtime import AuditEntry, AuditSink, FanoutAudit, FieldRuntime, MemoryAudit
 from services.gateway.security import GatewaySecurityError, check_startup
 from services.gateway.settings import GatewaySettings
+from services.gateway.trends import start_trend_log
 from services.twin.points import points as gateway_points
 from services.twin.points import validate_inputs
 from shared.auth import Requires, Scope
@@ -439,12 +440,19 @@ def create_app(settings: GatewaySettings | None = None, *,
                                       wired.forecast,
                                       memory, pending=(remote.pending if remote else lambda: 0))
         await runtime.start()
+        trends = start_trend_log(settings, runtime, site_clock,
+                                 settings.gateway_audit_id or building.name)
+        app.state.trends = trends
         try:
             yield
         finally:
+            if trends is not None:
+                await trends.stop()
             await runtime.stop(fall_back=not settings.gateway_read_only)
             if remote is not None:
                 await run_in_threadpool(remote.close)
+            if trends is not None:
+                await run_in_threadpool(trends.close)
 
     def gw() -> BuildingGateway:
         return holder["g"]

@@ -6,7 +6,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from shared.settings import DEFAULT_PORTS, SECRET, ServiceSettings
 
@@ -53,4 +53,16 @@ class GatewaySettings(ServiceSettings):
                                   "password of their own in the mapping (also "
                                   "EMS_GATEWAY_OPCUA_PASSWORD_FILE); never logged")
     datastore_url: str = Field(default="http://127.0.0.1:8701",
-                               description="where the audit trail goes")
+                               description="where the audit trail and the trend log go")
+    gateway_trend_interval_s: float = Field(
+        default=60.0, ge=0, le=86_400,
+        description="the trend log: one sample of every read point per this many seconds of "
+                    "site-clock time, sent to the datastore (GET /trends); 0 turns it off, as "
+                    "EMS_GATEWAY_AUDIT_TO_DATASTORE=false does")
+
+    @field_validator("gateway_trend_interval_s")
+    @classmethod
+    def _trend_interval(cls, v: float) -> float:
+        if 0 < v < 1:
+            raise ValueError("EMS_GATEWAY_TREND_INTERVAL_S is 0 (off) or at least 1 s")
+        return v

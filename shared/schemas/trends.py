@@ -43,8 +43,8 @@ class TrendSample(ApiModel):
                                   "was never read good")
     quality: Quality = Field(description="the point's quality at the sampling instant")
     read_utc: AwareDatetime | None = Field(
-        default=None, description="when the value was read (its source time, as the gateway "
-                                  "holds it); null when never read")
+        default=None, description="when the value was read (its source time, on the site "
+                                  "clock); null when never read")
 
 
 class TrendBatch(ApiModel):
