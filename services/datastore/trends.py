@@ -117,15 +117,18 @@ def _check_range(start: datetime, end: datetime) -> None:
                            f"({start.isoformat()})", field="end")
 
 
+def _where(q: sa.Select, point: str, gateway: str | None, start: datetime,
+           end: datetime) -> sa.Select:
+    t = trend_samples
+    q = q.where(t.c.point == point, t.c.time_utc_us >= _us(start), t.c.time_utc_us < _us(end))
+    return q if gateway is None else q.where(t.c.gateway == gateway)
+
+
 def _query(point: str, gateway: str | None, start: datetime, end: datetime) -> sa.Select:
     t = trend_samples
     q = sa.select(t.c.gateway, t.c.point, t.c.time_utc_us, t.c.value, t.c.quality,
-                  t.c.read_utc_us).where(t.c.point == point,
-                                         t.c.time_utc_us >= _us(start),
-                                         t.c.time_utc_us < _us(end))
-    if gateway is not None:
-        q = q.where(t.c.gateway == gateway)
-    return q.order_by(t.c.time_utc_us, t.c.gateway)
+                  t.c.read_utc_us)
+    return _where(q, point, gateway, start, end).order_by(t.c.time_utc_us, t.c.gateway)
 
 
 def _sample(row: sa.Row) -> TrendSample:
@@ -136,20 +139,30 @@ def _sample(row: sa.Row) -> TrendSample:
 
 def read_trend(db: Database, *, point: str, start: datetime, end: datetime,
                gateway: str | None = None, max_points: int = DEFAULT_MAX_POINTS) -> TrendSeries:
-    """One point's samples in ``[start, end)``: raw, or bucketed beyond ``max_points``."""
+    """One point's samples in ``[start, end)``: raw, or bucketed beyond ``max_points``.
+
+    The count comes first (from the point + time index); a bucketed answer then reads only
+    time, value and the quality's rank (computed by the database) as plain tuples — a year of
+    one-minute samples is half a million rows."""
     _check_range(start, end)
+    t = trend_samples
     with db.read() as conn:
-        rows = conn.execute(_query(point, gateway, start, end)).all()
-    if len(rows) <= max_points:
-        return TrendSeries(point=point, gateway=gateway, start_utc=start, end_utc=end,
-                           n_samples=len(rows), mode=TrendMode.raw,
-                           samples=[_sample(r) for r in rows])
-    times = np.fromiter((r.time_utc_us for r in rows), dtype=np.int64, count=len(rows))
-    values = np.fromiter((np.nan if r.value is None else r.value for r in rows),
-                         dtype=float, count=len(rows))
-    ranks = np.fromiter((_RANK[r.quality] for r in rows), dtype=np.int64, count=len(rows))
+        n = conn.execute(_where(sa.select(sa.func.count()).select_from(t), point, gateway,
+                                start, end)).scalar_one()
+        if n <= max_points:
+            rows = conn.execute(_query(point, gateway, start, end)).all()
+            return TrendSeries(point=point, gateway=gateway, start_utc=start, end_utc=end,
+                               n_samples=len(rows), mode=TrendMode.raw,
+                               samples=[_sample(r) for r in rows])
+        rank = sa.case(_RANK, value=t.c.quality, else_=len(QUALITY_ORDER) - 1)
+        q = _where(sa.select(t.c.time_utc_us, t.c.value, rank), point, gateway, start, end)
+        cols = list(zip(*conn.execute(q.order_by(t.c.time_utc_us, t.c.gateway)).all(),
+                        strict=True))
+    times = np.array(cols[0], dtype=np.int64)
+    values = np.array(cols[1], dtype=float)          # None (never read) → NaN
+    ranks = np.array(cols[2], dtype=np.int64)
     b = stats_buckets(values, max_points)
-    worst = np.maximum.reduceat(ranks, b.first) if len(rows) else ranks
+    worst = np.maximum.reduceat(ranks, b.first)
 
     def num(x: float) -> float | None:
         return None if np.isnan(x) else float(x)
@@ -161,7 +174,7 @@ def read_trend(db: Database, *, point: str, start: datetime, end: datetime,
                                                       b.min, b.mean, b.max, worst,
                                                       strict=True)]
     return TrendSeries(point=point, gateway=gateway, start_utc=start, end_utc=end,
-                       n_samples=len(rows), mode=TrendMode.buckets,
+                       n_samples=len(times), mode=TrendMode.buckets,
                        samples_per_bucket=b.bucket_steps, buckets=buckets)
 
 
