@@ -141,16 +141,14 @@ def read_trend(db: Database, *, point: str, start: datetime, end: datetime,
                gateway: str | None = None, max_points: int = DEFAULT_MAX_POINTS) -> TrendSeries:
     """One point's samples in ``[start, end)``: raw, or bucketed beyond ``max_points``.
 
-    The count comes first (from the point + time index); a bucketed answer then reads only
-    time, value and the quality's rank (computed by the database) as plain tuples — a year of
+    The first ``max_points + 1`` samples are read whole; when there are more, a second query
+    reads only time, value and the quality's rank (computed by the database) — a year of
     one-minute samples is half a million rows."""
     _check_range(start, end)
     t = trend_samples
     with db.read() as conn:
-        n = conn.execute(_where(sa.select(sa.func.count()).select_from(t), point, gateway,
-                                start, end)).scalar_one()
-        if n <= max_points:
-            rows = conn.execute(_query(point, gateway, start, end)).all()
+        rows = conn.execute(_query(point, gateway, start, end).limit(max_points + 1)).all()
+        if len(rows) <= max_points:
             return TrendSeries(point=point, gateway=gateway, start_utc=start, end_utc=end,
                                n_samples=len(rows), mode=TrendMode.raw,
                                samples=[_sample(r) for r in rows])
