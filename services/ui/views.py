@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from shared.downsample import minmax_buckets
 from services.ui.reports import (
     OpenedFile,
     find_report,
@@ -34,6 +33,7 @@ from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
+from shared.downsample import minmax_buckets
 from shared.energy import DAY, MONTH, Period, energy_kpis, energy_summary
 from shared.errors import Conflict, CorruptArtifact, EmsError, InvalidInput, NotFound
 from shared.plant import battery_energy_next_kwh
