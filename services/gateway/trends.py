@@ -81,12 +81,12 @@ class TrendSampler:
         out = []
         for pid in self.points:
             s = self.runtime.state(pid, now)
-            value = s.value
-            never = s.source_time is None or value is None or not math.isfinite(value)
-            read = None if never or s.source_time is None else self.clock.to_sim(s.source_time)
-            out.append(TrendSample(gateway=self.gateway, point=pid, time_utc=at,
-                                   value=None if never else float(value), quality=s.quality,
-                                   read_utc=read))
+            value: float | None = None
+            read: datetime | None = None
+            if s.source_time is not None and s.value is not None and math.isfinite(s.value):
+                value, read = float(s.value), self.clock.to_sim(s.source_time)
+            out.append(TrendSample(gateway=self.gateway, point=pid, time_utc=at, value=value,
+                                   quality=s.quality, read_utc=read))
         for sample in out:
             self.sink.record(sample)
         self.samples += len(out)
