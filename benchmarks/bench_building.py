@@ -4,7 +4,7 @@ virtual building, and EMS death → the building's local control, per protocol.
     python benchmarks/bench_building.py [--cycles 30] [--reps 3] [--speed 1800] [--out F]
 
 For each protocol (modbus_tcp, opcua) it starts, as processes on free loopback ports, with
-``services.gateway.vbuilding.demo``'s helpers: the virtual building (``ems vbuilding``, the
+``services.orchestrator.building.demo``'s helpers: the virtual building (``ems vbuilding``, the
 twin FMU behind the field server, playing the site's PLC), the gateway in front of it
 (``services.gateway.app``, the mapping the virtual building wrote, the data set as forecast
 provider, its audit trail in the datastore) and — shared by both protocols — a SQLite
@@ -69,7 +69,7 @@ from services.controller.adapters import GatewayAdapter, RecorderAdapter
 from services.controller.cycle import Controller
 from services.controller.fakes import FakeRecorder
 from services.controller.solving import OcpPool
-from services.gateway.vbuilding.demo import (
+from services.orchestrator.building.demo import (
     OFFSET_FRACTION,
     Proc,
     _json_get,
@@ -78,7 +78,7 @@ from services.gateway.vbuilding.demo import (
     _wait_http,
     start_of_day,
 )
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
 from shared.building import load_building
 from shared.clients.datastore import DatastoreClient
 from shared.clients.gateway import GatewayClient

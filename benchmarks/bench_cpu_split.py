@@ -20,7 +20,7 @@ from typing import Any
 
 import psutil
 
-from services.orchestrator.processes import ServiceHandles, load_handles
+from services.orchestrator.stack.processes import ServiceHandles, load_handles
 from shared.clients.datastore import DatastoreClient
 from shared.schemas.datastore import RunStatus
 

@@ -41,17 +41,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.gateway.drivers import make_driver
-from services.gateway.examples import load_example
-from services.gateway.fieldservers import FieldServer, field_server, with_port
-from services.gateway.mapping import (
+from services.gateway.runtime import READ_KINDS, FieldRuntime, MemoryAudit
+from services.orchestrator.stack.processes import free_ports
+from services.twin.field.fieldservers import FieldServer, field_server, with_port
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import (
     DEFAULT_BACNET_PRIORITY,
     GatewayMapping,
     PointKind,
     Protocol,
     parse_mapping,
 )
-from services.gateway.runtime import READ_KINDS, FieldRuntime, MemoryAudit
-from services.orchestrator.processes import free_ports
 from shared.schemas.gateway import Quality
 
 

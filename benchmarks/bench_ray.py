@@ -35,12 +35,17 @@ from typing import Any
 import psycopg
 import ray
 
-from services.orchestrator.processes import ServiceSpec, free_ports, start_services, stop_services
-from services.orchestrator.ray_executor import TaskConfig, run_all_ray
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import RunSpec, quick_period
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import RunSpec, quick_period
 from services.orchestrator.settings import OrchestratorSettings
-from services.orchestrator.study import run_all
+from services.orchestrator.stack.processes import (
+    ServiceSpec,
+    free_ports,
+    start_services,
+    stop_services,
+)
+from services.orchestrator.study.ray_executor import TaskConfig, run_all_ray
+from services.orchestrator.study.study import run_all
 from shared.building import load_building
 
 PG_ADMIN = "postgresql://postgres@127.0.0.1:5432/test"

@@ -36,10 +36,10 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import psutil
 
-from services.orchestrator.processes import start_services, stop_services
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack.processes import start_services, stop_services
 from shared.boundary.store import dataset_name, load_year
 from shared.building import load_building
 

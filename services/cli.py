@@ -28,12 +28,12 @@ def _register(app: typer.Typer) -> None:
     else:
         app.add_typer(data_app, name="data", help="Build, import and inspect boundary data sets.")
 
-    from services.orchestrator.cli import register as register_orchestrator
+    from services.orchestrator.cli.main import register as register_orchestrator
 
     register_orchestrator(app)
 
     try:
-        from services.gateway.vbuilding.cli import register as register_vbuilding
+        from services.twin.field.cli import register as register_vbuilding
     except ImportError as exc:
         print(f"ems: `ems vbuilding` unavailable: {exc}", file=sys.stderr)
     else:

@@ -218,7 +218,7 @@ class Building(_Strict):
     plausible: Plausible = Plausible()
     provenance: dict[str, Any] | None = None
     """Where the parameters came from when they were identified from data (``ems identify``,
-    ``shared.identify``): source and hash of the data, periods, fit statistics, code version.
+    ``services.orchestrator.run.identify``): source and hash of the data, periods, fit statistics, code version.
     None for a hand-written description."""
 
     @model_validator(mode="after")

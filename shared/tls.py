@@ -9,7 +9,7 @@ Built from the settings every service shares (``shared.settings.ServiceSettings`
   trust store), ``EMS_TLS_CLIENT_CERT_FILE`` + ``EMS_TLS_CLIENT_KEY_FILE`` the certificate it
   shows a server that asks for one.
 
-``ems certs init`` (``services/orchestrator/certs.py``) makes a CA and such files. No web
+``ems certs init`` (``services/orchestrator/stack/certs.py``) makes a CA and such files. No web
 framework is imported here: uvicorn gets keyword or command-line arguments, urllib3 keyword
 arguments, httpx an :class:`ssl.SSLContext`.
 """

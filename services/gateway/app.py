@@ -1,6 +1,6 @@
 """The gateway service: the building gateway API (DESIGN §7, §11) in front of field devices.
 
-``create_app(settings)`` loads the point-mapping file (:mod:`services.gateway.mapping`),
+``create_app(settings)`` loads the point-mapping file (:mod:`shared.fieldmap.mapping`),
 checks the security settings (:mod:`services.gateway.security`), and at start-up builds one
 driver per device and the :class:`~services.gateway.runtime.FieldRuntime` (pollers, cache,
 writes, leases, heartbeat) in the server's event loop. It serves one building, simulation id
@@ -37,7 +37,14 @@ from starlette.concurrency import run_in_threadpool
 
 from services.gateway.audit import DatastoreAudit
 from services.gateway.drivers import Driver, make_driver
-from services.gateway.mapping import (
+from services.gateway.runtime import AuditEntry, AuditSink, FanoutAudit, FieldRuntime, MemoryAudit
+from services.gateway.security import GatewaySecurityError, check_startup
+from services.gateway.settings import GatewaySettings
+from shared.auth import Requires, Scope
+from shared.building import Building, load_building
+from shared.clock import ClockSettings, SiteClock
+from shared.errors import Conflict, InvalidInput, NotFound
+from shared.fieldmap.mapping import (
     GatewayMapping,
     MappingError,
     PointKind,
@@ -45,15 +52,6 @@ from services.gateway.mapping import (
     measurement_names,
     with_building_cycle,
 )
-from services.gateway.runtime import AuditEntry, AuditSink, FanoutAudit, FieldRuntime, MemoryAudit
-from services.gateway.security import GatewaySecurityError, check_startup
-from services.gateway.settings import GatewaySettings
-from services.twin.points import points as gateway_points
-from services.twin.points import validate_inputs
-from shared.auth import Requires, Scope
-from shared.building import Building, load_building
-from shared.clock import ClockSettings, SiteClock
-from shared.errors import Conflict, InvalidInput, NotFound
 from shared.forecast import ForecastProvider, ForecastSettings, build_provider
 from shared.schemas.base import ApiModel, AwareDatetime, Integer
 from shared.schemas.gateway import (
@@ -68,6 +66,8 @@ from shared.schemas.gateway import (
     Points,
     Simulation,
 )
+from shared.schemas.points import points as gateway_points
+from shared.schemas.points import validate_inputs
 from shared.service import create_service_app, problem_responses
 
 log = logging.getLogger("resems.gateway")

@@ -43,7 +43,7 @@ def _building(path: Path | None) -> Any:
 
 
 def _finish(result: Any, building: Any, out: Path | None) -> None:
-    from services.gateway.draft import ApiPoints, document, draft_text, write_draft
+    from shared.fieldmap.draft import ApiPoints, document, draft_text, write_draft
 
     data, unmapped, optional = document(result.devices, result.points, ApiPoints(building),
                                         building, source=result.source, found=result.found)
@@ -233,7 +233,7 @@ def check(
     building: BuildingOpt = None,
 ) -> None:
     """Validate a mapping file against the building (exit 2 with every problem)."""
-    from services.gateway.mapping import main
+    from shared.fieldmap.mapping import main
 
     args = ["check", str(file)] + (["--building", str(building)] if building else [])
     raise typer.Exit(main(args))
@@ -269,7 +269,7 @@ def commission_cmd(
 ) -> None:
     """Read every mapped point live and judge it; exit 1 when a point fails."""
     from services.gateway.commission import commission
-    from services.gateway.mapping import MappingError, PointKind, load_mapping
+    from shared.fieldmap.mapping import MappingError, PointKind, load_mapping
 
     b = _building(building)
     try:

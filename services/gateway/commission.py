@@ -29,9 +29,9 @@ from datetime import UTC, datetime
 from typing import Any
 
 from services.gateway.drivers import DeviceUnavailable, DriverError, make_driver
-from services.gateway.mapping import GatewayMapping, Point, PointKind, Protocol
 from services.gateway.runtime import AuditEntry
 from shared.building import Building
+from shared.fieldmap.mapping import GatewayMapping, Point, PointKind, Protocol
 
 AuditFn = Callable[[AuditEntry], None]
 READBACK_TRIES = 5      # reads of a written value until it reads back (a device may lag)
@@ -42,7 +42,7 @@ ALIVE_POLL_S = 0.1
 
 def building_bounds(building: Building) -> dict[str, tuple[float, float]]:
     """What the building's points can be at all, by API point name (those it bounds)."""
-    from services.gateway.mapping import measurement_names, setpoint_bounds
+    from shared.fieldmap.mapping import measurement_names, setpoint_bounds
 
     required, _delivered = measurement_names(building)
     inf = math.inf

@@ -1,7 +1,7 @@
 """Discovery that drafts a mapping (issue 29 item 3): ``ems gateway discover bacnet|opcua|modbus``.
 
 Each discovery asks the field what it has and drafts a mapping file
-(:mod:`services.gateway.draft`) with the points it could match to the gateway API by name:
+(:mod:`shared.fieldmap.draft`) with the points it could match to the gateway API by name:
 
 * **BACnet/IP** (bacpypes3): Who-Is (broadcast on ``--network``, or directed at one
   ``--address``), then each answering device's object list, and per object its name, present
@@ -33,9 +33,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.gateway.draft import ApiPoints, api_unit, scale_offset
-from services.gateway.mapping import DEFAULT_BACNET_PRIORITY, PointKind
 from shared.building import Building
+from shared.fieldmap.draft import ApiPoints, api_unit, scale_offset
+from shared.fieldmap.mapping import DEFAULT_BACNET_PRIORITY, PointKind
 
 Progress = Callable[[str], None]
 MAX_OPCUA_NODES = 5000

@@ -50,7 +50,7 @@ from datetime import UTC, datetime
 from typing import Protocol
 
 from services.gateway.drivers.base import DeviceUnavailable, Driver, DriverError, RawReading
-from services.gateway.mapping import (
+from shared.fieldmap.mapping import (
     Device,
     Fallback,
     GatewayMapping,

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import sys
 
-from services.gateway.mapping import MappingError
 from services.gateway.security import GatewaySecurityError, server_tls
 from services.gateway.settings import GatewaySettings
 from shared.auth import check_anonymous_reads
 from shared.errors import EmsError
+from shared.fieldmap.mapping import MappingError
 
 EXIT_REFUSED = 2
 

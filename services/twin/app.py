@@ -23,7 +23,6 @@ from services.twin.engine import EngineFactory
 from services.twin.fake import fake_engine_factory
 from services.twin.fmu_model import FmuEngineFactory
 from services.twin.mapped_fmu import MappedFmuFactory
-from services.twin.points import points as gateway_points
 from services.twin.settings import TwinSettings
 from services.twin.simulations import SimulationManager
 from shared.audit_trail import name_resource
@@ -40,6 +39,7 @@ from shared.schemas.gateway import (
     SimulationCreate,
     Snapshot,
 )
+from shared.schemas.points import points as gateway_points
 from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
 from shared.service import COMPUTES, create_service_app, json_response, problem_responses
 

@@ -31,8 +31,6 @@ import pandas as pd
 from services.twin.boundary import BoundaryBlock, BoundarySource, check_frame
 from services.twin.engine import EngineFactory, EngineOptions, TwinEngine
 from services.twin.oracle import residuals_along
-from services.twin.points import points as gateway_points
-from services.twin.points import validate_inputs
 from shared.building import Building
 from shared.errors import Conflict, InvalidInput, NotFound
 from shared.model import DiscreteModel, discrete_model, q_other_kw
@@ -49,6 +47,8 @@ from shared.schemas.gateway import (
     Snapshot,
     quality_names,
 )
+from shared.schemas.points import points as gateway_points
+from shared.schemas.points import validate_inputs
 from shared.schemas.twin import ResidualOracle, ResidualOracleRequest
 
 PAST_STEPS = 2  # θ_air at k−2, k−1 for the estimator's lagged features (DESIGN §5)

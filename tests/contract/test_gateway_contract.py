@@ -5,7 +5,7 @@ Runs over HTTP (FastAPI TestClient + the typed client) against
 * the twin service with the C twin FMU, with the fake twin, and with a user FMU through a
   mapping file (the twin FMU addressed only by its variable names) — ``simulated`` clock;
 * the gateway service (``services.gateway``) in front of the virtual building
-  (``services.gateway.vbuilding``, the twin FMU behind a field server) over Modbus TCP, OPC UA
+  (``services.twin.field``, the twin FMU behind a field server) over Modbus TCP, OPC UA
   and BACnet/IP — ``real_time`` clock, accelerated 1800× (one step per wall-clock second;
   BACnet 900×).
 
@@ -157,8 +157,8 @@ def _now():
 def backend(request, building, tmp_path_factory) -> Iterator[Backend]:
     data_dir = tmp_path_factory.mktemp(f"twin-{request.param}")
     if request.param in GATEWAYS:
-        from services.gateway.mapping import Protocol
-        from services.gateway.vbuilding.site import virtual_site
+        from services.orchestrator.building.site import virtual_site
+        from shared.fieldmap.mapping import Protocol
 
         with virtual_site(building, Protocol(GATEWAYS[request.param]), data_dir, engine="fmu",
                           start_utc=START.to_pydatetime(),

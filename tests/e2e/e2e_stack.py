@@ -5,7 +5,9 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 
-from services.orchestrator.processes import (
+from services.orchestrator.run.runner import StackClients
+from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack.processes import (
     SERVICE_ORDER,
     ServiceHandles,
     ServiceSpec,
@@ -13,8 +15,6 @@ from services.orchestrator.processes import (
     start_services,
     stop_services,
 )
-from services.orchestrator.runner import StackClients
-from services.orchestrator.settings import OrchestratorSettings
 
 
 @contextlib.contextmanager

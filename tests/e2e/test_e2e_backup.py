@@ -20,11 +20,11 @@ import typer
 from typer.testing import CliRunner
 
 from services.estimator.synthetic import synthetic_features
-from services.orchestrator import processes as proc
-from services.orchestrator.cli import register
-from services.orchestrator.runner import ACTIVE_ALIAS, RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.cli.main import register
+from services.orchestrator.run.runner import ACTIVE_ALIAS, RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack import processes as proc
 from shared.building import load_building
 from shared.clients.estimator import EstimatorClient
 from shared.schemas.estimator import FeatureFrame, PredictRequest

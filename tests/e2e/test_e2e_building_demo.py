@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.gateway.vbuilding.demo import run_demo
+from services.orchestrator.building.demo import run_demo
 
 
 @pytest.mark.slow

@@ -36,15 +36,15 @@ import httpx
 import numpy as np
 import pytest
 
-from services.orchestrator.processes import (
+from services.orchestrator.run.runner import RunDriver, RunOptions, StepProgress
+from services.orchestrator.run.scenarios import Period, RunSpec
+from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack.processes import (
     SERVICE_ORDER,
     ServiceHandles,
 )
-from services.orchestrator.runner import RunDriver, RunOptions, StepProgress
-from services.orchestrator.scenarios import Period, RunSpec
-from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.study.records import compare_runs
 from shared.building import load_building
-from shared.records import compare_runs
 from shared.schemas.datastore import StepRecord
 
 from e2e_stack import stack_clients, stack_on_free_ports  # isort: skip

@@ -17,14 +17,14 @@ from zoneinfo import ZoneInfo
 
 import pytest
 
-from services.orchestrator.processes import (
+from services.orchestrator.run.runner import RunDriver, RunOptions
+from services.orchestrator.run.scenarios import Period, RunSpec
+from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack.processes import (
     ServiceHandles,
 )
-from services.orchestrator.runner import RunDriver, RunOptions
-from services.orchestrator.scenarios import Period, RunSpec
-from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.study.records import compare_runs
 from shared.building import load_building
-from shared.records import compare_runs
 
 from e2e_stack import stack_clients, stack_on_free_ports  # isort: skip
 

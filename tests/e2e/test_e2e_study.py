@@ -19,14 +19,14 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import pytest
 
-from services.orchestrator.processes import (
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import Period, RunSpec
+from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack.processes import (
     ServiceHandles,
     kill_service,
     restart_service,
 )
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import Period, RunSpec
-from services.orchestrator.settings import OrchestratorSettings
 from shared.building import load_building
 from shared.errors import Unavailable
 from shared.schemas.estimator import ModelVersion, TrainRequest

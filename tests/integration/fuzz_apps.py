@@ -25,8 +25,6 @@ from services.estimator.settings import EstimatorSettings
 from services.gateway.app import GatewayPorts
 from services.gateway.app import create_app as gateway_app
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.examples import load_example
-from services.gateway.mapping import Protocol, parse_mapping
 from services.gateway.settings import GatewaySettings
 from services.twin.app import create_app as twin_app
 from services.twin.settings import TwinSettings
@@ -39,6 +37,8 @@ from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
 from shared.clock import SiteClock
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import Protocol, parse_mapping
 from shared.forecast.persistence import PersistenceForecast
 
 TOKEN = "fuzz-token-0123456789"

@@ -35,10 +35,8 @@ from services.estimator.settings import EstimatorSettings
 from services.gateway.app import GatewayPorts
 from services.gateway.app import create_app as gateway_app
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.examples import load_example
-from services.gateway.mapping import Protocol
 from services.gateway.settings import GatewaySettings
-from services.orchestrator.principals import issue_service_tokens
+from services.orchestrator.stack.principals import issue_service_tokens
 from services.twin.app import create_app as twin_app
 from services.twin.settings import TwinSettings
 from services.ui.app import create_app as ui_app
@@ -47,6 +45,8 @@ from shared.audit_trail import AuditTrail
 from shared.auth import TOKEN_STORE_NAME, Scope, create_token, declared_scope
 from shared.clients.datastore import DatastoreClient
 from shared.errors import EmsError, ErrorCode
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import Protocol
 from shared.schemas.request_audit import RequestAuditRecord
 from shared.service import OPEN_PATHS
 from shared.tokens import read_token_file

@@ -29,14 +29,14 @@ from services.estimator.settings import EstimatorSettings
 from services.gateway.app import GatewayPorts
 from services.gateway.app import create_app as gateway_app
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.examples import load_example
-from services.gateway.mapping import Protocol
 from services.gateway.settings import GatewaySettings
 from services.twin.app import create_app as twin_app
 from services.twin.settings import TwinSettings
 from services.ui.app import create_app as ui_app
 from services.ui.settings import UiSettings
 from shared.auth import TOKEN_STORE_NAME, Scope, create_token, declared_scope, revoke_token
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import Protocol
 from shared.service import OPEN_PATHS
 
 REPO = Path(__file__).resolve().parents[2]

@@ -329,8 +329,8 @@ def test_energy_per_month_is_the_reports_kpis(ui: httpx.Client, ui_stack: UiStac
     """Issue 30, item 5: the page's monthly energy and cost are the report's numbers for the
     same run (``ems report``'s own reading and tables: monthly_energy.csv and kpis.csv); the
     days add up to the months; PV and the battery by hand from the recorded columns."""
-    from services.orchestrator.datastore_io import read_study_inputs
-    from services.orchestrator.report import study_tables
+    from services.orchestrator.study.datastore_io import read_study_inputs
+    from services.orchestrator.study.report import study_tables
 
     runs, frames = read_study_inputs(ui_stack.clients.datastore, [RUN_LIVE], BUILDING,
                                      delivered=True)

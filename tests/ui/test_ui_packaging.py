@@ -30,7 +30,7 @@ def test_the_page_loads_only_what_the_package_serves() -> None:
 
 
 def test_ems_up_starts_the_ui_last_and_one_command_stacks_do_not() -> None:
-    from services.orchestrator.processes import SERVICE_ORDER, UI_SERVICE, default_specs
+    from services.orchestrator.stack.processes import SERVICE_ORDER, UI_SERVICE, default_specs
     from shared.settings import DEFAULT_PORTS
 
     assert [s.name for s in default_specs(ui=True)] == [*SERVICE_ORDER, UI_SERVICE]

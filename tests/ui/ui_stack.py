@@ -21,7 +21,10 @@ from pathlib import Path
 from zoneinfo import ZoneInfo
 
 from services.datastore.synthetic import synthetic_steps
-from services.orchestrator.processes import (
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import Period, RunSpec
+from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack.processes import (
     SERVICE_ORDER,
     UI_SERVICE,
     ServiceHandles,
@@ -30,9 +33,6 @@ from services.orchestrator.processes import (
     start_services,
     stop_services,
 )
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import Period, RunSpec
-from services.orchestrator.settings import OrchestratorSettings
 from shared.building import load_building
 from shared.schemas.datastore import RunCreate
 

@@ -10,7 +10,7 @@ from services.gateway.drivers.base import (
     PointRefused,
     RawReading,
 )
-from services.gateway.mapping import Device, Protocol
+from shared.fieldmap.mapping import Device, Protocol
 
 __all__ = ["DeviceUnavailable", "Driver", "DriverError", "DriverHealth", "PointRefused",
            "RawReading", "make_driver"]

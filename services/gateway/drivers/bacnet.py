@@ -71,7 +71,7 @@ from services.gateway.drivers.base import (
     PointRefused,
     RawReading,
 )
-from services.gateway.mapping import BacnetAddress, Device, Point, PointKind
+from shared.fieldmap.mapping import BacnetAddress, Device, Point, PointKind
 
 log = logging.getLogger("resems.gateway.bacnet")
 

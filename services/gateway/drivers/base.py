@@ -1,6 +1,6 @@
 """The field-driver interface (issue #12 item 2): one async API for every protocol.
 
-A driver talks to one :class:`~services.gateway.mapping.Device` in **raw** values (the decoded
+A driver talks to one :class:`~shared.fieldmap.mapping.Device` in **raw** values (the decoded
 register or variant value; scaling is the runtime's business):
 
 * ``read_many(points)`` → a :class:`RawReading` per point id. A device that does not answer
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import TypeVar
 
-from services.gateway.mapping import Device, Point
+from shared.fieldmap.mapping import Device, Point
 
 T = TypeVar("T")
 

@@ -19,7 +19,7 @@ from services.gateway.drivers.base import (
     RawReading,
     release_raw,
 )
-from services.gateway.mapping import Device, Point
+from shared.fieldmap.mapping import Device, Point
 
 
 @dataclass

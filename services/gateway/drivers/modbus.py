@@ -31,7 +31,7 @@ from services.gateway.drivers.base import (
     RawReading,
     release_raw,
 )
-from services.gateway.mapping import (
+from shared.fieldmap.mapping import (
     DataType,
     Device,
     ModbusAddress,

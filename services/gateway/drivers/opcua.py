@@ -36,7 +36,7 @@ from services.gateway.drivers.base import (
     RawReading,
     release_raw,
 )
-from services.gateway.mapping import DataType, Device, OpcuaAddress, OpcuaSecurityMode, Point
+from shared.fieldmap.mapping import DataType, Device, OpcuaAddress, OpcuaSecurityMode, Point
 from shared.schemas.base import TIME_YEAR_MAX, TIME_YEAR_MIN
 from shared.settings import read_secret_file
 

@@ -24,7 +24,7 @@ from services.datastore import codec
 from services.datastore.settings import DatastoreSettings
 from services.datastore.synthetic import synthetic_steps
 from services.datastore.tables import steps
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable
 from shared.schemas.datastore import RunCreate, RunStatus, RunUpdate, StepRecord

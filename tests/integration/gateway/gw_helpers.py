@@ -7,11 +7,11 @@ import threading
 from collections.abc import Coroutine
 from typing import Any, TypeVar
 
-from services.gateway.examples import load_example
-from services.gateway.fieldservers import with_port
-from services.gateway.mapping import GatewayMapping, Protocol, parse_mapping
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
+from services.twin.field.fieldservers import with_port
 from shared.building import load_building
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import GatewayMapping, Protocol, parse_mapping
 
 TOKEN = "gateway-test-token-0123456789"
 

@@ -15,10 +15,10 @@ from gw_helpers import LoopThread, fast_mapping  # type: ignore[import-not-found
 
 from services.gateway.drivers.bacnet import BacnetDriver
 from services.gateway.drivers.base import DeviceUnavailable, DriverError
-from services.gateway.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 from services.gateway.runtime import READ_KINDS
-from services.gateway.vbuilding.bacnet_server import BacnetPointServer
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
+from services.twin.field.bacnet_server import BacnetPointServer
+from shared.fieldmap.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 
 TIMEOUT_S = 0.5
 

@@ -27,14 +27,14 @@ from vbuilding_fixture import (  # type: ignore[import-not-found]
 )
 
 from services.cli import make_app
-from services.gateway.mapping import (
+from shared.building import load_building
+from shared.fieldmap.mapping import (
     GatewayMapping,
     ModbusAddress,
     PointKind,
     Protocol,
     register_count,
 )
-from shared.building import load_building
 
 pytestmark = pytest.mark.slow
 ENV = {"EMS_DATASTORE_URL": None, "COLUMNS": "200"}
@@ -255,7 +255,7 @@ def test_write_test_changes_nothing(served: GatewayMapping, tmp_path: Path) -> N
 
 # --- refused input and a device that is not there: one line each ---------------------------------
 def _closed_port() -> int:
-    from services.orchestrator.processes import free_ports
+    from services.orchestrator.stack.processes import free_ports
 
     return free_ports(1)[0]
 
@@ -290,7 +290,7 @@ def test_nothing_there_is_one_line(tmp_path: Path) -> None:
 
 
 def test_commission_of_an_unreachable_device_fails_every_point(tmp_path: Path) -> None:
-    from services.gateway.examples import load_example
+    from shared.fieldmap.examples import load_example
 
     m = load_example(Protocol.modbus_tcp)
     gone = m.model_copy(update={"devices": [m.devices[0].model_copy(
@@ -349,7 +349,7 @@ def test_opcua_discovery_with_security_converts_engineering_units(tmp_path: Path
     from cryptography.x509.oid import ExtendedKeyUsageOID
     from gw_helpers import LoopThread  # type: ignore[import-not-found]
 
-    from services.orchestrator.processes import free_ports
+    from services.orchestrator.stack.processes import free_ports
 
     port = free_ports(1)[0]
     url = f"opc.tcp://127.0.0.1:{port}/site/"

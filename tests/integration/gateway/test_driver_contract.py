@@ -14,8 +14,8 @@ from gw_helpers import LoopThread, fast_mapping  # type: ignore[import-not-found
 from services.gateway.drivers import make_driver
 from services.gateway.drivers.base import DeviceUnavailable, Driver
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.fieldservers import FieldServer, field_server
-from services.gateway.mapping import (
+from services.twin.field.fieldservers import FieldServer, field_server
+from shared.fieldmap.mapping import (
     BacnetAddress,
     GatewayMapping,
     ModbusAddress,
@@ -220,7 +220,7 @@ def test_the_drivers_send_their_protocols_addresses() -> None:
     assert isinstance(ua.point("p_pv_kw").address, OpcuaAddress)
     assert isinstance(bn.point("p_pv_kw").address, BacnetAddress)
     from services.gateway.drivers.bacnet import BacnetDriver
-    from services.gateway.mapping import Device
+    from shared.fieldmap.mapping import Device
 
     bacnet = Device(id="bms", protocol=Protocol.bacnet_ip, port=47808,
                     bacnet={"device_instance": 1234})

@@ -17,9 +17,9 @@ import pytest
 from gw_helpers import LoopThread, fast_mapping  # type: ignore[import-not-found]
 
 from services.gateway.drivers import make_driver
-from services.gateway.fieldservers import FieldServer, field_server
-from services.gateway.mapping import GatewayMapping, PointKind, Protocol
 from services.gateway.runtime import FieldRuntime, MemoryAudit
+from services.twin.field.fieldservers import FieldServer, field_server
+from shared.fieldmap.mapping import GatewayMapping, PointKind, Protocol
 from shared.schemas.gateway import Quality
 
 TIMEOUT_S = 0.3

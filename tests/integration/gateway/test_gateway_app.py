@@ -16,10 +16,10 @@ from gw_helpers import TOKEN, fast_mapping  # type: ignore[import-not-found]
 
 from services.gateway.app import GatewayPorts, create_app
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.mapping import GatewayMapping, Protocol
 from services.gateway.security import GatewaySecurityError
 from services.gateway.settings import GatewaySettings
 from shared.clock import SiteClock
+from shared.fieldmap.mapping import GatewayMapping, Protocol
 from shared.forecast.persistence import PersistenceForecast
 from shared.schemas.gateway import Measurement, Quality, Simulation
 
@@ -309,7 +309,7 @@ def test_a_non_loopback_bind_needs_tls(tmp_path: Path) -> None:
 
 
 def test_a_missing_mapping_file_is_named(tmp_path: Path) -> None:
-    from services.gateway.mapping import MappingError
+    from shared.fieldmap.mapping import MappingError
 
     with pytest.raises(MappingError, match="EMS_GATEWAY_MAPPING_FILE is not set"):
         create_app(_settings())

@@ -17,13 +17,13 @@ import pytest
 import yaml
 from gw_helpers import TOKEN, LoopThread, fast_mapping  # type: ignore[import-not-found]
 
-from services.gateway.fieldservers import field_server
-from services.gateway.mapping import PointKind, Protocol
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
+from services.twin.field.fieldservers import field_server
 from shared.clients.datastore import DatastoreClient
 from shared.clients.gateway import BUILDING_SIMULATION_ID as SIM
 from shared.clients.gateway import GatewayClient
 from shared.errors import EmsError
+from shared.fieldmap.mapping import PointKind, Protocol
 from shared.schemas.gateway import Inputs, Quality
 
 pytestmark = pytest.mark.slow

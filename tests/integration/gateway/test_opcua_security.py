@@ -15,8 +15,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from services.gateway.drivers.base import DeviceUnavailable, DriverError
 from services.gateway.drivers.opcua import OpcuaDriver
-from services.gateway.mapping import parse_mapping
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
+from shared.fieldmap.mapping import parse_mapping
 
 pytestmark = pytest.mark.slow
 
@@ -170,7 +170,7 @@ def test_username_and_password(tmp_path: Path, caplog: pytest.LogCaptureFixture)
 
 
 def test_a_secure_device_needs_a_pin_or_trust_any_server(tmp_path: Path) -> None:
-    from services.gateway.mapping import MappingError
+    from shared.fieldmap.mapping import MappingError
 
     data = _mapping(4840, tmp_path, "sign")
     del data["devices"][0]["trust_any_server"]
@@ -183,7 +183,7 @@ def test_a_secure_device_needs_a_pin_or_trust_any_server(tmp_path: Path) -> None
 def test_security_needs_certificate_and_key(tmp_path: Path) -> None:
     data = _mapping(4840, tmp_path, "sign")
     del data["devices"][0]["private_key"]
-    from services.gateway.mapping import MappingError
+    from shared.fieldmap.mapping import MappingError
 
     with pytest.raises(MappingError, match="security mode sign needs certificate and private_key"):
         parse_mapping(data)

@@ -9,9 +9,9 @@ import asyncio
 from gw_helpers import fast_mapping  # type: ignore[import-not-found]
 
 from services.gateway.drivers.modbus import SPLIT_RETRY_READS, ModbusTcpDriver
-from services.gateway.fieldservers import field_server
-from services.gateway.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 from services.gateway.runtime import FieldRuntime, MemoryAudit
+from services.twin.field.fieldservers import field_server
+from shared.fieldmap.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 from shared.schemas.gateway import Quality
 
 

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import yaml
 
-from services.gateway.examples import load_example
-from services.gateway.mapping import GatewayMapping, Protocol
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
 from shared.building import Building
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import GatewayMapping, Protocol
 
 START = datetime(2023, 2, 1, tzinfo=UTC)
 SPEED = 60.0   # one 30-min step every 30 s: values hold still during a test's reads
@@ -30,10 +30,10 @@ class ServedBuilding:
 def served_building(building: Building, protocol: Protocol) -> Iterator[ServedBuilding]:
     """The virtual building (fake twin, synthetic boundary) serving the shipped example of
     ``protocol`` on a free loopback port."""
-    from services.gateway.vbuilding.config import accelerated
-    from services.gateway.vbuilding.plant import VirtualPlant
-    from services.gateway.vbuilding.runner import BuildingThread, VirtualBuilding
     from services.twin.fake import fake_engine_factory
+    from services.twin.field.config import accelerated
+    from services.twin.field.plant import VirtualPlant
+    from services.twin.field.runner import BuildingThread, VirtualBuilding
     from services.twin.synthetic import SyntheticBoundarySource
     from shared.clock import SiteClock
 

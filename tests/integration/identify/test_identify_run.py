@@ -15,10 +15,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from services.orchestrator.identify_cli import read_run_frame
-from shared.building import Building
-from shared.errors import InvalidInput
-from shared.identify import (
+from services.orchestrator.cli.identify_cli import read_run_frame
+from services.orchestrator.run.identify import (
     Period,
     identify,
     parameters_of,
@@ -28,6 +26,8 @@ from shared.identify import (
     write_csv,
     zone_columns,
 )
+from shared.building import Building
+from shared.errors import InvalidInput
 from shared.schemas.datastore import RunCreate, StepRecord
 
 sys.path.insert(0, str(Path(__file__).parents[2] / "unit" / "identify"))

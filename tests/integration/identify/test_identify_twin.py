@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 from twin_run import START_UTC, twin_frame
 
+from services.orchestrator.run.identify import Period, identify, series_from_frame
 from shared.building import Building
-from shared.identify import Period, identify, series_from_frame
 
 pytestmark = pytest.mark.slow   # about 10 s: 4 weeks of the FMU, then both stages of the fit
 

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from services.orchestrator.run.identify import zone_columns
 from services.twin.boundary import boundary_row
 from services.twin.engine import Command, EngineOptions
 from services.twin.fmu_model import FmuTwinEngine, assemble_fmu
 from services.twin.synthetic import synthetic_frame
 from shared.building import Building, ZoneKind
-from shared.identify import zone_columns
 
 START_UTC = pd.Timestamp("2023-01-30 00:00", tz="UTC")
 GAIN_KW_PER_K = 20.0

@@ -16,7 +16,7 @@ from services.controller.app import create_app as create_controller
 from services.controller.settings import ControllerSettings
 from services.datastore.app import create_app as create_datastore
 from services.datastore.settings import DatastoreSettings
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
 from services.twin.app import create_app as create_twin
 from services.twin.settings import TwinSettings
 from shared.building import Building

@@ -18,9 +18,9 @@ from services.controller.app import create_app as create_controller
 from services.controller.settings import ControllerSettings
 from services.datastore.app import create_app as create_datastore
 from services.datastore.settings import DatastoreSettings
-from services.orchestrator.principals import SERVICE_SCOPES, issue_service_tokens
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import Period, RunSpec
+from services.orchestrator.stack.principals import SERVICE_SCOPES, issue_service_tokens
 from services.twin.app import create_app as create_twin
 from services.twin.settings import TwinSettings
 from shared.auth import TOKEN_STORE_NAME, Scope, create_token

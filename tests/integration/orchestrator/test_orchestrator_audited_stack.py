@@ -14,10 +14,10 @@ import pytest
 from typer.testing import CliRunner
 
 from services.cli import make_app
-from services.orchestrator import processes as proc
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import Period, RunSpec
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack import processes as proc
 from shared.auth import TOKEN_STORE_NAME, Scope, create_token
 from shared.building import Building
 from shared.clients.datastore import DatastoreClient

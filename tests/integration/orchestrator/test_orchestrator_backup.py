@@ -1,4 +1,4 @@
-"""Backup and restore of the store and the registry (``services.orchestrator.backup``).
+"""Backup and restore of the store and the registry (``services.orchestrator.stack.backup``).
 
 SQLite's online backup under a concurrent writer is a transaction-consistent snapshot; a round
 trip through SQLite files and through PostgreSQL (``pg_dump``/``pg_restore``, skipped when the
@@ -25,7 +25,7 @@ from fastapi.testclient import TestClient
 from services.datastore.app import create_app
 from services.datastore.settings import DatastoreSettings
 from services.estimator.registry import ArtifactStore, Registry, make_engine
-from services.orchestrator import backup as bk
+from services.orchestrator.stack import backup as bk
 from shared.building import load_building
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Conflict, InvalidInput

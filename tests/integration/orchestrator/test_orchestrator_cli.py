@@ -9,9 +9,9 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from services.orchestrator import processes as proc
-from services.orchestrator.cli import register
+from services.orchestrator.cli.main import register
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack import processes as proc
 from shared.building import load_building
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from inprocess_stack import DATASET, in_process_driver
 
-from services.orchestrator.identified import identified_model, identified_path
-from services.orchestrator.runner import MODEL_SOURCE_KEY
-from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.run.identified import identified_model, identified_path
+from services.orchestrator.run.identify import RUN_FIELDS, frame_from_run_columns, series_from_frame
+from services.orchestrator.run.runner import MODEL_SOURCE_KEY
+from services.orchestrator.run.scenarios import Period, RunSpec
 from shared.building import Building, load_building
 from shared.errors import InvalidInput
-from shared.identify import RUN_FIELDS, frame_from_run_columns, series_from_frame
 from shared.model import discrete_model, q_other_kw, residual, stack_disturbances
 from shared.schemas.controller import MODEL_BUILDING_KEY
 

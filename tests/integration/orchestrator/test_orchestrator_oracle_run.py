@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from inprocess_stack import DATASET, in_process_driver
 
-from services.orchestrator import metrics
-from services.orchestrator.datastore_io import read_run_frame
-from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.run.scenarios import Period, RunSpec
+from services.orchestrator.study import metrics
+from services.orchestrator.study.datastore_io import read_run_frame
 from shared.building import Building
 from shared.schemas.controller import ORACLE_MODEL_NAME
 from shared.step_frame import used_model_versions

@@ -10,8 +10,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from services.orchestrator import processes as proc
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack import processes as proc
 
 HERE = Path(__file__).parent
 ENV = {"PYTHONPATH": str(HERE)}

@@ -26,10 +26,10 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from services.orchestrator import processes as proc
-from services.orchestrator.cli import register
+from services.orchestrator.cli.main import register
 from services.orchestrator.settings import OrchestratorSettings
-from services.orchestrator.supervisor import ROLE_KEEPER, service_masters, stack_processes
+from services.orchestrator.stack import processes as proc
+from services.orchestrator.stack.supervisor import ROLE_KEEPER, service_masters, stack_processes
 from shared.errors import Conflict
 from shared.tokens import read_token_file
 
@@ -273,7 +273,7 @@ def test_a_retired_token_given_as_ems_api_token_is_refused(tmp_path: Path) -> No
 FOREGROUND = textwrap.dedent("""
     import json, sys
     from pathlib import Path
-    from services.orchestrator import processes as proc
+    from services.orchestrator.stack import processes as proc
     from services.orchestrator.settings import OrchestratorSettings
     specs = [proc.ServiceSpec(*s) for s in json.loads(sys.argv[2])]
     proc.start_services(OrchestratorSettings(data_dir=Path(sys.argv[1]), ready_timeout_s=60,

@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from services.orchestrator import metrics
-from services.orchestrator.datastore_io import read_run_frame, read_study_inputs
-from services.orchestrator.report import write_study_report
+from services.orchestrator.study import metrics
+from services.orchestrator.study.datastore_io import read_run_frame, read_study_inputs
+from services.orchestrator.study.report import write_study_report
 from shared.building import Building
 from shared.schemas.datastore import RunCreate, StepRecord
 from shared.step_frame import zone_columns

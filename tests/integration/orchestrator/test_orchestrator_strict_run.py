@@ -10,7 +10,7 @@ estimator goes on training). Three runs of the same scenario and seed:
 * ``ref``: undisturbed;
 * ``out``: the training's first answer lost, then the estimator down during a later step —
   strict (a study's default): its records are bit for bit those of ``ref``
-  (:func:`shared.records.result_digest`), one version was trained, and the retry sent the
+  (:func:`services.orchestrator.study.records.result_digest`), one version was trained, and the retry sent the
   same ``Idempotency-Key``;
 * ``deg``: the same outage with ``allow_degraded``: the steps degrade to ε̃ = 0 (as a
   building's would), are listed, and the run differs from ``ref`` from the first of them on.
@@ -39,8 +39,7 @@ from services.datastore.settings import DatastoreSettings
 from services.estimator.app import EstimatorPorts
 from services.estimator.app import create_app as create_estimator
 from services.estimator.settings import EstimatorSettings
-from services.orchestrator.datastore_io import degraded_steps
-from services.orchestrator.runner import (
+from services.orchestrator.run.runner import (
     GaveUpWaiting,
     RunDriver,
     RunOptions,
@@ -48,7 +47,9 @@ from services.orchestrator.runner import (
     StepProgress,
     training_key,
 )
-from services.orchestrator.scenarios import Period, RunSpec
+from services.orchestrator.run.scenarios import Period, RunSpec
+from services.orchestrator.study.datastore_io import degraded_steps
+from services.orchestrator.study.records import result_digest
 from services.twin.app import create_app as create_twin
 from services.twin.settings import TwinSettings
 from shared.building import Building
@@ -56,7 +57,6 @@ from shared.clients.controller import ControllerClient
 from shared.clients.datastore import DatastoreClient
 from shared.clients.estimator import EstimatorClient
 from shared.clients.twin import TwinClient
-from shared.records import result_digest
 from shared.schemas.datastore import StepRecord, TrainingQuery
 from shared.schemas.estimator import IDEMPOTENCY_KEY_HEADER
 

@@ -22,10 +22,10 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from services.orchestrator import processes as proc
-from services.orchestrator.cli import register
+from services.orchestrator.cli.main import register
 from services.orchestrator.settings import OrchestratorSettings
-from services.orchestrator.supervisor import group_members
+from services.orchestrator.stack import processes as proc
+from services.orchestrator.stack.supervisor import group_members
 
 HERE = Path(__file__).parent
 ENV = {"PYTHONPATH": str(HERE)}
@@ -223,7 +223,7 @@ def test_a_stack_started_for_one_command_dies_with_it(tmp_path: Path) -> None:
     code = (
         "import json, sys, time\n"
         "from pathlib import Path\n"
-        "from services.orchestrator import processes as proc\n"
+        "from services.orchestrator.stack import processes as proc\n"
         "from services.orchestrator.settings import OrchestratorSettings\n"
         f"specs = [proc.ServiceSpec(*s) for s in {specs!r}]\n"
         f"h = proc.start_services(OrchestratorSettings(data_dir=Path({str(data)!r}), "

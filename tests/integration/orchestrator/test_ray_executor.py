@@ -27,15 +27,20 @@ from typing import Any
 
 import pytest
 
-from services.orchestrator.processes import ServiceSpec, free_ports, start_services, stop_services
-from services.orchestrator.runner import RunDriver, RunOptions, StackClients
-from services.orchestrator.scenarios import RunSpec, quick_period
+from services.orchestrator.run.runner import RunDriver, RunOptions, StackClients
+from services.orchestrator.run.scenarios import RunSpec, quick_period
 from services.orchestrator.settings import OrchestratorSettings
-from services.orchestrator.study import run_all
+from services.orchestrator.stack.processes import (
+    ServiceSpec,
+    free_ports,
+    start_services,
+    stop_services,
+)
+from services.orchestrator.study.records import compare_runs
+from services.orchestrator.study.study import run_all
 from shared.building import Building, load_building
 from shared.clients.datastore import DatastoreClient
 from shared.errors import NotFound
-from shared.records import compare_runs
 
 pytestmark = [
     pytest.mark.ray, pytest.mark.postgres, pytest.mark.slow,
@@ -46,7 +51,7 @@ ray = pytest.importorskip("ray")
 psycopg = pytest.importorskip("psycopg")
 from ray.cluster_utils import Cluster  # noqa: E402
 
-from services.orchestrator.ray_executor import TaskConfig, run_all_ray  # noqa: E402
+from services.orchestrator.study.ray_executor import TaskConfig, run_all_ray  # noqa: E402
 
 PG_DSN = "postgresql://postgres@127.0.0.1:5432/"
 TAG = "raytest"

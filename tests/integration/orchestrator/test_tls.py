@@ -29,9 +29,9 @@ import httpx
 import psutil
 import pytest
 
-from services.orchestrator import processes as proc
-from services.orchestrator.certs import CertFiles, init_certs
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack import processes as proc
+from services.orchestrator.stack.certs import CertFiles, init_certs
 from shared.clients.base import ServiceClient
 from shared.clients.datastore import DatastoreClient
 from shared.errors import Unavailable

@@ -1,4 +1,4 @@
-"""The design loads of shared.design_loads hold the twin FMU at its set-points.
+"""The design loads of services.orchestrator.building.design_loads hold the twin FMU at its set-points.
 
 With the boundary held constant and every zone's heating or cooling fixed at the computed
 steady-state load, the C twin (all effects on, no noise) must settle with every air node at its
@@ -13,17 +13,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from services.twin.boundary import boundary_row
-from services.twin.engine import Command, EngineOptions
-from services.twin.fmu_model import FmuTwinEngine, assemble_fmu
-from shared.boundary.build import column_units
-from shared.building import Building
-from shared.design_loads import (
+from services.orchestrator.building.design_loads import (
     gains_kw,
     heating_load_series_kw,
     setpoints_degc,
     steady_plant_heat_kw,
 )
+from services.twin.boundary import boundary_row
+from services.twin.engine import Command, EngineOptions
+from services.twin.fmu_model import FmuTwinEngine, assemble_fmu
+from shared.boundary.build import column_units
+from shared.building import Building
 
 SETTLE_STEPS = 40 * 48
 """40 days of 30 min: many times the slowest zone time constant (~1 day)."""

@@ -6,7 +6,7 @@ set-points' lease ends and their fallback hands the plant to local control withi
 The gateway killed: the virtual PLC's watchdog hands over to local control.
 
 All on an accelerated clock (1800×: a 30-minute step is 1 s of wall clock; the mapping's
-wall-clock durations shrink with it, see ``services.gateway.vbuilding.config.accelerated``).
+wall-clock durations shrink with it, see ``services.twin.field.config.accelerated``).
 """
 
 from __future__ import annotations
@@ -24,18 +24,18 @@ from services.controller.adapters import GatewayAdapter
 from services.controller.cycle import Controller
 from services.controller.fakes import FakeRecorder
 from services.controller.solving import OcpPool
-from services.gateway.examples import load_example
-from services.gateway.mapping import PointKind, Protocol
-from services.gateway.vbuilding.config import accelerated, write_mapping
-from services.gateway.vbuilding.plant import Mode, VirtualPlant
-from services.gateway.vbuilding.runner import BuildingThread, Fault, VirtualBuilding
-from services.gateway.vbuilding.site import DEFAULT_START, SITE_TOKEN, Site, virtual_site
-from services.orchestrator.processes import free_ports
+from services.orchestrator.building.site import DEFAULT_START, SITE_TOKEN, Site, virtual_site
+from services.orchestrator.stack.processes import free_ports
 from services.twin.fake import fake_engine_factory
+from services.twin.field.config import accelerated, write_mapping
+from services.twin.field.plant import Mode, VirtualPlant
+from services.twin.field.runner import BuildingThread, Fault, VirtualBuilding
 from services.twin.synthetic import SyntheticBoundarySource
 from shared.building import Building
 from shared.clients.gateway import GatewayClient
 from shared.clock import SiteClock
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import PointKind, Protocol
 from shared.schemas.controller import CycleRequest
 from shared.schemas.gateway import Inputs, Quality
 

@@ -24,16 +24,16 @@ from bacpypes3.local.networkport import NetworkPortObject
 from bacpypes3.pdu import Address
 from bacpypes3.primitivedata import Null, ObjectIdentifier
 
-from services.gateway.examples import load_example
-from services.gateway.mapping import BacnetAddress, GatewayMapping, Protocol
-from services.gateway.vbuilding.config import accelerated
-from services.gateway.vbuilding.plant import Mode, VirtualPlant, local_thermostat
-from services.gateway.vbuilding.runner import BuildingThread, Fault, VirtualBuilding
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
 from services.twin.fake import fake_engine_factory
+from services.twin.field.config import accelerated
+from services.twin.field.plant import Mode, VirtualPlant, local_thermostat
+from services.twin.field.runner import BuildingThread, Fault, VirtualBuilding
 from services.twin.synthetic import SyntheticBoundarySource
 from shared.building import Building
 from shared.clock import SiteClock
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import BacnetAddress, GatewayMapping, Protocol
 
 START = datetime(2023, 2, 1, tzinfo=UTC)
 SPEED = 3600.0      # one step per 0.5 s

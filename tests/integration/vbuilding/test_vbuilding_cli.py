@@ -11,9 +11,9 @@ import time
 import httpx
 import pytest
 
-from services.gateway.mapping import load_mapping
-from services.orchestrator.processes import free_ports
+from services.orchestrator.stack.processes import free_ports
 from shared.building import load_building
+from shared.fieldmap.mapping import load_mapping
 
 
 @pytest.mark.slow

@@ -15,8 +15,16 @@ from datetime import UTC, datetime
 
 import pytest
 
-from services.gateway.examples import load_example
-from services.gateway.mapping import (
+from services.orchestrator.stack.processes import free_ports
+from services.twin.fake import fake_engine_factory
+from services.twin.field.config import accelerated
+from services.twin.field.plant import Mode, VirtualPlant
+from services.twin.field.runner import BuildingThread, Fault, VirtualBuilding
+from services.twin.synthetic import SyntheticBoundarySource
+from shared.building import Building
+from shared.clock import SiteClock
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import (
     GatewayMapping,
     ModbusAddress,
     ModbusTable,
@@ -27,14 +35,6 @@ from services.gateway.mapping import (
     encode_registers,
     register_count,
 )
-from services.gateway.vbuilding.config import accelerated
-from services.gateway.vbuilding.plant import Mode, VirtualPlant
-from services.gateway.vbuilding.runner import BuildingThread, Fault, VirtualBuilding
-from services.orchestrator.processes import free_ports
-from services.twin.fake import fake_engine_factory
-from services.twin.synthetic import SyntheticBoundarySource
-from shared.building import Building
-from shared.clock import SiteClock
 
 START = datetime(2023, 2, 1, tzinfo=UTC)
 SPEED = 3600.0     # one step per 0.5 s

@@ -14,10 +14,10 @@ import pytest
 from services.controller.cycle import Controller
 from services.controller.fakes import FakeGateway, FakeRecorder
 from services.controller.solving import OcpPool
+from services.orchestrator.study.records import result_digest
 from shared.building import Building, model_differences
 from shared.errors import InvalidInput, NotFound
 from shared.model import discrete_model, q_other_kw
-from shared.records import result_digest
 from shared.schemas.controller import MODEL_BUILDING_KEY, CycleRequest, EpsSource
 
 HORIZON = 8

@@ -13,9 +13,9 @@ from pydantic import ValidationError
 from services.controller.cycle import ORACLE_PASSES_KEY, Controller
 from services.controller.fakes import FakeGateway, FakeOracle, FakeRecorder
 from services.controller.solving import OcpPool
+from services.orchestrator.study.records import result_digest
 from shared.building import Building
 from shared.errors import InvalidInput, Unavailable
-from shared.records import result_digest
 from shared.schemas.controller import ORACLE_MODEL_NAME, CycleRequest, EpsSource
 
 HORIZON = 8

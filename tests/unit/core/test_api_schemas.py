@@ -33,7 +33,7 @@ STAMP = TypeAdapter(AwareDatetime)
 SCHEMA_MODULES = ["shared.schemas.base", "shared.schemas.audit", "shared.schemas.controller",
                   "shared.schemas.datastore", "shared.schemas.estimator",
                   "shared.schemas.gateway", "shared.schemas.twin", "services.gateway.app",
-                  "services.gateway.vbuilding.app"]
+                  "services.twin.field.app"]
 
 
 @pytest.mark.parametrize("text", [

@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from services.orchestrator.principals import SERVICE_SCOPES, issue_service_tokens
+from services.orchestrator.stack.principals import SERVICE_SCOPES, issue_service_tokens
 from shared.auth import (
     TOKEN_STORE_NAME,
     Authenticator,
@@ -164,8 +164,8 @@ def test_ems_up_gives_each_service_its_own_token(tmp_path: Path) -> None:
 
 def test_the_runner_gets_a_token_of_its_own_and_an_audit_token_reads_nothing(
         tmp_path: Path) -> None:
-    from services.orchestrator.principals import RUNNER, runner_token_file
-    from services.orchestrator.processes import Stack
+    from services.orchestrator.stack.principals import RUNNER, runner_token_file
+    from services.orchestrator.stack.processes import Stack
     from shared.settings import ClientUrls
 
     assert runner_token_file(tmp_path) is None

@@ -1,4 +1,4 @@
-"""Design loads and capacities (shared.design_loads): hand calculations, the percentile, the
+"""Design loads and capacities (services.orchestrator.building.design_loads): hand calculations, the percentile, the
 twin's physics against an independent SciPy steady state, the written description."""
 
 from __future__ import annotations
@@ -12,9 +12,7 @@ import pytest
 import yaml
 from scipy.linalg import solve
 
-from shared.boundary.build import column_units
-from shared.building import Building, load_building
-from shared.design_loads import (
+from services.orchestrator.building.design_loads import (
     DesignResult,
     ZoneDesign,
     _without_previous_design,
@@ -30,8 +28,10 @@ from shared.design_loads import (
     steady_plant_heat_kw,
     with_capacities,
 )
+from services.orchestrator.run.identify import building_yaml
+from shared.boundary.build import column_units
+from shared.building import Building, load_building
 from shared.errors import InvalidInput
-from shared.identify import building_yaml
 
 
 @pytest.fixture(scope="module")

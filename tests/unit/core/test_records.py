@@ -1,11 +1,16 @@
-"""shared.records: what counts as a run's result, and where two runs differ (issue 18)."""
+"""services.orchestrator.study.records: what counts as a run's result, and where two runs differ (issue 18)."""
 
 from __future__ import annotations
 
 import math
 from datetime import UTC, datetime, timedelta
 
-from shared.records import RUN_OWN_MODEL, compare_runs, result_digest, result_payload
+from services.orchestrator.study.records import (
+    RUN_OWN_MODEL,
+    compare_runs,
+    result_digest,
+    result_payload,
+)
 from shared.schemas.datastore import StepRecord
 
 T0 = datetime(2023, 1, 1, tzinfo=UTC)

@@ -258,7 +258,7 @@ def test_services_are_served_on_uvloop_and_httptools() -> None:
     from uvicorn.protocols.http.auto import AutoHTTPProtocol
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-    from services.orchestrator.processes import default_specs, uvicorn_command
+    from services.orchestrator.stack.processes import default_specs, uvicorn_command
 
     cmd = uvicorn_command(default_specs()[0], "127.0.0.1")
     assert "--loop" not in cmd and "--http" not in cmd

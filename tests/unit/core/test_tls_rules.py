@@ -10,7 +10,7 @@ import pytest
 
 from services.gateway.security import GatewaySecurityError, server_tls
 from services.gateway.settings import GatewaySettings
-from services.orchestrator.certs import CertFiles, init_certs
+from services.orchestrator.stack.certs import CertFiles, init_certs
 from shared.settings import ServiceSettings
 from shared.tls import (
     ClientTls,

@@ -274,8 +274,8 @@ def test_a_service_with_a_plain_text_token_file(tmp_path: Path) -> None:
 
 def test_ems_up_takes_a_plain_text_file_as_the_token_and_a_json_one_as_the_file(
         tmp_path: Path) -> None:
-    from services.orchestrator.processes import TOKEN_FILE_NAME, stack_token_file
     from services.orchestrator.settings import OrchestratorSettings
+    from services.orchestrator.stack.processes import TOKEN_FILE_NAME, stack_token_file
 
     data = tmp_path / "var"
     plain = tmp_path / "secret"

@@ -9,9 +9,9 @@ import math
 import pytest
 
 from services.gateway.commission import PointCheck, WriteTest, building_bounds, judge
-from services.gateway.examples import load_example
-from services.gateway.mapping import Point, Protocol
 from shared.building import load_building
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import Point, Protocol
 
 
 def _check(pid: str) -> tuple[PointCheck, Point]:

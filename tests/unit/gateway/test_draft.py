@@ -1,4 +1,4 @@
-"""Draft mappings (``services.gateway.draft``): names matched to the API's, units converted
+"""Draft mappings (``shared.fieldmap.draft``): names matched to the API's, units converted
 with pint (checked against the textbook formulas), and a draft refused by ``check`` as one."""
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import pytest
 import yaml
 
 from services.gateway.discover import Discovery, _point
-from services.gateway.draft import ApiPoints, api_unit, draft_problem, name_key, scale_offset
-from services.gateway.examples import example_mapping
-from services.gateway.mapping import MappingError, Protocol, parse_mapping
 from shared.building import load_building
+from shared.fieldmap.draft import ApiPoints, api_unit, draft_problem, name_key, scale_offset
+from shared.fieldmap.examples import example_mapping
+from shared.fieldmap.mapping import MappingError, Protocol, parse_mapping
 
 
 @pytest.mark.parametrize(("unit", "api", "to_api"), [
@@ -99,7 +99,7 @@ def test_a_draft_is_refused_as_one(tmp_path: Path) -> None:
 
 def test_mapping_check_names_a_draft(tmp_path: Path) -> None:
     path = _draft(tmp_path)
-    done = subprocess.run([sys.executable, "-m", "services.gateway.mapping", "check", str(path)],
+    done = subprocess.run([sys.executable, "-m", "shared.fieldmap.mapping", "check", str(path)],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()

@@ -9,8 +9,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services.gateway import examples
-from services.gateway.mapping import (
+from shared.building import load_building
+from shared.fieldmap import examples
+from shared.fieldmap.mapping import (
     DataType,
     MappingError,
     Order,
@@ -23,7 +24,6 @@ from services.gateway.mapping import (
     measurement_names,
     parse_mapping,
 )
-from shared.building import load_building
 
 BUILDING = load_building()
 
@@ -197,7 +197,7 @@ def test_register_codec_layout() -> None:
 
 
 def test_the_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from services.gateway.mapping import main
+    from shared.fieldmap.mapping import main
 
     assert main(["check", str(examples.shipped_example(Protocol.opcua))]) == 0
     assert "valid — 1 device(s), 57 points" in capsys.readouterr().out
@@ -433,7 +433,7 @@ def test_a_bad_address_gets_one_message_naming_the_entry() -> None:
 
 def test_check_refuses_certificate_files_that_cannot_be_read(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from services.gateway.mapping import main
+    from shared.fieldmap.mapping import main
 
     d = _example(Protocol.opcua)
     cert = tmp_path / "client.der"

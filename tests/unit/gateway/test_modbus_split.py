@@ -9,7 +9,7 @@ from typing import Any
 
 from services.gateway.drivers.base import SPLIT_RETRY_READS
 from services.gateway.drivers.modbus import ModbusTcpDriver
-from services.gateway.mapping import parse_mapping
+from shared.fieldmap.mapping import parse_mapping
 
 SERVED = {0: 7, 1: 8, 10: 9, 11: 10}
 

@@ -11,9 +11,9 @@ import pytest
 
 from services.gateway.drivers.base import RawReading
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.examples import load_example
-from services.gateway.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 from services.gateway.runtime import FieldRuntime, MemoryAudit
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 from shared.schemas.gateway import Quality
 
 DEV = "plant_modbus"

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services.orchestrator.run.identify import parameters_of, with_parameters
 from shared.building import Building, load_building
-from shared.identify import parameters_of, with_parameters
 
 TRUTH_SEED = 3
 TRUTH_RANGE = (0.7, 1.4)

@@ -57,7 +57,7 @@ PUBLISHED_COOL_MAX_KW = {"office_north": 80.0, "office_south": 100.0, "hall_a": 
 
 def make_frame(truth: Building, n_steps: int, seed: int, *,
                noise_heat_kw: float = NOISE_HEAT_KW, feedback: bool = False) -> pd.DataFrame:
-    """An identification frame (``shared.identify``) of ``n_steps`` steps simulated with the
+    """An identification frame (``services.orchestrator.run.identify``) of ``n_steps`` steps simulated with the
     parameters of ``truth``: ambient temperature with a daily cycle, heating and cooling random
     (piecewise constant over 2 h), seeded. ``feedback`` adds a proportional control to 22 °C,
     which makes the inputs depend on the noise (closed loop, as in a run)."""

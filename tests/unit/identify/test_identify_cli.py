@@ -12,7 +12,7 @@ import typer
 from identify_synthetic import make_frame
 from typer.testing import CliRunner
 
-from services.orchestrator.identify_cli import register
+from services.orchestrator.cli.identify_cli import register
 from shared.building import Building, load_building
 
 N_STEPS = 12 * 48

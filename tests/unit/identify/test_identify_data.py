@@ -9,9 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from shared.building import Building, load_building
-from shared.errors import InvalidInput
-from shared.identify import (
+from services.orchestrator.run.identify import (
     Period,
     building_yaml,
     frame_columns,
@@ -22,6 +20,8 @@ from shared.identify import (
     windows_in,
     zone_columns,
 )
+from shared.building import Building, load_building
+from shared.errors import InvalidInput
 
 T0 = pd.Timestamp("2023-03-01 00:00", tz="UTC")
 

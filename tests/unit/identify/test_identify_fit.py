@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from identify_synthetic import NOISE_HEAT_KW, START_UTC, make_frame
 
-from shared.building import Building
-from shared.errors import InvalidInput
-from shared.identify import (
+from services.orchestrator.run.identify import (
     Period,
     identify,
     parameters_of,
     series_from_frame,
 )
+from shared.building import Building
+from shared.errors import InvalidInput
 
 DAY = np.timedelta64(1, "D")
 TRAIN_DAYS = 14

@@ -11,11 +11,11 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from services.orchestrator.building_cli import register
+from services.orchestrator.building.design_loads import bump_minor, design
+from services.orchestrator.cli.building_cli import register
 from shared.boundary.build import column_units
 from shared.boundary.store import write_year
 from shared.building import Building, load_building
-from shared.design_loads import bump_minor, design
 
 DATASET = "tiny"
 

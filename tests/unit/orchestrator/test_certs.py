@@ -18,7 +18,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 from typer.testing import CliRunner
 
 from services.cli import make_app
-from services.orchestrator.certs import CERT_SERVICES, init_certs
+from services.orchestrator.stack.certs import CERT_SERVICES, init_certs
 from shared.errors import Conflict, InvalidInput
 
 HOSTS = ["ems.site.example", "10.1.2.3", "fd00::5"]

@@ -23,9 +23,9 @@ import yaml
 from typer.testing import CliRunner
 
 from services.cli import make_app
-from services.orchestrator.run_cli import _spec_of_run, new_run
-from services.orchestrator.runner import RunOptions
-from services.orchestrator.scenarios import study_runs
+from services.orchestrator.cli.run_cli import _spec_of_run, new_run
+from services.orchestrator.run.runner import RunOptions
+from services.orchestrator.run.scenarios import study_runs
 from shared.building import Building, load_building
 
 REPO = Path(__file__).resolve().parents[3]
@@ -46,7 +46,7 @@ def no_services(monkeypatch: pytest.MonkeyPatch) -> None:
     """Whatever would start or reach a service raises :class:`ServiceStarted`."""
     import uvicorn
 
-    from services.orchestrator import processes
+    from services.orchestrator.stack import processes
 
     def guard(*_a: object, **_k: object) -> None:
         raise ServiceStarted("a service (or a process) was started")

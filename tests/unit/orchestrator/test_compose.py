@@ -1,7 +1,7 @@
 """docker-compose.yml and the Dockerfile describe the topology `ems up` starts (DESIGN §8).
 
 Everything expected is derived from the code: the services and the environment from
-``services.orchestrator.processes``, the ports from ``shared.settings.DEFAULT_PORTS``, the
+``services.orchestrator.stack.processes``, the ports from ``shared.settings.DEFAULT_PORTS``, the
 variable names from the settings classes' fields (``EMS_`` prefix).
 """
 
@@ -19,8 +19,8 @@ import pytest
 import yaml
 from pydantic_settings import BaseSettings
 
-from services.orchestrator import processes as proc
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack import processes as proc
 from shared.settings import DEFAULT_PORTS, FILE_SUFFIX, ClientUrls, ServiceSettings, secret_fields
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -230,7 +230,7 @@ def test_dockerfile_copies_exist_and_are_not_ignored() -> None:
 def test_the_tls_override_turns_tls_on_for_every_service(compose: dict) -> None:
     """docker-compose.tls.yml: each service its own certificate from `ems certs init`, https
     between them, the CA and the client certificate for every client, plaintext off."""
-    from services.orchestrator.certs import CA_NAME, CERT_SERVICES, CLIENT_NAME
+    from services.orchestrator.stack.certs import CA_NAME, CERT_SERVICES, CLIENT_NAME
 
     tls = yaml.safe_load((ROOT / "docker-compose.tls.yml").read_text())
     assert set(tls["services"]) == {*proc.SERVICE_ORDER, proc.UI_SERVICE, "orchestrator"}

@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 from orchestrator_synthetic import make_run_frame
 
-from services.orchestrator import metrics, report
-from services.orchestrator.scenarios import ORACLE_SCENARIOS, scenario, study_runs
+from services.orchestrator.run.scenarios import ORACLE_SCENARIOS, scenario, study_runs
+from services.orchestrator.study import metrics, report
 from shared.building import Building
 
 

@@ -12,10 +12,9 @@ import pandas as pd
 import pytest
 from orchestrator_synthetic import make_run_frame
 
-from services.orchestrator import report
-from services.orchestrator.identified import _matches, fit_plan, identified_path
-from services.orchestrator.runner import MODEL_SOURCE_KEY, RunDriver, RunOptions
-from services.orchestrator.scenarios import (
+from services.orchestrator.run.identified import _matches, fit_plan, identified_path
+from services.orchestrator.run.runner import MODEL_SOURCE_KEY, RunDriver, RunOptions
+from services.orchestrator.run.scenarios import (
     IDENTIFIED_SCENARIOS,
     RunSpec,
     quick_period,
@@ -24,6 +23,7 @@ from services.orchestrator.scenarios import (
     study_runs,
     training_selections,
 )
+from services.orchestrator.study import report
 from shared.building import Building
 from shared.schemas.controller import MODEL_BUILDING_KEY
 

@@ -13,7 +13,7 @@ from hypothesis.extra.numpy import arrays
 from numpy.testing import assert_allclose
 from orchestrator_synthetic import make_run_frame
 
-from services.orchestrator import metrics
+from services.orchestrator.study import metrics
 from shared.building import Building
 from shared.errors import InvalidInput
 from shared.step_frame import normalize_step_frame, zone_columns

@@ -10,7 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 from orchestrator_synthetic import make_run_frame
 
-from services.orchestrator import metrics, report
+from services.orchestrator.study import metrics, report
 from shared.building import Building
 from shared.errors import InvalidInput
 

@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.progress import Progress
 from typer.testing import CliRunner
 
-from services.orchestrator.run_cli import (
+from services.orchestrator.cli.run_cli import (
     LineProgress,
     RunProgress,
     check_run_ids,
@@ -20,7 +20,7 @@ from services.orchestrator.run_cli import (
     register,
     study_dir_name,
 )
-from services.orchestrator.runner import StepProgress
+from services.orchestrator.run.runner import StepProgress
 
 
 @pytest.fixture
@@ -141,8 +141,8 @@ def test_a_wait_is_shown_at_once_in_the_bar_and_every_10_s_in_lines() -> None:
 
 
 def test_degraded_steps_are_printed_as_a_table_or_none(monkeypatch: pytest.MonkeyPatch) -> None:
-    from services.orchestrator import run_cli
-    from services.orchestrator.runner import DegradedStep
+    from services.orchestrator.cli import run_cli
+    from services.orchestrator.run.runner import DegradedStep
 
     out = Console(file=io.StringIO(), width=200)
     monkeypatch.setattr(run_cli, "console", out)

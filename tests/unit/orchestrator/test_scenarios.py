@@ -6,7 +6,7 @@ from datetime import UTC, datetime
 
 import pytest
 
-from services.orchestrator.scenarios import (
+from services.orchestrator.run.scenarios import (
     Period,
     quick_period,
     retrain_due,

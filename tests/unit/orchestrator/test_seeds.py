@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 import typer
 
-from services.orchestrator import metrics
-from services.orchestrator.report import runs_table, study_tables
-from services.orchestrator.run_cli import parse_seeds, study_dir_name
-from services.orchestrator.seeds import (
+from services.orchestrator.cli.run_cli import parse_seeds, study_dir_name
+from services.orchestrator.study import metrics
+from services.orchestrator.study.report import runs_table, study_tables
+from services.orchestrator.study.seeds import (
     BootstrapConfig,
     _bootstrap,
     day_sums,

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from services.orchestrator.processes import SERVICE_ORDER, UI_SERVICE, default_specs
 from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.stack.processes import SERVICE_ORDER, UI_SERVICE, default_specs
 from shared.settings import DEFAULT_PORTS
 
 

@@ -10,9 +10,9 @@ from datetime import UTC, datetime
 
 import pytest
 
-from services.orchestrator.run_cli import study_notes
-from services.orchestrator.scenarios import RunSpec, quick_period
-from services.orchestrator.study import run_all
+from services.orchestrator.cli.run_cli import study_notes
+from services.orchestrator.run.scenarios import RunSpec, quick_period
+from services.orchestrator.study.study import run_all
 from shared.building import load_building
 from shared.schemas.datastore import Run, RunStatus
 

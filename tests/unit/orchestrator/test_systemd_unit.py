@@ -16,8 +16,8 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from services.orchestrator.cli import register
-from services.orchestrator.systemd import (
+from services.orchestrator.cli.main import register
+from services.orchestrator.stack.systemd import (
     ENV_FILE_NAME,
     SystemdNotifier,
     UnitSpec,

@@ -8,10 +8,10 @@ import pytest
 from services.twin.engine import Command
 from services.twin.fmu_model import layout, model_description_xml
 from services.twin.plant import actuate, battery_step
-from services.twin.points import input_bounds, points, validate_inputs
 from shared.building import load_building
 from shared.errors import InvalidInput
 from shared.schemas.gateway import Inputs
+from shared.schemas.points import input_bounds, points, validate_inputs
 
 B = load_building()
 

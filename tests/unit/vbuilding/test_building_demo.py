@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.controller.cycle import HELD_SINCE_KEY, RELEASED_KEY, STATE_NOT_GOOD_KEY
-from services.gateway.vbuilding.demo import start_of_day, summarize
+from services.orchestrator.building.demo import start_of_day, summarize
 from shared.building import load_building
 from shared.schemas.datastore import StepRecord
 

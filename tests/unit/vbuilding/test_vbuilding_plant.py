@@ -7,15 +7,15 @@ from datetime import UTC, datetime
 import numpy as np
 import pytest
 
-from services.gateway.examples import load_example
-from services.gateway.mapping import PointKind, Protocol, measurement_names
-from services.gateway.vbuilding.config import accelerated
-from services.gateway.vbuilding.plant import Mode, Plc, VirtualPlant, local_thermostat
 from services.twin.fake import fake_engine_factory
-from services.twin.points import points
+from services.twin.field.config import accelerated
+from services.twin.field.plant import Mode, Plc, VirtualPlant, local_thermostat
 from services.twin.synthetic import SyntheticBoundarySource
 from shared.building import Building, load_building
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import PointKind, Protocol, measurement_names
 from shared.schemas.gateway import quality_names
+from shared.schemas.points import points
 
 START = datetime(2023, 2, 1, tzinfo=UTC)
 
