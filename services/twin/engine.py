@@ -17,6 +17,9 @@ import numpy as np
 
 from shared.building import Building
 
+# the port's commands, defined with the building API's input validation (the gateway's too)
+from shared.schemas.points import Command as Command
+
 
 @dataclass(frozen=True)
 class Effects:
@@ -60,16 +63,6 @@ class BoundaryRow:
     occupancy: float                # [0, 1]
     p_server_kw: np.ndarray         # ≤ 0, one per server zone
     irr_facade_w_m2: np.ndarray     # one per zone
-
-
-@dataclass(frozen=True)
-class Command:
-    """Set-points for one step; the engine clips them to the plant's limits."""
-
-    q_heat_kw: np.ndarray           # per building zone, ≥ 0
-    q_cool_kw: np.ndarray           # per zone, ≤ 0
-    p_bat_kw: float                 # > 0 charges
-    p_chp_kw: float                 # ≥ 0
 
 
 @dataclass(frozen=True)

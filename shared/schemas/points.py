@@ -7,13 +7,25 @@ Pure functions of the building description. Point names: ``<field>`` for buildin
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from services.twin.engine import Command
 from shared.building import Building
 from shared.errors import InvalidInput
 from shared.schemas.gateway import Inputs, Point, PointKind, Points
+
+
+@dataclass(frozen=True)
+class Command:
+    """Set-points for one step, as :func:`validate_inputs` accepts them (the twin's engines
+    take them, :class:`services.twin.engine.TwinEngine`); the engine clips them to the plant's
+    limits. Here, not in the twin, because the gateway validates the same inputs."""
+
+    q_heat_kw: np.ndarray           # per building zone, ≥ 0
+    q_cool_kw: np.ndarray           # per zone, ≤ 0
+    p_bat_kw: float                 # > 0 charges
+    p_chp_kw: float                 # ≥ 0
 
 
 def zone_point(field: str, zone: str) -> str:
