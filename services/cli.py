@@ -39,6 +39,10 @@ def _register(app: typer.Typer) -> None:
     else:
         register_vbuilding(app)
 
+    from services.orchestrator.cli.demo_cli import register as register_demo
+
+    register_demo(app)
+
     try:
         from services.gateway.cli import register as register_gateway
     except ImportError as exc:

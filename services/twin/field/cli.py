@@ -193,11 +193,6 @@ def vbuilding(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``ems vbuilding`` (and ``ems building-demo``) to the ``ems`` app."""
+    """Add ``ems vbuilding`` to the ``ems`` app."""
     app.command(help="Serve the twin as a virtual building over Modbus TCP, OPC UA or BACnet/IP "
                      "(a PLC with watchdog and local thermostat; fault injection).")(vbuilding)
-    from services.orchestrator.building.demo import building_demo
-
-    app.command("building-demo", help="Run a building on an accelerated clock: virtual "
-                "building, gateway and controller; a summary (cycles, degraded cycles, "
-                "tracking RMSE, writes).")(building_demo)
