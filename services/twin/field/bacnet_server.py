@@ -18,9 +18,9 @@ UDP has no connection to refuse), :meth:`BacnetObjects.hang` keeps it bound and 
 nothing, a start after a stop is a restarted device (objects rebuilt from the stored values,
 priority arrays empty, subscriptions forgotten).
 
-:class:`BacnetFieldServer` is the virtual building's face of it (``publish`` / ``written`` /
-``zero``, ``command_local`` for the PLC's own program at priority 16);
-:class:`BacnetPointServer` the test fixture's (``services.twin.field.fieldservers``).
+:class:`BacnetPointServer` is its :class:`~services.twin.field.pointserver.FieldServer`, the
+one point server the virtual building (plus ``command_local`` for the PLC's own program at
+priority 16) and the driver tests use.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ from bacpypes3.local.multistate import MultiStateValueObject
 from bacpypes3.local.networkport import NetworkPortObject
 from bacpypes3.primitivedata import Date, Null, TagClass, TagNumber, Time
 
-from services.twin.field.fieldservers import FieldServer
+from services.twin.field.pointserver import WRITE_KINDS, FieldServer, to_raw
 from shared.fieldmap.mapping import (
     DEFAULT_BACNET_PRIORITY,
     BacnetAddress,
@@ -68,8 +68,6 @@ from shared.fieldmap.mapping import (
 
 log = logging.getLogger("resems.vbuilding")
 
-READ_KINDS = (PointKind.measurement, PointKind.alive_counter)
-WRITE_KINDS = (PointKind.setpoint, PointKind.heartbeat, PointKind.enable)
 LOCAL_PRIORITY = 16
 """The priority the site's own program (the PLC's local thermostat) commands at: BACnet's
 lowest, so that any other writer — the EMS at 8 — overrides it while it writes."""
@@ -364,58 +362,6 @@ async def _bound(app: Application) -> None:
             await asyncio.wait_for(asyncio.gather(*tasks), 5.0)
 
 
-# --- the virtual building's field server --------------------------------------------------------
-class BacnetFieldServer:
-    """The virtual building's BACnet/IP device (``services.twin.field.fieldbus``'s
-    FieldServer interface, plus :meth:`command_local`)."""
-
-    def __init__(self, mapping: GatewayMapping, device: Device, host: str = "127.0.0.1") -> None:
-        self.objects = BacnetObjects(mapping, device, host)
-        self.port = device.port
-        self.points = list(self.objects.points.values())
-
-    async def start(self) -> None:
-        await self.objects.start()
-
-    async def stop(self) -> None:
-        await self.objects.stop()
-
-    def _put(self, p: Point, value: float, priority: int | None = None) -> None:
-        raw = p.to_raw(value) if math.isfinite(value) else 0.0
-        self.objects.set_raw(p.id, raw, priority)
-
-    async def publish(self, values: dict[str, float]) -> None:
-        for p in self.points:
-            if p.kind in READ_KINDS and p.id in values:
-                self._put(p, values[p.id])
-
-    async def command_local(self, setpoints: dict[str, float]) -> None:
-        """The PLC's own program commands the set-points at :data:`LOCAL_PRIORITY`: what
-        they fall back to when the EMS relinquishes its priority."""
-        for p in self.points:
-            if p.kind is PointKind.setpoint and p.id in setpoints:
-                self._put(p, setpoints[p.id], LOCAL_PRIORITY)
-
-    def field_state(self) -> dict[str, Any]:
-        return self.objects.state()
-
-    async def written(self) -> dict[str, float]:
-        """The present values of the points a client writes (priority resolved)."""
-        if not self.objects.running:
-            return {}
-        return {p.id: p.to_eng(self.objects.get_raw(p.id)) for p in self.points
-                if p.kind in WRITE_KINDS}
-
-    async def zero(self) -> None:
-        """A restarted device without its program: every value 0 (rebuilt on start)."""
-        running = self.objects.running
-        if running:
-            await self.objects.stop()
-        self.objects.raw = {pid: 0.0 for pid in self.objects.raw}
-        if running:
-            await self.objects.start()
-
-
 class UdpHangServer:
     """A UDP port that takes datagrams and never answers (a hung BACnet device's stack)."""
 
@@ -437,11 +383,13 @@ class UdpHangServer:
         self._transport = None
 
 
-# --- the point-table server of the driver tests ---------------------------------------------------
+# --- the point server --------------------------------------------------------------------------
 class BacnetPointServer(FieldServer):
-    """A mapping's BACnet/IP device as a :class:`~services.twin.field.fieldservers.FieldServer`:
-    :meth:`set` is the device's own value (a commandable object's relinquish default), what a
-    client writes at a priority overrides it; :meth:`hang` keeps the port bound, silent."""
+    """A mapping's BACnet/IP device as a :class:`~services.twin.field.pointserver.FieldServer`:
+    :meth:`set` (and the plant's ``publish``) is the device's own value (a commandable
+    object's relinquish default), what a client writes at a priority overrides it;
+    :meth:`command_local` is the site's own program at :data:`LOCAL_PRIORITY`; :meth:`hang`
+    keeps the port bound, silent."""
 
     def __init__(self, mapping: GatewayMapping, device_id: str, *, read_multiple: bool = True,
                  cov: bool = True, **kw: Any) -> None:
@@ -484,6 +432,17 @@ class BacnetPointServer(FieldServer):
     def priority_array(self, point_id: str) -> list[float | None]:
         return self.bacnet.priority_array(point_id)
 
+    async def command_local(self, setpoints: dict[str, float]) -> None:
+        """The PLC's own program commands the set-points at :data:`LOCAL_PRIORITY`: what
+        they fall back to when the EMS relinquishes its priority."""
+        for pid, p in self.points.items():
+            if p.kind is PointKind.setpoint and pid in setpoints:
+                self.bacnet.set_raw(pid, to_raw(p, setpoints[pid]), LOCAL_PRIORITY)
 
-__all__ = ["DEFAULT_BACNET_PRIORITY", "LOCAL_PRIORITY", "BacnetFieldServer", "BacnetObjects",
-           "BacnetPointServer", "UdpHangServer"]
+    def field_state(self) -> dict[str, Any]:
+        """What the virtual building's control API shows of the device."""
+        return self.bacnet.state()
+
+
+__all__ = ["DEFAULT_BACNET_PRIORITY", "LOCAL_PRIORITY", "BacnetObjects", "BacnetPointServer",
+           "UdpHangServer"]

@@ -1,192 +1,33 @@
-"""Point-table field servers on loopback: a mapping's points served over Modbus TCP (pymodbus
-server) or OPC UA (asyncua server), for the driver contract tests, the fault tests and the
-benchmark.
+"""The point server (:mod:`services.twin.field.pointserver`) over Modbus TCP (pymodbus server)
+and OPC UA (asyncua server), and :func:`field_server`, the server of a device's protocol: the
+virtual building's field face, and the fixture of the gateway's driver contract, fault and
+served tests and of the benchmark.
 
-A server holds one raw value per point of one device and lets the caller play the faults of a
-real site: :meth:`~FieldServer.stop` (the process dies: connections close, the port refuses),
-:meth:`~FieldServer.hang` (connections stay open and requests are never answered),
-:meth:`~FieldServer.start` again after a stop (with ``zeros=True`` every value is 0, as a
-device restarted without its configuration), and :meth:`~FieldServer.freeze` (values and the
-alive counter stop changing). The alive counter, if the mapping has one, counts up every
-``alive_period_s``.
-
-This is a test fixture of the protocols, not a building: the virtual building
-(``services/twin/field``) serves a simulated plant.
+The servers, their faults and the two faces (the plant's ``publish`` / ``written``, the tests'
+``set`` / ``get``) are described in :mod:`services.twin.field.pointserver`.
 """
 
 from __future__ import annotations
 
-import abc
 import asyncio
 import contextlib
 import logging
 from typing import Any
 
+from services.twin.field.bacnet_server import BacnetPointServer
+from services.twin.field.pointserver import LOOPBACK, WRITE_KINDS, FieldServer, HangServer
 from shared.fieldmap.mapping import (
     DataType,
-    Device,
     GatewayMapping,
     ModbusAddress,
     ModbusTable,
     OpcuaAddress,
-    Point,
-    PointKind,
     Protocol,
     decode_registers,
     encode_registers,
     raw_range,
     register_count,
 )
-
-LOOPBACK = "127.0.0.1"
-
-
-class _BlackHole:
-    """A TCP listener that accepts connections and never answers (a hung device)."""
-
-    def __init__(self, host: str, port: int) -> None:
-        self.host, self.port = host, port
-        self._server: asyncio.Server | None = None
-        self._writers: list[asyncio.StreamWriter] = []
-
-    async def start(self) -> None:
-        async def _swallow(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-            self._writers.append(writer)
-            with contextlib.suppress(Exception):
-                while await reader.read(4096):
-                    pass
-
-        self._server = await asyncio.start_server(_swallow, self.host, self.port,
-                                                  reuse_address=True)
-
-    async def stop(self) -> None:
-        if self._server is not None:
-            self._server.close()
-            for w in self._writers:
-                w.close()
-            with contextlib.suppress(Exception):
-                async with asyncio.timeout(1.0):
-                    await self._server.wait_closed()
-        self._server = None
-        self._writers = []
-
-
-class FieldServer(abc.ABC):
-    """One device of a mapping served on loopback (see the module docs)."""
-
-    def __init__(self, mapping: GatewayMapping, device_id: str, *,
-                 alive_period_s: float | None = 0.2) -> None:
-        self.mapping = mapping
-        self.device: Device = mapping.device(device_id)
-        self.points: dict[str, Point] = {p.id: p for p in mapping.points_of(device_id)}
-        self.raw: dict[str, float] = {pid: 0.0 for pid in self.points}
-        self.alive_period_s = alive_period_s
-        self.frozen = False
-        self.running = False
-        self._hole: _BlackHole | None = None
-        self._ticker: asyncio.Task[None] | None = None
-        alive = [p for p in self.points.values() if p.kind is PointKind.alive_counter]
-        self.alive_point = alive[0] if alive else None
-
-    @property
-    def host(self) -> str:
-        return self.device.host
-
-    @property
-    def port(self) -> int:
-        return self.device.port
-
-    # --- values ----------------------------------------------------------------------------
-    async def set(self, point_id: str, value: float) -> None:
-        """Set a point's engineering value (stored raw)."""
-        await self.set_raw(point_id, self.points[point_id].to_raw(value))
-
-    def get(self, point_id: str) -> float:
-        """A point's engineering value (as a client wrote it or :meth:`set` set it)."""
-        return self.points[point_id].to_eng(self.get_raw(point_id))
-
-    async def set_raw(self, point_id: str, raw: float) -> None:
-        self.raw[point_id] = float(raw)
-        await self._push(point_id)
-
-    def get_raw(self, point_id: str) -> float:
-        self._pull(point_id)
-        return self.raw[point_id]
-
-    async def _push(self, point_id: str) -> None:   # noqa: B027 - hook
-        """Copy a raw value into the protocol's storage (where it is not the table itself)."""
-
-    def _pull(self, point_id: str) -> None:   # noqa: B027 - hook
-        """Copy a raw value from the protocol's storage."""
-
-    async def zero(self) -> None:
-        for pid in self.points:
-            await self.set_raw(pid, 0.0)
-
-    def freeze(self, frozen: bool = True) -> None:
-        """Stop (or resume) the alive counter; values only change when a client writes."""
-        self.frozen = frozen
-
-    async def _tick(self) -> None:
-        assert self.alive_point is not None and self.alive_period_s is not None
-        hi = raw_range(self.alive_point.address.type)[1]
-        while True:
-            await asyncio.sleep(self.alive_period_s)
-            if not self.frozen:
-                pid = self.alive_point.id
-                await self.set_raw(pid, (self.get_raw(pid) + 1) % (min(hi, 2**32 - 1) + 1))
-
-    # --- life cycle ----------------------------------------------------------------------------
-    async def start(self, *, zeros: bool = False) -> None:
-        """Start serving (again); ``zeros``: every value 0 and the alive counter frozen."""
-        if self._hole is not None:
-            await self._hole.stop()
-            self._hole = None
-        if zeros:
-            await self.zero()
-            self.frozen = True
-        if self.running:
-            return
-        await self._serve()
-        self.running = True
-        if self.alive_point is not None and self.alive_period_s and self._ticker is None:
-            self._ticker = asyncio.create_task(self._tick())
-
-    async def stop(self) -> None:
-        """The device dies: connections close, the port refuses."""
-        if self._ticker is not None:
-            self._ticker.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._ticker
-            self._ticker = None
-        if self.running:
-            await self._unserve()
-        if self._hole is not None:
-            await self._hole.stop()
-            self._hole = None
-        self.running = False
-
-    async def hang(self) -> None:
-        """The device hangs: its port accepts connections and never answers (this base
-        version closes the open connections; the Modbus and OPC UA servers keep them open
-        and stop answering)."""
-        await self.stop()
-        self._hole = _BlackHole(self.host, self.port)
-        await self._hole.start()
-
-    async def __aenter__(self) -> FieldServer:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: Any) -> None:
-        await self.stop()
-
-    @abc.abstractmethod
-    async def _serve(self) -> None: ...
-
-    @abc.abstractmethod
-    async def _unserve(self) -> None: ...
-
 
 # --- Modbus TCP --------------------------------------------------------------------------------
 _TABLE_OF_FC = {1: ModbusTable.coil, 5: ModbusTable.coil, 15: ModbusTable.coil,
@@ -341,11 +182,9 @@ class OpcuaPointServer(FieldServer):
         await super().start(zeros=zeros)
 
     def _variant(self, point_id: str, raw: float) -> Any:
-        from services.gateway.drivers.opcua import variant
-
         a = self.points[point_id].address
         assert isinstance(a, OpcuaAddress)
-        return variant(raw, a.type)
+        return _variant(raw, a.type)
 
     async def _push(self, point_id: str) -> None:
         node = self._nodes.get(point_id)
@@ -378,18 +217,20 @@ class OpcuaPointServer(FieldServer):
             logging.getLogger(name).setLevel(logging.ERROR)
         server = Server()
         await server.init()     # ~4 s: the standard address space; restarts reuse it
-        server.set_endpoint(self.device.url)
+        server.set_endpoint(self.device.url.replace(self.device.host, self.host, 1))
+        server.set_server_name("resEMS virtual building")
         server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
         idx = await server.register_namespace(self.NAMESPACE)
         objects = server.nodes.objects
-        folder = await objects.add_folder(idx, "resems")
+        folder = await objects.add_folder(idx, "Building")
         for pid, p in self.points.items():
             a = p.address
             assert isinstance(a, OpcuaAddress)
             node = await folder.add_variable(ua.NodeId.from_string(a.node_id),
                                              ua.QualifiedName(pid, idx),
                                              self._variant(pid, self.raw[pid]))
-            await node.set_writable()
+            if not self.commands_only or p.kind in WRITE_KINDS:
+                await node.set_writable()
             self._nodes[pid] = node
         self._server = server
         await server.start()
@@ -399,6 +240,22 @@ class OpcuaPointServer(FieldServer):
         if self._server is not None:
             with contextlib.suppress(Exception):
                 await self._server.stop()
+
+
+def _variant(raw: float, dtype: DataType) -> Any:
+    """A raw value as the OPC UA variant of its data type."""
+    from asyncua import ua
+
+    vt = {DataType.bool: ua.VariantType.Boolean, DataType.int16: ua.VariantType.Int16,
+          DataType.uint16: ua.VariantType.UInt16, DataType.int32: ua.VariantType.Int32,
+          DataType.uint32: ua.VariantType.UInt32, DataType.int64: ua.VariantType.Int64,
+          DataType.uint64: ua.VariantType.UInt64, DataType.float32: ua.VariantType.Float,
+          DataType.float64: ua.VariantType.Double}[dtype]
+    if dtype is DataType.bool:
+        return ua.Variant(bool(raw), vt)
+    if dtype in (DataType.float32, DataType.float64):
+        return ua.Variant(float(raw), vt)
+    return ua.Variant(round(raw), vt)
 
 
 _HUNG_SERVERS: set[int] = set()   # id() of the asyncua internal servers that hang
@@ -423,15 +280,16 @@ def _install_hang_hook() -> None:
 
 
 def field_server(mapping: GatewayMapping, device_id: str, **kw: Any) -> FieldServer:
-    """The point-table server for a device's protocol."""
-    if mapping.device(device_id).protocol is Protocol.modbus_tcp:
+    """The point server for a device's protocol (``kw``: :class:`FieldServer`'s options)."""
+    protocol = mapping.device(device_id).protocol
+    if protocol is Protocol.modbus_tcp:
         return ModbusPointServer(mapping, device_id, **kw)
-    if mapping.device(device_id).protocol is Protocol.bacnet_ip:
-        # imported here: the BACnet server builds on this module's FieldServer
-        from services.twin.field.bacnet_server import BacnetPointServer
-
+    if protocol is Protocol.bacnet_ip:
         return BacnetPointServer(mapping, device_id, **kw)
-    return OpcuaPointServer(mapping, device_id, **kw)
+    if protocol is Protocol.opcua:
+        return OpcuaPointServer(mapping, device_id, **kw)
+    raise ValueError(f"device {device_id!r}: served are Modbus TCP, OPC UA and BACnet/IP, "
+                     f"not {protocol.value}")
 
 
 def with_port(mapping: GatewayMapping, device_id: str, port: int,
@@ -449,5 +307,5 @@ def with_port(mapping: GatewayMapping, device_id: str, port: int,
     return mapping.model_copy(update={"devices": devices})
 
 
-__all__ = ["DataType", "FieldServer", "ModbusPointServer", "OpcuaPointServer", "field_server",
-           "with_port"]
+__all__ = ["LOOPBACK", "BacnetPointServer", "DataType", "FieldServer", "HangServer",
+           "ModbusPointServer", "OpcuaPointServer", "field_server", "with_port"]

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from services.twin.field.bacnet_server import UdpHangServer
-from services.twin.field.fieldbus import FieldServer, HangServer, field_server
+from services.twin.field.fieldservers import field_server
 from services.twin.field.plant import (
     Mode,
     Plc,
@@ -43,6 +43,7 @@ from services.twin.field.plant import (
     local_thermostat,
     setpoint_names,
 )
+from services.twin.field.pointserver import FieldServer, HangServer
 from shared.clock import SiteClock
 from shared.fieldmap.mapping import GatewayMapping, PointKind, Protocol
 
@@ -92,7 +93,10 @@ class VirtualBuilding:
             raise ValueError("the virtual building serves a mapping with one device")
         self.mapping, self.plant, self.clock, self.host = mapping, plant, clock, host
         self.device = mapping.devices[0]
-        self.server: FieldServer = field_server(mapping, self.device, host)
+        # the PLC counts the alive counter itself (alive_period_s=None); clients write only
+        # the points a site writes
+        self.server: FieldServer = field_server(mapping, self.device.id, host=host,
+                                                alive_period_s=None, commands_only=True)
         # a server with priority arrays (BACnet) gets the PLC's own program at its priority
         self._command_local = getattr(self.server, "command_local", None)
         self._field_state = getattr(self.server, "field_state", None)
