@@ -540,7 +540,7 @@ def _url_host(host: str) -> str:
 def stack_orphans(data_dir: Path | str, state_file: Path | None = None) -> list[psutil.Process]:
     """Processes still marked as part of ``data_dir``'s stack (``EMS_STACK_ID``); of the
     private stack of ``state_file`` when given."""
-    from services.orchestrator.stack.supervisor import stack_processes
+    from services.orchestrator.stack.marks import stack_processes
 
     return stack_processes(str(state_file or state_file_path(Path(data_dir).resolve())))
 
@@ -554,7 +554,7 @@ def _check_existing(data_dir: Path, settings: OrchestratorSettings, *,
     one under systemd (``systemctl`` runs it), or one a command-bound stack would have to
     take over: :class:`AlreadyRunning`, saying what to do.
     """
-    from services.orchestrator.stack.supervisor import service_masters
+    from services.orchestrator.stack.marks import service_masters
 
     existing = load_handles(data_dir)
     if existing is None:
@@ -661,7 +661,7 @@ def start_services(
     system that restarts it — ``{"kind": "systemd", "unit": …, "user": …}`` or ``{"kind":
     "foreground"}``; no keeper then, and what still runs is adopted.
     """
-    from services.orchestrator.stack.supervisor import ENV_STACK_ROLE, ROLE_SUPERVISOR
+    from services.orchestrator.stack.marks import ENV_STACK_ROLE, ROLE_SUPERVISOR
 
     settings = settings or OrchestratorSettings()
     specs = list(specs) if specs is not None else default_specs(
@@ -802,7 +802,7 @@ def _wait_started(popen: subprocess.Popen[bytes], state_path: Path,
     moment to take the same stack over) exits; the stack is then the other's, and its report
     is waited for instead.
     """
-    from services.orchestrator.stack.supervisor import EXIT_SUPERSEDED
+    from services.orchestrator.stack.marks import EXIT_SUPERSEDED
 
     deadline = time.monotonic() + settings.ready_timeout_s + SUPERVISOR_REQUEST_MARGIN_S
     while True:
@@ -896,7 +896,7 @@ def wait_ready(handles: ServiceHandles, *, timeout_s: float, names: Sequence[str
 def supervisor_request(handles: ServiceHandles, op: str, *, timeout_s: float,
                        **args: Any) -> Any:
     """Ask the stack's supervisor (``op``: status, restart, kill, stop, shutdown)."""
-    from services.orchestrator.stack.supervisor import request
+    from services.orchestrator.stack.marks import request
 
     if handles.supervisor is None or not handles.supervisor.alive():
         raise Unavailable(f"the supervisor of {handles.data_dir} is not running")
@@ -906,7 +906,7 @@ def supervisor_request(handles: ServiceHandles, op: str, *, timeout_s: float,
 
 def _sweep(state_file: Path, timeout_s: float) -> list[int]:
     """Stop every process still marked as the stack of ``state_file``; their pids."""
-    from services.orchestrator.stack.supervisor import stop_processes
+    from services.orchestrator.stack.marks import stop_processes
 
     left = stack_orphans(state_file.parent, state_file)
     if left:
@@ -928,7 +928,7 @@ def stop_services(
     stack under systemd is stopped by ``systemctl stop`` (``via_init``). Stopping some
     (``names``) holds them down until a restart.
     """
-    from services.orchestrator.stack.supervisor import (
+    from services.orchestrator.stack.marks import (
         ROLE_KEEPER,
         ROLE_SUPERVISOR,
         group_members,
