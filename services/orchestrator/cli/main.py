@@ -11,16 +11,23 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from services.orchestrator.settings import OrchestratorSettings
+from services.orchestrator.cli.common import (
+    EXIT_ERROR,
+    EXIT_NOT_READY,
+    EXIT_NOT_RUNNING,
+    DataDir,
+    _err,
+    _fail,
+    _out,
+    _settings,
+)
 from services.orchestrator.stack.processes import SERVICE_ORDER, UI_SERVICE
 from shared.auth import check_anonymous_reads
 from shared.cli_input import (
     building_checked,
     data_dir_checked,
-    data_dir_of,
     error_line,
     one_line,
     run_id_checked,
@@ -29,46 +36,6 @@ from shared.cli_input import (
 )
 from shared.errors import EmsError
 from shared.settings import DEFAULT_PORTS
-
-
-def _out() -> Console:
-    # Built per command, so the terminal's width (COLUMNS) at call time counts.
-    return Console()
-
-
-def _err() -> Console:
-    return Console(stderr=True, soft_wrap=True)
-
-
-EXIT_NOT_READY = 1
-EXIT_ERROR = 2
-EXIT_NOT_RUNNING = 3
-
-DataDir = Annotated[
-    Path | None,
-    typer.Option("--data-dir", help="data directory (default: EMS_DATA_DIR or ./var)"),
-]
-
-
-# the options of these commands that set a settings field: a bad value names the option
-_OPTION_OF = {"database_url": "--database-url", "host": "--host",
-              "ready_timeout_s": "--timeout", "stop_timeout_s": "--timeout"}
-
-
-def _settings(data_dir: Path | None = None, *, write: bool = False,
-              **overrides: object) -> OrchestratorSettings:
-    """The ``EMS_*`` settings with the command's options, checked before anything starts: a
-    bad variable or option, or a data directory that is a file (or, ``write``, cannot be
-    written), is a one-line usage error."""
-    changes = {k: v for k, v in overrides.items() if v is not None}
-    base = settings_or_usage_error(OrchestratorSettings, _OPTION_OF, **changes)
-    checked = data_dir_of(data_dir, base, write=write)
-    return base.model_copy(update={"data_dir": checked}) if data_dir is not None else base
-
-
-def _fail(exc: EmsError, code: int = EXIT_ERROR) -> typer.Exit:
-    error_line(exc.detail)
-    return typer.Exit(code)
 
 
 def _database_url_checked(url: str | None) -> None:

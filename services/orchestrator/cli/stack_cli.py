@@ -16,7 +16,7 @@ from typing import Annotated
 
 import typer
 
-from services.orchestrator.cli.main import EXIT_ERROR, DataDir, _err, _fail, _out, _settings
+from services.orchestrator.cli.common import EXIT_ERROR, DataDir, _err, _fail, _out, _settings
 from services.orchestrator.settings import OrchestratorSettings
 from services.orchestrator.stack.processes import SERVICE_ORDER, load_handles, stack_token_file
 from shared.errors import EmsError
