@@ -24,19 +24,17 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from services.orchestrator.run.identified import BUILDINGS_DIR, read_run_frame
 from services.orchestrator.settings import OrchestratorSettings
 from shared.cli_input import data_dir_of, error_line, run_id_checked, settings_or_usage_error
-from shared.errors import EmsError, InvalidInput
+from shared.errors import EmsError
 
 if TYPE_CHECKING:
-    import pandas as pd
 
     from services.orchestrator.run.identify import Identification
-    from shared.building import Building
     from shared.clients.datastore import DatastoreClient
 
 EXIT_ERROR = 2
-BUILDINGS_DIR = "buildings"
 """Identified descriptions go to ``<data dir>/buildings/``."""
 MILLI = 1e3
 
@@ -80,25 +78,6 @@ def _datastore(settings: OrchestratorSettings, url: str | None) -> Iterator[Data
         yield client
     finally:
         client.close()
-
-
-def read_run_frame(client: DatastoreClient, run_id: str,
-                   building: Building) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """A run's identification frame and its provenance ``source`` block. The run must have been
-    made with ``building`` (its fingerprint), else its zones may not be the same."""
-    from services.orchestrator.run.identify import RUN_FIELDS, frame_from_run_columns
-
-    run = client.get_run(run_id)
-    if run.building_fingerprint != building.fingerprint():
-        raise InvalidInput(
-            f"run {run_id} was made with building description {run.building_fingerprint}, not "
-            f"{building.fingerprint()} ({building.name} {building.version}); pass the one it "
-            "was made with as --building")
-    columns = client.read_columns_frame(run_id, fields=list(RUN_FIELDS))
-    source = {"kind": "run", "run_id": run_id, "scenario": run.scenario, "year": run.year,
-              "dataset": run.dataset, "run_code_version": run.code_version,
-              "steps": len(columns)}
-    return frame_from_run_columns(columns, building), source
 
 
 def _file_sha256(path: Path) -> str:

@@ -23,7 +23,6 @@ from typing import Any
 
 import pandas as pd
 
-from services.orchestrator.cli.identify_cli import BUILDINGS_DIR, read_run_frame
 from services.orchestrator.run import identify as ident
 from shared.building import Building, load_building
 from shared.clients.datastore import DatastoreClient
@@ -37,6 +36,29 @@ MAX_TRAIN_WINDOWS = 600
 """Stage 2 uses at most about this many multi-step windows: a window every 8 steps of a
 quick run's 10.5 training days (57), every 22 steps of a year's 9 months (about 600), so the
 Jacobian stays small (600 × 48 × 9 residuals × 36 parameters, 75 MB)."""
+
+BUILDINGS_DIR = "buildings"
+"""Where ``ems identify`` writes identified building descriptions, below the data directory."""
+
+
+def read_run_frame(client: DatastoreClient, run_id: str,
+                   building: Building) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """A run's identification frame and its provenance ``source`` block. The run must have been
+    made with ``building`` (its fingerprint), else its zones may not be the same."""
+    from services.orchestrator.run.identify import RUN_FIELDS, frame_from_run_columns
+
+    run = client.get_run(run_id)
+    if run.building_fingerprint != building.fingerprint():
+        raise InvalidInput(
+            f"run {run_id} was made with building description {run.building_fingerprint}, not "
+            f"{building.fingerprint()} ({building.name} {building.version}); pass the one it "
+            "was made with as --building")
+    columns = client.read_columns_frame(run_id, fields=list(RUN_FIELDS))
+    source = {"kind": "run", "run_id": run_id, "scenario": run.scenario, "year": run.year,
+              "dataset": run.dataset, "run_code_version": run.code_version,
+              "steps": len(columns)}
+    return frame_from_run_columns(columns, building), source
+
 
 
 def identified_path(data_dir: Path, prior_run_id: str) -> Path:
