@@ -12,7 +12,7 @@ import pandas as pd
 from shared.building import Building
 from shared.errors import InvalidInput, NotFound, Unavailable
 from shared.features import server_feature_name
-from shared.forecast import PAST_STEPS, assemble, step_times
+from shared.forecast.steps import PAST_STEPS, assemble, step_times
 from shared.schemas.gateway import Forecast, Measurement
 
 

@@ -20,7 +20,7 @@ import pandas as pd
 
 from shared.building import Building
 from shared.errors import InvalidInput, Unavailable
-from shared.forecast import PAST_STEPS, assemble, step_times
+from shared.forecast.steps import PAST_STEPS, assemble, step_times
 from shared.schemas.gateway import Forecast, Measurement, Quality
 
 DAY = timedelta(days=1)
