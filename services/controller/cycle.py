@@ -44,8 +44,11 @@ from shared.model import (
 )
 from shared.plant import battery_energy_next_kwh, grid_power_kw
 from shared.schemas.controller import (
+    HELD_SINCE_KEY,
     MODEL_BUILDING_KEY,
     ORACLE_MODEL_NAME,
+    RELEASED_KEY,
+    STATE_NOT_GOOD_KEY,
     CycleRequest,
     CycleResult,
     EpsSource,
@@ -63,13 +66,6 @@ DEFAULT_MODEL_ALIAS = "active"
 E_BAT_TOLERANCE_KWH = 1e-6
 MONTH_PEAK_KEY = "month_peak_kw"
 """cost_terms key of a record: the month's import peak before its step [kW] (restart-safe)."""
-STATE_NOT_GOOD_KEY = "state_not_good"
-"""cost_terms key (1.0): the record's measured state (θ, E) was not good; it is not learnt
-from, and the next cycle forms no residual from it."""
-HELD_SINCE_KEY = "held_since_step"
-"""cost_terms key: a held step's last step with a good state (the plan it holds is from then)."""
-RELEASED_KEY = "released"
-"""cost_terms key (1.0): nothing was written at this step; the site's own control runs it."""
 DEFAULT_HOLD_LEASE_CYCLES = 1.5
 """A plan is held for (k − j) < this many cycles after its last good measurement at step j."""
 ORACLE_PASSES_KEY = "oracle_passes"

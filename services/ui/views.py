@@ -37,15 +37,13 @@ from shared.clients.twin import TwinClient
 from shared.energy import DAY, MONTH, Period, energy_kpis, energy_summary
 from shared.errors import Conflict, CorruptArtifact, EmsError, InvalidInput, NotFound
 from shared.plant import battery_energy_next_kwh
-from shared.schemas.controller import SolveRequest
+from shared.schemas.controller import RELEASED_KEY, STATE_NOT_GOOD_KEY, SolveRequest
 from shared.schemas.datastore import StepRecord
 from shared.schemas.gateway import Forecast, Quality
 from shared.step_frame import read_run_frame
 
 # cost_terms keys the controller writes (services/controller/cycle.py); read, never written here
 MONTH_PEAK_KEY = "month_peak_kw"
-STATE_NOT_GOOD_KEY = "state_not_good"
-RELEASED_KEY = "released"
 RELEASED_STATUS = "released"
 
 RECENT_HOURS = 24.0

@@ -28,6 +28,16 @@ PowerKw = Annotated[StrictFloat, Field(ge=-1e5, le=1e5)]
 
 RUN_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 
+# keys of a step record's cost_terms that the controller writes (services/controller/cycle.py)
+# and the orchestrator, the identification and the ui read
+STATE_NOT_GOOD_KEY = "state_not_good"
+"""cost_terms key (1.0): the record's measured state (θ, E) was not good; it is not learnt
+from, and the next cycle forms no residual from it."""
+HELD_SINCE_KEY = "held_since_step"
+"""cost_terms key: a held step's last step with a good state (the plan it holds is from then)."""
+RELEASED_KEY = "released"
+"""cost_terms key (1.0): nothing was written at this step; the site's own control runs it."""
+
 
 class PriceOverride(ApiModel):
     """Prices for this solve; a field left out keeps the building description's value."""

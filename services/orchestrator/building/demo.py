@@ -137,8 +137,8 @@ def summarize(records: list[Any], building: Any, n_steps: int) -> dict[str, Any]
     """
     import numpy as np
 
-    from services.controller.cycle import HELD_SINCE_KEY, RELEASED_KEY, STATE_NOT_GOOD_KEY
     from services.orchestrator.study.metrics import tracking_rmse
+    from shared.schemas.controller import HELD_SINCE_KEY, RELEASED_KEY, STATE_NOT_GOOD_KEY
 
     recs = [r for r in records if 0 <= r.step < n_steps]
     reasons: dict[str, int] = {}

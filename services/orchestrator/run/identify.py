@@ -60,6 +60,7 @@ from shared.model import (
     stack_disturbances,
     stack_inputs,
 )
+from shared.schemas.controller import STATE_NOT_GOOD_KEY
 
 BOUND_FACTORS = (0.2, 5.0)
 """A parameter may move within [0.2, 5] × its nominal value (physical: it stays > 0)."""
@@ -185,8 +186,6 @@ def _flag(value: Any) -> bool:
 RUN_FIELDS = ("step", "time_utc", "warmup", "theta_degc", "theta_air_degc", "q_heat_kw",
               "q_cool_kw", "delivered", "cost_terms", "degraded")
 """The datastore's columnar fields (``GET /runs/{id}/columns``) an identification reads."""
-STATE_NOT_GOOD_KEY = "state_not_good"
-"""``cost_terms`` key of a record whose measured state was not good (the controller's)."""
 PLANNED_INPUTS_FLAG = "residual_planned_inputs"
 """Degradation flag of a record whose delivered inputs were not good: the controller formed
 ε(k−1) from the planned inputs, and so does the identification."""
