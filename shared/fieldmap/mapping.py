@@ -71,6 +71,11 @@ class Protocol(StrEnum):
     bacnet_ip = "bacnet_ip"
 
 
+PROTOCOLS = {"modbus": Protocol.modbus_tcp, "opcua": Protocol.opcua, "bacnet": Protocol.bacnet_ip}
+"""The protocols by the short names the commands take (``ems vbuilding --protocol``,
+``ems building-demo --protocol``)."""
+
+
 class Order(StrEnum):
     big = "big"
     little = "little"

@@ -12,7 +12,6 @@ from typing import Annotated
 import typer
 
 from services.orchestrator.building.demo import READY_TIMEOUT_S, run_demo
-from services.twin.field.config import PROTOCOLS
 from shared.cli_input import (
     EXIT_USAGE,
     building_checked,
@@ -24,6 +23,7 @@ from shared.cli_input import (
     usage_error,
 )
 from shared.errors import EmsError
+from shared.fieldmap.mapping import PROTOCOLS
 
 
 def building_demo(

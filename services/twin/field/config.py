@@ -10,10 +10,9 @@ import yaml
 from pydantic import Field
 
 from shared.building import Building
-from shared.fieldmap.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
+from shared.fieldmap.mapping import PROTOCOLS, GatewayMapping, PointKind, parse_mapping
 from shared.settings import ServiceSettings
 
-PROTOCOLS = {"modbus": Protocol.modbus_tcp, "opcua": Protocol.opcua, "bacnet": Protocol.bacnet_ip}
 DEFAULT_SPEED = 900.0
 """Simulated seconds per wall-clock second by default: one 30-minute step every 2 s."""
 
