@@ -157,7 +157,8 @@ def _now():
 def backend(request, building, tmp_path_factory) -> Iterator[Backend]:
     data_dir = tmp_path_factory.mktemp(f"twin-{request.param}")
     if request.param in GATEWAYS:
-        from services.orchestrator.building.site import virtual_site
+        from virtual_site import virtual_site  # type: ignore[import-not-found]
+
         from shared.fieldmap.mapping import Protocol
 
         with virtual_site(building, Protocol(GATEWAYS[request.param]), data_dir, engine="fmu",

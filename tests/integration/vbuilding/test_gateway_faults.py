@@ -19,12 +19,17 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from virtual_site import (  # type: ignore[import-not-found]
+    DEFAULT_START,
+    SITE_TOKEN,
+    Site,
+    virtual_site,
+)
 
 from services.controller.adapters import GatewayAdapter
 from services.controller.cycle import Controller
 from services.controller.fakes import FakeRecorder
 from services.controller.solving import OcpPool
-from services.orchestrator.building.site import DEFAULT_START, SITE_TOKEN, Site, virtual_site
 from services.orchestrator.stack.processes import free_ports
 from services.twin.fake import fake_engine_factory
 from services.twin.field.config import accelerated, write_mapping
