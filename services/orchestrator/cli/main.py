@@ -23,7 +23,13 @@ from services.orchestrator.cli.common import (
     _out,
     _settings,
 )
-from services.orchestrator.stack.processes import SERVICE_ORDER, UI_SERVICE
+from services.orchestrator.stack.processes import (
+    GATEWAY_SERVE,
+    SERVICE_ORDER,
+    SERVICE_SETTINGS,
+    UI_SERVICE,
+    by_path,
+)
 from shared.auth import check_anonymous_reads
 from shared.cli_input import (
     building_checked,
@@ -58,17 +64,6 @@ def _database_url_checked(url: str | None) -> None:
                           "--database-url / EMS_DATABASE_URL") from None
 
 
-_SERVICE_SETTINGS = {
-    "datastore": "services.datastore.settings:DatastoreSettings",
-    "estimator": "services.estimator.settings:EstimatorSettings",
-    "twin": "services.twin.settings:TwinSettings",
-    "controller": "services.controller.settings:ControllerSettings",
-    UI_SERVICE: "services.ui.settings:UiSettings",
-    "gateway": "services.gateway.settings:GatewaySettings",
-}
-"""What ``ems serve`` runs: each service's settings class (``EMS_*`` of its own)."""
-
-
 def serve(
     service: Annotated[str, typer.Argument(help=f"one of: {', '.join(SERVICE_ORDER)}, {UI_SERVICE}, gateway")],
     host: Annotated[str | None, typer.Option(
@@ -81,7 +76,6 @@ def serve(
 ) -> None:
     """Run one service in the foreground (uvicorn, ``services.<name>.app:create_app``),
     over HTTPS when ``EMS_TLS_CERT_FILE`` and ``EMS_TLS_KEY_FILE`` are set."""
-    import importlib
     import sys
 
     import uvicorn
@@ -93,18 +87,16 @@ def serve(
 
     if log_level not in LOG_LEVELS:
         raise usage_error(f"{log_level!r} is not one of {', '.join(LOG_LEVELS)}", "--log-level")
-    if service not in _SERVICE_SETTINGS:
-        raise usage_error(f"unknown service {service!r}; known: {', '.join(_SERVICE_SETTINGS)}",
+    if service not in SERVICE_SETTINGS:
+        raise usage_error(f"unknown service {service!r}; known: {', '.join(SERVICE_SETTINGS)}",
                           "SERVICE")
     # the service's settings, data directory and building description are checked here: a
     # bad one is one line now, not a traceback from the app factory inside uvicorn
-    module, name = _SERVICE_SETTINGS[service].split(":")
-    settings = settings_or_usage_error(getattr(importlib.import_module(module), name))
+    settings = settings_or_usage_error(by_path(SERVICE_SETTINGS[service]))
     data_dir_checked(settings.data_dir, "EMS_DATA_DIR")
     building_checked(settings.building_file)
     if service == "gateway":    # not part of `ems up`: it runs at a site, beside a building
-        from services.gateway.serve import serve_gateway
-
+        serve_gateway = by_path(GATEWAY_SERVE)
         raise typer.Exit(serve_gateway(host, port, log_level, access_log, settings=settings))
     spec = ServiceSpec.default(service, port)
     host = host or ServiceHosts().host_of(service) or "127.0.0.1"

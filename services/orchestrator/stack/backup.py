@@ -61,12 +61,11 @@ class StoreLocations:
     def of(cls, data_dir: Path, *, datastore_url: str | None = None) -> StoreLocations:
         """The locations the services of ``data_dir`` use: their settings (``EMS_*``), the
         datastore URL a running stack was started with taking precedence."""
-        from services.datastore.settings import DatastoreSettings
-        from services.estimator.settings import EstimatorSettings
+        from services.orchestrator.stack.processes import SERVICE_SETTINGS, by_path
 
         data_dir = data_dir.resolve()
-        ds = DatastoreSettings(data_dir=data_dir)
-        est = EstimatorSettings(data_dir=data_dir)
+        ds = by_path(SERVICE_SETTINGS["datastore"])(data_dir=data_dir)
+        est = by_path(SERVICE_SETTINGS["estimator"])(data_dir=data_dir)
         return cls(datastore_url=datastore_url or ds.resolved_database_url(),
                    datastore_schema=ds.db_schema, registry_url=est.registry_url,
                    artifact_dir=est.artifact_dir.resolve())

@@ -78,6 +78,29 @@ UI_SERVICE = "ui"
 """The operator's page (``services/ui``), a client of all the others: ``ems up`` starts it
 last; a stack started for one command (``ems study``, ``ems compare``) does without it."""
 
+SERVICE_SETTINGS = {
+    "datastore": "services.datastore.settings:DatastoreSettings",
+    "estimator": "services.estimator.settings:EstimatorSettings",
+    "twin": "services.twin.settings:TwinSettings",
+    "controller": "services.controller.settings:ControllerSettings",
+    UI_SERVICE: "services.ui.settings:UiSettings",
+    "gateway": "services.gateway.settings:GatewaySettings",
+}
+"""Each service's settings class (``EMS_*`` of its own) by its path: what ``ems serve`` runs,
+where ``ems backup`` finds the store and the registry. The orchestrator starts services by
+their paths (these, the app factories, ``python -m`` lines); it imports none of them."""
+GATEWAY_SERVE = "services.gateway.serve:serve_gateway"
+"""``ems serve gateway``: the gateway runs its own server (its field connections live there)."""
+
+
+def by_path(path: str) -> Any:
+    """The object a ``module:name`` path names (imported on use)."""
+    import importlib
+
+    module, name = path.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
 STATE_FILE_NAME = "ems-up.json"
 TOKEN_FILE_NAME = "ems-token.json"
 LOCK_FILE_NAME = "ems-up.lock"
