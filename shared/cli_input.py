@@ -174,16 +174,6 @@ def day_of(text: str, hint: str = "--start") -> date:
         raise usage_error(f"{text!r} is not a day: {exc}", hint) from None
 
 
-def dataset_year_checked(year: int, hint: str = "--year") -> int:
-    """``year`` if a synthetic data set can be built for it (:data:`DATASET_YEARS`)."""
-    from shared.boundary.store import DATASET_YEARS
-
-    if year not in DATASET_YEARS:
-        raise usage_error(f"{year} is outside the data sets' years {DATASET_YEARS[0]}–"
-                          f"{DATASET_YEARS[-1]}", hint)
-    return year
-
-
 def run_id_checked(run_id: str, hint: str) -> str:
     """``run_id`` if the datastore could hold it, else a usage error (it is never sent, nor
     made part of a path)."""

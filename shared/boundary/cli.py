@@ -13,6 +13,7 @@ from rich.table import Table
 
 from shared.boundary import importer
 from shared.boundary import options as options_mod
+from shared.boundary.checks import dataset_year_checked
 from shared.boundary.options import OPTION_HELP, DatasetOptions
 from shared.boundary.store import (
     DATASET_YEARS,
@@ -28,7 +29,6 @@ from shared.cli_input import (
     SEED_MAX,
     building_checked,
     data_dir_of,
-    dataset_year_checked,
     error_line,
     settings_or_usage_error,
 )

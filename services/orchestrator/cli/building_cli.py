@@ -20,10 +20,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from shared.boundary.checks import dataset_year_checked
 from shared.cli_input import (
     data_dir_checked,
     data_dir_of,
-    dataset_year_checked,
     error_line,
     settings_or_usage_error,
 )

@@ -12,11 +12,11 @@ from typing import Annotated
 import typer
 
 from services.orchestrator.building.demo import READY_TIMEOUT_S, run_demo
+from shared.boundary.checks import dataset_year_checked
 from shared.cli_input import (
     EXIT_USAGE,
     building_checked,
     data_dir_of,
-    dataset_year_checked,
     day_of,
     error_line,
     settings_or_usage_error,

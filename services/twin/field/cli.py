@@ -13,11 +13,11 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from services.twin.field.config import DEFAULT_SPEED, PROTOCOLS, VBuildingSettings
+from shared.boundary.checks import dataset_year_checked
 from shared.cli_input import (
     EXIT_USAGE,
     building_checked,
     data_dir_of,
-    dataset_year_checked,
     error_line,
     settings_or_usage_error,
     usage_error,
