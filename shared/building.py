@@ -47,7 +47,7 @@ class Site(_Strict):
     latitude_deg: Annotated[float, Field(ge=-90, le=90)]
     longitude_deg: Annotated[float, Field(ge=-180, le=180)]
     altitude_m: float = 0.0
-    timezone: str = "Europe/Berlin"
+    timezone: str   # IANA name; every local time of the system is in it (no default elsewhere)
     holiday_subdivision: str = "HE"
 
 

@@ -1,7 +1,8 @@
 """The 30-minute UTC time grid of one local calendar year and its calendar features (DESIGN §4).
 
 Timestamps are UTC; every calendar feature is computed in local time (the site's time zone,
-Europe/Berlin by default), so the local days of the DST changes have 46 and 50 half-hours.
+``site.timezone`` of the building description: every caller passes it), so the local days of
+the DST changes have 46 and 50 half-hours (in a zone with DST).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ STEP_H = 0.5
 INDEX_NAME = "time_utc"
 
 
-def year_index(year: int, tz: str = "Europe/Berlin") -> pd.DatetimeIndex:
+def year_index(year: int, tz: str) -> pd.DatetimeIndex:
     """UTC half-hours from local ``year``-01-01 00:00 (inclusive) to ``year+1``-01-01 (exclusive)."""
     start = pd.Timestamp(year=year, month=1, day=1, tz=tz)
     end = pd.Timestamp(year=year + 1, month=1, day=1, tz=tz)
@@ -33,7 +34,7 @@ def holiday_dates(years: list[int] | range, subdivision: str = "HE",
     return set(cal.keys())
 
 
-def calendar_features(index: pd.DatetimeIndex, tz: str = "Europe/Berlin",
+def calendar_features(index: pd.DatetimeIndex, tz: str,
                       subdivision: str = "HE") -> pd.DataFrame:
     """``tod_h`` [h, local, 0..24), ``dow`` (local, Monday = 0), ``is_holiday``, ``is_workday``."""
     local = index.tz_convert(tz)

@@ -1,7 +1,8 @@
 """Import real measurements as a boundary data set (DESIGN §4).
 
 CSV format: one header row, comma-separated, one row per half-hour of the local calendar year
-Y (``time_utc`` from Y-01-01 00:00 Europe/Berlin to Y+1-01-01 00:00, right-open: 17,520 rows,
+Y (``time_utc`` from Y-01-01 00:00 local time — the building's ``site.timezone``, Europe/Berlin for
+the shipped one — to Y+1-01-01 00:00, right-open: 17,520 rows,
 17,568 in leap years), no gaps, no duplicates. Rows hold the value at the timestamp for
 temperatures, cloud and wind, and the mean over [t, t+30 min) for powers and irradiance.
 

@@ -275,7 +275,7 @@ def load_span(name: str, start_utc: pd.Timestamp, end_utc: pd.Timestamp, data_di
     start, end = start.tz_convert("UTC"), end.tz_convert("UTC")
     if not start < end:
         raise InvalidInput(f"empty span: {start} ≥ {end}", field="end_utc")
-    tz = building.site.timezone if building else "Europe/Berlin"
+    tz = (building or load_building()).site.timezone
     parts = [load_year(name, y, data_dir, building=building, build_missing=build_missing)[0]
              for y in span_years(start, end, tz)]
     df = pd.concat(parts) if len(parts) > 1 else parts[0]

@@ -12,7 +12,7 @@ compensated prediction (for S0, where ε̃ = 0, the raw residual) and w_i = C_i 
 
 Everything here is in kelvin [K]; the report shows 10⁻³ K. Frames follow the column
 contract of :mod:`shared.step_frame`. Warm-up steps never count. Months are
-local calendar months in the building's time zone (Europe/Berlin by default).
+local calendar months in the building's time zone (``site.timezone``).
 """
 
 from __future__ import annotations

@@ -14,6 +14,8 @@ from shared.boundary.build import column_units
 from shared.boundary.calendar import calendar_features, year_index
 from shared.boundary.load import ar1_continuous, g25_shape
 
+TZ = "Europe/Berlin"   # the shipped building's site.timezone: the zone these tests know
+
 BERLIN = ZoneInfo("Europe/Berlin")
 STEP_H = 0.5
 
@@ -41,7 +43,7 @@ def test_index_and_columns_follow_the_contract(df, building):
 
 
 def test_leap_year_has_17568_rows():
-    assert len(year_index(2024)) == 17568
+    assert len(year_index(2024, TZ)) == 17568
 
 
 def test_dst_days_have_46_and_50_half_hours(df):
@@ -99,7 +101,7 @@ def test_mean_load_and_server_means(df, building):
 def test_load_follows_g25(df, building):
     """The non-server load correlates with demandlib's G25 shape (independent call)."""
     idx = df.index
-    cal = calendar_features(idx)
+    cal = calendar_features(idx, TZ)
     from shared.boundary.calendar import holiday_dates
     shape = g25_shape(idx, holiday_dates(range(2022, 2025)), "Europe/Berlin")
     rest = -(df.p_dem_kw - df.p_server_1_kw - df.p_server_2_kw)
@@ -115,7 +117,7 @@ def test_ar1_matches_a_hand_loop_and_runs_on_over_new_year():
     x = np.random.default_rng([1, 3]).standard_normal() * sigma
     series = {}
     for y in (2000, 2001, 2002):
-        e = np.random.default_rng([1, y, 3]).standard_normal(len(year_index(y)))
+        e = np.random.default_rng([1, y, 3]).standard_normal(len(year_index(y, TZ)))
         out = np.empty(e.size)
         for k in range(e.size):
             x = phi * x + sigma * np.sqrt(1 - phi**2) * e[k]

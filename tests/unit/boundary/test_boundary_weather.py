@@ -11,6 +11,8 @@ from shared.boundary import weather
 from shared.boundary.calendar import year_index
 from shared.errors import InvalidInput
 
+TZ = "Europe/Berlin"   # the shipped building's site.timezone: the zone these tests know
+
 MONTHLY_TOLERANCE_K = 1.5
 
 
@@ -63,7 +65,7 @@ def test_leap_years_have_366_days():
 @pytest.mark.parametrize("year,seed", [(2021, 0), (2022, 1), (2023, 42), (2024, 7),
                                        (2025, 3)])
 def test_monthly_means_stay_near_the_reference_year(year, seed):
-    idx = year_index(year)
+    idx = year_index(year, TZ)
     w = weather.weather_30min(idx, year, seed)
     monthly = w.groupby(idx.tz_convert("Europe/Berlin").month)["theta_air_degc"].mean()
     ref = weather.reference_monthly_means_degc()
@@ -71,7 +73,7 @@ def test_monthly_means_stay_near_the_reference_year(year, seed):
 
 
 def test_interpolation_hits_the_hourly_values():
-    idx = year_index(2023)
+    idx = year_index(2023, TZ)
     w = weather.weather_30min(idx, 2023, 5)
     hourly = weather.hourly_weather(2023, 5)
     common = idx.intersection(hourly.index)
