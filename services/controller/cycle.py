@@ -15,6 +15,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 from datetime import datetime
+from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -296,22 +297,16 @@ class Controller:
         gw_inputs = Inputs(step=k, q_heat_kw=move.q_heat_kw, q_cool_kw=move.q_cool_kw,
                            p_bat_kw=move.p_bat_kw, p_chp_kw=move.p_chp_kw)
 
-        local = meas.time_utc.astimezone(self.tz)
         cost_terms = dict(result.cost_terms) if result.ok else {}
         cost_terms[MONTH_PEAK_KEY] = float(month_peak)
         cost_terms["q_rad_kw"] = move.q_rad_kw
         cost_terms.update(extra_terms)
         if result.overhead_time_s is not None:
             cost_terms["solver_overhead_s"] = result.overhead_time_s
-        record = StepRecord(
-            step=k, time_utc=meas.time_utc, warmup=req.warmup,
-            theta_degc=meas.theta_degc, e_bat_kwh=meas.e_bat_kwh,
-            theta_air_degc=meas.theta_air_degc, p_dem_kw=meas.p_dem_kw,
-            p_server_kw=meas.p_server_kw, p_pv_kw=meas.p_pv_kw,
-            tod_h=local.hour + local.minute / 60 + local.second / 3600, dow=local.weekday(),
+        record = self._step_record(
+            req, meas,
             q_heat_kw=move.q_heat_kw, q_cool_kw=move.q_cool_kw, p_bat_kw=move.p_bat_kw,
             p_chp_kw=move.p_chp_kw, p_grid_kw=move.p_grid_kw,
-            delivered=None if meas.delivered is None else meas.delivered.model_dump(),
             next_move=next_move, x_hat_next_degc=np.asarray(x_hat_next).tolist(),
             eps_tilde_0=eps_tilde[0].tolist(), eps_tilde_horizon=eps_tilde.tolist(),
             residual_prev=None if eps_prev is None else eps_prev.tolist(),
@@ -323,6 +318,22 @@ class Controller:
             cost_terms=cost_terms, degraded=degraded,
         )
         return self._record_and_apply(req, record, gw_inputs)
+
+    def _step_record(self, req: CycleRequest, meas: Measurement, **decision: Any) -> StepRecord:
+        """Step k's record, built in this one place for a solved, held or released step: what
+        the gateway measured at k and its local calendar (the building's time zone), with the
+        cycle's ``decision`` (the move, the predicted state, model, solver, cost terms and
+        degradations)."""
+        local = meas.time_utc.astimezone(self.tz)
+        return StepRecord(
+            step=meas.step, time_utc=meas.time_utc, warmup=req.warmup,
+            theta_degc=meas.theta_degc, e_bat_kwh=meas.e_bat_kwh,
+            theta_air_degc=meas.theta_air_degc, p_dem_kw=meas.p_dem_kw,
+            p_server_kw=meas.p_server_kw, p_pv_kw=meas.p_pv_kw,
+            tod_h=local.hour + local.minute / 60 + local.second / 3600, dow=local.weekday(),
+            delivered=None if meas.delivered is None else meas.delivered.model_dump(),
+            **decision,
+        )
 
     def _record_and_apply(self, req: CycleRequest, record: StepRecord,
                           gw_inputs: Inputs | None) -> CycleResult:
@@ -453,20 +464,14 @@ class Controller:
         degraded.append(f"released_to_local_control: {_describe(bad)}; {why}; nothing written")
         n_b, n = len(b.building_idx), b.n_zones
         p_grid = float(grid_power_kw(b.plant, 0.0, 0.0, 0.0, fc.p_dem_kw[0], fc.p_pv_kw[0]))
-        local = meas.time_utc.astimezone(self.tz)
         month_peak = (req.month_peak_kw if req.month_peak_kw is not None
                       else self._month_peak(prev, meas))
         x_hat = (prev.x_hat_next_degc if prev is not None and prev.step == k - 1
                  else list(meas.theta_degc))
-        record = StepRecord(
-            step=k, time_utc=meas.time_utc, warmup=req.warmup,
-            theta_degc=meas.theta_degc, e_bat_kwh=meas.e_bat_kwh,
-            theta_air_degc=meas.theta_air_degc, p_dem_kw=meas.p_dem_kw,
-            p_server_kw=meas.p_server_kw, p_pv_kw=meas.p_pv_kw,
-            tod_h=local.hour + local.minute / 60 + local.second / 3600, dow=local.weekday(),
+        record = self._step_record(
+            req, meas,
             q_heat_kw=[0.0] * n_b, q_cool_kw=[0.0] * n, p_bat_kw=0.0, p_chp_kw=0.0,
             p_grid_kw=p_grid,
-            delivered=None if meas.delivered is None else meas.delivered.model_dump(),
             x_hat_next_degc=list(x_hat), eps_tilde_0=[0.0] * n, eps_tilde_horizon=None,
             residual_prev=None, model_name=req.model_name, model_version=None,
             solver=None, solver_status="released", solve_time_s=None, solver_iterations=None,
