@@ -26,13 +26,17 @@ import yaml
 
 from shared.building import Building
 from shared.fieldmap.mapping import (
+    DRAFT_KEY,
     OPTIONAL_SETPOINTS,
     PointKind,
     measurement_names,
     setpoint_bounds,
 )
 
-DRAFT_KEY = "draft"
+# the parser refuses a draft (shared.fieldmap.mapping.parse_mapping): the rule lives there
+from shared.fieldmap.mapping import draft_problem as draft_problem
+from shared.fieldmap.mapping import without_draft as without_draft
+
 SIGNALS = {"heartbeat": PointKind.heartbeat, "enable": PointKind.enable,
            "alive_counter": PointKind.alive_counter}
 """The gateway's own signals, matched by these names."""
@@ -128,25 +132,6 @@ def scale_offset(device_unit: str | None, api: str) -> tuple[float, float] | Non
 
 
 # --- the draft file ------------------------------------------------------------------------------
-def draft_problem(data: Any) -> str | None:
-    """The message for a file that is still a draft (has the ``draft:`` block), else None."""
-    if not isinstance(data, dict) or DRAFT_KEY not in data:
-        return None
-    block = data.get(DRAFT_KEY)
-    unmapped = block.get("unmapped", []) if isinstance(block, dict) else []
-    unmapped = unmapped if isinstance(unmapped, list) else []
-    shown = ", ".join(str(u) for u in unmapped[:8]) + (", …" if len(unmapped) > 8 else "")
-    return (f"draft: this is a draft from `ems gateway discover`, not yet complete — "
-            f"{len(unmapped)} API point(s) still unmapped" + (f" ({shown})" if shown else "")
-            + "; map them under points: and delete the draft: block")
-
-
-def without_draft(data: Any) -> Any:
-    if isinstance(data, dict) and DRAFT_KEY in data:
-        return {k: v for k, v in data.items() if k != DRAFT_KEY}
-    return data
-
-
 def document(devices: list[dict[str, Any]], points: list[dict[str, Any]], api: ApiPoints,
              building: Building, *, source: str,
              found: list[dict[str, Any]]) -> tuple[dict[str, Any], list[str], list[str]]:

@@ -907,12 +907,33 @@ def _format_errors(exc: ValidationError, data: Any) -> list[str]:
     return list(dict.fromkeys(out))
 
 
+DRAFT_KEY = "draft"
+"""The top-level block of a draft mapping (:mod:`shared.fieldmap.draft`) while it is not complete."""
+
+
+def draft_problem(data: Any) -> str | None:
+    """The message for a file that is still a draft (has the ``draft:`` block), else None."""
+    if not isinstance(data, dict) or DRAFT_KEY not in data:
+        return None
+    block = data.get(DRAFT_KEY)
+    unmapped = block.get("unmapped", []) if isinstance(block, dict) else []
+    unmapped = unmapped if isinstance(unmapped, list) else []
+    shown = ", ".join(str(u) for u in unmapped[:8]) + (", …" if len(unmapped) > 8 else "")
+    return (f"draft: this is a draft from `ems gateway discover`, not yet complete — "
+            f"{len(unmapped)} API point(s) still unmapped" + (f" ({shown})" if shown else "")
+            + "; map them under points: and delete the draft: block")
+
+
+def without_draft(data: Any) -> Any:
+    if isinstance(data, dict) and DRAFT_KEY in data:
+        return {k: v for k, v in data.items() if k != DRAFT_KEY}
+    return data
+
+
 def parse_mapping(data: Any, building: Building | None = None,
                   source: str = "mapping") -> GatewayMapping:
     """Validate parsed YAML; with ``building``, also :func:`check_against_building`. A draft
     from ``ems gateway discover`` (``shared.fieldmap.draft``) is refused as one, first."""
-    from shared.fieldmap.draft import draft_problem, without_draft
-
     draft = draft_problem(data)
     if draft is not None:
         problems = [draft]
