@@ -43,11 +43,14 @@ class ModbusPointServer(FieldServer):
         super().__init__(mapping, device_id, **kw)
         if self.device.protocol is not Protocol.modbus_tcp:
             raise ValueError(f"device {device_id!r} is not a Modbus TCP device")
-        size = {t: 16 for t in ModbusTable}
+        # each table as long as its last point reaches, as a real device's: a register beyond
+        # is an illegal address (discovery's scan must see where the device ends); bits are
+        # served in whole registers of 16
+        size = {t: 1 for t in ModbusTable}
         for p in self.points.values():
             a = p.address
             assert isinstance(a, ModbusAddress)
-            size[a.table] = max(size[a.table], a.reg + register_count(a.type) + 1)
+            size[a.table] = max(size[a.table], a.reg + register_count(a.type))
         self.tables: dict[ModbusTable, list[int]] = {t: [0] * size[t] for t in ModbusTable}
         self._server: Any = None
         self._hung: asyncio.Event | None = None
