@@ -4,7 +4,7 @@ The report's energy KPIs (``ems report``: ``kpis.csv``, ``monthly_energy.csv``) 
 operator's page (``GET /api/energy``) both read these functions, so they give the same
 numbers for the same run. Frames follow the column contract of :mod:`shared.step_frame`.
 Warm-up steps never count. Days and months are local calendar ones in the building's time
-zone (Europe/Berlin by default). Signs are DESIGN §2.2's: P_grid > 0 imports, P_bat > 0
+zone (``site.timezone``). Signs are DESIGN §2.2's: P_grid > 0 imports, P_bat > 0
 charges, P_pv ≥ 0.
 """
 
