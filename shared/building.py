@@ -47,7 +47,7 @@ class Site(_Strict):
     latitude_deg: Annotated[float, Field(ge=-90, le=90)]
     longitude_deg: Annotated[float, Field(ge=-180, le=180)]
     altitude_m: float = 0.0
-    timezone: str = "Europe/Berlin"
+    timezone: str   # IANA name; every local time of the system is in it (no default elsewhere)
     holiday_subdivision: str = "HE"
 
 
@@ -218,7 +218,7 @@ class Building(_Strict):
     plausible: Plausible = Plausible()
     provenance: dict[str, Any] | None = None
     """Where the parameters came from when they were identified from data (``ems identify``,
-    ``shared.identify``): source and hash of the data, periods, fit statistics, code version.
+    ``services.orchestrator.run.identify``): source and hash of the data, periods, fit statistics, code version.
     None for a hand-written description."""
 
     @model_validator(mode="after")

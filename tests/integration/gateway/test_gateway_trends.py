@@ -22,13 +22,13 @@ from services.datastore.app import create_app as datastore_app
 from services.datastore.settings import DatastoreSettings
 from services.gateway.app import GatewayPorts, create_app
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.mapping import PointKind, Protocol
 from services.gateway.settings import GatewaySettings
 from services.gateway.trends import TrendLog
 from shared.auth import TOKEN_STORE_NAME, Scope, create_token
 from shared.building import load_building
 from shared.clients.datastore import DatastoreClient
 from shared.clock import SiteClock
+from shared.fieldmap.mapping import PointKind, Protocol
 from shared.forecast.persistence import PersistenceForecast
 from shared.schemas.gateway import Quality
 from shared.schemas.trends import TrendMode

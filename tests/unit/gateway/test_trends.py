@@ -12,12 +12,12 @@ from collections import Counter, defaultdict
 import pytest
 
 from services.gateway.drivers.fake import FakeDriver, FakeField
-from services.gateway.examples import load_example
-from services.gateway.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 from services.gateway.runtime import FieldRuntime, MemoryAudit
 from services.gateway.settings import GatewaySettings
 from services.gateway.trends import TrendSampler
 from shared.clock import SiteClock
+from shared.fieldmap.examples import load_example
+from shared.fieldmap.mapping import GatewayMapping, PointKind, Protocol, parse_mapping
 from shared.schemas.gateway import Quality
 from shared.schemas.trends import TrendSample
 
