@@ -105,6 +105,9 @@ class LosesTrainingAnswer:
             self.keys.append(kw["headers"][IDEMPOTENCY_KEY_HEADER])
             if self.armed:
                 self.armed = False
+                # an earlier run's training set the event: clear it, or the held training
+                # would go on at once and finish before the retry (a race, not the test)
+                self.source.release.clear()
                 self.source.hold = True
                 kw.pop("timeout", None)
                 t = threading.Thread(target=self.http.request, args=(method, url), kwargs=kw)
