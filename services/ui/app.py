@@ -76,6 +76,30 @@ REPORT_MEDIA_TYPES = ("image/png", "image/svg+xml", "text/csv", "text/markdown",
                       "application/json")
 HistoryGroup = Literal["temperatures", "inputs", "residuals"]
 """The history view's signal groups (``views.HISTORY_GROUPS``)."""
+HISTORY_PARAMS = (f"`group`: {', '.join(HISTORY_GROUPS)}. Half-open period `start_utc ≤ t < "
+                  "end_utc` (default: the whole run), or `last_hours`: that many hours ending "
+                  "with the run's last recorded step (the presets 24 h, 7 d, 30 d, a year).")
+
+
+class HistoryQuery:
+    """The parameters ``/api/history`` and ``/api/history.csv`` share (one definition, so the
+    CSV of what is shown is asked for with the very parameters the chart was)."""
+
+    def __init__(self, run_id: RUN_ID,
+                 group: Annotated[HistoryGroup, Query()] = "temperatures",
+                 start_utc: Annotated[AwareDatetime | None, Query()] = None,
+                 end_utc: Annotated[AwareDatetime | None, Query()] = None,
+                 points: Annotated[int | None, Query(ge=16, le=20_000)] = None,
+                 last_hours: Annotated[float | None, Query(
+                     gt=0, le=24 * 366 * 10, allow_inf_nan=False,
+                     description="the period of that many hours ending with the run's last "
+                     "recorded step (not with start_utc)")] = None) -> None:
+        if start_utc is not None and end_utc is not None and end_utc < start_utc:
+            raise InvalidInput("end_utc must not be before start_utc", field="end_utc")
+        self.run_id, self.group, self.start_utc, self.end_utc = run_id, group, start_utc, end_utc
+        self.points, self.last_hours = points, last_hours
+
+
 SSE_HEARTBEAT_S = 15.0
 """A comment line this often keeps proxies from closing an idle event stream [s]."""
 
@@ -264,19 +288,36 @@ def _api(settings: UiSettings) -> APIRouter:
     @r.get("/history", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="a run's signals over a period, downsampled",
            responses=problem_responses(401, 404),
-           description=f"`group`: {', '.join(HISTORY_GROUPS)}. Half-open period "
-           "`start_utc ≤ t < end_utc` (default: the whole run). Each series is cut into "
-           "buckets of consecutive steps and keeps each bucket's minimum and maximum: at "
-           "most `points` rows (default EMS_UI_HISTORY_POINTS).")
-    def history(ui: Backend, run_id: RUN_ID,
-                group: Annotated[HistoryGroup, Query()] = "temperatures",
-                start_utc: Annotated[AwareDatetime | None, Query()] = None,
-                end_utc: Annotated[AwareDatetime | None, Query()] = None,
-                points: Annotated[int | None, Query(ge=16, le=20_000)] = None
-                ) -> dict[str, Any]:
-        if start_utc is not None and end_utc is not None and end_utc < start_utc:
-            raise InvalidInput("end_utc must not be before start_utc", field="end_utc")
-        return ui.history(run_id, group, start_utc, end_utc, points)
+           description=HISTORY_PARAMS + " Each series is cut into buckets of consecutive "
+           "steps and keeps each bucket's minimum and maximum: at most `points` rows (default "
+           "EMS_UI_HISTORY_POINTS; the page asks for its chart's width in pixels, again for a "
+           "zoomed range). `warmup_spans_s`: the period's warm-up steps as `[from, to)` "
+           "UNIX seconds; `run_last_utc`: the run's last recorded step.")
+    def history(ui: Backend, q: Annotated[HistoryQuery, Depends()]) -> dict[str, Any]:
+        return ui.history(q.run_id, q.group, q.start_utc, q.end_utc, q.points, q.last_hours)
+
+    @r.get("/history.csv", dependencies=[Requires(Scope.READ)],
+           summary="a run's signals over a period as CSV: the buckets shown, or every step",
+           response_class=StreamingResponse,
+           responses={200: {"description": "CSV, `time_utc` (ISO 8601 UTC) first, then the "
+                            "series of `GET /api/history` (an empty cell: no value)",
+                            "content": {"text/csv": {}}},
+                      **problem_responses(401, 404)},
+           description=HISTORY_PARAMS + " `resolution=shown` (default): the rows `GET "
+           "/api/history` answers for the same parameters, the same numbers. "
+           "`resolution=full`: every recorded step of the period (with its `step`), "
+           "streamed; a period of more than EMS_UI_CSV_MAX_ROWS steps (default 100,000) is "
+           "refused with 422 before anything is sent.")
+    def history_csv(ui: Backend, q: Annotated[HistoryQuery, Depends()],
+                    resolution: Annotated[Literal["shown", "full"], Query()] = "shown"
+                    ) -> StreamingResponse:
+        chunks = ui.history_csv(q.run_id, q.group, q.start_utc, q.end_utc, q.points,
+                                q.last_hours, full=resolution == "full",
+                                max_rows=settings.ui_csv_max_rows)
+        name = f"{q.run_id}-{q.group}-{resolution}.csv"   # run_id: [A-Za-z0-9_.-] only
+        return StreamingResponse(chunks, media_type="text/csv; charset=utf-8",
+                                 headers={"Content-Disposition": f'attachment; filename="{name}"',
+                                          "Cache-Control": "no-store"})
 
     @r.get("/energy", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="energy and cost of a run per local day or month",

@@ -20,6 +20,10 @@ class UiSettings(ServiceSettings, ClientUrls):
     ui_history_points: int = Field(
         default=1000, ge=16, le=20_000,
         description="most points per series a history answer holds (min/max buckets)")
+    ui_csv_max_rows: int = Field(
+        default=100_000, ge=1, le=1_000_000,
+        description="most rows of a full-resolution history CSV (`resolution=full`); a "
+        "longer period is refused with 422 (a year of half-hour steps is 17,520 rows)")
     ui_poll_s: float = Field(
         default=2.0, gt=0, le=600,
         description="how often the live-update stream asks the datastore for a new step [s]")

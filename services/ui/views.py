@@ -11,8 +11,9 @@ import csv
 import io
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -336,31 +337,104 @@ class UiBackend:
                 "reads)")
 
     # --- history ----------------------------------------------------------------------
+    def _period(self, run_id: str, start_utc: datetime | None, end_utc: datetime | None,
+                last_hours: float | None) -> tuple[datetime | None, datetime | None,
+                                                   datetime | None]:
+        """The half-open period asked for and the run's last recorded instant: ``last_hours``
+        (a preset: 24 h, 7 d, …) is the period of that length ending with the run's last
+        recorded step, in the run's own time (a finished run's last day, not today's)."""
+        status = self.c.datastore.run_status(run_id)   # 404 for an unknown run
+        last = (None if status.last_step is None
+                else self.c.datastore.get_step(run_id, status.last_step))
+        last_utc = None if last is None else last.time_utc
+        if last_hours is not None:
+            if start_utc is not None:
+                raise InvalidInput("give start_utc or last_hours, not both", field="last_hours")
+            end_utc = None
+            if last_utc is not None:
+                start_utc = (last_utc + timedelta(seconds=self.ts_s)
+                             - timedelta(hours=last_hours))
+        return start_utc, end_utc, last_utc
+
+    def _history_frame(self, run_id: str, group: str, start_utc: datetime | None,
+                       end_utc: datetime | None, last_hours: float | None
+                       ) -> tuple[pd.DataFrame, dict[str, Any]]:
+        """The group's columns over the period at full resolution, and what the answer says
+        of the period (its bounds, the run's last step, the warm-up spans in it)."""
+        if group not in HISTORY_GROUPS:
+            raise InvalidInput(f"unknown group {group!r}; known: {', '.join(HISTORY_GROUPS)}",
+                               field="group")
+        start_utc, end_utc, last_utc = self._period(run_id, start_utc, end_utc, last_hours)
+        fields = HISTORY_GROUPS[group]
+        frame = self.c.datastore.read_columns_frame(run_id, ["time_utc", "warmup", *fields],
+                                                    start_utc=start_utc, end_utc=end_utc)
+        x = _seconds(frame)
+        flags = (frame["warmup"].to_numpy(dtype=bool) if len(frame)
+                 else np.zeros(0, dtype=bool))
+        names = [c for c in frame.columns if c not in ("step", "time_utc", "warmup")
+                 and any(c == f or c.startswith(f + "_") for f in fields)]
+        meta = {"run_id": run_id, "group": group, "zones": self.b.zone_names,
+                "start_utc": None if start_utc is None else start_utc.isoformat(),
+                "end_utc": None if end_utc is None else end_utc.isoformat(),
+                "run_last_utc": None if last_utc is None else last_utc.isoformat(),
+                "warmup_spans_s": _spans(x, flags, self.ts_s)}
+        return frame[["step", "time_utc", *names]], meta
+
     def _columns(self, run_id: str, fields: tuple[str, ...], *,
                  start_utc: datetime | None = None, end_utc: datetime | None = None,
                  max_points: int | None = None) -> dict[str, Any]:
         """Columns of a run over a period, min/max-downsampled to ``max_points`` rows."""
         frame = self.c.datastore.read_columns_frame(run_id, ["time_utc", *fields],
                                                     start_utc=start_utc, end_utc=end_utc)
-        n = len(frame)
-        x = (frame["time_utc"].astype("int64").to_numpy() / 1e6 if n  # µs → s
-             else np.zeros(0))
         names = [c for c in frame.columns if c not in ("step", "time_utc")
                  and any(c == f or c.startswith(f + "_") for f in fields)]
+        return self._downsampled(frame[["step", "time_utc", *names]], max_points)
+
+    def _downsampled(self, frame: pd.DataFrame, max_points: int | None) -> dict[str, Any]:
+        names = [c for c in frame.columns if c not in ("step", "time_utc", "warmup")]
         series = {c: frame[c].to_numpy(dtype=float) for c in names}
-        ds = minmax_buckets(x, series, max_points or self.history_points)
-        return {"n_steps": n, "bucket_steps": ds.bucket_steps, "x_time_s": ds.x.tolist(),
+        ds = minmax_buckets(_seconds(frame), series, max_points or self.history_points)
+        return {"n_steps": len(frame), "bucket_steps": ds.bucket_steps,
+                "x_time_s": ds.x.tolist(),
                 "series": {k: _list(v) for k, v in ds.series.items()}}
 
     def history(self, run_id: str, group: str, start_utc: datetime | None,
-                end_utc: datetime | None, points: int | None) -> dict[str, Any]:
-        if group not in HISTORY_GROUPS:
-            raise InvalidInput(f"unknown group {group!r}; known: {', '.join(HISTORY_GROUPS)}",
-                               field="group")
-        self.c.datastore.get_run(run_id)   # 404 for an unknown run
-        out = self._columns(run_id, HISTORY_GROUPS[group], start_utc=start_utc,
-                            end_utc=end_utc, max_points=points)
-        return {"run_id": run_id, "group": group, "zones": self.b.zone_names, **out}
+                end_utc: datetime | None, points: int | None,
+                last_hours: float | None = None) -> dict[str, Any]:
+        """A group's signals over a period, min/max-bucketed to at most ``points`` rows (the
+        page asks for its chart's width in pixels), with the period's warm-up spans."""
+        frame, meta = self._history_frame(run_id, group, start_utc, end_utc, last_hours)
+        return {**meta, **self._downsampled(frame, points)}
+
+    def history_csv(self, run_id: str, group: str, start_utc: datetime | None,
+                    end_utc: datetime | None, points: int | None,
+                    last_hours: float | None = None, *, full: bool = False,
+                    max_rows: int = 100_000) -> Iterator[str]:
+        """The history as CSV text, in chunks: the rows :meth:`history` answers (``full``
+        false: the buckets the page shows), or every recorded step of the period (``full``),
+        refused (422) above ``max_rows``. Numbers are written as Python's shortest repr,
+        so they read back equal to the JSON answer's; an empty cell is a missing value.
+
+        The data are read and the bound checked before the first chunk: a refusal is a
+        problem-details answer, never a cut-off file."""
+        frame, _ = self._history_frame(run_id, group, start_utc, end_utc, last_hours)
+        if full:
+            if len(frame) > max_rows:
+                raise InvalidInput(
+                    f"the period holds {len(frame)} steps: a full-resolution CSV has at most "
+                    f"{max_rows} rows (EMS_UI_CSV_MAX_ROWS); choose a shorter period",
+                    field="resolution", n_steps=len(frame), max_rows=max_rows)
+            table = frame.copy()
+            table["time_utc"] = _iso_utc(_seconds(frame))
+            table = table[["time_utc", "step", *[c for c in frame.columns
+                                                 if c not in ("step", "time_utc")]]]
+        else:
+            d = self._downsampled(frame, points)
+            table = pd.DataFrame({"time_utc": _iso_utc(np.asarray(d["x_time_s"])),
+                                  **{k: np.array([np.nan if v is None else v for v in col],
+                                                 dtype=float)
+                                     for k, col in d["series"].items()}})
+        return _csv_chunks(table)
 
     # --- energy and cost --------------------------------------------------------------
     def energy(self, run_id: str, period: Period) -> dict[str, Any]:
@@ -466,6 +540,47 @@ class UiBackend:
     def run_marks(self) -> dict[str, list[Any]]:
         """Per run its status and last step: what the live-update stream watches."""
         return {r.run_id: [r.status.value, r.last_step] for r in self.c.datastore.list_runs()}
+
+
+CSV_CHUNK_ROWS = 2000
+"""Rows per chunk of a streamed CSV answer."""
+
+
+def _seconds(frame: pd.DataFrame) -> np.ndarray:
+    """``time_utc`` as UNIX seconds (the charts' x)."""
+    if not len(frame):
+        return np.zeros(0)
+    return frame["time_utc"].astype("int64").to_numpy() / 1e6   # µs → s
+
+
+def _iso_utc(x_s: np.ndarray) -> list[str]:
+    """UNIX seconds as ISO 8601 UTC instants (``2023-02-01T12:30:00+00:00``)."""
+    return [datetime.fromtimestamp(float(v), UTC).isoformat() for v in x_s]
+
+
+def _spans(x_s: np.ndarray, flags: np.ndarray, ts_s: float) -> list[list[float]]:
+    """Contiguous runs of flagged steps as ``[first step's time, last step's time + ts]``
+    [UNIX s]: the warm-up as a shaded band covers the whole of its last step."""
+    spans: list[list[float]] = []
+    i, n = 0, len(flags)
+    while i < n:
+        if not flags[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and flags[j + 1]:
+            j += 1
+        spans.append([float(x_s[i]), float(x_s[j]) + ts_s])
+        i = j + 1
+    return spans
+
+
+def _csv_chunks(table: pd.DataFrame) -> Iterator[str]:
+    """A table as CSV text in chunks of rows, the header first (floats as their repr)."""
+    yield ",".join(table.columns) + "\n"
+    for i in range(0, len(table), CSV_CHUNK_ROWS):
+        yield table.iloc[i:i + CSV_CHUNK_ROWS].to_csv(header=False, index=False,
+                                                       lineterminator="\n")
 
 
 def _boundary(fc: Forecast, first: int, n: int) -> dict[str, list[float]]:
