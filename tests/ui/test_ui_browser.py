@@ -19,8 +19,11 @@ from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qsl, urlsplit
 from zoneinfo import ZoneInfo
 
+import numpy as np
+import pandas as pd
 import pytest
 
 from services.datastore.synthetic import synthetic_steps
@@ -490,3 +493,186 @@ def test_dark_mode_follows_the_browser(browser: Browser, ui_stack: UiStack,
         assert _luminance(light[part]) > 0.8, (part, light[part])
     assert _luminance(dark["text"]) > 0.6 and _luminance(light["text"]) < 0.1
     assert _luminance(_rgb(dark["axis"])) > 0.6 and _luminance(_rgb(light["axis"])) < 0.1
+
+
+# --- History an operator can use (issue 30, item 4) ---------------------------------------
+# Range presets, a drag-zoom that asks the server for finer buckets with every chart zoomed
+# together, the reference and band lines and the warm-up shaded, following a live run unless
+# zoomed, and the CSV download links (their files are the API's numbers).
+
+def _history(page: Page) -> dict[str, Any]:
+    return page.evaluate("() => window.emsRender.history")
+
+
+def _again(page: Page) -> None:
+    """Forget the last render, so that ``Watched.rendered`` waits for the next one."""
+    page.evaluate("() => document.body.removeAttribute('data-rendered-history')")
+
+
+def _x_scales(page: Page) -> list[list[float]]:
+    return page.evaluate("""() => Object.entries(state.charts)
+        .filter(([k]) => k.startsWith('history'))
+        .map(([, u]) => [u.scales.x.min, u.scales.x.max])""")
+
+
+def _drag(page: Page, chart: int, frm: float, to: float) -> None:
+    """A mouse drag over a history chart's plot from ``frm`` to ``to`` of its width."""
+    box = page.locator(".u-over").nth(chart).bounding_box()
+    assert box is not None
+    y = box["y"] + box["height"] / 2
+    page.mouse.move(box["x"] + frm * box["width"], y)
+    page.mouse.down()
+    page.mouse.move(box["x"] + to * box["width"], y, steps=8)
+    page.mouse.up()
+
+
+def _api(context: BrowserContext, ui_stack: UiStack, path: str, params: dict) -> Any:
+    r = context.request.get(f"{ui_stack.ui_url}{path}", params=params,
+                            headers={"Authorization": f"Bearer {ui_stack.token}"})
+    assert r.ok, r.text()
+    return r
+
+
+def test_presets_and_a_zoom_that_fetches_finer_buckets(context: BrowserContext,
+                                                       ui_stack: UiStack, shots: Path) -> None:
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_YEAR}#history")
+    w.rendered("history")
+    assert _history(w.page)["n_steps"] == YEAR_STEPS
+    for label, hours, steps in (("30 d", 720, 1440), ("7 d", 168, 336), ("year", 8760, YEAR_STEPS)):
+        _again(w.page)
+        w.page.click(f"#view-history .preset[data-hours='{hours}']")
+        w.rendered("history")
+        h = _history(w.page)
+        assert h["params"]["last_hours"] == hours and h["n_steps"] == steps, (label, h)
+        assert w.page.get_attribute(f".preset[data-hours='{hours}']", "aria-pressed") == "true"
+    year = _history(w.page)
+    assert year["bucket_steps"] == 36    # ⌈17,520 / 500⌉: 17,520 steps in ≤ 1,000 rows
+    # a drag over 2 % of the year (about 7 days) on the second chart
+    _again(w.page)
+    _drag(w.page, 1, 0.40, 0.42)
+    w.rendered("history")
+    zoomed = _history(w.page)
+    p = zoomed["params"]
+    assert "last_hours" not in p and p["start_utc"] and p["end_utc"]
+    width = w.page.locator(".u-over").nth(1).bounding_box()["width"]
+    assert abs(int(p["points"]) - 2 * width) <= 2      # two rows per pixel of the chart
+    assert 300 < zoomed["n_steps"] < 400 and zoomed["bucket_steps"] == 1, zoomed
+    # every chart zoomed together, to the range dragged over
+    scales = _x_scales(w.page)
+    assert len(scales) == 2 and scales[0] == scales[1]
+    start = pd.Timestamp(p["start_utc"]).timestamp()
+    assert abs(scales[0][0] - start) <= 1
+    # what is drawn is the API's answer for those parameters (the server's finer buckets)
+    body = _api(context, ui_stack, "/api/history", p).json()
+    drawn = w.page.evaluate("() => state.charts['history-0'].data")
+    assert drawn[0] == body["x_time_s"]
+    assert drawn[1] == body["series"]["theta_degc_1"]
+    assert w.page.is_visible("#history-unzoom") and not zoomed["follows"]
+    w.page.screenshot(path=str(shots / "history-zoom.png"), full_page=True)
+    _again(w.page)
+    w.page.click("#history-unzoom")
+    w.rendered("history")
+    assert _history(w.page)["n_steps"] == YEAR_STEPS
+    assert not w.errors, w.errors
+    assert w.csp_violations() == []
+    w.page.close()
+
+
+def test_reference_and_band_lines_and_the_warmup_shaded(context: BrowserContext,
+                                                        ui_stack: UiStack) -> None:
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#history")
+    w.rendered("history")
+    series = w.page.evaluate("""() => { const u = state.charts['history-0'];
+        return u.series.slice(1).map((s, i) => ({label: s.label, values: u.data[i + 1]})); }""")
+    lines = {s["label"]: set(s["values"]) for s in series if "reference" in s["label"]
+             or "band" in s["label"]}
+    lo, hi = BUILDING.ocp.server_band_degc
+    ref = BUILDING.ocp.theta_set_degc
+    assert lines == {f"reference {ref:.1f} °C (building zones)": {ref},
+                     f"server band low {lo:.1f} °C": {lo},
+                     f"server band high {hi:.1f} °C": {hi}}
+    body = _api(context, ui_stack, "/api/history", {"run_id": RUN_LIVE}).json()
+    assert body["warmup_spans_s"]
+    for chart in ("history-0", "history-1"):
+        shaded = w.page.evaluate(f"() => state.charts['{chart}'].emsShaded")
+        assert shaded == body["warmup_spans_s"], chart
+    assert "Warm-up shaded" in w.page.text_content("#history-info")
+    assert not w.errors, w.errors
+    w.page.close()
+
+
+def test_history_follows_a_live_run_unless_zoomed(context: BrowserContext,
+                                                  ui_stack: UiStack) -> None:
+    run_id, first = "history-live", 60
+    steps = synthetic_steps(first + 6, seed=5, horizon=None)
+    ds = ui_stack.clients.datastore
+    ds.create_run(RunCreate(run_id=run_id, scenario="S0", year=2023, dataset=DATASET,
+                            building_fingerprint=BUILDING.fingerprint(), code_version="synthetic"))
+    ds.update_run(run_id, RunUpdate(status=RunStatus.running))
+    ds.write_steps(run_id, steps[:first])
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={run_id}#history")
+    w.rendered("history")
+    w.page.wait_for_selector("#live.on")
+    assert _history(w.page)["n_steps"] == first
+    assert "Following the live run" in w.page.text_content("#history-info")
+    ds.write_steps(run_id, steps[first:first + 3])
+    expect(w.page.locator("#history-info")).to_contain_text(f"{first + 3} steps", timeout=30_000)
+    # zoomed, it stays where the operator looks
+    _again(w.page)
+    _drag(w.page, 0, 0.2, 0.6)
+    w.rendered("history")
+    zoomed = _history(w.page)
+    assert zoomed["n_steps"] < first and not zoomed["follows"]
+    ds.write_steps(run_id, steps[first + 3:])
+    time.sleep(3 * 2.0 + 1)      # three polls of the event stream (EMS_UI_POLL_S = 2 s)
+    assert _history(w.page) == zoomed
+    _again(w.page)
+    w.page.click("#history-unzoom")
+    w.rendered("history")
+    assert _history(w.page)["n_steps"] == first + 6
+    assert w.page.evaluate("() => performance.getEntriesByType('navigation').length") == 1
+    assert not w.errors, w.errors
+    w.page.close()
+
+
+def test_the_csv_links_download_what_is_shown_and_every_step(context: BrowserContext,
+                                                             ui_stack: UiStack) -> None:
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#history")
+    w.rendered("history")
+    _again(w.page)
+    w.page.select_option("#history-group", "inputs")
+    w.rendered("history")
+    _again(w.page)
+    w.page.click("#view-history .preset[data-hours='24']")
+    w.rendered("history")
+    shown = _history(w.page)
+    for link, full in (("#history-csv", False), ("#history-csv-full", True)):
+        href = w.page.get_attribute(link, "href")
+        query = dict(parse_qsl(urlsplit(href).query))
+        assert query["last_hours"] == "24" and query["group"] == "inputs"
+        assert (query.get("resolution") == "full") == full
+        with w.page.expect_download() as dl:
+            w.page.click(link)
+        frame = pd.read_csv(dl.value.path())
+        if not full:
+            body = _api(context, ui_stack, "/api/history", shown["params"]).json()
+            assert len(frame) == len(body["x_time_s"]) == shown["rows"]
+            assert [t.timestamp() for t in pd.to_datetime(frame["time_utc"], utc=True)] \
+                == body["x_time_s"]
+            for name, values in body["series"].items():
+                expected = np.array([np.nan if v is None else v for v in values], dtype=float)
+                np.testing.assert_array_equal(frame[name].to_numpy(dtype=float), expected)
+        else:
+            last = ui_stack.clients.datastore.run_status(RUN_LIVE).last_step
+            cols = ui_stack.clients.datastore.read_columns(
+                RUN_LIVE, ["p_grid_kw"], start_step=last - 47, end_step=last + 1)
+            assert frame["step"].tolist() == cols["step"]
+            assert frame["p_grid_kw"].tolist() == cols["p_grid_kw"]
+    assert not w.errors, w.errors
+    assert w.csp_violations() == []
+    w.page.close()
+

@@ -7,7 +7,10 @@ const VIEWS = ["now", "plan", "history", "energy", "models", "study"];
 const REFRESH_DEBOUNCE_MS = 500;
 
 const state = { overview: null, run: null, view: "now", charts: {}, marks: {}, events: null,
-  refreshTimer: null, planStep: null, planFollow: null };
+  refreshTimer: null, planStep: null, planFollow: null,
+  // History: a preset (hours ending with the run's last step; null: the form's range) and a
+  // zoom ({start, end} UNIX s; null: none). Zoomed, the page no longer follows a live run.
+  historyHours: null, historyZoom: null };
 // What the browser test reads: the last render time of each view [ms] and the views rendered
 // (also as attributes data-rendered-<view> of <body>: a test can wait for a selector, which
 // needs no string evaluated as script — the page's CSP allows no eval).
@@ -95,6 +98,11 @@ function isoFromZoneInput(v) {
   t = wall - zoneOffsetMs(t, zone());   // once more: the offset at the instant itself (DST)
   return new Date(t).toISOString();
 }
+// an instant [ms] as a datetime-local value ("2023-02-01T12:30") in the chosen zone
+function zoneInputValue(ms) {
+  const p = zoneParts(ms, zone());
+  return `${p.year}-${p.month}-${p.day}T${String(+p.hour % 24).padStart(2, "0")}:${p.minute}`;
+}
 function fillZones(building) {
   const select = $("tz");
   const wanted = new URLSearchParams(location.search).get("tz");
@@ -148,6 +156,8 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
       spanGaps: false,
     }))],
     legend: { live: true },
+    cursor: opts.cursor,
+    hooks: opts.hooks,
   }, data, container);
   state.charts[key] = u;
   return u;
@@ -261,6 +271,7 @@ function openEvents() {
     const pinned = state.view === "plan" && !$("plan-follow").checked;
     if (known.length && mine && pinned) planStep();
     else if (known.length && mine && ["now", "plan", "energy", "models"].includes(state.view)) scheduleRefresh();
+    else if (known.length && mine && state.view === "history" && historyFollows()) scheduleRefresh();
   });
 }
 
@@ -439,12 +450,116 @@ async function renderPlan() {
 
 // --- history ---------------------------------------------------------------------------------
 
+const HISTORY_SYNC = "history";   // uPlot's cursor.sync key: the history charts' cursors move together
+const ZOOM_MIN_PX = 4;            // a drag narrower than this is a click, not a zoom
+
+// The /api/history parameters of what History shows: the zoomed range, else a preset (hours
+// ending with the run's last recorded step), else the form's range. Zoomed, the server is
+// asked for two rows (a bucket's min and max) per pixel of the chart's width: finer buckets.
+function historyParams() {
+  const p = { run_id: state.run, group: $("history-group").value };
+  const z = state.historyZoom;
+  if (z) {
+    p.start_utc = new Date(Math.floor(z.start) * 1000).toISOString();
+    p.end_utc = new Date(Math.ceil(z.end) * 1000).toISOString();
+    p.points = Math.max(16, Math.min(20000, 2 * Math.round(z.widthPx)));
+  } else {
+    if (state.historyHours) p.last_hours = state.historyHours;
+    else {
+      p.start_utc = isoFromZoneInput($("history-start").value);
+      p.end_utc = isoFromZoneInput($("history-end").value);
+    }
+    p.points = $("history-points").value;
+  }
+  for (const k of Object.keys(p)) if (p[k] === null || p[k] === undefined || p[k] === "") delete p[k];
+  return p;
+}
+
+// History moves with a live run while its range is open-ended and nobody zoomed
+function historyFollows() {
+  return !state.historyZoom && (state.historyHours !== null || !$("history-end").value);
+}
+
+function historyHref(params, resolution) {
+  const url = new URL("/api/history.csv", location.origin);
+  for (const [k, v] of Object.entries(params)) {
+    if (resolution === "full" && k === "points") continue;
+    url.searchParams.set(k, v);
+  }
+  if (resolution === "full") url.searchParams.set("resolution", "full");
+  return url.pathname + url.search;
+}
+
+// A drag on any history chart (uPlot's setSelect hook; drag.setScale is off, so nothing is
+// zoomed on the coarse data alone): every chart's x scale is set to the range at once (their
+// setScale hook keeps them together), then the range is asked for again at the chart's width.
+function zoomHistory(u) {
+  const sel = u.select;
+  if (!sel || sel.width < ZOOM_MIN_PX) return;
+  const start = u.posToVal(sel.left, "x"), end = u.posToVal(sel.left + sel.width, "x");
+  u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
+  // the form's range before the first zoom: "undo zoom" goes back to it
+  const before = state.historyZoom ? state.historyZoom.before
+    : { start: $("history-start").value, end: $("history-end").value };
+  state.historyZoom = { start, end, widthPx: u.over.getBoundingClientRect().width, before };
+  syncHistoryScale(u, start, end);
+  // once, though cursor.sync may hand the same drag to every chart
+  clearTimeout(state.zoomTimer);
+  state.zoomTimer = setTimeout(() => render("history"), 0);
+}
+
+let syncingScale = false;
+function syncHistoryScale(from, min, max) {
+  if (syncingScale) return;
+  syncingScale = true;
+  try {
+    for (const [key, c] of Object.entries(state.charts)) {
+      if (key.startsWith("history") && c !== from) c.setScale("x", { min, max });
+    }
+    if (from.scales.x.min !== min || from.scales.x.max !== max) from.setScale("x", { min, max });
+  } finally { syncingScale = false; }
+}
+
+// The warm-up's spans [from, to) shaded under the series (uPlot's drawClear hook: before the
+// grid and lines); the rectangles drawn are kept on the chart for the browser test.
+function shadeSpans(spans) {
+  return (u) => {
+    const ctx = u.ctx, { left, top, width, height } = u.bbox;
+    u.emsShaded = [];
+    ctx.save();
+    ctx.fillStyle = cssVar("--warmup");
+    for (const [a, b] of spans) {
+      const x0 = Math.max(left, u.valToPos(a, "x", true));
+      const x1 = Math.min(left + width, u.valToPos(b, "x", true));
+      if (x1 <= x0) continue;
+      ctx.fillRect(x0, top, x1 - x0, height);
+      u.emsShaded.push([a, b]);
+    }
+    ctx.restore();
+  };
+}
+
+// The zone chart's reference lines from the building description: the building zones'
+// reference temperature and the server zones' band (dashed, in the muted colour)
+function referenceSeries(n) {
+  const refs = state.overview.building.references;
+  const ref = refs.find((r) => r.kind === "building" && r.reference_degc !== null);
+  const band = refs.find((r) => r.kind === "server" && r.low_degc !== null);
+  const line = (label, v, dash) => ({ label, values: new Array(n).fill(v), color: cssVar("--ref"), dash });
+  const out = [];
+  if (ref) out.push(line(`reference ${fmt(ref.reference_degc, 1)} °C (building zones)`, ref.reference_degc, [6, 4]));
+  if (band) {
+    out.push(line(`server band low ${fmt(band.low_degc, 1)} °C`, band.low_degc, [2, 3]));
+    out.push(line(`server band high ${fmt(band.high_degc, 1)} °C`, band.high_degc, [2, 3]));
+  }
+  return out;
+}
+
 async function renderHistory() {
   const group = $("history-group").value;
   const t0 = performance.now();
-  const d = await api("/api/history", { run_id: state.run, group,
-    start_utc: isoFromZoneInput($("history-start").value),
-    end_utc: isoFromZoneInput($("history-end").value), points: $("history-points").value });
+  const params = historyParams();
+  const d = await api("/api/history", params);
   const tData = performance.now() - t0;
   const box = $("history-charts");
   destroyCharts("history");
@@ -452,8 +567,9 @@ async function renderHistory() {
   const zones = d.zones;
   const b = state.overview.building;
   const s = d.series;
+  const n = d.x_time_s.length;
   const panels = {
-    temperatures: [["Zone temperatures [°C]", [...column(s, "theta_degc", zones)], "°C"],
+    temperatures: [["Zone temperatures [°C]", [...column(s, "theta_degc", zones), ...referenceSeries(n)], "°C"],
       ["Ambient temperature [°C]", [{ label: "θ_air", values: s.theta_air_degc }], "°C"]],
     inputs: [["Heating per zone [kW]", column(s, "q_heat_kw", b.building_zones), "kW"],
       ["Cooling per zone [kW] (heat removed: −)", column(s, "q_cool_kw", zones), "kW"],
@@ -464,18 +580,49 @@ async function renderHistory() {
     residuals: [["Residuals ε(k−1) per zone [K]", column(s, "residual_prev", zones), "K"],
       ["Estimates ε̃(0|k) per zone [K]", column(s, "eps_tilde_0", zones), "K"]],
   }[group];
+  const z = state.historyZoom;
   panels.forEach(([title, series, unit], i) => {
     const div = el("div", { class: "chart" });
     box.append(div);
-    lineChart(`history-${i}`, div, title, d.x_time_s, series.filter((x) => x.values), unit);
+    const u = lineChart(`history-${i}`, div, title, d.x_time_s, series.filter((x) => x.values), unit, {
+      cursor: { sync: { key: HISTORY_SYNC }, drag: { x: true, y: false, setScale: false } },
+      hooks: { setSelect: [zoomHistory], drawClear: [shadeSpans(d.warmup_spans_s)],
+        setScale: [(c, key) => { if (key === "x") syncHistoryScale(c, c.scales.x.min, c.scales.x.max); }] },
+    });
+    if (z) u.setScale("x", { min: z.start, max: z.end });
   });
   await new Promise((r) => requestAnimationFrame(() => r()));
   const total = performance.now() - t0;
+  // the range shown, in the form (a preset's or a zoom's); the CSV links ask for the same
+  if (z || state.historyHours) {
+    $("history-start").value = d.x_time_s.length ? zoneInputValue((z ? z.start : d.x_time_s[0]) * 1000) : "";
+    $("history-end").value = z ? zoneInputValue(z.end * 1000) : "";
+  }
+  for (const btn of document.querySelectorAll("#view-history .preset")) {
+    const on = !z && String(state.historyHours ?? "") === btn.dataset.hours
+      && (btn.dataset.hours !== "" || (!$("history-start").value && !$("history-end").value));
+    btn.classList.toggle("active", on);
+    btn.setAttribute("aria-pressed", String(on));
+  }
+  $("history-unzoom").hidden = !z;
+  $("history-csv").href = historyHref(params, "shown");
+  $("history-csv-full").href = historyHref(params, "full");
   window.emsRender.history = { n_steps: d.n_steps, rows: d.x_time_s.length, bucket_steps: d.bucket_steps,
-    data_ms: tData, total_ms: total };
+    data_ms: tData, total_ms: total, params, follows: historyFollows() };
+  const warm = d.warmup_spans_s.length ? " Warm-up shaded." : "";
   $("history-info").textContent = `${d.n_steps} steps, ${d.x_time_s.length} rows drawn `
     + `(min/max of ${d.bucket_steps} step${d.bucket_steps > 1 ? "s" : ""} per pair); `
-    + `data ${tData.toFixed(0)} ms, first render ${total.toFixed(0)} ms.`;
+    + `data ${tData.toFixed(0)} ms, first render ${total.toFixed(0)} ms.${warm}`
+    + (z ? " Zoomed: drag again to zoom in, \u201cundo zoom\u201d to go back." : " Drag over a chart to zoom in.")
+    + (historyFollows() && runMark(state.run).status === "running" ? " Following the live run." : "");
+}
+
+function pickHistoryPreset(hours) {
+  state.historyHours = hours ? Number(hours) : null;
+  state.historyZoom = null;
+  $("history-start").value = "";
+  $("history-end").value = "";
+  render("history");
 }
 
 // --- energy and cost -------------------------------------------------------------------------
@@ -583,6 +730,7 @@ $("run").addEventListener("change", (e) => {
   state.run = e.target.value;
   state.planStep = null;
   state.planFollow = null;
+  state.historyZoom = null;
   render(state.view);
 });
 $("plan-step").addEventListener("change", (e) => pickPlanStep(e.target.value));
@@ -593,7 +741,22 @@ $("plan-follow").addEventListener("change", (e) => {
   if (e.target.checked) state.planStep = null;
   render("plan");
 });
-$("history-form").addEventListener("submit", (e) => { e.preventDefault(); render("history"); });
+$("history-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  state.historyHours = null;
+  state.historyZoom = null;
+  render("history");
+});
+for (const btn of document.querySelectorAll("#view-history .preset")) {
+  btn.addEventListener("click", () => pickHistoryPreset(btn.dataset.hours));
+}
+$("history-unzoom").addEventListener("click", () => {
+  const z = state.historyZoom;
+  if (z) { $("history-start").value = z.before.start; $("history-end").value = z.before.end; }
+  state.historyZoom = null;
+  render("history");
+});
+$("history-group").addEventListener("change", () => render("history"));
 $("study").addEventListener("change", () => render("study"));
 $("energy-period").addEventListener("change", () => render("energy"));
 $("tz").addEventListener("change", (e) => {
