@@ -183,10 +183,22 @@ class UiBackend:
             "cycle": {"solver": rec.solver, "solver_status": rec.solver_status,
                       "solve_time_s": rec.solve_time_s, "iterations": rec.solver_iterations,
                       "objective": rec.objective, "model_name": rec.model_name,
-                      "model_version": rec.model_version, "degraded": rec.degraded},
+                      "model_version": rec.model_version,
+                      "model_note": self._model_note(rec.model_name, rec.model_version),
+                      "degraded": rec.degraded},
             "recent": recent,
             "qualities": self._qualities(run_id, rec),
         }
+
+    def _model_note(self, name: str | None, version: int | None) -> str | None:
+        """The registry's note of the version that decided the step (why it was trained:
+        the orchestrator writes scenario, year and step), None without a model or note."""
+        if not name or version is None:
+            return None
+        try:
+            return self.c.estimator.version(name, version).note
+        except EmsError:   # a deleted version, an unreachable registry: no note, the card stays
+            return None
 
     def _qualities(self, run_id: str, rec: StepRecord) -> dict[str, Any]:
         """The live measurement's point qualities, where a gateway serves the run's building."""
@@ -480,7 +492,7 @@ class UiBackend:
                     "groups": [{"group": g.group, "kind": g.spec.model_dump(mode="json"),
                                 "zones": g.zones,
                                 "holdout_mae_k": g.holdout_mae_k} for g in v.groups],
-                    "code_version": v.code_version, "seed": v.seed,
+                    "code_version": v.code_version, "seed": v.seed, "note": v.note,
                     "data_fingerprint_sha256": v.data_fingerprint_sha256,
                     "aliases": sorted(a for a, n in m.aliases.items() if n == v.version),
                 } for v in versions],

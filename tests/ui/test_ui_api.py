@@ -221,6 +221,21 @@ def test_models_and_which_version_decided(ui: httpx.Client, ui_stack: UiStack) -
         (None, 0, FEB_1_STEP - 1), (1, FEB_1_STEP, LIVE_STEPS - 1)]
 
 
+def test_the_models_note_where_its_version_is_shown(ui: httpx.Client,
+                                                   ui_stack: UiStack) -> None:
+    """Issue 30, item 6: the registry's note of a version (the orchestrator writes why it
+    trained: scenario, year, step) in the models list and on the last cycle's card."""
+    note = ui_stack.clients.estimator.version(RUN_LIVE, 1).note
+    assert note and "S1 2023" in note
+    models = {m["name"]: m for m in ui.get("/api/models").json()}
+    assert models[RUN_LIVE]["versions"][0]["note"] == note
+    now = ui.get("/api/now", params={"run_id": RUN_LIVE}).json()
+    assert now["cycle"]["model_version"] == 1 and now["cycle"]["model_note"] == note
+    # a version the registry does not hold (the synthetic year's run-x v1) has no note
+    year = ui.get("/api/now", params={"run_id": RUN_YEAR}).json()
+    assert year["cycle"]["model_note"] is None
+
+
 def test_studies(ui: httpx.Client, ui_stack: UiStack) -> None:
     assert [s["study"] for s in ui.get("/api/studies").json()] == [STUDY]
     body = ui.get(f"/api/studies/{STUDY}").json()

@@ -676,3 +676,21 @@ def test_the_csv_links_download_what_is_shown_and_every_step(context: BrowserCon
     assert w.csp_violations() == []
     w.page.close()
 
+
+def test_the_models_note_is_shown_with_its_version(context: BrowserContext,
+                                                   ui_stack: UiStack) -> None:
+    """Issue 30, item 6: the note of the version that decided the last step on Now's card,
+    and every version's note in the Models view (the registry's, escaped as text)."""
+    note = ui_stack.clients.estimator.version(RUN_LIVE, 1).note
+    assert note
+    w = Watched(context.new_page())
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#now")
+    w.rendered("now")
+    assert w.page.text_content("#now-cycle .model-note") == f"note: {note}"
+    w.page.goto(f"{ui_stack.ui_url}/?run={RUN_LIVE}#models")
+    w.rendered("models")
+    assert note in w.page.locator("#models-list td.note").all_text_contents()
+    usage = w.page.locator("#models-usage td.note").all_text_contents()
+    assert usage == ["", note]     # none until 1 February, then v1
+    assert not w.errors, w.errors
+    w.page.close()

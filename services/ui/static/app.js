@@ -321,6 +321,7 @@ async function renderNow() {
     el("div", {}, utc(d.time_utc), d.warmup ? " (warm-up)" : ""),
     el("div", {}, `solver ${c.solver ?? "–"}: ${c.solver_status ?? "–"}, ${fmt((c.solve_time_s ?? NaN) * 1000, 1)} ms`),
     el("div", {}, `model ${c.model_name ?? "none (ε̃ = 0)"}${c.model_version ? ` v${c.model_version}` : ""}`),
+    c.model_note ? el("div", { class: "info model-note" }, `note: ${c.model_note}`) : null,
     c.degraded.length ? el("ul", { class: "flags" }, ...c.degraded.map((f) => el("li", {}, f)))
       : el("div", { class: "info" }, "not degraded"));
   const b = d.battery;
@@ -669,23 +670,27 @@ async function renderModels() {
   }
   lineChart("models-usage", $("models-usage-chart"), "Model version per step (0: none, ε̃ = 0)", x,
     [{ label: "version", values: y }], "version", { stepped: true, height: 180 });
+  // each version's note from the registry, next to the version that decided the steps
+  const notes = {};
+  for (const m of models) for (const v of m.versions) notes[`${m.name} ${v.version}`] = v.note;
   $("models-usage").replaceChildren(
-    el("tr", {}, ...["model", "version", "steps", "from", "to"].map((h) => el("th", {}, h))),
+    el("tr", {}, ...["model", "version", "note", "steps", "from", "to"].map((h) => el("th", {}, h))),
     ...segs.map((sgm) => el("tr", {}, el("td", {}, sgm.model_name ?? "none (ε̃ = 0)"),
-      el("td", {}, sgm.model_version ?? "–"), el("td", {}, `${sgm.first_step}–${sgm.last_step} (${sgm.n_steps})`),
+      el("td", {}, sgm.model_version ?? "–"), el("td", { class: "note" }, notes[`${sgm.model_name} ${sgm.model_version}`] ?? ""),
+      el("td", {}, `${sgm.first_step}–${sgm.last_step} (${sgm.n_steps})`),
       el("td", {}, utc(sgm.first_utc)), el("td", {}, utc(sgm.last_utc)))));
   const list = $("models-list");
   if (!models.length) { list.replaceChildren(el("p", { class: "info" }, "The registry holds no models.")); return; }
   list.replaceChildren(...models.map((m) => el("div", { class: "model" },
     el("h4", {}, m.name, " ", ...Object.entries(m.aliases).map(([a, v]) => el("span", { class: "alias" }, `${a} → v${v}`))),
     el("table", { class: "data" },
-      el("tr", {}, ...["version", "created", "as of", "trained on", "rows (train/hold-out)", "hold-out MAE [K]", "aliases"].map((h) => el("th", {}, h))),
+      el("tr", {}, ...["version", "note", "created", "as of", "trained on", "rows (train/hold-out)", "hold-out MAE [K]", "aliases"].map((h) => el("th", {}, h))),
       ...m.versions.map((v) => {
         const maes = v.groups.flatMap((g) => g.holdout_mae_k || []);
         const mean = maes.length ? maes.reduce((a, b) => a + b, 0) / maes.length : null;
         const runs = v.selections.map((s) => `${s.run_id} ${utc(s.start_utc)} → ${utc(s.end_utc)}`).join("; ");
         return el("tr", {}, el("td", {}, `v${v.version}${v.deleted ? " (deleted)" : ""}`),
-          el("td", {}, utc(v.created_utc)), el("td", {}, utc(v.as_of)), el("td", {}, runs),
+          el("td", { class: "note" }, v.note ?? ""), el("td", {}, utc(v.created_utc)), el("td", {}, utc(v.as_of)), el("td", {}, runs),
           el("td", {}, `${v.n_rows} (${v.n_train}/${v.n_holdout})`), el("td", {}, fmt(mean, 4)),
           el("td", {}, v.aliases.join(", ")));
       })))));
