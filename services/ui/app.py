@@ -108,8 +108,9 @@ models and the studies, read from the other services' REST APIs (and the study r
 the data directory). Read-only.
 
 * `/` — the page; `/static/…` its scripts, styles and the vendored uPlot (MIT).
-* `/api/…` — what the page reads (JSON); `/api/events` — server-sent events when a run
-  records a new step.
+* `/api/…` — what the page reads (JSON); `/api/history.csv` — the history as CSV (what is
+  shown, or every step of the range); `/api/events` — server-sent events when a run records a
+  new step.
 * `POST /api/session` with the bearer token — a session cookie for the page's reads;
   `POST /api/logout` — ends that session (in every ui worker) and clears the cookie.
 

@@ -2,7 +2,8 @@
 
 Every view loads with no console error and no Content-Security-Policy violation and plots
 data of the seeded run; logging out ends the session (issue 28); a screenshot of each is saved — to ``$EMS_UI_SCREENSHOT_DIR`` when set (``docs/ui`` for the closing note), else to
-the test's tmp dir. The year's history view measures its time to first render.
+the test's tmp dir. The year's history view measures its time to first render; History's
+presets, zoom, reference lines, warm-up, live following and CSV links are tested at the end.
 
 Needs the Debian package ``chromium`` (``/usr/bin/chromium``) and the ``playwright`` package
 (in ``.[test]``); skipped with the reason when either is missing. Playwright's

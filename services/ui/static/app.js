@@ -153,6 +153,7 @@ function lineChart(key, container, title, x, series, yLabel, opts = {}) {
     series: [{ label: "time" }, ...series.map((s, i) => ({
       label: s.label, stroke: s.color || PALETTE[i % PALETTE.length], width: 1.2,
       dash: s.dash, paths: opts.stepped ? uPlot.paths.stepped({ align: 1 }) : undefined,
+      points: s.line ? { show: false } : undefined,
       spanGaps: false,
     }))],
     legend: { live: true },
@@ -546,7 +547,7 @@ function referenceSeries(n) {
   const refs = state.overview.building.references;
   const ref = refs.find((r) => r.kind === "building" && r.reference_degc !== null);
   const band = refs.find((r) => r.kind === "server" && r.low_degc !== null);
-  const line = (label, v, dash) => ({ label, values: new Array(n).fill(v), color: cssVar("--ref"), dash });
+  const line = (label, v, dash) => ({ label, values: new Array(n).fill(v), color: cssVar("--ref"), dash, line: true });
   const out = [];
   if (ref) out.push(line(`reference ${fmt(ref.reference_degc, 1)} °C (building zones)`, ref.reference_degc, [6, 4]));
   if (band) {
