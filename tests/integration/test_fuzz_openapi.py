@@ -77,7 +77,9 @@ SEMANTIC_RULES: dict[str, str] = {
     "POST /solve": "one temperature per zone of the building, battery within its limits",
     "POST /cycles": "model_alias or model_version, not both, and only with a model_name; "
                     "no model_name with eps_source oracle",
-    "GET /api/history": "end_utc ≥ start_utc",
+    "GET /api/history": "end_utc ≥ start_utc; last_hours not with start_utc",
+    "GET /api/history.csv": "end_utc ≥ start_utc; last_hours not with start_utc; "
+                            "resolution=full over at most EMS_UI_CSV_MAX_ROWS steps",
 }
 POSITIVE_ACCEPTED = ["2xx", "3xx", "401", "403", "404", "409", "410", "429"]
 
