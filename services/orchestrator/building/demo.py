@@ -110,7 +110,8 @@ def _wait_http(proc: Proc, path: str, timeout_s: float, token: str | None = None
             raise RuntimeError(f"{proc.name} exited during start; see {proc.log}:\n"
                                + _tail(proc.log))
         with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(proc.url + path, timeout=2.0, headers=headers).status_code < 500:
+            # up is an answer of 2xx: a 401 (no or a wrong token) or a 503 (not ready) is not
+            if httpx.get(proc.url + path, timeout=2.0, headers=headers).status_code < 300:
                 return
         time.sleep(0.2)
     raise RuntimeError(f"{proc.name} did not answer within {timeout_s:.0f} s; see {proc.log}")
@@ -200,7 +201,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                     {**common, "EMS_DATABASE_URL": f"sqlite:///{demo_dir / 'resems.db'}"},
                     log_dir, f"http://127.0.0.1:{p_ds}")
         procs.append(ds)
-        _wait_http(ds, "/ready", wait_s)
+        _wait_http(ds, "/ready", wait_s, token)
         store = DatastoreClient(ds.url, token=token, timeout_s=30)
         store.create_run(RunCreate(
             run_id=run_id, scenario="S0", year=year, dataset=dataset,
@@ -228,7 +229,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                      "EMS_FORECAST_SOURCE": "dataset", "EMS_FORECAST_DATASET": dataset},
                     log_dir, f"http://127.0.0.1:{p_gw}")
         procs.append(gw)
-        _wait_http(gw, "/ready", wait_s)      # ready: connected to the virtual building
+        _wait_http(gw, "/ready", wait_s, token)   # ready: connected to the virtual building
         # ... and serving what a cycle asks: its first forecast reads the data set, seconds on
         # a busy machine that would otherwise come out of the first step
         gw_client = GatewayClient(gw.url, token=token, timeout_s=wait_s)
