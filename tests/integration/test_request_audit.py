@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import logging
 import re
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from datetime import UTC, datetime
@@ -22,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import uvicorn
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from served_app import ServedApp, free_port  # type: ignore[import-not-found]
 
 from services.controller.app import create_app as controller_app
 from services.controller.settings import ControllerSettings
@@ -187,33 +185,6 @@ def test_refused_writes_are_recorded(clients: dict[str, TestClient],
 # --- delivery over HTTP to a datastore process ------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class _Served:
-    """A datastore app served by uvicorn on a real port, in a thread of this process."""
-
-    def __init__(self, app: FastAPI, port: int) -> None:
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
-                                                    log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self) -> _Served:
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            assert time.monotonic() < deadline, "the datastore did not start"
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(30)
-
-
 def test_a_service_delivers_its_trail_with_its_own_token_and_waits_out_an_outage(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         caplog: pytest.LogCaptureFixture) -> None:
@@ -221,7 +192,7 @@ def test_a_service_delivers_its_trail_with_its_own_token_and_waits_out_an_outage
     store = tmp_path / TOKEN_STORE_NAME
     admin, _ = create_token(store, "t-admin", [Scope.ADMIN])
     env = issue_service_tokens(tmp_path, ["twin"])["twin"]
-    port = _free_port()
+    port = free_port()
     monkeypatch.setenv("EMS_DATASTORE_URL", f"http://127.0.0.1:{port}")
     twin = twin_app(TwinSettings(data_dir=tmp_path, twin_engine="fake",
                                  token_store_file=store,
@@ -242,7 +213,7 @@ def test_a_service_delivers_its_trail_with_its_own_token_and_waits_out_an_outage
         assert trail.pending() == 3 and trail.sent == 0
         ready = tc.get("/ready", headers=h).json()
         assert "3 queued" in ready["detail"]["audit"] and "failed" in ready["detail"]["audit"]
-        with _Served(datastore_app(ds_settings), port):
+        with ServedApp(datastore_app(ds_settings), port):
             assert trail.flush(30.0)
             sim_ids = [r.json()["id"] for r in sims]
             reader = DatastoreClient(f"http://127.0.0.1:{port}", token=admin)

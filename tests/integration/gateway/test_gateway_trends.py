@@ -6,17 +6,14 @@ only, as for its set-point audit."""
 from __future__ import annotations
 
 import datetime as dt
-import socket
-import threading
 import time
 from collections import Counter
 from contextlib import ExitStack
 from pathlib import Path
 
-import uvicorn
-from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from gw_helpers import fast_mapping  # type: ignore[import-not-found]
+from served_app import ServedApp, free_port  # type: ignore[import-not-found]
 
 from services.datastore.app import create_app as datastore_app
 from services.datastore.settings import DatastoreSettings
@@ -46,33 +43,6 @@ class CountingDriver(FakeDriver):
         return await super().read_many(points)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class _Served:
-    """A datastore app served by uvicorn on a real port, in a thread of this process."""
-
-    def __init__(self, app: FastAPI, port: int) -> None:
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
-                                                    log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self) -> _Served:
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            assert time.monotonic() < deadline, "the datastore did not start"
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(30)
-
-
 def _until(pred, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not pred():
@@ -86,7 +56,7 @@ def test_samples_wait_out_a_datastore_outage_and_arrive_once(tmp_path: Path) -> 
     token_file = tmp_path / "gw-token.json"
     write_private_json(token_file, TokenFileBody(current=token,
                                                  issued_utc=dt.datetime.now(dt.UTC)))
-    port = _free_port()
+    port = free_port()
     m = fast_mapping(Protocol.modbus_tcp, control_cycle_s=1.0)
     f = FakeField(values={p.id: 0.0 for p in m.points})
     f.values["p_dem_kw"] = -250.0
@@ -113,7 +83,7 @@ def test_samples_wait_out_a_datastore_outage_and_arrive_once(tmp_path: Path) -> 
             # the datastore is away: the samples wait, the failures are counted
             _until(lambda: queue.failures >= 2 and trends.sampler.intervals >= 5)
             assert queue.sent == 0 and queue.pending() >= 5 * len(read_points)
-            datastore_up.enter_context(_Served(ds, port))
+            datastore_up.enter_context(ServedApp(ds, port))
             t0 = time.monotonic()
             assert queue.flush(30.0)
             delivered_s = time.monotonic() - t0
