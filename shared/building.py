@@ -204,6 +204,25 @@ class Plausible(_Strict):
         return self
 
 
+class Alarms(_Strict):
+    """The alarm rules the datastore evaluates on every step batch and trend batch it stores
+    (issue 30 item 1; ``services/datastore/alarms.py``). A condition must hold for at least
+    its delay before it raises an alarm, and the first record without it clears the alarm."""
+
+    zone_band_k: Pos = 3.0
+    """A building zone alarms outside ``ocp.theta_set_degc`` ± this band [K]."""
+    zone_delay_s: NonNeg = 3600.0
+    """... for at least this long [s] (one hour: a morning's warm-up is no alarm)."""
+    server_delay_s: NonNeg = 0.0
+    """A server zone outside ``ocp.server_band_degc`` alarms after this long [s]: at once."""
+    point_delay_s: NonNeg = 900.0
+    """A field point ``stale`` or ``comm_fail`` in the trend log alarms after this long [s]."""
+    degraded_delay_s: NonNeg = 0.0
+    """A degraded cycle (any flag but ``solver_failed``) alarms after this long [s]."""
+    solver_delay_s: NonNeg = 0.0
+    """A failed solve (the flag ``solver_failed``) alarms after this long [s]: at once."""
+
+
 class Building(_Strict):
     name: str
     version: str
@@ -216,6 +235,7 @@ class Building(_Strict):
     twin: TwinConfig = TwinConfig()
     initial_state: InitialState
     plausible: Plausible = Plausible()
+    alarms: Alarms = Alarms()
     provenance: dict[str, Any] | None = None
     """Where the parameters came from when they were identified from data (``ems identify``,
     ``services.orchestrator.run.identify``): source and hash of the data, periods, fit statistics, code version.
@@ -260,6 +280,8 @@ class Building(_Strict):
         data = handler(self)
         if self.plausible == Plausible():
             data.pop("plausible", None)
+        if self.alarms == Alarms():   # likewise the alarm rules (issue 30)
+            data.pop("alarms", None)
         return data
 
     # --- index helpers -------------------------------------------------------------

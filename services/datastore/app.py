@@ -27,6 +27,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from services.datastore import codec
+from services.datastore.alarms import AlarmBook, AlarmWebhook, alarms_router
 from services.datastore.audit import audit_router
 from services.datastore.db import Database
 from services.datastore.request_audit import DatabaseDelivery, request_audit_router
@@ -76,6 +77,8 @@ DESCRIPTION = """The system of record: runs and one record per control step.
 * The request audit trail (`/audit/requests`): every state-changing request of every
   service — who, which route and resource, when, the status; appended with scope `audit`,
   read with `admin`.
+* Alarms (`/alarms`): raised and cleared as steps and trend samples are stored, under the
+  building description's `alarms` rules; acknowledged with scope `operate`.
 * The trend log (`/trends`): every field point a gateway polls, sampled at an interval,
   with its quality; read raw or in buckets (min/mean/max, worst quality), or as CSV.
 * Columnar reads flatten per-zone lists to `<field>_<i>` (i 1-based, zone order of the
@@ -312,10 +315,17 @@ def create_app(settings: DatastoreSettings | None = None, *,
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         db = await run_in_threadpool(Database, settings)
         app.state.db = db
-        app.state.store = Store(db, default_timezone=building.site.timezone, rules=rules)
+        webhook = (AlarmWebhook(settings.alarm_webhook_url)
+                   if settings.alarm_webhook_url else None)
+        app.state.alarm_webhook = webhook
+        app.state.alarms = AlarmBook(building, notify=webhook)
+        app.state.store = Store(db, default_timezone=building.site.timezone, rules=rules,
+                                alarms=app.state.alarms)
         try:
             yield
         finally:
+            if webhook is not None:
+                await run_in_threadpool(webhook.close)
             db.dispose()
 
     async def ready(app: FastAPI) -> dict[str, bool]:
@@ -339,4 +349,5 @@ def create_app(settings: DatastoreSettings | None = None, *,
     app.include_router(audit_router())
     app.include_router(request_audit_router())
     app.include_router(trends_router(settings.trend_csv_max_days))
+    app.include_router(alarms_router())
     return app

@@ -48,6 +48,11 @@ class DatastoreSettings(ServiceSettings):
         default=31.0, gt=0, le=3660, description="longest range of one GET /trends.csv "
         "(undownsampled) [days]"
     )
+    alarm_webhook_url: Annotated[str | None, SECRET] = Field(
+        default=None, pattern=r"^https?://",
+        description="where each alarm's raise and clear is POSTed as JSON (issue 30); may "
+        "carry a token, so never logged (or from the file EMS_ALARM_WEBHOOK_URL_FILE)",
+    )
 
     @model_validator(mode="after")
     def _one_password(self) -> DatastoreSettings:

@@ -19,11 +19,13 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
 from services.datastore import codec
+from services.datastore.alarms import AlarmBook
 from services.datastore.db import Database
 from services.datastore.rules import RecordRules
 from services.datastore.tables import runs, step_horizons, steps
 from services.datastore.training import StepArrays, months_before, training_rows
 from shared.errors import Conflict, InvalidInput, NotFound
+from shared.schemas.alarms import AlarmEvent
 from shared.schemas.base import TIME_MIN_UTC
 from shared.schemas.datastore import (
     N_STEPS_KEY,
@@ -178,8 +180,11 @@ def contiguous_end(stored_steps: Sequence[int], after: int | None) -> int | None
 
 
 class Store:
-    def __init__(self, db: Database, *, default_timezone: str, rules: RecordRules) -> None:
+    def __init__(self, db: Database, *, default_timezone: str, rules: RecordRules,
+                 alarms: AlarmBook | None = None) -> None:
         self.db = db
+        self.alarms = alarms
+        """Judges each batch's new steps in its transaction (issue 30); None: no alarms."""
         self.default_timezone = default_timezone
         self.rules = rules
         self.step_us = rules.ts_s * codec.US_PER_S
@@ -317,7 +322,8 @@ class Store:
         rows = [codec.record_to_row(run_id, rec, d) for rec, d in by_step.values()]
         for attempt in range(WRITE_RETRIES):
             try:
-                return self._write_rows(run_id, rows, {s: d for s, (_, d) in by_step.items()})
+                return self._write_rows(run_id, rows, {s: d for s, (_, d) in by_step.items()},
+                                        {s: r for s, (r, _) in by_step.items()})
             except sa.exc.IntegrityError:
                 # Only reachable if another writer inserted one of these steps between our
                 # check and insert; the retry sees it and answers unchanged or 409.
@@ -326,8 +332,10 @@ class Store:
         raise AssertionError("unreachable")
 
     def _write_rows(self, run_id: str, rows: list[dict[str, Any]],
-                    digests: dict[int, str]) -> StepBatchResult:
+                    digests: dict[int, str],
+                    records: dict[int, StepRecord] | None = None) -> StepBatchResult:
         start_us: int | None = None
+        events: list[AlarmEvent] = []
         with self.db.write() as conn:
             run = conn.execute(_RUN_FOR_WRITE, {"b_run_id": run_id}).first()
             if run is None:
@@ -379,7 +387,13 @@ class Store:
             last_step = contiguous_end(after, last_step)
             conn.execute(_SET_LAST_STEP, {"b_run_id": run_id, "b_last_step": last_step,
                                           "b_now_us": _now_us()})
+            if self.alarms is not None and records is not None:
+                events = self.alarms.on_steps(
+                    conn, run_id, [records[r["step"]] for r in sorted(new_rows,
+                                                                       key=lambda r: r["step"])])
         self._run_start_us[run_id] = start_us   # committed: the run's time axis is fixed
+        if self.alarms is not None:
+            self.alarms.publish(events)
         return StepBatchResult(written=len(new_rows), unchanged=len(rows) - len(new_rows),
                                last_step=last_step)
 

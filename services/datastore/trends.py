@@ -31,6 +31,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from sqlalchemy.dialects import postgresql, sqlite
 
+from services.datastore.alarms import AlarmBook
 from services.datastore.db import Database
 from services.datastore.tables import metadata
 from shared.auth import Requires, Scope
@@ -87,8 +88,10 @@ def _time_or_none(us: int | None) -> datetime | None:
     return None if us is None else _time(us)
 
 
-def write_trends(db: Database, samples: list[TrendSample]) -> TrendWriteResult:
-    """Store the samples not stored yet (by gateway, point, time), in one transaction."""
+def write_trends(db: Database, samples: list[TrendSample],
+                 alarms: AlarmBook | None = None) -> TrendWriteResult:
+    """Store the samples not stored yet (by gateway, point, time), in one transaction; the
+    stored ones are judged by ``alarms`` (the point-quality rule) in it."""
     if not samples:
         return TrendWriteResult(written=0, duplicates=0)
     t = trend_samples
@@ -108,6 +111,9 @@ def write_trends(db: Database, samples: list[TrendSample]) -> TrendWriteResult:
         if fresh:
             dialect = postgresql if not db.is_sqlite else sqlite
             conn.execute(dialect.insert(t).on_conflict_do_nothing(), fresh)
+        events = alarms.on_trends(conn, fresh) if alarms is not None else []
+    if alarms is not None:
+        alarms.publish(events)
     return TrendWriteResult(written=len(fresh), duplicates=len(samples) - len(fresh))
 
 
@@ -223,7 +229,8 @@ def trends_router(csv_max_days: float) -> APIRouter:
             "skipped and counted as duplicates. Scope `control`, the gateway's as for "
             "`POST /audit`.")
     async def post_trends(body: TrendBatch, request: Request) -> TrendWriteResult:
-        return await run_in_threadpool(write_trends, _db(request), body.samples)
+        return await run_in_threadpool(write_trends, _db(request), body.samples,
+                                       getattr(request.app.state, "alarms", None))
 
     @r.get("/trends", dependencies=[Requires(Scope.READ)], response_model=TrendSeries,
            summary="one point's trend over a range, downsampled when long",

@@ -163,7 +163,7 @@ def test_0005_adds_the_trend_table_and_downgrades(settings):
         with db.read() as conn:
             assert "trend_samples" not in sa.inspect(conn).get_table_names()
         db.upgrade()
-        assert db.current_revision() == "0005"
+        assert db.current_revision() == "0006"
     finally:
         if settings.db_schema:
             with db.write() as conn:
