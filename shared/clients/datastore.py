@@ -11,6 +11,7 @@ from pydantic import TypeAdapter
 
 from shared.clients.base import ServiceClient
 from shared.errors import NotFound
+from shared.schemas.alarms import Alarm
 from shared.schemas.audit import AuditBatch, AuditRecord, AuditWriteResult
 from shared.schemas.datastore import (
     Run,
@@ -254,5 +255,28 @@ class DatastoreClient(ServiceClient):
         return self.request("GET", "/trends.csv",
                             params=self._trend_params(point, start, end, gateway)).text
 
+    # ---- alarms (issue 30 item 1) ----------------------------------------------------------
+
+    def list_alarms(self, *, active: bool | None = None, run_id: str | None = None,
+                    since: datetime | None = None, limit: int | None = None) -> list[Alarm]:
+        """Alarms newest first (scope ``read``); ``since``: those active at or after it."""
+        params: dict[str, Any] = {}
+        if active is not None:
+            params["active"] = "true" if active else "false"
+        if run_id is not None:
+            params["run_id"] = run_id
+        if since is not None:
+            params["since"] = since.isoformat()
+        if limit is not None:
+            params["limit"] = limit
+        return _ALARMS.validate_json(self.request("GET", "/alarms", params=params).content)
+
+    def ack_alarm(self, alarm_id: int) -> Alarm:
+        """Acknowledge an alarm (scope ``operate``): the answer names who and when."""
+        return self.send_model("POST", f"/alarms/{int(alarm_id)}/ack", None, Alarm,
+                               idempotent=True)
+
+
+_ALARMS = TypeAdapter(list[Alarm])
 
 __all__ = ["DatastoreClient"]
