@@ -84,6 +84,11 @@ alarm_conditions = sa.Table(
     sa.Column("alarm_id", sa.Integer, nullable=True),
 )
 
+_UPDATE_CONDITION = alarm_conditions.update().where(
+    alarm_conditions.c.rule == sa.bindparam("b_rule"),
+    alarm_conditions.c.subject == sa.bindparam("b_subject"),
+    alarm_conditions.c.source == sa.bindparam("b_source"))
+
 SEVERITY: dict[AlarmRule, Severity] = {
     AlarmRule.zone_band: Severity.warning,
     AlarmRule.server_band: Severity.critical,
@@ -248,6 +253,8 @@ class AlarmBook:
                 self.notify(e)
 
     def _apply(self, conn: Connection, observations: list[Observation]) -> list[AlarmEvent]:
+        """Judge, write the alarms and the conditions' states; the events (only when there is
+        someone to tell: ``notify``)."""
         if not observations:
             return []
         c = alarm_conditions
@@ -266,23 +273,29 @@ class AlarmBook:
                     severity=SEVERITY[o.rule].value, text=o.text[:2000],
                     start_utc_us=o.time_us, since_utc_us=ev.since_us)).inserted_primary_key[0]
                 open_ids[o.key] = int(alarm_id)
-                events.append(self._event("raised", conn, int(alarm_id)))
+                if self.notify is not None:
+                    events.append(self._event("raised", conn, int(alarm_id)))
             else:
                 alarm_id = open_ids.pop(ev.key)
                 conn.execute(alarms_table.update().where(
                     alarms_table.c.alarm_id == alarm_id).values(end_utc_us=ev.end_us))
-                events.append(self._event("cleared", conn, alarm_id))
-        touched = {o.key for o in observations}
-        for key in touched:
+                if self.notify is not None:
+                    events.append(self._event("cleared", conn, alarm_id))
+        updates: list[dict[str, Any]] = []
+        inserts: list[dict[str, Any]] = []
+        for key in {o.key for o in observations}:
             st = states[key]
             values = {"since_utc_us": st.since_us, "last_utc_us": st.last_us,
                       "alarm_id": open_ids.get(key)}
             if key in stored:
-                conn.execute(c.update().where(c.c.rule == key[0], c.c.subject == key[1],
-                                              c.c.source == key[2]).values(**values))
+                updates.append({"b_rule": key[0], "b_subject": key[1], "b_source": key[2],
+                                **values})
             else:
-                conn.execute(c.insert().values(rule=key[0], subject=key[1], source=key[2],
-                                               **values))
+                inserts.append({"rule": key[0], "subject": key[1], "source": key[2], **values})
+        if updates:     # one executemany each: a cycle's record touches a dozen conditions
+            conn.execute(_UPDATE_CONDITION, updates)
+        if inserts:
+            conn.execute(c.insert(), inserts)
         return events
 
     @staticmethod

@@ -262,6 +262,35 @@ def _api(settings: UiSettings) -> APIRouter:
                                secure=_cookie_secure(settings, request))
         return response
 
+    @r.get("/me", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
+           summary="who the request acts for, and whether it may acknowledge alarms",
+           description="With the session cookie: the session (it only reads). With a bearer "
+           "token: its principal; `operate` says whether it holds that scope (the page keeps "
+           "such a token in memory for the acknowledgements, never in storage).")
+    def me(request: Request) -> dict[str, Any]:
+        principal: Principal = request.state.principal
+        return {"principal": principal.name, "operate": principal.grants(Scope.OPERATE)}
+
+    @r.get("/alarms", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
+           summary="alarms, newest first, and the active ones' count and worst severity",
+           responses=problem_responses(401),
+           description="From the datastore's `GET /alarms`: `active=true` the open ones "
+           "(default: all, at most `limit`). `active`, `unacknowledged` and `most_severe` "
+           "are always of the open ones: what every view's header shows.")
+    def alarms(ui: Backend, active: bool | None = None,
+               limit: Annotated[int, Query(ge=1, le=1000)] = 200) -> dict[str, Any]:
+        return ui.alarms(active, limit)
+
+    @r.post("/alarms/{alarm_id}/ack", dependencies=[Requires(Scope.OPERATE)],
+            response_model=dict[str, Any], summary="acknowledge an alarm",
+            responses=problem_responses(401, 403, 404),
+            description="Needs a bearer token with `operate` (a session cookie alone only "
+            "reads: 403); the datastore is asked with that same token, so its record names "
+            "the operator. Body: none.")
+    def ack_alarm(request: Request, ui: Backend,
+                  alarm_id: Annotated[int, Path(ge=1, le=2**31 - 1)]) -> dict[str, Any]:
+        return ui.ack_alarm(alarm_id, request.headers.get("authorization"))
+
     @r.get("/overview", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="the building, the services' readiness and the runs",
            responses=problem_responses(401))

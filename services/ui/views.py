@@ -38,6 +38,7 @@ from shared.downsample import minmax_buckets
 from shared.energy import DAY, MONTH, Period, energy_kpis, energy_summary
 from shared.errors import Conflict, CorruptArtifact, EmsError, InvalidInput, NotFound
 from shared.plant import battery_energy_next_kwh
+from shared.schemas.alarms import SEVERITY_ORDER, Alarm
 from shared.schemas.controller import RELEASED_KEY, STATE_NOT_GOOD_KEY, SolveRequest
 from shared.schemas.datastore import StepRecord
 from shared.schemas.gateway import Forecast, Quality
@@ -139,6 +140,27 @@ class UiBackend:
 
     def runs(self) -> list[dict[str, Any]]:
         return [r.model_dump(mode="json") for r in self.c.datastore.list_runs()]
+
+    # --- alarms (issue 30 item 1: the datastore raises and clears them) ---------------
+    def alarms(self, active: bool | None, limit: int) -> dict[str, Any]:
+        """The alarms asked for (newest first) and what every view's header shows: how many
+        are active and the most severe of them."""
+        open_ = self.c.datastore.list_alarms(active=True)
+        shown = open_ if active else self.c.datastore.list_alarms(active=active, limit=limit)
+        worst = max((SEVERITY_ORDER.index(a.severity) for a in open_), default=None)
+        return {"alarms": [a.model_dump(mode="json") for a in shown[:limit]],
+                "active": len(open_),
+                "unacknowledged": sum(a.acked_by is None for a in open_),
+                "most_severe": None if worst is None else SEVERITY_ORDER[worst].value}
+
+    def ack_alarm(self, alarm_id: int, authorization: str | None) -> dict[str, Any]:
+        """Acknowledge at the datastore *as the operator*: with the bearer token the page
+        sent (the datastore checks its ``operate`` and records its name), not the ui's own
+        (which it sends only on an open stack, without tokens)."""
+        headers = {"Authorization": authorization} if authorization else {}
+        answer = self.c.datastore.request("POST", f"/alarms/{int(alarm_id)}/ack",
+                                          headers=headers)
+        return Alarm.model_validate_json(answer.content).model_dump(mode="json")
 
     # --- now --------------------------------------------------------------------------
     def _last_record(self, run_id: str) -> StepRecord:

@@ -17,7 +17,7 @@ import os
 import shutil
 import time
 from collections.abc import Iterator
-from datetime import datetime
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
@@ -28,7 +28,8 @@ import pandas as pd
 import pytest
 
 from services.datastore.synthetic import synthetic_steps
-from shared.schemas.datastore import RunCreate, RunStatus, RunUpdate
+from shared.auth import TOKEN_STORE_NAME, Scope, create_token
+from shared.schemas.datastore import RunCreate, RunStatus, RunUpdate, StepRecord
 
 from ui_stack import (  # isort: skip
     BUILDING, DATASET, LIVE_STEPS, RUN_LIVE, RUN_YEAR, YEAR_STEPS, UiStack)
@@ -695,3 +696,99 @@ def test_the_models_note_is_shown_with_its_version(context: BrowserContext,
     assert usage == ["", note]     # none until 1 February, then v1
     assert not w.errors, w.errors
     w.page.close()
+
+
+def _alarm_step(k: int, t0: datetime, off_k: float) -> StepRecord:
+    n, nb = BUILDING.n_zones, len(BUILDING.building_idx)
+    temps = [BUILDING.ocp.theta_set_degc if z.kind.value == "building" else 18.0
+             for z in BUILDING.zones]
+    temps[BUILDING.zone_names.index("office_north")] += off_k
+    return StepRecord(step=k, time_utc=t0 + k * timedelta(seconds=BUILDING.ocp.ts_s),
+                      warmup=False, theta_degc=temps, e_bat_kwh=50.0, theta_air_degc=0.0,
+                      p_dem_kw=-100.0, p_server_kw=[-10.0, -10.0], p_pv_kw=0.0, tod_h=0.0,
+                      dow=0, q_heat_kw=[0.0] * nb, q_cool_kw=[0.0] * n, p_bat_kw=0.0,
+                      p_chp_kw=0.0, p_grid_kw=100.0, x_hat_next_degc=temps,
+                      eps_tilde_0=[0.0] * n)
+
+
+def test_alarms_raised_acknowledged_and_cleared(browser: Browser, ui_stack: UiStack,
+                                                shots: Path) -> None:
+    """Issue 30 items 1 and 8: a zone 8 K off its reference for more than an hour raises an
+    alarm the header counts; a read session lists it without a button (and its cookie alone
+    cannot acknowledge); an operator's session acknowledges it (the datastore's record and
+    both services' audit trails name the operator and the alarm); the zone comes back and
+    the alarm is cleared."""
+    store = ui_stack.settings.data_dir / TOKEN_STORE_NAME
+    op_token, _ = create_token(store, "op-alice", [Scope.OPERATE], replace=True)
+    read_token, _ = create_token(store, "dash-bob", [Scope.READ], replace=True)
+    ds = ui_stack.clients.datastore
+    run_id = "alarm-demo"
+    ds.create_run(RunCreate(run_id=run_id, scenario="S0", year=2025, dataset=DATASET,
+                            building_fingerprint=BUILDING.fingerprint(), code_version="test"))
+    t0 = datetime(2025, 6, 2, tzinfo=ZoneInfo("UTC"))
+    ds.write_steps(run_id, [_alarm_step(k, t0, 8.0 if k >= 2 else 0.0) for k in range(6)])
+    (alarm,) = ds.list_alarms(run_id=run_id, active=True)
+    assert alarm.subject == "office_north" and alarm.rule.value == "zone_band"
+    row = f'#alarms-table tr[data-alarm="{alarm.alarm_id}"]'
+
+    def session(token: str) -> tuple[BrowserContext, Watched]:
+        ctx = _new_context(browser)
+        w = Watched(ctx.new_page())
+        w.page.goto(ui_stack.ui_url + "/")
+        w.page.wait_for_selector("#login:not([hidden])")
+        w.page.fill("#token", token)
+        w.page.click("#login-form button")
+        w.rendered("now")
+        return ctx, w
+
+    ctx, w = session(read_token)          # a dashboard's read token
+    try:
+        expect(w.page.locator("#alarm-badge")).to_contain_text("alarm")
+        assert "none" not in (w.page.get_attribute("#alarm-badge", "class") or "")
+        w.page.click("#alarm-badge")
+        w.rendered("alarms")
+        w.page.wait_for_selector(row)
+        assert "8.0 K" in w.page.text_content(row)
+        assert w.page.locator(f"{row} button.ack").count() == 0
+        assert "operate" in w.page.text_content("#alarms-info")
+        refused = ctx.request.post(f"{ui_stack.ui_url}/api/alarms/{alarm.alarm_id}/ack")
+        assert refused.status == 403                      # the cookie alone only reads
+        assert ds.list_alarms(run_id=run_id)[0].acked_by is None
+        assert not w.errors, w.errors
+    finally:
+        ctx.close()
+
+    ctx, w = session(op_token)            # an operator's
+    try:
+        w.page.goto(ui_stack.ui_url + "/#alarms")
+        w.rendered("alarms")
+        w.page.click(f"{row} button.ack")
+        expect(w.page.locator(row)).to_contain_text("op-alice")
+        w.page.screenshot(path=str(shots / "alarms.png"), full_page=True)
+        acked = ds.list_alarms(run_id=run_id)[0]
+        assert acked.acked_by == "op-alice" and acked.active
+        # back at the reference: cleared at the first step without the condition
+        ds.write_steps(run_id, [_alarm_step(k, t0, 0.0) for k in range(6, 8)])
+        (done,) = ds.list_alarms(run_id=run_id)
+        assert not done.active and done.end_utc == t0 + 6 * timedelta(seconds=BUILDING.ocp.ts_s)
+        w.page.click("#nav a[data-view=now]")
+        w.rendered("now")
+        w.page.click("#nav a[data-view=alarms]")
+        expect(w.page.locator(row)).not_to_contain_text("active")
+        assert w.page.locator(f"{row} button.ack").count() == 0
+        assert not w.errors, w.errors
+        assert w.csp_violations() == []
+    finally:
+        ctx.close()
+
+    # the audit trails: the page's request and the datastore's, each naming the operator
+    deadline = time.monotonic() + 15
+    while True:
+        trail = ds.read_request_audit(principal="op-alice").records
+        got = {(r.service, r.route, r.status) for r in trail
+               if r.resource_ids.get("alarm_id") == str(alarm.alarm_id)}
+        if len(got) >= 2 or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    assert got == {("ui", "/api/alarms/{alarm_id}/ack", 200),
+                   ("datastore", "/alarms/{alarm_id}/ack", 200)}

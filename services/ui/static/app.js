@@ -3,14 +3,18 @@
 
 const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
   "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#637939"];
-const VIEWS = ["now", "plan", "history", "energy", "models", "study"];
+const VIEWS = ["now", "plan", "history", "energy", "models", "study", "alarms"];
+const ALARM_POLL_MS = 30000;
 const REFRESH_DEBOUNCE_MS = 500;
 
 const state = { overview: null, run: null, view: "now", charts: {}, marks: {}, events: null,
   refreshTimer: null, planStep: null, planFollow: null,
   // History: a preset (hours ending with the run's last step; null: the form's range) and a
   // zoom ({start, end} UNIX s; null: none). Zoomed, the page no longer follows a live run.
-  historyHours: null, historyZoom: null };
+  historyHours: null, historyZoom: null,
+  // A token with `operate`, kept in memory only (never in storage) from the login on: an
+  // acknowledgement is sent with it as a bearer header, never with the session cookie alone.
+  operateToken: null, alarmTimer: null };
 // What the browser test reads: the last render time of each view [ms] and the views rendered
 // (also as attributes data-rendered-<view> of <body>: a test can wait for a selector, which
 // needs no string evaluated as script — the page's CSP allows no eval).
@@ -189,6 +193,9 @@ async function login(evt) {
     headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" }, body: "{}" });
   if (resp.status === 204) {
     $("token").value = "";
+    const me = await fetch("/api/me", { credentials: "omit", headers: { Authorization: `Bearer ${token}` } })
+      .then((r) => (r.ok ? r.json() : null)).catch(() => null);
+    state.operateToken = me && me.operate ? token : null;
     $("login").hidden = true;
     await start();
   } else {
@@ -212,11 +219,13 @@ async function start() {
     return;
   }
   $("logout").hidden = !session.auth_required;
+  state.openStack = !session.auth_required;   // no tokens at all: every request may write
   state.overview = await api("/api/overview");
   renderServices(state.overview.services);
   fillZones(state.overview.building);
   fillRuns(state.overview.runs);
   openEvents();
+  refreshAlarms();
   route();
 }
 
@@ -259,6 +268,7 @@ function openEvents() {
   es.addEventListener("logout", () => { es.close(); state.events = null; location.reload(); });
   es.addEventListener("runs", (e) => {
     $("live").classList.add("on");
+    refreshAlarms();
     const body = JSON.parse(e.data);
     const before = state.marks;
     state.marks = body.runs;
@@ -295,7 +305,7 @@ async function render(view) {
   const t0 = performance.now();
   message("");
   try {
-    if (view !== "study" && !state.run) {
+    if (!["study", "alarms"].includes(view) && !state.run) {
       message("No runs in the datastore yet: `ems run` or `ems study` records some.");
       rendered(view);
       return;
@@ -657,6 +667,65 @@ async function renderEnergy() {
     : "No steps past the warm-up recorded yet.";
 }
 
+// --- alarms (raised and cleared by the datastore; the header shows the active ones) -----------
+
+function showAlarmBadge(d) {
+  const badge = $("alarm-badge");
+  badge.className = `alarm-badge ${d.most_severe || "none"}`;
+  badge.textContent = d.active
+    ? `${d.active} alarm${d.active === 1 ? "" : "s"} (${d.most_severe})` : "no alarms";
+  badge.title = d.active ? `${d.unacknowledged} not acknowledged` : "no active alarms";
+}
+
+// the header's count: at start, with every event of the stream and every ALARM_POLL_MS
+async function refreshAlarms() {
+  clearTimeout(state.alarmTimer);
+  state.alarmTimer = setTimeout(refreshAlarms, ALARM_POLL_MS);
+  try {
+    const d = await api("/api/alarms", { active: true, limit: 1 });
+    showAlarmBadge(d);
+    if (state.view === "alarms") scheduleRefresh();
+  } catch (err) { /* the header keeps what it showed; a view reports the error */ }
+}
+
+async function acknowledge(alarmId) {
+  const resp = await fetch(`/api/alarms/${encodeURIComponent(alarmId)}/ack`, {
+    method: "POST", credentials: "omit",
+    headers: state.operateToken ? { Authorization: `Bearer ${state.operateToken}` } : {} });
+  if (!resp.ok) {
+    const body = await resp.json().catch(() => null);
+    throw new ApiError(resp.status, body);
+  }
+  await render("alarms");
+  refreshAlarms();
+}
+
+async function renderAlarms() {
+  const activeOnly = $("alarms-active").checked;
+  const d = await api("/api/alarms", { active: activeOnly ? true : null });
+  showAlarmBadge(d);
+  const can = Boolean(state.operateToken) || state.openStack;
+  const head = el("tr", {}, ...["start", "end", "severity", "rule", "subject", "run", "text",
+    "acknowledged"].map((h) => el("th", {}, h)));
+  const rows = d.alarms.map((a) => {
+    let ack = a.acked_by ? `${a.acked_by}, ${utc(a.acked_utc)}` : "–";
+    if (!a.acked_by && can) {
+      const btn = el("button", { type: "button", class: "ack", "data-alarm": String(a.alarm_id) }, "Acknowledge");
+      btn.addEventListener("click", () => acknowledge(a.alarm_id).catch((err) => message(`acknowledge: ${err.message}`)));
+      ack = btn;
+    }
+    return el("tr", { class: a.active ? "active" : "ended", "data-alarm": String(a.alarm_id) },
+      el("td", {}, utc(a.start_utc)), el("td", {}, a.active ? "active" : utc(a.end_utc)),
+      el("td", { class: `sev-${a.severity}` }, a.severity), el("td", {}, a.rule),
+      el("td", {}, a.subject), el("td", {}, a.run_id || "–"), el("td", {}, a.text), el("td", {}, ack));
+  });
+  $("alarms-table").replaceChildren(head, ...rows);
+  $("alarms-info").textContent = (d.alarms.length ? "" : "No alarms. ")
+    + (can ? "Acknowledging records your token's name and the time; the alarm ends when its condition goes."
+      : "To acknowledge, log in with a token that has the operate scope (this session only reads; "
+        + "the token is held in this page's memory only, so after a reload log in again).");
+}
+
 // --- models ----------------------------------------------------------------------------------
 
 async function renderModels() {
@@ -727,7 +796,7 @@ async function renderStudy() {
   await Promise.all(figures.map((f) => f.loaded));
 }
 
-const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, energy: renderEnergy, models: renderModels, study: renderStudy };
+const RENDER = { now: renderNow, plan: renderPlan, history: renderHistory, energy: renderEnergy, models: renderModels, study: renderStudy, alarms: renderAlarms };
 
 // --- wiring ----------------------------------------------------------------------------------
 
@@ -765,6 +834,7 @@ $("history-unzoom").addEventListener("click", () => {
 $("history-group").addEventListener("change", () => render("history"));
 $("study").addEventListener("change", () => render("study"));
 $("energy-period").addEventListener("change", () => render("energy"));
+$("alarms-active").addEventListener("change", () => render("alarms"));
 $("tz").addEventListener("change", (e) => {
   state.tz = e.target.value;
   for (const id of ["history-start-zone", "history-end-zone"]) $(id).textContent = state.tz;

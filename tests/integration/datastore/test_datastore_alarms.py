@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 import uuid
 from datetime import UTC, datetime, timedelta
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -156,8 +157,13 @@ def test_raise_ack_clear_with_the_audit_trail_and_the_webhook(api, receiver, tag
     assert acked.active                                  # acknowledged, not ended
     again = api["admin"].ack_alarm(alarm.alarm_id)       # the first acknowledgement stays
     assert (again.acked_by, again.acked_utc) == (acked.acked_by, acked.acked_utc)
-    trail = api["admin"].read_request_audit(route="/alarms/{alarm_id}/ack").records
-    mine = [r for r in trail if r.resource_ids.get("alarm_id") == str(alarm.alarm_id)]
+    deadline = time.monotonic() + 10      # the trail's records travel through its queue
+    while True:
+        trail = api["admin"].read_request_audit(route="/alarms/{alarm_id}/ack").records
+        mine = [r for r in trail if r.resource_ids.get("alarm_id") == str(alarm.alarm_id)]
+        if len(mine) >= 4 or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
     assert [(r.principal, r.status, r.scope) for r in mine] == [
         ("t-read", 403, "operate"), ("t-control", 403, "operate"),
         ("t-operate", 200, "operate"), ("t-admin", 200, "operate")]
