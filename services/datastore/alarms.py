@@ -32,7 +32,7 @@ import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import httpx
 import sqlalchemy as sa
@@ -268,13 +268,15 @@ class AlarmBook:
         for ev in evaluate(states, observations, self.delays_s):
             if isinstance(ev, Raised):
                 o = ev.obs
-                alarm_id = conn.execute(alarms_table.insert().values(
+                made = conn.execute(alarms_table.insert().values(
                     rule=o.rule.value, subject=o.subject, source=o.source, run_id=o.run_id,
                     severity=SEVERITY[o.rule].value, text=o.text[:2000],
-                    start_utc_us=o.time_us, since_utc_us=ev.since_us)).inserted_primary_key[0]
-                open_ids[o.key] = int(alarm_id)
+                    start_utc_us=o.time_us, since_utc_us=ev.since_us)).inserted_primary_key
+                assert made is not None
+                alarm_id = int(made[0])
+                open_ids[o.key] = alarm_id
                 if self.notify is not None:
-                    events.append(self._event("raised", conn, int(alarm_id)))
+                    events.append(self._event("raised", conn, alarm_id))
             else:
                 alarm_id = open_ids.pop(ev.key)
                 conn.execute(alarms_table.update().where(
@@ -299,10 +301,11 @@ class AlarmBook:
         return events
 
     @staticmethod
-    def _event(kind: str, conn: Connection, alarm_id: int) -> AlarmEvent:
+    def _event(kind: Literal["raised", "cleared"], conn: Connection,
+               alarm_id: int) -> AlarmEvent:
         row = conn.execute(sa.select(alarms_table).where(
             alarms_table.c.alarm_id == alarm_id)).one()
-        return AlarmEvent(event_id=uuid.uuid4().hex, event=kind, alarm=_alarm(row))  # type: ignore[arg-type]
+        return AlarmEvent(event_id=uuid.uuid4().hex, event=kind, alarm=_alarm(row))
 
 
 def list_alarms(db: Database, *, active: bool | None = None, run_id: str | None = None,

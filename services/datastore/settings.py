@@ -49,10 +49,18 @@ class DatastoreSettings(ServiceSettings):
         "(undownsampled) [days]"
     )
     alarm_webhook_url: Annotated[str | None, SECRET] = Field(
-        default=None, pattern=r"^https?://",
-        description="where each alarm's raise and clear is POSTed as JSON (issue 30); may "
+        default=None,
+        description="an http:// or https:// URL where each alarm's raise and clear is POSTed as JSON (issue 30); may "
         "carry a token, so never logged (or from the file EMS_ALARM_WEBHOOK_URL_FILE)",
     )
+
+    @model_validator(mode="after")
+    def _webhook_is_http(self) -> DatastoreSettings:
+        url = self.alarm_webhook_url
+        if url is not None and not url.lower().startswith(("http://", "https://")):
+            # the value is not repeated: it may hold a token
+            raise ValueError("EMS_ALARM_WEBHOOK_URL must be an http:// or https:// URL")
+        return self
 
     @model_validator(mode="after")
     def _one_password(self) -> DatastoreSettings:

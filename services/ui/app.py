@@ -264,6 +264,7 @@ def _api(settings: UiSettings) -> APIRouter:
 
     @r.get("/me", dependencies=[Requires(Scope.READ)], response_model=dict[str, Any],
            summary="who the request acts for, and whether it may acknowledge alarms",
+           responses=problem_responses(401),
            description="With the session cookie: the session (it only reads). With a bearer "
            "token: its principal; `operate` says whether it holds that scope (the page keeps "
            "such a token in memory for the acknowledgements, never in storage).")

@@ -94,7 +94,8 @@ def test_openapi_declares_401_on_every_read(ui: httpx.Client) -> None:
     for path, item in doc["paths"].items():
         # /api/logout (issue 28) has no read; it needs no token
         if path.startswith("/api/") and path not in ("/api/session", "/api/logout"):
-            assert "401" in item["get"]["responses"], path
+            for method, op in item.items():   # the alarm's acknowledgement is a POST
+                assert "401" in op["responses"], (method, path)
 
 
 # --- views ---------------------------------------------------------------------------------

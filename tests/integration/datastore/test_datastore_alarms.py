@@ -256,3 +256,14 @@ def test_0006_adds_the_alarm_tables_and_downgrades(settings):
             with db.write() as conn:
                 conn.execute(sa.text(f'DROP SCHEMA IF EXISTS "{settings.db_schema}" CASCADE'))
         db.dispose()
+
+
+def test_a_webhook_url_other_than_http_is_refused_without_repeating_it():
+    from pydantic import ValidationError
+
+    from shared.errors import validation_summary
+    with pytest.raises(ValidationError) as err:
+        DatastoreSettings(alarm_webhook_url=f"ftp://h/?token={WEBHOOK_TOKEN}", api_token=None)
+    line = validation_summary(err.value.errors())
+    assert "EMS_ALARM_WEBHOOK_URL must be an http:// or https:// URL" in line
+    assert WEBHOOK_TOKEN not in line
