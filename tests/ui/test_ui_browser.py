@@ -764,7 +764,7 @@ def test_alarms_raised_acknowledged_and_cleared(browser: Browser, ui_stack: UiSt
         w.rendered("alarms")
         w.page.click(f"{row} button.ack")
         expect(w.page.locator(row)).to_contain_text("op-alice")
-        w.page.screenshot(path=str(shots / "alarms.png"), full_page=True)
+        w.page.screenshot(path=str(shots / "alarms.png"))   # the viewport: the newest
         acked = ds.list_alarms(run_id=run_id)[0]
         assert acked.acked_by == "op-alice" and acked.active
         # back at the reference: cleared at the first step without the condition
