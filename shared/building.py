@@ -213,8 +213,12 @@ class Alarms(_Strict):
     """A building zone alarms outside ``ocp.theta_set_degc`` ± this band [K]."""
     zone_delay_s: NonNeg = 3600.0
     """... for at least this long [s] (one hour: a morning's warm-up is no alarm)."""
+    server_margin_k: NonNeg = 0.5
+    """A server zone alarms outside ``ocp.server_band_degc`` widened by this margin [K]: the
+    controller keeps a server zone at its band's edge (the cheapest place), and the
+    plant's noise takes it a few tenths beyond every other step — no alarm for that."""
     server_delay_s: NonNeg = 0.0
-    """A server zone outside ``ocp.server_band_degc`` alarms after this long [s]: at once."""
+    """A server zone outside its band (and margin) alarms after this long [s]: at once."""
     point_delay_s: NonNeg = 900.0
     """A field point ``stale`` or ``comm_fail`` in the trend log alarms after this long [s]."""
     degraded_delay_s: NonNeg = 0.0

@@ -12,7 +12,7 @@ Rules (the building's ``alarms`` section, :class:`shared.building.Alarms`):
 
 * ``zone_band`` (warning): a building zone outside ``ocp.theta_set_degc`` ± ``zone_band_k``
   for at least ``zone_delay_s``;
-* ``server_band`` (critical): a server zone outside ``ocp.server_band_degc``;
+* ``server_band`` (critical): a server zone outside ``ocp.server_band_degc`` ± ``server_margin_k``;
 * ``point_quality`` (warning): a trend sample ``stale`` or ``comm_fail``;
 * ``degraded_cycle`` (warning): a step with a degraded flag other than ``solver_failed``;
 * ``solver_failed`` (critical): a step whose solve failed (its ``solver_failed`` flag).
@@ -179,6 +179,7 @@ def step_observations(building: Building, run_id: str,
     rules, ocp = building.alarms, building.ocp
     ref, band = ocp.theta_set_degc, rules.zone_band_k
     s_lo, s_hi = ocp.server_band_degc
+    margin = rules.server_margin_k
     out: list[Observation] = []
     for rec in records:
         t = codec.to_us(rec.time_utc)
@@ -192,9 +193,9 @@ def step_observations(building: Building, run_id: str,
             else:
                 out.append(Observation(
                     AlarmRule.server_band, zone.name, run_id, run_id, t,
-                    not s_lo <= theta <= s_hi,
+                    not s_lo - margin <= theta <= s_hi + margin,
                     f"server zone {zone.name} at {theta:.1f} °C, outside its band "
-                    f"{s_lo:g}–{s_hi:g} °C"))
+                    f"{s_lo:g}–{s_hi:g} °C (± {margin:g} K)"))
         solver = [d for d in rec.degraded if d.split(":", 1)[0] == SOLVER_FLAG]
         other = [d for d in rec.degraded if d.split(":", 1)[0] != SOLVER_FLAG]
         out.append(Observation(AlarmRule.solver_failed, CYCLE, run_id, run_id, t, bool(solver),

@@ -136,3 +136,17 @@ def test_a_point_stale_for_the_delay_raises(building):
 def test_a_condition_state_moves_forward_only():
     st = {("zone_band", "z", "r"): ConditionState(since_us=None, last_us=100, active=False)}
     assert evaluate(st, [], {}) == []
+
+
+def test_a_server_zone_a_few_tenths_past_its_band_raises_nothing(building):
+    """The controller keeps a server zone at its band's edge: within the margin, no alarm;
+    past it, one."""
+    lo, hi = building.ocp.server_band_degc
+    margin = building.alarms.server_margin_k
+    assert margin > 0
+    inside = [_step(building, 0, {"server_1": hi + 0.9 * margin}),
+              _step(building, 1, {"server_2": lo - 0.9 * margin})]
+    assert _run(building, inside)[0] == []
+    past = [_step(building, 0, {"server_1": hi + 1.1 * margin}), _step(building, 1)]
+    got = [type(e).__name__ for e in _run(building, past)[0]]
+    assert got == ["Raised", "Cleared"]
