@@ -2,7 +2,8 @@
 
 ``GET /state`` — step, simulated time, PLC mode (ems | local) and why, the fault, heartbeat,
 enable and alive counter. ``POST /fault`` ``{"fault": "stop" | "hang" | "zeros" | "freeze" |
-"none"}`` — inject a fault or end it. ``GET /steps?since=k`` — what the plant applied per step
+"none"}`` — inject a fault or end it; it answers at once, with ``fault_state`` ``pending``
+while the field server changes (a stop or restart takes seconds) and ``applied`` after. ``GET /steps?since=k`` — what the plant applied per step
 (mode and set-points). ``POST /shutdown`` — stop the virtual building.
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 import asyncio
 from dataclasses import asdict
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import FastAPI, Query
 from pydantic import Field, StrictFloat
@@ -31,6 +32,9 @@ class StateOut(ApiModel):
     mode: Mode
     reason: str
     fault: Fault
+    fault_state: Literal["pending", "applied"] = Field(
+        description="pending: the field server is still changing to the fault (a stop or a "
+        "restart goes on after POST /fault has answered); applied: it is in it")
     enable: bool
     heartbeat: Integer | None
     heartbeat_age_s: StrictFloat | None = Field(description="wall seconds since the heartbeat changed")
@@ -72,7 +76,8 @@ def create_control_app(vb: VirtualBuilding, stop: asyncio.Event | None = None) -
 
     @app.post("/fault", response_model=StateOut)
     async def fault(body: FaultRequest) -> StateOut:
-        await vb.inject(body.fault)
+        # answers at once: the server's stop or restart (seconds) goes on in the background
+        vb.request(body.fault)
         return StateOut.model_validate(asdict(vb.state()))
 
     @app.get("/steps", response_model=list[StepOut])

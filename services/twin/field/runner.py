@@ -69,6 +69,7 @@ class BuildingState:
     mode: Mode
     reason: str
     fault: Fault
+    fault_state: str   # pending: the field server is still changing to ``fault``; applied
     enable: bool
     heartbeat: int | None
     heartbeat_age_s: float | None
@@ -104,7 +105,10 @@ class VirtualBuilding:
         self.io_period_s = io_period_s
         self.watchdog_s = watchdog_s if watchdog_s is not None else 3.0 * mapping.heartbeat_period_s
         self.plc = Plc(watchdog_s=self.watchdog_s, clock=time.monotonic)
-        self.fault = Fault.none
+        self.fault = Fault.none          # the fault requested last
+        self._applied = Fault.none       # the fault the field server is in
+        self._changes: set[asyncio.Task[None]] = set()
+        self._fault_lock = asyncio.Lock()
         self.alive = 0
         self.start_utc = plant.sim.start_utc
         self.ts_s = plant.building.ocp.ts_s
@@ -138,6 +142,9 @@ class VirtualBuilding:
             io.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await io
+            for change in list(self._changes):   # a fault change under way ends first
+                with contextlib.suppress(Exception, asyncio.CancelledError):
+                    await asyncio.wait_for(change, 30.0)
             await self._close_servers()
             self.plant.close()
 
@@ -199,7 +206,7 @@ class VirtualBuilding:
         while not self._stop.is_set():
             async with self._lock:
                 await self._read_io()
-                if self.fault is Fault.none:
+                if self._normal():
                     self.alive = (self.alive + 1) % ALIVE_MODULUS
                     await self.server.publish({p.id: float(self.alive) for p in
                                                self.mapping.of_kind(PointKind.alive_counter)})
@@ -207,7 +214,7 @@ class VirtualBuilding:
                 await asyncio.wait_for(self._stop.wait(), self.io_period_s)
 
     async def _read_io(self) -> None:
-        if self.fault in (Fault.stop, Fault.hang):
+        if {self.fault, self._applied} & {Fault.stop, Fault.hang}:
             return   # nothing reaches the PLC: its watchdog sees the heartbeat stop
         got = await self.server.written()
         hb = next((v for k, v in got.items() if self._kinds[k] is PointKind.heartbeat), None)
@@ -218,8 +225,8 @@ class VirtualBuilding:
                 self._held[k] = v
 
     async def _publish(self) -> None:
-        if self.fault is not Fault.none:
-            return   # stopped, hung, serving zeros or frozen
+        if not self._normal():
+            return   # stopped, hung, serving zeros or frozen (or going there or back)
         values = self.plant.values()
         values |= {p.id: float(self.alive) for p in self.mapping.of_kind(PointKind.alive_counter)}
         await self.server.publish(values)
@@ -228,13 +235,43 @@ class VirtualBuilding:
                                                        np.asarray(self.plant.current.theta_degc)))
 
     # --- faults -------------------------------------------------------------------------------
+    def request(self, fault: Fault) -> None:
+        """Ask for ``fault`` (``none``: back to normal) and return at once: the fault holds
+        from now (nothing is published, the PLC reads nothing where the field is gone), the
+        field server's change (a stop, a restart: seconds for an OPC UA server) goes on in a
+        task, ``fault_state`` ``pending`` until it is done. Requests are applied in the order
+        they came; the fault asked for last again changes nothing."""
+        if fault is self.fault:
+            return
+        log.warning("vbuilding: fault %s → %s", self.fault.value, fault.value)
+        self.fault = fault
+        task = asyncio.get_running_loop().create_task(self._apply(fault),
+                                                      name=f"vbuilding-fault-{fault.value}")
+        self._changes.add(task)
+        task.add_done_callback(self._changes.discard)
+
     async def inject(self, fault: Fault) -> None:
-        """Switch to ``fault`` (``none``: back to normal)."""
-        async with self._lock:
-            if fault is self.fault:
+        """Switch to ``fault`` and wait until the field server has changed."""
+        self.request(fault)
+        while self._changes:
+            await asyncio.gather(*self._changes)
+
+    @property
+    def fault_state(self) -> str:
+        """``applied`` when the field server is as the last requested fault says, else
+        ``pending``."""
+        return "applied" if self._applied is self.fault and not self._changes else "pending"
+
+    def _normal(self) -> bool:
+        return self.fault is Fault.none and self._applied is Fault.none
+
+    async def _apply(self, fault: Fault) -> None:
+        """Change the field server from the applied fault to ``fault``. Under its own lock,
+        not the plant's: the plant steps meanwhile, as a building does."""
+        async with self._fault_lock:
+            previous = self._applied
+            if fault is previous:
                 return
-            log.warning("vbuilding: fault %s → %s", self.fault.value, fault.value)
-            previous, self.fault = self.fault, fault
             serving = (Fault.none, Fault.freeze, Fault.zeros)
             if self.hang_server is not None:
                 await self.hang_server.stop()
@@ -242,24 +279,27 @@ class VirtualBuilding:
             if previous in serving and (fault not in serving or fault is Fault.zeros):
                 await self.server.stop()
             if fault is Fault.zeros:   # a PLC restart: everything 0, enable cleared
-                await self.server.zero()
-                self.alive = 0
-                self._held.clear()
-                self.plc.reset()
+                async with self._lock:
+                    await self.server.zero()
+                    self.alive = 0
+                    self._held.clear()
+                    self.plc.reset()
             if fault in serving and (previous not in serving or fault is Fault.zeros):
                 await self.server.start()
             if fault is Fault.hang:   # BACnet/IP is UDP: a bound port that answers nothing
                 hang = UdpHangServer if self.device.protocol is Protocol.bacnet_ip else HangServer
                 self.hang_server = hang(self.host, self.device.port)
                 await self.hang_server.start()
-            if fault is Fault.none:
-                await self._publish()
+            self._applied = fault
+            if self._normal():
+                async with self._lock:
+                    await self._publish()
 
     def state(self) -> BuildingState:
         m = self.plant.current
         return BuildingState(
             step=m.step, time_utc=m.time_utc, mode=self.plc.mode(), reason=self.plc.reason,
-            fault=self.fault, enable=self.plc.enable, heartbeat=self.plc.heartbeat,
+            fault=self.fault, fault_state=self.fault_state, enable=self.plc.enable, heartbeat=self.plc.heartbeat,
             heartbeat_age_s=self.plc.heartbeat_age_s(), alive_counter=self.alive,
             steps_ems=self.steps_ems, steps_local=self.steps_local, port=self.device.port,
             protocol=self.device.protocol.value, speed=self.clock.speed,

@@ -212,6 +212,51 @@ def test_modbus_faults(modbus, building):
     z.close()
 
 
+def test_fault_api_answers_before_the_server_has_changed(modbus):
+    """POST /fault answers as soon as the fault holds (``pending``); the field server's stop or
+    restart goes on after, and GET /state reaches ``applied`` (it used to await the server's
+    stop and restart in the request: 9–14 s over OPC UA)."""
+    import httpx
+
+    from services.twin.field.app import create_control_app
+
+    bt, mapping = modbus
+    app = create_control_app(bt.building)
+
+    async def post(fault: str) -> dict:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                     base_url="http://vb") as c:
+            r = await c.post("/fault", json={"fault": fault})
+            assert r.status_code == 200
+            return r.json()
+
+    async def get() -> dict:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                     base_url="http://vb") as c:
+            return (await c.get("/state")).json()
+
+    for fault in ("stop", "zeros", "none"):
+        answer = bt.call(post(fault))
+        assert answer["fault"] == fault and answer["fault_state"] == "pending"
+        assert _wait(lambda: bt.call(get())["fault_state"] == "applied")
+        assert bt.call(get())["fault"] == fault
+        if fault == "stop":
+            refused = Mb(mapping)
+            assert not refused.c.connected
+            refused.close()
+    # the same fault again changes nothing: applied at once
+    assert bt.call(post("none"))["fault_state"] == "applied"
+
+    async def bad() -> int:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app),
+                                     base_url="http://vb") as c:
+            return (await c.post("/fault", json={"fault": "melt"})).status_code
+
+    assert bt.call(bad()) == 422
+    state = bt.call(get())
+    assert (state["fault"], state["fault_state"]) == ("none", "applied")   # unchanged
+
+
 # --- OPC UA --------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_opcua_layout_setpoints_watchdog_and_faults(building):
