@@ -399,10 +399,12 @@ class GatewayPorts:
             mapping = mapping.model_copy(
                 update={"control_cycle_s": settings.gateway_control_cycle_s})
         mapping = with_building_cycle(mapping, b)
+        site_clock = clock or ClockSettings().clock()
         return cls(
-            mapping=mapping, building=b, clock=clock or ClockSettings().clock(),
+            mapping=mapping, building=b, clock=site_clock,
             forecast=forecast or build_provider(ForecastSettings(data_dir=settings.data_dir), b),
-            drivers=drivers or {d.id: make_driver(d, opcua_password=settings.gateway_opcua_password)
+            drivers=drivers or {d.id: make_driver(d, opcua_password=settings.gateway_opcua_password,
+                                                  clock=site_clock)
                                 for d in mapping.devices},
             audit=() if audit is None else (audit,))
 

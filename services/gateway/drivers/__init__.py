@@ -10,15 +10,18 @@ from services.gateway.drivers.base import (
     PointRefused,
     RawReading,
 )
+from shared.clock import SiteClock
 from shared.fieldmap.mapping import Device, Protocol
 
 __all__ = ["DeviceUnavailable", "Driver", "DriverError", "DriverHealth", "PointRefused",
            "RawReading", "make_driver"]
 
 
-def make_driver(device: Device, *, opcua_password: str | None = None) -> Driver:
+def make_driver(device: Device, *, opcua_password: str | None = None,
+                clock: SiteClock | None = None) -> Driver:
     """The driver for a device's protocol (``opcua_password``: the password of an OPC UA
-    device with a username and none of its own in the mapping)."""
+    device with a username and none of its own in the mapping; ``clock``: the site clock its
+    OPC UA server stamps values with, real time if none)."""
     if device.protocol is Protocol.modbus_tcp:
         from services.gateway.drivers.modbus import ModbusTcpDriver
 
@@ -26,7 +29,7 @@ def make_driver(device: Device, *, opcua_password: str | None = None) -> Driver:
     if device.protocol is Protocol.opcua:
         from services.gateway.drivers.opcua import OpcuaDriver
 
-        return OpcuaDriver(device, password=opcua_password)
+        return OpcuaDriver(device, password=opcua_password, clock=clock)
     if device.protocol is Protocol.bacnet_ip:
         from services.gateway.drivers.bacnet import BacnetDriver
 

@@ -36,6 +36,7 @@ from services.gateway.drivers.base import (
     RawReading,
     release_raw,
 )
+from shared.clock import SiteClock
 from shared.fieldmap.mapping import DataType, Device, OpcuaAddress, OpcuaSecurityMode, Point
 from shared.schemas.base import TIME_YEAR_MAX, TIME_YEAR_MIN
 from shared.settings import read_secret_file
@@ -107,8 +108,12 @@ def _fingerprint(der: bytes) -> str:
 class OpcuaDriver(Driver):
     """One OPC UA server endpoint."""
 
-    def __init__(self, device: Device, *, password: str | None = None) -> None:
+    def __init__(self, device: Device, *, password: str | None = None,
+                 clock: SiteClock | None = None) -> None:
         super().__init__(device)
+        # the site clock the server stamps its values with (accelerated on a virtual site):
+        # a SourceTimestamp is turned into the wall time the gateway keeps its times in
+        self._clock = clock or SiteClock()
         self._client: Client | None = None
         self._nodeids: dict[str, ua.NodeId] = {}
         self._password: str | None = None
@@ -275,7 +280,10 @@ class OpcuaDriver(Driver):
             if not isinstance(value, int | float):
                 out[p.id] = RawReading(None, error=f"OPC UA value {value!r} is not a number")
                 continue
-            out[p.id] = RawReading(float(value), source_time=_utc(dv.SourceTimestamp))
+            source = _utc(dv.SourceTimestamp)
+            if source is not None:
+                source = self._clock.to_wall(source)
+            out[p.id] = RawReading(float(value), source_time=source)
         return out
 
     async def write(self, point: Point, raw: float, priority: int | None = None) -> None:

@@ -196,8 +196,17 @@ class OpcuaPointServer(FieldServer):
             from asyncua import ua
 
             await self._server.iserver.aspace.write_attribute_value(
-                node.nodeid, ua.AttributeIds.Value,
-                ua.DataValue(self._variant(point_id, self.raw[point_id])))
+                node.nodeid, ua.AttributeIds.Value, self._datavalue(point_id))
+
+    def _datavalue(self, point_id: str) -> Any:
+        """The point's value with its explicit variant type, stamped with the device's clock
+        (the site clock: the simulated time on an accelerated site) as a PLC stamps a value
+        when it sets it — Source- and ServerTimestamp alike, the server being the device."""
+        from asyncua import ua
+
+        now = self.clock.now()
+        return ua.DataValue(self._variant(point_id, self.raw[point_id]), SourceTimestamp=now,
+                            ServerTimestamp=now)
 
     def _pull(self, point_id: str) -> None:
         node = self._nodes.get(point_id)
@@ -236,6 +245,8 @@ class OpcuaPointServer(FieldServer):
                 await node.set_writable()
             self._nodes[pid] = node
         self._server = server
+        for pid in self.points:   # every value stamped from the start
+            await self._push(pid)
         await server.start()
 
     async def _unserve(self) -> None:

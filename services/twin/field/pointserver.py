@@ -25,6 +25,7 @@ import contextlib
 import math
 from typing import Any
 
+from shared.clock import SiteClock
 from shared.fieldmap.mapping import Device, GatewayMapping, Point, PointKind, raw_range
 
 LOOPBACK = "127.0.0.1"
@@ -77,8 +78,12 @@ class FieldServer(abc.ABC):
     """One device of a mapping served on loopback (see the module docs)."""
 
     def __init__(self, mapping: GatewayMapping, device_id: str, *, host: str | None = None,
-                 alive_period_s: float | None = 0.2, commands_only: bool = False) -> None:
+                 alive_period_s: float | None = 0.2, commands_only: bool = False,
+                 clock: SiteClock | None = None) -> None:
         self.mapping = mapping
+        # the device's clock: what a protocol that timestamps its values (OPC UA's
+        # SourceTimestamp) stamps them with — the site clock, accelerated on a virtual site
+        self.clock = clock or SiteClock()
         self.device: Device = mapping.device(device_id)
         self._host = host
         # clients may write only the points a site writes (set-points, heartbeat, enable), as

@@ -97,7 +97,8 @@ class VirtualBuilding:
         # the PLC counts the alive counter itself (alive_period_s=None); clients write only
         # the points a site writes
         self.server: FieldServer = field_server(mapping, self.device.id, host=host,
-                                                alive_period_s=None, commands_only=True)
+                                                alive_period_s=None, commands_only=True,
+                                                clock=clock)
         # a server with priority arrays (BACnet) gets the PLC's own program at its priority
         self._command_local = getattr(self.server, "command_local", None)
         self._field_state = getattr(self.server, "field_state", None)
@@ -130,6 +131,7 @@ class VirtualBuilding:
         await self.server.start()
         if self.anchor_clock:
             self.clock = SiteClock.accelerated(self.clock.speed, self.start_utc)
+            self.server.clock = self.clock
         await self._publish()
         self.started.set()
 
