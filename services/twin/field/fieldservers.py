@@ -12,6 +12,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from services.twin.field.bacnet_server import BacnetPointServer
@@ -22,6 +24,7 @@ from shared.fieldmap.mapping import (
     ModbusAddress,
     ModbusTable,
     OpcuaAddress,
+    OpcuaSecurityMode,
     Protocol,
     decode_registers,
     encode_registers,
@@ -150,16 +153,66 @@ class ModbusPointServer(FieldServer):
 
 
 # --- OPC UA ------------------------------------------------------------------------------------
+OPCUA_APPLICATION_URI = "urn:resems:vbuilding"
+
+
+@dataclass(frozen=True)
+class OpcuaServerSecurity:
+    """A secure endpoint: Basic256Sha256 with message signing (``sign``) or signing and
+    encryption (``sign_and_encrypt``) — the only endpoint then offered — under the server's
+    certificate (DER or PEM) and private key (PEM). Client certificates are accepted as the
+    asyncua server does by default (a test building: the gateway's side pins the server)."""
+
+    mode: OpcuaSecurityMode
+    certificate: Path
+    private_key: Path
+
+    def __post_init__(self) -> None:
+        if self.mode is OpcuaSecurityMode.none:
+            raise ValueError("a secure endpoint signs: sign or sign_and_encrypt")
+        for what, path in (("certificate", self.certificate), ("private key", self.private_key)):
+            if not path.is_file():
+                raise ValueError(f"OPC UA server {what} {str(path)!r} is not a file")
+
+    @property
+    def policy(self) -> Any:
+        from asyncua import ua
+
+        return (ua.SecurityPolicyType.Basic256Sha256_Sign if self.mode is OpcuaSecurityMode.sign
+                else ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt)
+
+
+async def make_certificate(directory: Path, name: str, *, client: bool = False,
+                           host: str = LOOPBACK) -> tuple[Path, Path]:
+    """A self-signed certificate (DER) and its private key (PEM, 0600) in ``directory``, made
+    with asyncua's helper where they are not there yet; ``client``: for a client (the
+    gateway), else for this server. Returns (certificate, key)."""
+    from asyncua.crypto.cert_gen import setup_self_signed_certificate
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    directory.mkdir(parents=True, exist_ok=True)
+    cert, key = directory / f"{name}-cert.der", directory / f"{name}-key.pem"
+    if not (cert.is_file() and key.is_file()):
+        usage = ExtendedKeyUsageOID.CLIENT_AUTH if client else ExtendedKeyUsageOID.SERVER_AUTH
+        uri = "urn:freeopcua:client" if client else OPCUA_APPLICATION_URI
+        await setup_self_signed_certificate(key, cert, uri, host, [usage],
+                                            {"commonName": f"resems {name}"})
+        key.chmod(0o600)
+    return cert, key
+
+
 class OpcuaPointServer(FieldServer):
     """The device's points as variables of an asyncua server (namespace ``urn:resems:building``
-    registered first, so ``ns=2``)."""
+    registered first, so ``ns=2``); with ``security`` only that secure endpoint."""
 
     NAMESPACE = "urn:resems:building"
 
-    def __init__(self, mapping: GatewayMapping, device_id: str, **kw: Any) -> None:
+    def __init__(self, mapping: GatewayMapping, device_id: str, *,
+                 security: OpcuaServerSecurity | None = None, **kw: Any) -> None:
         super().__init__(mapping, device_id, **kw)
         if self.device.protocol is not Protocol.opcua:
             raise ValueError(f"device {device_id!r} is not an OPC UA device")
+        self.security = security
         self._server: Any = None
         self._nodes: dict[str, Any] = {}
 
@@ -231,7 +284,13 @@ class OpcuaPointServer(FieldServer):
         await server.init()     # ~4 s: the standard address space; restarts reuse it
         server.set_endpoint(self.device.url.replace(self.device.host, self.host, 1))
         server.set_server_name("resEMS virtual building")
-        server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+        if self.security is None:
+            server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+        else:
+            await server.set_application_uri(OPCUA_APPLICATION_URI)
+            server.set_security_policy([self.security.policy])
+            await server.load_certificate(str(self.security.certificate))
+            await server.load_private_key(str(self.security.private_key))
         idx = await server.register_namespace(self.NAMESPACE)
         objects = server.nodes.objects
         folder = await objects.add_folder(idx, "Building")
@@ -322,4 +381,5 @@ def with_port(mapping: GatewayMapping, device_id: str, port: int,
 
 
 __all__ = ["LOOPBACK", "BacnetPointServer", "DataType", "FieldServer", "HangServer",
-           "ModbusPointServer", "OpcuaPointServer", "field_server", "with_port"]
+           "ModbusPointServer", "OpcuaPointServer", "OpcuaServerSecurity", "field_server",
+           "make_certificate", "with_port"]

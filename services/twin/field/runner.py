@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from services.twin.field.bacnet_server import UdpHangServer
-from services.twin.field.fieldservers import field_server
+from services.twin.field.fieldservers import OpcuaServerSecurity, field_server
 from services.twin.field.plant import (
     Mode,
     Plc,
@@ -89,16 +89,19 @@ class VirtualBuilding:
     def __init__(self, mapping: GatewayMapping, plant: VirtualPlant, clock: SiteClock, *,
                  host: str = "127.0.0.1", io_period_s: float = 0.05,
                  watchdog_s: float | None = None, history: int = 100_000,
-                 anchor_clock: bool = False) -> None:
+                 anchor_clock: bool = False,
+                 opcua_security: OpcuaServerSecurity | None = None) -> None:
         if len(mapping.devices) != 1:
             raise ValueError("the virtual building serves a mapping with one device")
         self.mapping, self.plant, self.clock, self.host = mapping, plant, clock, host
         self.device = mapping.devices[0]
         # the PLC counts the alive counter itself (alive_period_s=None); clients write only
         # the points a site writes
+        # an OPC UA building may offer a secure endpoint instead of the plain one
+        secure: dict[str, Any] = {} if opcua_security is None else {"security": opcua_security}
         self.server: FieldServer = field_server(mapping, self.device.id, host=host,
                                                 alive_period_s=None, commands_only=True,
-                                                clock=clock)
+                                                clock=clock, **secure)
         # a server with priority arrays (BACnet) gets the PLC's own program at its priority
         self._command_local = getattr(self.server, "command_local", None)
         self._field_state = getattr(self.server, "field_state", None)
