@@ -31,8 +31,13 @@ log = logging.getLogger("resems.vbuilding")
 
 
 def build(settings: VBuildingSettings, *, speed: float, host: str = "127.0.0.1",
-          mapping_out: Path | None = None, clock: object | None = None) -> object:
-    """The :class:`VirtualBuilding` of ``settings`` (plant, PLC, field server, clock)."""
+          mapping_out: Path | None = None, clock: object | None = None,
+          opcua_security: object | None = None,
+          gateway_pki: tuple[Path, Path] | None = None) -> object:
+    """The :class:`VirtualBuilding` of ``settings`` (plant, PLC, field server, clock);
+    ``opcua_security`` (:class:`~services.twin.field.fieldservers.OpcuaServerSecurity`): its
+    secure endpoint, the mapping written for the gateway then asks for the same mode, pins
+    the building's certificate and names ``gateway_pki`` (certificate, key) as the client's."""
     from services.twin.boundary import StoreBoundarySource
     from services.twin.field.config import (
         accelerated,
@@ -74,11 +79,23 @@ def build(settings: VBuildingSettings, *, speed: float, host: str = "127.0.0.1",
     assert isinstance(clock, SiteClock)
     mapping = accelerated(base_mapping, port=settings.vbuilding_port, speed=clock.speed,
                           host=host)
+    if opcua_security is not None:
+        from services.twin.field.fieldservers import OpcuaServerSecurity
+        from shared.fieldmap.mapping import parse_mapping
+
+        assert isinstance(opcua_security, OpcuaServerSecurity) and gateway_pki is not None
+        data = mapping.model_dump(mode="json", by_alias=True, exclude_none=True)
+        data["devices"][0].update(security_mode=opcua_security.mode.value,
+                                  server_certificate=str(opcua_security.certificate.resolve()),
+                                  certificate=str(gateway_pki[0].resolve()),
+                                  private_key=str(gateway_pki[1].resolve()))
+        mapping = parse_mapping(data)
     if mapping_out is not None:
         write_mapping(mapping, mapping_out)
     return VirtualBuilding(mapping, plant, clock, host=host,
                            io_period_s=settings.vbuilding_io_period_s,
-                           watchdog_s=settings.vbuilding_watchdog_s, anchor_clock=anchor)
+                           watchdog_s=settings.vbuilding_watchdog_s, anchor_clock=anchor,
+                           opcua_security=opcua_security)  # type: ignore[arg-type]
 
 
 async def serve(vb: object, control_port: int | None, host: str = "127.0.0.1") -> None:
@@ -135,6 +152,14 @@ def vbuilding(
         help="simulated time of step 0, ISO 8601 (default 1 January of the year, local)")] = None,
     engine: Annotated[str | None, typer.Option(help="fmu | fake")] = None,
     data_dir: Annotated[Path | None, typer.Option("--data-dir", help="data directory")] = None,
+    opcua_security: Annotated[str, typer.Option(
+        help="OPC UA message security: none | sign | sign_and_encrypt (Basic256Sha256; the "
+             "only endpoint offered)")] = "none",
+    opcua_cert: Annotated[Path | None, typer.Option(
+        help="the OPC UA server's certificate (DER or PEM); default one made in "
+             "<data dir>/vbuilding/opcua-pki")] = None,
+    opcua_key: Annotated[Path | None, typer.Option(
+        help="the OPC UA server's private key (PEM), with --opcua-cert")] = None,
 ) -> None:
     """Serve the twin FMU as a building: a Modbus TCP, OPC UA or BACnet/IP server on loopback,
     with a simulated PLC (watchdog → local thermostat) and fault injection (see its README)."""
@@ -145,6 +170,18 @@ def vbuilding(
     if not speed > 0:
         raise usage_error(f"{speed:g} is not a speed: simulated seconds per wall second > 0",
                           "--speed")
+    modes = ("none", "sign", "sign_and_encrypt")
+    if opcua_security not in modes:
+        raise usage_error(f"{opcua_security!r} is not none, sign or sign_and_encrypt",
+                          "--opcua-security")
+    if opcua_security != "none" and protocol != "opcua":
+        raise usage_error(f"message security is OPC UA's, not {protocol}'s", "--opcua-security")
+    if (opcua_cert is None) != (opcua_key is None):
+        raise usage_error("a certificate goes with its private key: give both or neither",
+                          "--opcua-cert/--opcua-key")
+    if opcua_cert is not None and opcua_security == "none":
+        raise usage_error("a certificate is for a secure endpoint: add --opcua-security "
+                          "sign or sign_and_encrypt", "--opcua-cert")
     updates: dict[str, object] = {"vbuilding_protocol": protocol}
     for key, value in (("vbuilding_port", port), ("vbuilding_control_port", control_port),
                        ("vbuilding_mapping_file", mapping), ("vbuilding_dataset", dataset),
@@ -162,7 +199,12 @@ def vbuilding(
     dataset_year_checked(settings.vbuilding_year, "--year")
     building_checked(settings.building_file)
     try:
-        vb = build(settings, speed=speed, mapping_out=mapping_out)
+        security, gateway_pki = None, None
+        if opcua_security != "none":
+            security, gateway_pki = _opcua_security(opcua_security, opcua_cert, opcua_key,
+                                                    Path(settings.data_dir))
+        vb = build(settings, speed=speed, mapping_out=mapping_out, opcua_security=security,
+                   gateway_pki=gateway_pki)
     except (ValueError, OSError, EmsError) as exc:
         error_line(str(exc))
         raise typer.Exit(EXIT_USAGE) from None
@@ -190,6 +232,20 @@ def vbuilding(
         await task
 
     asyncio.run(main())
+
+
+def _opcua_security(mode: str, cert: Path | None, key: Path | None,
+                    data_dir: Path) -> tuple[object, tuple[Path, Path]]:
+    """The secure endpoint's settings (its certificate and key as given, or made once in
+    ``<data_dir>/vbuilding/opcua-pki``) and the gateway's client pair, made there too."""
+    from services.twin.field.fieldservers import OpcuaServerSecurity, make_certificate
+    from shared.fieldmap.mapping import OpcuaSecurityMode
+
+    pki = data_dir.resolve() / "vbuilding" / "opcua-pki"
+    if cert is None or key is None:
+        cert, key = asyncio.run(make_certificate(pki, "vbuilding"))
+    client = asyncio.run(make_certificate(pki, "gateway", client=True))
+    return OpcuaServerSecurity(OpcuaSecurityMode(mode), cert, key), client
 
 
 def register(app: typer.Typer) -> None:

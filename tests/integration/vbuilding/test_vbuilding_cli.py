@@ -63,3 +63,69 @@ def test_vbuilding_process_serves_and_takes_faults(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
+
+
+@pytest.mark.slow
+def test_vbuilding_serves_a_secure_opcua_endpoint_the_gateway_reads(tmp_path):
+    """``--opcua-security sign_and_encrypt`` with certificates made in the data directory: the
+    mapping written for the gateway pins the building's certificate and names the gateway's
+    client pair; the gateway's driver reads every measurement with it."""
+    import asyncio
+
+    from services.gateway.drivers.opcua import OpcuaDriver
+    from shared.fieldmap.mapping import OpcuaSecurityMode, PointKind
+
+    port, = free_ports(1)
+    state, mapping = tmp_path / "vb.json", tmp_path / "mapping.yaml"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("EMS_CLOCK_")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "vbuilding", "--protocol", "opcua",
+         "--opcua-security", "sign_and_encrypt", "--engine", "fake", "--speed", "60",
+         "--port", str(port), "--mapping-out", str(mapping), "--state-file", str(state),
+         "--data-dir", str(tmp_path), "--start", "2023-02-01T00:00:00Z"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while not state.exists():
+            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        m = load_mapping(mapping, load_building(), check_files=True)
+        d = m.devices[0]
+        pki = tmp_path / "vbuilding" / "opcua-pki"
+        assert d.security_mode is OpcuaSecurityMode.sign_and_encrypt
+        assert d.server_certificate == pki / "vbuilding-cert.der"
+        assert d.certificate == pki / "gateway-cert.der"
+
+        async def read() -> dict:
+            drv = OpcuaDriver(d)
+            await drv.connect()
+            try:
+                return await drv.read_many(m.of_kind(PointKind.measurement))
+            finally:
+                await drv.close()
+
+        got = asyncio.run(read())
+        assert got and all(r.error is None and r.value is not None for r in got.values())
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--protocol", "modbus", "--opcua-security", "sign"], "--opcua-security"),
+    (["--protocol", "opcua", "--opcua-security", "encrypt"], "--opcua-security"),
+    (["--protocol", "opcua", "--opcua-security", "sign", "--opcua-cert", "c.der"],
+     "--opcua-cert/--opcua-key"),
+    (["--protocol", "opcua", "--opcua-cert", "c.der", "--opcua-key", "k.pem"], "--opcua-cert"),
+])
+def test_vbuilding_refuses_bad_security_options_in_one_line(tmp_path, args, option):
+    r = subprocess.run([sys.executable, "-m", "services.cli", "vbuilding", *args,
+                        "--data-dir", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and option in lines[0], r.stderr
