@@ -95,7 +95,7 @@ def build(settings: VBuildingSettings, *, speed: float, host: str = "127.0.0.1",
     return VirtualBuilding(mapping, plant, clock, host=host,
                            io_period_s=settings.vbuilding_io_period_s,
                            watchdog_s=settings.vbuilding_watchdog_s, anchor_clock=anchor,
-                           opcua_security=opcua_security)  # type: ignore[arg-type]
+                           opcua_security=opcua_security)
 
 
 async def serve(vb: object, control_port: int | None, host: str = "127.0.0.1") -> None:

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import logging
 from dataclasses import dataclass
+from datetime import UTC
 from pathlib import Path
 from typing import Any
 
@@ -257,7 +258,7 @@ class OpcuaPointServer(FieldServer):
         when it sets it — Source- and ServerTimestamp alike, the server being the device."""
         from asyncua import ua
 
-        now = self.clock.now()
+        now = ua.DateTime.fromtimestamp(self.clock.now().timestamp(), tz=UTC)
         return ua.DataValue(self._variant(point_id, self.raw[point_id]), SourceTimestamp=now,
                             ServerTimestamp=now)
 

@@ -37,6 +37,7 @@ def test_values_carry_the_site_clocks_time_and_the_driver_reads_it(accelerated: 
     clock = SiteClock.accelerated(SPEED, SIM_EPOCH) if accelerated else SiteClock()
     point = served.point("p_dem_kw")
     assert isinstance(point.address, OpcuaAddress)
+    node_id = point.address.node_id
 
     async def main() -> None:
         server = field_server(served, dev.id, alive_period_s=None, clock=clock)
@@ -46,7 +47,8 @@ def test_values_carry_the_site_clocks_time_and_the_driver_reads_it(accelerated: 
             await server.set("p_dem_kw", 1.5)
             sim1, wall1 = clock.now(), datetime.now(UTC)
             async with Client(dev.url, timeout=5) as c:   # an independent client
-                dv = await c.get_node(point.address.node_id).read_data_value()
+                dv = await c.get_node(node_id).read_data_value()
+            assert dv.Value is not None
             assert dv.Value.Value == 1.5 and dv.Value.VariantType is ua.VariantType.Double
             assert dv.SourceTimestamp is not None and dv.ServerTimestamp is not None
             source = _aware(dv.SourceTimestamp)

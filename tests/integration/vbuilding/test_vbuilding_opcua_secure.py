@@ -70,19 +70,22 @@ def test_the_gateway_reads_the_secure_building_with_the_pinned_certificate(
     measurements = served.of_kind(PointKind.measurement)
 
     async def session(bt: BuildingThread) -> None:
+        assert bt.building is not None
+        plant = bt.building.plant
         pinned = _secured(served, mode, client, server_cert)
         drv = OpcuaDriver(pinned.devices[0])
         await drv.connect()
         try:
             for _ in range(3):     # the values of one step (a boundary may fall in between)
-                k = bt.building.plant.step_index
+                k = plant.step_index
                 got = await drv.read_many(measurements)
-                want = bt.building.plant.values()
-                if bt.building.plant.step_index == k:
+                want = plant.values()
+                if plant.step_index == k:
                     break
             assert all(r.error is None and r.value is not None for r in got.values())
             for p in measurements:
-                assert p.to_eng(got[p.id].value) == pytest.approx(want[p.id], abs=1e-4), p.id
+                raw = got[p.id].value
+                assert raw is not None and p.to_eng(raw) == pytest.approx(want[p.id], abs=1e-4), p.id
         finally:
             await drv.close()
         wrong = OpcuaDriver(_secured(served, mode, client, other_cert).devices[0])
