@@ -58,6 +58,7 @@ from shared.fieldmap.mapping import (
     PointKind,
     raw_range,
 )
+from shared.fieldmap.mapping import Protocol as FieldProtocol
 from shared.schemas.gateway import Quality
 
 log = logging.getLogger("resems.gateway")
@@ -279,6 +280,7 @@ class FieldRuntime:
                 for pid in pending:
                     with contextlib.suppress(Exception):
                         await self._fallback(self._points[pid], now, reason="gateway stopping")
+            await self._relinquish_own_commands()
         for drv in self.drivers.values():
             with contextlib.suppress(Exception):
                 await drv.close()
@@ -590,6 +592,31 @@ class FieldRuntime:
                                      rate_limited=rate_limited, reason=reason, error=err))
         assert st.target is not None
         return WriteResult(p.id, requested, st.target, value, rb, ok, clamped, rate_limited, err)
+
+    async def _relinquish_own_commands(self) -> None:
+        """BACnet: the heartbeat and the enable points are commands of the EMS too; on stop they
+        are relinquished at their priority (after the set-points' fallbacks, so the enable is
+        handed back last), so that no command of the EMS stays in a device's priority arrays —
+        what the device does next is what its lower priorities and relinquish defaults say
+        (the PLC's own program, its watchdog). Modbus and OPC UA have no priorities: their
+        heartbeat simply stops, and an enable is cleared by its set-points' fallbacks."""
+        own = [p for p in self.mapping.points
+               if p.kind in (PointKind.heartbeat, PointKind.enable)
+               and self.mapping.device(p.device).protocol is FieldProtocol.bacnet_ip]
+        for p in sorted(own, key=lambda q: q.kind is PointKind.enable):
+            try:
+                async with self._lock(p.device):
+                    await self.drivers[p.device].release(p, p.priority)
+            except (DriverError, OSError) as exc:
+                self.audit.record(AuditEntry(self._utcnow(), p.device, p.id, "release",
+                                             confirmed=False, error=str(exc),
+                                             reason="gateway stopping"))
+                continue
+            if p.kind is PointKind.enable:
+                self.enabled[p.id] = None      # the device's, no longer ours
+            self.audit.record(AuditEntry(self._utcnow(), p.device, p.id, "release",
+                                         reason="gateway stopping: its own command "
+                                                "relinquished"))
 
     # --- lease, ramp, heartbeat ------------------------------------------------------------------
     async def _fallback(self, p: Point, now: float, *, reason: str) -> None:

@@ -23,8 +23,10 @@ def test_building_demo_runs_an_hour(tmp_path, with_datasets, protocol):
     assert (tmp_path / "building-demo" / s.run_id / "summary.json").exists()
     if protocol == "bacnet":
         # the EMS commanded at 8 — set-points, enable, heartbeat — and nothing else did; its
-        # stop relinquished every set-point: the PLC's own program at 16 commands them all
+        # stop relinquished every command of its own (19 set-points, the enable and the
+        # heartbeat): none is left at 8, the PLC's own program at 16 commands the set-points
         bus = s.field_bus
         assert set(bus["writes_by_priority"]) == {"8"} and bus["writes_by_priority"]["8"] >= 36
-        assert bus["relinquished_by_priority"] == {"8": 19}
+        assert bus["relinquished_by_priority"] == {"8": 21}
+        assert "8" not in bus["commanded_at"]
         assert bus["commanded_at"]["16"] == 18      # all but q_rad_kw, which the plant derives
