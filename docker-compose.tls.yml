@@ -35,7 +35,7 @@ services:
       EMS_TLS_KEY_FILE: /certs/datastore.key
     volumes: *tls-volumes
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C('https://localhost:8701', tls=S().client_tls(), timeout_s=3).health()\""]
+      test: 'python -c "from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C(''https://localhost:8701'', tls=S().client_tls(), timeout_s=3).health()"'
 
   estimator:
     environment:
@@ -44,7 +44,7 @@ services:
       EMS_TLS_KEY_FILE: /certs/estimator.key
     volumes: *tls-volumes
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C('https://localhost:8702', tls=S().client_tls(), timeout_s=3).health()\""]
+      test: 'python -c "from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C(''https://localhost:8702'', tls=S().client_tls(), timeout_s=3).health()"'
 
   twin:
     environment:
@@ -53,7 +53,7 @@ services:
       EMS_TLS_KEY_FILE: /certs/twin.key
     volumes: *tls-volumes
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C('https://localhost:8703', tls=S().client_tls(), timeout_s=3).health()\""]
+      test: 'python -c "from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C(''https://localhost:8703'', tls=S().client_tls(), timeout_s=3).health()"'
 
   controller:
     environment:
@@ -62,7 +62,7 @@ services:
       EMS_TLS_KEY_FILE: /certs/controller.key
     volumes: *tls-volumes
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C('https://localhost:8704', tls=S().client_tls(), timeout_s=3).health()\""]
+      test: 'python -c "from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C(''https://localhost:8704'', tls=S().client_tls(), timeout_s=3).health()"'
 
   ui:
     environment:
@@ -72,7 +72,7 @@ services:
       EMS_UI_COOKIE_SECURE: "true"
     volumes: *tls-volumes
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C('https://localhost:8707', tls=S().client_tls(), timeout_s=3).health()\""]
+      test: 'python -c "from shared.clients.base import ServiceClient as C; from shared.settings import ServiceSettings as S; C(''https://localhost:8707'', tls=S().client_tls(), timeout_s=3).health()"'
 
   orchestrator:
     environment:

@@ -51,7 +51,9 @@ x-ems-service: &ems-service
   secrets:
     - ems_api_token
 
-# CMD-SHELL with one string: podman-compose 1.0 quotes a CMD list's arguments wrongly
+# Health checks are one shell string (compose's CMD-SHELL form), never a list: podman-compose
+# 1.0 quotes a CMD list's arguments wrongly, and it merges an override file's list onto this
+# file's (docker-compose.tls.yml's test would become a four-item CMD-SHELL it refuses).
 x-health: &health
   interval: 5s
   timeout: 3s
@@ -71,7 +73,7 @@ services:
     volumes:
       - pg-data:/var/lib/postgresql/data
     healthcheck:
-      test: ["CMD-SHELL", "pg_isready -U ems -d resems"]
+      test: 'pg_isready -U ems -d resems'
       <<: *health
 
   datastore:
@@ -91,7 +93,7 @@ services:
       postgres:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8701/health', timeout=3)\""]
+      test: 'python -c "import urllib.request; urllib.request.urlopen(''http://127.0.0.1:8701/health'', timeout=3)"'
       <<: *health
 
   estimator:
@@ -105,7 +107,7 @@ services:
       datastore:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8702/health', timeout=3)\""]
+      test: 'python -c "import urllib.request; urllib.request.urlopen(''http://127.0.0.1:8702/health'', timeout=3)"'
       <<: *health
 
   twin:
@@ -119,7 +121,7 @@ services:
       datastore:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8703/health', timeout=3)\""]
+      test: 'python -c "import urllib.request; urllib.request.urlopen(''http://127.0.0.1:8703/health'', timeout=3)"'
       <<: *health
 
   controller:
@@ -137,7 +139,7 @@ services:
       twin:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8704/health', timeout=3)\""]
+      test: 'python -c "import urllib.request; urllib.request.urlopen(''http://127.0.0.1:8704/health'', timeout=3)"'
       <<: *health
 
   # the operator's page (services/ui), read-only, behind the same token; the study reports
@@ -159,7 +161,7 @@ services:
       controller:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "python -c \"import urllib.request; urllib.request.urlopen('http://127.0.0.1:8707/health', timeout=3)\""]
+      test: 'python -c "import urllib.request; urllib.request.urlopen(''http://127.0.0.1:8707/health'', timeout=3)"'
       <<: *health
 
   orchestrator:
