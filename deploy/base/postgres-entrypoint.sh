@@ -1,9 +1,16 @@
 #!/bin/sh
 # First start: initdb with POSTGRES_USER as the superuser and POSTGRES_PASSWORD as its
 # password (scram-sha-256 from other hosts), create POSTGRES_DB. Every start: run as postgres.
+# POSTGRES_PASSWORD_FILE instead names a file that holds the password (a compose secret, as
+# the postgres image reads it): it is read straight into initdb's --pwfile, never exported.
 set -eu
 : "${POSTGRES_USER:=postgres}" "${POSTGRES_DB:=$POSTGRES_USER}"
-: "${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}"
+if [ -n "${POSTGRES_PASSWORD_FILE:-}" ]; then
+  [ -z "${POSTGRES_PASSWORD:-}" ] || { echo "set POSTGRES_PASSWORD or POSTGRES_PASSWORD_FILE, not both" >&2; exit 1; }
+  [ -r "$POSTGRES_PASSWORD_FILE" ] || { echo "cannot read POSTGRES_PASSWORD_FILE $POSTGRES_PASSWORD_FILE" >&2; exit 1; }
+else
+  : "${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD or POSTGRES_PASSWORD_FILE}"
+fi
 if [ "$(id -u)" = 0 ]; then
   mkdir -p "$PGDATA" /run/postgresql
   chown -R postgres:postgres "$PGDATA" /run/postgresql
@@ -12,7 +19,11 @@ if [ "$(id -u)" = 0 ]; then
 fi
 if [ ! -s "$PGDATA/PG_VERSION" ]; then
   pwfile=$(mktemp)
-  printf '%s\n' "$POSTGRES_PASSWORD" >"$pwfile"
+  if [ -n "${POSTGRES_PASSWORD_FILE:-}" ]; then
+    head -n 1 "$POSTGRES_PASSWORD_FILE" >"$pwfile"
+  else
+    printf '%s\n' "$POSTGRES_PASSWORD" >"$pwfile"
+  fi
   initdb -D "$PGDATA" -U "$POSTGRES_USER" --pwfile="$pwfile" -E UTF8 --locale=C.UTF-8 \
     --auth-local=trust --auth-host=scram-sha-256 >/dev/null
   rm -f "$pwfile"
