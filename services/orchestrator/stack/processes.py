@@ -1151,9 +1151,13 @@ class Stack:
             stop_services(self.handles)
 
 
-def _all_ready(urls: Mapping[str, str], timeout_s: float, tls: ClientTls | None = None) -> bool:
+def _all_ready(urls: Mapping[str, str], timeout_s: float, tls: ClientTls | None = None,
+               token: str | TokenSource | None = None) -> bool:
+    """Every service answers /ready with ready. /ready is a read: asked with ``token``, since
+    a service that authenticates reads answers 401 without one (and the caller would then
+    start a stack of its own beside the running one)."""
     for url in urls.values():
-        with ServiceClient(url, timeout_s=timeout_s, tls=tls) as client:
+        with ServiceClient(url, timeout_s=timeout_s, tls=tls, token=token) as client:
             if not client.is_ready():
                 return False
     return True
@@ -1182,12 +1186,13 @@ def connect_or_start(
         return Stack(handles.client_urls(), handles.api_token, handles, started=False,
                      api_token_file=handles.token_file)
     if handles is not None and all(p.alive() for p in handles.services.values()) and _all_ready(
-        {n: p.url for n, p in handles.services.items()}, probe_timeout_s, handles.client_tls
+        {n: p.url for n, p in handles.services.items()}, probe_timeout_s, handles.client_tls,
+        handles.api_token,
     ):
         return Stack(handles.client_urls(), handles.api_token, handles, started=False,
                      api_token_file=handles.token_file)
     configured = {n: getattr(settings, f"{n}_url") for n in SERVICE_ORDER}
-    if _all_ready(configured, probe_timeout_s, settings.client_tls()):
+    if _all_ready(configured, probe_timeout_s, settings.client_tls(), settings.client_token()):
         return Stack(ClientUrls(**{f"{n}_url": u for n, u in configured.items()}),
                      settings.api_token, None, started=False,
                      api_token_file=settings.api_token_file)

@@ -72,6 +72,25 @@ def test_connect_without_services_and_without_start(tmp_path: Path) -> None:
         proc.connect_or_start(OrchestratorSettings(data_dir=tmp_path, **_nowhere()), start=False)
 
 
+def test_connect_to_configured_services_that_authenticate_reads(tmp_path: Path) -> None:
+    """docker-compose's orchestrator: no ems-up.json, the services at EMS_*_URL, whose /ready
+    needs a token. The probe asks with the configured token, so the running services are
+    used; asked without one it saw 401, took them for absent and would start its own."""
+    with proc.start_services(OrchestratorSettings(data_dir=tmp_path / "stack",
+                                                  ready_timeout_s=60)) as handles:
+        urls = {f"{n}_url": handles.url(n) for n in proc.SERVICE_ORDER}
+        with httpx.Client() as http:   # reads are authenticated: the probe needs the token
+            assert http.get(f"{handles.url('twin')}/ready").status_code == 401
+        settings = OrchestratorSettings(data_dir=tmp_path / "client",
+                                        api_token=handles.api_token, **urls)
+        stack = proc.connect_or_start(settings, start=False)
+        assert not stack.started and stack.urls.datastore_url == handles.url("datastore")
+        stack.close()
+        with pytest.raises(Unavailable, match="ems up"):   # a wrong token finds nothing
+            proc.connect_or_start(settings.model_copy(update={"api_token": "x" * 40}),
+                                  start=False)
+
+
 def test_report_command_reads_the_datastore_alone(tmp_path: Path, cli) -> None:
     from orchestrator_records import make_records
 
