@@ -197,9 +197,12 @@ fi
 study_pid=$!
 
 stored_steps() {   # the largest number of steps any run has stored (datastore, host port)
-  python3 - "$EMS_DATASTORE_PORT" <<'PY' 2>/dev/null || echo 0
+  # reads are authenticated (issue 28): asked with the stack's token
+  python3 - "$EMS_DATASTORE_PORT" "$EMS_API_TOKEN" <<'PY' 2>/dev/null || echo 0
 import json, sys, urllib.request
-with urllib.request.urlopen(f"http://127.0.0.1:{sys.argv[1]}/runs", timeout=10) as r:
+req = urllib.request.Request(f"http://127.0.0.1:{sys.argv[1]}/runs",
+                             headers={"Authorization": f"Bearer {sys.argv[2]}"})
+with urllib.request.urlopen(req, timeout=10) as r:
     runs = json.load(r)
 print(max([(x.get("last_step") or -1) + 1 for x in runs] or [0]))
 PY
