@@ -33,6 +33,17 @@ ENV_DB_PASSWORD_FILE = "EMS_DATABASE_PASSWORD_FILE"
 ENV_ALLOW_PLAINTEXT = "EMS_ALLOW_PLAINTEXT"
 
 
+def _shell(test: str | list[str]) -> str:
+    """A health check's shell command. One string (the compose spec's ``CMD-SHELL`` form):
+    podman-compose 1.0 mangles the arguments of a ``CMD`` list, and appends an override's list
+    to the base file's instead of replacing it."""
+    if isinstance(test, list):
+        assert test[0] == "CMD-SHELL" and len(test) == 2, test
+        return test[1]
+    assert isinstance(test, str) and test
+    return test
+
+
 @pytest.fixture(scope="module")
 def compose() -> dict:
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
@@ -89,11 +100,9 @@ def test_each_service_like_ems_up(compose: dict, name: str) -> None:
     container_ports = {int(str(p).rsplit(":", 1)[-1]) for p in svc["ports"]}
     assert container_ports == {port}
     assert all(str(p).startswith("127.0.0.1:") for p in svc["ports"])  # loopback, like ems up
-    test = svc["healthcheck"]["test"]
-    # one shell string: podman-compose 1.0 mangles the arguments of a CMD list
-    assert test[0] == "CMD-SHELL" and len(test) == 2
-    assert shlex.split(test[1])[:2] == ["python", "-c"] and "urllib" in test[1]
-    assert f"http://127.0.0.1:{port}/health" in test[1]
+    test = _shell(svc["healthcheck"]["test"])
+    assert shlex.split(test)[:2] == ["python", "-c"] and "urllib" in test
+    assert f"http://127.0.0.1:{port}/health" in test
     # host ports: configurable, default the container's (docker-compose.yml's header)
     assert svc["ports"] == [f"127.0.0.1:${{EMS_{name.upper()}_PORT:-{port}}}:{port}"]
 
@@ -133,7 +142,7 @@ def test_every_variable_is_a_setting_and_every_needed_one_is_given(compose: dict
 
 def test_postgres_and_the_datastore_url(compose: dict) -> None:
     pg = compose["services"]["postgres"]
-    assert "pg_isready" in " ".join(pg["healthcheck"]["test"])
+    assert "pg_isready" in _shell(pg["healthcheck"]["test"])
     ds = compose["services"]["datastore"]
     url = ds["environment"][proc.ENV_DATABASE_URL]
     # no password in the URL: both read it from one secret file
@@ -251,8 +260,7 @@ def test_the_tls_override_turns_tls_on_for_every_service(compose: dict) -> None:
         assert name in CERT_SERVICES
         assert env["EMS_TLS_CERT_FILE"] == f"/certs/{name}.crt"
         assert env["EMS_TLS_KEY_FILE"] == f"/certs/{name}.key"
-        test = svc["healthcheck"]["test"]
-        assert test[0] == "CMD-SHELL" and len(test) == 2
-        assert f"https://localhost:{DEFAULT_PORTS[name]}" in test[1]
-        assert "client_tls()" in test[1]
+        test = _shell(svc["healthcheck"]["test"])
+        assert f"https://localhost:{DEFAULT_PORTS[name]}" in test
+        assert "client_tls()" in test
     assert tls["services"]["ui"]["environment"]["EMS_UI_COOKIE_SECURE"] == "true"
