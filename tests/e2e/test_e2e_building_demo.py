@@ -21,6 +21,11 @@ def test_building_demo_runs_an_hour(tmp_path, with_datasets, protocol):
     assert s.plc_steps_local == 0               # the building never fell back
     assert 0.0 < s.rmse_k < 5.0 and s.rmse_steps == 2
     assert (tmp_path / "building-demo" / s.run_id / "summary.json").exists()
+    # who did what (issue 28): the demo's writes are in the request audit trail — the run
+    # made, each cycle's set-points written through the gateway and its step recorded
+    assert s.audited["datastore api-token POST /runs 201"] == 1
+    assert s.audited["gateway api-token PUT /simulations/{sim_id}/inputs 200"] == s.cycles
+    assert s.audited["datastore api-token POST /runs/{run_id}/steps 200"] == s.cycles
     if protocol == "bacnet":
         # the EMS commanded at 8 — set-points, enable, heartbeat — and nothing else did; its
         # stop relinquished every command of its own (19 set-points, the enable and the

@@ -84,6 +84,9 @@ class Summary:
     wall_s: float
     degraded_reasons: dict[str, int] = field(default_factory=dict)
     field_bus: dict[str, Any] = field(default_factory=dict)   # after the gateway stopped
+    audited: dict[str, int] = field(default_factory=dict)
+    """The request audit trail of the demo's state-changing requests (issue 28 item 6):
+    ``"<service> <principal> <METHOD> <route> <status>"`` → how many."""
     compare: dict[str, Any] | None = None
 
 
@@ -193,7 +196,7 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
     if base.building_file is not None:
         common["EMS_BUILDING_FILE"] = str(base.building_file)
     procs: list[Proc] = []
-    t_wall0 = time.monotonic()
+    t_wall0, started_utc = time.monotonic(), datetime.now(UTC)
     step_wall_s = step_s / speed
     wait_s = ready_timeout_s
     try:
@@ -269,11 +272,13 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
                                       start_utc=clock.to_wall(start),
                                       end_utc=clock.to_wall(end)))
         vb.stop()
+        audited = _audited(store, started_utc)
         s = summarize(records, building, n_steps)
         summary = Summary(run_id=run_id, protocol=protocol, speed=speed, hours=hours,
                           start_utc=start.isoformat(), steps_expected=n_steps, writes=writes,
                           plc_steps_ems=plc.get("steps_ems"), plc_steps_local=plc.get("steps_local"),
-                          wall_s=round(time.monotonic() - t_wall0, 1), field_bus=field_bus, **s)
+                          wall_s=round(time.monotonic() - t_wall0, 1), field_bus=field_bus,
+                          audited=audited, **s)
         if compare:
             summary.compare = _compare(store, common, log_dir, ds.url, building, start, n_steps,
                                        year, dataset, data_dir, demo_dir / "sil")
@@ -283,6 +288,20 @@ def run_demo(*, protocol: str, hours: float, speed: float, day: str, dataset: st
     finally:
         for p in reversed(procs):
             p.stop()
+
+
+def _audited(store: Any, since_utc: datetime) -> dict[str, int]:
+    """The request audit records from ``since_utc`` on (the services flush their trail as they
+    stop), counted by service, principal, method, route and status."""
+    counts: dict[str, int] = {}
+    cursor = None
+    while True:
+        page = store.read_request_audit(cursor=cursor, limit=1000, start_utc=since_utc)
+        for r in page.records:
+            key = f"{r.service} {r.principal} {r.method} {r.route} {r.status}"
+            counts[key] = counts.get(key, 0) + 1
+        if (cursor := page.next_cursor) is None:
+            return dict(sorted(counts.items()))
 
 
 def _json_get(url: str) -> dict[str, Any]:
