@@ -76,14 +76,16 @@ def test_the_secrets_are_declared_in_every_class() -> None:
             if field not in NOT_SECRETS and any(w in field for w in SECRET_WORDS):
                 assert field in secret_fields(cls), f"{cls.__name__}.{field} is no SECRET"
     assert set(secret_fields(DatastoreSettings)) == {"api_token", "database_url",
-                                                     "database_password"}
+                                                     "database_password", "alarm_webhook_url"}
 
 
 @pytest.mark.parametrize(("cls", "name"), CASES,
                          ids=[f"{c.__name__}.{n}" for c, n in CASES])
 def test_each_secret_from_its_file(cls: type[BaseSettings], name: str, tmp_path: Path,
                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    value = "sqlite:///x.db" if name.endswith("database_url") else TOKEN
+    value = ("sqlite:///x.db" if name.endswith("database_url")
+             else f"https://hooks.example/alarms?key={TOKEN}" if name.endswith("_url")
+             else TOKEN)
     secret = tmp_path / "secret"
     secret.write_text(value + "\n")    # as `echo` and most editors write it
     monkeypatch.setenv(f"EMS_{name.upper()}_FILE", str(secret))
